@@ -1,0 +1,26 @@
+//! Geometry for micelle: particles, fixed-radius neighbour search, meshes, sampling
+//! and scenes. Knows nothing of neural networks (DESIGN.md, "Workspace").
+//!
+//! - [`neighbors`]: the uniform-grid fixed-radius search shared by every solver.
+//! - [`mesh`]: .obj triangle meshes and the built-in DeepLagrangianFluids geometry.
+//! - [`sampling`]: wall particles on surfaces, fluid particles in volumes.
+//! - [`scene`]: DeepLagrangianFluids scene files (walls, fluids, emitters).
+//! - [`random_scene`]: the random "6K box" scenes of CCONV_SPEC §4.4.
+//!
+//! No cargo features.
+
+#![warn(missing_docs)]
+
+pub mod mesh;
+pub mod neighbors;
+pub mod random_scene;
+pub mod sampling;
+pub mod scene;
+
+pub use mesh::{MeshError, TriMesh};
+pub use neighbors::{NeighborList, NeighborSearch, SearchParams};
+pub use sampling::OrientedPoints;
+pub use scene::{Scene, SceneError};
+
+/// Particle radius r of every DeepLagrangianFluids setting (m), CCONV_SPEC §1.1.
+pub const PARTICLE_RADIUS: f32 = 0.025;

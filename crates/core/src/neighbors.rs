@@ -1,0 +1,497 @@
+//! Fixed-radius neighbour search (CCONV_SPEC §2.2).
+//!
+//! A point `x_i` is a neighbour of the query `x` iff `|x_i - x|² <= R²`, with the
+//! squared distance computed in f32 as `(dx² + dy²) + dz²` — the same inclusive test
+//! as Open3D's `FixedRadiusSearch`. With `ignore_query_point`, input points whose three
+//! coordinates are bit-equal to the query's are skipped (the particle itself in a
+//! fluid→fluid convolution, and any exact duplicate of it).
+//!
+//! The fast path is a uniform grid of cell size ≥ R: points are counting-sorted by cell
+//! so that the 3×3×3 block around a query is nine contiguous runs of the sorted array.
+//! The result is CSR storage ([`NeighborList`]). [`search_naive`] is the O(N·M)
+//! reference the tests compare against.
+
+use rayon::prelude::*;
+
+/// Squared distance `|b - a|²` in f32, summed as `(dx² + dy²) + dz²`.
+///
+/// Every caller that decides "inside the radius" uses this one function so the
+/// inclusive boundary is decided identically everywhere.
+#[inline(always)]
+pub fn dist_sq(a: &[f32; 3], b: &[f32; 3]) -> f32 {
+    let dx = b[0] - a[0];
+    let dy = b[1] - a[1];
+    let dz = b[2] - a[2];
+    (dx * dx + dy * dy) + dz * dz
+}
+
+#[inline(always)]
+fn bit_equal(a: &[f32; 3], b: &[f32; 3]) -> bool {
+    a[0].to_bits() == b[0].to_bits()
+        && a[1].to_bits() == b[1].to_bits()
+        && a[2].to_bits() == b[2].to_bits()
+}
+
+/// Neighbour lists in CSR form: the neighbours of query `q` are
+/// `indices[row_splits[q]..row_splits[q + 1]]`, with their squared distances at the
+/// same positions of `dist_sq`.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct NeighborList {
+    /// Prefix sums of the per-query counts; length = number of queries + 1.
+    pub row_splits: Vec<usize>,
+    /// Index into the searched point set of each neighbour.
+    pub indices: Vec<u32>,
+    /// Squared distance `|x_i - x|²` (m²) of each neighbour, f32 as in Open3D.
+    pub dist_sq: Vec<f32>,
+}
+
+impl NeighborList {
+    /// Number of query points.
+    pub fn num_queries(&self) -> usize {
+        self.row_splits.len().saturating_sub(1)
+    }
+
+    /// Total number of (query, neighbour) pairs.
+    pub fn num_pairs(&self) -> usize {
+        self.indices.len()
+    }
+
+    /// Neighbour indices of query `q`.
+    pub fn neighbors(&self, q: usize) -> &[u32] {
+        &self.indices[self.row_splits[q]..self.row_splits[q + 1]]
+    }
+
+    /// Squared distances of the neighbours of query `q`.
+    pub fn distances_sq(&self, q: usize) -> &[f32] {
+        &self.dist_sq[self.row_splits[q]..self.row_splits[q + 1]]
+    }
+
+    /// Number of neighbours of query `q`.
+    pub fn count(&self, q: usize) -> usize {
+        self.row_splits[q + 1] - self.row_splits[q]
+    }
+
+    /// Mean number of neighbours per query (0 for no queries).
+    pub fn mean_count(&self) -> f64 {
+        if self.num_queries() == 0 {
+            0.0
+        } else {
+            self.num_pairs() as f64 / self.num_queries() as f64
+        }
+    }
+
+    fn clear(&mut self) {
+        self.row_splits.clear();
+        self.indices.clear();
+        self.dist_sq.clear();
+    }
+}
+
+/// Parameters of a fixed-radius search.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct SearchParams {
+    /// Search radius R in metres (inclusive). CConv uses R = 0.1125 (4.5 r).
+    pub radius: f32,
+    /// Skip input points bit-equal to the query point (Open3D's
+    /// `ignore_query_point`). Default true, as in every CConv layer.
+    pub ignore_query_point: bool,
+    /// Run the query loop on the rayon pool. Default true.
+    pub parallel: bool,
+}
+
+impl SearchParams {
+    /// The CConv setting: the given radius, query point ignored, parallel.
+    pub fn new(radius: f32) -> Self {
+        Self {
+            radius,
+            ignore_query_point: true,
+            parallel: true,
+        }
+    }
+
+    /// Same parameters with `ignore_query_point` set to `ignore`.
+    pub fn ignore_query_point(mut self, ignore: bool) -> Self {
+        self.ignore_query_point = ignore;
+        self
+    }
+
+    /// Same parameters with the parallel switch set to `parallel`.
+    pub fn parallel(mut self, parallel: bool) -> Self {
+        self.parallel = parallel;
+        self
+    }
+}
+
+/// Reference search: every query against every point, O(N·M). Neighbours come in
+/// ascending index order.
+pub fn search_naive(points: &[[f32; 3]], queries: &[[f32; 3]], params: SearchParams) -> NeighborList {
+    assert_radius(params.radius);
+    let r2 = params.radius * params.radius;
+    let mut out = NeighborList::default();
+    out.row_splits.push(0);
+    for q in queries {
+        for (i, p) in points.iter().enumerate() {
+            if params.ignore_query_point && bit_equal(p, q) {
+                continue;
+            }
+            let d2 = dist_sq(q, p);
+            if d2 <= r2 {
+                out.indices.push(i as u32);
+                out.dist_sq.push(d2);
+            }
+        }
+        out.row_splits.push(out.indices.len());
+    }
+    out
+}
+
+/// Neighbours of `queries` among `points` (allocates; see [`NeighborSearch`] to reuse
+/// buffers across steps).
+pub fn search(points: &[[f32; 3]], queries: &[[f32; 3]], params: SearchParams) -> NeighborList {
+    let mut ws = NeighborSearch::default();
+    let mut out = NeighborList::default();
+    ws.search_into(points, queries, params, &mut out);
+    out
+}
+
+/// Neighbours of each point within the same set (queries = points).
+pub fn search_within(points: &[[f32; 3]], params: SearchParams) -> NeighborList {
+    search(points, points, params)
+}
+
+fn assert_radius(radius: f32) {
+    assert!(
+        radius.is_finite() && radius > 0.0,
+        "search radius must be finite and positive, got {radius}"
+    );
+}
+
+/// Queries handled by one rayon task. Large enough to amortise the per-task
+/// buffers, small enough to balance load across cores.
+const QUERY_CHUNK: usize = 512;
+
+/// Upper bound on grid cells per point. A handful of far-away particles (a splash
+/// that left the box) would otherwise make a dense grid over a huge, empty bounding
+/// box; past this bound the cells are enlarged instead, which stays correct because
+/// the search only needs cells at least as large as R.
+const MAX_CELLS_PER_POINT: usize = 8;
+
+/// A uniform grid over a point set, counting-sorted by cell (x fastest).
+#[derive(Clone, Debug, Default)]
+struct UniformGrid {
+    origin: [f64; 3],
+    inv_cell: f64,
+    dims: [usize; 3],
+    /// `cell_start[c]..cell_start[c + 1]` is the sorted range of cell `c`.
+    cell_start: Vec<u32>,
+    /// Original index of each sorted point.
+    sorted_index: Vec<u32>,
+    /// Sorted copy of the positions, so the inner loop reads memory linearly.
+    sorted_pos: Vec<[f32; 3]>,
+    /// Scratch: cell of each input point.
+    cell_of: Vec<u32>,
+}
+
+impl UniformGrid {
+    fn build(&mut self, points: &[[f32; 3]], radius: f32) {
+        let n = points.len();
+        let mut lo = [f64::INFINITY; 3];
+        let mut hi = [f64::NEG_INFINITY; 3];
+        for p in points {
+            for a in 0..3 {
+                let v = p[a] as f64;
+                // NaN compares false and is left out of the bounds; such a point is
+                // clamped into the grid and can never be within R of anything.
+                if v < lo[a] {
+                    lo[a] = v;
+                }
+                if v > hi[a] {
+                    hi[a] = v;
+                }
+            }
+        }
+        if n == 0 || lo.iter().any(|v| !v.is_finite()) || hi.iter().any(|v| !v.is_finite()) {
+            lo = [0.0; 3];
+            hi = [0.0; 3];
+        }
+        // Slightly larger than R: f32 rounding in the distance test may accept a
+        // pair whose exact distance exceeds R by an ulp, which must still fall in
+        // the 3×3×3 block.
+        let mut cell = radius as f64 * (1.0 + 1e-4);
+        let max_cells = (MAX_CELLS_PER_POINT * n).max(4096);
+        let dims = loop {
+            let d = [0, 1, 2].map(|a| ((hi[a] - lo[a]) / cell).floor() as usize + 1);
+            if d[0].saturating_mul(d[1]).saturating_mul(d[2]) <= max_cells {
+                break d;
+            }
+            cell *= 2.0;
+        };
+        self.origin = lo;
+        self.inv_cell = 1.0 / cell;
+        self.dims = dims;
+        let num_cells = dims[0] * dims[1] * dims[2];
+
+        let mut cell_of = std::mem::take(&mut self.cell_of);
+        cell_of.clear();
+        cell_of.resize(n, 0);
+        cell_of
+            .par_iter_mut()
+            .zip(points.par_iter())
+            .with_min_len(4096)
+            .for_each(|(c, p)| *c = self.cell_index(p) as u32);
+        self.cell_of = cell_of;
+
+        self.cell_start.clear();
+        self.cell_start.resize(num_cells + 1, 0);
+        for &c in &self.cell_of {
+            self.cell_start[c as usize + 1] += 1;
+        }
+        for c in 0..num_cells {
+            self.cell_start[c + 1] += self.cell_start[c];
+        }
+        self.sorted_index.clear();
+        self.sorted_index.resize(n, 0);
+        self.sorted_pos.clear();
+        self.sorted_pos.resize(n, [0.0; 3]);
+        // Stable counting sort: points keep their input order within a cell.
+        let mut next: Vec<u32> = self.cell_start[..num_cells].to_vec();
+        for (i, &c) in self.cell_of.iter().enumerate() {
+            let slot = next[c as usize] as usize;
+            next[c as usize] += 1;
+            self.sorted_index[slot] = i as u32;
+            self.sorted_pos[slot] = points[i];
+        }
+    }
+
+    #[inline(always)]
+    fn axis_cell(&self, v: f32, a: usize) -> isize {
+        ((v as f64 - self.origin[a]) * self.inv_cell).floor() as isize
+    }
+
+    #[inline(always)]
+    fn cell_index(&self, p: &[f32; 3]) -> usize {
+        let c = [0, 1, 2].map(|a| self.axis_cell(p[a], a).clamp(0, self.dims[a] as isize - 1) as usize);
+        c[0] + self.dims[0] * (c[1] + self.dims[1] * c[2])
+    }
+
+    /// Appends the neighbours of `q` to `idx`/`d2s`; returns how many were added.
+    #[inline]
+    fn query(&self, q: &[f32; 3], r2: f32, ignore_query_point: bool, idx: &mut Vec<u32>, d2s: &mut Vec<f32>) -> usize {
+        let before = idx.len();
+        let [nx, ny, nz] = self.dims.map(|d| d as isize);
+        let c = [0, 1, 2].map(|a| self.axis_cell(q[a], a));
+        let x0 = (c[0] - 1).max(0);
+        let x1 = (c[0] + 1).min(nx - 1);
+        if x0 > x1 {
+            return 0;
+        }
+        for z in (c[2] - 1).max(0)..=(c[2] + 1).min(nz - 1) {
+            for y in (c[1] - 1).max(0)..=(c[1] + 1).min(ny - 1) {
+                let row = (nx * (y + ny * z)) as usize;
+                let start = self.cell_start[row + x0 as usize] as usize;
+                let end = self.cell_start[row + x1 as usize + 1] as usize;
+                for s in start..end {
+                    let p = &self.sorted_pos[s];
+                    let d2 = dist_sq(q, p);
+                    if d2 <= r2 && !(ignore_query_point && bit_equal(p, q)) {
+                        idx.push(self.sorted_index[s]);
+                        d2s.push(d2);
+                    }
+                }
+            }
+        }
+        idx.len() - before
+    }
+}
+
+/// A reusable neighbour search: keeps the grid buffers between calls so that a
+/// simulation step allocates nothing once the sizes have settled.
+#[derive(Clone, Debug, Default)]
+pub struct NeighborSearch {
+    grid: UniformGrid,
+}
+
+impl NeighborSearch {
+    /// Finds the neighbours of every query among `points` and writes them to `out`
+    /// (its previous contents are replaced; its allocations are reused).
+    ///
+    /// Within a query, neighbours are ordered by grid cell (z, y, x) and then by
+    /// input index; the set equals [`search_naive`]'s.
+    pub fn search_into(&mut self, points: &[[f32; 3]], queries: &[[f32; 3]], params: SearchParams, out: &mut NeighborList) {
+        assert_radius(params.radius);
+        assert!(
+            points.len() < u32::MAX as usize,
+            "neighbour search supports fewer than 2^32 points, got {}",
+            points.len()
+        );
+        let r2 = params.radius * params.radius;
+        self.grid.build(points, params.radius);
+        out.clear();
+        out.row_splits.reserve(queries.len() + 1);
+        out.row_splits.push(0);
+        let grid = &self.grid;
+        let ignore = params.ignore_query_point;
+
+        if !params.parallel || queries.len() <= QUERY_CHUNK {
+            for q in queries {
+                grid.query(q, r2, ignore, &mut out.indices, &mut out.dist_sq);
+                out.row_splits.push(out.indices.len());
+            }
+            return;
+        }
+
+        let chunks: Vec<(Vec<usize>, Vec<u32>, Vec<f32>)> = queries
+            .par_chunks(QUERY_CHUNK)
+            .map(|chunk| {
+                let mut counts = Vec::with_capacity(chunk.len());
+                let mut idx = Vec::with_capacity(chunk.len() * 48);
+                let mut d2s = Vec::with_capacity(chunk.len() * 48);
+                for q in chunk {
+                    counts.push(grid.query(q, r2, ignore, &mut idx, &mut d2s));
+                }
+                (counts, idx, d2s)
+            })
+            .collect();
+        let total: usize = chunks.iter().map(|c| c.1.len()).sum();
+        out.indices.reserve(total);
+        out.dist_sq.reserve(total);
+        for (counts, idx, d2s) in &chunks {
+            for &c in counts {
+                let last = *out.row_splits.last().unwrap_or(&0);
+                out.row_splits.push(last + c);
+            }
+            out.indices.extend_from_slice(idx);
+            out.dist_sq.extend_from_slice(d2s);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    /// Sorts each row by index so lists from different searches compare as sets.
+    fn canonical(list: &NeighborList) -> Vec<Vec<(u32, u32)>> {
+        (0..list.num_queries())
+            .map(|q| {
+                let mut row: Vec<(u32, u32)> = list
+                    .neighbors(q)
+                    .iter()
+                    .zip(list.distances_sq(q))
+                    .map(|(&i, &d)| (i, d.to_bits()))
+                    .collect();
+                row.sort_unstable();
+                row
+            })
+            .collect()
+    }
+
+    #[test]
+    fn radius_is_inclusive_and_exact_at_the_boundary() {
+        let r = 0.1125f32;
+        let q = [0.0f32, 0.0, 0.0];
+        let points = [[r * 0.9999, 0.0, 0.0], [r, 0.0, 0.0], [r * 1.0001, 0.0, 0.0], [0.0, -r, 0.0], [0.0, 0.0, r]];
+        let list = search(&points, &[q], SearchParams::new(r));
+        let mut got = list.neighbors(0).to_vec();
+        got.sort_unstable();
+        assert_eq!(got, vec![0, 1, 3, 4]);
+        assert_eq!(canonical(&list), canonical(&search_naive(&points, &[q], SearchParams::new(r))));
+    }
+
+    #[test]
+    fn ignore_query_point_drops_bit_equal_points_only() {
+        let p = [0.2f32, 0.5, -0.1];
+        let nudged = [p[0] + 6e-8, p[1] - 6e-8, p[2]];
+        let points = [p, p, nudged, [0.25, 0.5, -0.1]];
+        let ignoring = search(&points, &[p], SearchParams::new(0.1125));
+        let mut got = ignoring.neighbors(0).to_vec();
+        got.sort_unstable();
+        // Both exact copies of the query go; the nudged point (not bit-equal) stays.
+        assert_eq!(got, vec![2, 3]);
+        let keeping = search(&points, &[p], SearchParams::new(0.1125).ignore_query_point(false));
+        assert_eq!(keeping.count(0), 4);
+    }
+
+    #[test]
+    fn empty_inputs() {
+        let none: [[f32; 3]; 0] = [];
+        let list = search(&none, &[[0.0; 3]], SearchParams::new(0.1));
+        assert_eq!(list.row_splits, vec![0, 0]);
+        let list = search(&[[0.0; 3]], &none, SearchParams::new(0.1));
+        assert_eq!(list.row_splits, vec![0]);
+    }
+
+    #[test]
+    fn far_outlier_does_not_blow_up_the_grid() {
+        let mut points: Vec<[f32; 3]> = (0..1000).map(|i| [(i % 10) as f32 * 0.05, (i / 100) as f32 * 0.05, ((i / 10) % 10) as f32 * 0.05]).collect();
+        points.push([1.0e6, -1.0e6, 3.0e5]);
+        let params = SearchParams::new(0.1125);
+        let fast = search_within(&points, params);
+        assert_eq!(canonical(&fast), canonical(&search_naive(&points, &points, params)));
+    }
+
+    #[test]
+    fn nan_points_have_no_neighbours() {
+        let points = [[0.0f32, 0.0, 0.0], [f32::NAN, 0.0, 0.0], [0.05, 0.0, 0.0]];
+        let list = search_within(&points, SearchParams::new(0.1125));
+        assert_eq!(list.count(1), 0);
+        assert_eq!(list.neighbors(0), &[2]);
+    }
+
+    fn cloud(max_len: usize) -> impl Strategy<Value = Vec<[f32; 3]>> {
+        // Coordinates on a coarse lattice plus jitter so that exact duplicates and
+        // exact-radius pairs occur, not only generic positions.
+        prop::collection::vec(
+            (0i32..12, 0i32..12, 0i32..12, prop::bool::ANY, -0.02f32..0.02).prop_map(|(x, y, z, snap, j)| {
+                let s = 0.05625f32;
+                let base = [x as f32 * s, y as f32 * s, z as f32 * s];
+                if snap { base } else { [base[0] + j, base[1] - j * 0.5, base[2] + j * 0.25] }
+            }),
+            0..max_len,
+        )
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(64))]
+
+        #[test]
+        fn grid_search_equals_brute_force(
+            points in cloud(400),
+            queries in cloud(300),
+            radius in prop::sample::select(vec![0.05625f32, 0.1125, 0.2]),
+            ignore in prop::bool::ANY,
+            parallel in prop::bool::ANY,
+        ) {
+            let params = SearchParams { radius, ignore_query_point: ignore, parallel };
+            let fast = search(&points, &queries, params);
+            let naive = search_naive(&points, &queries, params);
+            prop_assert_eq!(canonical(&fast), canonical(&naive));
+        }
+
+        #[test]
+        fn within_search_equals_brute_force(points in cloud(1500)) {
+            let params = SearchParams::new(0.1125);
+            let fast = search_within(&points, params);
+            let naive = search_naive(&points, &points, params);
+            prop_assert_eq!(fast.row_splits.clone(), naive.row_splits.clone());
+            prop_assert_eq!(canonical(&fast), canonical(&naive));
+        }
+    }
+
+    #[test]
+    fn workspace_reuse_gives_identical_results() {
+        let a: Vec<[f32; 3]> = (0..3000).map(|i| {
+            let t = i as f32 * 0.618;
+            [t.sin() * 0.7, (t * 1.3).cos() * 0.7 + 1.0, (t * 0.7).sin() * 0.7]
+        }).collect();
+        let b: Vec<[f32; 3]> = a.iter().map(|p| [p[0] * 0.5, p[1], p[2] * 0.5]).collect();
+        let mut ws = NeighborSearch::default();
+        let mut out = NeighborList::default();
+        ws.search_into(&a, &a, SearchParams::new(0.1125), &mut out);
+        let first = out.clone();
+        ws.search_into(&b, &a, SearchParams::new(0.1125), &mut out);
+        ws.search_into(&a, &a, SearchParams::new(0.1125), &mut out);
+        assert_eq!(first, out);
+    }
+}
