@@ -168,15 +168,31 @@ pub fn sample_surface_uniform(mesh: &TriMesh, count: usize, rng: &mut impl Rng) 
 /// Fills a closed mesh with particles on a regular lattice of spacing 2r, the way
 /// SPlisHSPlasH's VolumeSampling (mode 0) does: lattice points at
 /// `bounds.min + r + k·2r` per axis, kept when strictly inside the mesh. Order: x
-/// fastest, then y, then z ("lattice order").
-///
-/// Inside is decided by the parity of crossings of a ray along +x; the rows are
-/// offset by ~1e-9 m so that no ray passes exactly through a mesh edge or vertex.
+/// fastest, then y, then z ("lattice order"). At scale 1 this gives the counts of
+/// `shared/reference/geometry/README.md` to within 0.5 %.
 pub fn sample_volume_lattice(mesh: &TriMesh, radius: f64) -> Vec<[f32; 3]> {
     let (lo, hi) = mesh.bounds();
     let spacing = 2.0 * radius;
+    let origin = lo.map(|v| v + radius);
     let n = [0, 1, 2].map(|a| ((hi[a] - lo[a]) / spacing + 1e-6).floor() as usize + 1);
-    let coord = |a: usize, k: usize| lo[a] + radius + k as f64 * spacing;
+    let inside = lattice_inside(mesh, origin, spacing, n);
+    let mut out = Vec::new();
+    for (i, _) in inside.iter().enumerate().filter(|(_, v)| **v) {
+        let k = [i % n[0], (i / n[0]) % n[1], i / (n[0] * n[1])];
+        out.push([0, 1, 2].map(|a| (origin[a] + k[a] as f64 * spacing) as f32));
+    }
+    out
+}
+
+/// Which points of the lattice `origin + k·spacing` (k < n per axis, x fastest) lie
+/// strictly inside the closed mesh.
+///
+/// Inside is decided by the parity of crossings of a ray along +x; the rays are
+/// offset by ~1e-9 m in y and z so that none passes exactly through a mesh edge or
+/// vertex (lattice-aligned meshes would otherwise be ambiguous).
+pub fn lattice_inside(mesh: &TriMesh, origin: [f64; 3], spacing: f64, n: [usize; 3]) -> Vec<bool> {
+    const DY: f64 = 0.987_654_3e-9;
+    const DZ: f64 = 1.234_567_8e-9;
     // Per triangle: its corners and y/z bounds, for quick rejection.
     let tris: Vec<([[f64; 3]; 3], [f64; 4])> = (0..mesh.triangles.len())
         .map(|t| {
@@ -190,12 +206,12 @@ pub fn sample_volume_lattice(mesh: &TriMesh, radius: f64) -> Vec<[f32; 3]> {
             (c, b)
         })
         .collect();
-    let mut out = Vec::new();
+    let mut out = vec![false; n[0] * n[1] * n[2]];
     let mut hits: Vec<f64> = Vec::new();
     for kz in 0..n[2] {
-        let z = coord(2, kz) + 1.2345678e-9;
+        let z = origin[2] + kz as f64 * spacing + DZ;
         for ky in 0..n[1] {
-            let y = coord(1, ky) + 0.9876543e-9;
+            let y = origin[1] + ky as f64 * spacing + DY;
             hits.clear();
             for (c, b) in &tris {
                 if y < b[0] || y > b[1] || z < b[2] || z > b[3] {
@@ -205,13 +221,14 @@ pub fn sample_volume_lattice(mesh: &TriMesh, radius: f64) -> Vec<[f32; 3]> {
                     hits.push(x);
                 }
             }
+            if hits.is_empty() {
+                continue;
+            }
             hits.sort_unstable_by(f64::total_cmp);
+            let row = n[0] * (ky + n[1] * kz);
             for kx in 0..n[0] {
-                let x = coord(0, kx);
-                let crossings = hits.partition_point(|&h| h < x);
-                if crossings % 2 == 1 {
-                    out.push([x as f32, (y - 0.9876543e-9) as f32, (z - 1.2345678e-9) as f32]);
-                }
+                let x = origin[0] + kx as f64 * spacing;
+                out[row + kx] = hits.partition_point(|&h| h < x) % 2 == 1;
             }
         }
     }
