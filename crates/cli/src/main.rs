@@ -1,1 +1,50 @@
-fn main() {}
+//! `micelle`: learned Lagrangian fluid simulation with dynamic multi-scale gridding.
+//! Every command prints a human summary, or one JSON object with `--json`, and exits
+//! non-zero with a one-line cause on bad input.
+
+mod commands;
+mod progress;
+
+use clap::{Parser, Subcommand};
+use std::process::ExitCode;
+
+#[derive(Parser)]
+#[command(name = "micelle", version, about = "Learned Lagrangian fluids with dynamic multi-scale gridding (Liu et al., AAAI 2023)")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// The main job: the default box scene, written and pictured under out/demo/
+    Demo(commands::demo::Args),
+    /// Build a scene's initial state (a scene file or a random 6K-box seed) and write it
+    Scene(commands::scene::Args),
+    /// Convert a rollout (records or .ply frames) to per-frame ply/vtk/bgeo files or records
+    Export(commands::export::Args),
+    /// Render a rollout (records or .ply frames) to PNG frames or an animated GIF
+    Render(commands::render::Args),
+    /// Time the pipeline's stages on this machine (neighbour search so far)
+    Bench(commands::bench::Args),
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Demo(a) => commands::demo::run(a),
+        Command::Scene(a) => commands::scene::run(a),
+        Command::Export(a) => commands::export::run(a),
+        Command::Render(a) => commands::render::run(a),
+        Command::Bench(a) => commands::bench::run(a),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            // One line: the chain of causes joined, newlines flattened.
+            let msg = format!("{e:#}").replace('\n', " ");
+            eprintln!("error: {msg}");
+            ExitCode::FAILURE
+        }
+    }
+}

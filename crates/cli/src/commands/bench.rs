@@ -1,0 +1,120 @@
+//! `micelle bench`: stage timings on this machine, measured side by side in one
+//! run. So far the fixed-radius neighbour search of one CConv step: fluid→fluid
+//! (the search every fluid conv shares) and walls→fluid (the obstacle conv), at the
+//! CConv radius R = 0.1125 m in Box.obj with its 38,706 wall particles.
+
+use super::print_json;
+use anyhow::{Result, bail};
+use micelle_core::neighbors::{NeighborList, NeighborSearch, SearchParams};
+use micelle_core::random_scene::{self, RandomSceneParams};
+use micelle_core::sampling::{self, PoissonDiskParams};
+use rand::SeedableRng;
+use serde_json::json;
+use std::time::Instant;
+
+#[derive(clap::Args)]
+pub struct Args {
+    /// Comma-separated fluid particle counts
+    #[arg(long, default_value = "1000,6000,20000,100000")]
+    sizes: String,
+    /// Minimum measuring time per configuration (seconds)
+    #[arg(long, default_value_t = 1.0)]
+    seconds: f64,
+    /// Print one JSON object instead of the table
+    #[arg(long)]
+    json: bool,
+}
+
+/// CConv search radius: half the filter extent 0.225 m, as f32 (CCONV_SPEC §1.1).
+const CCONV_RADIUS: f32 = 0.5 * 0.225;
+
+/// Fluid for `n` particles: a random 6K-box-style scene where one exists (up to
+/// 6000), else a dam-break block on the 2r lattice filling the box from the floor.
+fn fluid(n: usize) -> (Vec<[f32; 3]>, &'static str) {
+    if n <= 6000 {
+        let params = RandomSceneParams { particles: n, ..RandomSceneParams::default() };
+        if let Ok(s) = random_scene::generate(1, &params) {
+            return (s.pos, "random 6K-box scene, seed 1");
+        }
+    }
+    let d = 2.0 * micelle_core::PARTICLE_RADIUS;
+    let per_axis = 38;
+    let pos = (0..n)
+        .map(|i| {
+            let (x, z, y) = (i % per_axis, (i / per_axis) % per_axis, i / (per_axis * per_axis));
+            [-0.925 + x as f32 * d, 0.05 + y as f32 * d, -0.925 + z as f32 * d]
+        })
+        .collect();
+    (pos, "dam-break block on the 2r lattice")
+}
+
+/// Median wall-clock milliseconds of `f` over repetitions filling `seconds`.
+fn time_ms(seconds: f64, mut f: impl FnMut()) -> f64 {
+    f();
+    let mut samples = Vec::new();
+    let start = Instant::now();
+    while samples.len() < 5 || (start.elapsed().as_secs_f64() < seconds && samples.len() < 200) {
+        let t = Instant::now();
+        f();
+        samples.push(t.elapsed().as_secs_f64() * 1e3);
+    }
+    samples.sort_by(f64::total_cmp);
+    samples[samples.len() / 2]
+}
+
+pub fn run(a: Args) -> Result<()> {
+    let sizes: Vec<usize> = a
+        .sizes
+        .split(',')
+        .map(|s| s.trim().parse::<usize>())
+        .collect::<Result<_, _>>()
+        .map_err(|e| anyhow::anyhow!("--sizes: {e}"))?;
+    if sizes.is_empty() || sizes.contains(&0) {
+        bail!("--sizes needs positive particle counts");
+    }
+    let container = micelle_core::mesh::builtin("Box.obj").expect("built-in Box.obj");
+    let mut rng = rand_pcg::Pcg64::seed_from_u64(0);
+    let count = sampling::dlf_surface_count(container.surface_area(), micelle_core::PARTICLE_RADIUS as f64);
+    let walls = sampling::sample_surface_poisson(&container, count, PoissonDiskParams::default(), &mut rng).pos;
+    let threads = rayon::current_num_threads();
+    let serial_pool = rayon::ThreadPoolBuilder::new().num_threads(1).build()?;
+    let mut rows = Vec::new();
+    if !a.json {
+        println!("neighbour search, R = {CCONV_RADIUS} m, Box.obj walls = {} particles, {threads} threads (median ms)", walls.len());
+        println!("{:>8}  {:>12} {:>12} {:>10} {:>10}  {:>14}  {:>8}", "fluid", "fluid->fluid", "walls->fluid", "total", "1 thread", "fluid nbrs/pt", "speedup");
+    }
+    for &n in &sizes {
+        let (pos, kind) = fluid(n);
+        let mut ws = NeighborSearch::default();
+        let mut fl = NeighborList::default();
+        let mut ob = NeighborList::default();
+        let params = SearchParams::new(CCONV_RADIUS);
+        let ff = time_ms(a.seconds / 2.0, || ws.search_into(&pos, &pos, params, &mut fl));
+        let wf = time_ms(a.seconds / 2.0, || ws.search_into(&walls, &pos, params, &mut ob));
+        let serial = serial_pool.install(|| {
+            time_ms(a.seconds / 2.0, || {
+                ws.search_into(&pos, &pos, params, &mut fl);
+                ws.search_into(&walls, &pos, params, &mut ob);
+            })
+        });
+        let total = ff + wf;
+        rows.push(json!({
+            "particles": n, "wall_particles": walls.len(), "fluid": kind,
+            "fluid_fluid_ms": ff, "walls_fluid_ms": wf, "total_ms": total, "serial_total_ms": serial,
+            "mean_fluid_neighbors": fl.mean_count(), "mean_wall_neighbors": ob.mean_count(),
+        }));
+        if !a.json {
+            println!("{n:>8}  {ff:>12.3} {wf:>12.3} {total:>10.3} {serial:>10.3}  {:>14.1}  {:>7.2}x", fl.mean_count(), serial / total);
+        }
+    }
+    if a.json {
+        print_json(&json!({
+            "threads": threads,
+            "rows": [],
+            "neighbor_search": rows,
+        }));
+    } else {
+        println!("(solver rows — dfsph, cconv, micelle — come with their issues)");
+    }
+    Ok(())
+}

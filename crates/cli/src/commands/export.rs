@@ -1,0 +1,39 @@
+//! `micelle export`: a rollout (records or .ply frames) to per-frame files or records.
+
+use super::{parse_formats, print_json, scene::write_all};
+use anyhow::Result;
+use micelle_io::Rollout;
+use serde_json::json;
+use std::path::PathBuf;
+
+#[derive(clap::Args)]
+pub struct Args {
+    /// A record file, a folder of record files, a .ply frame or a folder of .ply frames
+    input: PathBuf,
+    /// Output folder
+    #[arg(long)]
+    out: PathBuf,
+    /// Comma-separated formats: ply, vtk, bgeo, records
+    #[arg(long, default_value = "ply")]
+    format: String,
+    /// Scene name for record files (default: the input's file stem)
+    #[arg(long)]
+    scene_id: Option<String>,
+    /// Print one JSON object instead of the summary
+    #[arg(long)]
+    json: bool,
+}
+
+pub fn run(a: Args) -> Result<()> {
+    let formats = parse_formats(&a.format)?;
+    let rollout = Rollout::load(&a.input).map_err(anyhow::Error::msg)?;
+    let stem = a.input.file_name().and_then(|s| s.to_str()).unwrap_or("scene");
+    let scene_id = a.scene_id.clone().unwrap_or_else(|| stem.split('.').next().unwrap_or("scene").to_owned());
+    let files = write_all(&rollout, &scene_id, &a.out, &formats)?;
+    if a.json {
+        print_json(&json!({ "frames": rollout.len(), "files": files.len(), "out": a.out }));
+    } else {
+        println!("{} frames from {} -> {} files in {}", rollout.len(), a.input.display(), files.len(), a.out.display());
+    }
+    Ok(())
+}

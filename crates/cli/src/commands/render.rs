@@ -1,0 +1,115 @@
+//! `micelle render`: a rollout to PNG frames, one PNG, or an animated GIF.
+
+use super::{create_dir, print_json};
+use crate::progress;
+use anyhow::{Result, bail};
+use micelle_io::render::{self, Image, RenderOptions, Renderer};
+use micelle_io::Rollout;
+use rayon::prelude::*;
+use serde_json::json;
+use std::path::{Path, PathBuf};
+
+#[derive(clap::Args)]
+pub struct Args {
+    /// A record file, a folder of record files, a .ply frame or a folder of .ply frames
+    input: PathBuf,
+    /// FILE.gif (animation), FILE.png (first frame), or a folder for PNG frames
+    #[arg(long)]
+    out: PathBuf,
+    /// Also write every rendered frame as PNG into this folder
+    #[arg(long)]
+    png_dir: Option<PathBuf>,
+    /// Render every K-th frame
+    #[arg(long, default_value_t = 1)]
+    every: usize,
+    /// Image width (pixels)
+    #[arg(long, default_value_t = 480)]
+    width: u32,
+    /// Image height (pixels)
+    #[arg(long, default_value_t = 600)]
+    height: u32,
+    /// Speed drawn white (m/s); default: the rollout's 99th percentile
+    #[arg(long)]
+    max_speed: Option<f32>,
+    /// Frames per second of the rollout (sets the GIF's timing and the time label)
+    #[arg(long, default_value_t = 50.0)]
+    fps: f32,
+    /// Print one JSON object instead of the summary
+    #[arg(long)]
+    json: bool,
+}
+
+/// Renders the selected frames of `rollout` (in parallel, with a progress bar).
+pub fn render_frames(rollout: &Rollout, frames: &[usize], opts: RenderOptions, fps: f32, quiet: bool) -> (Renderer, Vec<Image>) {
+    let (lo, hi) = rollout.bounds();
+    let vel: Vec<&[[f32; 3]]> = frames.iter().map(|&i| rollout.vel[i].as_slice()).collect();
+    let max_speed = opts.max_speed.unwrap_or_else(|| render::speed_percentile(&vel, 0.99).max(1.0));
+    let renderer = Renderer::new(lo, hi, max_speed, opts);
+    let bar = progress::bar(frames.len() as u64, "render", quiet);
+    let images = frames
+        .par_iter()
+        .map(|&i| {
+            let id = rollout.frame_ids[i];
+            let label = format!("frame {id}  t {:.2} s  n {}", id as f32 / fps, rollout.pos[i].len());
+            let img = renderer.render(&rollout.pos[i], &rollout.vel[i], &label);
+            bar.inc(1);
+            img
+        })
+        .collect();
+    bar.finish_and_clear();
+    (renderer, images)
+}
+
+/// Writes images as `dir/frame_NNNNNN.png`, named by frame index.
+pub fn save_pngs(dir: &Path, ids: &[i64], images: &[Image]) -> Result<Vec<PathBuf>> {
+    create_dir(dir)?;
+    ids.par_iter()
+        .zip(images)
+        .map(|(id, img)| {
+            let p = dir.join(format!("frame_{:06}.png", id.max(&0)));
+            img.save_png(&p).map_err(anyhow::Error::msg)?;
+            Ok(p)
+        })
+        .collect()
+}
+
+pub fn run(a: Args) -> Result<()> {
+    if a.every == 0 || a.width < 16 || a.height < 16 || a.fps <= 0.0 {
+        bail!("--every must be at least 1, --width/--height at least 16, --fps positive");
+    }
+    let rollout = Rollout::load(&a.input).map_err(anyhow::Error::msg)?;
+    let ext = a.out.extension().and_then(|e| e.to_str()).map(str::to_ascii_lowercase);
+    let frames: Vec<usize> = match ext.as_deref() {
+        Some("png") => vec![0],
+        _ => (0..rollout.len()).step_by(a.every).collect(),
+    };
+    let opts = RenderOptions { width: a.width, height: a.height, max_speed: a.max_speed, ..RenderOptions::default() };
+    let (renderer, images) = render_frames(&rollout, &frames, opts, a.fps, a.json);
+    let ids: Vec<i64> = frames.iter().map(|&i| rollout.frame_ids[i]).collect();
+    match ext.as_deref() {
+        Some("gif") => {
+            let delay = ((100.0 * a.every as f32 / a.fps).round() as u16).max(2);
+            render::write_gif(&a.out, &images, delay).map_err(anyhow::Error::msg)?
+        }
+        Some("png") => images[0].save_png(&a.out).map_err(anyhow::Error::msg)?,
+        _ => {
+            save_pngs(&a.out, &ids, &images)?;
+        }
+    }
+    if let Some(dir) = &a.png_dir {
+        save_pngs(dir, &ids, &images)?;
+    }
+    if a.json {
+        print_json(&json!({ "frames": images.len(), "out": a.out, "max_speed_mps": renderer.max_speed() }));
+    } else {
+        println!(
+            "rendered {} of {} frames of {} -> {} (white = {:.2} m/s)",
+            images.len(),
+            rollout.len(),
+            a.input.display(),
+            a.out.display(),
+            renderer.max_speed()
+        );
+    }
+    Ok(())
+}

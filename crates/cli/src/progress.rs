@@ -1,0 +1,19 @@
+//! Progress bars for work longer than a second (hidden when stderr is not a
+//! terminal or with `--json`).
+
+use indicatif::{ProgressBar, ProgressStyle};
+
+/// A bar over `len` items labelled `what`.
+pub fn bar(len: u64, what: &str, quiet: bool) -> ProgressBar {
+    if quiet {
+        return ProgressBar::hidden();
+    }
+    let pb = ProgressBar::new(len);
+    pb.set_style(
+        ProgressStyle::with_template("{msg:>10} [{bar:32}] {pos}/{len} ({elapsed}, eta {eta})")
+            .expect("valid template")
+            .progress_chars("=> "),
+    );
+    pb.set_message(what.to_owned());
+    pb
+}
