@@ -9,7 +9,11 @@ use clap::{Parser, Subcommand};
 use std::process::ExitCode;
 
 #[derive(Parser)]
-#[command(name = "micelle", version, about = "Learned Lagrangian fluids with dynamic multi-scale gridding (Liu et al., AAAI 2023)")]
+#[command(
+    name = "micelle",
+    version,
+    about = "Learned Lagrangian fluids with dynamic multi-scale gridding (Liu et al., AAAI 2023)"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,

@@ -52,21 +52,66 @@ pub struct TriMesh {
 /// and the 6K-box generator work from any directory.
 const BUILTIN: &[(&str, &str)] = &[
     ("Box.obj", include_str!("../../../assets/geometry/Box.obj")),
-    ("Box_001.obj", include_str!("../../../assets/geometry/Box_001.obj")),
-    ("Box_002.obj", include_str!("../../../assets/geometry/Box_002.obj")),
-    ("Box_003.obj", include_str!("../../../assets/geometry/Box_003.obj")),
-    ("Box_004.obj", include_str!("../../../assets/geometry/Box_004.obj")),
-    ("Box_005.obj", include_str!("../../../assets/geometry/Box_005.obj")),
-    ("Box_006.obj", include_str!("../../../assets/geometry/Box_006.obj")),
-    ("Box_007.obj", include_str!("../../../assets/geometry/Box_007.obj")),
-    ("Box_008.obj", include_str!("../../../assets/geometry/Box_008.obj")),
-    ("Box_009.obj", include_str!("../../../assets/geometry/Box_009.obj")),
-    ("Fluid.obj", include_str!("../../../assets/geometry/Fluid.obj")),
-    ("Fluid_001.obj", include_str!("../../../assets/geometry/Fluid_001.obj")),
-    ("Fluid_002.obj", include_str!("../../../assets/geometry/Fluid_002.obj")),
-    ("Fluid_003.obj", include_str!("../../../assets/geometry/Fluid_003.obj")),
-    ("Fluid_004.obj", include_str!("../../../assets/geometry/Fluid_004.obj")),
-    ("canyon_emitter.obj", include_str!("../../../assets/geometry/canyon_emitter.obj")),
+    (
+        "Box_001.obj",
+        include_str!("../../../assets/geometry/Box_001.obj"),
+    ),
+    (
+        "Box_002.obj",
+        include_str!("../../../assets/geometry/Box_002.obj"),
+    ),
+    (
+        "Box_003.obj",
+        include_str!("../../../assets/geometry/Box_003.obj"),
+    ),
+    (
+        "Box_004.obj",
+        include_str!("../../../assets/geometry/Box_004.obj"),
+    ),
+    (
+        "Box_005.obj",
+        include_str!("../../../assets/geometry/Box_005.obj"),
+    ),
+    (
+        "Box_006.obj",
+        include_str!("../../../assets/geometry/Box_006.obj"),
+    ),
+    (
+        "Box_007.obj",
+        include_str!("../../../assets/geometry/Box_007.obj"),
+    ),
+    (
+        "Box_008.obj",
+        include_str!("../../../assets/geometry/Box_008.obj"),
+    ),
+    (
+        "Box_009.obj",
+        include_str!("../../../assets/geometry/Box_009.obj"),
+    ),
+    (
+        "Fluid.obj",
+        include_str!("../../../assets/geometry/Fluid.obj"),
+    ),
+    (
+        "Fluid_001.obj",
+        include_str!("../../../assets/geometry/Fluid_001.obj"),
+    ),
+    (
+        "Fluid_002.obj",
+        include_str!("../../../assets/geometry/Fluid_002.obj"),
+    ),
+    (
+        "Fluid_003.obj",
+        include_str!("../../../assets/geometry/Fluid_003.obj"),
+    ),
+    (
+        "Fluid_004.obj",
+        include_str!("../../../assets/geometry/Fluid_004.obj"),
+    ),
+    (
+        "canyon_emitter.obj",
+        include_str!("../../../assets/geometry/canyon_emitter.obj"),
+    ),
 ];
 
 /// Names of the built-in meshes.
@@ -110,14 +155,17 @@ impl TriMesh {
                 Some("v") => {
                     let mut v = [0.0f64; 3];
                     for (a, slot) in v.iter_mut().enumerate() {
-                        let w = words
-                            .next()
-                            .ok_or_else(|| err(line_no, format!("vertex has {a} coordinates, expected 3")))?;
+                        let w = words.next().ok_or_else(|| {
+                            err(line_no, format!("vertex has {a} coordinates, expected 3"))
+                        })?;
                         *slot = w
                             .parse::<f64>()
                             .map_err(|_| err(line_no, format!("bad vertex coordinate {w:?}")))?;
                         if !slot.is_finite() {
-                            return Err(err(line_no, format!("non-finite vertex coordinate {w:?}")));
+                            return Err(err(
+                                line_no,
+                                format!("non-finite vertex coordinate {w:?}"),
+                            ));
                         }
                     }
                     mesh.vertices.push(v);
@@ -132,7 +180,10 @@ impl TriMesh {
                         idx.push(i);
                     }
                     if idx.len() < 3 {
-                        return Err(err(line_no, format!("face has {} vertices, expected at least 3", idx.len())));
+                        return Err(err(
+                            line_no,
+                            format!("face has {} vertices, expected at least 3", idx.len()),
+                        ));
                     }
                     faces.push((line_no, idx));
                 }
@@ -146,18 +197,24 @@ impl TriMesh {
                 .map(|&i| {
                     let r = if i > 0 { i - 1 } else { nv + i };
                     if i == 0 || r < 0 || r >= nv {
-                        Err(err(line_no, format!("face index {i} out of range (mesh has {nv} vertices)")))
+                        Err(err(
+                            line_no,
+                            format!("face index {i} out of range (mesh has {nv} vertices)"),
+                        ))
                     } else {
                         Ok(r as u32)
                     }
                 })
                 .collect::<Result<Vec<u32>, _>>()?;
             for k in 1..resolved.len() - 1 {
-                mesh.triangles.push([resolved[0], resolved[k], resolved[k + 1]]);
+                mesh.triangles
+                    .push([resolved[0], resolved[k], resolved[k + 1]]);
             }
         }
         if mesh.triangles.is_empty() {
-            return Err(MeshError::Empty { path: path.to_owned() });
+            return Err(MeshError::Empty {
+                path: path.to_owned(),
+            });
         }
         Ok(mesh)
     }
@@ -181,7 +238,9 @@ impl TriMesh {
 
     /// Total surface area (m²). Box.obj: 40.
     pub fn surface_area(&self) -> f64 {
-        (0..self.triangles.len()).map(|t| self.triangle_area(t)).sum()
+        (0..self.triangles.len())
+            .map(|t| self.triangle_area(t))
+            .sum()
     }
 
     /// Axis-aligned bounds (min, max) of the vertices.
@@ -224,7 +283,11 @@ pub(crate) fn sub(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
 }
 
 pub(crate) fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+    [
+        a[1] * b[2] - a[2] * b[1],
+        a[2] * b[0] - a[0] * b[2],
+        a[0] * b[1] - a[1] * b[0],
+    ]
 }
 
 pub(crate) fn dot(a: [f64; 3], b: [f64; 3]) -> f64 {
@@ -272,19 +335,35 @@ mod tests {
     #[test]
     fn bad_inputs_are_one_line_errors_naming_the_file_and_line() {
         let cases = [
-            ("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 4\n", "bad.obj:4: face index 4 out of range (mesh has 3 vertices)"),
-            ("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 0\n", "bad.obj:4: face index 0 out of range (mesh has 3 vertices)"),
+            (
+                "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 4\n",
+                "bad.obj:4: face index 4 out of range (mesh has 3 vertices)",
+            ),
+            (
+                "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 0\n",
+                "bad.obj:4: face index 0 out of range (mesh has 3 vertices)",
+            ),
             ("v 0 0\n", "bad.obj:1: vertex has 2 coordinates, expected 3"),
             ("v 0 0 x\n", "bad.obj:1: bad vertex coordinate \"x\""),
-            ("v 0 0 0\nf 1 1\n", "bad.obj:2: face has 2 vertices, expected at least 3"),
+            (
+                "v 0 0 0\nf 1 1\n",
+                "bad.obj:2: face has 2 vertices, expected at least 3",
+            ),
             ("", "bad.obj: mesh has no faces"),
         ];
         for (text, expected) in cases {
-            let e = TriMesh::parse_obj(text, Path::new("bad.obj")).unwrap_err().to_string();
+            let e = TriMesh::parse_obj(text, Path::new("bad.obj"))
+                .unwrap_err()
+                .to_string();
             assert_eq!(e, expected);
             assert!(!e.contains('\n'));
         }
-        let e = TriMesh::read_obj(Path::new("/nonexistent/mesh.obj")).unwrap_err().to_string();
-        assert!(e.starts_with("/nonexistent/mesh.obj: cannot read mesh"), "{e}");
+        let e = TriMesh::read_obj(Path::new("/nonexistent/mesh.obj"))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.starts_with("/nonexistent/mesh.obj: cannot read mesh"),
+            "{e}"
+        );
     }
 }

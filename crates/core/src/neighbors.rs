@@ -124,7 +124,11 @@ impl SearchParams {
 
 /// Reference search: every query against every point, O(N·M). Neighbours come in
 /// ascending index order.
-pub fn search_naive(points: &[[f32; 3]], queries: &[[f32; 3]], params: SearchParams) -> NeighborList {
+pub fn search_naive(
+    points: &[[f32; 3]],
+    queries: &[[f32; 3]],
+    params: SearchParams,
+) -> NeighborList {
     assert_radius(params.radius);
     let r2 = params.radius * params.radius;
     let mut out = NeighborList::default();
@@ -270,13 +274,21 @@ impl UniformGrid {
 
     #[inline(always)]
     fn cell_index(&self, p: &[f32; 3]) -> usize {
-        let c = [0, 1, 2].map(|a| self.axis_cell(p[a], a).clamp(0, self.dims[a] as isize - 1) as usize);
+        let c =
+            [0, 1, 2].map(|a| self.axis_cell(p[a], a).clamp(0, self.dims[a] as isize - 1) as usize);
         c[0] + self.dims[0] * (c[1] + self.dims[1] * c[2])
     }
 
     /// Appends the neighbours of `q` to `idx`/`d2s`; returns how many were added.
     #[inline]
-    fn query(&self, q: &[f32; 3], r2: f32, ignore_query_point: bool, idx: &mut Vec<u32>, d2s: &mut Vec<f32>) -> usize {
+    fn query(
+        &self,
+        q: &[f32; 3],
+        r2: f32,
+        ignore_query_point: bool,
+        idx: &mut Vec<u32>,
+        d2s: &mut Vec<f32>,
+    ) -> usize {
         let before = idx.len();
         let [nx, ny, nz] = self.dims.map(|d| d as isize);
         let c = [0, 1, 2].map(|a| self.axis_cell(q[a], a));
@@ -317,7 +329,13 @@ impl NeighborSearch {
     ///
     /// Within a query, neighbours are ordered by grid cell (z, y, x) and then by
     /// input index; the set equals [`search_naive`]'s.
-    pub fn search_into(&mut self, points: &[[f32; 3]], queries: &[[f32; 3]], params: SearchParams, out: &mut NeighborList) {
+    pub fn search_into(
+        &mut self,
+        points: &[[f32; 3]],
+        queries: &[[f32; 3]],
+        params: SearchParams,
+        out: &mut NeighborList,
+    ) {
         assert_radius(params.radius);
         assert!(
             points.len() < u32::MAX as usize,
@@ -391,12 +409,21 @@ mod tests {
     fn radius_is_inclusive_and_exact_at_the_boundary() {
         let r = 0.1125f32;
         let q = [0.0f32, 0.0, 0.0];
-        let points = [[r * 0.9999, 0.0, 0.0], [r, 0.0, 0.0], [r * 1.0001, 0.0, 0.0], [0.0, -r, 0.0], [0.0, 0.0, r]];
+        let points = [
+            [r * 0.9999, 0.0, 0.0],
+            [r, 0.0, 0.0],
+            [r * 1.0001, 0.0, 0.0],
+            [0.0, -r, 0.0],
+            [0.0, 0.0, r],
+        ];
         let list = search(&points, &[q], SearchParams::new(r));
         let mut got = list.neighbors(0).to_vec();
         got.sort_unstable();
         assert_eq!(got, vec![0, 1, 3, 4]);
-        assert_eq!(canonical(&list), canonical(&search_naive(&points, &[q], SearchParams::new(r))));
+        assert_eq!(
+            canonical(&list),
+            canonical(&search_naive(&points, &[q], SearchParams::new(r)))
+        );
     }
 
     #[test]
@@ -409,7 +436,11 @@ mod tests {
         got.sort_unstable();
         // Both exact copies of the query go; the nudged point (not bit-equal) stays.
         assert_eq!(got, vec![2, 3]);
-        let keeping = search(&points, &[p], SearchParams::new(0.1125).ignore_query_point(false));
+        let keeping = search(
+            &points,
+            &[p],
+            SearchParams::new(0.1125).ignore_query_point(false),
+        );
         assert_eq!(keeping.count(0), 4);
     }
 
@@ -424,11 +455,22 @@ mod tests {
 
     #[test]
     fn far_outlier_does_not_blow_up_the_grid() {
-        let mut points: Vec<[f32; 3]> = (0..1000).map(|i| [(i % 10) as f32 * 0.05, (i / 100) as f32 * 0.05, ((i / 10) % 10) as f32 * 0.05]).collect();
+        let mut points: Vec<[f32; 3]> = (0..1000)
+            .map(|i| {
+                [
+                    (i % 10) as f32 * 0.05,
+                    (i / 100) as f32 * 0.05,
+                    ((i / 10) % 10) as f32 * 0.05,
+                ]
+            })
+            .collect();
         points.push([1.0e6, -1.0e6, 3.0e5]);
         let params = SearchParams::new(0.1125);
         let fast = search_within(&points, params);
-        assert_eq!(canonical(&fast), canonical(&search_naive(&points, &points, params)));
+        assert_eq!(
+            canonical(&fast),
+            canonical(&search_naive(&points, &points, params))
+        );
     }
 
     #[test]
@@ -443,11 +485,22 @@ mod tests {
         // Coordinates on a coarse lattice plus jitter so that exact duplicates and
         // exact-radius pairs occur, not only generic positions.
         prop::collection::vec(
-            (0i32..12, 0i32..12, 0i32..12, prop::bool::ANY, -0.02f32..0.02).prop_map(|(x, y, z, snap, j)| {
-                let s = 0.05625f32;
-                let base = [x as f32 * s, y as f32 * s, z as f32 * s];
-                if snap { base } else { [base[0] + j, base[1] - j * 0.5, base[2] + j * 0.25] }
-            }),
+            (
+                0i32..12,
+                0i32..12,
+                0i32..12,
+                prop::bool::ANY,
+                -0.02f32..0.02,
+            )
+                .prop_map(|(x, y, z, snap, j)| {
+                    let s = 0.05625f32;
+                    let base = [x as f32 * s, y as f32 * s, z as f32 * s];
+                    if snap {
+                        base
+                    } else {
+                        [base[0] + j, base[1] - j * 0.5, base[2] + j * 0.25]
+                    }
+                }),
             0..max_len,
         )
     }
@@ -481,10 +534,16 @@ mod tests {
 
     #[test]
     fn workspace_reuse_gives_identical_results() {
-        let a: Vec<[f32; 3]> = (0..3000).map(|i| {
-            let t = i as f32 * 0.618;
-            [t.sin() * 0.7, (t * 1.3).cos() * 0.7 + 1.0, (t * 0.7).sin() * 0.7]
-        }).collect();
+        let a: Vec<[f32; 3]> = (0..3000)
+            .map(|i| {
+                let t = i as f32 * 0.618;
+                [
+                    t.sin() * 0.7,
+                    (t * 1.3).cos() * 0.7 + 1.0,
+                    (t * 0.7).sin() * 0.7,
+                ]
+            })
+            .collect();
         let b: Vec<[f32; 3]> = a.iter().map(|p| [p[0] * 0.5, p[1], p[2] * 0.5]).collect();
         let mut ws = NeighborSearch::default();
         let mut out = NeighborList::default();

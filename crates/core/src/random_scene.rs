@@ -14,7 +14,13 @@ use rand_pcg::Pcg64;
 use serde::Serialize;
 
 /// The five fluid shapes of DeepLagrangianFluids (`datasets/models/Fluid*.obj`).
-pub const FLUID_SHAPES: [&str; 5] = ["Fluid.obj", "Fluid_001.obj", "Fluid_002.obj", "Fluid_003.obj", "Fluid_004.obj"];
+pub const FLUID_SHAPES: [&str; 5] = [
+    "Fluid.obj",
+    "Fluid_001.obj",
+    "Fluid_002.obj",
+    "Fluid_003.obj",
+    "Fluid_004.obj",
+];
 
 /// The ten containers of DeepLagrangianFluids' default data set.
 pub const CONTAINERS: [&str; 10] = [
@@ -38,7 +44,9 @@ pub enum RandomSceneError {
     #[error("unknown mesh {0:?} (built in: Box*.obj, Fluid*.obj)")]
     UnknownMesh(String),
     /// No attempt reached the requested particle count.
-    #[error("seed {seed}: no scene with at least {particles} particles in {attempts} attempts (bodies too small for this count)")]
+    #[error(
+        "seed {seed}: no scene with at least {particles} particles in {attempts} attempts (bodies too small for this count)"
+    )]
     TooFewParticles {
         /// The scene seed.
         seed: u64,
@@ -229,7 +237,9 @@ impl FreeSpace {
         for z in 1..nz.saturating_sub(1) {
             for y in 1..ny.saturating_sub(1) {
                 for x in 1..nx.saturating_sub(1) {
-                    let all = (0..27).all(|k| self.free[self.index(x + k % 3 - 1, y + (k / 3) % 3 - 1, z + k / 9 - 1)]);
+                    let all = (0..27).all(|k| {
+                        self.free[self.index(x + k % 3 - 1, y + (k / 3) % 3 - 1, z + k / 9 - 1)]
+                    });
                     out[self.index(x, y, z)] = all;
                 }
             }
@@ -301,7 +311,7 @@ impl Mask {
             }
         }
         // Long runs first: they reject most misplacements at the first check.
-        runs.sort_by(|a, b| b.3.cmp(&a.3));
+        runs.sort_by_key(|r| std::cmp::Reverse(r.3));
         Mask { dims, runs, lo }
     }
 
@@ -315,10 +325,9 @@ impl Mask {
         for oz in 0..=nz - self.dims[2] {
             for ox in 0..=nx - self.dims[0] {
                 for oy in 0..=ny - self.dims[1] {
-                    let fits = self
-                        .runs
-                        .iter()
-                        .all(|&(x, z, y0, len)| up[fs.index(ox + x, oy + y0, oz + z)] as usize >= len);
+                    let fits = self.runs.iter().all(|&(x, z, y0, len)| {
+                        up[fs.index(ox + x, oy + y0, oz + z)] as usize >= len
+                    });
                     if fits {
                         out.push([ox, oy, oz]);
                         break;
@@ -338,7 +347,8 @@ pub fn generate(seed: u64, params: &RandomSceneParams) -> Result<RandomScene, Ra
     let container_name = params.containers[rng.random_range(0..params.containers.len())].clone();
     let container = builtin(&container_name)?;
     let count = sampling::dlf_surface_count(container.surface_area(), r);
-    let boundary = sampling::sample_surface_poisson(&container, count, PoissonDiskParams::default(), &mut rng);
+    let boundary =
+        sampling::sample_surface_poisson(&container, count, PoissonDiskParams::default(), &mut rng);
     let shapes: Vec<(String, TriMesh)> = params
         .shapes
         .iter()
@@ -347,7 +357,10 @@ pub fn generate(seed: u64, params: &RandomSceneParams) -> Result<RandomScene, Ra
     let base_free = FreeSpace::new(&container, &boundary.pos, r, params.erosions);
 
     for attempt in 0..params.scene_attempts {
-        let mut free = FreeSpace { free: base_free.free.clone(), ..base_free };
+        let mut free = FreeSpace {
+            free: base_free.free.clone(),
+            ..base_free
+        };
         let n_obj = rng.random_range(params.num_objects.0..=params.num_objects.1);
         let mut bodies: Vec<(Body, Vec<[f32; 3]>)> = Vec::new();
         for obj in 0..n_obj {
@@ -374,7 +387,10 @@ pub fn generate(seed: u64, params: &RandomSceneParams) -> Result<RandomScene, Ra
                 }
                 let o = candidates[rng.random_range(0..candidates.len())];
                 let t = [0, 1, 2].map(|a| free.origin[a] + o[a] as f64 * free.voxel - mask.lo[a]);
-                let placed: Vec<[f32; 3]> = pts.iter().map(|p| [0, 1, 2].map(|a| (p[a] + t[a]) as f32)).collect();
+                let placed: Vec<[f32; 3]> = pts
+                    .iter()
+                    .map(|p| [0, 1, 2].map(|a| (p[a] + t[a]) as f32))
+                    .collect();
                 for p in &placed {
                     free.mark_taken(p.map(|c| c as f64), r);
                 }
@@ -401,7 +417,10 @@ pub fn generate(seed: u64, params: &RandomSceneParams) -> Result<RandomScene, Ra
         }
         let total: usize = bodies.iter().map(|b| b.1.len()).sum();
         if total == 0 || total < params.particles {
-            log.push(format!("attempt {attempt}: {total} particles < {}; redraw", params.particles));
+            log.push(format!(
+                "attempt {attempt}: {total} particles < {}; redraw",
+                params.particles
+            ));
             continue;
         }
         if params.particles > 0 {
@@ -419,7 +438,9 @@ pub fn generate(seed: u64, params: &RandomSceneParams) -> Result<RandomScene, Ra
         };
         for (mut body, pts) in bodies {
             body.n_particles = pts.len();
-            scene.vel.extend(std::iter::repeat_n(body.velocity, pts.len()));
+            scene
+                .vel
+                .extend(std::iter::repeat_n(body.velocity, pts.len()));
             scene.pos.extend(pts);
             scene.bodies.push(body);
         }
@@ -464,7 +485,8 @@ mod tests {
     use crate::neighbors::{SearchParams, search};
 
     fn det(m: &[[f64; 3]; 3]) -> f64 {
-        m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1]) - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
+        m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1])
+            - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
             + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0])
     }
 
@@ -502,13 +524,20 @@ mod tests {
             assert!((1..=3).contains(&s.bodies.len()));
             // Wall margin: three erosions of 2.01 r voxels keep fluid ≥ ~0.1 m inside.
             for p in &s.pos {
-                assert!(p[0].abs() < 0.95 && p[2].abs() < 0.95 && p[1] > 0.05 && p[1] < 3.95, "seed {seed}: {p:?}");
+                assert!(
+                    p[0].abs() < 0.95 && p[2].abs() < 0.95 && p[1] > 0.05 && p[1] < 3.95,
+                    "seed {seed}: {p:?}"
+                );
             }
             // No two particles closer than ~2r·0.99 (bodies do not overlap).
             let close = search(&s.pos, &s.pos, SearchParams::new(0.045));
             assert_eq!(close.num_pairs(), 0, "seed {seed}: overlapping particles");
             for b in &s.bodies {
-                assert!(b.velocity[0].abs() <= 2.0 && b.velocity[1].abs() <= 0.5 && b.velocity[2].abs() <= 2.0);
+                assert!(
+                    b.velocity[0].abs() <= 2.0
+                        && b.velocity[1].abs() <= 0.5
+                        && b.velocity[2].abs() <= 2.0
+                );
                 assert!((0.5..1.5).contains(&b.scale));
             }
         }
@@ -537,7 +566,10 @@ mod tests {
         };
         let s = generate(5, &params).unwrap();
         let min_y = s.pos.iter().map(|p| p[1]).fold(f32::INFINITY, f32::min);
-        assert!(min_y > 0.1 && min_y < 0.25, "lowest particle at y = {min_y}");
+        assert!(
+            min_y > 0.1 && min_y < 0.25,
+            "lowest particle at y = {min_y}"
+        );
     }
 
     #[test]
@@ -548,6 +580,9 @@ mod tests {
             ..RandomSceneParams::default()
         };
         let e = generate(1, &params).unwrap_err().to_string();
-        assert!(e.contains("no scene with at least 10000000 particles in 2 attempts"), "{e}");
+        assert!(
+            e.contains("no scene with at least 10000000 particles in 2 attempts"),
+            "{e}"
+        );
     }
 }

@@ -70,7 +70,12 @@ impl Default for PoissonDiskParams {
 /// the unit normal of its triangle negated — for the outward-wound container meshes
 /// of DeepLagrangianFluids that normal points into the container (CCONV_SPEC §4.5).
 /// Degenerate (zero-area) triangles are never sampled.
-pub fn sample_surface_poisson(mesh: &TriMesh, count: usize, params: PoissonDiskParams, rng: &mut impl Rng) -> OrientedPoints {
+pub fn sample_surface_poisson(
+    mesh: &TriMesh,
+    count: usize,
+    params: PoissonDiskParams,
+    rng: &mut impl Rng,
+) -> OrientedPoints {
     let area = mesh.surface_area();
     if count == 0 || area <= 0.0 {
         return OrientedPoints::default();
@@ -90,7 +95,9 @@ pub fn sample_surface_poisson(mesh: &TriMesh, count: usize, params: PoissonDiskP
         let d = (d2 as f64).sqrt().max(2.0 * r_min);
         (1.0 - d / d_max).max(0.0).powf(params.alpha)
     };
-    let mut w: Vec<f64> = (0..m).map(|i| list.distances_sq(i).iter().map(|&d2| weight(d2)).sum()).collect();
+    let mut w: Vec<f64> = (0..m)
+        .map(|i| list.distances_sq(i).iter().map(|&d2| weight(d2)).sum())
+        .collect();
 
     #[derive(PartialEq)]
     struct Entry(f64, u32);
@@ -111,7 +118,9 @@ pub fn sample_surface_poisson(mesh: &TriMesh, count: usize, params: PoissonDiskP
     let mut alive = vec![true; m];
     let mut remaining = m;
     while remaining > count {
-        let Some(Entry(wi, i)) = heap.pop() else { break };
+        let Some(Entry(wi, i)) = heap.pop() else {
+            break;
+        };
         let i = i as usize;
         if !alive[i] || wi != w[i] {
             continue;
@@ -261,7 +270,9 @@ pub fn nearest_neighbor_stats(points: &[[f32; 3]], search_radius: f32) -> (f64, 
         let d = list
             .distances_sq(q)
             .iter()
-            .fold(search_radius as f64 * search_radius as f64, |m, &d2| m.min(d2 as f64))
+            .fold(search_radius as f64 * search_radius as f64, |m, &d2| {
+                m.min(d2 as f64)
+            })
             .sqrt();
         min = min.min(d);
         sum += d;
@@ -311,24 +322,42 @@ mod tests {
         // keeps every pair apart by well over half that (uniform random: 0.6 r mean).
         let r = 0.025;
         let (min, mean) = nearest_neighbor_stats(&pts.pos, 0.1);
-        eprintln!("Box.obj Poisson-disk: min nearest {:.3} r, mean nearest {:.3} r", min / r, mean / r);
+        eprintln!(
+            "Box.obj Poisson-disk: min nearest {:.3} r, mean nearest {:.3} r",
+            min / r,
+            mean / r
+        );
         assert!(min > 0.6 * r, "min nearest distance {min}");
         assert!(mean > 1.05 * r, "mean nearest distance {mean}");
         let uniform = sample_surface_uniform(&mesh, n, &mut rng);
         let (umin, umean) = nearest_neighbor_stats(&uniform.pos, 0.1);
-        eprintln!("Box.obj uniform: min nearest {:.3} r, mean nearest {:.3} r", umin / r, umean / r);
+        eprintln!(
+            "Box.obj uniform: min nearest {:.3} r, mean nearest {:.3} r",
+            umin / r,
+            umean / r
+        );
         assert!(umean < 0.8 * mean && umin < 0.1 * r);
     }
 
     #[test]
     fn lattice_counts_match_splishsplash_volume_sampling() {
         // Counts at scale 1 listed in shared/reference/geometry/README.md.
-        let expected = [("Fluid.obj", 8000), ("Fluid_001.obj", 4050), ("Fluid_002.obj", 3024), ("Fluid_003.obj", 2088), ("Fluid_004.obj", 6320)];
+        let expected = [
+            ("Fluid.obj", 8000),
+            ("Fluid_001.obj", 4050),
+            ("Fluid_002.obj", 3024),
+            ("Fluid_003.obj", 2088),
+            ("Fluid_004.obj", 6320),
+        ];
         for (name, count) in expected {
             let mesh = builtin(name).unwrap();
             let pts = sample_volume_lattice(&mesh, 0.025);
             let rel = (pts.len() as f64 - count as f64).abs() / count as f64;
-            assert!(rel < 0.01, "{name}: {} particles, SPlisHSPlasH gives {count}", pts.len());
+            assert!(
+                rel < 0.01,
+                "{name}: {} particles, SPlisHSPlasH gives {count}",
+                pts.len()
+            );
         }
     }
 
@@ -345,6 +374,10 @@ mod tests {
 
     #[test]
     fn signed_volume_of_the_box() {
-        approx::assert_relative_eq!(signed_volume(&builtin("Box.obj").unwrap()), 16.0, epsilon = 1e-9);
+        approx::assert_relative_eq!(
+            signed_volume(&builtin("Box.obj").unwrap()),
+            16.0,
+            epsilon = 1e-9
+        );
     }
 }

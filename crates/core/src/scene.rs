@@ -34,7 +34,9 @@ pub enum SceneError {
         message: String,
     },
     /// A mesh named by the scene exists neither on disk nor built in.
-    #[error("{scene}: mesh {mesh:?} not found (looked for {tried}, and no built-in mesh has that name)")]
+    #[error(
+        "{scene}: mesh {mesh:?} not found (looked for {tried}, and no built-in mesh has that name)"
+    )]
     MissingMesh {
         /// The scene file.
         scene: PathBuf,
@@ -125,7 +127,7 @@ impl FluidSource {
     /// Whether this source adds its particles at `step` (Python's
     /// `step in range(start, stop, step)`).
     pub fn emits_at(&self, step: u32) -> bool {
-        step >= self.start && step < self.stop && (step - self.start) % self.step == 0
+        step >= self.start && step < self.stop && (step - self.start).is_multiple_of(self.step)
     }
 }
 
@@ -165,7 +167,10 @@ fn resolve_mesh(scene_path: &Path, name: &str) -> Result<TriMesh, SceneError> {
     if candidate.is_file() {
         return Ok(TriMesh::read_obj(&candidate)?);
     }
-    let file_name = Path::new(name).file_name().and_then(|f| f.to_str()).unwrap_or(name);
+    let file_name = Path::new(name)
+        .file_name()
+        .and_then(|f| f.to_str())
+        .unwrap_or(name);
     mesh::builtin(file_name).ok_or_else(|| SceneError::MissingMesh {
         scene: scene_path.to_owned(),
         mesh: name.to_owned(),
@@ -200,9 +205,15 @@ impl Scene {
         let mut walls = Vec::new();
         for w in &json.walls {
             let t = w.translation;
-            let mesh = resolve_mesh(path, &w.path)?.map_vertices(|v| [v[0] + t[0], v[1] + t[1], v[2] + t[2]]);
+            let mesh = resolve_mesh(path, &w.path)?
+                .map_vertices(|v| [v[0] + t[0], v[1] + t[1], v[2] + t[2]]);
             let count = sampling::dlf_surface_count(mesh.surface_area(), opts.radius);
-            let mut particles = sampling::sample_surface_poisson(&mesh, count, PoissonDiskParams::default(), &mut rng);
+            let mut particles = sampling::sample_surface_poisson(
+                &mesh,
+                count,
+                PoissonDiskParams::default(),
+                &mut rng,
+            );
             if w.invert_normals {
                 for n in &mut particles.normals {
                     *n = n.map(|c| -c);
@@ -222,10 +233,19 @@ impl Scene {
             let t = f.translation;
             let pos: Vec<[f32; 3]> = sampling::sample_volume_lattice(&mesh, opts.radius)
                 .into_iter()
-                .map(|p| [(p[0] as f64 + t[0]) as f32, (p[1] as f64 + t[1]) as f32, (p[2] as f64 + t[2]) as f32])
+                .map(|p| {
+                    [
+                        (p[0] as f64 + t[0]) as f32,
+                        (p[1] as f64 + t[1]) as f32,
+                        (p[2] as f64 + t[2]) as f32,
+                    ]
+                })
                 .collect();
             if pos.is_empty() {
-                return Err(invalid(format!("fluids[{k}]: mesh {:?} holds no lattice point at r = {}", f.path, opts.radius)));
+                return Err(invalid(format!(
+                    "fluids[{k}]: mesh {:?} holds no lattice point at r = {}",
+                    f.path, opts.radius
+                )));
             }
             fluids.push(FluidSource {
                 name: f.path.clone(),
@@ -305,19 +325,38 @@ mod tests {
     fn bad_scenes_are_one_line_errors() {
         let p = Path::new("/tmp/micelle-test-scene.json");
         let cases = [
-            (r#"{"walls":[{"path":"nonexistent.obj"}],"fluids":[{"path":"Fluid.obj"}]}"#, "mesh \"nonexistent.obj\" not found"),
-            (r#"{"fluids":[{"path":"Fluid.obj","step":0}]}"#, "fluids[0]: step must be at least 1"),
+            (
+                r#"{"walls":[{"path":"nonexistent.obj"}],"fluids":[{"path":"Fluid.obj"}]}"#,
+                "mesh \"nonexistent.obj\" not found",
+            ),
+            (
+                r#"{"fluids":[{"path":"Fluid.obj","step":0}]}"#,
+                "fluids[0]: step must be at least 1",
+            ),
             (r#"{"walls":[]}"#, "scene has no fluids"),
-            (r#"{"fluids":[{"path":"Fluid.obj"}],"extra":1}"#, "invalid scene JSON: unknown field `extra`"),
+            (
+                r#"{"fluids":[{"path":"Fluid.obj"}],"extra":1}"#,
+                "invalid scene JSON: unknown field `extra`",
+            ),
             ("{", "invalid scene JSON: EOF while parsing"),
         ];
         for (text, expected) in cases {
-            let e = Scene::parse(text, p, SceneOptions::default()).unwrap_err().to_string();
+            let e = Scene::parse(text, p, SceneOptions::default())
+                .unwrap_err()
+                .to_string();
             assert!(e.contains(expected), "{e}");
             assert!(e.starts_with("/tmp/micelle-test-scene.json"), "{e}");
             assert!(!e.contains('\n'), "{e}");
         }
-        let e = Scene::load(Path::new("/nonexistent/scene.json"), SceneOptions::default()).unwrap_err().to_string();
-        assert!(e.starts_with("/nonexistent/scene.json: cannot read scene"), "{e}");
+        let e = Scene::load(
+            Path::new("/nonexistent/scene.json"),
+            SceneOptions::default(),
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(
+            e.starts_with("/nonexistent/scene.json: cannot read scene"),
+            "{e}"
+        );
     }
 }

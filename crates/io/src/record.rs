@@ -127,10 +127,13 @@ pub fn decompress(path: &Path, bytes: &[u8]) -> Result<Vec<u8>, RecordError> {
     std::io::copy(&mut decoder, &mut out).map_err(|e| zerr(e.to_string()))?;
     // A stream cut at a block boundary can decode "successfully" to a prefix; the
     // frame header's content size (written by DLF and by us) catches that.
-    if let Ok(Some(size)) = zstd::zstd_safe::get_frame_content_size(bytes) {
-        if size != out.len() as u64 {
-            return Err(zerr(format!("truncated: header says {size} bytes, decoded {}", out.len())));
-        }
+    if let Ok(Some(size)) = zstd::zstd_safe::get_frame_content_size(bytes)
+        && size != out.len() as u64
+    {
+        return Err(zerr(format!(
+            "truncated: header says {size} bytes, decoded {}",
+            out.len()
+        )));
     }
     Ok(out)
 }
@@ -138,12 +141,20 @@ pub fn decompress(path: &Path, bytes: &[u8]) -> Result<Vec<u8>, RecordError> {
 /// Writes frames as a zstd-compressed record, atomically: the data goes to a
 /// temporary file beside `path` that is renamed over it only when complete, so an
 /// interrupted write never leaves a half file under the final name.
+///
+/// The zstd frame carries its content size (as DLF's) and, unlike DLF's, a content
+/// checksum, so corruption of our own files is detected on reading; both are
+/// standard zstd that Python's `zstandard` reads.
 pub fn write_record(path: &Path, frames: &[Frame], level: i32) -> Result<(), RecordError> {
     let payload = encode_frames(frames);
-    let compressed = zstd::bulk::compress(&payload, level).map_err(|e| RecordError::Io {
+    let io = |source| RecordError::Io {
         path: path.to_owned(),
-        source: e,
-    })?;
+        source,
+    };
+    let mut compressor = zstd::bulk::Compressor::new(level).map_err(io)?;
+    compressor.include_checksum(true).map_err(io)?;
+    compressor.include_contentsize(true).map_err(io)?;
+    let compressed = compressor.compress(&payload).map_err(io)?;
     write_atomic(path, &compressed)
 }
 
@@ -153,8 +164,14 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), RecordError> {
         path: path.to_owned(),
         source,
     };
-    let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
-    let name = path.file_name().and_then(|n| n.to_str()).unwrap_or("record");
+    let dir = path
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    let name = path
+        .file_name()
+        .and_then(|n| n.to_str())
+        .unwrap_or("record");
     let tmp = dir.join(format!(".{name}.tmp{}", std::process::id()));
     let result = (|| {
         let mut f = std::fs::File::create(&tmp)?;
@@ -202,7 +219,12 @@ fn f32_bytes(values: impl Iterator<Item = f32>) -> Vec<u8> {
 
 fn put_vec3(buf: &mut Vec<u8>, key: &str, v: &[[f32; 3]]) {
     put_key(buf, key);
-    put_ndarray(buf, "<f4", &[v.len(), 3], &f32_bytes(v.iter().flatten().copied()));
+    put_ndarray(
+        buf,
+        "<f4",
+        &[v.len(), 3],
+        &f32_bytes(v.iter().flatten().copied()),
+    );
 }
 
 fn put_scalars(buf: &mut Vec<u8>, key: &str, v: &[f32]) {
@@ -271,7 +293,9 @@ fn as_bytes(v: &Value) -> Option<&[u8]> {
 }
 
 fn lookup<'a>(map: &'a [(Value, Value)], key: &str) -> Option<&'a Value> {
-    map.iter().find(|(k, _)| as_text(k) == Some(key)).map(|(_, v)| v)
+    map.iter()
+        .find(|(k, _)| as_text(k) == Some(key))
+        .map(|(_, v)| v)
 }
 
 /// Decodes a msgpack-numpy array map.
@@ -279,15 +303,27 @@ fn decode_ndarray(v: &Value) -> Result<NdArray, String> {
     let Value::Map(m) = v else {
         return Err("is not a msgpack-numpy array".into());
     };
-    let nd = lookup(m, "nd").and_then(Value::as_bool).ok_or("has no 'nd' flag")?;
-    let dtype = lookup(m, "type").and_then(as_text).ok_or("has no dtype")?.to_owned();
-    let data = lookup(m, "data").and_then(as_bytes).ok_or("has no data")?.to_vec();
+    let nd = lookup(m, "nd")
+        .and_then(Value::as_bool)
+        .ok_or("has no 'nd' flag")?;
+    let dtype = lookup(m, "type")
+        .and_then(as_text)
+        .ok_or("has no dtype")?
+        .to_owned();
+    let data = lookup(m, "data")
+        .and_then(as_bytes)
+        .ok_or("has no data")?
+        .to_vec();
     let shape = if nd {
         let Some(Value::Array(s)) = lookup(m, "shape") else {
             return Err("has no shape".into());
         };
         s.iter()
-            .map(|d| d.as_u64().map(|d| d as usize).ok_or("has a non-integer shape"))
+            .map(|d| {
+                d.as_u64()
+                    .map(|d| d as usize)
+                    .ok_or("has a non-integer shape")
+            })
             .collect::<Result<Vec<_>, _>>()?
     } else {
         Vec::new()
@@ -295,7 +331,10 @@ fn decode_ndarray(v: &Value) -> Result<NdArray, String> {
     let item = dtype_size(&dtype).ok_or_else(|| format!("has unsupported dtype {dtype:?}"))?;
     let expected = shape.iter().product::<usize>() * item;
     if data.len() != expected {
-        return Err(format!("has {} data bytes, shape {shape:?} of {dtype} needs {expected}", data.len()));
+        return Err(format!(
+            "has {} data bytes, shape {shape:?} of {dtype} needs {expected}",
+            data.len()
+        ));
     }
     Ok(NdArray { dtype, shape, data })
 }
@@ -314,7 +353,11 @@ impl NdArray {
     /// The values as f32 (from `<f4` or `<f8`).
     pub fn to_f32(&self) -> Result<Vec<f32>, String> {
         match self.dtype.as_str() {
-            "<f4" => Ok(self.data.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()),
+            "<f4" => Ok(self
+                .data
+                .chunks_exact(4)
+                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                .collect()),
             "<f8" => Ok(self
                 .data
                 .chunks_exact(8)
@@ -326,17 +369,23 @@ impl NdArray {
 }
 
 fn decode_vec3(map: &[(Value, Value)], key: &str) -> Result<Option<Vec<[f32; 3]>>, String> {
-    let Some(v) = lookup(map, key) else { return Ok(None) };
+    let Some(v) = lookup(map, key) else {
+        return Ok(None);
+    };
     let a = decode_ndarray(v).map_err(|e| format!("'{key}' {e}"))?;
     if a.shape.len() != 2 || a.shape[1] != 3 {
         return Err(format!("'{key}' has shape {:?}, expected [N, 3]", a.shape));
     }
     let flat = a.to_f32().map_err(|e| format!("'{key}' {e}"))?;
-    Ok(Some(flat.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect()))
+    Ok(Some(
+        flat.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect(),
+    ))
 }
 
 fn decode_scalars(map: &[(Value, Value)], key: &str, n: usize) -> Result<Option<Vec<f32>>, String> {
-    let Some(v) = lookup(map, key) else { return Ok(None) };
+    let Some(v) = lookup(map, key) else {
+        return Ok(None);
+    };
     let a = decode_ndarray(v).map_err(|e| format!("'{key}' {e}"))?;
     if a.shape != [n] {
         return Err(format!("'{key}' has shape {:?}, expected [{n}]", a.shape));
@@ -352,18 +401,33 @@ fn decode_frame_id(v: &Value) -> Result<i64, String> {
     match (a.dtype.as_str(), a.data.len()) {
         ("<i8", 8) => Ok(i64::from_le_bytes(a.data[..8].try_into().expect("8 bytes"))),
         ("<i4", 4) => Ok(i32::from_le_bytes(a.data[..4].try_into().expect("4 bytes")) as i64),
-        (d, _) => Err(format!("'frame_id' has dtype {d}, expected an integer scalar")),
+        (d, _) => Err(format!(
+            "'frame_id' has dtype {d}, expected an integer scalar"
+        )),
     }
 }
 
-const KNOWN: [&str; 8] = ["box", "box_normals", "frame_id", "scene_id", "pos", "vel", "m", "viscosity"];
+const KNOWN: [&str; 8] = [
+    "box",
+    "box_normals",
+    "frame_id",
+    "scene_id",
+    "pos",
+    "vel",
+    "m",
+    "viscosity",
+];
 
 /// Decodes a record's msgpack document. Errors name the frame and the key.
 pub fn decode_frames(payload: &[u8]) -> Result<Vec<Frame>, String> {
     let mut cursor = payload;
-    let doc = rmpv::decode::read_value(&mut cursor).map_err(|e| format!("malformed msgpack ({e})"))?;
+    let doc =
+        rmpv::decode::read_value(&mut cursor).map_err(|e| format!("malformed msgpack ({e})"))?;
     if !cursor.is_empty() {
-        return Err(format!("{} trailing bytes after the msgpack document", cursor.len()));
+        return Err(format!(
+            "{} trailing bytes after the msgpack document",
+            cursor.len()
+        ));
     }
     let Value::Array(items) = doc else {
         return Err("document is not an array of frames".into());
@@ -385,11 +449,21 @@ fn decode_frame(item: &Value) -> Result<Frame, String> {
     let pos = decode_vec3(map, "pos")?.ok_or("missing key 'pos'")?;
     let vel = decode_vec3(map, "vel")?.ok_or("missing key 'vel'")?;
     if vel.len() != pos.len() {
-        return Err(format!("'vel' has {} rows, 'pos' has {}", vel.len(), pos.len()));
+        return Err(format!(
+            "'vel' has {} rows, 'pos' has {}",
+            vel.len(),
+            pos.len()
+        ));
     }
     let boundary = match (decode_vec3(map, "box")?, decode_vec3(map, "box_normals")?) {
         (Some(pos), Some(normals)) if pos.len() == normals.len() => Some(Boundary { pos, normals }),
-        (Some(b), Some(n)) => return Err(format!("'box' has {} rows, 'box_normals' has {}", b.len(), n.len())),
+        (Some(b), Some(n)) => {
+            return Err(format!(
+                "'box' has {} rows, 'box_normals' has {}",
+                b.len(),
+                n.len()
+            ));
+        }
         (None, None) => None,
         _ => return Err("'box' and 'box_normals' must come together".into()),
     };
@@ -404,7 +478,10 @@ fn decode_frame(item: &Value) -> Result<Frame, String> {
     for (k, v) in map {
         let key = as_text(k).ok_or("has a non-string key")?;
         if !KNOWN.contains(&key) {
-            extra.push((key.to_owned(), decode_ndarray(v).map_err(|e| format!("'{key}' {e}"))?));
+            extra.push((
+                key.to_owned(),
+                decode_ndarray(v).map_err(|e| format!("'{key}' {e}"))?,
+            ));
         }
     }
     Ok(Frame {
@@ -443,7 +520,9 @@ mod tests {
     use super::*;
 
     fn sample_frames() -> Vec<Frame> {
-        let pos: Vec<[f32; 3]> = (0..130).map(|i| [i as f32 * 0.01, -0.5, 1e-3 * i as f32]).collect();
+        let pos: Vec<[f32; 3]> = (0..130)
+            .map(|i| [i as f32 * 0.01, -0.5, 1e-3 * i as f32])
+            .collect();
         vec![
             Frame {
                 boundary: Some(Boundary {
@@ -466,7 +545,14 @@ mod tests {
                 pos,
                 mass: None,
                 viscosity: None,
-                extra: vec![("density".into(), NdArray { dtype: "<f4".into(), shape: vec![130], data: vec![0; 520] })],
+                extra: vec![(
+                    "density".into(),
+                    NdArray {
+                        dtype: "<f4".into(),
+                        shape: vec![130],
+                        data: vec![0; 520],
+                    },
+                )],
             },
         ]
     }
@@ -493,19 +579,45 @@ mod tests {
         // fixarray(1), fixmap(4), "frame_id" fixstr, {b"nd": False, b"type": "<i8", b"data": bin8(8)}
         let mut expected = vec![0x91, 0x84, 0xa8];
         expected.extend(b"frame_id");
-        expected.extend([0x83, 0xc4, 2, b'n', b'd', 0xc2, 0xc4, 4, b't', b'y', b'p', b'e', 0xa3, b'<', b'i', b'8']);
-        expected.extend([0xc4, 4, b'd', b'a', b't', b'a', 0xc4, 8, 7, 0, 0, 0, 0, 0, 0, 0]);
+        expected.extend([
+            0x83, 0xc4, 2, b'n', b'd', 0xc2, 0xc4, 4, b't', b'y', b'p', b'e', 0xa3, b'<', b'i',
+            b'8',
+        ]);
+        expected.extend([
+            0xc4, 4, b'd', b'a', b't', b'a', 0xc4, 8, 7, 0, 0, 0, 0, 0, 0, 0,
+        ]);
         assert_eq!(&b[..expected.len()], &expected[..]);
     }
 
     #[test]
     fn layout_errors_name_frame_and_key() {
         let mut frames = sample_frames();
-        frames[1].extra.push(("bad".into(), NdArray { dtype: "<f4".into(), shape: vec![3], data: vec![0; 4] }));
+        frames[1].extra.push((
+            "bad".into(),
+            NdArray {
+                dtype: "<f4".into(),
+                shape: vec![3],
+                data: vec![0; 4],
+            },
+        ));
         let e = decode_frames(&encode_frames(&frames)).unwrap_err();
-        assert_eq!(e, "frame 1: 'bad' has 4 data bytes, shape [3] of <f4 needs 12");
-        assert_eq!(decode_frames(&[0x90]).unwrap_err(), "record holds no frames");
-        assert!(decode_frames(&[0x91, 0x80]).unwrap_err().contains("frame 0: missing key 'pos'"));
-        assert!(decode_frames(&[0x92, 0x80]).unwrap_err().starts_with("malformed msgpack"));
+        assert_eq!(
+            e,
+            "frame 1: 'bad' has 4 data bytes, shape [3] of <f4 needs 12"
+        );
+        assert_eq!(
+            decode_frames(&[0x90]).unwrap_err(),
+            "record holds no frames"
+        );
+        assert!(
+            decode_frames(&[0x91, 0x80])
+                .unwrap_err()
+                .contains("frame 0: missing key 'pos'")
+        );
+        assert!(
+            decode_frames(&[0x92, 0x80])
+                .unwrap_err()
+                .starts_with("malformed msgpack")
+        );
     }
 }

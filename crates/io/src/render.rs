@@ -47,7 +47,12 @@ impl Image {
     pub fn save_png(&self, path: &Path) -> Result<(), String> {
         let mut bytes = Vec::new();
         image::codecs::png::PngEncoder::new(&mut bytes)
-            .write_image(&self.rgb, self.width, self.height, image::ExtendedColorType::Rgb8)
+            .write_image(
+                &self.rgb,
+                self.width,
+                self.height,
+                image::ExtendedColorType::Rgb8,
+            )
             .map_err(|e| format!("{}: {e}", path.display()))?;
         crate::record::write_atomic(path, &bytes).map_err(|e| e.to_string())
     }
@@ -68,7 +73,11 @@ fn dot(a: [f32; 3], b: [f32; 3]) -> f32 {
     a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 }
 fn cross(a: [f32; 3], b: [f32; 3]) -> [f32; 3] {
-    [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+    [
+        a[1] * b[2] - a[2] * b[1],
+        a[2] * b[0] - a[0] * b[2],
+        a[0] * b[1] - a[1] * b[0],
+    ]
 }
 fn normalize(a: [f32; 3]) -> [f32; 3] {
     let l = dot(a, a).sqrt();
@@ -220,10 +229,16 @@ impl Renderer {
             if !p.iter().all(|c| c.is_finite()) {
                 continue;
             }
-            let Some((sx, sy, z)) = self.camera.project(*p) else { continue };
+            let Some((sx, sy, z)) = self.camera.project(*p) else {
+                continue;
+            };
             let rad = (self.camera.focal * r / z).max(0.7);
             let speed = dot(*v, *v).sqrt();
-            let base = speed_colour(if speed.is_finite() { speed / self.max_speed } else { 1.0 });
+            let base = speed_colour(if speed.is_finite() {
+                speed / self.max_speed
+            } else {
+                1.0
+            });
             let x0 = (sx - rad).floor().max(0.0) as usize;
             let x1 = ((sx + rad).ceil() as isize).min(w as isize - 1);
             let y0 = (sy - rad).floor().max(0.0) as usize;
@@ -258,7 +273,10 @@ impl Renderer {
             }
         }
         self.draw_box(&mut rgb, &mut depth, false);
-        let mut out: Vec<u8> = rgb.iter().map(|&c| (c.clamp(0.0, 1.0) * 255.0 + 0.5) as u8).collect();
+        let mut out: Vec<u8> = rgb
+            .iter()
+            .map(|&c| (c.clamp(0.0, 1.0) * 255.0 + 0.5) as u8)
+            .collect();
         self.draw_colour_bar(&mut out);
         font::draw_text(&mut out, w, 8, 8, label, [235, 235, 235]);
         Image {
@@ -273,10 +291,24 @@ impl Renderer {
     /// edge pixels that lie in front of a particle.
     fn draw_box(&self, rgb: &mut [f32], depth: &mut [f32], behind: bool) {
         let (w, h) = (self.opts.width as usize, self.opts.height as usize);
-        let corner = |k: usize| [0, 1, 2].map(|a| if k >> a & 1 == 1 { self.hi[a] } else { self.lo[a] });
-        let depths: Vec<f32> = (0..8).filter_map(|k| self.camera.project(corner(k)).map(|p| p.2)).collect();
+        let corner = |k: usize| {
+            [0, 1, 2].map(|a| {
+                if k >> a & 1 == 1 {
+                    self.hi[a]
+                } else {
+                    self.lo[a]
+                }
+            })
+        };
+        let depths: Vec<f32> = (0..8)
+            .filter_map(|k| self.camera.project(corner(k)).map(|p| p.2))
+            .collect();
         let zmin = depths.iter().copied().fold(f32::INFINITY, f32::min);
-        let zmax = depths.iter().copied().fold(f32::NEG_INFINITY, f32::max).max(zmin + 1e-3);
+        let zmax = depths
+            .iter()
+            .copied()
+            .fold(f32::NEG_INFINITY, f32::max)
+            .max(zmin + 1e-3);
         if behind {
             self.fill_floor(rgb, [corner(0), corner(1), corner(5), corner(4)]);
         }
@@ -287,18 +319,25 @@ impl Renderer {
                     continue;
                 }
                 let (pa, pb) = (corner(a), corner(b));
-                let (Some(sa), Some(sb)) = (self.camera.project(pa), self.camera.project(pb)) else { continue };
-                let steps = ((sa.0 - sb.0).abs().max((sa.1 - sb.1).abs()) * 2.0).ceil().max(1.0) as usize;
+                let (Some(sa), Some(sb)) = (self.camera.project(pa), self.camera.project(pb))
+                else {
+                    continue;
+                };
+                let steps = ((sa.0 - sb.0).abs().max((sa.1 - sb.1).abs()) * 2.0)
+                    .ceil()
+                    .max(1.0) as usize;
                 for s in 0..=steps {
                     let t = s as f32 / steps as f32;
                     let p = [0, 1, 2].map(|k| pa[k] + t * (pb[k] - pa[k]));
-                    let Some((x, y, z)) = self.camera.project(p) else { continue };
+                    let Some((x, y, z)) = self.camera.project(p) else {
+                        continue;
+                    };
                     let (xi, yi) = (x as isize, y as isize);
                     if xi < 0 || yi < 0 || xi >= w as isize || yi >= h as isize {
                         continue;
                     }
                     let i = yi as usize * w + xi as usize;
-                    if !behind && !(depth[i].is_finite() && z < depth[i]) {
+                    if !(behind || depth[i].is_finite() && z < depth[i]) {
                         continue;
                     }
                     let fog = (z - zmin) / (zmax - zmin);
@@ -313,9 +352,21 @@ impl Renderer {
     /// background, so that the fluid reads as resting on something.
     fn fill_floor(&self, rgb: &mut [f32], quad: [[f32; 3]; 4]) {
         let (w, h) = (self.opts.width as usize, self.opts.height as usize);
-        let Some(q) = quad.iter().map(|p| self.camera.project(*p).map(|s| (s.0, s.1))).collect::<Option<Vec<_>>>() else { return };
-        let edge = |a: (f32, f32), b: (f32, f32), x: f32, y: f32| (b.0 - a.0) * (y - a.1) - (b.1 - a.1) * (x - a.0);
-        let (ymin, ymax) = q.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), p| (lo.min(p.1), hi.max(p.1)));
+        let Some(q) = quad
+            .iter()
+            .map(|p| self.camera.project(*p).map(|s| (s.0, s.1)))
+            .collect::<Option<Vec<_>>>()
+        else {
+            return;
+        };
+        let edge = |a: (f32, f32), b: (f32, f32), x: f32, y: f32| {
+            (b.0 - a.0) * (y - a.1) - (b.1 - a.1) * (x - a.0)
+        };
+        let (ymin, ymax) = q
+            .iter()
+            .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), p| {
+                (lo.min(p.1), hi.max(p.1))
+            });
         for y in (ymin.max(0.0) as usize)..=(ymax.min(h as f32 - 1.0) as usize) {
             for x in 0..w {
                 let (px, py) = (x as f32 + 0.5, y as f32 + 0.5);
@@ -346,9 +397,23 @@ impl Renderer {
             }
         }
         let top = format!("{:.1}", self.max_speed);
-        font::draw_text(rgb, w, x1.saturating_sub(6 * top.len()), y0 - 12, &top, [220, 220, 220]);
+        font::draw_text(
+            rgb,
+            w,
+            x1.saturating_sub(6 * top.len()),
+            y0 - 12,
+            &top,
+            [220, 220, 220],
+        );
         font::draw_text(rgb, w, x0, y1 + 4, "0", [220, 220, 220]);
-        font::draw_text(rgb, w, x1.saturating_sub(18), y1 + 16, "m/s", [220, 220, 220]);
+        font::draw_text(
+            rgb,
+            w,
+            x1.saturating_sub(18),
+            y1 + 16,
+            "m/s",
+            [220, 220, 220],
+        );
     }
 }
 
@@ -384,10 +449,13 @@ pub fn write_gif(path: &Path, frames: &[Image], delay_cs: u16) -> Result<(), Str
         .collect();
     let mut bytes = Vec::new();
     {
-        let mut enc = gif::Encoder::new(&mut bytes, w, h, &[]).map_err(|e| format!("{}: {e}", path.display()))?;
-        enc.set_repeat(gif::Repeat::Infinite).map_err(|e| format!("{}: {e}", path.display()))?;
+        let mut enc = gif::Encoder::new(&mut bytes, w, h, &[])
+            .map_err(|e| format!("{}: {e}", path.display()))?;
+        enc.set_repeat(gif::Repeat::Infinite)
+            .map_err(|e| format!("{}: {e}", path.display()))?;
         for f in &quantised {
-            enc.write_frame(f).map_err(|e| format!("{}: {e}", path.display()))?;
+            enc.write_frame(f)
+                .map_err(|e| format!("{}: {e}", path.display()))?;
         }
     }
     crate::record::write_atomic(path, &bytes).map_err(|e| e.to_string())
@@ -435,16 +503,26 @@ mod font {
 
     /// Draws `text` with its top-left corner at (x, y); unknown characters are
     /// left blank, pixels outside the image are skipped.
-    pub fn draw_text(rgb: &mut [u8], width: usize, x: usize, y: usize, text: &str, colour: [u8; 3]) {
+    pub fn draw_text(
+        rgb: &mut [u8],
+        width: usize,
+        x: usize,
+        y: usize,
+        text: &str,
+        colour: [u8; 3],
+    ) {
         let height = rgb.len() / (3 * width);
         for (k, ch) in text.chars().enumerate() {
-            let Some((_, rows)) = GLYPHS.iter().find(|(c, _)| *c == ch.to_ascii_lowercase()) else { continue };
+            let Some((_, rows)) = GLYPHS.iter().find(|(c, _)| *c == ch.to_ascii_lowercase()) else {
+                continue;
+            };
             for (ry, bits) in rows.iter().enumerate() {
                 for rx in 0..5 {
                     if bits >> (4 - rx) & 1 == 1 {
                         let (px, py) = (x + 6 * k + rx, y + ry);
                         if px < width && py < height {
-                            rgb[3 * (py * width + px)..3 * (py * width + px) + 3].copy_from_slice(&colour);
+                            rgb[3 * (py * width + px)..3 * (py * width + px) + 3]
+                                .copy_from_slice(&colour);
                         }
                     }
                 }
@@ -473,12 +551,21 @@ mod tests {
 
     #[test]
     fn particles_are_coloured_by_speed_and_occlude_the_far_wall() {
-        let r = Renderer::new([-1.0, 0.0, -1.0], [1.0, 4.0, 1.0], 2.0, RenderOptions::default());
+        let r = Renderer::new(
+            [-1.0, 0.0, -1.0],
+            [1.0, 4.0, 1.0],
+            2.0,
+            RenderOptions::default(),
+        );
         let empty = r.render(&[], &[], "");
         // A slow particle and a fast one at the box centre (same screen spot) — the
         // nearer one (larger z, toward the camera) wins the depth test.
         let slow = r.render(&[[0.0, 2.0, 0.0]], &[[0.0; 3]], "");
-        let fast = r.render(&[[0.0, 2.0, 0.0], [0.0, 2.0, 0.3]], &[[0.0; 3], [0.0, 5.0, 0.0]], "");
+        let fast = r.render(
+            &[[0.0, 2.0, 0.0], [0.0, 2.0, 0.3]],
+            &[[0.0; 3], [0.0, 5.0, 0.0]],
+            "",
+        );
         let (x, y, _) = r.camera.project([0.0, 2.0, 0.0]).unwrap();
         let (x, y) = (x as u32, y as u32);
         assert_ne!(empty.pixel(x, y), slow.pixel(x, y));

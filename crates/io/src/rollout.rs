@@ -67,7 +67,10 @@ impl Rollout {
                 .collect();
             plys.sort();
             if plys.is_empty() {
-                return Err(format!("{}: no record (.msgpack.zst) or .ply files in this folder", path.display()));
+                return Err(format!(
+                    "{}: no record (.msgpack.zst) or .ply files in this folder",
+                    path.display()
+                ));
             }
             for (k, p) in plys.iter().enumerate() {
                 r.push_ply(p, k as i64)?;
@@ -125,11 +128,19 @@ impl Rollout {
     /// Writes the rollout as DLF records `dir/<scene_id>_NN.msgpack.zst`, at most
     /// `frames_per_file` frames per file, the wall particles in each file's first
     /// frame, `m` and `viscosity` filled with the DLF water values.
-    pub fn write_records(&self, dir: &Path, scene_id: &str, frames_per_file: usize, level: i32) -> Result<Vec<PathBuf>, String> {
-        let boundary = self
-            .boundary
-            .as_ref()
-            .ok_or_else(|| format!("{}: records need the container's wall particles, and this rollout has none", self.source.display()))?;
+    pub fn write_records(
+        &self,
+        dir: &Path,
+        scene_id: &str,
+        frames_per_file: usize,
+        level: i32,
+    ) -> Result<Vec<PathBuf>, String> {
+        let boundary = self.boundary.as_ref().ok_or_else(|| {
+            format!(
+                "{}: records need the container's wall particles, and this rollout has none",
+                self.source.display()
+            )
+        })?;
         let mut files = Vec::new();
         let per_file = frames_per_file.max(1);
         for (k, start) in (0..self.len()).step_by(per_file).enumerate() {
@@ -154,7 +165,11 @@ impl Rollout {
     }
 
     /// Writes one file per frame in `format`, named by frame index.
-    pub fn write_frames(&self, dir: &Path, format: crate::ExportFormat) -> Result<Vec<PathBuf>, String> {
+    pub fn write_frames(
+        &self,
+        dir: &Path,
+        format: crate::ExportFormat,
+    ) -> Result<Vec<PathBuf>, String> {
         let mut files = Vec::with_capacity(self.len());
         for i in 0..self.len() {
             let path = format.frame_path(dir, self.frame_ids[i].max(0) as usize);

@@ -32,7 +32,10 @@ const CCONV_RADIUS: f32 = 0.5 * 0.225;
 /// 6000), else a dam-break block on the 2r lattice filling the box from the floor.
 fn fluid(n: usize) -> (Vec<[f32; 3]>, &'static str) {
     if n <= 6000 {
-        let params = RandomSceneParams { particles: n, ..RandomSceneParams::default() };
+        let params = RandomSceneParams {
+            particles: n,
+            ..RandomSceneParams::default()
+        };
         if let Ok(s) = random_scene::generate(1, &params) {
             return (s.pos, "random 6K-box scene, seed 1");
         }
@@ -41,8 +44,16 @@ fn fluid(n: usize) -> (Vec<[f32; 3]>, &'static str) {
     let per_axis = 38;
     let pos = (0..n)
         .map(|i| {
-            let (x, z, y) = (i % per_axis, (i / per_axis) % per_axis, i / (per_axis * per_axis));
-            [-0.925 + x as f32 * d, 0.05 + y as f32 * d, -0.925 + z as f32 * d]
+            let (x, z, y) = (
+                i % per_axis,
+                (i / per_axis) % per_axis,
+                i / (per_axis * per_axis),
+            );
+            [
+                -0.925 + x as f32 * d,
+                0.05 + y as f32 * d,
+                -0.925 + z as f32 * d,
+            ]
         })
         .collect();
     (pos, "dam-break block on the 2r lattice")
@@ -74,14 +85,31 @@ pub fn run(a: Args) -> Result<()> {
     }
     let container = micelle_core::mesh::builtin("Box.obj").expect("built-in Box.obj");
     let mut rng = rand_pcg::Pcg64::seed_from_u64(0);
-    let count = sampling::dlf_surface_count(container.surface_area(), micelle_core::PARTICLE_RADIUS as f64);
-    let walls = sampling::sample_surface_poisson(&container, count, PoissonDiskParams::default(), &mut rng).pos;
+    let count = sampling::dlf_surface_count(
+        container.surface_area(),
+        micelle_core::PARTICLE_RADIUS as f64,
+    );
+    let walls =
+        sampling::sample_surface_poisson(&container, count, PoissonDiskParams::default(), &mut rng)
+            .pos;
     let threads = rayon::current_num_threads();
     let serial_pool = rayon::ThreadPoolBuilder::new().num_threads(1).build()?;
     let mut rows = Vec::new();
     if !a.json {
-        println!("neighbour search, R = {CCONV_RADIUS} m, Box.obj walls = {} particles, {threads} threads (median ms)", walls.len());
-        println!("{:>8}  {:>12} {:>12} {:>10} {:>10}  {:>14}  {:>8}", "fluid", "fluid->fluid", "walls->fluid", "total", "1 thread", "fluid nbrs/pt", "speedup");
+        println!(
+            "neighbour search, R = {CCONV_RADIUS} m, Box.obj walls = {} particles, {threads} threads (median ms)",
+            walls.len()
+        );
+        println!(
+            "{:>8}  {:>12} {:>12} {:>10} {:>10}  {:>14}  {:>8}",
+            "fluid",
+            "fluid->fluid",
+            "walls->fluid",
+            "total",
+            "1 thread",
+            "fluid nbrs/pt",
+            "speedup"
+        );
     }
     for &n in &sizes {
         let (pos, kind) = fluid(n);
@@ -89,8 +117,12 @@ pub fn run(a: Args) -> Result<()> {
         let mut fl = NeighborList::default();
         let mut ob = NeighborList::default();
         let params = SearchParams::new(CCONV_RADIUS);
-        let ff = time_ms(a.seconds / 2.0, || ws.search_into(&pos, &pos, params, &mut fl));
-        let wf = time_ms(a.seconds / 2.0, || ws.search_into(&walls, &pos, params, &mut ob));
+        let ff = time_ms(a.seconds / 2.0, || {
+            ws.search_into(&pos, &pos, params, &mut fl)
+        });
+        let wf = time_ms(a.seconds / 2.0, || {
+            ws.search_into(&walls, &pos, params, &mut ob)
+        });
         let serial = serial_pool.install(|| {
             time_ms(a.seconds / 2.0, || {
                 ws.search_into(&pos, &pos, params, &mut fl);
@@ -104,7 +136,11 @@ pub fn run(a: Args) -> Result<()> {
             "mean_fluid_neighbors": fl.mean_count(), "mean_wall_neighbors": ob.mean_count(),
         }));
         if !a.json {
-            println!("{n:>8}  {ff:>12.3} {wf:>12.3} {total:>10.3} {serial:>10.3}  {:>14.1}  {:>7.2}x", fl.mean_count(), serial / total);
+            println!(
+                "{n:>8}  {ff:>12.3} {wf:>12.3} {total:>10.3} {serial:>10.3}  {:>14.1}  {:>7.2}x",
+                fl.mean_count(),
+                serial / total
+            );
         }
     }
     if a.json {

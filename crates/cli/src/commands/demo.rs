@@ -19,14 +19,24 @@ pub fn run(a: Args) -> Result<()> {
     let t0 = Instant::now();
     let state = scene::from_scene_file(None)?;
     let t_scene = t0.elapsed();
-    let files = scene::write_all(&state.rollout, &state.scene_id, &a.out, &[OutFormat::Records, OutFormat::Frame(ExportFormat::Ply)])?;
+    let files = scene::write_all(
+        &state.rollout,
+        &state.scene_id,
+        &a.out,
+        &[OutFormat::Records, OutFormat::Frame(ExportFormat::Ply)],
+    )?;
     let (_, images) = render_frames(&state.rollout, &[0], RenderOptions::default(), 50.0, true);
     let png = a.out.join("frame_000000.png");
     images[0].save_png(&png).map_err(anyhow::Error::msg)?;
     let n = state.rollout.pos[0].len();
     let nb = state.rollout.boundary.as_ref().map_or(0, |b| b.pos.len());
-    println!("micelle demo: default box scene (Box.obj walls, Fluid.obj at y + 1 m, v = (0.3, 0, 0.2) m/s)");
-    println!("  {n} fluid particles, {nb} wall particles, built in {:.2} s", t_scene.as_secs_f64());
+    println!(
+        "micelle demo: default box scene (Box.obj walls, Fluid.obj at y + 1 m, v = (0.3, 0, 0.2) m/s)"
+    );
+    println!(
+        "  {n} fluid particles, {nb} wall particles, built in {:.2} s",
+        t_scene.as_secs_f64()
+    );
     println!("  no solver is available yet (DFSPH and the learned models are open issues):");
     println!("  this is the scene's initial state only, not a simulation.");
     for f in files.iter().chain([&png]) {

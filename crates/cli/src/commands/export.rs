@@ -27,13 +27,26 @@ pub struct Args {
 pub fn run(a: Args) -> Result<()> {
     let formats = parse_formats(&a.format)?;
     let rollout = Rollout::load(&a.input).map_err(anyhow::Error::msg)?;
-    let stem = a.input.file_name().and_then(|s| s.to_str()).unwrap_or("scene");
-    let scene_id = a.scene_id.clone().unwrap_or_else(|| stem.split('.').next().unwrap_or("scene").to_owned());
+    let stem = a
+        .input
+        .file_name()
+        .and_then(|s| s.to_str())
+        .unwrap_or("scene");
+    let scene_id = a
+        .scene_id
+        .clone()
+        .unwrap_or_else(|| stem.split('.').next().unwrap_or("scene").to_owned());
     let files = write_all(&rollout, &scene_id, &a.out, &formats)?;
     if a.json {
         print_json(&json!({ "frames": rollout.len(), "files": files.len(), "out": a.out }));
     } else {
-        println!("{} frames from {} -> {} files in {}", rollout.len(), a.input.display(), files.len(), a.out.display());
+        println!(
+            "{} frames from {} -> {} files in {}",
+            rollout.len(),
+            a.input.display(),
+            files.len(),
+            a.out.display()
+        );
     }
     Ok(())
 }

@@ -26,7 +26,9 @@ pub fn parse_formats(list: &str) -> Result<Vec<OutFormat>> {
         let f = if name.trim() == "records" {
             OutFormat::Records
         } else {
-            OutFormat::Frame(ExportFormat::parse(name).with_context(|| format!("unknown format {name:?} (expected records, ply, vtk, bgeo)"))?)
+            OutFormat::Frame(ExportFormat::parse(name).with_context(|| {
+                format!("unknown format {name:?} (expected records, ply, vtk, bgeo)")
+            })?)
         };
         if !out.contains(&f) {
             out.push(f);

@@ -3,8 +3,8 @@
 use super::{create_dir, print_json};
 use crate::progress;
 use anyhow::{Result, bail};
-use micelle_io::render::{self, Image, RenderOptions, Renderer};
 use micelle_io::Rollout;
+use micelle_io::render::{self, Image, RenderOptions, Renderer};
 use rayon::prelude::*;
 use serde_json::json;
 use std::path::{Path, PathBuf};
@@ -40,17 +40,29 @@ pub struct Args {
 }
 
 /// Renders the selected frames of `rollout` (in parallel, with a progress bar).
-pub fn render_frames(rollout: &Rollout, frames: &[usize], opts: RenderOptions, fps: f32, quiet: bool) -> (Renderer, Vec<Image>) {
+pub fn render_frames(
+    rollout: &Rollout,
+    frames: &[usize],
+    opts: RenderOptions,
+    fps: f32,
+    quiet: bool,
+) -> (Renderer, Vec<Image>) {
     let (lo, hi) = rollout.bounds();
     let vel: Vec<&[[f32; 3]]> = frames.iter().map(|&i| rollout.vel[i].as_slice()).collect();
-    let max_speed = opts.max_speed.unwrap_or_else(|| render::speed_percentile(&vel, 0.99).max(1.0));
+    let max_speed = opts
+        .max_speed
+        .unwrap_or_else(|| render::speed_percentile(&vel, 0.99).max(1.0));
     let renderer = Renderer::new(lo, hi, max_speed, opts);
     let bar = progress::bar(frames.len() as u64, "render", quiet);
     let images = frames
         .par_iter()
         .map(|&i| {
             let id = rollout.frame_ids[i];
-            let label = format!("frame {id}  t {:.2} s  n {}", id as f32 / fps, rollout.pos[i].len());
+            let label = format!(
+                "frame {id}  t {:.2} s  n {}",
+                id as f32 / fps,
+                rollout.pos[i].len()
+            );
             let img = renderer.render(&rollout.pos[i], &rollout.vel[i], &label);
             bar.inc(1);
             img
@@ -78,12 +90,21 @@ pub fn run(a: Args) -> Result<()> {
         bail!("--every must be at least 1, --width/--height at least 16, --fps positive");
     }
     let rollout = Rollout::load(&a.input).map_err(anyhow::Error::msg)?;
-    let ext = a.out.extension().and_then(|e| e.to_str()).map(str::to_ascii_lowercase);
+    let ext = a
+        .out
+        .extension()
+        .and_then(|e| e.to_str())
+        .map(str::to_ascii_lowercase);
     let frames: Vec<usize> = match ext.as_deref() {
         Some("png") => vec![0],
         _ => (0..rollout.len()).step_by(a.every).collect(),
     };
-    let opts = RenderOptions { width: a.width, height: a.height, max_speed: a.max_speed, ..RenderOptions::default() };
+    let opts = RenderOptions {
+        width: a.width,
+        height: a.height,
+        max_speed: a.max_speed,
+        ..RenderOptions::default()
+    };
     let (renderer, images) = render_frames(&rollout, &frames, opts, a.fps, a.json);
     let ids: Vec<i64> = frames.iter().map(|&i| rollout.frame_ids[i]).collect();
     match ext.as_deref() {
@@ -100,7 +121,9 @@ pub fn run(a: Args) -> Result<()> {
         save_pngs(dir, &ids, &images)?;
     }
     if a.json {
-        print_json(&json!({ "frames": images.len(), "out": a.out, "max_speed_mps": renderer.max_speed() }));
+        print_json(
+            &json!({ "frames": images.len(), "out": a.out, "max_speed_mps": renderer.max_speed() }),
+        );
     } else {
         println!(
             "rendered {} of {} frames of {} -> {} (white = {:.2} m/s)",

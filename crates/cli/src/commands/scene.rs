@@ -45,7 +45,13 @@ pub struct InitialState {
 pub fn from_scene_file(path: Option<&Path>) -> Result<InitialState> {
     let opts = SceneOptions::default();
     let (scene, name) = match path {
-        Some(p) => (Scene::load(p, opts)?, p.file_stem().and_then(|s| s.to_str()).unwrap_or("scene").to_owned()),
+        Some(p) => (
+            Scene::load(p, opts)?,
+            p.file_stem()
+                .and_then(|s| s.to_str())
+                .unwrap_or("scene")
+                .to_owned(),
+        ),
         None => (Scene::default_box(opts), "default_box".to_owned()),
     };
     let (pos, vel) = scene.emitted_at(0);
@@ -60,8 +66,13 @@ pub fn from_scene_file(path: Option<&Path>) -> Result<InitialState> {
     Ok(InitialState {
         scene_id: name,
         rollout: Rollout {
-            source: path.map(Path::to_owned).unwrap_or_else(|| "built-in default scene".into()),
-            boundary: Some(Boundary { pos: b.pos, normals: b.normals }),
+            source: path
+                .map(Path::to_owned)
+                .unwrap_or_else(|| "built-in default scene".into()),
+            boundary: Some(Boundary {
+                pos: b.pos,
+                normals: b.normals,
+            }),
             frame_ids: vec![0],
             pos: vec![pos],
             vel: vec![vel],
@@ -72,7 +83,10 @@ pub fn from_scene_file(path: Option<&Path>) -> Result<InitialState> {
 
 /// Builds frame 0 of the random 6K-box scene of `seed`.
 pub fn from_seed(seed: u64, particles: usize) -> Result<InitialState> {
-    let params = RandomSceneParams { particles, ..RandomSceneParams::default() };
+    let params = RandomSceneParams {
+        particles,
+        ..RandomSceneParams::default()
+    };
     let s = random_scene::generate(seed, &params)?;
     let info = json!({
         "seed": seed,
@@ -84,7 +98,10 @@ pub fn from_seed(seed: u64, particles: usize) -> Result<InitialState> {
         scene_id: format!("sim_{seed:04}"),
         rollout: Rollout {
             source: format!("random scene {seed}").into(),
-            boundary: Some(Boundary { pos: s.boundary.pos, normals: s.boundary.normals }),
+            boundary: Some(Boundary {
+                pos: s.boundary.pos,
+                normals: s.boundary.normals,
+            }),
             frame_ids: vec![0],
             pos: vec![s.pos],
             vel: vec![s.vel],
@@ -94,12 +111,19 @@ pub fn from_seed(seed: u64, particles: usize) -> Result<InitialState> {
 }
 
 /// Writes a rollout in every requested format; returns the files written.
-pub fn write_all(rollout: &Rollout, scene_id: &str, out: &Path, formats: &[OutFormat]) -> Result<Vec<PathBuf>> {
+pub fn write_all(
+    rollout: &Rollout,
+    scene_id: &str,
+    out: &Path,
+    formats: &[OutFormat],
+) -> Result<Vec<PathBuf>> {
     create_dir(out)?;
     let mut files = Vec::new();
     for f in formats {
         let written = match f {
-            OutFormat::Records => rollout.write_records(out, scene_id, FRAMES_PER_FILE, DLF_ZSTD_LEVEL),
+            OutFormat::Records => {
+                rollout.write_records(out, scene_id, FRAMES_PER_FILE, DLF_ZSTD_LEVEL)
+            }
             OutFormat::Frame(e) => rollout.write_frames(out, *e),
         };
         files.extend(written.map_err(anyhow::Error::msg)?);
@@ -115,7 +139,11 @@ pub fn run(a: Args) -> Result<()> {
     };
     let files = write_all(&state.rollout, &state.scene_id, &a.out, &formats)?;
     let info_path = a.out.join(format!("{}.info.json", state.scene_id));
-    std::fs::write(&info_path, serde_json::to_string_pretty(&state.info)? + "\n").with_context(|| format!("{}: cannot write", info_path.display()))?;
+    std::fs::write(
+        &info_path,
+        serde_json::to_string_pretty(&state.info)? + "\n",
+    )
+    .with_context(|| format!("{}: cannot write", info_path.display()))?;
     let n = state.rollout.pos[0].len();
     let nb = state.rollout.boundary.as_ref().map_or(0, |b| b.pos.len());
     if a.json {
@@ -124,7 +152,10 @@ pub fn run(a: Args) -> Result<()> {
             "files": files, "info": state.info,
         }));
     } else {
-        println!("{}: {n} fluid particles, {nb} wall particles", state.scene_id);
+        println!(
+            "{}: {n} fluid particles, {nb} wall particles",
+            state.scene_id
+        );
         for f in &files {
             println!("  wrote {}", f.display());
         }

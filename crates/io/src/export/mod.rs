@@ -48,7 +48,11 @@ impl ExportFormat {
 
     /// Writes one frame in this format.
     pub fn write(self, path: &Path, pos: &[[f32; 3]], vel: &[[f32; 3]]) -> std::io::Result<()> {
-        assert_eq!(pos.len(), vel.len(), "positions and velocities differ in length");
+        assert_eq!(
+            pos.len(),
+            vel.len(),
+            "positions and velocities differ in length"
+        );
         let bytes = match self {
             ExportFormat::Ply => ply::encode(pos, vel),
             ExportFormat::Vtk => vtk::encode(pos, vel),

@@ -63,7 +63,11 @@ impl Scalar {
         macro_rules! num {
             ($t:ty, $n:expr) => {{
                 let a: [u8; $n] = b[..$n].try_into().expect("sized");
-                (if big { <$t>::from_be_bytes(a) } else { <$t>::from_le_bytes(a) }) as f64
+                (if big {
+                    <$t>::from_be_bytes(a)
+                } else {
+                    <$t>::from_le_bytes(a)
+                }) as f64
             }};
         }
         match self {
@@ -79,15 +83,21 @@ impl Scalar {
     }
 }
 
+/// Positions (m) and velocities (m/s) of the particles of one frame.
+pub type Particles = (Vec<[f32; 3]>, Vec<[f32; 3]>);
+
+/// A PLY element: name, count, and its properties (`None` type for lists).
+type Element = (String, usize, Vec<(String, Option<Scalar>)>);
+
 /// Reads vertex positions and, where present (`vx vy vz`), velocities from a PLY
 /// file. Velocities are zero when absent. Errors are one line naming the file.
-pub fn read(path: &Path) -> Result<(Vec<[f32; 3]>, Vec<[f32; 3]>), String> {
+pub fn read(path: &Path) -> Result<Particles, String> {
     let bytes = std::fs::read(path).map_err(|e| format!("{}: {e}", path.display()))?;
     parse(&bytes).map_err(|e| format!("{}: {e}", path.display()))
 }
 
 /// Parses PLY bytes; see [`read`].
-pub fn parse(bytes: &[u8]) -> Result<(Vec<[f32; 3]>, Vec<[f32; 3]>), String> {
+pub fn parse(bytes: &[u8]) -> Result<Particles, String> {
     let end = bytes
         .windows(11)
         .position(|w| w == b"end_header\n")
@@ -100,19 +110,26 @@ pub fn parse(bytes: &[u8]) -> Result<(Vec<[f32; 3]>, Vec<[f32; 3]>), String> {
     }
     let mut format = "";
     // Elements before `vertex` must be skipped; only fixed-size ones can be.
-    let mut elements: Vec<(String, usize, Vec<(String, Option<Scalar>)>)> = Vec::new();
+    let mut elements: Vec<Element> = Vec::new();
     for line in lines {
         let w: Vec<&str> = line.split_whitespace().collect();
         match w.as_slice() {
             ["format", f, _] => format = f,
-            ["element", name, n] => elements.push((name.to_string(), n.parse().map_err(|_| format!("bad element count {n:?}"))?, vec![])),
+            ["element", name, n] => elements.push((
+                name.to_string(),
+                n.parse().map_err(|_| format!("bad element count {n:?}"))?,
+                vec![],
+            )),
             ["property", "list", ..] => {
                 let e = elements.last_mut().ok_or("property before element")?;
                 e.2.push(("list".into(), None));
             }
             ["property", t, name] => {
                 let e = elements.last_mut().ok_or("property before element")?;
-                e.2.push((name.to_string(), Some(Scalar::parse(t).ok_or(format!("unknown PLY type {t:?}"))?)));
+                e.2.push((
+                    name.to_string(),
+                    Some(Scalar::parse(t).ok_or(format!("unknown PLY type {t:?}"))?),
+                ));
             }
             _ => {}
         }
@@ -140,10 +157,15 @@ pub fn parse(bytes: &[u8]) -> Result<(Vec<[f32; 3]>, Vec<[f32; 3]>), String> {
                 for _ in 0..*count {
                     let line = lines.next().ok_or("PLY body ends early")?;
                     if k == vi {
-                        let vals: Result<Vec<f64>, _> = line.split_whitespace().map(str::parse::<f64>).collect();
+                        let vals: Result<Vec<f64>, _> =
+                            line.split_whitespace().map(str::parse::<f64>).collect();
                         let vals = vals.map_err(|_| format!("bad PLY vertex line {line:?}"))?;
                         if vals.len() < props.len() {
-                            return Err(format!("PLY vertex line has {} values, expected {}", vals.len(), props.len()));
+                            return Err(format!(
+                                "PLY vertex line has {} values, expected {}",
+                                vals.len(),
+                                props.len()
+                            ));
                         }
                         rows.push(vals);
                     }
@@ -156,12 +178,17 @@ pub fn parse(bytes: &[u8]) -> Result<(Vec<[f32; 3]>, Vec<[f32; 3]>), String> {
             for (k, (_, count, eprops)) in elements.iter().enumerate().take(vi + 1) {
                 let types: Vec<Scalar> = eprops
                     .iter()
-                    .map(|p| p.1.ok_or("list properties before the vertices are not supported"))
+                    .map(|p| {
+                        p.1.ok_or("list properties before the vertices are not supported")
+                    })
                     .collect::<Result<_, _>>()?;
                 let stride: usize = types.iter().map(|t| t.size()).sum();
                 let need = off + stride * count;
                 if body.len() < need {
-                    return Err(format!("PLY body is truncated ({} bytes, need {need})", body.len()));
+                    return Err(format!(
+                        "PLY body is truncated ({} bytes, need {need})",
+                        body.len()
+                    ));
                 }
                 if k == vi {
                     for r in 0..*count {
@@ -179,9 +206,15 @@ pub fn parse(bytes: &[u8]) -> Result<(Vec<[f32; 3]>, Vec<[f32; 3]>), String> {
         }
         f => return Err(format!("unknown PLY format {f:?}")),
     }
-    let pos = rows.iter().map(|r| [r[ix] as f32, r[iy] as f32, r[iz] as f32]).collect();
+    let pos = rows
+        .iter()
+        .map(|r| [r[ix] as f32, r[iy] as f32, r[iz] as f32])
+        .collect();
     let vel = match vcols {
-        Some([a, b, c]) => rows.iter().map(|r| [r[a] as f32, r[b] as f32, r[c] as f32]).collect(),
+        Some([a, b, c]) => rows
+            .iter()
+            .map(|r| [r[a] as f32, r[b] as f32, r[c] as f32])
+            .collect(),
         None => vec![[0.0; 3]; rows.len()],
     };
     Ok((pos, vel))

@@ -27,7 +27,11 @@ pub fn encode(pos: &[[f32; 3]], vel: &[[f32; 3]]) -> Vec<u8> {
     out.extend_from_slice(format!("\nPOINT_DATA {n}\nVECTORS velocity float\n").as_bytes());
     put_be(&mut out, vel.iter().flatten().copied());
     out.extend_from_slice(b"\nSCALARS speed float 1\nLOOKUP_TABLE default\n");
-    put_be(&mut out, vel.iter().map(|v| (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt()));
+    put_be(
+        &mut out,
+        vel.iter()
+            .map(|v| (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt()),
+    );
     out.push(b'\n');
     out
 }
