@@ -5,15 +5,24 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
 fn micelle(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_micelle")).args(args).output().expect("runs")
+    Command::new(env!("CARGO_BIN_EXE_micelle"))
+        .args(args)
+        .output()
+        .expect("runs")
 }
 
 fn fixture(name: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tests/fixtures").join(name)
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../tests/fixtures")
+        .join(name)
 }
 
 fn ok(out: &Output) -> String {
-    assert!(out.status.success(), "failed: {}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     String::from_utf8(out.stdout.clone()).unwrap()
 }
 
@@ -37,7 +46,10 @@ fn help_lists_exactly_the_commands_that_exist() {
         .take_while(|l| !l.is_empty())
         .filter_map(|l| l.split_whitespace().next())
         .collect();
-    assert_eq!(commands, ["demo", "scene", "export", "render", "bench", "help"]);
+    assert_eq!(
+        commands,
+        ["demo", "scene", "export", "render", "bench", "help"]
+    );
 }
 
 #[test]
@@ -45,8 +57,14 @@ fn demo_writes_records_ply_and_a_picture() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("demo");
     let text = ok(&micelle(&["demo", "--out", out.to_str().unwrap()]));
-    assert!(text.contains("8000 fluid particles, 38706 wall particles"), "{text}");
-    assert!(text.contains("not a simulation"), "the demo must say it ran no solver: {text}");
+    assert!(
+        text.contains("8000 fluid particles, 38706 wall particles"),
+        "{text}"
+    );
+    assert!(
+        text.contains("not a simulation"),
+        "the demo must say it ran no solver: {text}"
+    );
     let frames = micelle_io::read_record(&out.join("default_box_00.msgpack.zst")).unwrap();
     assert_eq!(frames[0].pos.len(), 8000);
     assert!(out.join("frame_000000.ply").is_file() && out.join("frame_000000.png").is_file());
@@ -56,16 +74,39 @@ fn demo_writes_records_ply_and_a_picture() {
 fn random_scene_in_every_format() {
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path().to_str().unwrap();
-    let json = ok(&micelle(&["scene", "--random", "4", "--out", d, "--format", "records,ply,vtk,bgeo", "--json"]));
+    let json = ok(&micelle(&[
+        "scene",
+        "--random",
+        "4",
+        "--out",
+        d,
+        "--format",
+        "records,ply,vtk,bgeo",
+        "--json",
+    ]));
     let v: serde_json::Value = serde_json::from_str(&json).unwrap();
     assert_eq!(v["fluid_particles"], 6000);
     assert_eq!(v["wall_particles"], 38706);
     assert_eq!(v["files"].as_array().unwrap().len(), 4);
-    for f in ["sim_0004_00.msgpack.zst", "frame_000000.ply", "frame_000000.vtk", "frame_000000.bgeo", "sim_0004.info.json"] {
+    for f in [
+        "sim_0004_00.msgpack.zst",
+        "frame_000000.ply",
+        "frame_000000.vtk",
+        "frame_000000.bgeo",
+        "sim_0004.info.json",
+    ] {
         assert!(dir.path().join(f).is_file(), "{f}");
     }
-    let info: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.path().join("sim_0004.info.json")).unwrap()).unwrap();
-    let n: u64 = info["bodies"].as_array().unwrap().iter().map(|b| b["n_particles"].as_u64().unwrap()).sum();
+    let info: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(dir.path().join("sim_0004.info.json")).unwrap(),
+    )
+    .unwrap();
+    let n: u64 = info["bodies"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|b| b["n_particles"].as_u64().unwrap())
+        .sum();
     assert_eq!(n, 6000);
 }
 
@@ -75,8 +116,17 @@ fn render_a_record_to_gif_and_pngs_and_export_it() {
     let gif_path = dir.path().join("x.gif");
     let pngs = dir.path().join("png");
     let rec = fixture("sim_0001_00_first3.msgpack.zst");
-    ok(&micelle(&["render", rec.to_str().unwrap(), "--out", gif_path.to_str().unwrap(), "--png-dir", pngs.to_str().unwrap()]));
-    let mut decoder = gif::DecodeOptions::new().read_info(std::fs::File::open(&gif_path).unwrap()).unwrap();
+    ok(&micelle(&[
+        "render",
+        rec.to_str().unwrap(),
+        "--out",
+        gif_path.to_str().unwrap(),
+        "--png-dir",
+        pngs.to_str().unwrap(),
+    ]));
+    let mut decoder = gif::DecodeOptions::new()
+        .read_info(std::fs::File::open(&gif_path).unwrap())
+        .unwrap();
     let mut n = 0;
     while decoder.read_next_frame().unwrap().is_some() {
         n += 1;
@@ -84,17 +134,36 @@ fn render_a_record_to_gif_and_pngs_and_export_it() {
     assert_eq!(n, 3);
     assert!(pngs.join("frame_000002.png").is_file());
     let plys = dir.path().join("ply");
-    ok(&micelle(&["export", rec.to_str().unwrap(), "--out", plys.to_str().unwrap(), "--format", "ply,bgeo"]));
+    ok(&micelle(&[
+        "export",
+        rec.to_str().unwrap(),
+        "--out",
+        plys.to_str().unwrap(),
+        "--format",
+        "ply,bgeo",
+    ]));
     assert!(plys.join("frame_000002.ply").is_file() && plys.join("frame_000002.bgeo").is_file());
     // The exported frames render too.
     let one = dir.path().join("one.png");
-    ok(&micelle(&["render", plys.to_str().unwrap(), "--out", one.to_str().unwrap()]));
+    ok(&micelle(&[
+        "render",
+        plys.to_str().unwrap(),
+        "--out",
+        one.to_str().unwrap(),
+    ]));
     assert!(one.is_file());
 }
 
 #[test]
 fn bench_prints_json_rows() {
-    let json = ok(&micelle(&["bench", "--sizes", "1000", "--seconds", "0.05", "--json"]));
+    let json = ok(&micelle(&[
+        "bench",
+        "--sizes",
+        "1000",
+        "--seconds",
+        "0.05",
+        "--json",
+    ]));
     let v: serde_json::Value = serde_json::from_str(&json).unwrap();
     let row = &v["neighbor_search"][0];
     assert_eq!(row["particles"], 1000);
@@ -116,21 +185,63 @@ fn bad_inputs_are_one_line_errors() {
     let o = out.to_str().unwrap();
 
     let empty = write("empty.msgpack.zst", b"");
-    fails_with(&micelle(&["render", empty.to_str().unwrap(), "--out", o]), &["empty.msgpack.zst", "empty file"]);
+    fails_with(
+        &micelle(&["render", empty.to_str().unwrap(), "--out", o]),
+        &["empty.msgpack.zst", "empty file"],
+    );
 
     let full = std::fs::read(fixture("fixture_sim_0000_00.msgpack.zst")).unwrap();
     let cut = write("cut.msgpack.zst", &full[..full.len() / 2]);
-    fails_with(&micelle(&["render", cut.to_str().unwrap(), "--out", o]), &["cut.msgpack.zst", "zstd"]);
+    fails_with(
+        &micelle(&["render", cut.to_str().unwrap(), "--out", o]),
+        &["cut.msgpack.zst", "zstd"],
+    );
 
     let bad_obj = write("bad.obj", b"v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 9\n");
-    let scene = write("s.json", br#"{"walls":[{"path":"bad.obj"}],"fluids":[{"path":"Fluid.obj"}]}"#);
-    fails_with(&micelle(&["scene", "--scene", scene.to_str().unwrap(), "--out", dir.path().to_str().unwrap()]), &["bad.obj:4", "face index 9 out of range"]);
+    let scene = write(
+        "s.json",
+        br#"{"walls":[{"path":"bad.obj"}],"fluids":[{"path":"Fluid.obj"}]}"#,
+    );
+    fails_with(
+        &micelle(&[
+            "scene",
+            "--scene",
+            scene.to_str().unwrap(),
+            "--out",
+            dir.path().to_str().unwrap(),
+        ]),
+        &["bad.obj:4", "face index 9 out of range"],
+    );
     assert!(bad_obj.is_file());
 
-    let missing = write("m.json", br#"{"walls":[{"path":"gone.obj"}],"fluids":[{"path":"Fluid.obj"}]}"#);
-    fails_with(&micelle(&["scene", "--scene", missing.to_str().unwrap(), "--out", dir.path().to_str().unwrap()]), &["m.json", "\"gone.obj\" not found"]);
+    let missing = write(
+        "m.json",
+        br#"{"walls":[{"path":"gone.obj"}],"fluids":[{"path":"Fluid.obj"}]}"#,
+    );
+    fails_with(
+        &micelle(&[
+            "scene",
+            "--scene",
+            missing.to_str().unwrap(),
+            "--out",
+            dir.path().to_str().unwrap(),
+        ]),
+        &["m.json", "\"gone.obj\" not found"],
+    );
 
-    fails_with(&micelle(&["scene", "--out", dir.path().to_str().unwrap(), "--format", "xyz"]), &["unknown format \"xyz\""]);
-    fails_with(&micelle(&["render", "/nonexistent/dir/x.msgpack.zst", "--out", o]), &["/nonexistent/dir/x.msgpack.zst"]);
+    fails_with(
+        &micelle(&[
+            "scene",
+            "--out",
+            dir.path().to_str().unwrap(),
+            "--format",
+            "xyz",
+        ]),
+        &["unknown format \"xyz\""],
+    );
+    fails_with(
+        &micelle(&["render", "/nonexistent/dir/x.msgpack.zst", "--out", o]),
+        &["/nonexistent/dir/x.msgpack.zst"],
+    );
     assert!(!out.exists(), "nothing is written on failure");
 }

@@ -18,7 +18,7 @@ pub mod sampling;
 pub mod scene;
 
 pub use mesh::{MeshError, TriMesh};
-pub use neighbors::{NeighborList, NeighborSearch, SearchParams};
+pub use neighbors::{NeighborList, NeighborSearch, PointGrid, SearchParams};
 pub use sampling::OrientedPoints;
 pub use scene::{Scene, SceneError};
 

@@ -180,9 +180,10 @@ const QUERY_CHUNK: usize = 512;
 /// the search only needs cells at least as large as R.
 const MAX_CELLS_PER_POINT: usize = 8;
 
-/// A uniform grid over a point set, counting-sorted by cell (x fastest).
+/// A uniform grid over one point set, counting-sorted by cell (x fastest). Build it
+/// once for points that do not move (container walls) and query it every step.
 #[derive(Clone, Debug, Default)]
-struct UniformGrid {
+pub struct PointGrid {
     origin: [f64; 3],
     inv_cell: f64,
     dims: [usize; 3],
@@ -194,10 +195,37 @@ struct UniformGrid {
     sorted_pos: Vec<[f32; 3]>,
     /// Scratch: cell of each input point.
     cell_of: Vec<u32>,
+    /// The radius the grid was built for.
+    radius: f32,
 }
 
-impl UniformGrid {
-    fn build(&mut self, points: &[[f32; 3]], radius: f32) {
+impl PointGrid {
+    /// A grid over `points` for searches of radius up to `radius`.
+    pub fn new(points: &[[f32; 3]], radius: f32) -> PointGrid {
+        let mut g = PointGrid::default();
+        g.build(points, radius);
+        g
+    }
+
+    /// Number of points in the grid.
+    pub fn len(&self) -> usize {
+        self.sorted_index.len()
+    }
+
+    /// True when the grid holds no points.
+    pub fn is_empty(&self) -> bool {
+        self.sorted_index.is_empty()
+    }
+
+    /// Rebuilds the grid over `points` (reusing its buffers).
+    pub fn build(&mut self, points: &[[f32; 3]], radius: f32) {
+        assert_radius(radius);
+        assert!(
+            points.len() < u32::MAX as usize,
+            "neighbour search supports fewer than 2^32 points, got {}",
+            points.len()
+        );
+        self.radius = radius;
         let n = points.len();
         let mut lo = [f64::INFINITY; 3];
         let mut hi = [f64::NEG_INFINITY; 3];
@@ -316,43 +344,30 @@ impl UniformGrid {
     }
 }
 
-/// A reusable neighbour search: keeps the grid buffers between calls so that a
-/// simulation step allocates nothing once the sizes have settled.
-#[derive(Clone, Debug, Default)]
-pub struct NeighborSearch {
-    grid: UniformGrid,
-}
-
-impl NeighborSearch {
-    /// Finds the neighbours of every query among `points` and writes them to `out`
-    /// (its previous contents are replaced; its allocations are reused).
+impl PointGrid {
+    /// Finds the neighbours of every query among the grid's points and writes them
+    /// to `out` (previous contents replaced, allocations reused). `params.radius`
+    /// must not exceed the radius the grid was built for.
     ///
     /// Within a query, neighbours are ordered by grid cell (z, y, x) and then by
     /// input index; the set equals [`search_naive`]'s.
-    pub fn search_into(
-        &mut self,
-        points: &[[f32; 3]],
-        queries: &[[f32; 3]],
-        params: SearchParams,
-        out: &mut NeighborList,
-    ) {
+    pub fn query_into(&self, queries: &[[f32; 3]], params: SearchParams, out: &mut NeighborList) {
         assert_radius(params.radius);
         assert!(
-            points.len() < u32::MAX as usize,
-            "neighbour search supports fewer than 2^32 points, got {}",
-            points.len()
+            params.radius <= self.radius,
+            "query radius {} exceeds the grid's radius {}",
+            params.radius,
+            self.radius
         );
         let r2 = params.radius * params.radius;
-        self.grid.build(points, params.radius);
         out.clear();
         out.row_splits.reserve(queries.len() + 1);
         out.row_splits.push(0);
-        let grid = &self.grid;
         let ignore = params.ignore_query_point;
 
         if !params.parallel || queries.len() <= QUERY_CHUNK {
             for q in queries {
-                grid.query(q, r2, ignore, &mut out.indices, &mut out.dist_sq);
+                self.query(q, r2, ignore, &mut out.indices, &mut out.dist_sq);
                 out.row_splits.push(out.indices.len());
             }
             return;
@@ -365,7 +380,7 @@ impl NeighborSearch {
                 let mut idx = Vec::with_capacity(chunk.len() * 48);
                 let mut d2s = Vec::with_capacity(chunk.len() * 48);
                 for q in chunk {
-                    counts.push(grid.query(q, r2, ignore, &mut idx, &mut d2s));
+                    counts.push(self.query(q, r2, ignore, &mut idx, &mut d2s));
                 }
                 (counts, idx, d2s)
             })
@@ -381,6 +396,28 @@ impl NeighborSearch {
             out.indices.extend_from_slice(idx);
             out.dist_sq.extend_from_slice(d2s);
         }
+    }
+}
+
+/// A reusable neighbour search: keeps the grid buffers between calls so that a
+/// simulation step allocates nothing once the sizes have settled.
+#[derive(Clone, Debug, Default)]
+pub struct NeighborSearch {
+    grid: PointGrid,
+}
+
+impl NeighborSearch {
+    /// Builds a grid over `points` and finds the neighbours of every query among
+    /// them (see [`PointGrid::query_into`]).
+    pub fn search_into(
+        &mut self,
+        points: &[[f32; 3]],
+        queries: &[[f32; 3]],
+        params: SearchParams,
+        out: &mut NeighborList,
+    ) {
+        self.grid.build(points, params.radius);
+        self.grid.query_into(queries, params, out);
     }
 }
 

@@ -13,6 +13,9 @@ pub struct Args {
     /// Output folder
     #[arg(long, default_value = "out/demo")]
     out: PathBuf,
+    /// Print one JSON object instead of the summary
+    #[arg(long)]
+    json: bool,
 }
 
 pub fn run(a: Args) -> Result<()> {
@@ -30,6 +33,13 @@ pub fn run(a: Args) -> Result<()> {
     images[0].save_png(&png).map_err(anyhow::Error::msg)?;
     let n = state.rollout.pos[0].len();
     let nb = state.rollout.boundary.as_ref().map_or(0, |b| b.pos.len());
+    if a.json {
+        super::print_json(&serde_json::json!({
+            "scene_id": state.scene_id, "fluid_particles": n, "wall_particles": nb,
+            "simulated_frames": 0, "files": files.iter().chain([&png]).collect::<Vec<_>>(),
+        }));
+        return Ok(());
+    }
     println!(
         "micelle demo: default box scene (Box.obj walls, Fluid.obj at y + 1 m, v = (0.3, 0, 0.2) m/s)"
     );
