@@ -25,6 +25,10 @@ enum Command {
     Demo(commands::demo::Args),
     /// Build a scene's initial state (a scene file or a random 6K-box seed) and write it
     Scene(commands::scene::Args),
+    /// Roll out a scene with a solver (dfsph) and write its frames
+    Simulate(commands::simulate::Args),
+    /// Compare a rollout with a reference, frame by frame (distance, centre of mass, energy)
+    Compare(commands::compare::Args),
     /// Convert a rollout (records or .ply frames) to per-frame ply/vtk/bgeo files or records
     Export(commands::export::Args),
     /// Render a rollout (records or .ply frames) to PNG frames or an animated GIF
@@ -38,6 +42,8 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Command::Demo(a) => commands::demo::run(a),
         Command::Scene(a) => commands::scene::run(a),
+        Command::Simulate(a) => commands::simulate::run(a),
+        Command::Compare(a) => commands::compare::run(a),
         Command::Export(a) => commands::export::run(a),
         Command::Render(a) => commands::render::run(a),
         Command::Bench(a) => commands::bench::run(a),

@@ -421,10 +421,77 @@ impl NeighborSearch {
     }
 }
 
+/// Distance (m) from each query to its nearest point — the "ground truth to
+/// closest prediction" distance of CCONV_SPEC §5.2. Searches a grid at
+/// `initial_radius` and doubles the radius for the queries that found nothing;
+/// infinite for every query when `points` is empty.
+pub fn nearest_distances(
+    points: &[[f32; 3]],
+    queries: &[[f32; 3]],
+    initial_radius: f32,
+) -> Vec<f32> {
+    let mut out = vec![f32::INFINITY; queries.len()];
+    if points.is_empty() {
+        return out;
+    }
+    let mut pending: Vec<usize> = (0..queries.len())
+        .filter(|&q| queries[q].iter().all(|c| c.is_finite()))
+        .collect();
+    let mut radius = initial_radius.max(1e-6);
+    let mut list = NeighborList::default();
+    let mut grid = PointGrid::default();
+    while !pending.is_empty() {
+        grid.build(points, radius);
+        let qs: Vec<[f32; 3]> = pending.iter().map(|&q| queries[q]).collect();
+        grid.query_into(
+            &qs,
+            SearchParams::new(radius).ignore_query_point(false),
+            &mut list,
+        );
+        let mut still = Vec::new();
+        for (k, &q) in pending.iter().enumerate() {
+            match list.distances_sq(k).iter().copied().reduce(f32::min) {
+                Some(d2) => out[q] = d2.sqrt(),
+                None => still.push(q),
+            }
+        }
+        pending = still;
+        radius *= 2.0;
+    }
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use proptest::prelude::*;
+
+    #[test]
+    fn nearest_distances_match_brute_force() {
+        let points: Vec<[f32; 3]> = (0..500)
+            .map(|i| {
+                let t = i as f32 * 0.731;
+                [t.sin() * 2.0, (t * 0.37).cos() * 3.0, (t * 1.7).sin()]
+            })
+            .collect();
+        let queries: Vec<[f32; 3]> = (0..300)
+            .map(|i| [i as f32 * 0.05 - 7.0, 1.0, -0.5])
+            .collect();
+        let fast = nearest_distances(&points, &queries, 0.05);
+        for (q, d) in queries.iter().zip(&fast) {
+            let brute = points
+                .iter()
+                .map(|p| dist_sq(q, p))
+                .fold(f32::INFINITY, f32::min)
+                .sqrt();
+            assert_eq!(*d, brute);
+        }
+        assert!(
+            nearest_distances(&[], &queries, 0.1)
+                .iter()
+                .all(|d| d.is_infinite())
+        );
+    }
 
     /// Sorts each row by index so lists from different searches compare as sets.
     fn canonical(list: &NeighborList) -> Vec<Vec<(u32, u32)>> {

@@ -11,6 +11,7 @@
 #![warn(missing_docs)]
 
 pub mod export;
+pub mod plot;
 pub mod record;
 pub mod render;
 pub mod rollout;
@@ -18,7 +19,7 @@ pub mod rollout;
 pub use export::ExportFormat;
 pub use record::{Boundary, Frame, RecordError, read_record, write_record};
 pub use render::{RenderOptions, Renderer};
-pub use rollout::Rollout;
+pub use rollout::{RecordWriter, Rollout};
 
 /// Particle radius used for splats by default (m).
 pub const PARTICLE_RADIUS: f32 = micelle_core::PARTICLE_RADIUS;

@@ -52,8 +52,45 @@ impl Rollout {
             ..Rollout::default()
         };
         let is_ply = |p: &Path| p.extension().and_then(|e| e.to_str()) == Some("ply");
+        if !path.exists() {
+            // `DIR/sim_0001` names the scene whose files are DIR/sim_0001_NN.msgpack.zst.
+            let dir = path
+                .parent()
+                .filter(|d| !d.as_os_str().is_empty())
+                .unwrap_or(Path::new("."));
+            let stem = path.file_name().and_then(|s| s.to_str()).unwrap_or("");
+            let files: Vec<PathBuf> = record::record_files(dir)
+                .unwrap_or_default()
+                .into_iter()
+                .filter(|f| {
+                    f.file_name()
+                        .and_then(|n| n.to_str())
+                        .is_some_and(|n| n.starts_with(&format!("{stem}_")))
+                })
+                .collect();
+            if files.is_empty() {
+                return Err(format!(
+                    "{}: no such file, folder or scene ({stem}_NN.msgpack.zst)",
+                    path.display()
+                ));
+            }
+            for f in files {
+                r.push_record_frames(record::read_record(&f).map_err(|e| e.to_string())?);
+            }
+            return Ok(r);
+        }
         if path.is_dir() {
             let records = record::record_files(path).map_err(|e| e.to_string())?;
+            let scenes = scene_names(&records);
+            if scenes.len() > 1 {
+                return Err(format!(
+                    "{}: folder holds several scenes ({}); name one as {}/{}",
+                    path.display(),
+                    scenes.join(", "),
+                    path.display(),
+                    scenes[0]
+                ));
+            }
             if !records.is_empty() {
                 for f in records {
                     r.push_record_frames(record::read_record(&f).map_err(|e| e.to_string())?);
@@ -117,6 +154,24 @@ impl Rollout {
     }
 }
 
+/// Scene names of record files `<scene>_NN.msgpack(.zst)`, sorted and unique.
+pub fn scene_names(files: &[PathBuf]) -> Vec<String> {
+    let mut names: Vec<String> = files
+        .iter()
+        .filter_map(|f| f.file_name().and_then(|n| n.to_str()))
+        .map(|n| {
+            let base = n.trim_end_matches(".zst").trim_end_matches(".msgpack");
+            match base.rsplit_once('_') {
+                Some((scene, idx)) if idx.chars().all(|c| c.is_ascii_digit()) => scene.to_owned(),
+                _ => base.to_owned(),
+            }
+        })
+        .collect();
+    names.sort();
+    names.dedup();
+    names
+}
+
 /// Mass of a DLF particle, `density0 · (2r)³` with density0 = 1000 kg/m³ (kg).
 pub const DLF_MASS: f32 = 0.125;
 /// Viscosity coefficient of the DLF water setting.
@@ -124,10 +179,101 @@ pub const DLF_VISCOSITY: f32 = 0.01;
 /// Frames per record file, as in DeepLagrangianFluids' data.
 pub const FRAMES_PER_FILE: usize = 50;
 
+/// Writes a scene's frames as DLF record files while they are produced: file 0
+/// holds frames 0..=`per_file`, every later file the next `per_file` frames (the
+/// split of `shared/reference/dfsph`: 0–50, 51–100, ...). Each file is written
+/// atomically as soon as it is complete, so an interrupted run keeps every
+/// finished file.
+#[derive(Debug)]
+pub struct RecordWriter {
+    dir: PathBuf,
+    scene_id: String,
+    boundary: Boundary,
+    per_file: usize,
+    level: i32,
+    pending: Vec<Frame>,
+    file_index: usize,
+    files: Vec<PathBuf>,
+}
+
+impl RecordWriter {
+    /// A writer of `dir/<scene_id>_NN.msgpack.zst` with `boundary` in each file's
+    /// first frame, `m` and `viscosity` filled with the DLF water values.
+    pub fn new(
+        dir: &Path,
+        scene_id: &str,
+        boundary: Boundary,
+        per_file: usize,
+        level: i32,
+    ) -> RecordWriter {
+        RecordWriter {
+            dir: dir.to_owned(),
+            scene_id: scene_id.to_owned(),
+            boundary,
+            per_file: per_file.max(1),
+            level,
+            pending: Vec::new(),
+            file_index: 0,
+            files: Vec::new(),
+        }
+    }
+
+    /// The file (0-based) that frame `frame_id` belongs to.
+    pub fn file_of(&self, frame_id: i64) -> usize {
+        if frame_id <= 0 {
+            0
+        } else {
+            (frame_id as usize - 1) / self.per_file
+        }
+    }
+
+    /// Adds a frame; writes the previous file when this frame starts a new one.
+    pub fn push(
+        &mut self,
+        frame_id: i64,
+        pos: &[[f32; 3]],
+        vel: &[[f32; 3]],
+    ) -> Result<(), String> {
+        if !self.pending.is_empty() && self.file_of(frame_id) != self.file_index {
+            self.flush()?;
+        }
+        self.file_index = self.file_of(frame_id);
+        self.pending.push(Frame {
+            boundary: self.pending.is_empty().then(|| self.boundary.clone()),
+            frame_id,
+            scene_id: self.scene_id.clone(),
+            pos: pos.to_vec(),
+            vel: vel.to_vec(),
+            mass: Some(vec![DLF_MASS; pos.len()]),
+            viscosity: Some(vec![DLF_VISCOSITY; pos.len()]),
+            extra: Vec::new(),
+        });
+        Ok(())
+    }
+
+    fn flush(&mut self) -> Result<(), String> {
+        if self.pending.is_empty() {
+            return Ok(());
+        }
+        let path = self.dir.join(format!(
+            "{}_{:02}.msgpack.zst",
+            self.scene_id, self.file_index
+        ));
+        record::write_record(&path, &self.pending, self.level).map_err(|e| e.to_string())?;
+        self.pending.clear();
+        self.files.push(path);
+        Ok(())
+    }
+
+    /// Writes the last (possibly partial) file and returns every file written.
+    pub fn finish(mut self) -> Result<Vec<PathBuf>, String> {
+        self.flush()?;
+        Ok(self.files)
+    }
+}
+
 impl Rollout {
-    /// Writes the rollout as DLF records `dir/<scene_id>_NN.msgpack.zst`, at most
-    /// `frames_per_file` frames per file, the wall particles in each file's first
-    /// frame, `m` and `viscosity` filled with the DLF water values.
+    /// Writes the rollout as DLF records (see [`RecordWriter`]).
     pub fn write_records(
         &self,
         dir: &Path,
@@ -141,27 +287,11 @@ impl Rollout {
                 self.source.display()
             )
         })?;
-        let mut files = Vec::new();
-        let per_file = frames_per_file.max(1);
-        for (k, start) in (0..self.len()).step_by(per_file).enumerate() {
-            let end = (start + per_file).min(self.len());
-            let frames: Vec<Frame> = (start..end)
-                .map(|i| Frame {
-                    boundary: (i == start).then(|| boundary.clone()),
-                    frame_id: self.frame_ids[i],
-                    scene_id: scene_id.to_owned(),
-                    pos: self.pos[i].clone(),
-                    vel: self.vel[i].clone(),
-                    mass: Some(vec![DLF_MASS; self.pos[i].len()]),
-                    viscosity: Some(vec![DLF_VISCOSITY; self.pos[i].len()]),
-                    extra: Vec::new(),
-                })
-                .collect();
-            let path = dir.join(format!("{scene_id}_{k:02}.msgpack.zst"));
-            record::write_record(&path, &frames, level).map_err(|e| e.to_string())?;
-            files.push(path);
+        let mut w = RecordWriter::new(dir, scene_id, boundary.clone(), frames_per_file, level);
+        for i in 0..self.len() {
+            w.push(self.frame_ids[i], &self.pos[i], &self.vel[i])?;
         }
-        Ok(files)
+        w.finish()
     }
 
     /// Writes one file per frame in `format`, named by frame index.

@@ -1,10 +1,12 @@
 //! One module per command.
 
 pub mod bench;
+pub mod compare;
 pub mod demo;
 pub mod export;
 pub mod render;
 pub mod scene;
+pub mod simulate;
 
 use anyhow::{Context, Result, bail};
 use micelle_io::ExportFormat;

@@ -1,0 +1,181 @@
+//! `micelle compare A B`: how far rollout B is from reference A, per frame: the
+//! mean distance from each reference particle to the nearest particle of B (the
+//! whole-sequence metric of CCONV_SPEC §5.2, no correspondence needed), the
+//! centre-of-mass offset and both kinetic energies. Writes a PNG plot.
+
+use super::print_json;
+use anyhow::{Result, bail};
+use micelle_core::neighbors::nearest_distances;
+use micelle_io::Rollout;
+use micelle_io::plot::{PALETTE, Plot, Series};
+use serde_json::json;
+use std::collections::HashMap;
+use std::path::PathBuf;
+
+#[derive(clap::Args)]
+pub struct Args {
+    /// Reference rollout: a record file, a folder of one scene, or DIR/<scene>
+    reference: PathBuf,
+    /// Rollout to compare (same forms)
+    candidate: PathBuf,
+    /// PNG plot of the per-frame curves (default: next to the candidate)
+    #[arg(long)]
+    plot: Option<PathBuf>,
+    /// Only frames below this index
+    #[arg(long)]
+    max_frame: Option<i64>,
+    /// Print one JSON object instead of the table
+    #[arg(long)]
+    json: bool,
+}
+
+fn centre_of_mass(p: &[[f32; 3]]) -> [f64; 3] {
+    let mut c = [0.0; 3];
+    for x in p {
+        for a in 0..3 {
+            c[a] += x[a] as f64;
+        }
+    }
+    c.map(|v| v / p.len().max(1) as f64)
+}
+
+/// Kinetic energy per unit mass, ½ mean |v|² (J/kg).
+fn kinetic_energy(v: &[[f32; 3]]) -> f64 {
+    0.5 * v
+        .iter()
+        .map(|v| (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]) as f64)
+        .sum::<f64>()
+        / v.len().max(1) as f64
+}
+
+/// Per-frame comparison row.
+pub struct Row {
+    /// Frame index.
+    pub frame: i64,
+    /// Mean reference-to-nearest-candidate distance (mm).
+    pub mean_mm: f64,
+    /// |COM(A) - COM(B)| (mm).
+    pub com_mm: f64,
+    /// Kinetic energy per unit mass of A and B (J/kg).
+    pub ke: (f64, f64),
+}
+
+/// Compares the frames both rollouts have.
+pub fn compare(a: &Rollout, b: &Rollout, max_frame: Option<i64>) -> Vec<Row> {
+    let index: HashMap<i64, usize> = b
+        .frame_ids
+        .iter()
+        .enumerate()
+        .map(|(k, &f)| (f, k))
+        .collect();
+    let mut rows = Vec::new();
+    for (ka, &f) in a.frame_ids.iter().enumerate() {
+        if max_frame.is_some_and(|m| f >= m) {
+            continue;
+        }
+        let Some(&kb) = index.get(&f) else { continue };
+        let d = nearest_distances(&b.pos[kb], &a.pos[ka], 0.05);
+        let mean = d.iter().map(|&x| x as f64).sum::<f64>() / d.len().max(1) as f64;
+        let (ca, cb) = (centre_of_mass(&a.pos[ka]), centre_of_mass(&b.pos[kb]));
+        let com =
+            ((ca[0] - cb[0]).powi(2) + (ca[1] - cb[1]).powi(2) + (ca[2] - cb[2]).powi(2)).sqrt();
+        rows.push(Row {
+            frame: f,
+            mean_mm: 1e3 * mean,
+            com_mm: 1e3 * com,
+            ke: (kinetic_energy(&a.vel[ka]), kinetic_energy(&b.vel[kb])),
+        });
+    }
+    rows
+}
+
+pub fn run(a: Args) -> Result<()> {
+    let ra = Rollout::load(&a.reference).map_err(anyhow::Error::msg)?;
+    let rb = Rollout::load(&a.candidate).map_err(anyhow::Error::msg)?;
+    let rows = compare(&ra, &rb, a.max_frame);
+    if rows.is_empty() {
+        bail!(
+            "{} and {} share no frame index",
+            a.reference.display(),
+            a.candidate.display()
+        );
+    }
+    let n = rows.len() as f64;
+    let mean_mm = rows.iter().map(|r| r.mean_mm).sum::<f64>() / n;
+    let com_max = rows.iter().map(|r| r.com_mm).fold(0.0, f64::max);
+    let com_max_50 = rows
+        .iter()
+        .filter(|r| r.frame <= 50)
+        .map(|r| r.com_mm)
+        .fold(0.0, f64::max);
+    let plot_path = a.plot.clone().unwrap_or_else(|| {
+        let base = if a.candidate.is_dir() {
+            a.candidate.clone()
+        } else {
+            a.candidate
+                .parent()
+                .map(|p| p.to_owned())
+                .unwrap_or_default()
+        };
+        base.join("compare.png")
+    });
+    let series = |label: &str, k: usize, f: &dyn Fn(&Row) -> f64| Series {
+        label: label.into(),
+        points: rows.iter().map(|r| (r.frame as f64, f(r))).collect(),
+        colour: PALETTE[k],
+    };
+    let top = Plot {
+        title: format!("{} vs {}", a.candidate.display(), a.reference.display()),
+        x_label: "frame".into(),
+        y_label: "mm".into(),
+        series: vec![
+            series("mean dist to nearest", 0, &|r| r.mean_mm),
+            series("centre of mass", 1, &|r| r.com_mm),
+        ],
+        log_y: false,
+    }
+    .render(720, 320);
+    let bottom = Plot {
+        title: "kinetic energy".into(),
+        x_label: "frame".into(),
+        y_label: "J/kg".into(),
+        series: vec![
+            series("reference", 2, &|r| r.ke.0),
+            series("candidate", 3, &|r| r.ke.1),
+        ],
+        log_y: false,
+    }
+    .render(720, 320);
+    let mut both = top.clone();
+    both.height += bottom.height;
+    both.rgb.extend_from_slice(&bottom.rgb);
+    both.save_png(&plot_path).map_err(anyhow::Error::msg)?;
+    if a.json {
+        print_json(&json!({
+            "mean_mm": mean_mm, "per_frame_mm": rows.iter().map(|r| r.mean_mm).collect::<Vec<_>>(),
+            "frames": rows.iter().map(|r| r.frame).collect::<Vec<_>>(),
+            "com_max_dev_mm": com_max, "com_max_dev_first50_mm": com_max_50,
+            "com_dev_mm": rows.iter().map(|r| r.com_mm).collect::<Vec<_>>(),
+            "kinetic_energy_reference": rows.iter().map(|r| r.ke.0).collect::<Vec<_>>(),
+            "kinetic_energy_candidate": rows.iter().map(|r| r.ke.1).collect::<Vec<_>>(),
+            "plot": plot_path,
+        }));
+    } else {
+        println!(
+            "{:>6} {:>12} {:>10} {:>12} {:>12}",
+            "frame", "mean mm", "COM mm", "KE ref", "KE cand"
+        );
+        for r in &rows {
+            println!(
+                "{:>6} {:>12.2} {:>10.2} {:>12.4} {:>12.4}",
+                r.frame, r.mean_mm, r.com_mm, r.ke.0, r.ke.1
+            );
+        }
+        println!(
+            "mean over {} frames: {mean_mm:.2} mm; centre of mass: max {com_max:.2} mm (frames <= 50: {com_max_50:.2} mm); plot {}",
+            rows.len(),
+            plot_path.display()
+        );
+    }
+    Ok(())
+}

@@ -1,0 +1,355 @@
+//! `micelle simulate`: roll out a scene (a scene file or frame 0 of a record) with a
+//! solver and write every frame as records and/or per-frame exports.
+
+use super::{OutFormat, create_dir, parse_formats, print_json};
+use crate::progress;
+use anyhow::{Context, Result, bail};
+use micelle_core::mesh::{self, TriMesh};
+use micelle_core::scene::{Scene, SceneOptions};
+use micelle_dfsph::{DfsphParams, DfsphSolver, StepStats};
+use micelle_io::record::DLF_ZSTD_LEVEL;
+use micelle_io::rollout::FRAMES_PER_FILE;
+use micelle_io::{Boundary, ExportFormat, RecordWriter};
+use serde_json::json;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum SolverKind {
+    /// Divergence-free SPH ground truth
+    Dfsph,
+}
+
+#[derive(clap::Args)]
+pub struct Args {
+    /// Solver
+    #[arg(long, value_enum, default_value = "dfsph")]
+    solver: SolverKind,
+    /// A DeepLagrangianFluids scene file (walls, fluids, emitters)
+    #[arg(long, conflicts_with = "init", required_unless_present = "init")]
+    scene: Option<PathBuf>,
+    /// Start from frame 0 of this record file (its pos, vel and box)
+    #[arg(long)]
+    init: Option<PathBuf>,
+    /// Container mesh of an --init record (file or built-in name)
+    #[arg(long, default_value = "Box.obj")]
+    container: String,
+    /// Frames to simulate after frame 0
+    #[arg(long, default_value_t = 100)]
+    frames: usize,
+    /// Output folder
+    #[arg(long)]
+    out: PathBuf,
+    /// Comma-separated output formats: records, ply, vtk, bgeo
+    #[arg(long, default_value = "records")]
+    format: String,
+    /// Frames per second of the output (the network's dt is 1/fps)
+    #[arg(long, default_value_t = 50.0)]
+    fps: f64,
+    /// DFSPH time step (s); with --cfl the largest step
+    #[arg(long, default_value_t = 0.001)]
+    dt: f32,
+    /// Adaptive (CFL) time stepping instead of the fixed step
+    #[arg(long)]
+    cfl: bool,
+    /// DFSPH viscosity coefficient (Bender & Koschier 2017)
+    #[arg(long, default_value_t = 0.01)]
+    viscosity: f32,
+    /// Fluid particle volume as a fraction of (2r)^3 (SPlisHSPlasH: 0.8)
+    #[arg(long, default_value_t = 0.8)]
+    volume_factor: f32,
+    /// Start each pressure solve from zero instead of the previous step's pressures
+    #[arg(long)]
+    no_warm_start: bool,
+    /// Seed of the solver's wall sampling
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Scene name in record files (default: from the input)
+    #[arg(long)]
+    scene_id: Option<String>,
+    /// Print one JSON object instead of the summary
+    #[arg(long)]
+    json: bool,
+}
+
+/// Where a simulation starts: walls, network wall particles, initial fluid and
+/// later emissions.
+pub struct Start {
+    /// Scene name.
+    pub scene_id: String,
+    /// Container mesh (all walls).
+    pub walls: TriMesh,
+    /// The network's wall particles (DLF sampling), written into records.
+    pub boundary: Boundary,
+    /// Frame-0 fluid.
+    pub pos: Vec<[f32; 3]>,
+    /// Frame-0 velocities.
+    pub vel: Vec<[f32; 3]>,
+    /// Scene file with emitters, if any (particles added at later frames).
+    pub scene: Option<Scene>,
+}
+
+fn merge_walls(scene: &Scene) -> TriMesh {
+    let mut m = TriMesh::default();
+    for w in &scene.walls {
+        let base = m.vertices.len() as u32;
+        m.vertices.extend_from_slice(&w.mesh.vertices);
+        m.triangles
+            .extend(w.mesh.triangles.iter().map(|t| t.map(|i| i + base)));
+    }
+    m
+}
+
+/// Reads the start state from a scene file or a record.
+pub fn load_start(
+    scene: Option<&Path>,
+    init: Option<&Path>,
+    container: &str,
+    scene_id: Option<&str>,
+) -> Result<Start> {
+    if let Some(path) = scene {
+        let s = Scene::load(path, SceneOptions::default())?;
+        if s.walls.is_empty() {
+            bail!(
+                "{}: scene has no walls to contain the fluid",
+                path.display()
+            );
+        }
+        let (pos, vel) = s.emitted_at(0);
+        let b = s.boundary();
+        let name = scene_id.map(str::to_owned).unwrap_or_else(|| {
+            path.file_stem()
+                .and_then(|s| s.to_str())
+                .unwrap_or("scene")
+                .to_owned()
+        });
+        return Ok(Start {
+            scene_id: name,
+            walls: merge_walls(&s),
+            boundary: Boundary {
+                pos: b.pos,
+                normals: b.normals,
+            },
+            pos,
+            vel,
+            scene: Some(s),
+        });
+    }
+    let path = init.context("give --scene or --init")?;
+    let frames = micelle_io::read_record(path)?;
+    let f0 = frames.into_iter().next().context("record has no frames")?;
+    if f0.frame_id != 0 {
+        eprintln!(
+            "note: {} starts at frame {}; simulating from there",
+            path.display(),
+            f0.frame_id
+        );
+    }
+    let boundary = f0.boundary.with_context(|| {
+        format!(
+            "{}: first frame has no 'box' (wall particles)",
+            path.display()
+        )
+    })?;
+    let walls = match mesh::builtin(container) {
+        Some(m) => m,
+        None => TriMesh::read_obj(Path::new(container))?,
+    };
+    Ok(Start {
+        scene_id: scene_id.map(str::to_owned).unwrap_or(f0.scene_id),
+        walls,
+        boundary,
+        pos: f0.pos,
+        vel: f0.vel,
+        scene: None,
+    })
+}
+
+pub fn run(a: Args) -> Result<()> {
+    let formats = parse_formats(&a.format)?;
+    if a.fps <= 0.0 || a.dt <= 0.0 {
+        bail!("--fps and --dt must be positive");
+    }
+    let start = load_start(
+        a.scene.as_deref(),
+        a.init.as_deref(),
+        &a.container,
+        a.scene_id.as_deref(),
+    )?;
+    if start.pos.is_empty() {
+        bail!("the scene has no fluid at frame 0");
+    }
+    create_dir(&a.out)?;
+    let mut params = DfsphParams {
+        dt: a.dt,
+        cfl: a.cfl,
+        warm_start: !a.no_warm_start,
+        ..DfsphParams::default()
+    };
+    params.viscosity.viscosity = a.viscosity;
+    params.volume_factor = a.volume_factor;
+    let t_init = Instant::now();
+    let mut solver = DfsphSolver::new(
+        &start.walls,
+        start.pos.clone(),
+        start.vel.clone(),
+        params,
+        a.seed,
+    );
+    let init_s = t_init.elapsed().as_secs_f64();
+
+    let mut records = formats.contains(&OutFormat::Records).then(|| {
+        RecordWriter::new(
+            &a.out,
+            &start.scene_id,
+            start.boundary.clone(),
+            FRAMES_PER_FILE,
+            DLF_ZSTD_LEVEL,
+        )
+    });
+    let frame_formats: Vec<ExportFormat> = formats
+        .iter()
+        .filter_map(|f| {
+            if let OutFormat::Frame(e) = f {
+                Some(*e)
+            } else {
+                None
+            }
+        })
+        .collect();
+    let write_frame = |records: &mut Option<RecordWriter>,
+                       k: usize,
+                       x: &[[f32; 3]],
+                       v: &[[f32; 3]]|
+     -> Result<()> {
+        if let Some(w) = records.as_mut() {
+            w.push(k as i64, x, v).map_err(anyhow::Error::msg)?;
+        }
+        for f in &frame_formats {
+            let p = f.frame_path(&a.out, k);
+            f.write(&p, x, v).with_context(|| p.display().to_string())?;
+        }
+        Ok(())
+    };
+    write_frame(&mut records, 0, &start.pos, &start.vel)?;
+
+    let frame_dt = 1.0 / a.fps;
+    let bar = progress::bar(a.frames as u64, "dfsph", a.json);
+    let mut per_frame = Vec::with_capacity(a.frames);
+    let mut totals = (0usize, 0usize, 0usize, 0usize);
+    let (mut max_err, mut sum_err, mut max_p_iter) = (0f32, 0f64, 0usize);
+    let t_run = Instant::now();
+    let mut failure = None;
+    'frames: for k in 1..=a.frames {
+        if let Some(scene) = &start.scene {
+            let (x, v) = scene.emitted_at(k as u32);
+            if !x.is_empty() {
+                solver.add_particles(&x, &v);
+            }
+        }
+        let t_frame = Instant::now();
+        let target = k as f64 * frame_dt;
+        let mut steps = 0usize;
+        let mut last = StepStats::default();
+        // Fixed steps: exactly round(frame_dt / dt) per frame, so frame k is the
+        // state after k·20 steps at the defaults.
+        let n_fixed = (frame_dt / a.dt as f64).round().max(1.0) as usize;
+        while if a.cfl {
+            solver.time() < target - 1e-9
+        } else {
+            steps < n_fixed
+        } {
+            if a.cfl {
+                solver.params.dt = a.dt.min((target - solver.time()) as f32).max(1e-7);
+            }
+            match solver.step() {
+                Ok(s) => {
+                    steps += 1;
+                    totals.0 += 1;
+                    totals.1 += s.pressure_iterations;
+                    totals.2 += s.divergence_iterations;
+                    totals.3 += s.viscosity_iterations;
+                    max_err = max_err.max(s.density_error_percent);
+                    sum_err += s.density_error_percent as f64;
+                    max_p_iter = max_p_iter.max(s.pressure_iterations);
+                    last = s;
+                }
+                Err(e) => {
+                    failure = Some(format!("frame {k}: {e}"));
+                    break 'frames;
+                }
+            }
+        }
+        let (x, v) = solver.state();
+        write_frame(&mut records, k, &x, &v)?;
+        per_frame.push(json!({
+            "frame": k, "steps": steps, "wall_s": t_frame.elapsed().as_secs_f64(),
+            "last_pressure_iterations": last.pressure_iterations,
+            "last_density_error_percent": last.density_error_percent,
+        }));
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    let files = match records {
+        Some(w) => w.finish().map_err(anyhow::Error::msg)?,
+        None => Vec::new(),
+    };
+    let run_s = t_run.elapsed().as_secs_f64();
+    let frames_done = per_frame.len();
+    let steps = totals.0.max(1) as f64;
+    let stages: serde_json::Map<String, serde_json::Value> = solver
+        .times
+        .named()
+        .iter()
+        .map(|(n, s)| (format!("{n}_ms_per_step"), json!(s * 1e3 / steps)))
+        .collect();
+    let summary = json!({
+        "solver": "dfsph", "scene_id": start.scene_id, "fluid_particles": solver.len(),
+        "solver_wall_particles": solver.boundary().len(), "frames": frames_done, "steps": totals.0,
+        "seconds_per_frame": run_s / frames_done.max(1) as f64, "init_s": init_s,
+        "mean_pressure_iterations": totals.1 as f64 / steps, "max_pressure_iterations": max_p_iter,
+        "mean_divergence_iterations": totals.2 as f64 / steps, "mean_viscosity_iterations": totals.3 as f64 / steps,
+        "mean_density_error_percent": sum_err / steps, "max_density_error_percent": max_err,
+        "stages": stages, "params": params, "seed": a.seed, "files": files,
+        "error": failure, "per_frame": per_frame,
+    });
+    let info = a.out.join(format!("{}.simulate.json", start.scene_id));
+    std::fs::write(&info, serde_json::to_string_pretty(&summary)? + "\n")
+        .with_context(|| format!("{}: cannot write", info.display()))?;
+    if let Some(f) = failure {
+        bail!("{f} ({frames_done} frames written to {})", a.out.display());
+    }
+    if a.json {
+        let mut s = summary;
+        s.as_object_mut().expect("object").remove("per_frame");
+        print_json(&s);
+    } else {
+        println!(
+            "dfsph: {} particles, {frames_done} frames ({} steps) in {run_s:.1} s = {:.3} s/frame",
+            solver.len(),
+            totals.0,
+            run_s / frames_done.max(1) as f64
+        );
+        println!(
+            "  density error after solve: mean {:.4} %, max {max_err:.4} % (bound {} %); pressure iterations mean {:.2}, max {max_p_iter}",
+            sum_err / steps,
+            params.max_error_percent,
+            totals.1 as f64 / steps
+        );
+        let st: Vec<String> = solver
+            .times
+            .named()
+            .iter()
+            .map(|(n, s)| format!("{n} {:.2}", s * 1e3 / steps))
+            .collect();
+        println!("  ms per step: {}", st.join(", "));
+        println!(
+            "  wrote {} record files and {} frames to {}; stats in {}",
+            files.len(),
+            frames_done + 1,
+            a.out.display(),
+            info.display()
+        );
+    }
+    Ok(())
+}
