@@ -32,12 +32,16 @@ def read_record(path):
     return msgpack.unpackb(raw, raw=False, object_hook=msgpack_numpy.decode)
 
 
-def write_bgeo(path, pos):
-    """Classic (partio) BGEO with positions only, gzip-compressed."""
+def write_bgeo(path, pos, vel=None):
+    """Classic (partio) BGEO with positions and, if given, a `v` (velocity) attribute."""
     out = bytearray(b"Bgeo") + b"V"
-    out += struct.pack(">9i", 5, len(pos), 0, 0, 0, 0, 0, 0, 0)
-    for p in pos:
+    out += struct.pack(">9i", 5, len(pos), 0, 0, 0, 0 if vel is None else 1, 0, 0, 0)
+    if vel is not None:
+        out += struct.pack(">H", 1) + b"v" + struct.pack(">Hi3f", 3, 5, 0.0, 0.0, 0.0)
+    for k, p in enumerate(pos):
         out += struct.pack(">4f", float(p[0]), float(p[1]), float(p[2]), 1.0)
+        if vel is not None:
+            out += struct.pack(">3f", *(float(c) for c in vel[k]))
     out += b"\x00\xff"
     with gzip.open(path, "wb") as f:
         f.write(bytes(out))
@@ -73,6 +77,7 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("record")
     ap.add_argument("--frames", type=int, default=100)
+    ap.add_argument("--steps-per-frame", type=int, default=20, help="1 ms solver steps per output frame")
     ap.add_argument("--out", required=True)
     ap.add_argument("--box", default=os.path.join(os.path.dirname(__file__), "..", "assets", "geometry", "Box.obj"))
     a = ap.parse_args()
@@ -81,16 +86,17 @@ def main():
 
     f0 = read_record(a.record)[0]
     pos0, vel0 = f0["pos"], f0["vel"]
-    if np.abs(vel0 - vel0[0]).max() > 0:
-        sys.exit("frame 0 has more than one velocity; this driver supports one body velocity")
+    uniform = np.abs(vel0 - vel0[0]).max() == 0
     os.makedirs(a.out, exist_ok=True)
     work = tempfile.mkdtemp(prefix="sph_")
-    write_bgeo(os.path.join(work, "fluid.bgeo"), pos0)
+    # One velocity per body goes in the scene (as DLF's generator does); anything
+    # else as a per-particle `v` attribute of the particle file.
+    write_bgeo(os.path.join(work, "fluid.bgeo"), pos0, None if uniform else vel0)
     scene_path = os.path.join(work, "scene.json")
-    json.dump(scene_json("fluid.bgeo", os.path.abspath(a.box), vel0[0], a.frames * 0.02 + 0.0005), open(scene_path, "w"))
+    json.dump(scene_json("fluid.bgeo", os.path.abspath(a.box), vel0[0] if uniform else [0.0, 0.0, 0.0], a.frames * 0.001 * a.steps_per_frame + 0.0005), open(scene_path, "w"))
 
     base = sph.Exec.SimulatorBase()
-    base.init(sceneFile=scene_path, useCache=False, outputDir=work, initialPause=False, useGui=False, stopAt=a.frames * 0.02 + 0.0005)
+    base.init(sceneFile=scene_path, useCache=False, outputDir=work, initialPause=False, useGui=False, stopAt=a.frames * 0.001 * a.steps_per_frame + 0.0005)
     frames = [(0, pos0.astype(np.float32), vel0.astype(np.float32))]
     wall = []
     steps = [0]
@@ -127,7 +133,7 @@ def main():
     # every 1 ms step; every 20 steps is one 50 fps frame.
     def after_step():
         steps[0] += 1
-        if steps[0] % 20 == 0 and len(frames) <= a.frames:
+        if steps[0] % a.steps_per_frame == 0 and len(frames) <= a.frames:
             now = time.perf_counter()
             wall.append(now - clock[0])
             fm = sph.Simulation.getCurrent().getFluidModel(0)

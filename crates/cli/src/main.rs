@@ -25,6 +25,8 @@ enum Command {
     Demo(commands::demo::Args),
     /// Build a scene's initial state (a scene file or a random 6K-box seed) and write it
     Scene(commands::scene::Args),
+    /// Make ground truth: random 6K-box scenes simulated with DFSPH, as records (train/, valid/)
+    Generate(commands::generate::Args),
     /// Roll out a scene with a solver (dfsph) and write its frames
     Simulate(commands::simulate::Args),
     /// Compare a rollout with a reference, frame by frame (distance, centre of mass, energy)
@@ -42,6 +44,7 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Command::Demo(a) => commands::demo::run(a),
         Command::Scene(a) => commands::scene::run(a),
+        Command::Generate(a) => commands::generate::run(a),
         Command::Simulate(a) => commands::simulate::run(a),
         Command::Compare(a) => commands::compare::run(a),
         Command::Export(a) => commands::export::run(a),

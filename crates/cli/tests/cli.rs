@@ -48,7 +48,9 @@ fn help_lists_exactly_the_commands_that_exist() {
         .collect();
     assert_eq!(
         commands,
-        ["demo", "scene", "export", "render", "bench", "help"]
+        [
+            "demo", "scene", "generate", "simulate", "compare", "export", "render", "bench", "help"
+        ]
     );
 }
 
@@ -162,6 +164,10 @@ fn bench_prints_json_rows() {
         "1000",
         "--seconds",
         "0.05",
+        "--dfsph-sizes",
+        "500",
+        "--dfsph-steps",
+        "5",
         "--json",
     ]));
     let v: serde_json::Value = serde_json::from_str(&json).unwrap();
@@ -170,7 +176,13 @@ fn bench_prints_json_rows() {
     assert_eq!(row["wall_particles"], 38706);
     assert!(row["total_ms"].as_f64().unwrap() > 0.0);
     assert!(row["mean_fluid_neighbors"].as_f64().unwrap() > 10.0);
-    assert!(v["rows"].as_array().unwrap().is_empty());
+    let dfsph = &v["rows"][0];
+    assert_eq!(
+        (dfsph["solver"].as_str(), dfsph["particles"].as_u64()),
+        (Some("dfsph"), Some(500))
+    );
+    assert!(dfsph["ms_per_frame"].as_f64().unwrap() > 0.0);
+    assert!(dfsph["stages"]["viscosity"].as_f64().is_some());
 }
 
 #[test]
@@ -244,4 +256,115 @@ fn bad_inputs_are_one_line_errors() {
         &["/nonexistent/dir/x.msgpack.zst"],
     );
     assert!(!out.exists(), "nothing is written on failure");
+}
+
+#[test]
+fn generate_writes_resumable_scenes() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path().to_str().unwrap();
+    let args = [
+        "generate",
+        "--out",
+        d,
+        "--scenes",
+        "1",
+        "--valid",
+        "1",
+        "--frames",
+        "50",
+        "--particles",
+        "300",
+        "--seed",
+        "7",
+        "--json",
+    ];
+    let v: serde_json::Value = serde_json::from_str(&ok(&micelle(&args))).unwrap();
+    assert_eq!(
+        (v["made"].as_u64(), v["skipped"].as_u64()),
+        (Some(2), Some(0))
+    );
+    for (split, seed) in [("train", 7), ("valid", 8)] {
+        let info_path = dir
+            .path()
+            .join(split)
+            .join(format!("sim_{seed:04}.info.json"));
+        let info: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&info_path).unwrap()).unwrap();
+        assert_eq!(info["complete"], true);
+        assert_eq!(info["seed"], seed);
+        assert!(
+            info["solver"]["max_density_error_percent"]
+                .as_f64()
+                .unwrap()
+                <= 0.0101
+        );
+        let rollout = micelle_io::Rollout::load(&dir.path().join(split)).unwrap();
+        assert_eq!(rollout.frame_ids, (0..=50).collect::<Vec<i64>>());
+        assert!(rollout.pos.iter().all(|p| p.len() == 300));
+        assert_eq!(rollout.boundary.as_ref().unwrap().pos.len(), 38706);
+    }
+    // A finished set is skipped; a half-written scene (a record file lost) is redone.
+    let v: serde_json::Value = serde_json::from_str(&ok(&micelle(&args))).unwrap();
+    assert_eq!(
+        (v["made"].as_u64(), v["skipped"].as_u64()),
+        (Some(0), Some(2))
+    );
+    std::fs::remove_file(dir.path().join("valid/sim_0008_00.msgpack.zst")).unwrap();
+    let v: serde_json::Value = serde_json::from_str(&ok(&micelle(&args))).unwrap();
+    assert_eq!(
+        (v["made"].as_u64(), v["skipped"].as_u64()),
+        (Some(1), Some(1))
+    );
+    assert!(dir.path().join("valid/sim_0008_00.msgpack.zst").is_file());
+}
+
+#[test]
+fn simulate_and_compare_a_record() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("sim");
+    let rec = fixture("sim_0001_00_first3.msgpack.zst");
+    let v: serde_json::Value = serde_json::from_str(&ok(&micelle(&[
+        "simulate",
+        "--solver",
+        "dfsph",
+        "--init",
+        rec.to_str().unwrap(),
+        "--frames",
+        "2",
+        "--out",
+        out.to_str().unwrap(),
+        "--format",
+        "records,ply",
+        "--json",
+    ])))
+    .unwrap();
+    assert_eq!(v["frames"], 2);
+    assert_eq!(v["steps"], 40);
+    assert!(out.join("frame_000002.ply").is_file());
+    // Frames 1 and 2 of the reference are ballistic (the body is in the air), so
+    // the solver reproduces them to float rounding.
+    let c: serde_json::Value = serde_json::from_str(&ok(&micelle(&[
+        "compare",
+        rec.to_str().unwrap(),
+        out.to_str().unwrap(),
+        "--json",
+    ])))
+    .unwrap();
+    assert_eq!(c["frames"], serde_json::json!([0, 1, 2]));
+    assert!(c["mean_mm"].as_f64().unwrap() < 0.01, "{c}");
+    assert!(c["com_max_dev_mm"].as_f64().unwrap() < 0.01);
+    assert!(dir.path().join("sim/compare.png").is_file());
+    // A broken init record is a one-line error naming the file.
+    let bad = dir.path().join("bad.msgpack.zst");
+    std::fs::write(&bad, b"\x28\xb5\x2f\xfd").unwrap();
+    fails_with(
+        &micelle(&[
+            "simulate",
+            "--init",
+            bad.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ]),
+        &["bad.msgpack.zst"],
+    );
 }

@@ -1,8 +1,17 @@
 //! The pressure solvers of DFSPH (Bender & Koschier 2017, "Divergence-free SPH for
 //! incompressible and viscous fluids", TVCG; [BK17]) in SPlisHSPlasH's form: a
-//! Jacobi iteration on `p_i / ρ_i²` with the DFSPH factor as inverse diagonal,
-//! residuals clamped so that only compression (or positive divergence) is
-//! corrected, warm-started from half of the previous step's values.
+//! relaxed Jacobi iteration on `p_i / ρ_i²` with the DFSPH factor as inverse
+//! diagonal, `p_i ← max(p_i - ω (s_i - Σ_j a_ij p_j) α_i, 0)` with ω = ½, so that
+//! only compression (or positive divergence) is corrected, warm-started from half
+//! of the previous step's values.
+//!
+//! ω = ½ with the clamp on p (rather than ω = 1 with the clamp on the residual,
+//! the other form found in SPlisHSPlasH's sources) is what SPlisHSPlasH 2.19 runs:
+//! with it this solver needs the same iterations as pysplishsplash 2.19 on the
+//! same states — 60 density and 4 divergence iterations for the first two steps
+//! of a resting block, 2.115 / 2.268 density iterations per step on the two
+//! reference scenes against 2.116 / 2.295 logged there — where the unrelaxed form
+//! needs half as many.
 //!
 //! Both solves — constant density (Algorithm 3) and divergence-free (Algorithm 2)
 //! — share [`pressure_accel`] and [`aij_pj`]; they differ in the source term and
@@ -123,8 +132,12 @@ pub struct SolverScratch {
     pub accel: Vec<[f32; 3]>,
 }
 
-/// One Jacobi sweep: `p_i -= min(s_i - scale·Σ a_ij p_j, 0) · α_i` where `α_i`
-/// already holds the time scaling; returns Σ -ρ0·residual (mean × N).
+/// Relaxation ω of the Jacobi sweeps (see the module docs).
+pub const RELAXATION: f32 = 0.5;
+
+/// One relaxed Jacobi sweep, `p_i ← max(p_i - ω r_i α_i, 0)` with the residual
+/// `r_i = s_i - scale·Σ_j a_ij p_j` (`α_i` already holds the time scaling);
+/// returns Σ_i -ρ0 min(r_i, 0), the summed compression error.
 fn jacobi_sweep(
     pairs: &Pairs,
     volume: f32,
@@ -142,13 +155,13 @@ fn jacobi_sweep(
         .enumerate()
         .with_min_len(256)
         .map(|(i, pi)| {
-            let aij = aij_pj(pairs, volume, accel, i) * scale;
-            let mut residual = (source(i) - aij).min(0.0);
-            if skip(i) {
-                residual = 0.0;
-            }
-            *pi -= residual * factor[i];
-            -(density0 * residual) as f64
+            let residual = if skip(i) {
+                0.0
+            } else {
+                source(i) - aij_pj(pairs, volume, accel, i) * scale
+            };
+            *pi = (*pi - RELAXATION * residual * factor[i]).max(0.0);
+            -(density0 * residual.min(0.0)) as f64
         })
         .sum()
 }

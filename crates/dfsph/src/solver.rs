@@ -54,13 +54,19 @@ pub struct DfsphParams {
     pub max_error_v_percent: f32,
     /// Implicit viscosity (Bender & Koschier 2017).
     pub viscosity: ViscosityParams,
-    /// Fluid particle volume as a fraction of the lattice cell (2r)³. Default 0.8
-    /// (SPlisHSPlasH).
+    /// Fluid particle volume as a fraction of the lattice cell (2r)³. Default 1:
+    /// SPlisHSPlasH 2.19 read back through pysplishsplash reports
+    /// `FluidModel.getVolume() = 1.25e-4 m³` (older versions used 0.8).
     pub volume_factor: f32,
     /// Steps between Morton re-sorts of the particles (0 = never). Default 500.
     pub zsort_interval: usize,
-    /// Warm-start both pressure solves from the previous step. Default true.
+    /// Fail the step when a solve hits its iteration cap above its error bound.
+    /// Default false: like SPlisHSPlasH, go on, and report it in [`StepStats`].
+    pub strict: bool,
+    /// Warm-start the density solve from the previous step's pressures.
     pub warm_start: bool,
+    /// Warm-start the divergence solve from the previous step's pressures.
+    pub warm_start_v: bool,
 }
 
 impl Default for DfsphParams {
@@ -80,9 +86,11 @@ impl Default for DfsphParams {
             max_iterations_v: 100,
             max_error_v_percent: 0.1,
             viscosity: ViscosityParams::default(),
-            volume_factor: 0.8,
+            volume_factor: 1.0,
             zsort_interval: 500,
+            strict: false,
             warm_start: true,
+            warm_start_v: true,
         }
     }
 }
@@ -93,9 +101,7 @@ impl DfsphParams {
         4.0 * self.particle_radius
     }
 
-    /// Fluid particle volume `0.8 (2r)³` (m³) — SPlisHSPlasH's choice, slightly
-    /// less than the lattice cell so that a freshly sampled block starts without
-    /// pressure.
+    /// Fluid particle volume `volume_factor · (2r)³` (m³).
     pub fn volume(&self) -> f32 {
         let d = 2.0 * self.particle_radius;
         self.volume_factor * d * d * d
@@ -162,6 +168,10 @@ pub struct StepStats {
     pub divergence_iterations: usize,
     /// Viscosity solve iterations.
     pub viscosity_iterations: usize,
+    /// Whether the density solve met its bound.
+    pub density_converged: bool,
+    /// Whether the divergence solve met its bound (true when disabled).
+    pub divergence_converged: bool,
 }
 
 /// Wall-clock time per stage, accumulated over steps.
@@ -425,7 +435,7 @@ impl DfsphSolver {
                 min_iterations: 1,
                 max_iterations: p.max_iterations_v,
                 max_error_percent: p.max_error_v_percent,
-                warm_start: p.warm_start,
+                warm_start: p.warm_start_v,
             };
             let s = pressure::divergence_solve(
                 pairs,
@@ -442,6 +452,7 @@ impl DfsphSolver {
                 "kg/(m^3 s)",
             )?;
             stats.divergence_iterations = s.iterations;
+            stats.divergence_converged = s.converged;
         }
         let t3 = Instant::now();
 
@@ -491,6 +502,7 @@ impl DfsphSolver {
         );
         self.check_converged(s, "density", sp.max_error_percent * 0.01 * rho0, "kg/m^3")?;
         stats.pressure_iterations = s.iterations;
+        stats.density_converged = s.converged;
         stats.density_error_percent = s.avg_error / rho0 * 100.0;
         let t5 = Instant::now();
 
@@ -523,7 +535,7 @@ impl DfsphSolver {
         bound: f32,
         unit: &'static str,
     ) -> Result<(), DfsphError> {
-        if s.converged || self.is_empty() {
+        if s.converged || self.is_empty() || !self.params.strict {
             return Ok(());
         }
         Err(DfsphError::NotConverged {

@@ -1,7 +1,8 @@
 //! `micelle bench`: stage timings on this machine, measured side by side in one
-//! run. So far the fixed-radius neighbour search of one CConv step: fluid→fluid
-//! (the search every fluid conv shares) and walls→fluid (the obstacle conv), at the
-//! CConv radius R = 0.1125 m in Box.obj with its 38,706 wall particles.
+//! run: the fixed-radius neighbour search of one CConv step — fluid→fluid (the
+//! search every fluid conv shares) and walls→fluid (the obstacle conv), at the
+//! CConv radius R = 0.1125 m in Box.obj with its 38,706 wall particles — and the
+//! DFSPH ground-truth solver (seconds per 50 fps frame, stage breakdown).
 
 use super::print_json;
 use anyhow::{Result, bail};
@@ -20,6 +21,12 @@ pub struct Args {
     /// Minimum measuring time per configuration (seconds)
     #[arg(long, default_value_t = 1.0)]
     seconds: f64,
+    /// Fluid particle counts for the DFSPH rows (comma-separated; empty for none)
+    #[arg(long, default_value = "6000")]
+    dfsph_sizes: String,
+    /// DFSPH steps timed per size (1 ms each; 20 make a frame)
+    #[arg(long, default_value_t = 100)]
+    dfsph_steps: usize,
     /// Print one JSON object instead of the table
     #[arg(long)]
     json: bool,
@@ -60,6 +67,66 @@ fn fluid(n: usize) -> (Vec<[f32; 3]>, &'static str) {
 }
 
 /// Median wall-clock milliseconds of `f` over repetitions filling `seconds`.
+fn parse_sizes(list: &str, what: &str) -> Result<Vec<usize>> {
+    let sizes: Vec<usize> = list
+        .split(',')
+        .filter(|s| !s.trim().is_empty())
+        .map(|s| s.trim().parse::<usize>())
+        .collect::<Result<_, _>>()
+        .map_err(|e| anyhow::anyhow!("{what}: {e}"))?;
+    if sizes.contains(&0) {
+        bail!("{what} needs positive particle counts");
+    }
+    Ok(sizes)
+}
+
+/// A compact block of `n` particles on the 2r lattice standing on the floor of
+/// Box.obj (a dam break: every stage of the solver is busy from the first step).
+fn dam_block(n: usize) -> Vec<[f32; 3]> {
+    let d = 2.0 * micelle_core::PARTICLE_RADIUS;
+    let side = ((n as f64 / 0.75).cbrt().ceil() as usize).clamp(1, 38);
+    (0..n)
+        .map(|i| {
+            let (x, z, y) = (i % side, (i / side) % side, i / (side * side));
+            [
+                -0.5 * side as f32 * d + x as f32 * d,
+                0.1 + y as f32 * d,
+                -0.5 * side as f32 * d + z as f32 * d,
+            ]
+        })
+        .collect()
+}
+
+/// Times DFSPH on a dam break of `n` particles: 20 warm-up steps, then `steps`.
+fn bench_dfsph(n: usize, steps: usize) -> Result<serde_json::Value> {
+    let walls = micelle_core::mesh::builtin("Box.obj").expect("built-in Box.obj");
+    let x = dam_block(n);
+    let v = vec![[0.0f32; 3]; x.len()];
+    let mut s =
+        micelle_dfsph::DfsphSolver::new(&walls, x, v, micelle_dfsph::DfsphParams::default(), 0);
+    for _ in 0..20 {
+        s.step()?;
+    }
+    s.times = Default::default();
+    let t = Instant::now();
+    let mut iters = 0usize;
+    for _ in 0..steps {
+        iters += s.step()?.pressure_iterations;
+    }
+    let ms_step = t.elapsed().as_secs_f64() * 1e3 / steps as f64;
+    let stages: serde_json::Map<String, serde_json::Value> = s
+        .times
+        .named()
+        .iter()
+        .map(|(k, secs)| (k.to_string(), json!(secs * 1e3 / steps as f64)))
+        .collect();
+    Ok(json!({
+        "solver": "dfsph", "rk2": false, "particles": n, "ms_per_step": ms_step, "ms_per_frame": 20.0 * ms_step,
+        "mean_pressure_iterations": iters as f64 / steps as f64, "stages_ms_per_step": stages,
+        "stages": s.times.named().iter().map(|(k, secs)| (k.to_string(), json!(20.0 * secs * 1e3 / steps as f64))).collect::<serde_json::Map<_, _>>(),
+    }))
+}
+
 fn time_ms(seconds: f64, mut f: impl FnMut()) -> f64 {
     f();
     let mut samples = Vec::new();
@@ -74,15 +141,8 @@ fn time_ms(seconds: f64, mut f: impl FnMut()) -> f64 {
 }
 
 pub fn run(a: Args) -> Result<()> {
-    let sizes: Vec<usize> = a
-        .sizes
-        .split(',')
-        .map(|s| s.trim().parse::<usize>())
-        .collect::<Result<_, _>>()
-        .map_err(|e| anyhow::anyhow!("--sizes: {e}"))?;
-    if sizes.is_empty() || sizes.contains(&0) {
-        bail!("--sizes needs positive particle counts");
-    }
+    let sizes = parse_sizes(&a.sizes, "--sizes")?;
+    let dfsph_sizes = parse_sizes(&a.dfsph_sizes, "--dfsph-sizes")?;
     let container = micelle_core::mesh::builtin("Box.obj").expect("built-in Box.obj");
     let mut rng = rand_pcg::Pcg64::seed_from_u64(0);
     let count = sampling::dlf_surface_count(
@@ -143,14 +203,43 @@ pub fn run(a: Args) -> Result<()> {
             );
         }
     }
+    let mut solver_rows = Vec::new();
+    if !a.json && !dfsph_sizes.is_empty() {
+        println!();
+        println!(
+            "dfsph (dam break in Box.obj, 1 ms steps, {} timed steps after 20 warm-up; ms per step)",
+            a.dfsph_steps
+        );
+    }
+    for &n in &dfsph_sizes {
+        let row = bench_dfsph(n, a.dfsph_steps.max(1))?;
+        if !a.json {
+            let st = row["stages_ms_per_step"]
+                .as_object()
+                .map(|m| {
+                    m.iter()
+                        .map(|(k, v)| format!("{k} {:.2}", v.as_f64().unwrap_or(0.0)))
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                })
+                .unwrap_or_default();
+            println!(
+                "{n:>8}  {:.2} ms/step = {:.3} s per 50 fps frame (pressure iterations {:.2}): {st}",
+                row["ms_per_step"].as_f64().unwrap_or(0.0),
+                row["ms_per_frame"].as_f64().unwrap_or(0.0) / 1e3,
+                row["mean_pressure_iterations"].as_f64().unwrap_or(0.0)
+            );
+        }
+        solver_rows.push(row);
+    }
     if a.json {
         print_json(&json!({
             "threads": threads,
-            "rows": [],
+            "rows": solver_rows,
             "neighbor_search": rows,
         }));
     } else {
-        println!("(solver rows — dfsph, cconv, micelle — come with their issues)");
+        println!("(cconv and micelle rows come with their issues)");
     }
     Ok(())
 }

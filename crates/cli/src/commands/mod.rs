@@ -4,6 +4,7 @@ pub mod bench;
 pub mod compare;
 pub mod demo;
 pub mod export;
+pub mod generate;
 pub mod render;
 pub mod scene;
 pub mod simulate;

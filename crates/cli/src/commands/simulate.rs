@@ -55,12 +55,18 @@ pub struct Args {
     /// DFSPH viscosity coefficient (Bender & Koschier 2017)
     #[arg(long, default_value_t = 0.01)]
     viscosity: f32,
-    /// Fluid particle volume as a fraction of (2r)^3 (SPlisHSPlasH: 0.8)
-    #[arg(long, default_value_t = 0.8)]
+    /// Fluid particle volume as a fraction of (2r)^3 (SPlisHSPlasH 2.19: 1)
+    #[arg(long, default_value_t = 1.0)]
     volume_factor: f32,
-    /// Start each pressure solve from zero instead of the previous step's pressures
+    /// Start each density solve without the previous step's pressures
     #[arg(long)]
     no_warm_start: bool,
+    /// Start each divergence solve without the previous step's pressures
+    #[arg(long)]
+    no_warm_start_v: bool,
+    /// Stop with an error when a pressure solve does not converge (default: report and go on)
+    #[arg(long)]
+    strict: bool,
     /// Seed of the solver's wall sampling
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -165,42 +171,43 @@ pub fn load_start(
     })
 }
 
-pub fn run(a: Args) -> Result<()> {
-    let formats = parse_formats(&a.format)?;
-    if a.fps <= 0.0 || a.dt <= 0.0 {
-        bail!("--fps and --dt must be positive");
-    }
-    let start = load_start(
-        a.scene.as_deref(),
-        a.init.as_deref(),
-        &a.container,
-        a.scene_id.as_deref(),
-    )?;
-    if start.pos.is_empty() {
-        bail!("the scene has no fluid at frame 0");
-    }
-    create_dir(&a.out)?;
-    let mut params = DfsphParams {
-        dt: a.dt,
-        cfl: a.cfl,
-        warm_start: !a.no_warm_start,
-        ..DfsphParams::default()
-    };
-    params.viscosity.viscosity = a.viscosity;
-    params.volume_factor = a.volume_factor;
+/// Solver settings of a DFSPH rollout.
+#[derive(Clone, Copy, Debug)]
+pub struct DfsphRun {
+    /// Solver parameters.
+    pub params: DfsphParams,
+    /// Frames after frame 0.
+    pub frames: usize,
+    /// Output frame rate (1/s).
+    pub fps: f64,
+    /// Wall sampling seed.
+    pub seed: u64,
+}
+
+/// Rolls out `start` with DFSPH, writing frames 0..=frames to `out` as they come.
+/// Returns the run's summary (with `"error"` set, and the frames written so far
+/// kept on disk, if the solver failed).
+pub fn run_dfsph(
+    start: &Start,
+    run: DfsphRun,
+    out: &Path,
+    formats: &[OutFormat],
+    bar: &indicatif::ProgressBar,
+) -> Result<serde_json::Value> {
+    let params = run.params;
     let t_init = Instant::now();
     let mut solver = DfsphSolver::new(
         &start.walls,
         start.pos.clone(),
         start.vel.clone(),
         params,
-        a.seed,
+        run.seed,
     );
     let init_s = t_init.elapsed().as_secs_f64();
 
     let mut records = formats.contains(&OutFormat::Records).then(|| {
         RecordWriter::new(
-            &a.out,
+            out,
             &start.scene_id,
             start.boundary.clone(),
             FRAMES_PER_FILE,
@@ -226,21 +233,26 @@ pub fn run(a: Args) -> Result<()> {
             w.push(k as i64, x, v).map_err(anyhow::Error::msg)?;
         }
         for f in &frame_formats {
-            let p = f.frame_path(&a.out, k);
+            let p = f.frame_path(out, k);
             f.write(&p, x, v).with_context(|| p.display().to_string())?;
         }
         Ok(())
     };
     write_frame(&mut records, 0, &start.pos, &start.vel)?;
 
-    let frame_dt = 1.0 / a.fps;
-    let bar = progress::bar(a.frames as u64, "dfsph", a.json);
-    let mut per_frame = Vec::with_capacity(a.frames);
-    let mut totals = (0usize, 0usize, 0usize, 0usize);
+    let frame_dt = 1.0 / run.fps;
+    let max_dt = params.dt;
+    // Fixed steps: exactly round(frame_dt / dt) per frame, so frame k is the
+    // state after k·20 steps at the defaults.
+    let n_fixed = (frame_dt / max_dt as f64).round().max(1.0) as usize;
+    let mut per_frame = Vec::with_capacity(run.frames);
+    let (mut steps_total, mut p_iter, mut v_iter, mut visc_iter) = (0usize, 0usize, 0usize, 0usize);
     let (mut max_err, mut sum_err, mut max_p_iter) = (0f32, 0f64, 0usize);
     let t_run = Instant::now();
     let mut failure = None;
-    'frames: for k in 1..=a.frames {
+    let mut unconverged: Vec<String> = Vec::new();
+    let mut unconverged_count = 0usize;
+    'frames: for k in 1..=run.frames {
         if let Some(scene) = &start.scene {
             let (x, v) = scene.emitted_at(k as u32);
             if !x.is_empty() {
@@ -251,27 +263,43 @@ pub fn run(a: Args) -> Result<()> {
         let target = k as f64 * frame_dt;
         let mut steps = 0usize;
         let mut last = StepStats::default();
-        // Fixed steps: exactly round(frame_dt / dt) per frame, so frame k is the
-        // state after k·20 steps at the defaults.
-        let n_fixed = (frame_dt / a.dt as f64).round().max(1.0) as usize;
-        while if a.cfl {
+        while if params.cfl {
             solver.time() < target - 1e-9
         } else {
             steps < n_fixed
         } {
-            if a.cfl {
-                solver.params.dt = a.dt.min((target - solver.time()) as f32).max(1e-7);
+            if params.cfl {
+                solver.params.dt = max_dt.min((target - solver.time()) as f32).max(1e-7);
             }
             match solver.step() {
                 Ok(s) => {
                     steps += 1;
-                    totals.0 += 1;
-                    totals.1 += s.pressure_iterations;
-                    totals.2 += s.divergence_iterations;
-                    totals.3 += s.viscosity_iterations;
+                    steps_total += 1;
+                    p_iter += s.pressure_iterations;
+                    v_iter += s.divergence_iterations;
+                    visc_iter += s.viscosity_iterations;
                     max_err = max_err.max(s.density_error_percent);
                     sum_err += s.density_error_percent as f64;
                     max_p_iter = max_p_iter.max(s.pressure_iterations);
+                    if !(s.density_converged && s.divergence_converged) {
+                        unconverged_count += 1;
+                        if unconverged.len() < 20 {
+                            let which = if s.density_converged {
+                                "divergence"
+                            } else {
+                                "density"
+                            };
+                            let msg = format!(
+                                "frame {k}, step {}: {which} solve stopped at its iteration cap (density error {:.4} %)",
+                                steps_total - 1,
+                                s.density_error_percent
+                            );
+                            if unconverged.len() < 3 {
+                                bar.println(format!("warning: {msg}"));
+                            }
+                            unconverged.push(msg);
+                        }
+                    }
                     last = s;
                 }
                 Err(e) => {
@@ -289,63 +317,121 @@ pub fn run(a: Args) -> Result<()> {
         }));
         bar.inc(1);
     }
-    bar.finish_and_clear();
     let files = match records {
         Some(w) => w.finish().map_err(anyhow::Error::msg)?,
         None => Vec::new(),
     };
     let run_s = t_run.elapsed().as_secs_f64();
     let frames_done = per_frame.len();
-    let steps = totals.0.max(1) as f64;
+    let steps = steps_total.max(1) as f64;
     let stages: serde_json::Map<String, serde_json::Value> = solver
         .times
         .named()
         .iter()
         .map(|(n, s)| (format!("{n}_ms_per_step"), json!(s * 1e3 / steps)))
         .collect();
-    let summary = json!({
+    Ok(json!({
         "solver": "dfsph", "scene_id": start.scene_id, "fluid_particles": solver.len(),
-        "solver_wall_particles": solver.boundary().len(), "frames": frames_done, "steps": totals.0,
-        "seconds_per_frame": run_s / frames_done.max(1) as f64, "init_s": init_s,
-        "mean_pressure_iterations": totals.1 as f64 / steps, "max_pressure_iterations": max_p_iter,
-        "mean_divergence_iterations": totals.2 as f64 / steps, "mean_viscosity_iterations": totals.3 as f64 / steps,
+        "solver_wall_particles": solver.boundary().len(), "frames": frames_done, "steps": steps_total,
+        "seconds_per_frame": run_s / frames_done.max(1) as f64, "run_s": run_s, "init_s": init_s,
+        "mean_pressure_iterations": p_iter as f64 / steps, "max_pressure_iterations": max_p_iter,
+        "mean_divergence_iterations": v_iter as f64 / steps, "mean_viscosity_iterations": visc_iter as f64 / steps,
         "mean_density_error_percent": sum_err / steps, "max_density_error_percent": max_err,
-        "stages": stages, "params": params, "seed": a.seed, "files": files,
+        "stages": stages, "params": params, "fps": run.fps, "seed": run.seed, "files": files,
+        "unconverged_steps": unconverged_count, "unconverged": unconverged,
         "error": failure, "per_frame": per_frame,
-    });
+    }))
+}
+
+pub fn run(a: Args) -> Result<()> {
+    let formats = parse_formats(&a.format)?;
+    if a.fps <= 0.0 || a.dt <= 0.0 {
+        bail!("--fps and --dt must be positive");
+    }
+    let start = load_start(
+        a.scene.as_deref(),
+        a.init.as_deref(),
+        &a.container,
+        a.scene_id.as_deref(),
+    )?;
+    if start.pos.is_empty() {
+        bail!("the scene has no fluid at frame 0");
+    }
+    create_dir(&a.out)?;
+    let mut params = DfsphParams {
+        dt: a.dt,
+        cfl: a.cfl,
+        warm_start: !a.no_warm_start,
+        warm_start_v: !a.no_warm_start_v,
+        strict: a.strict,
+        ..DfsphParams::default()
+    };
+    params.viscosity.viscosity = a.viscosity;
+    params.volume_factor = a.volume_factor;
+    let bar = progress::bar(a.frames as u64, "dfsph", a.json);
+    let run = DfsphRun {
+        params,
+        frames: a.frames,
+        fps: a.fps,
+        seed: a.seed,
+    };
+    let summary = run_dfsph(&start, run, &a.out, &formats, &bar)?;
+    bar.finish_and_clear();
     let info = a.out.join(format!("{}.simulate.json", start.scene_id));
     std::fs::write(&info, serde_json::to_string_pretty(&summary)? + "\n")
         .with_context(|| format!("{}: cannot write", info.display()))?;
-    if let Some(f) = failure {
-        bail!("{f} ({frames_done} frames written to {})", a.out.display());
+    let frames_done = summary["frames"].as_u64().unwrap_or(0);
+    if let Some(f) = summary["error"].as_str() {
+        bail!(
+            "{f} ({} frames written to {})",
+            frames_done + 1,
+            a.out.display()
+        );
     }
     if a.json {
         let mut s = summary;
         s.as_object_mut().expect("object").remove("per_frame");
         print_json(&s);
     } else {
+        let g = |k: &str| summary[k].as_f64().unwrap_or(f64::NAN);
         println!(
-            "dfsph: {} particles, {frames_done} frames ({} steps) in {run_s:.1} s = {:.3} s/frame",
-            solver.len(),
-            totals.0,
-            run_s / frames_done.max(1) as f64
+            "dfsph: {} particles, {frames_done} frames ({} steps) in {:.1} s = {:.3} s/frame",
+            summary["fluid_particles"],
+            summary["steps"],
+            g("run_s"),
+            g("seconds_per_frame")
         );
         println!(
-            "  density error after solve: mean {:.4} %, max {max_err:.4} % (bound {} %); pressure iterations mean {:.2}, max {max_p_iter}",
-            sum_err / steps,
+            "  density error after solve: mean {:.5} %, max {:.5} % (bound {} %); pressure iterations mean {:.2}, max {}",
+            g("mean_density_error_percent"),
+            g("max_density_error_percent"),
             params.max_error_percent,
-            totals.1 as f64 / steps
+            g("mean_pressure_iterations"),
+            summary["max_pressure_iterations"]
         );
-        let st: Vec<String> = solver
-            .times
-            .named()
-            .iter()
-            .map(|(n, s)| format!("{n} {:.2}", s * 1e3 / steps))
-            .collect();
+        let st: Vec<String> = summary["stages"]
+            .as_object()
+            .map(|m| {
+                m.iter()
+                    .map(|(k, v)| {
+                        format!(
+                            "{} {:.2}",
+                            k.trim_end_matches("_ms_per_step"),
+                            v.as_f64().unwrap_or(0.0)
+                        )
+                    })
+                    .collect()
+            })
+            .unwrap_or_default();
         println!("  ms per step: {}", st.join(", "));
+        if summary["unconverged_steps"].as_u64().unwrap_or(0) > 0 {
+            println!(
+                "  {} steps stopped at a solver's iteration cap (listed in the stats file)",
+                summary["unconverged_steps"]
+            );
+        }
         println!(
-            "  wrote {} record files and {} frames to {}; stats in {}",
-            files.len(),
+            "  wrote {} frames to {}; stats in {}",
             frames_done + 1,
             a.out.display(),
             info.display()
