@@ -89,6 +89,11 @@ pub fn compare(a: &Rollout, b: &Rollout, max_frame: Option<i64>) -> Vec<Row> {
     rows
 }
 
+/// Last path component, for plot titles.
+fn name(p: &std::path::Path) -> String {
+    p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| p.display().to_string())
+}
+
 pub fn run(a: Args) -> Result<()> {
     let ra = Rollout::load(&a.reference).map_err(anyhow::Error::msg)?;
     let rb = Rollout::load(&a.candidate).map_err(anyhow::Error::msg)?;
@@ -125,7 +130,7 @@ pub fn run(a: Args) -> Result<()> {
         colour: PALETTE[k],
     };
     let top = Plot {
-        title: format!("{} vs {}", a.candidate.display(), a.reference.display()),
+        title: format!("{} vs reference {}", name(&a.candidate), name(&a.reference)),
         x_label: "frame".into(),
         y_label: "mm".into(),
         series: vec![
