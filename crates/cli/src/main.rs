@@ -35,6 +35,8 @@ enum Command {
     Export(commands::export::Args),
     /// Render a rollout (records or .ply frames) to PNG frames or an animated GIF
     Render(commands::render::Args),
+    /// Check the CConv op and network against golden vectors (Open3D + published weights)
+    CheckReference(commands::check_reference::Args),
     /// Time the pipeline's stages on this machine (neighbour search so far)
     Bench(commands::bench::Args),
 }
@@ -49,6 +51,7 @@ fn main() -> ExitCode {
         Command::Compare(a) => commands::compare::run(a),
         Command::Export(a) => commands::export::run(a),
         Command::Render(a) => commands::render::run(a),
+        Command::CheckReference(a) => commands::check_reference::run(a),
         Command::Bench(a) => commands::bench::run(a),
     };
     match result {

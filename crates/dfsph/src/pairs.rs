@@ -71,39 +71,29 @@ impl Pairs {
 }
 
 /// Runs `f(i, pair_slot, &mut a[slot], &mut b[slot])` for every pair, in parallel
-/// over rows (each task owns the contiguous slots of its rows).
+/// over blocks of rows (each task owns the contiguous slots of its rows).
 fn per_row<A: Send, B: Send>(
     list: &NeighborList,
     a: &mut [A],
     b: &mut [B],
-    n: usize,
+    _n: usize,
     f: impl Fn(usize, usize, &mut A, &mut B) + Sync,
 ) {
-    let splits = &list.row_splits;
-    // Split the pair arrays into per-row chunks without unsafe: walk rows in
-    // blocks, carving each block's slots off the front.
-    let block = 256usize;
-    let mut tasks = Vec::with_capacity(n / block + 1);
-    let (mut ra, mut rb) = (a, b);
-    let mut start_row = 0;
-    while start_row < n {
-        let end_row = (start_row + block).min(n);
-        let len = splits[end_row] - splits[start_row];
-        let (ha, ta) = ra.split_at_mut(len);
-        let (hb, tb) = rb.split_at_mut(len);
-        tasks.push((start_row, end_row, ha, hb));
-        ra = ta;
-        rb = tb;
-        start_row = end_row;
-    }
-    tasks.into_par_iter().for_each(|(r0, r1, ca, cb)| {
-        let base = splits[r0];
-        for i in r0..r1 {
-            for s in splits[i]..splits[i + 1] {
-                f(i, s, &mut ca[s - base], &mut cb[s - base]);
+    let blocks = list
+        .row_blocks_mut(a, 256)
+        .into_iter()
+        .zip(list.row_blocks_mut(b, 256));
+    blocks
+        .collect::<Vec<_>>()
+        .into_par_iter()
+        .for_each(|((r0, r1, ca), (_, _, cb))| {
+            let base = list.row_splits[r0];
+            for i in r0..r1 {
+                for s in list.row_splits[i]..list.row_splits[i + 1] {
+                    f(i, s, &mut ca[s - base], &mut cb[s - base]);
+                }
             }
-        }
-    });
+        });
 }
 
 #[inline(always)]

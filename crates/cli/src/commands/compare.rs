@@ -91,7 +91,9 @@ pub fn compare(a: &Rollout, b: &Rollout, max_frame: Option<i64>) -> Vec<Row> {
 
 /// Last path component, for plot titles.
 fn name(p: &std::path::Path) -> String {
-    p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| p.display().to_string())
+    p.file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| p.display().to_string())
 }
 
 pub fn run(a: Args) -> Result<()> {

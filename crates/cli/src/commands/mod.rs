@@ -1,6 +1,7 @@
 //! One module per command.
 
 pub mod bench;
+pub mod check_reference;
 pub mod compare;
 pub mod demo;
 pub mod export;

@@ -1,0 +1,414 @@
+//! Geometry of a continuous convolution (CCONV_SPEC §2): for every (output point,
+//! neighbour) pair the 8 filter cells it interpolates and their coefficients
+//! `imp · a · w_j / ψ` — window a, trilinear weight w_j, normalisation ψ. It
+//! depends only on positions, so a network step builds it once per point-set pair
+//! and every layer, forward and backward, reuses it (DESIGN.md, "Performance
+//! design").
+
+use micelle_core::neighbors::{NeighborList, PointGrid, SearchParams};
+use rayon::prelude::*;
+
+/// How a relative position in the ball of radius R maps to the filter cube
+/// (CCONV_SPEC §2.3).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub enum CoordinateMapping {
+    /// `q = d / E`: no ball-to-cube mapping.
+    Identity,
+    /// Radial stretch of the sphere onto the cube surface.
+    BallToCubeRadial,
+    /// Volume-preserving map (sphere → cylinder → cube); the model's choice.
+    BallToCubeVolumePreserving,
+}
+
+impl CoordinateMapping {
+    /// Parses Open3D's names (`identity`, `ball_to_cube_radial`,
+    /// `ball_to_cube_volume_preserving`).
+    pub fn parse(name: &str) -> Option<Self> {
+        match name {
+            "identity" => Some(Self::Identity),
+            "ball_to_cube_radial" => Some(Self::BallToCubeRadial),
+            "ball_to_cube_volume_preserving" => Some(Self::BallToCubeVolumePreserving),
+            _ => None,
+        }
+    }
+}
+
+/// Settings of one continuous convolution (CCONV_SPEC §1.1, §2).
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct ConvConfig {
+    /// Filter cells [D, H, W] along (z, y, x). Default [4, 4, 4].
+    pub kernel_size: [usize; 3],
+    /// Default volume preserving.
+    pub mapping: CoordinateMapping,
+    /// Default true.
+    pub align_corners: bool,
+    /// Divide by ψ (sum of window values, or neighbour count). Default false.
+    pub normalize: bool,
+    /// Poly6-style window `clamp((1 - |d|²/R²)³, 0, 1)`. Default true.
+    pub window: bool,
+    /// Skip input points bit-equal to the output point. Default true.
+    pub ignore_query_point: bool,
+    /// Filter offset (used only without align_corners). Default 0.
+    pub offset: [f32; 3],
+}
+
+impl Default for ConvConfig {
+    fn default() -> Self {
+        Self {
+            kernel_size: [4, 4, 4],
+            mapping: CoordinateMapping::BallToCubeVolumePreserving,
+            align_corners: true,
+            normalize: false,
+            window: true,
+            ignore_query_point: true,
+            offset: [0.0; 3],
+        }
+    }
+}
+
+impl ConvConfig {
+    /// Number of filter cells D·H·W.
+    pub fn cells(&self) -> usize {
+        self.kernel_size.iter().product()
+    }
+}
+
+/// The model's filter extent `radius_scale · 6 · r` = 0.225 m, as f32 (§1.1).
+pub const DLF_EXTENT: f32 = 0.225;
+
+/// Search radius of an extent: `0.5 · extent` in f32 (Open3D's `extent / 2`).
+pub fn radius_of_extent(extent: f32) -> f32 {
+    0.5 * extent
+}
+
+/// Volume-preserving ball → cube map of p ∈ unit ball, result in [-1, 1]³
+/// (before the ½ scaling), CCONV_SPEC §2.3 (a)+(b); f32 like Open3D's CPU op.
+#[inline]
+fn ball_to_cube_volume_preserving(p: [f32; 3]) -> [f32; 3] {
+    let [px, py, pz] = p;
+    let n2 = px * px + py * py + pz * pz;
+    if n2 < 1e-12 {
+        return [0.0; 3];
+    }
+    let n = n2.sqrt();
+    let xy2 = px * px + py * py;
+    // (a) sphere → cylinder with axis z
+    let (x, y, z) = if 1.25 * pz * pz > xy2 {
+        let s = (3.0 * n / (n + pz.abs())).sqrt();
+        (s * px, s * py, n.copysign(pz))
+    } else {
+        let s = n / xy2.sqrt();
+        (s * px, s * py, 1.5 * pz)
+    };
+    // (b) cylinder → cube in x, y
+    let t2 = x * x + y * y;
+    if t2 < 1e-12 {
+        return [0.0, 0.0, z];
+    }
+    let t = t2.sqrt();
+    let four_over_pi = 4.0 / std::f32::consts::PI;
+    if y.abs() <= x.abs() {
+        let cx = t.copysign(x);
+        [cx, cx * four_over_pi * (y / x).atan(), z]
+    } else {
+        let cy = t.copysign(y);
+        [cy * four_over_pi * (x / y).atan(), cy, z]
+    }
+}
+
+/// Filter-cube coordinate q ∈ [-½, ½]³ of the relative position d = x_i - x for
+/// a ball of radius R.
+#[inline]
+pub fn map_to_cube(mapping: CoordinateMapping, d: [f32; 3], inv_radius: f32) -> [f32; 3] {
+    let p = d.map(|c| c * inv_radius);
+    match mapping {
+        CoordinateMapping::Identity => p.map(|c| 0.5 * c),
+        CoordinateMapping::BallToCubeRadial => {
+            let rho = (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt();
+            let m = p[0].abs().max(p[1].abs()).max(p[2].abs());
+            if m < 1e-8 {
+                [0.0; 3]
+            } else {
+                p.map(|c| 0.5 * c * rho / m)
+            }
+        }
+        CoordinateMapping::BallToCubeVolumePreserving => {
+            ball_to_cube_volume_preserving(p).map(|c| 0.5 * c)
+        }
+    }
+}
+
+/// The 8 trilinear corners (cell index, weight) of q for `cfg` (§2.4–2.5,
+/// linear interpolation with clamping). Corner j = cx + 2 cy + 4 cz.
+#[inline]
+pub fn trilinear(cfg: &ConvConfig, q: [f32; 3]) -> ([u16; 8], [f32; 8]) {
+    let [kd, kh, kw] = cfg.kernel_size;
+    // Axis a of q (x, y, z) uses the kernel extent W, H, D.
+    let sizes = [kw, kh, kd];
+    let mut i0 = [0usize; 3];
+    let mut i1 = [0usize; 3];
+    let mut f = [0f32; 3];
+    for a in 0..3 {
+        let k = sizes[a];
+        let u = if cfg.align_corners {
+            (q[a] + 0.5) * (k as f32 - 1.0)
+        } else {
+            let mut u = q[a] * k as f32 + cfg.offset[a] + (k / 2) as f32;
+            if k % 2 == 0 {
+                u -= 0.5;
+            }
+            u
+        };
+        let lo = (u.trunc() as i64).clamp(0, k as i64 - 1) as usize;
+        i0[a] = lo;
+        i1[a] = (lo + 1).min(k - 1);
+        f[a] = (u - lo as f32).clamp(0.0, 1.0);
+    }
+    let mut cells = [0u16; 8];
+    let mut w = [0f32; 8];
+    for j in 0..8 {
+        let (cx, cy, cz) = (j & 1, (j >> 1) & 1, (j >> 2) & 1);
+        let ix = if cx == 1 { i1[0] } else { i0[0] };
+        let iy = if cy == 1 { i1[1] } else { i0[1] };
+        let iz = if cz == 1 { i1[2] } else { i0[2] };
+        cells[j] = (iz * kh * kw + iy * kw + ix) as u16;
+        let wx = if cx == 1 { f[0] } else { 1.0 - f[0] };
+        let wy = if cy == 1 { f[1] } else { 1.0 - f[1] };
+        let wz = if cz == 1 { f[2] } else { 1.0 - f[2] };
+        w[j] = wx * wy * wz;
+    }
+    (cells, w)
+}
+
+/// The window `clamp((1 - s)³, 0, 1)` of s = |d|²/R² (§2.6).
+#[inline]
+pub fn window(s: f32) -> f32 {
+    let t = 1.0 - s;
+    (t * t * t).clamp(0.0, 1.0)
+}
+
+/// Radius of the fixed-radius search of a convolution: one for all output points
+/// (the model), or one per output point (M-CConv's per-micelle radius).
+#[derive(Clone, Debug, PartialEq)]
+pub enum Radius<'a> {
+    /// The same radius R for every output point (m).
+    Fixed(f32),
+    /// Radius of each output point (m).
+    PerPoint(&'a [f32]),
+}
+
+/// Geometry of one (input points → output points) convolution.
+#[derive(Clone, Debug, Default)]
+pub struct ConvGeometry {
+    /// Kernel cells D·H·W.
+    pub cells: usize,
+    /// Number of input points.
+    pub n_in: usize,
+    /// Neighbour lists of the output points (CSR, with squared distances).
+    pub neighbors: NeighborList,
+    /// Filter cells of the 8 corners, per pair.
+    pub corner_cells: Vec<[u16; 8]>,
+    /// Coefficients `a · w_j / ψ` of the 8 corners, per pair.
+    pub corner_coef: Vec<[f32; 8]>,
+}
+
+impl ConvGeometry {
+    /// Number of output points.
+    pub fn n_out(&self) -> usize {
+        self.neighbors.num_queries()
+    }
+
+    /// Neighbour count of every output point (as f32, e.g. the loss weights).
+    pub fn counts(&self) -> Vec<f32> {
+        (0..self.n_out())
+            .map(|q| self.neighbors.count(q) as f32)
+            .collect()
+    }
+
+    /// Builds the geometry of `inp → out` for `cfg` (allocating a grid; see
+    /// [`ConvGeometry::from_grid`] to reuse one over static input points).
+    pub fn build(
+        inp: &[[f32; 3]],
+        out: &[[f32; 3]],
+        radius: Radius<'_>,
+        cfg: &ConvConfig,
+    ) -> ConvGeometry {
+        let max_r = match &radius {
+            Radius::Fixed(r) => *r,
+            Radius::PerPoint(rs) => rs.iter().copied().fold(1e-6f32, f32::max),
+        };
+        let grid = PointGrid::new(inp, max_r);
+        Self::from_grid(&grid, inp, out, radius, cfg)
+    }
+
+    /// Builds the geometry with a prebuilt grid over `inp` (whose radius must be
+    /// at least the largest search radius).
+    pub fn from_grid(
+        grid: &PointGrid,
+        inp: &[[f32; 3]],
+        out: &[[f32; 3]],
+        radius: Radius<'_>,
+        cfg: &ConvConfig,
+    ) -> ConvGeometry {
+        assert!(
+            cfg.cells() <= u16::MAX as usize + 1,
+            "kernel has too many cells"
+        );
+        let params = |r: f32| SearchParams::new(r).ignore_query_point(cfg.ignore_query_point);
+        let neighbors = match &radius {
+            Radius::Fixed(r) => {
+                let mut list = NeighborList::default();
+                grid.query_into(out, params(*r), &mut list);
+                list
+            }
+            Radius::PerPoint(rs) => {
+                assert_eq!(rs.len(), out.len(), "one radius per output point");
+                let max_r = rs.iter().copied().fold(1e-6f32, f32::max);
+                let mut wide = NeighborList::default();
+                grid.query_into(out, params(max_r), &mut wide);
+                filter_per_point(&wide, rs)
+            }
+        };
+        let n_pairs = neighbors.num_pairs();
+        let mut corner_cells = vec![[0u16; 8]; n_pairs];
+        let mut corner_coef = vec![[0f32; 8]; n_pairs];
+        let blocks = neighbors
+            .row_blocks_mut(&mut corner_cells, 128)
+            .into_iter()
+            .zip(neighbors.row_blocks_mut(&mut corner_coef, 128));
+        blocks
+            .collect::<Vec<_>>()
+            .into_par_iter()
+            .for_each(|((r0, r1, cc), (_, _, cf))| {
+                let base = neighbors.row_splits[r0];
+                for q in r0..r1 {
+                    let r = match &radius {
+                        Radius::Fixed(r) => *r,
+                        Radius::PerPoint(rs) => rs[q],
+                    };
+                    let inv_r = 1.0 / r;
+                    let inv_r2 = 1.0 / (r * r);
+                    let (s0, s1) = (neighbors.row_splits[q], neighbors.row_splits[q + 1]);
+                    let mut psi = 0.0f32;
+                    for s in s0..s1 {
+                        let i = neighbors.indices[s] as usize;
+                        let d = [
+                            inp[i][0] - out[q][0],
+                            inp[i][1] - out[q][1],
+                            inp[i][2] - out[q][2],
+                        ];
+                        let a = if cfg.window {
+                            window(neighbors.dist_sq[s] * inv_r2)
+                        } else {
+                            1.0
+                        };
+                        psi += a;
+                        let (cells, w) = trilinear(cfg, map_to_cube(cfg.mapping, d, inv_r));
+                        cc[s - base] = cells;
+                        cf[s - base] = w.map(|wj| a * wj);
+                    }
+                    if cfg.normalize && psi != 0.0 {
+                        let inv = 1.0 / psi;
+                        for s in s0..s1 {
+                            cf[s - base] = cf[s - base].map(|c| c * inv);
+                        }
+                    }
+                }
+            });
+        ConvGeometry {
+            cells: cfg.cells(),
+            n_in: inp.len(),
+            neighbors,
+            corner_cells,
+            corner_coef,
+        }
+    }
+}
+
+/// Keeps the pairs of each row q within its own radius `rs[q]`.
+fn filter_per_point(wide: &NeighborList, rs: &[f32]) -> NeighborList {
+    let mut out = NeighborList::default();
+    out.row_splits.push(0);
+    for q in 0..wide.num_queries() {
+        let r2 = rs[q] * rs[q];
+        for (&i, &d2) in wide.neighbors(q).iter().zip(wide.distances_sq(q)) {
+            if d2 <= r2 {
+                out.indices.push(i);
+                out.dist_sq.push(d2);
+            }
+        }
+        out.row_splits.push(out.indices.len());
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    proptest! {
+        #[test]
+        fn ball_maps_into_the_cube(x in -1.0f32..1.0, y in -1.0f32..1.0, z in -1.0f32..1.0) {
+            let n = (x * x + y * y + z * z).sqrt();
+            prop_assume!(n <= 1.0);
+            for m in [CoordinateMapping::Identity, CoordinateMapping::BallToCubeRadial, CoordinateMapping::BallToCubeVolumePreserving] {
+                let q = map_to_cube(m, [x, y, z], 1.0);
+                prop_assert!(q.iter().all(|c| c.abs() <= 0.5 + 1e-5), "{m:?} {q:?}");
+            }
+        }
+    }
+
+    #[test]
+    fn volume_preserving_map_fixes_axes_and_fills_the_cube() {
+        // The z axis is the cylinder axis: (0, 0, 1) maps to the cube face centre.
+        let q = map_to_cube(
+            CoordinateMapping::BallToCubeVolumePreserving,
+            [0.0, 0.0, 1.0],
+            1.0,
+        );
+        approx::assert_abs_diff_eq!(q[2], 0.5, epsilon = 1e-6);
+        // Volume preserving: uniform samples of the ball land uniformly in the cube,
+        // so each octant-shell count is balanced; check the mean |q| coordinate.
+        let mut sum = 0.0f64;
+        let mut n = 0;
+        let k = 40;
+        for i in 0..k {
+            for j in 0..k {
+                for l in 0..k {
+                    let p = [
+                        (i as f32 + 0.5) / k as f32 * 2.0 - 1.0,
+                        (j as f32 + 0.5) / k as f32 * 2.0 - 1.0,
+                        (l as f32 + 0.5) / k as f32 * 2.0 - 1.0,
+                    ];
+                    if p[0] * p[0] + p[1] * p[1] + p[2] * p[2] <= 1.0 {
+                        let q = map_to_cube(CoordinateMapping::BallToCubeVolumePreserving, p, 1.0);
+                        sum += q[0].abs() as f64;
+                        n += 1;
+                    }
+                }
+            }
+        }
+        // Uniform on [-0.5, 0.5]: E|q_x| = 0.25.
+        approx::assert_abs_diff_eq!(sum / n as f64, 0.25, epsilon = 0.01);
+    }
+
+    #[test]
+    fn trilinear_weights_sum_to_one_and_hit_the_right_cells() {
+        let cfg = ConvConfig::default();
+        let (cells, w) = trilinear(&cfg, [0.5, 0.5, 0.5]);
+        // u = 3 on every axis: all corners in the last cell (3, 3, 3) = 63.
+        assert!(cells.iter().all(|&c| c == 63));
+        approx::assert_abs_diff_eq!(w.iter().sum::<f32>(), 1.0, epsilon = 1e-6);
+        let (cells, w) = trilinear(&cfg, [-0.5, -0.5, -0.5]);
+        assert_eq!(cells[0], 0);
+        approx::assert_abs_diff_eq!(w[0], 1.0, epsilon = 1e-6);
+        // A 3×4×5 kernel: x uses 5 cells, z uses 3.
+        let cfg = ConvConfig {
+            kernel_size: [3, 4, 5],
+            ..ConvConfig::default()
+        };
+        let (cells, _) = trilinear(&cfg, [0.5, -0.5, 0.5]);
+        assert_eq!(cells[0], (2 * 4 * 5 + 0 * 5 + 4) as u16);
+    }
+}

@@ -1,0 +1,19 @@
+//! Learned fluids for micelle: the continuous convolution (forward and backward),
+//! the CConv network of Ummenhofer et al. 2020 with its published weights, and
+//! the reference checks against Open3D's golden vectors.
+//!
+//! - [`cconv`]: the op (geometry + tiled kernels).
+//! - [`gemm`]: matrix products used inside the kernels.
+//! - [`net`]: the CConv network (inference).
+//! - [`tensors`]: safetensors reading and writing.
+//! - [`reference`]: checks against Open3D's golden vectors.
+//!
+//! No cargo features.
+
+#![warn(missing_docs)]
+
+pub mod cconv;
+pub mod gemm;
+pub mod net;
+pub mod reference;
+pub mod tensors;
