@@ -409,6 +409,7 @@ mod tests {
             ..ConvConfig::default()
         };
         let (cells, _) = trilinear(&cfg, [0.5, -0.5, 0.5]);
-        assert_eq!(cells[0], (2 * 4 * 5 + 0 * 5 + 4) as u16);
+        // (ix, iy, iz) = (4, 0, 2): iz·H·W + iy·W + ix
+        assert_eq!(cells[0], 2 * 4 * 5 + 4);
     }
 }
