@@ -7,12 +7,14 @@
 //! - [`net`]: the CConv network (inference).
 //! - [`tensors`]: safetensors reading and writing.
 //! - [`reference`]: checks against Open3D's golden vectors.
+//! - [`eval`]: n+1, n+2 and whole-sequence errors on ground-truth scenes.
 //!
 //! No cargo features.
 
 #![warn(missing_docs)]
 
 pub mod cconv;
+pub mod eval;
 pub mod gemm;
 pub mod net;
 pub mod reference;

@@ -4,7 +4,9 @@
 mod common;
 
 use common::{fixture, model, read_npz};
-use micelle_learn::cconv::geometry::{ConvConfig, ConvGeometry, CoordinateMapping, Radius, radius_of_extent};
+use micelle_learn::cconv::geometry::{
+    ConvConfig, ConvGeometry, CoordinateMapping, Radius, radius_of_extent,
+};
 use micelle_learn::cconv::op::{conv_backward, conv_forward};
 use micelle_learn::net::CConvNet;
 use micelle_learn::reference::check_file;
@@ -13,12 +15,17 @@ use micelle_learn::tensors::TensorFile;
 fn max_rel(got: &[f32], want: &[f64]) -> f64 {
     assert_eq!(got.len(), want.len());
     let scale = want.iter().fold(0f64, |m, v| m.max(v.abs())).max(1e-30);
-    got.iter().zip(want).fold(0f64, |m, (a, b)| m.max((*a as f64 - b).abs())) / scale
+    got.iter()
+        .zip(want)
+        .fold(0f64, |m, (a, b)| m.max((*a as f64 - b).abs()))
+        / scale
 }
 
 fn max_abs(got: &[f32], want: &[f64]) -> f64 {
     assert_eq!(got.len(), want.len());
-    got.iter().zip(want).fold(0f64, |m, (a, b)| m.max((*a as f64 - b).abs()))
+    got.iter()
+        .zip(want)
+        .fold(0f64, |m, (a, b)| m.max((*a as f64 - b).abs()))
 }
 
 #[test]
@@ -27,7 +34,11 @@ fn public_reference_files_pass() {
         let cases = check_file(&fixture(f)).unwrap();
         assert!(cases.len() >= 6, "{f}");
         for c in &cases {
-            assert!(c.pass, "{f} {}: max abs {:e} max rel {:e} (tolerance {:e} {})", c.tensor, c.max_abs, c.max_rel, c.tolerance, c.kind);
+            assert!(
+                c.pass,
+                "{f} {}: max abs {:e} max rel {:e} (tolerance {:e} {})",
+                c.tensor, c.max_abs, c.max_rel, c.tolerance, c.kind
+            );
         }
     }
 }
@@ -35,13 +46,20 @@ fn public_reference_files_pass() {
 #[test]
 fn unit_cases_a_b_c() {
     let z = read_npz(&fixture("cconv_unit_cases.npz"));
-    let meta: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(fixture("golden_meta.json")).unwrap()).unwrap();
+    let meta: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(fixture("golden_meta.json")).unwrap())
+            .unwrap();
     let inp = z["inp_pos"].vec3();
     let out = z["out_pos"].vec3();
     let feats = z["inp_feat"].f32();
     let extent = z["extent"].data[0] as f32;
     for (case, m) in meta["cconv_cases"].as_object().unwrap() {
-        let ks: Vec<usize> = m["kernel_size"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap() as usize).collect();
+        let ks: Vec<usize> = m["kernel_size"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_u64().unwrap() as usize)
+            .collect();
         let cfg = ConvConfig {
             kernel_size: [ks[0], ks[1], ks[2]],
             mapping: CoordinateMapping::parse(m["coordinate_mapping"].as_str().unwrap()).unwrap(),
@@ -57,12 +75,40 @@ fn unit_cases_a_b_c() {
         assert_eq!(kernel.shape, vec![ks[0], ks[1], ks[2], cin, cout]);
         let geom = ConvGeometry::build(&inp, &out, Radius::Fixed(radius_of_extent(extent)), &cfg);
         let counts: Vec<f64> = geom.counts().iter().map(|&c| c as f64).collect();
-        assert_eq!(counts, z[&key("neighbor_count")].data, "{case}: neighbour counts");
+        assert_eq!(
+            counts,
+            z[&key("neighbor_count")].data,
+            "{case}: neighbour counts"
+        );
         let mut y = vec![0f32; out.len() * cout];
-        conv_forward(&geom, &feats, cin, &kernel.f32(), &z[&key("bias")].f32(), cout, &mut y);
-        assert!(max_rel(&y, &z[&key("out")].data) < 1e-5, "{case}: out {:e}", max_rel(&y, &z[&key("out")].data));
-        let g = conv_backward(&geom, &feats, cin, &kernel.f32(), cout, &z[&key("upstream_grad")].f32(), true);
-        for (name, got) in [("grad_inp_feat", &g.feats), ("grad_kernel", &g.kernel), ("grad_bias", &g.bias)] {
+        conv_forward(
+            &geom,
+            &feats,
+            cin,
+            &kernel.f32(),
+            &z[&key("bias")].f32(),
+            cout,
+            &mut y,
+        );
+        assert!(
+            max_rel(&y, &z[&key("out")].data) < 1e-5,
+            "{case}: out {:e}",
+            max_rel(&y, &z[&key("out")].data)
+        );
+        let g = conv_backward(
+            &geom,
+            &feats,
+            cin,
+            &kernel.f32(),
+            cout,
+            &z[&key("upstream_grad")].f32(),
+            true,
+        );
+        for (name, got) in [
+            ("grad_inp_feat", &g.feats),
+            ("grad_kernel", &g.kernel),
+            ("grad_bias", &g.bias),
+        ] {
             let e = max_rel(got, &z[&key(name)].data);
             assert!(e < 2e-5, "{case}: {name} {e:e}");
         }
@@ -82,13 +128,20 @@ fn published_weights_load_with_the_right_shapes() {
     let mut bad = w.clone();
     bad.tensors.get_mut("conv1.kernel").unwrap().shape = vec![4, 4, 4, 95, 64];
     let e = CConvNet::from_tensors(&bad, "").unwrap_err();
-    assert!(e.contains("conv1.kernel") && e.contains("[4, 4, 4, 95, 64]"), "{e}");
+    assert!(
+        e.contains("conv1.kernel") && e.contains("[4, 4, 4, 95, 64]"),
+        "{e}"
+    );
 }
 
 #[test]
 fn model_step_and_rollout_of_the_700_particle_box_scene() {
     let z = read_npz(&fixture("model_step_box_scene.npz"));
-    let net = CConvNet::from_tensors(&TensorFile::read(&model("cconv-dlf.safetensors")).unwrap(), "").unwrap();
+    let net = CConvNet::from_tensors(
+        &TensorFile::read(&model("cconv-dlf.safetensors")).unwrap(),
+        "",
+    )
+    .unwrap();
     let (bx, bn) = (z["box"].vec3(), z["box_normals"].vec3());
     let walls = net.wall_grid(&bx);
     let (pos0, vel0) = (z["pos0"].vec3(), z["vel0"].vec3());
@@ -131,11 +184,94 @@ fn model_step_and_rollout_of_the_700_particle_box_scene() {
             6..=25 => 1e-4,
             _ => 2e-3,
         };
-        let mean = flat(&x).iter().zip(want).map(|(a, b)| (*a as f64 - b).abs()).sum::<f64>() / want.len() as f64;
+        let mean = flat(&x)
+            .iter()
+            .zip(want)
+            .map(|(a, b)| (*a as f64 - b).abs())
+            .sum::<f64>()
+            / want.len() as f64;
         assert!(mean < tol / 10.0, "rollout step {k}: mean error {mean:e}");
         if k % 10 == 0 {
             eprintln!("rollout step {k}: max |x - x_open3d| = {e:.2e} m");
         }
         assert!(e < tol, "rollout step {k}: {e:e}");
+    }
+}
+
+#[test]
+#[ignore = "timing probe; run with --ignored --nocapture"]
+fn timing_probe() {
+    let z = read_npz(&fixture("model_step_box_scene.npz"));
+    let net = CConvNet::from_tensors(
+        &TensorFile::read(&model("cconv-dlf.safetensors")).unwrap(),
+        "",
+    )
+    .unwrap();
+    let (bx, bn) = (z["box"].vec3(), z["box_normals"].vec3());
+    let walls = net.wall_grid(&bx);
+    let pos: Vec<[f32; 3]> = (0..6000)
+        .map(|i| {
+            let (x, z2, y) = (i % 20, (i / 20) % 20, i / 400);
+            [
+                -0.5 + x as f32 * 0.05,
+                0.1 + y as f32 * 0.05,
+                -0.5 + z2 as f32 * 0.05,
+            ]
+        })
+        .collect();
+    let vel = vec![[0.0f32; 3]; 6000];
+    let t = std::time::Instant::now();
+    for _ in 0..10 {
+        let _ = net.step(&pos, &vel, &bx, &bn, &walls);
+    }
+    eprintln!("6K step: {:.1} ms", t.elapsed().as_secs_f64() * 100.0);
+}
+
+#[test]
+#[ignore = "timing probe; run with --ignored --nocapture"]
+fn timing_stages_probe() {
+    use micelle_learn::cconv::op::conv_forward;
+    let pos: Vec<[f32; 3]> = (0..6000)
+        .map(|i| {
+            let (x, z2, y) = (i % 20, (i / 20) % 20, i / 400);
+            [
+                -0.5 + x as f32 * 0.05,
+                0.1 + y as f32 * 0.05,
+                -0.5 + z2 as f32 * 0.05,
+            ]
+        })
+        .collect();
+    let cfg = ConvConfig::default();
+    let t = std::time::Instant::now();
+    let g = ConvGeometry::build(&pos, &pos, Radius::Fixed(0.1125), &cfg);
+    eprintln!(
+        "geometry: {:.1} ms ({} pairs)",
+        t.elapsed().as_secs_f64() * 1e3,
+        g.neighbors.num_pairs()
+    );
+    for (cin, cout) in [(96usize, 64usize), (64, 64), (64, 3)] {
+        let f = vec![0.5f32; 6000 * cin];
+        let k = vec![0.01f32; 64 * cin * cout];
+        let b = vec![0.0f32; cout];
+        let mut y = vec![0f32; 6000 * cout];
+        conv_forward(&g, &f, cin, &k, &b, cout, &mut y);
+        let t = std::time::Instant::now();
+        for _ in 0..5 {
+            conv_forward(&g, &f, cin, &k, &b, cout, &mut y);
+        }
+        let ms = t.elapsed().as_secs_f64() * 200.0;
+        let gflop = 2.0 * 6000.0 * (64 * cin * cout) as f64 / 1e9;
+        eprintln!(
+            "conv {cin}->{cout}: {ms:.1} ms ({:.1} GFLOP/s GEMM-equivalent)",
+            gflop / (ms / 1e3)
+        );
+        let mut cols = vec![0f32; 6000 * 64 * cin];
+        let t = std::time::Instant::now();
+        micelle_learn::gemm::matmul(6000, cout, 64 * cin, &cols, &k, &mut y, false);
+        eprintln!(
+            "   single big gemm (1 thread): {:.1} ms",
+            t.elapsed().as_secs_f64() * 1e3
+        );
+        cols.clear();
     }
 }

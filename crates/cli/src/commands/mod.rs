@@ -4,6 +4,7 @@ pub mod bench;
 pub mod check_reference;
 pub mod compare;
 pub mod demo;
+pub mod eval;
 pub mod export;
 pub mod generate;
 pub mod render;

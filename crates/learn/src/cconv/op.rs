@@ -20,7 +20,7 @@ use rayon::prelude::*;
 
 /// Output points per tile: large enough for an efficient GEMM, small enough that
 /// the columns buffer (T × cells·Cin) stays in cache.
-pub const TILE: usize = 64;
+pub const TILE: usize = 32;
 
 /// Gathers `cols (rows q0..q1) = Σ c f_i` for one tile (overwrites `cols`).
 #[inline]
