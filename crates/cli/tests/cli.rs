@@ -49,7 +49,17 @@ fn help_lists_exactly_the_commands_that_exist() {
     assert_eq!(
         commands,
         [
-            "demo", "scene", "generate", "simulate", "compare", "export", "render", "bench", "help"
+            "demo",
+            "scene",
+            "generate",
+            "simulate",
+            "eval",
+            "compare",
+            "export",
+            "render",
+            "check-reference",
+            "bench",
+            "help"
         ]
     );
 }
@@ -168,6 +178,8 @@ fn bench_prints_json_rows() {
         "500",
         "--dfsph-steps",
         "5",
+        "--cconv-sizes",
+        "300",
         "--json",
     ]));
     let v: serde_json::Value = serde_json::from_str(&json).unwrap();
@@ -183,6 +195,15 @@ fn bench_prints_json_rows() {
     );
     assert!(dfsph["ms_per_frame"].as_f64().unwrap() > 0.0);
     assert!(dfsph["stages"]["viscosity"].as_f64().is_some());
+    let cconv = &v["rows"][1];
+    assert_eq!(
+        (cconv["solver"].as_str(), cconv["particles"].as_u64()),
+        (Some("cconv"), Some(300))
+    );
+    assert!(
+        cconv["ms_per_frame"].as_f64().unwrap() > 0.0
+            && v["gemm_peak_gflops"].as_f64().unwrap() > 1.0
+    );
 }
 
 #[test]
@@ -366,5 +387,84 @@ fn simulate_and_compare_a_record() {
             out.to_str().unwrap(),
         ]),
         &["bad.msgpack.zst"],
+    );
+}
+
+#[test]
+fn check_reference_eval_and_cconv_rollout() {
+    let dir = tempfile::tempdir().unwrap();
+    // The golden files pass; a folder without them is an error.
+    let fixtures = fixture("");
+    let golden = dir.path().join("golden");
+    std::fs::create_dir(&golden).unwrap();
+    for f in ["cconv_layer.safetensors", "network_step.safetensors"] {
+        std::fs::copy(fixtures.join(f), golden.join(f)).unwrap();
+    }
+    let v: serde_json::Value = serde_json::from_str(&ok(&micelle(&[
+        "check-reference",
+        golden.to_str().unwrap(),
+        "--json",
+    ])))
+    .unwrap();
+    assert_eq!(v["failed"], 0);
+    assert!(v["cases"].as_array().unwrap().len() >= 20);
+    fails_with(
+        &micelle(&["check-reference", dir.path().join("none").to_str().unwrap()]),
+        &["none"],
+    );
+    // Evaluate the published model on the three-frame reference excerpt.
+    let data = dir.path().join("data");
+    std::fs::create_dir(&data).unwrap();
+    std::fs::copy(
+        fixture("sim_0001_00_first3.msgpack.zst"),
+        data.join("sim_0001_00.msgpack.zst"),
+    )
+    .unwrap();
+    let model =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/cconv-dlf.safetensors");
+    let e: serde_json::Value = serde_json::from_str(&ok(&micelle(&[
+        "eval",
+        "--model",
+        model.to_str().unwrap(),
+        "--data",
+        data.to_str().unwrap(),
+        "--json",
+    ])))
+    .unwrap();
+    assert_eq!(e["scenes"], 1);
+    // The body is in free fall in these frames: the model's n+1 error is small.
+    let n1 = e["err_n1_mm"].as_f64().unwrap();
+    assert!(n1 > 0.0 && n1 < 5.0, "{e}");
+    // Roll out the same state with the network.
+    let out = dir.path().join("roll");
+    let s: serde_json::Value = serde_json::from_str(&ok(&micelle(&[
+        "simulate",
+        "--solver",
+        "cconv",
+        "--model",
+        model.to_str().unwrap(),
+        "--init",
+        data.join("sim_0001_00.msgpack.zst").to_str().unwrap(),
+        "--frames",
+        "3",
+        "--out",
+        out.to_str().unwrap(),
+        "--json",
+    ])))
+    .unwrap();
+    assert_eq!(s["frames"], 3);
+    assert_eq!(micelle_io::Rollout::load(&out).unwrap().len(), 4);
+    // A model file of the wrong shape is a one-line error.
+    let bad = dir.path().join("bad.safetensors");
+    std::fs::write(&bad, b"not a model").unwrap();
+    fails_with(
+        &micelle(&[
+            "eval",
+            "--model",
+            bad.to_str().unwrap(),
+            "--data",
+            data.to_str().unwrap(),
+        ]),
+        &["bad.safetensors"],
     );
 }

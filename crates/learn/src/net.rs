@@ -116,6 +116,22 @@ pub struct StepTrace {
     pub fluid_counts: Vec<f32>,
     /// Wall neighbours of each particle at x*.
     pub wall_counts: Vec<f32>,
+    /// Wall-clock seconds of the stages: neighbour search + geometry, convs,
+    /// dense layers and the rest.
+    pub seconds: StageSeconds,
+}
+
+/// Where a step's time goes.
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
+pub struct StageSeconds {
+    /// Neighbour search and conv geometry (both point-set pairs).
+    pub geometry: f64,
+    /// The five continuous convolutions.
+    pub convs: f64,
+    /// The four dense layers.
+    pub dense: f64,
+    /// Integration, activations, concatenation.
+    pub other: f64,
 }
 
 /// Output of one step.
@@ -242,10 +258,17 @@ impl CConvNet {
                 ]
             })
             .collect();
+        let t_start = std::time::Instant::now();
         let r = self.radius();
         let fluid_geom = ConvGeometry::build(&pos_pred, &pos_pred, Radius::Fixed(r), &self.config);
         let wall_geom =
             ConvGeometry::from_grid(walls, box_pos, &pos_pred, Radius::Fixed(r), &self.config);
+        let mut sec = StageSeconds {
+            geometry: t_start.elapsed().as_secs_f64(),
+            ..StageSeconds::default()
+        };
+        let conv_time = std::cell::Cell::new(0.0f64);
+        let dense_time = std::cell::Cell::new(0.0f64);
         let fluid_feats: Vec<f32> = vel_pred
             .iter()
             .flat_map(|v| [1.0, v[0], v[1], v[2]])
@@ -253,13 +276,17 @@ impl CConvNet {
         let normals: Vec<f32> = box_normals.iter().flatten().copied().collect();
 
         let conv = |geom: &ConvGeometry, l: &ConvLayer, x: &[f32]| {
+            let t = std::time::Instant::now();
             let mut y = vec![0f32; n * l.cout];
             conv_forward(geom, x, l.cin, &l.kernel, &l.bias, l.cout, &mut y);
+            conv_time.set(conv_time.get() + t.elapsed().as_secs_f64());
             y
         };
         let dense = |l: &DenseLayer, x: &[f32]| {
+            let t = std::time::Instant::now();
             let mut y = vec![0f32; n * l.cout];
             l.forward(x, &mut y);
+            dense_time.set(dense_time.get() + t.elapsed().as_secs_f64());
             y
         };
         let c_obs = conv(&wall_geom, &self.conv0_obstacle, &normals);
@@ -307,6 +334,10 @@ impl CConvNet {
                 ]
             })
             .collect();
+        sec.convs = conv_time.get();
+        sec.dense = dense_time.get();
+        sec.other =
+            (t_start.elapsed().as_secs_f64() - sec.geometry - sec.convs - sec.dense).max(0.0);
         StepOutput {
             pos: new_pos,
             vel: new_vel,
@@ -321,6 +352,7 @@ impl CConvNet {
                 dense0_fluid: d_fl,
                 h,
                 pos_correction,
+                seconds: sec,
             },
         }
     }

@@ -27,6 +27,12 @@ pub struct Args {
     /// DFSPH steps timed per size (1 ms each; 20 make a frame)
     #[arg(long, default_value_t = 100)]
     dfsph_steps: usize,
+    /// Fluid particle counts for the CConv rows (comma-separated; empty for none)
+    #[arg(long, default_value = "1000,6000,20000,100000")]
+    cconv_sizes: String,
+    /// CConv model
+    #[arg(long, default_value = "models/cconv-dlf.safetensors")]
+    model: std::path::PathBuf,
     /// Print one JSON object instead of the table
     #[arg(long)]
     json: bool,
@@ -127,6 +133,70 @@ fn bench_dfsph(n: usize, steps: usize) -> Result<serde_json::Value> {
     }))
 }
 
+/// FLOPs of the five convolution GEMMs of one CConv step with `n` fluid particles
+/// (2·n·cells·cin·cout each).
+fn cconv_gemm_flops(n: usize) -> f64 {
+    [(4, 32), (3, 32), (96, 64), (64, 64), (64, 3)]
+        .iter()
+        .map(|&(ci, co)| 2.0 * n as f64 * 64.0 * ci as f64 * co as f64)
+        .sum()
+}
+
+/// Achieved GFLOP/s of the conv-sized GEMM (6000 × 6144 · 6144 × 64) on all
+/// threads: the peak the conv kernels can reach on this machine.
+fn gemm_peak_gflops() -> f64 {
+    let (m, k, n) = (6000usize, 6144usize, 64usize);
+    let a = vec![0.5f32; m * k];
+    let b = vec![0.25f32; k * n];
+    let mut c = vec![0f32; m * n];
+    let rows = m.div_ceil(rayon::current_num_threads().max(1));
+    let run = |c: &mut Vec<f32>| {
+        use rayon::prelude::*;
+        c.par_chunks_mut(rows * n)
+            .zip(a.par_chunks(rows * k))
+            .for_each(|(cc, aa)| {
+                micelle_learn::gemm::matmul(aa.len() / k, n, k, aa, &b, cc, false);
+            });
+    };
+    run(&mut c);
+    let t = Instant::now();
+    for _ in 0..3 {
+        run(&mut c);
+    }
+    3.0 * 2.0 * (m * k * n) as f64 / t.elapsed().as_secs_f64() / 1e9
+}
+
+/// Times the CConv network on `n` particles in Box.obj (mean of a few steps).
+fn bench_cconv(
+    net: &micelle_learn::net::CConvNet,
+    walls: &[[f32; 3]],
+    normals: &[[f32; 3]],
+    n: usize,
+) -> serde_json::Value {
+    let (pos, kind) = fluid(n);
+    let vel = vec![[0.0f32; 3]; pos.len()];
+    let grid = net.wall_grid(walls);
+    let _ = net.step(&pos, &vel, walls, normals, &grid);
+    let reps = if n > 50_000 { 2 } else { 5 };
+    let mut st = micelle_learn::net::StageSeconds::default();
+    let t = Instant::now();
+    for _ in 0..reps {
+        let o = net.step(&pos, &vel, walls, normals, &grid);
+        let s = o.trace.seconds;
+        st.geometry += s.geometry;
+        st.convs += s.convs;
+        st.dense += s.dense;
+        st.other += s.other;
+    }
+    let ms = t.elapsed().as_secs_f64() * 1e3 / reps as f64;
+    let per = |x: f64| 1e3 * x / reps as f64;
+    json!({
+        "solver": "cconv", "rk2": false, "particles": n, "fluid": kind, "ms_per_frame": ms,
+        "stages": {"search_geometry": per(st.geometry), "convs": per(st.convs), "dense": per(st.dense), "other": per(st.other)},
+        "conv_gflops": cconv_gemm_flops(n) / (st.convs / reps as f64) / 1e9,
+    })
+}
+
 fn time_ms(seconds: f64, mut f: impl FnMut()) -> f64 {
     f();
     let mut samples = Vec::new();
@@ -143,6 +213,7 @@ fn time_ms(seconds: f64, mut f: impl FnMut()) -> f64 {
 pub fn run(a: Args) -> Result<()> {
     let sizes = parse_sizes(&a.sizes, "--sizes")?;
     let dfsph_sizes = parse_sizes(&a.dfsph_sizes, "--dfsph-sizes")?;
+    let cconv_sizes = parse_sizes(&a.cconv_sizes, "--cconv-sizes")?;
     let container = micelle_core::mesh::builtin("Box.obj").expect("built-in Box.obj");
     let mut rng = rand_pcg::Pcg64::seed_from_u64(0);
     let count = sampling::dlf_surface_count(
@@ -232,14 +303,59 @@ pub fn run(a: Args) -> Result<()> {
         }
         solver_rows.push(row);
     }
+    let mut peak = None;
+    if !cconv_sizes.is_empty() {
+        let net = super::eval::load_cconv(&a.model)?;
+        let normals = {
+            let mut rng = rand_pcg::Pcg64::seed_from_u64(0);
+            sampling::sample_surface_poisson(
+                &container,
+                count,
+                PoissonDiskParams::default(),
+                &mut rng,
+            )
+            .normals
+        };
+        let gp = gemm_peak_gflops();
+        peak = Some(gp);
+        if !a.json {
+            println!();
+            println!(
+                "cconv ({}; Box.obj walls; GEMM peak on {threads} threads: {gp:.0} GFLOP/s)",
+                a.model.display()
+            );
+            println!(
+                "{:>8} {:>10} {:>10} {:>10} {:>10} {:>10} {:>14}",
+                "fluid", "ms/frame", "geometry", "convs", "dense", "other", "conv GFLOP/s"
+            );
+        }
+        for &n in &cconv_sizes {
+            let row = bench_cconv(&net, &walls, &normals, n);
+            if !a.json {
+                let s = &row["stages"];
+                let f = |v: &serde_json::Value| v.as_f64().unwrap_or(0.0);
+                println!(
+                    "{n:>8} {:>10.1} {:>10.1} {:>10.1} {:>10.1} {:>10.1} {:>14.1}",
+                    f(&row["ms_per_frame"]),
+                    f(&s["search_geometry"]),
+                    f(&s["convs"]),
+                    f(&s["dense"]),
+                    f(&s["other"]),
+                    f(&row["conv_gflops"])
+                );
+            }
+            solver_rows.push(row);
+        }
+    }
     if a.json {
         print_json(&json!({
             "threads": threads,
             "rows": solver_rows,
             "neighbor_search": rows,
+            "gemm_peak_gflops": peak,
         }));
     } else {
-        println!("(cconv and micelle rows come with their issues)");
+        println!("(micelle rows come with the Micelle network)");
     }
     Ok(())
 }

@@ -28,8 +28,22 @@ pub struct Args {
     json: bool,
 }
 
+/// `path` itself if it exists; a relative path that does not is also looked up
+/// in the checkout micelle was built from (so `models/...` works from any folder
+/// of a development checkout).
+pub fn resolve(path: &Path) -> PathBuf {
+    if path.exists() || path.is_absolute() {
+        return path.to_owned();
+    }
+    let repo = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../..")
+        .join(path);
+    if repo.exists() { repo } else { path.to_owned() }
+}
+
 /// Loads a model file as a CConv network (the only learned architecture so far).
 pub fn load_cconv(path: &Path) -> Result<CConvNet> {
+    let path = &resolve(path);
     let file = TensorFile::read(path).map_err(anyhow::Error::msg)?;
     if let Some(arch) = file.metadata.get("arch")
         && arch != "cconv"

@@ -18,6 +18,8 @@ use std::time::Instant;
 pub enum SolverKind {
     /// Divergence-free SPH ground truth
     Dfsph,
+    /// The CConv network (Ummenhofer et al. 2020), one step per frame
+    Cconv,
 }
 
 #[derive(clap::Args)]
@@ -31,6 +33,9 @@ pub struct Args {
     /// Start from frame 0 of this record file (its pos, vel and box)
     #[arg(long)]
     init: Option<PathBuf>,
+    /// Model of a learned solver (.safetensors)
+    #[arg(long, default_value = "models/cconv-dlf.safetensors")]
+    model: PathBuf,
     /// Container mesh of an --init record (file or built-in name)
     #[arg(long, default_value = "Box.obj")]
     container: String,
@@ -343,8 +348,131 @@ pub fn run_dfsph(
     }))
 }
 
+/// Rolls out `start` with the CConv network (one step per 1/50 s frame), writing
+/// frames 0..=frames as they come; stops with an error at a non-finite state.
+pub fn run_cconv(
+    start: &Start,
+    net: &micelle_learn::net::CConvNet,
+    frames: usize,
+    out: &Path,
+    formats: &[OutFormat],
+    bar: &indicatif::ProgressBar,
+) -> Result<serde_json::Value> {
+    let mut records = formats.contains(&OutFormat::Records).then(|| {
+        RecordWriter::new(
+            out,
+            &start.scene_id,
+            start.boundary.clone(),
+            FRAMES_PER_FILE,
+            DLF_ZSTD_LEVEL,
+        )
+    });
+    let frame_formats: Vec<ExportFormat> = formats
+        .iter()
+        .filter_map(|f| {
+            if let OutFormat::Frame(e) = f {
+                Some(*e)
+            } else {
+                None
+            }
+        })
+        .collect();
+    let write_frame = |records: &mut Option<RecordWriter>,
+                       k: usize,
+                       x: &[[f32; 3]],
+                       v: &[[f32; 3]]|
+     -> Result<()> {
+        if let Some(w) = records.as_mut() {
+            w.push(k as i64, x, v).map_err(anyhow::Error::msg)?;
+        }
+        for f in &frame_formats {
+            let p = f.frame_path(out, k);
+            f.write(&p, x, v).with_context(|| p.display().to_string())?;
+        }
+        Ok(())
+    };
+    let (bp, bn) = (&start.boundary.pos, &start.boundary.normals);
+    let walls = net.wall_grid(bp);
+    let (mut x, mut v) = (start.pos.clone(), start.vel.clone());
+    write_frame(&mut records, 0, &x, &v)?;
+    let t0 = Instant::now();
+    let mut failure = None;
+    let mut done = 0;
+    for k in 1..=frames {
+        if let Some(scene) = &start.scene {
+            let (ex, ev) = scene.emitted_at(k as u32);
+            x.extend(ex);
+            v.extend(ev);
+        }
+        let o = net.step(&x, &v, bp, bn, &walls);
+        if let Some(i) = o
+            .pos
+            .iter()
+            .chain(&o.vel)
+            .position(|p| !p.iter().all(|c| c.is_finite()))
+        {
+            failure = Some(format!(
+                "frame {k}: particle {} has a non-finite position or velocity",
+                i % x.len().max(1)
+            ));
+            break;
+        }
+        x = o.pos;
+        v = o.vel;
+        write_frame(&mut records, k, &x, &v)?;
+        done = k;
+        bar.inc(1);
+    }
+    let files = match records {
+        Some(w) => w.finish().map_err(anyhow::Error::msg)?,
+        None => Vec::new(),
+    };
+    let run_s = t0.elapsed().as_secs_f64();
+    Ok(json!({
+        "solver": "cconv", "scene_id": start.scene_id, "fluid_particles": x.len(), "frames": done,
+        "run_s": run_s, "seconds_per_frame": run_s / done.max(1) as f64, "ms_per_frame": 1e3 * run_s / done.max(1) as f64,
+        "files": files, "error": failure,
+    }))
+}
+
 pub fn run(a: Args) -> Result<()> {
     let formats = parse_formats(&a.format)?;
+    if a.solver == SolverKind::Cconv {
+        let net = super::eval::load_cconv(&a.model)?;
+        let start = load_start(
+            a.scene.as_deref(),
+            a.init.as_deref(),
+            &a.container,
+            a.scene_id.as_deref(),
+        )?;
+        create_dir(&a.out)?;
+        let bar = progress::bar(a.frames as u64, "cconv", a.json);
+        let summary = run_cconv(&start, &net, a.frames, &a.out, &formats, &bar)?;
+        bar.finish_and_clear();
+        let info = a.out.join(format!("{}.simulate.json", start.scene_id));
+        std::fs::write(&info, serde_json::to_string_pretty(&summary)? + "\n")
+            .with_context(|| format!("{}: cannot write", info.display()))?;
+        if let Some(f) = summary["error"].as_str() {
+            bail!(
+                "{f} ({} frames written to {})",
+                summary["frames"].as_u64().unwrap_or(0) + 1,
+                a.out.display()
+            );
+        }
+        if a.json {
+            print_json(&summary);
+        } else {
+            println!(
+                "cconv: {} particles, {} frames in {:.1} s = {:.1} ms/frame; wrote {}",
+                summary["fluid_particles"],
+                summary["frames"],
+                summary["run_s"].as_f64().unwrap_or(0.0),
+                summary["ms_per_frame"].as_f64().unwrap_or(0.0),
+                a.out.display()
+            );
+        }
+        return Ok(());
+    }
     if a.fps <= 0.0 || a.dt <= 0.0 {
         bail!("--fps and --dt must be positive");
     }

@@ -22,9 +22,40 @@ use rayon::prelude::*;
 /// the columns buffer (T × cells·Cin) stays in cache.
 pub const TILE: usize = 32;
 
+/// Runs `$body` compiled for the best instruction set this CPU has (AVX-512 or
+/// AVX2 on x86-64, chosen at run time), else for the baseline. The body is an
+/// `#[inline(always)]` call, so each variant is the same loops vectorised wider;
+/// there is no FMA contraction, so every variant gives bit-identical results.
+macro_rules! dispatch {
+    ($name:ident($($arg:ident: $ty:ty),*) => $body:ident) => {
+        fn $name($($arg: $ty),*) {
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx512f,avx512vl")]
+                unsafe fn wide512($($arg: $ty),*) { $body($($arg),*) }
+                #[target_feature(enable = "avx2")]
+                unsafe fn wide256($($arg: $ty),*) { $body($($arg),*) }
+                if std::arch::is_x86_feature_detected!("avx512f") && std::arch::is_x86_feature_detected!("avx512vl") {
+                    // SAFETY: the CPU reports AVX-512F/VL, the only features
+                    // `wide512` is compiled to use.
+                    return unsafe { wide512($($arg),*) };
+                }
+                if std::arch::is_x86_feature_detected!("avx2") {
+                    // SAFETY: the CPU reports AVX2, the only feature `wide256` uses.
+                    return unsafe { wide256($($arg),*) };
+                }
+            }
+            $body($($arg),*)
+        }
+    };
+}
+
+dispatch!(gather_columns(geom: &ConvGeometry, feats: &[f32], cin: usize, q0: usize, q1: usize, cols: &mut [f32]) => gather_columns_body);
+dispatch!(scatter_rows(geom: &ConvGeometry, h: &[f32], cin: usize, q0: usize, q1: usize, df: &mut [f32]) => scatter_rows_body);
+
 /// Gathers `cols (rows q0..q1) = Σ c f_i` for one tile (overwrites `cols`).
-#[inline]
-fn gather_columns(
+#[inline(always)]
+fn gather_columns_body(
     geom: &ConvGeometry,
     feats: &[f32],
     cin: usize,
@@ -52,6 +83,36 @@ fn gather_columns(
     }
 }
 
+/// Scatters `df_i += Σ_j c_j H[q][cell_j]` for the rows q0..q1 of a tile, H being
+/// `G · Kᵀ` (rows × cells·cin).
+#[inline(always)]
+fn scatter_rows_body(
+    geom: &ConvGeometry,
+    h: &[f32],
+    cin: usize,
+    q0: usize,
+    q1: usize,
+    df: &mut [f32],
+) {
+    let nb = &geom.neighbors;
+    let width = geom.cells * cin;
+    for q in q0..q1 {
+        let hq = &h[(q - q0) * width..(q - q0 + 1) * width];
+        for s in nb.row_splits[q]..nb.row_splits[q + 1] {
+            let dst = &mut df[nb.indices[s] as usize * cin..][..cin];
+            let cells = &geom.corner_cells[s];
+            let coef = &geom.corner_coef[s];
+            for j in 0..8 {
+                let c = coef[j];
+                let src = &hq[cells[j] as usize * cin..][..cin];
+                for (d, x) in dst.iter_mut().zip(src) {
+                    *d += c * x;
+                }
+            }
+        }
+    }
+}
+
 /// Forward pass: `out (n_out × cout) = conv(feats (n_in × cin))` with `kernel`
 /// (cells·cin × cout) and `bias` (cout).
 pub fn conv_forward(
@@ -72,6 +133,9 @@ pub fn conv_forward(
     );
     assert_eq!(bias.len(), cout, "bias must have cout entries");
     assert_eq!(out.len(), n_out * cout, "output must be n_out × cout");
+    if 4 * cout <= cin {
+        return conv_forward_transform_first(geom, feats, cin, kernel, bias, cout, out);
+    }
     let width = geom.cells * cin;
     out.par_chunks_mut(TILE * cout).enumerate().for_each_init(
         || vec![0f32; TILE * width],
@@ -85,6 +149,55 @@ pub fn conv_forward(
             matmul(q1 - q0, cout, width, cols, kernel, out_tile, true);
         },
     );
+}
+
+/// Forward pass for narrow outputs (cout ≪ cin, e.g. the 64 → 3 last layer):
+/// first `P = F · K'` with K' the kernel as cin × (cells·cout), then
+/// `y_q = b + Σ c_j P[i][cell_j]` gathers only cout values per corner. Same sum,
+/// other association: cheaper when the GEMM's n = cout would be tiny.
+fn conv_forward_transform_first(
+    geom: &ConvGeometry,
+    feats: &[f32],
+    cin: usize,
+    kernel: &[f32],
+    bias: &[f32],
+    cout: usize,
+    out: &mut [f32],
+) {
+    let (cells, n_in) = (geom.cells, geom.n_in);
+    let wide = cells * cout;
+    // K'[ci][cell·cout + co] = K[(cell·cin + ci)·cout + co]
+    let mut kt = vec![0f32; cin * wide];
+    for cell in 0..cells {
+        for ci in 0..cin {
+            kt[ci * wide + cell * cout..][..cout]
+                .copy_from_slice(&kernel[(cell * cin + ci) * cout..][..cout]);
+        }
+    }
+    let mut p = vec![0f32; n_in * wide];
+    const ROWS: usize = 256;
+    p.par_chunks_mut(ROWS * wide)
+        .zip(feats.par_chunks(ROWS * cin))
+        .for_each(|(pc, fc)| {
+            matmul(fc.len() / cin, wide, cin, fc, &kt, pc, false);
+        });
+    let nb = &geom.neighbors;
+    out.par_chunks_mut(cout)
+        .enumerate()
+        .with_min_len(64)
+        .for_each(|(q, y)| {
+            y.copy_from_slice(bias);
+            for s in nb.row_splits[q]..nb.row_splits[q + 1] {
+                let pi = &p[nb.indices[s] as usize * wide..][..wide];
+                for j in 0..8 {
+                    let c = geom.corner_coef[s][j];
+                    let src = &pi[geom.corner_cells[s][j] as usize * cout..][..cout];
+                    for (d, x) in y.iter_mut().zip(src) {
+                        *d += c * x;
+                    }
+                }
+            }
+        });
 }
 
 /// Gradients of a convolution.
@@ -120,7 +233,6 @@ pub fn conv_backward(
     assert_eq!(feats.len(), n_in * cin, "features must be n_in × cin");
     let width = geom.cells * cin;
     let n_tiles = n_out.div_ceil(TILE);
-    let nb = &geom.neighbors;
     // Each task folds whole tiles into its own dK and df; the partial sums are
     // added at the end, so no two tasks ever write the same place.
     let identity = || {
@@ -151,21 +263,7 @@ pub fn conv_backward(
                 sgemm(
                     rows, width, cout, g, cout, 1, kernel, 1, cout, &mut buf, width, 1, false,
                 );
-                for q in q0..q1 {
-                    let h = &buf[(q - q0) * width..(q - q0 + 1) * width];
-                    for s in nb.row_splits[q]..nb.row_splits[q + 1] {
-                        let dst = &mut df[nb.indices[s] as usize * cin..][..cin];
-                        let cells = &geom.corner_cells[s];
-                        let coef = &geom.corner_coef[s];
-                        for j in 0..8 {
-                            let c = coef[j];
-                            let src = &h[cells[j] as usize * cin..][..cin];
-                            for (d, x) in dst.iter_mut().zip(src) {
-                                *d += c * x;
-                            }
-                        }
-                    }
-                }
+                scatter_rows(geom, &buf, cin, q0, q1, &mut df);
             }
             (buf, dk, df)
         })
