@@ -421,7 +421,7 @@ fn check_reference_eval_and_cconv_rollout() {
     )
     .unwrap();
     let model =
-        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/cconv-dlf.safetensors");
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/cconv-dlf.safetensors");
     let e: serde_json::Value = serde_json::from_str(&ok(&micelle(&[
         "eval",
         "--model",
