@@ -8,6 +8,7 @@
 //! - [`tensors`]: safetensors reading and writing.
 //! - [`reference`]: checks against Open3D's golden vectors.
 //! - [`eval`]: n+1, n+2 and whole-sequence errors on ground-truth scenes.
+//! - [`train`]: backward pass, the 2-step loss, Adam.
 //!
 //! No cargo features.
 
@@ -19,3 +20,4 @@ pub mod gemm;
 pub mod net;
 pub mod reference;
 pub mod tensors;
+pub mod train;

@@ -94,7 +94,7 @@ pub struct CConvNet {
 }
 
 /// Everything a network step computes, kept for checks and for training.
-#[derive(Clone, Debug, Default, PartialEq)]
+#[derive(Clone, Debug, Default)]
 pub struct StepTrace {
     /// x* = x + dt (v + v*)/2.
     pub pos_pred: Vec<[f32; 3]>,
@@ -119,6 +119,10 @@ pub struct StepTrace {
     /// Wall-clock seconds of the stages: neighbour search + geometry, convs,
     /// dense layers and the rest.
     pub seconds: StageSeconds,
+    /// Geometry of the fluid → fluid convs at x* (kept for the backward pass).
+    pub fluid_geometry: ConvGeometry,
+    /// Geometry of the walls → fluid conv at x*.
+    pub wall_geometry: ConvGeometry,
 }
 
 /// Where a step's time goes.
@@ -135,7 +139,7 @@ pub struct StageSeconds {
 }
 
 /// Output of one step.
-#[derive(Clone, Debug, Default, PartialEq)]
+#[derive(Clone, Debug, Default)]
 pub struct StepOutput {
     /// x^{n+1} = x* + Δx.
     pub pos: Vec<[f32; 3]>,
@@ -353,6 +357,8 @@ impl CConvNet {
                 h,
                 pos_correction,
                 seconds: sec,
+                fluid_geometry: fluid_geom,
+                wall_geometry: wall_geom,
             },
         }
     }

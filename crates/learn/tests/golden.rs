@@ -275,3 +275,29 @@ fn timing_stages_probe() {
         cols.clear();
     }
 }
+
+#[test]
+fn two_step_loss_and_every_parameter_gradient() {
+    use micelle_learn::train::{Sample, two_step_loss};
+    let z = read_npz(&fixture("loss_grad_two_step.npz"));
+    let m = read_npz(&fixture("model_step_box_scene.npz"));
+    let net = CConvNet::from_tensors(&TensorFile::read(&model("cconv-dlf.safetensors")).unwrap(), "").unwrap();
+    let sample = Sample {
+        pos0: m["pos0"].vec3(),
+        vel0: m["vel0"].vec3(),
+        pos1: z["gt_pos1"].vec3(),
+        pos2: z["gt_pos2"].vec3(),
+        box_pos: m["box"].vec3(),
+        box_normals: m["box_normals"].vec3(),
+    };
+    let mut grad = net.zeros_like();
+    let loss = two_step_loss(&net, &sample, 1.0, &mut grad);
+    approx::assert_relative_eq!(loss, z["total_loss"].data[0], max_relative = 1e-5);
+    for (name, shape, g) in grad.named_params() {
+        let want = &z[&format!("grad/{name}")];
+        assert_eq!(want.shape, shape, "{name}");
+        let e = max_rel(g, &want.data);
+        eprintln!("grad {name}: max rel {e:.2e}");
+        assert!(e < 1e-4, "grad {name}: {e:e}");
+    }
+}

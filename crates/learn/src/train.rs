@@ -1,0 +1,293 @@
+//! Training of the CConv network (CCONV_SPEC §3): the 2-step unrolled loss with
+//! gradients through the first step's output, the backward pass of a network
+//! step written out layer by layer, and Adam.
+//!
+//! Forward (per step, §1.3) and the lines the backward pass inverts:
+//!
+//! ```text
+//! h0 = [conv_obs(n_B) | conv0(f) | dense0(f)],  f = [1, v*]
+//! h1 = conv1(relu h0) + dense1(relu h0)
+//! h2 = conv2(relu h1) + dense2(relu h1) + h1
+//! h3 = conv3(relu h2) + dense3(relu h2)
+//! x_out = x* + h3 / 128
+//! ```
+//!
+//! Positions inside the convolutions get no gradient (Open3D's op, §2.7); the
+//! explicit paths do: step 2 starts from x1 with v1 = (x1 - x0)/dt, so
+//! x*2 = 2 x1 - x0 + dt² g / 2 and v*2 = (x1 - x0)/dt + dt g.
+
+use crate::cconv::op::conv_backward;
+use crate::gemm::sgemm;
+use crate::net::{CConvNet, ConvLayer, DenseLayer, StepOutput};
+use micelle_core::neighbors::PointGrid;
+use rayon::prelude::*;
+
+impl ConvLayer {
+    fn zeros_like(&self) -> ConvLayer {
+        ConvLayer { kernel: vec![0.0; self.kernel.len()], bias: vec![0.0; self.bias.len()], cin: self.cin, cout: self.cout }
+    }
+}
+
+impl DenseLayer {
+    fn zeros_like(&self) -> DenseLayer {
+        DenseLayer { weight: vec![0.0; self.weight.len()], bias: vec![0.0; self.bias.len()], cin: self.cin, cout: self.cout }
+    }
+
+    /// Backward of `y = x Wᵀ + b` for upstream `dy` (n × cout): accumulates dW, db
+    /// into `grad` and returns dx (n × cin).
+    fn backward(&self, x: &[f32], dy: &[f32], grad: &mut DenseLayer) -> Vec<f32> {
+        let n = x.len() / self.cin;
+        // dW (cout × cin) += dyᵀ · x
+        sgemm(self.cout, self.cin, n, dy, 1, self.cout, x, self.cin, 1, &mut grad.weight, self.cin, 1, true);
+        for row in dy.chunks_exact(self.cout) {
+            for (b, g) in grad.bias.iter_mut().zip(row) {
+                *b += g;
+            }
+        }
+        // dx (n × cin) = dy · W
+        let mut dx = vec![0f32; n * self.cin];
+        const ROWS: usize = 256;
+        dx.par_chunks_mut(ROWS * self.cin).zip(dy.par_chunks(ROWS * self.cout)).for_each(|(o, d)| {
+            sgemm(d.len() / self.cout, self.cin, self.cout, d, self.cout, 1, &self.weight, self.cin, 1, o, self.cin, 1, false);
+        });
+        dx
+    }
+}
+
+impl CConvNet {
+    /// A network of the same shape with every parameter 0 (a gradient buffer).
+    pub fn zeros_like(&self) -> CConvNet {
+        CConvNet {
+            conv0_fluid: self.conv0_fluid.zeros_like(),
+            conv0_obstacle: self.conv0_obstacle.zeros_like(),
+            dense0_fluid: self.dense0_fluid.zeros_like(),
+            convs: [self.convs[0].zeros_like(), self.convs[1].zeros_like(), self.convs[2].zeros_like()],
+            denses: [self.denses[0].zeros_like(), self.denses[1].zeros_like(), self.denses[2].zeros_like()],
+            ..self.clone()
+        }
+    }
+
+    /// Every parameter tensor with its PyTorch name, in a fixed order.
+    pub fn named_params(&self) -> Vec<(String, Vec<usize>, &[f32])> {
+        fn conv<'a>(name: &str, l: &'a ConvLayer, out: &mut Vec<(String, Vec<usize>, &'a [f32])>) {
+            out.push((format!("{name}.kernel"), vec![4, 4, 4, l.cin, l.cout], &l.kernel[..]));
+            out.push((format!("{name}.bias"), vec![l.cout], &l.bias[..]));
+        }
+        let mut out: Vec<(String, Vec<usize>, &[f32])> = Vec::new();
+        conv("conv0_fluid", &self.conv0_fluid, &mut out);
+        conv("conv0_obstacle", &self.conv0_obstacle, &mut out);
+        out.push(("dense0_fluid.weight".into(), vec![32, 4], &self.dense0_fluid.weight[..]));
+        out.push(("dense0_fluid.bias".into(), vec![32], &self.dense0_fluid.bias[..]));
+        for k in 0..3 {
+            conv(&format!("conv{}", k + 1), &self.convs[k], &mut out);
+            let d = &self.denses[k];
+            out.push((format!("dense{}.weight", k + 1), vec![d.cout, d.cin], &d.weight[..]));
+            out.push((format!("dense{}.bias", k + 1), vec![d.cout], &d.bias[..]));
+        }
+        out
+    }
+
+    /// Mutable views of every parameter tensor, in [`CConvNet::named_params`] order.
+    pub fn params_mut(&mut self) -> Vec<&mut [f32]> {
+        let mut out: Vec<&mut [f32]> = vec![&mut self.conv0_fluid.kernel, &mut self.conv0_fluid.bias, &mut self.conv0_obstacle.kernel, &mut self.conv0_obstacle.bias, &mut self.dense0_fluid.weight, &mut self.dense0_fluid.bias];
+        for (c, d) in self.convs.iter_mut().zip(self.denses.iter_mut()) {
+            out.push(&mut c.kernel);
+            out.push(&mut c.bias);
+            out.push(&mut d.weight);
+            out.push(&mut d.bias);
+        }
+        out
+    }
+
+    /// Backward pass of one step: given dL/dx_out (n × 3) accumulates the
+    /// parameter gradients into `grad` and returns dL/dv* (n × 3) — the gradient
+    /// wrt the velocity features. (dL/dx* equals dL/dx_out.)
+    pub fn step_backward(&self, out: &StepOutput, box_normals: &[[f32; 3]], g_out: &[[f32; 3]], grad: &mut CConvNet) -> Vec<[f32; 3]> {
+        let t = &out.trace;
+        let n = g_out.len();
+        let relu = |x: &[f32]| x.iter().map(|v| v.max(0.0)).collect::<Vec<f32>>();
+        let mask = |d: &mut [f32], h: &[f32]| d.iter_mut().zip(h).for_each(|(g, h)| if *h <= 0.0 { *g = 0.0 });
+        // x_out = x* + h3/128  →  dh3 = dx_out / 128
+        let mut dh: Vec<f32> = g_out.iter().flat_map(|g| g.map(|c| c / 128.0)).collect();
+        let mut d_prev = Vec::new();
+        for k in (0..3).rev() {
+            // h_{k+1} = conv(relu h_k) + dense(relu h_k) [+ h_k]
+            let a = relu(&t.h[k]);
+            let (c, d) = (&self.convs[k], &self.denses[k]);
+            let gc = conv_backward(&t.fluid_geometry, &a, c.cin, &c.kernel, c.cout, &dh, true);
+            add(&mut grad.convs[k].kernel, &gc.kernel);
+            add(&mut grad.convs[k].bias, &gc.bias);
+            let mut da = d.backward(&a, &dh, &mut grad.denses[k]);
+            add(&mut da, &gc.feats);
+            mask(&mut da, &t.h[k]);
+            if c.cout == c.cin {
+                add(&mut da, &dh);
+            }
+            d_prev = da;
+            if k > 0 {
+                dh = std::mem::take(&mut d_prev);
+            }
+        }
+        // d_prev is dL/dh0 (n × 96) = [d c_obs | d c_fl | d d_fl]
+        let dh0 = d_prev;
+        let split = |lo: usize| -> Vec<f32> { dh0.chunks_exact(96).flat_map(|r| r[lo..lo + 32].iter().copied()).collect() };
+        let (d_obs, d_cfl, d_dfl) = (split(0), split(32), split(64));
+        let normals: Vec<f32> = box_normals.iter().flatten().copied().collect();
+        let go = conv_backward(&t.wall_geometry, &normals, 3, &self.conv0_obstacle.kernel, 32, &d_obs, false);
+        add(&mut grad.conv0_obstacle.kernel, &go.kernel);
+        add(&mut grad.conv0_obstacle.bias, &go.bias);
+        let gf = conv_backward(&t.fluid_geometry, &t.fluid_feats, 4, &self.conv0_fluid.kernel, 32, &d_cfl, true);
+        add(&mut grad.conv0_fluid.kernel, &gf.kernel);
+        add(&mut grad.conv0_fluid.bias, &gf.bias);
+        let mut df = self.dense0_fluid.backward(&t.fluid_feats, &d_dfl, &mut grad.dense0_fluid);
+        add(&mut df, &gf.feats);
+        (0..n).map(|i| [df[4 * i + 1], df[4 * i + 2], df[4 * i + 3]]).collect()
+    }
+}
+
+fn add(a: &mut [f32], b: &[f32]) {
+    for (x, y) in a.iter_mut().zip(b) {
+        *x += y;
+    }
+}
+
+/// Loss of one step (§3.3): `mean_i exp(-n_i/40) (|P_i - Q_i|² + 1e-9)^¼` and its
+/// gradient wrt P (scaled by `scale`).
+pub fn step_loss(pred: &[[f32; 3]], gt: &[[f32; 3]], counts: &[f32], scale: f64) -> (f64, Vec<[f32; 3]>) {
+    let n = pred.len().max(1) as f64;
+    let mut loss = 0.0;
+    let grad = pred
+        .iter()
+        .zip(gt)
+        .zip(counts)
+        .map(|((p, q), &c)| {
+            let d = [p[0] as f64 - q[0] as f64, p[1] as f64 - q[1] as f64, p[2] as f64 - q[2] as f64];
+            let d2 = d[0] * d[0] + d[1] * d[1] + d[2] * d[2] + 1e-9;
+            let w = (-(c as f64) / 40.0).exp();
+            loss += w * d2.powf(0.25);
+            // d/dP (d2)^(1/4) = ¼ d2^(-3/4) · 2 d
+            let s = scale * w / n * 0.5 * d2.powf(-0.75);
+            d.map(|x| (s * x) as f32)
+        })
+        .collect();
+    (loss / n, grad)
+}
+
+/// One training sample: three consecutive ground-truth frames and the walls.
+#[derive(Clone, Debug, Default)]
+pub struct Sample {
+    /// Frame t positions and velocities.
+    pub pos0: Vec<[f32; 3]>,
+    /// Frame t velocities.
+    pub vel0: Vec<[f32; 3]>,
+    /// Frame t+1 positions.
+    pub pos1: Vec<[f32; 3]>,
+    /// Frame t+2 positions.
+    pub pos2: Vec<[f32; 3]>,
+    /// Wall particles.
+    pub box_pos: Vec<[f32; 3]>,
+    /// Wall normals.
+    pub box_normals: Vec<[f32; 3]>,
+}
+
+/// Forward + backward of the 2-step loss for one sample; the loss is
+/// `weight · 128 · (½ L1 + ½ L2)` (weight = 1/batch in DLF's training).
+/// Accumulates gradients into `grad` and returns the (weighted) loss.
+pub fn two_step_loss(net: &CConvNet, s: &Sample, weight: f64, grad: &mut CConvNet) -> f64 {
+    let walls = PointGrid::new(&s.box_pos, net.radius());
+    let o1 = net.step(&s.pos0, &s.vel0, &s.box_pos, &s.box_normals, &walls);
+    let o2 = net.step(&o1.pos, &o1.vel, &s.box_pos, &s.box_normals, &walls);
+    let scale = weight * 128.0 * 0.5;
+    let (l1, g1) = step_loss(&o1.pos, &s.pos1, &o1.trace.fluid_counts, scale);
+    let (l2, g2) = step_loss(&o2.pos, &s.pos2, &o2.trace.fluid_counts, scale);
+    // Step 2: dL/dx*2 = dL/dx2, and dL/dv*2 from the features.
+    let dv2 = net.step_backward(&o2, &s.box_normals, &g2, grad);
+    // x*2 = 2 x1 - x0 + c, v*2 = (x1 - x0)/dt + c  →  dL/dx1 += 2 g2 + dv2 / dt
+    let inv_dt = 1.0 / net.dt;
+    let g1_total: Vec<[f32; 3]> = g1.iter().zip(&g2).zip(&dv2).map(|((a, b), c)| std::array::from_fn(|k| a[k] + 2.0 * b[k] + inv_dt * c[k])).collect();
+    let _ = net.step_backward(&o1, &s.box_normals, &g1_total, grad);
+    scale * (l1 + l2)
+}
+
+/// Adam (Kingma & Ba 2015) with PyTorch's conventions: `eps` outside the square
+/// root, bias-corrected moments.
+#[derive(Clone, Debug)]
+pub struct Adam {
+    /// First moments, one buffer per parameter tensor.
+    pub m: Vec<Vec<f32>>,
+    /// Second moments.
+    pub v: Vec<Vec<f32>>,
+    /// Steps taken.
+    pub t: u64,
+    /// β1. Default 0.9.
+    pub beta1: f32,
+    /// β2. Default 0.999.
+    pub beta2: f32,
+    /// ε. DLF: 1e-6.
+    pub eps: f32,
+}
+
+impl Adam {
+    /// Zero moments for the parameters of `net`.
+    pub fn new(net: &CConvNet) -> Adam {
+        let sizes: Vec<usize> = net.named_params().iter().map(|p| p.2.len()).collect();
+        Adam { m: sizes.iter().map(|&n| vec![0.0; n]).collect(), v: sizes.iter().map(|&n| vec![0.0; n]).collect(), t: 0, beta1: 0.9, beta2: 0.999, eps: 1e-6 }
+    }
+
+    /// One update of `net` with gradient `grad` and learning rate `lr`.
+    pub fn step(&mut self, net: &mut CConvNet, grad: &CConvNet, lr: f32) {
+        self.t += 1;
+        let bc1 = 1.0 - (self.beta1 as f64).powi(self.t as i32);
+        let bc2 = 1.0 - (self.beta2 as f64).powi(self.t as i32);
+        let grads: Vec<Vec<f32>> = grad.named_params().iter().map(|p| p.2.to_vec()).collect();
+        let (b1, b2, eps) = (self.beta1, self.beta2, self.eps);
+        for (((p, g), m), v) in net.params_mut().into_iter().zip(&grads).zip(&mut self.m).zip(&mut self.v) {
+            for i in 0..p.len() {
+                m[i] = b1 * m[i] + (1.0 - b1) * g[i];
+                v[i] = b2 * v[i] + (1.0 - b2) * g[i] * g[i];
+                let mh = m[i] as f64 / bc1;
+                let vh = v[i] as f64 / bc2;
+                p[i] -= (lr as f64 * mh / (vh.sqrt() + eps as f64)) as f32;
+            }
+        }
+    }
+}
+
+/// DLF's piecewise-constant learning-rate factor (§3.4), with the milestones at
+/// 50 %, 60 %, …, 90 % of `total` iterations (25k…45k of 50k).
+pub fn lr_factor(iteration: u64, total: u64) -> f32 {
+    let frac = iteration as f64 / total.max(1) as f64;
+    let halvings = [0.5, 0.6, 0.7, 0.8, 0.9].iter().filter(|&&m| frac > m).count();
+    0.5f32.powi(halvings as i32)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn loss_gradient_matches_finite_differences() {
+        let pred = vec![[0.1f32, 0.2, 0.3], [0.0, -0.1, 0.05]];
+        let gt = vec![[0.11f32, 0.19, 0.3], [0.0, -0.1, 0.0501]];
+        let counts = vec![10.0, 30.0];
+        let (_, g) = step_loss(&pred, &gt, &counts, 1.0);
+        for i in 0..2 {
+            for k in 0..3 {
+                let mut p = pred.clone();
+                let e = 1e-4f32;
+                p[i][k] += e;
+                let (lp, _) = step_loss(&p, &gt, &counts, 1.0);
+                p[i][k] -= 2.0 * e;
+                let (lm, _) = step_loss(&p, &gt, &counts, 1.0);
+                approx::assert_relative_eq!(g[i][k] as f64, (lp - lm) / (2.0 * e as f64), max_relative = 2e-2);
+            }
+        }
+    }
+
+    #[test]
+    fn schedule_halves_like_dlf() {
+        assert_eq!(lr_factor(25_000, 50_000), 1.0);
+        assert_eq!(lr_factor(25_001, 50_000), 0.5);
+        assert_eq!(lr_factor(49_999, 50_000), 0.03125);
+    }
+}
