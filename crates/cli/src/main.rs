@@ -29,6 +29,8 @@ enum Command {
     Generate(commands::generate::Args),
     /// Roll out a scene with a solver (dfsph) and write its frames
     Simulate(commands::simulate::Args),
+    /// Train a learned simulator (cconv) on ground-truth records; checkpoints and resumes
+    Train(commands::train::Args),
     /// Evaluate a learned model on ground truth: n+1, n+2, whole-sequence errors, speed
     Eval(commands::eval::Args),
     /// Compare a rollout with a reference, frame by frame (distance, centre of mass, energy)
@@ -50,6 +52,7 @@ fn main() -> ExitCode {
         Command::Scene(a) => commands::scene::run(a),
         Command::Generate(a) => commands::generate::run(a),
         Command::Simulate(a) => commands::simulate::run(a),
+        Command::Train(a) => commands::train::run(a),
         Command::Eval(a) => commands::eval::run(a),
         Command::Compare(a) => commands::compare::run(a),
         Command::Export(a) => commands::export::run(a),

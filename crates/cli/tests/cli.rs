@@ -420,8 +420,7 @@ fn check_reference_eval_and_cconv_rollout() {
         data.join("sim_0001_00.msgpack.zst"),
     )
     .unwrap();
-    let model =
-        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/cconv-dlf.safetensors");
+    let model = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/cconv-dlf.safetensors");
     let e: serde_json::Value = serde_json::from_str(&ok(&micelle(&[
         "eval",
         "--model",

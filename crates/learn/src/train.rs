@@ -24,13 +24,23 @@ use rayon::prelude::*;
 
 impl ConvLayer {
     fn zeros_like(&self) -> ConvLayer {
-        ConvLayer { kernel: vec![0.0; self.kernel.len()], bias: vec![0.0; self.bias.len()], cin: self.cin, cout: self.cout }
+        ConvLayer {
+            kernel: vec![0.0; self.kernel.len()],
+            bias: vec![0.0; self.bias.len()],
+            cin: self.cin,
+            cout: self.cout,
+        }
     }
 }
 
 impl DenseLayer {
     fn zeros_like(&self) -> DenseLayer {
-        DenseLayer { weight: vec![0.0; self.weight.len()], bias: vec![0.0; self.bias.len()], cin: self.cin, cout: self.cout }
+        DenseLayer {
+            weight: vec![0.0; self.weight.len()],
+            bias: vec![0.0; self.bias.len()],
+            cin: self.cin,
+            cout: self.cout,
+        }
     }
 
     /// Backward of `y = x Wᵀ + b` for upstream `dy` (n × cout): accumulates dW, db
@@ -38,7 +48,21 @@ impl DenseLayer {
     fn backward(&self, x: &[f32], dy: &[f32], grad: &mut DenseLayer) -> Vec<f32> {
         let n = x.len() / self.cin;
         // dW (cout × cin) += dyᵀ · x
-        sgemm(self.cout, self.cin, n, dy, 1, self.cout, x, self.cin, 1, &mut grad.weight, self.cin, 1, true);
+        sgemm(
+            self.cout,
+            self.cin,
+            n,
+            dy,
+            1,
+            self.cout,
+            x,
+            self.cin,
+            1,
+            &mut grad.weight,
+            self.cin,
+            1,
+            true,
+        );
         for row in dy.chunks_exact(self.cout) {
             for (b, g) in grad.bias.iter_mut().zip(row) {
                 *b += g;
@@ -47,9 +71,25 @@ impl DenseLayer {
         // dx (n × cin) = dy · W
         let mut dx = vec![0f32; n * self.cin];
         const ROWS: usize = 256;
-        dx.par_chunks_mut(ROWS * self.cin).zip(dy.par_chunks(ROWS * self.cout)).for_each(|(o, d)| {
-            sgemm(d.len() / self.cout, self.cin, self.cout, d, self.cout, 1, &self.weight, self.cin, 1, o, self.cin, 1, false);
-        });
+        dx.par_chunks_mut(ROWS * self.cin)
+            .zip(dy.par_chunks(ROWS * self.cout))
+            .for_each(|(o, d)| {
+                sgemm(
+                    d.len() / self.cout,
+                    self.cin,
+                    self.cout,
+                    d,
+                    self.cout,
+                    1,
+                    &self.weight,
+                    self.cin,
+                    1,
+                    o,
+                    self.cin,
+                    1,
+                    false,
+                );
+            });
         dx
     }
 }
@@ -61,8 +101,16 @@ impl CConvNet {
             conv0_fluid: self.conv0_fluid.zeros_like(),
             conv0_obstacle: self.conv0_obstacle.zeros_like(),
             dense0_fluid: self.dense0_fluid.zeros_like(),
-            convs: [self.convs[0].zeros_like(), self.convs[1].zeros_like(), self.convs[2].zeros_like()],
-            denses: [self.denses[0].zeros_like(), self.denses[1].zeros_like(), self.denses[2].zeros_like()],
+            convs: [
+                self.convs[0].zeros_like(),
+                self.convs[1].zeros_like(),
+                self.convs[2].zeros_like(),
+            ],
+            denses: [
+                self.denses[0].zeros_like(),
+                self.denses[1].zeros_like(),
+                self.denses[2].zeros_like(),
+            ],
             ..self.clone()
         }
     }
@@ -70,18 +118,34 @@ impl CConvNet {
     /// Every parameter tensor with its PyTorch name, in a fixed order.
     pub fn named_params(&self) -> Vec<(String, Vec<usize>, &[f32])> {
         fn conv<'a>(name: &str, l: &'a ConvLayer, out: &mut Vec<(String, Vec<usize>, &'a [f32])>) {
-            out.push((format!("{name}.kernel"), vec![4, 4, 4, l.cin, l.cout], &l.kernel[..]));
+            out.push((
+                format!("{name}.kernel"),
+                vec![4, 4, 4, l.cin, l.cout],
+                &l.kernel[..],
+            ));
             out.push((format!("{name}.bias"), vec![l.cout], &l.bias[..]));
         }
         let mut out: Vec<(String, Vec<usize>, &[f32])> = Vec::new();
         conv("conv0_fluid", &self.conv0_fluid, &mut out);
         conv("conv0_obstacle", &self.conv0_obstacle, &mut out);
-        out.push(("dense0_fluid.weight".into(), vec![32, 4], &self.dense0_fluid.weight[..]));
-        out.push(("dense0_fluid.bias".into(), vec![32], &self.dense0_fluid.bias[..]));
+        out.push((
+            "dense0_fluid.weight".into(),
+            vec![32, 4],
+            &self.dense0_fluid.weight[..],
+        ));
+        out.push((
+            "dense0_fluid.bias".into(),
+            vec![32],
+            &self.dense0_fluid.bias[..],
+        ));
         for k in 0..3 {
             conv(&format!("conv{}", k + 1), &self.convs[k], &mut out);
             let d = &self.denses[k];
-            out.push((format!("dense{}.weight", k + 1), vec![d.cout, d.cin], &d.weight[..]));
+            out.push((
+                format!("dense{}.weight", k + 1),
+                vec![d.cout, d.cin],
+                &d.weight[..],
+            ));
             out.push((format!("dense{}.bias", k + 1), vec![d.cout], &d.bias[..]));
         }
         out
@@ -89,7 +153,14 @@ impl CConvNet {
 
     /// Mutable views of every parameter tensor, in [`CConvNet::named_params`] order.
     pub fn params_mut(&mut self) -> Vec<&mut [f32]> {
-        let mut out: Vec<&mut [f32]> = vec![&mut self.conv0_fluid.kernel, &mut self.conv0_fluid.bias, &mut self.conv0_obstacle.kernel, &mut self.conv0_obstacle.bias, &mut self.dense0_fluid.weight, &mut self.dense0_fluid.bias];
+        let mut out: Vec<&mut [f32]> = vec![
+            &mut self.conv0_fluid.kernel,
+            &mut self.conv0_fluid.bias,
+            &mut self.conv0_obstacle.kernel,
+            &mut self.conv0_obstacle.bias,
+            &mut self.dense0_fluid.weight,
+            &mut self.dense0_fluid.bias,
+        ];
         for (c, d) in self.convs.iter_mut().zip(self.denses.iter_mut()) {
             out.push(&mut c.kernel);
             out.push(&mut c.bias);
@@ -102,11 +173,23 @@ impl CConvNet {
     /// Backward pass of one step: given dL/dx_out (n × 3) accumulates the
     /// parameter gradients into `grad` and returns dL/dv* (n × 3) — the gradient
     /// wrt the velocity features. (dL/dx* equals dL/dx_out.)
-    pub fn step_backward(&self, out: &StepOutput, box_normals: &[[f32; 3]], g_out: &[[f32; 3]], grad: &mut CConvNet) -> Vec<[f32; 3]> {
+    pub fn step_backward(
+        &self,
+        out: &StepOutput,
+        box_normals: &[[f32; 3]],
+        g_out: &[[f32; 3]],
+        grad: &mut CConvNet,
+    ) -> Vec<[f32; 3]> {
         let t = &out.trace;
         let n = g_out.len();
         let relu = |x: &[f32]| x.iter().map(|v| v.max(0.0)).collect::<Vec<f32>>();
-        let mask = |d: &mut [f32], h: &[f32]| d.iter_mut().zip(h).for_each(|(g, h)| if *h <= 0.0 { *g = 0.0 });
+        let mask = |d: &mut [f32], h: &[f32]| {
+            d.iter_mut().zip(h).for_each(|(g, h)| {
+                if *h <= 0.0 {
+                    *g = 0.0
+                }
+            })
+        };
         // x_out = x* + h3/128  →  dh3 = dx_out / 128
         let mut dh: Vec<f32> = g_out.iter().flat_map(|g| g.map(|c| c / 128.0)).collect();
         let mut d_prev = Vec::new();
@@ -130,18 +213,42 @@ impl CConvNet {
         }
         // d_prev is dL/dh0 (n × 96) = [d c_obs | d c_fl | d d_fl]
         let dh0 = d_prev;
-        let split = |lo: usize| -> Vec<f32> { dh0.chunks_exact(96).flat_map(|r| r[lo..lo + 32].iter().copied()).collect() };
+        let split = |lo: usize| -> Vec<f32> {
+            dh0.chunks_exact(96)
+                .flat_map(|r| r[lo..lo + 32].iter().copied())
+                .collect()
+        };
         let (d_obs, d_cfl, d_dfl) = (split(0), split(32), split(64));
         let normals: Vec<f32> = box_normals.iter().flatten().copied().collect();
-        let go = conv_backward(&t.wall_geometry, &normals, 3, &self.conv0_obstacle.kernel, 32, &d_obs, false);
+        let go = conv_backward(
+            &t.wall_geometry,
+            &normals,
+            3,
+            &self.conv0_obstacle.kernel,
+            32,
+            &d_obs,
+            false,
+        );
         add(&mut grad.conv0_obstacle.kernel, &go.kernel);
         add(&mut grad.conv0_obstacle.bias, &go.bias);
-        let gf = conv_backward(&t.fluid_geometry, &t.fluid_feats, 4, &self.conv0_fluid.kernel, 32, &d_cfl, true);
+        let gf = conv_backward(
+            &t.fluid_geometry,
+            &t.fluid_feats,
+            4,
+            &self.conv0_fluid.kernel,
+            32,
+            &d_cfl,
+            true,
+        );
         add(&mut grad.conv0_fluid.kernel, &gf.kernel);
         add(&mut grad.conv0_fluid.bias, &gf.bias);
-        let mut df = self.dense0_fluid.backward(&t.fluid_feats, &d_dfl, &mut grad.dense0_fluid);
+        let mut df = self
+            .dense0_fluid
+            .backward(&t.fluid_feats, &d_dfl, &mut grad.dense0_fluid);
         add(&mut df, &gf.feats);
-        (0..n).map(|i| [df[4 * i + 1], df[4 * i + 2], df[4 * i + 3]]).collect()
+        (0..n)
+            .map(|i| [df[4 * i + 1], df[4 * i + 2], df[4 * i + 3]])
+            .collect()
     }
 }
 
@@ -153,7 +260,12 @@ fn add(a: &mut [f32], b: &[f32]) {
 
 /// Loss of one step (§3.3): `mean_i exp(-n_i/40) (|P_i - Q_i|² + 1e-9)^¼` and its
 /// gradient wrt P (scaled by `scale`).
-pub fn step_loss(pred: &[[f32; 3]], gt: &[[f32; 3]], counts: &[f32], scale: f64) -> (f64, Vec<[f32; 3]>) {
+pub fn step_loss(
+    pred: &[[f32; 3]],
+    gt: &[[f32; 3]],
+    counts: &[f32],
+    scale: f64,
+) -> (f64, Vec<[f32; 3]>) {
     let n = pred.len().max(1) as f64;
     let mut loss = 0.0;
     let grad = pred
@@ -161,7 +273,11 @@ pub fn step_loss(pred: &[[f32; 3]], gt: &[[f32; 3]], counts: &[f32], scale: f64)
         .zip(gt)
         .zip(counts)
         .map(|((p, q), &c)| {
-            let d = [p[0] as f64 - q[0] as f64, p[1] as f64 - q[1] as f64, p[2] as f64 - q[2] as f64];
+            let d = [
+                p[0] as f64 - q[0] as f64,
+                p[1] as f64 - q[1] as f64,
+                p[2] as f64 - q[2] as f64,
+            ];
             let d2 = d[0] * d[0] + d[1] * d[1] + d[2] * d[2] + 1e-9;
             let w = (-(c as f64) / 40.0).exp();
             loss += w * d2.powf(0.25);
@@ -204,7 +320,12 @@ pub fn two_step_loss(net: &CConvNet, s: &Sample, weight: f64, grad: &mut CConvNe
     let dv2 = net.step_backward(&o2, &s.box_normals, &g2, grad);
     // x*2 = 2 x1 - x0 + c, v*2 = (x1 - x0)/dt + c  →  dL/dx1 += 2 g2 + dv2 / dt
     let inv_dt = 1.0 / net.dt;
-    let g1_total: Vec<[f32; 3]> = g1.iter().zip(&g2).zip(&dv2).map(|((a, b), c)| std::array::from_fn(|k| a[k] + 2.0 * b[k] + inv_dt * c[k])).collect();
+    let g1_total: Vec<[f32; 3]> = g1
+        .iter()
+        .zip(&g2)
+        .zip(&dv2)
+        .map(|((a, b), c)| std::array::from_fn(|k| a[k] + 2.0 * b[k] + inv_dt * c[k]))
+        .collect();
     let _ = net.step_backward(&o1, &s.box_normals, &g1_total, grad);
     scale * (l1 + l2)
 }
@@ -231,7 +352,14 @@ impl Adam {
     /// Zero moments for the parameters of `net`.
     pub fn new(net: &CConvNet) -> Adam {
         let sizes: Vec<usize> = net.named_params().iter().map(|p| p.2.len()).collect();
-        Adam { m: sizes.iter().map(|&n| vec![0.0; n]).collect(), v: sizes.iter().map(|&n| vec![0.0; n]).collect(), t: 0, beta1: 0.9, beta2: 0.999, eps: 1e-6 }
+        Adam {
+            m: sizes.iter().map(|&n| vec![0.0; n]).collect(),
+            v: sizes.iter().map(|&n| vec![0.0; n]).collect(),
+            t: 0,
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-6,
+        }
     }
 
     /// One update of `net` with gradient `grad` and learning rate `lr`.
@@ -241,7 +369,13 @@ impl Adam {
         let bc2 = 1.0 - (self.beta2 as f64).powi(self.t as i32);
         let grads: Vec<Vec<f32>> = grad.named_params().iter().map(|p| p.2.to_vec()).collect();
         let (b1, b2, eps) = (self.beta1, self.beta2, self.eps);
-        for (((p, g), m), v) in net.params_mut().into_iter().zip(&grads).zip(&mut self.m).zip(&mut self.v) {
+        for (((p, g), m), v) in net
+            .params_mut()
+            .into_iter()
+            .zip(&grads)
+            .zip(&mut self.m)
+            .zip(&mut self.v)
+        {
             for i in 0..p.len() {
                 m[i] = b1 * m[i] + (1.0 - b1) * g[i];
                 v[i] = b2 * v[i] + (1.0 - b2) * g[i] * g[i];
@@ -257,7 +391,10 @@ impl Adam {
 /// 50 %, 60 %, …, 90 % of `total` iterations (25k…45k of 50k).
 pub fn lr_factor(iteration: u64, total: u64) -> f32 {
     let frac = iteration as f64 / total.max(1) as f64;
-    let halvings = [0.5, 0.6, 0.7, 0.8, 0.9].iter().filter(|&&m| frac > m).count();
+    let halvings = [0.5, 0.6, 0.7, 0.8, 0.9]
+        .iter()
+        .filter(|&&m| frac > m)
+        .count();
     0.5f32.powi(halvings as i32)
 }
 
@@ -279,7 +416,11 @@ mod tests {
                 let (lp, _) = step_loss(&p, &gt, &counts, 1.0);
                 p[i][k] -= 2.0 * e;
                 let (lm, _) = step_loss(&p, &gt, &counts, 1.0);
-                approx::assert_relative_eq!(g[i][k] as f64, (lp - lm) / (2.0 * e as f64), max_relative = 2e-2);
+                approx::assert_relative_eq!(
+                    g[i][k] as f64,
+                    (lp - lm) / (2.0 * e as f64),
+                    max_relative = 2e-2
+                );
             }
         }
     }
@@ -289,5 +430,216 @@ mod tests {
         assert_eq!(lr_factor(25_000, 50_000), 1.0);
         assert_eq!(lr_factor(25_001, 50_000), 0.5);
         assert_eq!(lr_factor(49_999, 50_000), 0.03125);
+    }
+}
+
+/// One ground-truth record file as training data: frames in order and its walls.
+#[derive(Clone, Debug, Default)]
+pub struct TrainFile {
+    /// Positions per frame.
+    pub pos: Vec<Vec<[f32; 3]>>,
+    /// Velocities per frame.
+    pub vel: Vec<Vec<[f32; 3]>>,
+    /// Wall particles.
+    pub box_pos: Vec<[f32; 3]>,
+    /// Wall normals.
+    pub box_normals: Vec<[f32; 3]>,
+}
+
+impl TrainFile {
+    /// Windows (t, t+1, t+2) inside this file.
+    pub fn windows(&self) -> usize {
+        self.pos.len().saturating_sub(2)
+    }
+}
+
+/// Settings of a training run. `Default` follows CCONV_SPEC §3 (batch 16,
+/// lr 1e-3, Adam ε 1e-6, halving schedule); the iteration count is the budget.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct TrainConfig {
+    /// Iterations (batches). DLF: 50,000.
+    pub iterations: u64,
+    /// Samples per batch. DLF: 16.
+    pub batch: usize,
+    /// Base learning rate. DLF: 1e-3.
+    pub lr: f32,
+    /// Seed of the sample draws and rotations.
+    pub seed: u64,
+    /// Rotate each sample about y by U[0, 2π) (DLF's 6k-box setting).
+    pub random_rotation: bool,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            iterations: 50_000,
+            batch: 16,
+            lr: 1e-3,
+            seed: 0,
+            random_rotation: true,
+        }
+    }
+}
+
+fn rotate_y(p: &[[f32; 3]], c: f32, s: f32) -> Vec<[f32; 3]> {
+    p.iter()
+        .map(|p| [c * p[0] - s * p[2], p[1], s * p[0] + c * p[2]])
+        .collect()
+}
+
+/// Draws sample `k` of iteration `it`: a uniformly random window of a uniformly
+/// random file (with replacement — DLF shuffles files and windows per pass; a
+/// draw per (seed, iteration, k) makes a resumed run continue the same stream).
+pub fn draw_sample(files: &[TrainFile], cfg: &TrainConfig, it: u64, k: usize) -> Sample {
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand_pcg::Pcg64::seed_from_u64(
+        cfg.seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ (it << 16) ^ k as u64,
+    );
+    let total: usize = files.iter().map(|f| f.windows()).sum();
+    let mut w = rng.random_range(0..total.max(1));
+    let f = files.iter().find(|f| {
+        if w < f.windows() {
+            true
+        } else {
+            w -= f.windows();
+            false
+        }
+    });
+    let f = f.expect("at least one window");
+    let (c, s) = if cfg.random_rotation {
+        let th = rng.random_range(0.0..std::f32::consts::TAU);
+        (th.cos(), th.sin())
+    } else {
+        (1.0, 0.0)
+    };
+    Sample {
+        pos0: rotate_y(&f.pos[w], c, s),
+        vel0: rotate_y(&f.vel[w], c, s),
+        pos1: rotate_y(&f.pos[w + 1], c, s),
+        pos2: rotate_y(&f.pos[w + 2], c, s),
+        box_pos: rotate_y(&f.box_pos, c, s),
+        box_normals: rotate_y(&f.box_normals, c, s),
+    }
+}
+
+/// A training run's state: weights, optimiser, completed iterations.
+#[derive(Clone, Debug)]
+pub struct TrainState {
+    /// Current weights.
+    pub net: CConvNet,
+    /// Optimiser state.
+    pub adam: Adam,
+    /// Completed iterations.
+    pub iteration: u64,
+}
+
+impl TrainState {
+    /// Starts from `net`.
+    pub fn new(net: CConvNet) -> TrainState {
+        let adam = Adam::new(&net);
+        TrainState {
+            net,
+            adam,
+            iteration: 0,
+        }
+    }
+
+    /// Runs one iteration (a batch) and returns its loss, DLF's
+    /// `128 · Σ_b (½ L1 + ½ L2) / B`.
+    pub fn iterate(&mut self, files: &[TrainFile], cfg: &TrainConfig) -> f64 {
+        let mut grad = self.net.zeros_like();
+        let mut loss = 0.0;
+        let weight = 1.0 / cfg.batch.max(1) as f64;
+        for k in 0..cfg.batch.max(1) {
+            let s = draw_sample(files, cfg, self.iteration, k);
+            loss += two_step_loss(&self.net, &s, weight, &mut grad);
+        }
+        let lr = cfg.lr * lr_factor(self.iteration, cfg.iterations);
+        self.adam.step(&mut self.net, &grad, lr);
+        self.iteration += 1;
+        loss
+    }
+
+    /// The state as named tensors: `<param>`, `adam.m.<param>`, `adam.v.<param>`.
+    pub fn tensors(&self, with_optimizer: bool) -> Vec<(String, Vec<usize>, Vec<f32>)> {
+        let mut out: Vec<(String, Vec<usize>, Vec<f32>)> = self
+            .net
+            .named_params()
+            .into_iter()
+            .map(|(n, s, d)| (n, s, d.to_vec()))
+            .collect();
+        if with_optimizer {
+            let shapes: Vec<(String, Vec<usize>)> = self
+                .net
+                .named_params()
+                .into_iter()
+                .map(|(n, s, _)| (n, s))
+                .collect();
+            for ((n, s), (m, v)) in shapes.iter().zip(self.adam.m.iter().zip(&self.adam.v)) {
+                out.push((format!("adam.m.{n}"), s.clone(), m.clone()));
+                out.push((format!("adam.v.{n}"), s.clone(), v.clone()));
+            }
+        }
+        out
+    }
+
+    /// Restores a state written by [`TrainState::tensors`] with optimizer moments
+    /// and the metadata keys `iteration` and `adam_t`.
+    pub fn from_checkpoint(file: &crate::tensors::TensorFile) -> Result<TrainState, String> {
+        let net = CConvNet::from_tensors(file, "")?;
+        let mut st = TrainState::new(net);
+        let names: Vec<String> = st.net.named_params().into_iter().map(|p| p.0).collect();
+        for (i, n) in names.iter().enumerate() {
+            st.adam.m[i] = file.any(&format!("adam.m.{n}"))?.data.clone();
+            st.adam.v[i] = file.any(&format!("adam.v.{n}"))?.data.clone();
+        }
+        let num = |k: &str| {
+            file.metadata
+                .get(k)
+                .and_then(|v| v.parse::<u64>().ok())
+                .ok_or_else(|| format!("checkpoint metadata lacks {k}"))
+        };
+        st.iteration = num("iteration")?;
+        st.adam.t = num("adam_t")?;
+        Ok(st)
+    }
+}
+
+impl CConvNet {
+    /// A freshly initialised network (CCONV_SPEC §1.4): conv kernels U(-0.05, 0.05),
+    /// dense weights Glorot-uniform, biases 0.
+    pub fn init(seed: u64) -> CConvNet {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(seed);
+        let mut conv = |cin: usize, cout: usize| ConvLayer {
+            kernel: (0..64 * cin * cout)
+                .map(|_| rng.random_range(-0.05..0.05))
+                .collect(),
+            bias: vec![0.0; cout],
+            cin,
+            cout,
+        };
+        let (c0f, c0o) = (conv(4, 32), conv(3, 32));
+        let convs = [conv(96, 64), conv(64, 64), conv(64, 3)];
+        let mut dense = |cin: usize, cout: usize| {
+            let a = (6.0 / (cin + cout) as f32).sqrt();
+            DenseLayer {
+                weight: (0..cin * cout).map(|_| rng.random_range(-a..a)).collect(),
+                bias: vec![0.0; cout],
+                cin,
+                cout,
+            }
+        };
+        CConvNet {
+            conv0_fluid: c0f,
+            conv0_obstacle: c0o,
+            dense0_fluid: dense(4, 32),
+            convs,
+            denses: [dense(96, 64), dense(64, 64), dense(64, 3)],
+            gravity: [0.0, -9.81, 0.0],
+            dt: 0.02,
+            extent: crate::cconv::geometry::DLF_EXTENT,
+            config: crate::cconv::geometry::ConvConfig::default(),
+        }
     }
 }

@@ -281,7 +281,11 @@ fn two_step_loss_and_every_parameter_gradient() {
     use micelle_learn::train::{Sample, two_step_loss};
     let z = read_npz(&fixture("loss_grad_two_step.npz"));
     let m = read_npz(&fixture("model_step_box_scene.npz"));
-    let net = CConvNet::from_tensors(&TensorFile::read(&model("cconv-dlf.safetensors")).unwrap(), "").unwrap();
+    let net = CConvNet::from_tensors(
+        &TensorFile::read(&model("cconv-dlf.safetensors")).unwrap(),
+        "",
+    )
+    .unwrap();
     let sample = Sample {
         pos0: m["pos0"].vec3(),
         vel0: m["vel0"].vec3(),

@@ -233,49 +233,57 @@ pub fn conv_backward(
     assert_eq!(feats.len(), n_in * cin, "features must be n_in × cin");
     let width = geom.cells * cin;
     let n_tiles = n_out.div_ceil(TILE);
-    // Each task folds whole tiles into its own dK and df; the partial sums are
-    // added at the end, so no two tasks ever write the same place.
-    let identity = || {
-        (
-            vec![0f32; TILE * width],
-            vec![0f32; width * cout],
-            if want_feats {
+    // A fixed number of chunks of consecutive tiles, each folded into its own dK
+    // and df, then added in chunk order: no two tasks write the same place, and
+    // the sums do not depend on thread scheduling (bit-identical runs, exact
+    // training resumes).
+    const CHUNKS: usize = 8;
+    let per_chunk = n_tiles.div_ceil(CHUNKS).max(1);
+    let partials: Vec<(Vec<f32>, Vec<f32>)> = (0..n_tiles.div_ceil(per_chunk))
+        .into_par_iter()
+        .map(|c| {
+            let mut buf = vec![0f32; TILE * width];
+            let mut dk = vec![0f32; width * cout];
+            let mut df = if want_feats {
                 vec![0f32; n_in * cin]
             } else {
                 Vec::new()
-            },
-        )
-    };
-    let (_, dk, df) = (0..n_tiles)
-        .into_par_iter()
-        .fold(identity, |(mut buf, mut dk, mut df), t| {
-            let q0 = t * TILE;
-            let q1 = (q0 + TILE).min(n_out);
-            let rows = q1 - q0;
-            let g = &grad_out[q0 * cout..q1 * cout];
-            // dK += colsᵀ · G   (the forward line was Y = cols · K)
-            gather_columns(geom, feats, cin, q0, q1, &mut buf);
-            sgemm(
-                width, cout, rows, &buf, 1, width, g, cout, 1, &mut dk, cout, 1, true,
-            );
-            if want_feats {
-                // H = G · Kᵀ (rows × cells·cin), then df_i += Σ_j c_j H[q][cell_j]
+            };
+            for t in c * per_chunk..((c + 1) * per_chunk).min(n_tiles) {
+                let q0 = t * TILE;
+                let q1 = (q0 + TILE).min(n_out);
+                let rows = q1 - q0;
+                let g = &grad_out[q0 * cout..q1 * cout];
+                // dK += colsᵀ · G   (the forward line was Y = cols · K)
+                gather_columns(geom, feats, cin, q0, q1, &mut buf);
                 sgemm(
-                    rows, width, cout, g, cout, 1, kernel, 1, cout, &mut buf, width, 1, false,
+                    width, cout, rows, &buf, 1, width, g, cout, 1, &mut dk, cout, 1, true,
                 );
-                scatter_rows(geom, &buf, cin, q0, q1, &mut df);
+                if want_feats {
+                    // H = G · Kᵀ (rows × cells·cin), then df_i += Σ_j c_j H[q][cell_j]
+                    sgemm(
+                        rows, width, cout, g, cout, 1, kernel, 1, cout, &mut buf, width, 1, false,
+                    );
+                    scatter_rows(geom, &buf, cin, q0, q1, &mut df);
+                }
             }
-            (buf, dk, df)
+            (dk, df)
         })
-        .reduce(identity, |mut a, b| {
-            for (x, y) in a.1.iter_mut().zip(&b.1) {
-                *x += y;
-            }
-            for (x, y) in a.2.iter_mut().zip(&b.2) {
-                *x += y;
-            }
-            a
-        });
+        .collect();
+    let mut dk = vec![0f32; width * cout];
+    let mut df = if want_feats {
+        vec![0f32; n_in * cin]
+    } else {
+        Vec::new()
+    };
+    for (pk, pf) in &partials {
+        for (x, y) in dk.iter_mut().zip(pk) {
+            *x += y;
+        }
+        for (x, y) in df.iter_mut().zip(pf) {
+            *x += y;
+        }
+    }
     let mut bias = vec![0f32; cout];
     for row in grad_out.chunks_exact(cout) {
         for (b, g) in bias.iter_mut().zip(row) {
