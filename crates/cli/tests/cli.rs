@@ -467,3 +467,98 @@ fn check_reference_eval_and_cconv_rollout() {
         &["bad.safetensors"],
     );
 }
+
+#[test]
+fn train_checkpoints_and_resumes_exactly() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    std::fs::create_dir(&data).unwrap();
+    std::fs::copy(
+        fixture("sim_0001_00_first3.msgpack.zst"),
+        data.join("sim_0001_00.msgpack.zst"),
+    )
+    .unwrap();
+    let model = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/cconv-dlf.safetensors");
+    let run = |out: &Path, extra: &[&str]| {
+        let mut args = vec![
+            "train",
+            "--arch",
+            "cconv",
+            "--data",
+            data.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--iterations",
+            "4",
+            "--batch",
+            "1",
+            "--checkpoint-every",
+            "2",
+            "--init",
+            model.to_str().unwrap(),
+            "--json",
+        ];
+        args.extend_from_slice(extra);
+        ok(&micelle(&args))
+    };
+    let a = dir.path().join("a.safetensors");
+    let b = dir.path().join("b.safetensors");
+    run(&a, &[]);
+    let stopped: serde_json::Value =
+        serde_json::from_str(&run(&b, &["--stop-after", "2"])).unwrap();
+    assert_eq!(stopped["iteration"], 2);
+    // Without --resume an existing checkpoint is refused, not overwritten.
+    let mut args = vec![
+        "train",
+        "--data",
+        data.to_str().unwrap(),
+        "--out",
+        b.to_str().unwrap(),
+        "--iterations",
+        "4",
+        "--batch",
+        "1",
+    ];
+    args.extend_from_slice(&["--checkpoint-every", "2"]);
+    fails_with(&micelle(&args), &["b.ckpt.safetensors", "--resume"]);
+    run(&b, &["--resume"]);
+    let weights = |p: &Path| {
+        let f = micelle_learn::tensors::TensorFile::read(p).unwrap();
+        f.tensors
+            .into_iter()
+            .map(|(k, t)| (k, t.data))
+            .collect::<Vec<_>>()
+    };
+    assert_eq!(
+        weights(&a),
+        weights(&b),
+        "resumed training differs from the uninterrupted run"
+    );
+    let loss = |p: &Path| {
+        std::fs::read_to_string(p)
+            .unwrap()
+            .lines()
+            .map(|l| l.split(',').take(2).collect::<Vec<_>>().join(","))
+            .collect::<Vec<_>>()
+    };
+    assert_eq!(
+        loss(&dir.path().join("a.loss.csv")),
+        loss(&dir.path().join("b.loss.csv"))
+    );
+    assert!(dir.path().join("a.loss.png").is_file());
+    // The model records its recipe and loads for evaluation.
+    let f = micelle_learn::tensors::TensorFile::read(&a).unwrap();
+    assert_eq!(f.metadata["arch"], "cconv");
+    let recipe: serde_json::Value = serde_json::from_str(&f.metadata["recipe"]).unwrap();
+    assert_eq!(
+        (recipe["iterations"].as_u64(), recipe["batch"].as_u64()),
+        (Some(4), Some(1))
+    );
+    ok(&micelle(&[
+        "eval",
+        "--model",
+        a.to_str().unwrap(),
+        "--data",
+        data.to_str().unwrap(),
+    ]));
+}
