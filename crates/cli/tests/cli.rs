@@ -180,6 +180,8 @@ fn bench_prints_json_rows() {
         "5",
         "--cconv-sizes",
         "300",
+        "--train-batch",
+        "1",
         "--json",
     ]));
     let v: serde_json::Value = serde_json::from_str(&json).unwrap();

@@ -33,6 +33,9 @@ pub struct Args {
     /// CConv model
     #[arg(long, default_value = "models/cconv-dlf.safetensors")]
     model: std::path::PathBuf,
+    /// Batch of the training-throughput row (6K-particle samples; 0 for none)
+    #[arg(long, default_value_t = 16)]
+    train_batch: usize,
     /// Print one JSON object instead of the table
     #[arg(long)]
     json: bool,
@@ -347,12 +350,40 @@ pub fn run(a: Args) -> Result<()> {
             solver_rows.push(row);
         }
     }
+    let mut training = None;
+    if a.train_batch > 0 {
+        let net = super::eval::load_cconv(&a.model)?;
+        let (pos, _) = fluid(6000);
+        let normals = {
+            let mut rng = rand_pcg::Pcg64::seed_from_u64(0);
+            sampling::sample_surface_poisson(&container, count, PoissonDiskParams::default(), &mut rng).normals
+        };
+        // Three frames of a falling block: the loss value does not matter here.
+        let shift = |dy: f32| pos.iter().map(|p| [p[0], p[1] - dy, p[2]]).collect::<Vec<_>>();
+        let file = micelle_learn::train::TrainFile { pos: vec![pos.clone(), shift(0.002), shift(0.008)], vel: vec![vec![[0.0, -0.1, 0.0]; pos.len()]; 3], box_pos: walls.clone(), box_normals: normals };
+        let cfg = micelle_learn::train::TrainConfig { iterations: 1000, batch: a.train_batch, ..Default::default() };
+        let mut st = micelle_learn::train::TrainState::new(net);
+        let t = Instant::now();
+        st.iterate(std::slice::from_ref(&file), &cfg);
+        let secs = t.elapsed().as_secs_f64();
+        let per_hour = 3600.0 / secs;
+        if !a.json {
+            println!();
+            println!(
+                "training: {secs:.2} s per iteration of batch {} (6K particles, 2-step unroll, forward + backward + Adam) = {per_hour:.0} iterations/hour = {:.2} % of the paper's 50,000",
+                a.train_batch,
+                100.0 * per_hour / 50_000.0
+            );
+        }
+        training = Some(json!({ "batch": a.train_batch, "particles": pos.len(), "seconds_per_iteration": secs, "iterations_per_hour": per_hour }));
+    }
     if a.json {
         print_json(&json!({
             "threads": threads,
             "rows": solver_rows,
             "neighbor_search": rows,
             "gemm_peak_gflops": peak,
+            "training": training,
         }));
     } else {
         println!("(micelle rows come with the Micelle network)");
