@@ -356,12 +356,31 @@ pub fn run(a: Args) -> Result<()> {
         let (pos, _) = fluid(6000);
         let normals = {
             let mut rng = rand_pcg::Pcg64::seed_from_u64(0);
-            sampling::sample_surface_poisson(&container, count, PoissonDiskParams::default(), &mut rng).normals
+            sampling::sample_surface_poisson(
+                &container,
+                count,
+                PoissonDiskParams::default(),
+                &mut rng,
+            )
+            .normals
         };
         // Three frames of a falling block: the loss value does not matter here.
-        let shift = |dy: f32| pos.iter().map(|p| [p[0], p[1] - dy, p[2]]).collect::<Vec<_>>();
-        let file = micelle_learn::train::TrainFile { pos: vec![pos.clone(), shift(0.002), shift(0.008)], vel: vec![vec![[0.0, -0.1, 0.0]; pos.len()]; 3], box_pos: walls.clone(), box_normals: normals };
-        let cfg = micelle_learn::train::TrainConfig { iterations: 1000, batch: a.train_batch, ..Default::default() };
+        let shift = |dy: f32| {
+            pos.iter()
+                .map(|p| [p[0], p[1] - dy, p[2]])
+                .collect::<Vec<_>>()
+        };
+        let file = micelle_learn::train::TrainFile {
+            pos: vec![pos.clone(), shift(0.002), shift(0.008)],
+            vel: vec![vec![[0.0, -0.1, 0.0]; pos.len()]; 3],
+            box_pos: walls.clone(),
+            box_normals: normals,
+        };
+        let cfg = micelle_learn::train::TrainConfig {
+            iterations: 1000,
+            batch: a.train_batch,
+            ..Default::default()
+        };
         let mut st = micelle_learn::train::TrainState::new(net);
         let t = Instant::now();
         st.iterate(std::slice::from_ref(&file), &cfg);
@@ -375,7 +394,9 @@ pub fn run(a: Args) -> Result<()> {
                 100.0 * per_hour / 50_000.0
             );
         }
-        training = Some(json!({ "batch": a.train_batch, "particles": pos.len(), "seconds_per_iteration": secs, "iterations_per_hour": per_hour }));
+        training = Some(
+            json!({ "batch": a.train_batch, "particles": pos.len(), "seconds_per_iteration": secs, "iterations_per_hour": per_hour }),
+        );
     }
     if a.json {
         print_json(&json!({

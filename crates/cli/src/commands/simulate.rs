@@ -176,6 +176,62 @@ pub fn load_start(
     })
 }
 
+/// Where a rollout's frames go: DLF records (written file by file) and/or one
+/// export file per frame.
+pub struct FrameSink {
+    records: Option<RecordWriter>,
+    frames: Vec<ExportFormat>,
+    out: PathBuf,
+}
+
+impl FrameSink {
+    /// A sink writing `formats` into `out`, records with the start's wall particles.
+    pub fn new(start: &Start, out: &Path, formats: &[OutFormat]) -> FrameSink {
+        FrameSink {
+            records: formats.contains(&OutFormat::Records).then(|| {
+                RecordWriter::new(
+                    out,
+                    &start.scene_id,
+                    start.boundary.clone(),
+                    FRAMES_PER_FILE,
+                    DLF_ZSTD_LEVEL,
+                )
+            }),
+            frames: formats
+                .iter()
+                .filter_map(|f| {
+                    if let OutFormat::Frame(e) = f {
+                        Some(*e)
+                    } else {
+                        None
+                    }
+                })
+                .collect(),
+            out: out.to_owned(),
+        }
+    }
+
+    /// Writes frame `k`.
+    pub fn write(&mut self, k: usize, x: &[[f32; 3]], v: &[[f32; 3]]) -> Result<()> {
+        if let Some(w) = self.records.as_mut() {
+            w.push(k as i64, x, v).map_err(anyhow::Error::msg)?;
+        }
+        for f in &self.frames {
+            let p = f.frame_path(&self.out, k);
+            f.write(&p, x, v).with_context(|| p.display().to_string())?;
+        }
+        Ok(())
+    }
+
+    /// Writes the last record file; returns every record file written.
+    pub fn finish(self) -> Result<Vec<PathBuf>> {
+        match self.records {
+            Some(w) => w.finish().map_err(anyhow::Error::msg),
+            None => Ok(Vec::new()),
+        }
+    }
+}
+
 /// Solver settings of a DFSPH rollout.
 #[derive(Clone, Copy, Debug)]
 pub struct DfsphRun {
@@ -210,40 +266,8 @@ pub fn run_dfsph(
     );
     let init_s = t_init.elapsed().as_secs_f64();
 
-    let mut records = formats.contains(&OutFormat::Records).then(|| {
-        RecordWriter::new(
-            out,
-            &start.scene_id,
-            start.boundary.clone(),
-            FRAMES_PER_FILE,
-            DLF_ZSTD_LEVEL,
-        )
-    });
-    let frame_formats: Vec<ExportFormat> = formats
-        .iter()
-        .filter_map(|f| {
-            if let OutFormat::Frame(e) = f {
-                Some(*e)
-            } else {
-                None
-            }
-        })
-        .collect();
-    let write_frame = |records: &mut Option<RecordWriter>,
-                       k: usize,
-                       x: &[[f32; 3]],
-                       v: &[[f32; 3]]|
-     -> Result<()> {
-        if let Some(w) = records.as_mut() {
-            w.push(k as i64, x, v).map_err(anyhow::Error::msg)?;
-        }
-        for f in &frame_formats {
-            let p = f.frame_path(out, k);
-            f.write(&p, x, v).with_context(|| p.display().to_string())?;
-        }
-        Ok(())
-    };
-    write_frame(&mut records, 0, &start.pos, &start.vel)?;
+    let mut sink = FrameSink::new(start, out, formats);
+    sink.write(0, &start.pos, &start.vel)?;
 
     let frame_dt = 1.0 / run.fps;
     let max_dt = params.dt;
@@ -314,7 +338,7 @@ pub fn run_dfsph(
             }
         }
         let (x, v) = solver.state();
-        write_frame(&mut records, k, &x, &v)?;
+        sink.write(k, &x, &v)?;
         per_frame.push(json!({
             "frame": k, "steps": steps, "wall_s": t_frame.elapsed().as_secs_f64(),
             "last_pressure_iterations": last.pressure_iterations,
@@ -322,10 +346,7 @@ pub fn run_dfsph(
         }));
         bar.inc(1);
     }
-    let files = match records {
-        Some(w) => w.finish().map_err(anyhow::Error::msg)?,
-        None => Vec::new(),
-    };
+    let files = sink.finish()?;
     let run_s = t_run.elapsed().as_secs_f64();
     let frames_done = per_frame.len();
     let steps = steps_total.max(1) as f64;
@@ -358,43 +379,11 @@ pub fn run_cconv(
     formats: &[OutFormat],
     bar: &indicatif::ProgressBar,
 ) -> Result<serde_json::Value> {
-    let mut records = formats.contains(&OutFormat::Records).then(|| {
-        RecordWriter::new(
-            out,
-            &start.scene_id,
-            start.boundary.clone(),
-            FRAMES_PER_FILE,
-            DLF_ZSTD_LEVEL,
-        )
-    });
-    let frame_formats: Vec<ExportFormat> = formats
-        .iter()
-        .filter_map(|f| {
-            if let OutFormat::Frame(e) = f {
-                Some(*e)
-            } else {
-                None
-            }
-        })
-        .collect();
-    let write_frame = |records: &mut Option<RecordWriter>,
-                       k: usize,
-                       x: &[[f32; 3]],
-                       v: &[[f32; 3]]|
-     -> Result<()> {
-        if let Some(w) = records.as_mut() {
-            w.push(k as i64, x, v).map_err(anyhow::Error::msg)?;
-        }
-        for f in &frame_formats {
-            let p = f.frame_path(out, k);
-            f.write(&p, x, v).with_context(|| p.display().to_string())?;
-        }
-        Ok(())
-    };
+    let mut sink = FrameSink::new(start, out, formats);
     let (bp, bn) = (&start.boundary.pos, &start.boundary.normals);
     let walls = net.wall_grid(bp);
     let (mut x, mut v) = (start.pos.clone(), start.vel.clone());
-    write_frame(&mut records, 0, &x, &v)?;
+    sink.write(0, &x, &v)?;
     let t0 = Instant::now();
     let mut failure = None;
     let mut done = 0;
@@ -419,14 +408,11 @@ pub fn run_cconv(
         }
         x = o.pos;
         v = o.vel;
-        write_frame(&mut records, k, &x, &v)?;
+        sink.write(k, &x, &v)?;
         done = k;
         bar.inc(1);
     }
-    let files = match records {
-        Some(w) => w.finish().map_err(anyhow::Error::msg)?,
-        None => Vec::new(),
-    };
+    let files = sink.finish()?;
     let run_s = t0.elapsed().as_secs_f64();
     Ok(json!({
         "solver": "cconv", "scene_id": start.scene_id, "fluid_particles": x.len(), "frames": done,
