@@ -2,6 +2,8 @@
 //! and scenes. Knows nothing of neural networks (DESIGN.md, "Workspace").
 //!
 //! - [`neighbors`]: the uniform-grid fixed-radius search shared by every solver.
+//! - [`gridding`]: the velocity-entropy octree into micelles (and the inference
+//!   gridding from predicted scales).
 //! - [`mesh`]: .obj triangle meshes and the built-in DeepLagrangianFluids geometry.
 //! - [`sampling`]: wall particles on surfaces, fluid particles in volumes.
 //! - [`scene`]: DeepLagrangianFluids scene files (walls, fluids, emitters).
@@ -11,12 +13,14 @@
 
 #![warn(missing_docs)]
 
+pub mod gridding;
 pub mod mesh;
 pub mod neighbors;
 pub mod random_scene;
 pub mod sampling;
 pub mod scene;
 
+pub use gridding::{Micelle, Micelles};
 pub use mesh::{MeshError, TriMesh};
 pub use neighbors::{NeighborList, NeighborSearch, PointGrid, SearchParams};
 pub use sampling::OrientedPoints;
