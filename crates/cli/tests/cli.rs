@@ -53,6 +53,7 @@ fn help_lists_exactly_the_commands_that_exist() {
             "scene",
             "generate",
             "simulate",
+            "train",
             "eval",
             "compare",
             "export",
@@ -65,21 +66,30 @@ fn help_lists_exactly_the_commands_that_exist() {
 }
 
 #[test]
-fn demo_writes_records_ply_and_a_picture() {
+fn demo_simulates_and_writes_records_ply_pngs_and_a_gif() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("demo");
-    let text = ok(&micelle(&["demo", "--out", out.to_str().unwrap()]));
+    let text = ok(&micelle(&[
+        "demo",
+        "--out",
+        out.to_str().unwrap(),
+        "--frames",
+        "2",
+    ]));
     assert!(
-        text.contains("8000 fluid particles, 38706 wall particles"),
+        text.contains("8000 fluid particles simulated with DFSPH"),
         "{text}"
     );
-    assert!(
-        text.contains("not a simulation"),
-        "the demo must say it ran no solver: {text}"
-    );
-    let frames = micelle_io::read_record(&out.join("default_box_00.msgpack.zst")).unwrap();
-    assert_eq!(frames[0].pos.len(), 8000);
-    assert!(out.join("frame_000000.ply").is_file() && out.join("frame_000000.png").is_file());
+    let r = micelle_io::Rollout::load(&out.join("default_box")).unwrap();
+    assert_eq!(r.frame_ids, vec![0, 1, 2]);
+    assert_eq!(r.pos[2].len(), 8000);
+    assert_eq!(r.boundary.as_ref().unwrap().pos.len(), 38706);
+    // The fluid fell under gravity: frame 2 is 0.02 s of free fall below frame 0.
+    let mean_y = |p: &[[f32; 3]]| p.iter().map(|q| q[1] as f64).sum::<f64>() / p.len() as f64;
+    assert!((mean_y(&r.pos[0]) - mean_y(&r.pos[2]) - 0.5 * 9.81 * 0.04 * 0.04).abs() < 1e-3);
+    for f in ["frame_000002.ply", "png/frame_000002.png", "demo.gif"] {
+        assert!(out.join(f).is_file(), "{f}");
+    }
 }
 
 #[test]

@@ -405,7 +405,7 @@ mod tests {
     #[test]
     fn loss_gradient_matches_finite_differences() {
         let pred = vec![[0.1f32, 0.2, 0.3], [0.0, -0.1, 0.05]];
-        let gt = vec![[0.11f32, 0.19, 0.3], [0.0, -0.1, 0.0501]];
+        let gt = vec![[0.11f32, 0.19, 0.31], [0.02, -0.12, 0.07]];
         let counts = vec![10.0, 30.0];
         let (_, g) = step_loss(&pred, &gt, &counts, 1.0);
         for i in 0..2 {

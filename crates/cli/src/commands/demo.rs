@@ -1,56 +1,98 @@
-//! `micelle demo`: the main job. Until a solver lands, it builds the default box
-//! scene (DeepLagrangianFluids' example scene), writes its initial state as
-//! records and PLY, and renders it — and says that no simulation was run.
+//! `micelle demo`: the main job. Until the learned models ship, it rolls out the
+//! default box scene (DeepLagrangianFluids' example scene) with the DFSPH ground
+//! truth solver and writes records, PLY frames, PNG frames and an animated GIF.
 
-use super::{OutFormat, render::render_frames, scene};
-use anyhow::Result;
-use micelle_io::{ExportFormat, RenderOptions};
+use super::render::{render_frames, save_pngs};
+use super::simulate::{DfsphRun, run_dfsph};
+use super::{OutFormat, print_json, scene};
+use crate::progress;
+use anyhow::{Result, bail};
+use micelle_core::scene::{Scene, SceneOptions};
+use micelle_dfsph::DfsphParams;
+use micelle_io::{ExportFormat, RenderOptions, Rollout};
+use serde_json::json;
 use std::path::PathBuf;
-use std::time::Instant;
 
 #[derive(clap::Args)]
 pub struct Args {
     /// Output folder
     #[arg(long, default_value = "out/demo")]
     out: PathBuf,
+    /// Frames to simulate (50 fps)
+    #[arg(long, default_value_t = 50)]
+    frames: usize,
     /// Print one JSON object instead of the summary
     #[arg(long)]
     json: bool,
 }
 
 pub fn run(a: Args) -> Result<()> {
-    let t0 = Instant::now();
     let state = scene::from_scene_file(None)?;
-    let t_scene = t0.elapsed();
-    let files = scene::write_all(
-        &state.rollout,
-        &state.scene_id,
+    let walls = Scene::default_box(SceneOptions::default()).walls;
+    let start = super::simulate::Start {
+        scene_id: state.scene_id.clone(),
+        walls: walls
+            .into_iter()
+            .next()
+            .map(|w| w.mesh)
+            .expect("the default scene has walls"),
+        boundary: state.rollout.boundary.clone().expect("scene boundary"),
+        pos: state.rollout.pos[0].clone(),
+        vel: state.rollout.vel[0].clone(),
+        scene: None,
+    };
+    super::create_dir(&a.out)?;
+    let bar = progress::bar(a.frames as u64, "dfsph", a.json);
+    let run = DfsphRun {
+        params: DfsphParams::default(),
+        frames: a.frames,
+        fps: 50.0,
+        seed: 0,
+    };
+    let summary = run_dfsph(
+        &start,
+        run,
         &a.out,
         &[OutFormat::Records, OutFormat::Frame(ExportFormat::Ply)],
+        &bar,
     )?;
-    let (_, images) = render_frames(&state.rollout, &[0], RenderOptions::default(), 50.0, true);
-    let png = a.out.join("frame_000000.png");
-    images[0].save_png(&png).map_err(anyhow::Error::msg)?;
-    let n = state.rollout.pos[0].len();
-    let nb = state.rollout.boundary.as_ref().map_or(0, |b| b.pos.len());
+    bar.finish_and_clear();
+    if let Some(e) = summary["error"].as_str() {
+        bail!("{e} (frames so far are in {})", a.out.display());
+    }
+    let rollout = Rollout::load(&a.out.join(&start.scene_id)).map_err(anyhow::Error::msg)?;
+    let frames: Vec<usize> = (0..rollout.len()).collect();
+    let (_, images) = render_frames(&rollout, &frames, RenderOptions::default(), 50.0, a.json);
+    let pngs = save_pngs(&a.out.join("png"), &rollout.frame_ids, &images)?;
+    let gif = a.out.join("demo.gif");
+    micelle_io::render::write_gif(&gif, &images, 2).map_err(anyhow::Error::msg)?;
+    let spf = summary["seconds_per_frame"].as_f64().unwrap_or(0.0);
     if a.json {
-        super::print_json(&serde_json::json!({
-            "scene_id": state.scene_id, "fluid_particles": n, "wall_particles": nb,
-            "simulated_frames": 0, "files": files.iter().chain([&png]).collect::<Vec<_>>(),
+        print_json(&json!({
+            "scene_id": start.scene_id, "solver": "dfsph", "fluid_particles": start.pos.len(),
+            "wall_particles": start.boundary.pos.len(), "frames": a.frames, "seconds_per_frame": spf,
+            "gif": gif, "pngs": pngs.len(), "records": summary["files"],
         }));
         return Ok(());
     }
     println!(
-        "micelle demo: default box scene (Box.obj walls, Fluid.obj at y + 1 m, v = (0.3, 0, 0.2) m/s)"
+        "micelle demo: default box scene (Box.obj, Fluid.obj raised by 1 m, v = (0.3, 0, 0.2) m/s)"
     );
     println!(
-        "  {n} fluid particles, {nb} wall particles, built in {:.2} s",
-        t_scene.as_secs_f64()
+        "  {} fluid particles simulated with DFSPH (the learned models are not shipped yet)",
+        start.pos.len()
     );
-    println!("  no solver is available yet (DFSPH and the learned models are open issues):");
-    println!("  this is the scene's initial state only, not a simulation.");
-    for f in files.iter().chain([&png]) {
-        println!("  wrote {}", f.display());
-    }
+    println!(
+        "  {} frames (1/50 s each) at {:.3} s per frame = {:.1} ms per 1 ms step",
+        a.frames,
+        spf,
+        spf * 1e3 / 20.0
+    );
+    println!(
+        "  wrote records and PLY frames to {}, PNG frames to {}, animation {}",
+        a.out.display(),
+        a.out.join("png").display(),
+        gif.display()
+    );
     Ok(())
 }
