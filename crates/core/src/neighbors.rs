@@ -489,10 +489,82 @@ pub fn nearest_distances(
     out
 }
 
+/// The `k` nearest points of each query (indices and distances in m, nearest
+/// first); fewer when there are fewer than `k` points. Searches a grid at
+/// `initial_radius` and doubles it for the queries short of `k` candidates.
+pub fn k_nearest(
+    points: &[[f32; 3]],
+    queries: &[[f32; 3]],
+    k: usize,
+    initial_radius: f32,
+) -> Vec<Vec<(u32, f32)>> {
+    let want = k.min(points.len());
+    let mut out: Vec<Vec<(u32, f32)>> = vec![Vec::new(); queries.len()];
+    if want == 0 {
+        return out;
+    }
+    let mut pending: Vec<usize> = (0..queries.len()).collect();
+    let mut radius = initial_radius.max(1e-6);
+    let mut list = NeighborList::default();
+    let mut grid = PointGrid::default();
+    while !pending.is_empty() {
+        grid.build(points, radius);
+        let qs: Vec<[f32; 3]> = pending.iter().map(|&q| queries[q]).collect();
+        grid.query_into(
+            &qs,
+            SearchParams::new(radius).ignore_query_point(false),
+            &mut list,
+        );
+        let mut still = Vec::new();
+        for (row, &q) in pending.iter().enumerate() {
+            // Non-finite queries match nothing at any radius: give up on them.
+            if list.count(row) >= want || !queries[q].iter().all(|c| c.is_finite()) {
+                let mut c: Vec<(u32, f32)> = list
+                    .neighbors(row)
+                    .iter()
+                    .zip(list.distances_sq(row))
+                    .map(|(&i, &d2)| (i, d2))
+                    .collect();
+                c.sort_unstable_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
+                c.truncate(want);
+                out[q] = c.into_iter().map(|(i, d2)| (i, d2.sqrt())).collect();
+            } else {
+                still.push(q);
+            }
+        }
+        pending = still;
+        radius *= 2.0;
+    }
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use proptest::prelude::*;
+
+    #[test]
+    fn k_nearest_matches_sorting_all_distances() {
+        let points: Vec<[f32; 3]> = (0..200)
+            .map(|i| {
+                let t = i as f32 * 0.917;
+                [t.sin(), (t * 0.41).cos(), (t * 1.3).sin() * 0.5]
+            })
+            .collect();
+        let queries: Vec<[f32; 3]> = (0..50).map(|i| [i as f32 * 0.1 - 2.5, 0.2, 0.0]).collect();
+        let got = k_nearest(&points, &queries, 3, 0.05);
+        for (q, g) in queries.iter().zip(&got) {
+            let mut all: Vec<(u32, f32)> = points
+                .iter()
+                .enumerate()
+                .map(|(i, p)| (i as u32, dist_sq(q, p)))
+                .collect();
+            all.sort_unstable_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
+            let want: Vec<u32> = all[..3].iter().map(|x| x.0).collect();
+            assert_eq!(g.iter().map(|x| x.0).collect::<Vec<_>>(), want);
+        }
+        assert_eq!(k_nearest(&points[..2], &queries[..1], 3, 0.1)[0].len(), 2);
+    }
 
     #[test]
     fn nearest_distances_match_brute_force() {

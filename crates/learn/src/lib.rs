@@ -4,6 +4,7 @@
 //!
 //! - [`cconv`]: the op (geometry + tiled kernels).
 //! - [`gemm`]: matrix products used inside the kernels.
+//! - [`mcconv`]: Micelle-CConv (a conv per micelle, interpolated back).
 //! - [`net`]: the CConv network (inference).
 //! - [`tensors`]: safetensors reading and writing.
 //! - [`reference`]: checks against Open3D's golden vectors.
@@ -17,6 +18,7 @@
 pub mod cconv;
 pub mod eval;
 pub mod gemm;
+pub mod mcconv;
 pub mod net;
 pub mod reference;
 pub mod tensors;

@@ -45,7 +45,7 @@ impl DenseLayer {
 
     /// Backward of `y = x Wᵀ + b` for upstream `dy` (n × cout): accumulates dW, db
     /// into `grad` and returns dx (n × cin).
-    fn backward(&self, x: &[f32], dy: &[f32], grad: &mut DenseLayer) -> Vec<f32> {
+    pub fn backward(&self, x: &[f32], dy: &[f32], grad: &mut DenseLayer) -> Vec<f32> {
         let n = x.len() / self.cin;
         // dW (cout × cin) += dyᵀ · x
         sgemm(

@@ -269,6 +269,23 @@ impl ConvGeometry {
                 filter_per_point(&wide, rs)
             }
         };
+        Self::from_neighbors(inp, out, neighbors, radius, cfg)
+    }
+
+    /// Builds the geometry for given neighbour lists (rows = output points, with
+    /// squared distances), e.g. the members of each micelle in M-CConv.
+    pub fn from_neighbors(
+        inp: &[[f32; 3]],
+        out: &[[f32; 3]],
+        neighbors: NeighborList,
+        radius: Radius<'_>,
+        cfg: &ConvConfig,
+    ) -> ConvGeometry {
+        assert_eq!(
+            neighbors.num_queries(),
+            out.len(),
+            "one neighbour row per output point"
+        );
         let n_pairs = neighbors.num_pairs();
         let mut corner_cells = vec![[0u16; 8]; n_pairs];
         let mut corner_coef = vec![[0f32; 8]; n_pairs];

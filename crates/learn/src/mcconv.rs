@@ -1,0 +1,308 @@
+//! Micelle-CConv (Liu et al., AAAI 2023, §3.2; METHOD.md §3): a continuous
+//! convolution evaluated once per micelle, at its gravity centre g_h, over exactly
+//! its members (no neighbour search), with radius R_h = the half-diagonal of its
+//! cell; the micelle features are brought back to the particles by inverse-distance
+//! weights over the k = 3 nearest gravity centres, and a dense stream is added:
+//!
+//! ```text
+//! F_h   = b + Σ_{i∈h} Σ_j c_{hij} f_i K[cell]          (the CConv sum, §2.1)
+//! f'_i  = Σ_{h∈kNN(x_i)} w_ih F_h,   w_ih ∝ 1 / (|x_i - g_h| + 1e-6)
+//! out_i = f'_i + f_i Wᵀ + b_d
+//! ```
+//!
+//! It reuses the CConv geometry and tiled kernels ([`crate::cconv`]).
+
+use crate::cconv::geometry::{ConvConfig, ConvGeometry, Radius};
+use crate::cconv::op::{conv_backward, conv_forward};
+use crate::net::{ConvLayer, DenseLayer};
+use micelle_core::gridding::Micelles;
+use micelle_core::neighbors::{NeighborList, k_nearest};
+
+/// Gravity centres interpolated per particle (METHOD §3, **(choice)** k = 3).
+pub const K_NEAREST: usize = 3;
+
+/// Geometry of one M-CConv configuration: the per-micelle convolution and the
+/// interpolation weights back to the particles.
+#[derive(Clone, Debug, Default)]
+pub struct MCConvGeometry {
+    /// Convolution geometry, one output row per micelle.
+    pub conv: ConvGeometry,
+    /// For each particle, its nearest gravity centres and weights (sum 1).
+    pub interp: Vec<Vec<(u32, f32)>>,
+}
+
+impl MCConvGeometry {
+    /// Builds the geometry for particles at `pos` grouped into `micelles`.
+    pub fn build(pos: &[[f32; 3]], micelles: &Micelles, cfg: &ConvConfig) -> MCConvGeometry {
+        let mut list = NeighborList::default();
+        list.row_splits.push(0);
+        let centres = &micelles.gravity_center;
+        for h in 0..micelles.len() {
+            let g = centres[h];
+            for &i in micelles.get(h).members {
+                let p = pos[i as usize];
+                let d = [p[0] - g[0], p[1] - g[1], p[2] - g[2]];
+                list.indices.push(i);
+                list.dist_sq.push((d[0] * d[0] + d[1] * d[1]) + d[2] * d[2]);
+            }
+            list.row_splits.push(list.indices.len());
+        }
+        // R_h = half-diagonal of the cell (√3 · half size), so every member is
+        // inside the filter ball.
+        let radii: Vec<f32> = micelles
+            .cell_half
+            .iter()
+            .map(|&h| (3f32.sqrt() * h).max(1e-6))
+            .collect();
+        let conv = ConvGeometry::from_neighbors(pos, centres, list, Radius::PerPoint(&radii), cfg);
+        let interp = k_nearest(centres, pos, K_NEAREST, 0.1)
+            .into_iter()
+            .map(|nb| {
+                let w: Vec<f32> = nb.iter().map(|(_, d)| 1.0 / (d + 1e-6)).collect();
+                let s: f32 = w.iter().sum();
+                nb.iter().zip(&w).map(|((h, _), wi)| (*h, wi / s)).collect()
+            })
+            .collect();
+        MCConvGeometry { conv, interp }
+    }
+
+    /// Number of particles.
+    pub fn n_particles(&self) -> usize {
+        self.interp.len()
+    }
+}
+
+/// One M-CConv layer: the micelle convolution and the dense stream.
+#[derive(Clone, Debug, PartialEq)]
+pub struct MCConv {
+    /// Convolution kernel and bias (cells·cin × cout).
+    pub conv: ConvLayer,
+    /// Dense stream.
+    pub dense: DenseLayer,
+}
+
+/// Gradients of an M-CConv layer.
+#[derive(Clone, Debug, PartialEq)]
+pub struct MCConvGrads {
+    /// dL/dkernel, dL/dbias of the convolution.
+    pub conv: ConvLayer,
+    /// dL/dW, dL/db of the dense stream.
+    pub dense: DenseLayer,
+    /// dL/dfeatures (n × cin).
+    pub feats: Vec<f32>,
+}
+
+impl MCConv {
+    /// Forward: `out (n × cout)` for particle features `f (n × cin)`; also returns
+    /// the micelle features F (micelles × cout).
+    pub fn forward(&self, g: &MCConvGeometry, f: &[f32]) -> (Vec<f32>, Vec<f32>) {
+        let (cin, cout) = (self.conv.cin, self.conv.cout);
+        let n = g.n_particles();
+        let m = g.conv.n_out();
+        let mut big = vec![0f32; m * cout];
+        conv_forward(
+            &g.conv,
+            f,
+            cin,
+            &self.conv.kernel,
+            &self.conv.bias,
+            cout,
+            &mut big,
+        );
+        let mut out = vec![0f32; n * cout];
+        self.dense.forward(f, &mut out);
+        for (i, nb) in g.interp.iter().enumerate() {
+            let o = &mut out[i * cout..(i + 1) * cout];
+            for &(h, w) in nb {
+                for (x, y) in o
+                    .iter_mut()
+                    .zip(&big[h as usize * cout..(h as usize + 1) * cout])
+                {
+                    *x += w * y;
+                }
+            }
+        }
+        (out, big)
+    }
+
+    /// Backward for upstream `dout (n × cout)`.
+    pub fn backward(&self, g: &MCConvGeometry, f: &[f32], dout: &[f32]) -> MCConvGrads {
+        let (cin, cout) = (self.conv.cin, self.conv.cout);
+        let m = g.conv.n_out();
+        // f'_i = Σ w_ih F_h  →  dF_h = Σ_i w_ih dout_i
+        let mut dbig = vec![0f32; m * cout];
+        for (i, nb) in g.interp.iter().enumerate() {
+            let d = &dout[i * cout..(i + 1) * cout];
+            for &(h, w) in nb {
+                for (x, y) in dbig[h as usize * cout..(h as usize + 1) * cout]
+                    .iter_mut()
+                    .zip(d)
+                {
+                    *x += w * y;
+                }
+            }
+        }
+        let cg = conv_backward(&g.conv, f, cin, &self.conv.kernel, cout, &dbig, true);
+        let mut dense = DenseLayer {
+            weight: vec![0.0; self.dense.weight.len()],
+            bias: vec![0.0; cout],
+            cin,
+            cout,
+        };
+        let mut feats = self.dense.backward(f, dout, &mut dense);
+        for (x, y) in feats.iter_mut().zip(&cg.feats) {
+            *x += y;
+        }
+        MCConvGrads {
+            conv: ConvLayer {
+                kernel: cg.kernel,
+                bias: cg.bias,
+                cin,
+                cout,
+            },
+            dense,
+            feats,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use micelle_core::gridding::{GriddingParams, grid_by_velocity_entropy};
+
+    fn data(len: usize, salt: u32) -> Vec<f32> {
+        (0..len)
+            .map(|i| {
+                (((i as u32).wrapping_mul(2654435761).wrapping_add(salt) >> 8) % 2001) as f32
+                    / 1000.0
+                    - 1.0
+            })
+            .collect()
+    }
+
+    fn setup() -> (Vec<[f32; 3]>, MCConvGeometry, MCConv) {
+        let pos: Vec<[f32; 3]> = (0..400)
+            .map(|i| {
+                let t = i as f32 * 0.6180339;
+                [
+                    0.4 * (t * 1.1).sin(),
+                    0.3 * (t * 0.7).cos() + 0.3,
+                    0.4 * (t * 1.9).sin(),
+                ]
+            })
+            .collect();
+        let vel: Vec<[f32; 3]> = pos
+            .iter()
+            .map(|p| [3.0 * p[1], -2.0 * p[0], p[2]])
+            .collect();
+        let micelles = grid_by_velocity_entropy(
+            &pos,
+            &vel,
+            &GriddingParams {
+                max_pts: 40,
+                ..GriddingParams::default()
+            },
+        );
+        assert!(micelles.len() > 5);
+        let g = MCConvGeometry::build(&pos, &micelles, &ConvConfig::default());
+        let (cin, cout) = (5, 4);
+        let layer = MCConv {
+            conv: ConvLayer {
+                kernel: data(64 * cin * cout, 1).iter().map(|v| 0.1 * v).collect(),
+                bias: data(cout, 2),
+                cin,
+                cout,
+            },
+            dense: DenseLayer {
+                weight: data(cin * cout, 3),
+                bias: data(cout, 4),
+                cin,
+                cout,
+            },
+        };
+        (pos, g, layer)
+    }
+
+    #[test]
+    fn every_member_is_inside_its_filter_and_weights_sum_to_one() {
+        let (_, g, _) = setup();
+        for q in 0..g.conv.n_out() {
+            assert!(g.conv.neighbors.count(q) > 0);
+        }
+        for nb in &g.interp {
+            assert_eq!(nb.len(), K_NEAREST);
+            approx::assert_relative_eq!(
+                nb.iter().map(|x| x.1).sum::<f32>(),
+                1.0,
+                max_relative = 1e-5
+            );
+        }
+    }
+
+    #[test]
+    fn backward_matches_finite_differences() {
+        let (pos, g, layer) = setup();
+        let (cin, cout) = (layer.conv.cin, layer.conv.cout);
+        let f = data(pos.len() * cin, 9);
+        let up = data(pos.len() * cout, 10);
+        let loss = |l: &MCConv, f: &[f32]| -> f64 {
+            l.forward(&g, f)
+                .0
+                .iter()
+                .zip(&up)
+                .map(|(a, b)| *a as f64 * *b as f64)
+                .sum()
+        };
+        let grads = layer.backward(&g, &f, &up);
+        let e = 1e-2f32;
+        for idx in [0usize, 7, 333, 1000, 1999] {
+            let (mut fp, mut fm) = (f.clone(), f.clone());
+            fp[idx] += e;
+            fm[idx] -= e;
+            let fd = (loss(&layer, &fp) - loss(&layer, &fm)) / (2.0 * e as f64);
+            approx::assert_relative_eq!(
+                grads.feats[idx] as f64,
+                fd,
+                max_relative = 2e-3,
+                epsilon = 2e-3
+            );
+        }
+        for idx in [0usize, 19, 640, 1279] {
+            let (mut lp, mut lm) = (layer.clone(), layer.clone());
+            lp.conv.kernel[idx] += e;
+            lm.conv.kernel[idx] -= e;
+            let fd = (loss(&lp, &f) - loss(&lm, &f)) / (2.0 * e as f64);
+            approx::assert_relative_eq!(
+                grads.conv.kernel[idx] as f64,
+                fd,
+                max_relative = 2e-3,
+                epsilon = 2e-3
+            );
+        }
+        for idx in [0usize, 5, 19] {
+            let (mut lp, mut lm) = (layer.clone(), layer.clone());
+            lp.dense.weight[idx] += e;
+            lm.dense.weight[idx] -= e;
+            let fd = (loss(&lp, &f) - loss(&lm, &f)) / (2.0 * e as f64);
+            approx::assert_relative_eq!(
+                grads.dense.weight[idx] as f64,
+                fd,
+                max_relative = 2e-3,
+                epsilon = 2e-3
+            );
+        }
+        for idx in 0..cout {
+            let (mut lp, mut lm) = (layer.clone(), layer.clone());
+            lp.conv.bias[idx] += e;
+            lm.conv.bias[idx] -= e;
+            let fd = (loss(&lp, &f) - loss(&lm, &f)) / (2.0 * e as f64);
+            approx::assert_relative_eq!(
+                grads.conv.bias[idx] as f64,
+                fd,
+                max_relative = 2e-3,
+                epsilon = 2e-3
+            );
+        }
+    }
+}
