@@ -5,6 +5,7 @@
 //! - [`cconv`]: the op (geometry + tiled kernels).
 //! - [`gemm`]: matrix products used inside the kernels.
 //! - [`mcconv`]: Micelle-CConv (a conv per micelle, interpolated back).
+//! - [`micelle_net`]: the Micelle network's forward pass and NN-RK2 (untrained).
 //! - [`net`]: the CConv network (inference).
 //! - [`tensors`]: safetensors reading and writing.
 //! - [`reference`]: checks against Open3D's golden vectors.
@@ -19,6 +20,7 @@ pub mod cconv;
 pub mod eval;
 pub mod gemm;
 pub mod mcconv;
+pub mod micelle_net;
 pub mod net;
 pub mod reference;
 pub mod tensors;

@@ -169,6 +169,50 @@ fn gemm_peak_gflops() -> f64 {
     3.0 * 2.0 * (m * k * n) as f64 / t.elapsed().as_secs_f64() / 1e9
 }
 
+/// Times the (untrained) Micelle network on `n` particles with a swirling
+/// velocity field, gridded by velocity entropy every step; with NN-RK2 a network
+/// step makes two frames.
+fn bench_micelle(walls: &[[f32; 3]], normals: &[[f32; 3]], n: usize) -> Vec<serde_json::Value> {
+    let net = micelle_learn::micelle_net::MicelleNet::init(0);
+    let (pos, kind) = fluid(n);
+    let vel: Vec<[f32; 3]> = pos
+        .iter()
+        .map(|p| {
+            [
+                2.0 * (3.0 * p[1] + p[2]).sin(),
+                2.0 * (3.0 * p[2] + p[0]).sin(),
+                2.0 * (3.0 * p[0] + p[1]).sin(),
+            ]
+        })
+        .collect();
+    let grid = micelle_core::neighbors::PointGrid::new(walls, 0.1125);
+    let first = net.step(&pos, &vel, walls, normals, &grid, None);
+    let reps = if n > 50_000 { 2 } else { 5 };
+    let mut st = micelle_learn::micelle_net::MicelleStageSeconds::default();
+    let t = Instant::now();
+    for _ in 0..reps {
+        let o = net.step(&pos, &vel, walls, normals, &grid, None);
+        st.gridding += o.seconds.gridding;
+        st.geometry += o.seconds.geometry;
+        st.network += o.seconds.network;
+    }
+    let ms = t.elapsed().as_secs_f64() * 1e3 / reps as f64;
+    let per = |x: f64| 1e3 * x / reps as f64;
+    let m = &first.micelles;
+    [false, true]
+        .iter()
+        .map(|&rk2| {
+            let f = if rk2 { 0.5 } else { 1.0 };
+            json!({
+                "solver": "micelle", "rk2": rk2, "particles": n, "fluid": kind, "weights": "untrained (architecture timing)",
+                "ms_per_frame": f * ms,
+                "stages": {"gridding": f * per(st.gridding), "search_geometry": f * per(st.geometry), "network": f * per(st.network)},
+                "micelles": m.len(), "mean_particles_per_micelle": m.mean_size(), "depth_histogram": m.depth_histogram(),
+            })
+        })
+        .collect()
+}
+
 /// Times the CConv network on `n` particles in Box.obj (mean of a few steps).
 fn bench_cconv(
     net: &micelle_learn::net::CConvNet,
@@ -349,6 +393,42 @@ pub fn run(a: Args) -> Result<()> {
             }
             solver_rows.push(row);
         }
+        if !a.json {
+            println!();
+            println!(
+                "micelle net (untrained weights: architecture timing; velocity-entropy gridding each step)"
+            );
+            println!(
+                "{:>8} {:>6} {:>10} {:>10} {:>10} {:>10} {:>10} {:>12}",
+                "fluid",
+                "rk2",
+                "ms/frame",
+                "gridding",
+                "geometry",
+                "network",
+                "micelles",
+                "per micelle"
+            );
+        }
+        for &n in &cconv_sizes {
+            for row in bench_micelle(&walls, &normals, n) {
+                if !a.json {
+                    let s = &row["stages"];
+                    let f = |v: &serde_json::Value| v.as_f64().unwrap_or(0.0);
+                    println!(
+                        "{n:>8} {:>6} {:>10.1} {:>10.1} {:>10.1} {:>10.1} {:>10} {:>12.1}",
+                        row["rk2"],
+                        f(&row["ms_per_frame"]),
+                        f(&s["gridding"]),
+                        f(&s["search_geometry"]),
+                        f(&s["network"]),
+                        row["micelles"],
+                        f(&row["mean_particles_per_micelle"])
+                    );
+                }
+                solver_rows.push(row);
+            }
+        }
     }
     let mut training = None;
     if a.train_batch > 0 {
@@ -407,7 +487,9 @@ pub fn run(a: Args) -> Result<()> {
             "training": training,
         }));
     } else {
-        println!("(micelle rows come with the Micelle network)");
+        println!(
+            "(micelle rows: untrained weights, so they time the architecture, not a usable model)"
+        );
     }
     Ok(())
 }
