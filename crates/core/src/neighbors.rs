@@ -458,35 +458,10 @@ pub fn nearest_distances(
     queries: &[[f32; 3]],
     initial_radius: f32,
 ) -> Vec<f32> {
-    let mut out = vec![f32::INFINITY; queries.len()];
-    if points.is_empty() {
-        return out;
-    }
-    let mut pending: Vec<usize> = (0..queries.len())
-        .filter(|&q| queries[q].iter().all(|c| c.is_finite()))
-        .collect();
-    let mut radius = initial_radius.max(1e-6);
-    let mut list = NeighborList::default();
-    let mut grid = PointGrid::default();
-    while !pending.is_empty() {
-        grid.build(points, radius);
-        let qs: Vec<[f32; 3]> = pending.iter().map(|&q| queries[q]).collect();
-        grid.query_into(
-            &qs,
-            SearchParams::new(radius).ignore_query_point(false),
-            &mut list,
-        );
-        let mut still = Vec::new();
-        for (k, &q) in pending.iter().enumerate() {
-            match list.distances_sq(k).iter().copied().reduce(f32::min) {
-                Some(d2) => out[q] = d2.sqrt(),
-                None => still.push(q),
-            }
-        }
-        pending = still;
-        radius *= 2.0;
-    }
-    out
+    k_nearest(points, queries, 1, initial_radius)
+        .iter()
+        .map(|nb| nb.first().map_or(f32::INFINITY, |x| x.1))
+        .collect()
 }
 
 /// The `k` nearest points of each query (indices and distances in m, nearest

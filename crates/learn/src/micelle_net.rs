@@ -76,27 +76,18 @@ pub struct MicelleStep {
 impl MicelleNet {
     /// Random weights (CCONV_SPEC §1.4's initialisation).
     pub fn init(seed: u64) -> MicelleNet {
-        use rand::{Rng, SeedableRng};
+        use rand::SeedableRng;
         let mut rng = rand_pcg::Pcg64::seed_from_u64(seed);
-        let mut conv = |cin: usize, cout: usize| ConvLayer {
-            kernel: (0..64 * cin * cout)
-                .map(|_| rng.random_range(-0.05..0.05))
-                .collect(),
-            bias: vec![0.0; cout],
-            cin,
-            cout,
-        };
-        let (c0o, c0f) = (conv(3, 32), conv(4, 32));
-        let (k1, k2, k3) = (conv(96, 64), conv(64, 64), conv(64, 3));
-        let mut dense = |cin: usize, cout: usize| {
-            let a = (6.0 / (cin + cout) as f32).sqrt();
-            DenseLayer {
-                weight: (0..cin * cout).map(|_| rng.random_range(-a..a)).collect(),
-                bias: vec![0.0; cout],
-                cin,
-                cout,
-            }
-        };
+        let (c0o, c0f) = (
+            ConvLayer::random(3, 32, &mut rng),
+            ConvLayer::random(4, 32, &mut rng),
+        );
+        let (k1, k2, k3) = (
+            ConvLayer::random(96, 64, &mut rng),
+            ConvLayer::random(64, 64, &mut rng),
+            ConvLayer::random(64, 3, &mut rng),
+        );
+        let mut dense = |cin: usize, cout: usize| DenseLayer::glorot(cin, cout, &mut rng);
         let gridding = GriddingParams::default();
         MicelleNet {
             conv0_obstacle: c0o,
@@ -137,15 +128,7 @@ impl MicelleNet {
     ) -> MicelleStep {
         let n = pos.len();
         let (dt, g) = (self.dt, self.gravity);
-        let vs: Vec<[f32; 3]> = vel
-            .iter()
-            .map(|v| [v[0] + dt * g[0], v[1] + dt * g[1], v[2] + dt * g[2]])
-            .collect();
-        let xs: Vec<[f32; 3]> = pos
-            .iter()
-            .zip(vel.iter().zip(&vs))
-            .map(|(x, (v, w))| std::array::from_fn(|a| x[a] + dt * (v[a] + w[a]) / 2.0))
-            .collect();
+        let (xs, vs) = crate::net::explicit_step(pos, vel, dt, g);
         let t0 = Instant::now();
         let micelles = match scales {
             Some(s) => grid_by_scales(&xs, s, &self.scale_gridding),

@@ -38,7 +38,57 @@ pub struct DenseLayer {
     pub cout: usize,
 }
 
+impl ConvLayer {
+    /// A kernel uniform in [-0.05, 0.05] and a zero bias (CCONV_SPEC §1.4).
+    pub fn random(cin: usize, cout: usize, rng: &mut impl rand::Rng) -> ConvLayer {
+        ConvLayer {
+            kernel: (0..64 * cin * cout)
+                .map(|_| rng.random_range(-0.05..0.05))
+                .collect(),
+            bias: vec![0.0; cout],
+            cin,
+            cout,
+        }
+    }
+}
+
+/// The explicit gravity step of §1.2: `v* = v + dt g`, `x* = x + dt (v + v*)/2`.
+pub fn explicit_step(
+    pos: &[[f32; 3]],
+    vel: &[[f32; 3]],
+    dt: f32,
+    g: [f32; 3],
+) -> (Vec<[f32; 3]>, Vec<[f32; 3]>) {
+    let vs: Vec<[f32; 3]> = vel
+        .iter()
+        .map(|v| [v[0] + dt * g[0], v[1] + dt * g[1], v[2] + dt * g[2]])
+        .collect();
+    let xs = pos
+        .iter()
+        .zip(vel.iter().zip(&vs))
+        .map(|(x, (v, w))| {
+            [
+                x[0] + dt * (v[0] + w[0]) / 2.0,
+                x[1] + dt * (v[1] + w[1]) / 2.0,
+                x[2] + dt * (v[2] + w[2]) / 2.0,
+            ]
+        })
+        .collect();
+    (xs, vs)
+}
+
 impl DenseLayer {
+    /// Glorot-uniform weights and a zero bias (CCONV_SPEC §1.4).
+    pub fn glorot(cin: usize, cout: usize, rng: &mut impl rand::Rng) -> DenseLayer {
+        let a = (6.0 / (cin + cout) as f32).sqrt();
+        DenseLayer {
+            weight: (0..cin * cout).map(|_| rng.random_range(-a..a)).collect(),
+            bias: vec![0.0; cout],
+            cin,
+            cout,
+        }
+    }
+
     /// `out (n × cout) = x (n × cin) Wᵀ + b`.
     pub fn forward(&self, x: &[f32], out: &mut [f32]) {
         let n = x.len() / self.cin;
@@ -247,21 +297,7 @@ impl CConvNet {
         let n = pos.len();
         let dt = self.dt;
         let g = self.gravity;
-        let vel_pred: Vec<[f32; 3]> = vel
-            .iter()
-            .map(|v| [v[0] + dt * g[0], v[1] + dt * g[1], v[2] + dt * g[2]])
-            .collect();
-        let pos_pred: Vec<[f32; 3]> = pos
-            .iter()
-            .zip(vel.iter().zip(&vel_pred))
-            .map(|(x, (v, w))| {
-                [
-                    x[0] + dt * (v[0] + w[0]) / 2.0,
-                    x[1] + dt * (v[1] + w[1]) / 2.0,
-                    x[2] + dt * (v[2] + w[2]) / 2.0,
-                ]
-            })
-            .collect();
+        let (pos_pred, vel_pred) = explicit_step(pos, vel, dt, g);
         let t_start = std::time::Instant::now();
         let r = self.radius();
         let fluid_geom = ConvGeometry::build(&pos_pred, &pos_pred, Radius::Fixed(r), &self.config);

@@ -609,27 +609,18 @@ impl CConvNet {
     /// A freshly initialised network (CCONV_SPEC §1.4): conv kernels U(-0.05, 0.05),
     /// dense weights Glorot-uniform, biases 0.
     pub fn init(seed: u64) -> CConvNet {
-        use rand::{Rng, SeedableRng};
+        use rand::SeedableRng;
         let mut rng = rand_pcg::Pcg64::seed_from_u64(seed);
-        let mut conv = |cin: usize, cout: usize| ConvLayer {
-            kernel: (0..64 * cin * cout)
-                .map(|_| rng.random_range(-0.05..0.05))
-                .collect(),
-            bias: vec![0.0; cout],
-            cin,
-            cout,
-        };
-        let (c0f, c0o) = (conv(4, 32), conv(3, 32));
-        let convs = [conv(96, 64), conv(64, 64), conv(64, 3)];
-        let mut dense = |cin: usize, cout: usize| {
-            let a = (6.0 / (cin + cout) as f32).sqrt();
-            DenseLayer {
-                weight: (0..cin * cout).map(|_| rng.random_range(-a..a)).collect(),
-                bias: vec![0.0; cout],
-                cin,
-                cout,
-            }
-        };
+        let (c0f, c0o) = (
+            ConvLayer::random(4, 32, &mut rng),
+            ConvLayer::random(3, 32, &mut rng),
+        );
+        let convs = [
+            ConvLayer::random(96, 64, &mut rng),
+            ConvLayer::random(64, 64, &mut rng),
+            ConvLayer::random(64, 3, &mut rng),
+        ];
+        let mut dense = |cin: usize, cout: usize| DenseLayer::glorot(cin, cout, &mut rng);
         CConvNet {
             conv0_fluid: c0f,
             conv0_obstacle: c0o,
