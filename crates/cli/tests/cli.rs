@@ -165,6 +165,16 @@ fn render_a_record_to_gif_and_pngs_and_export_it() {
         "ply,bgeo",
     ]));
     assert!(plys.join("frame_000002.ply").is_file() && plys.join("frame_000002.bgeo").is_file());
+    // Micelle gravity centres drawn over the fluid.
+    let marked = dir.path().join("micelles.png");
+    let text = ok(&micelle(&[
+        "render",
+        rec.to_str().unwrap(),
+        "--out",
+        marked.to_str().unwrap(),
+        "--micelles",
+    ]));
+    assert!(marked.is_file(), "{text}");
     // The exported frames render too.
     let one = dir.path().join("one.png");
     ok(&micelle(&[

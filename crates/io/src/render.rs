@@ -286,6 +286,47 @@ impl Renderer {
         }
     }
 
+    /// Draws `points` over an image as discs of `radius_px` pixels in `colour` with a
+    /// dark rim, always on top (for marking e.g. micelle gravity centres).
+    pub fn draw_markers(
+        &self,
+        img: &mut Image,
+        points: &[[f32; 3]],
+        colour: [u8; 3],
+        radius_px: f32,
+    ) {
+        let (w, h) = (img.width as isize, img.height as isize);
+        for p in points {
+            let Some((sx, sy, _)) = self.camera.project(*p) else {
+                continue;
+            };
+            let r = radius_px.max(0.5);
+            let (x0, x1) = (
+                (sx - r - 1.0).floor() as isize,
+                (sx + r + 1.0).ceil() as isize,
+            );
+            let (y0, y1) = (
+                (sy - r - 1.0).floor() as isize,
+                (sy + r + 1.0).ceil() as isize,
+            );
+            for py in y0.max(0)..=y1.min(h - 1) {
+                for px in x0.max(0)..=x1.min(w - 1) {
+                    let d =
+                        ((px as f32 + 0.5 - sx).powi(2) + (py as f32 + 0.5 - sy).powi(2)).sqrt();
+                    let c = if d <= r {
+                        colour
+                    } else if d <= r + 1.0 {
+                        [20, 20, 20]
+                    } else {
+                        continue;
+                    };
+                    let i = 3 * (py as usize * w as usize + px as usize);
+                    img.rgb[i..i + 3].copy_from_slice(&c);
+                }
+            }
+        }
+    }
+
     /// The container: its floor shaded and its 12 edges as depth-cued lines. The
     /// first pass (`behind`) draws before the particles; the second redraws the
     /// edge pixels that lie in front of a particle.

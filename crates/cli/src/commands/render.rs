@@ -31,6 +31,10 @@ pub struct Args {
     /// Speed drawn white (m/s); default: the rollout's 99th percentile
     #[arg(long)]
     max_speed: Option<f32>,
+    /// Draw the micelles' gravity centres over the fluid (velocity-entropy gridding of
+    /// each frame's positions and velocities; paper Figure 4)
+    #[arg(long)]
+    micelles: bool,
     /// Frames per second of the rollout (sets the GIF's timing and the time label)
     #[arg(long, default_value_t = 50.0)]
     fps: f32,
@@ -46,6 +50,18 @@ pub fn render_frames(
     opts: RenderOptions,
     fps: f32,
     quiet: bool,
+) -> (Renderer, Vec<Image>) {
+    render_frames_marked(rollout, frames, opts, fps, quiet, false)
+}
+
+/// [`render_frames`], optionally with the micelle gravity centres drawn on top.
+pub fn render_frames_marked(
+    rollout: &Rollout,
+    frames: &[usize],
+    opts: RenderOptions,
+    fps: f32,
+    quiet: bool,
+    micelles: bool,
 ) -> (Renderer, Vec<Image>) {
     let (lo, hi) = rollout.bounds();
     let vel: Vec<&[[f32; 3]]> = frames.iter().map(|&i| rollout.vel[i].as_slice()).collect();
@@ -63,7 +79,19 @@ pub fn render_frames(
                 id as f32 / fps,
                 rollout.pos[i].len()
             );
-            let img = renderer.render(&rollout.pos[i], &rollout.vel[i], &label);
+            let img = if micelles {
+                let m = micelle_core::gridding::grid_by_velocity_entropy(
+                    &rollout.pos[i],
+                    &rollout.vel[i],
+                    &Default::default(),
+                );
+                let label = format!("{label}  micelles {} ({:.1} per)", m.len(), m.mean_size());
+                let mut img = renderer.render(&rollout.pos[i], &rollout.vel[i], &label);
+                renderer.draw_markers(&mut img, &m.gravity_center, [255, 70, 40], 1.3);
+                img
+            } else {
+                renderer.render(&rollout.pos[i], &rollout.vel[i], &label)
+            };
             bar.inc(1);
             img
         })
@@ -105,7 +133,8 @@ pub fn run(a: Args) -> Result<()> {
         max_speed: a.max_speed,
         ..RenderOptions::default()
     };
-    let (renderer, images) = render_frames(&rollout, &frames, opts, a.fps, a.json);
+    let (renderer, images) =
+        render_frames_marked(&rollout, &frames, opts, a.fps, a.json, a.micelles);
     let ids: Vec<i64> = frames.iter().map(|&i| rollout.frame_ids[i]).collect();
     match ext.as_deref() {
         Some("gif") => {
