@@ -92,35 +92,45 @@ pub struct MCConvGrads {
     pub feats: Vec<f32>,
 }
 
+/// The micelle part of an M-CConv without the dense stream: `(f', F)` with
+/// F (micelles × cout) the conv at the gravity centres and f' (n × cout) its
+/// interpolation to the particles.
+pub fn micelle_features(conv: &ConvLayer, g: &MCConvGeometry, f: &[f32]) -> (Vec<f32>, Vec<f32>) {
+    let cout = conv.cout;
+    let mut big = vec![0f32; g.conv.n_out() * cout];
+    conv_forward(
+        &g.conv,
+        f,
+        conv.cin,
+        &conv.kernel,
+        &conv.bias,
+        cout,
+        &mut big,
+    );
+    let mut out = vec![0f32; g.n_particles() * cout];
+    for (i, nb) in g.interp.iter().enumerate() {
+        let o = &mut out[i * cout..(i + 1) * cout];
+        for &(h, w) in nb {
+            for (x, y) in o
+                .iter_mut()
+                .zip(&big[h as usize * cout..(h as usize + 1) * cout])
+            {
+                *x += w * y;
+            }
+        }
+    }
+    (out, big)
+}
+
 impl MCConv {
     /// Forward: `out (n × cout)` for particle features `f (n × cin)`; also returns
     /// the micelle features F (micelles × cout).
     pub fn forward(&self, g: &MCConvGeometry, f: &[f32]) -> (Vec<f32>, Vec<f32>) {
-        let (cin, cout) = (self.conv.cin, self.conv.cout);
-        let n = g.n_particles();
-        let m = g.conv.n_out();
-        let mut big = vec![0f32; m * cout];
-        conv_forward(
-            &g.conv,
-            f,
-            cin,
-            &self.conv.kernel,
-            &self.conv.bias,
-            cout,
-            &mut big,
-        );
-        let mut out = vec![0f32; n * cout];
-        self.dense.forward(f, &mut out);
-        for (i, nb) in g.interp.iter().enumerate() {
-            let o = &mut out[i * cout..(i + 1) * cout];
-            for &(h, w) in nb {
-                for (x, y) in o
-                    .iter_mut()
-                    .zip(&big[h as usize * cout..(h as usize + 1) * cout])
-                {
-                    *x += w * y;
-                }
-            }
+        let (mut out, big) = micelle_features(&self.conv, g, f);
+        let mut dense = vec![0f32; out.len()];
+        self.dense.forward(f, &mut dense);
+        for (x, y) in out.iter_mut().zip(&dense) {
+            *x += y;
         }
         (out, big)
     }

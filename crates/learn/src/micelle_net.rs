@@ -16,8 +16,9 @@
 
 use crate::cconv::geometry::{ConvConfig, ConvGeometry, DLF_EXTENT, Radius, radius_of_extent};
 use crate::cconv::op::conv_forward;
-use crate::mcconv::{MCConv, MCConvGeometry};
+use crate::mcconv::{MCConv, MCConvGeometry, micelle_features};
 use crate::net::{ConvLayer, DenseLayer};
+use crate::net::{concat_layer0, relu};
 use micelle_core::gridding::{
     GriddingParams, Micelles, ScaleGriddingParams, grid_by_scales, grid_by_velocity_entropy,
 };
@@ -157,25 +158,10 @@ impl MicelleNet {
             32,
             &mut c_obs,
         );
-        let m0 = MCConv {
-            conv: self.conv0_fluid.clone(),
-            dense: DenseLayer {
-                weight: vec![0.0; 32 * 4],
-                bias: vec![0.0; 32],
-                cin: 4,
-                cout: 32,
-            },
-        };
-        let (c_fl, _) = m0.forward(&mg, &f);
+        let (c_fl, _) = micelle_features(&self.conv0_fluid, &mg, &f);
         let mut d_fl = vec![0f32; n * 32];
         self.dense0.forward(&f, &mut d_fl);
-        let mut h0 = vec![0f32; n * 96];
-        for i in 0..n {
-            h0[i * 96..i * 96 + 32].copy_from_slice(&c_obs[i * 32..i * 32 + 32]);
-            h0[i * 96 + 32..i * 96 + 64].copy_from_slice(&c_fl[i * 32..i * 32 + 32]);
-            h0[i * 96 + 64..i * 96 + 96].copy_from_slice(&d_fl[i * 32..i * 32 + 32]);
-        }
-        let relu = |x: &[f32]| x.iter().map(|v| v.max(0.0)).collect::<Vec<f32>>();
+        let h0 = concat_layer0(&c_obs, &c_fl, &d_fl);
         let (h1, _) = self.layers[0].forward(&mg, &relu(&h0));
         let (mut h2, _) = self.layers[1].forward(&mg, &relu(&h1));
         for (a, b) in h2.iter_mut().zip(&h1) {

@@ -199,7 +199,17 @@ pub struct StepOutput {
     pub trace: StepTrace,
 }
 
-fn relu(x: &[f32]) -> Vec<f32> {
+/// Layer 0's output `[obstacle | fluid | dense]` (n × 96) from three n × 32 blocks.
+pub(crate) fn concat_layer0(c_obs: &[f32], c_fl: &[f32], d_fl: &[f32]) -> Vec<f32> {
+    c_obs
+        .chunks_exact(32)
+        .zip(c_fl.chunks_exact(32))
+        .zip(d_fl.chunks_exact(32))
+        .flat_map(|((a, b), c)| a.iter().chain(b).chain(c).copied())
+        .collect()
+}
+
+pub(crate) fn relu(x: &[f32]) -> Vec<f32> {
     x.par_iter()
         .with_min_len(4096)
         .map(|v| v.max(0.0))
@@ -332,13 +342,12 @@ impl CConvNet {
         let c_obs = conv(&wall_geom, &self.conv0_obstacle, &normals);
         let c_fl = conv(&fluid_geom, &self.conv0_fluid, &fluid_feats);
         let d_fl = dense(&self.dense0_fluid, &fluid_feats);
-        let mut h0 = vec![0f32; n * 96];
-        for i in 0..n {
-            h0[i * 96..i * 96 + 32].copy_from_slice(&c_obs[i * 32..i * 32 + 32]);
-            h0[i * 96 + 32..i * 96 + 64].copy_from_slice(&c_fl[i * 32..i * 32 + 32]);
-            h0[i * 96 + 64..i * 96 + 96].copy_from_slice(&d_fl[i * 32..i * 32 + 32]);
-        }
-        let mut h = [h0, Vec::new(), Vec::new(), Vec::new()];
+        let mut h = [
+            concat_layer0(&c_obs, &c_fl, &d_fl),
+            Vec::new(),
+            Vec::new(),
+            Vec::new(),
+        ];
         for k in 0..3 {
             let x = relu(&h[k]);
             let mut y = conv(&fluid_geom, &self.convs[k], &x);

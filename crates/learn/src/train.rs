@@ -18,7 +18,7 @@
 
 use crate::cconv::op::conv_backward;
 use crate::gemm::sgemm;
-use crate::net::{CConvNet, ConvLayer, DenseLayer, StepOutput};
+use crate::net::{CConvNet, ConvLayer, DenseLayer, StepOutput, relu};
 use micelle_core::neighbors::PointGrid;
 use rayon::prelude::*;
 
@@ -182,7 +182,6 @@ impl CConvNet {
     ) -> Vec<[f32; 3]> {
         let t = &out.trace;
         let n = g_out.len();
-        let relu = |x: &[f32]| x.iter().map(|v| v.max(0.0)).collect::<Vec<f32>>();
         let mask = |d: &mut [f32], h: &[f32]| {
             d.iter_mut().zip(h).for_each(|(g, h)| {
                 if *h <= 0.0 {

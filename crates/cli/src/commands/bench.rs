@@ -267,9 +267,9 @@ pub fn run(a: Args) -> Result<()> {
         container.surface_area(),
         micelle_core::PARTICLE_RADIUS as f64,
     );
-    let walls =
-        sampling::sample_surface_poisson(&container, count, PoissonDiskParams::default(), &mut rng)
-            .pos;
+    let wall_points =
+        sampling::sample_surface_poisson(&container, count, PoissonDiskParams::default(), &mut rng);
+    let (walls, normals) = (wall_points.pos, wall_points.normals);
     let threads = rayon::current_num_threads();
     let serial_pool = rayon::ThreadPoolBuilder::new().num_threads(1).build()?;
     let mut rows = Vec::new();
@@ -353,16 +353,6 @@ pub fn run(a: Args) -> Result<()> {
     let mut peak = None;
     if !cconv_sizes.is_empty() {
         let net = super::eval::load_cconv(&a.model)?;
-        let normals = {
-            let mut rng = rand_pcg::Pcg64::seed_from_u64(0);
-            sampling::sample_surface_poisson(
-                &container,
-                count,
-                PoissonDiskParams::default(),
-                &mut rng,
-            )
-            .normals
-        };
         let gp = gemm_peak_gflops();
         peak = Some(gp);
         if !a.json {
@@ -434,16 +424,6 @@ pub fn run(a: Args) -> Result<()> {
     if a.train_batch > 0 {
         let net = super::eval::load_cconv(&a.model)?;
         let (pos, _) = fluid(6000);
-        let normals = {
-            let mut rng = rand_pcg::Pcg64::seed_from_u64(0);
-            sampling::sample_surface_poisson(
-                &container,
-                count,
-                PoissonDiskParams::default(),
-                &mut rng,
-            )
-            .normals
-        };
         // Three frames of a falling block: the loss value does not matter here.
         let shift = |dy: f32| {
             pos.iter()

@@ -3,8 +3,8 @@
 //! truth solver and writes records, PLY frames, PNG frames and an animated GIF.
 
 use super::render::{render_frames, save_pngs};
-use super::simulate::{DfsphRun, run_dfsph};
-use super::{OutFormat, print_json, scene};
+use super::simulate::{DfsphRun, Start, run_dfsph};
+use super::{OutFormat, print_json};
 use crate::progress;
 use anyhow::{Result, bail};
 use micelle_core::scene::{Scene, SceneOptions};
@@ -27,20 +27,11 @@ pub struct Args {
 }
 
 pub fn run(a: Args) -> Result<()> {
-    let state = scene::from_scene_file(None)?;
-    let walls = Scene::default_box(SceneOptions::default()).walls;
-    let start = super::simulate::Start {
-        scene_id: state.scene_id.clone(),
-        walls: walls
-            .into_iter()
-            .next()
-            .map(|w| w.mesh)
-            .expect("the default scene has walls"),
-        boundary: state.rollout.boundary.clone().expect("scene boundary"),
-        pos: state.rollout.pos[0].clone(),
-        vel: state.rollout.vel[0].clone(),
-        scene: None,
-    };
+    // The default scene emits everything at step 0, so no later emissions are due.
+    let start = Start::from_scene(
+        "default_box".into(),
+        Scene::default_box(SceneOptions::default()),
+    );
     super::create_dir(&a.out)?;
     let bar = progress::bar(a.frames as u64, "dfsph", a.json);
     let run = DfsphRun {

@@ -100,6 +100,26 @@ pub struct Start {
     pub scene: Option<Scene>,
 }
 
+impl Start {
+    /// Frame 0 of a loaded scene: its walls as one mesh, their DLF wall particles,
+    /// the fluid emitted at step 0, and the scene kept for later emissions.
+    pub fn from_scene(scene_id: String, s: Scene) -> Start {
+        let (pos, vel) = s.emitted_at(0);
+        let b = s.boundary();
+        Start {
+            scene_id,
+            walls: merge_walls(&s),
+            boundary: Boundary {
+                pos: b.pos,
+                normals: b.normals,
+            },
+            pos,
+            vel,
+            scene: Some(s),
+        }
+    }
+}
+
 fn merge_walls(scene: &Scene) -> TriMesh {
     let mut m = TriMesh::default();
     for w in &scene.walls {
@@ -126,25 +146,13 @@ pub fn load_start(
                 path.display()
             );
         }
-        let (pos, vel) = s.emitted_at(0);
-        let b = s.boundary();
         let name = scene_id.map(str::to_owned).unwrap_or_else(|| {
             path.file_stem()
                 .and_then(|s| s.to_str())
                 .unwrap_or("scene")
                 .to_owned()
         });
-        return Ok(Start {
-            scene_id: name,
-            walls: merge_walls(&s),
-            boundary: Boundary {
-                pos: b.pos,
-                normals: b.normals,
-            },
-            pos,
-            vel,
-            scene: Some(s),
-        });
+        return Ok(Start::from_scene(name, s));
     }
     let path = init.context("give --scene or --init")?;
     let frames = micelle_io::read_record(path)?;
