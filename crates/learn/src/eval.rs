@@ -32,12 +32,16 @@ pub struct GtScene {
 pub trait Simulator {
     /// Per-scene state (e.g. a grid over the walls), made once per scene.
     type SceneState;
+    /// What a rollout carries from frame to frame (predicted scales, an NN-RK2
+    /// frame due); a fresh one starts every rollout and every n+1/n+2 window.
+    type RolloutState: Default;
     /// Prepares a scene.
     fn prepare(&self, box_pos: &[[f32; 3]]) -> Self::SceneState;
     /// One 1/50 s step.
     fn step(
         &self,
         scene: &Self::SceneState,
+        rollout: &mut Self::RolloutState,
         pos: &[[f32; 3]],
         vel: &[[f32; 3]],
         box_pos: &[[f32; 3]],
@@ -113,9 +117,9 @@ pub fn evaluate<S: Simulator>(sim: &S, scenes: &[GtScene], frame_skip: usize) ->
     let mut left = (0usize, 0usize);
     for s in scenes {
         let state = sim.prepare(&s.box_pos);
-        let mut timed = |x: &[[f32; 3]], v: &[[f32; 3]]| {
+        let mut timed = |ro: &mut S::RolloutState, x: &[[f32; 3]], v: &[[f32; 3]]| {
             let t = Instant::now();
-            let r = sim.step(&state, x, v, &s.box_pos, &s.box_normals);
+            let r = sim.step(&state, ro, x, v, &s.box_pos, &s.box_normals);
             secs += t.elapsed().as_secs_f64();
             steps += 1;
             r
@@ -123,8 +127,9 @@ pub fn evaluate<S: Simulator>(sim: &S, scenes: &[GtScene], frame_skip: usize) ->
         let nf = s.pos.len();
         let (mut n1, mut n2) = (Vec::new(), Vec::new());
         for f0 in (0..nf.saturating_sub(2)).step_by(skip) {
-            let (p1, v1) = timed(&s.pos[f0], &s.vel[f0]);
-            let (p2, _) = timed(&p1, &v1);
+            let mut ro = S::RolloutState::default();
+            let (p1, v1) = timed(&mut ro, &s.pos[f0], &s.vel[f0]);
+            let (p2, _) = timed(&mut ro, &p1, &v1);
             if let Some(e) = mean_pair_distance(&p1, &s.pos[f0 + 1]) {
                 n1.push(e);
             }
@@ -136,8 +141,9 @@ pub fn evaluate<S: Simulator>(sim: &S, scenes: &[GtScene], frame_skip: usize) ->
         // state after k+1 steps with frame k too (DLF variant).
         let (mut ws, mut wsd) = (Vec::new(), Vec::new());
         let (mut x, mut v) = (s.pos[0].clone(), s.vel[0].clone());
+        let mut ro = S::RolloutState::default();
         for k in 1..nf {
-            let (x1, v1) = timed(&x, &v);
+            let (x1, v1) = timed(&mut ro, &x, &v);
             // x1 is the prediction for frame k; DLF compares it with frame k-1.
             if k % skip == 0 {
                 ws.push(mean_nearest(&s.pos[k], &x1));
@@ -150,7 +156,7 @@ pub fn evaluate<S: Simulator>(sim: &S, scenes: &[GtScene], frame_skip: usize) ->
         }
         if nf > 1 && (nf - 1) % skip == 0 {
             // DLF's last compared frame needs one more application.
-            let (x1, _) = timed(&x, &v);
+            let (x1, _) = timed(&mut ro, &x, &v);
             wsd.push(mean_nearest(&s.pos[nf - 1], &x1));
         }
         let (lo, hi) = bounds(&s.box_pos);
@@ -224,6 +230,7 @@ fn bounds(p: &[[f32; 3]]) -> ([f32; 3], [f32; 3]) {
 
 impl Simulator for crate::net::CConvNet {
     type SceneState = micelle_core::neighbors::PointGrid;
+    type RolloutState = ();
 
     fn prepare(&self, box_pos: &[[f32; 3]]) -> Self::SceneState {
         self.wall_grid(box_pos)
@@ -232,6 +239,7 @@ impl Simulator for crate::net::CConvNet {
     fn step(
         &self,
         grid: &Self::SceneState,
+        _: &mut (),
         pos: &[[f32; 3]],
         vel: &[[f32; 3]],
         box_pos: &[[f32; 3]],
@@ -239,6 +247,31 @@ impl Simulator for crate::net::CConvNet {
     ) -> (Vec<[f32; 3]>, Vec<[f32; 3]>) {
         let o = crate::net::CConvNet::step(self, pos, vel, box_pos, box_normals, grid);
         (o.pos, o.vel)
+    }
+}
+
+impl Simulator for crate::micelle_net::MicelleSolver {
+    type SceneState = micelle_core::neighbors::PointGrid;
+    type RolloutState = crate::micelle_net::MicelleRollout;
+
+    fn prepare(&self, box_pos: &[[f32; 3]]) -> Self::SceneState {
+        micelle_core::neighbors::PointGrid::new(
+            box_pos,
+            crate::cconv::geometry::radius_of_extent(crate::cconv::geometry::DLF_EXTENT),
+        )
+    }
+
+    fn step(
+        &self,
+        grid: &Self::SceneState,
+        rollout: &mut Self::RolloutState,
+        pos: &[[f32; 3]],
+        vel: &[[f32; 3]],
+        box_pos: &[[f32; 3]],
+        box_normals: &[[f32; 3]],
+    ) -> (Vec<[f32; 3]>, Vec<[f32; 3]>) {
+        let (x, v, _) = self.advance(grid, rollout, pos, vel, box_pos, box_normals);
+        (x, v)
     }
 }
 
@@ -252,10 +285,12 @@ mod tests {
     struct Drift;
     impl Simulator for Drift {
         type SceneState = ();
+        type RolloutState = ();
         fn prepare(&self, _: &[[f32; 3]]) {}
         fn step(
             &self,
             _: &(),
+            _: &mut (),
             pos: &[[f32; 3]],
             vel: &[[f32; 3]],
             _: &[[f32; 3]],

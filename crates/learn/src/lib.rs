@@ -5,12 +5,13 @@
 //! - [`cconv`]: the op (geometry + tiled kernels).
 //! - [`gemm`]: matrix products used inside the kernels.
 //! - [`mcconv`]: Micelle-CConv (a conv per micelle, interpolated back).
-//! - [`micelle_net`]: the Micelle network's forward pass and NN-RK2 (untrained).
+//! - [`micelle_net`]: the Micelle network: forward, backward, loss, NN-RK2 rollouts.
 //! - [`net`]: the CConv network (inference).
+//! - [`projection`]: optional projection of a rollout back into its container.
 //! - [`tensors`]: safetensors reading and writing.
 //! - [`reference`]: checks against Open3D's golden vectors.
 //! - [`eval`]: n+1, n+2 and whole-sequence errors on ground-truth scenes.
-//! - [`train`]: backward pass, the 2-step loss, Adam.
+//! - [`train`]: the CConv backward pass, the 2-step loss, Adam, the trainer.
 //!
 //! No cargo features.
 
@@ -22,6 +23,7 @@ pub mod gemm;
 pub mod mcconv;
 pub mod micelle_net;
 pub mod net;
+pub mod projection;
 pub mod reference;
 pub mod tensors;
 pub mod train;

@@ -81,17 +81,6 @@ pub struct MCConv {
     pub dense: DenseLayer,
 }
 
-/// Gradients of an M-CConv layer.
-#[derive(Clone, Debug, PartialEq)]
-pub struct MCConvGrads {
-    /// dL/dkernel, dL/dbias of the convolution.
-    pub conv: ConvLayer,
-    /// dL/dW, dL/db of the dense stream.
-    pub dense: DenseLayer,
-    /// dL/dfeatures (n × cin).
-    pub feats: Vec<f32>,
-}
-
 /// The micelle part of an M-CConv without the dense stream: `(f', F)` with
 /// F (micelles × cout) the conv at the gravity centres and f' (n × cout) its
 /// interpolation to the particles.
@@ -135,45 +124,63 @@ impl MCConv {
         (out, big)
     }
 
-    /// Backward for upstream `dout (n × cout)`.
-    pub fn backward(&self, g: &MCConvGeometry, f: &[f32], dout: &[f32]) -> MCConvGrads {
-        let (cin, cout) = (self.conv.cin, self.conv.cout);
-        let m = g.conv.n_out();
-        // f'_i = Σ w_ih F_h  →  dF_h = Σ_i w_ih dout_i
-        let mut dbig = vec![0f32; m * cout];
-        for (i, nb) in g.interp.iter().enumerate() {
-            let d = &dout[i * cout..(i + 1) * cout];
-            for &(h, w) in nb {
-                for (x, y) in dbig[h as usize * cout..(h as usize + 1) * cout]
-                    .iter_mut()
-                    .zip(d)
-                {
-                    *x += w * y;
-                }
-            }
-        }
-        let cg = conv_backward(&g.conv, f, cin, &self.conv.kernel, cout, &dbig, true);
-        let mut dense = DenseLayer {
-            weight: vec![0.0; self.dense.weight.len()],
-            bias: vec![0.0; cout],
-            cin,
-            cout,
-        };
-        let mut feats = self.dense.backward(f, dout, &mut dense);
-        for (x, y) in feats.iter_mut().zip(&cg.feats) {
+    /// Backward for upstream `dout (n × cout)`: accumulates the parameter
+    /// gradients into `grad` and returns dL/df (n × cin).
+    pub fn backward(
+        &self,
+        g: &MCConvGeometry,
+        f: &[f32],
+        dout: &[f32],
+        grad: &mut MCConv,
+    ) -> Vec<f32> {
+        let mut feats = self.dense.backward(f, dout, &mut grad.dense);
+        let df = micelle_features_backward(&self.conv, g, f, dout, &mut grad.conv);
+        for (x, y) in feats.iter_mut().zip(&df) {
             *x += y;
         }
-        MCConvGrads {
-            conv: ConvLayer {
-                kernel: cg.kernel,
-                bias: cg.bias,
-                cin,
-                cout,
-            },
-            dense,
-            feats,
+        feats
+    }
+
+    /// The same shape with every parameter 0.
+    pub fn zeros_like(&self) -> MCConv {
+        MCConv {
+            conv: self.conv.zeros_like(),
+            dense: self.dense.zeros_like(),
         }
     }
+}
+
+/// Backward of [`micelle_features`] for upstream `dout (n × cout)`: the
+/// interpolation transposed (`dF_h = Σ_i w_ih dout_i`), then the conv backward.
+/// Accumulates dkernel, dbias into `grad`; returns dL/df (n × cin).
+pub fn micelle_features_backward(
+    conv: &ConvLayer,
+    g: &MCConvGeometry,
+    f: &[f32],
+    dout: &[f32],
+    grad: &mut ConvLayer,
+) -> Vec<f32> {
+    let cout = conv.cout;
+    let mut dbig = vec![0f32; g.conv.n_out() * cout];
+    for (i, nb) in g.interp.iter().enumerate() {
+        let d = &dout[i * cout..(i + 1) * cout];
+        for &(h, w) in nb {
+            for (x, y) in dbig[h as usize * cout..(h as usize + 1) * cout]
+                .iter_mut()
+                .zip(d)
+            {
+                *x += w * y;
+            }
+        }
+    }
+    let cg = conv_backward(&g.conv, f, conv.cin, &conv.kernel, cout, &dbig, true);
+    for (a, b) in grad.kernel.iter_mut().zip(&cg.kernel) {
+        *a += b;
+    }
+    for (a, b) in grad.bias.iter_mut().zip(&cg.bias) {
+        *a += b;
+    }
+    cg.feats
 }
 
 #[cfg(test)]
@@ -264,19 +271,15 @@ mod tests {
                 .map(|(a, b)| *a as f64 * *b as f64)
                 .sum()
         };
-        let grads = layer.backward(&g, &f, &up);
+        let mut grads = layer.zeros_like();
+        let feats = layer.backward(&g, &f, &up, &mut grads);
         let e = 1e-2f32;
         for idx in [0usize, 7, 333, 1000, 1999] {
             let (mut fp, mut fm) = (f.clone(), f.clone());
             fp[idx] += e;
             fm[idx] -= e;
             let fd = (loss(&layer, &fp) - loss(&layer, &fm)) / (2.0 * e as f64);
-            approx::assert_relative_eq!(
-                grads.feats[idx] as f64,
-                fd,
-                max_relative = 2e-3,
-                epsilon = 2e-3
-            );
+            approx::assert_relative_eq!(feats[idx] as f64, fd, max_relative = 2e-3, epsilon = 2e-3);
         }
         for idx in [0usize, 19, 640, 1279] {
             let (mut lp, mut lm) = (layer.clone(), layer.clone());

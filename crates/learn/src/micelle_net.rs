@@ -1,5 +1,6 @@
-//! The Micelle network (METHOD.md §4), forward pass: particle-level obstacle conv,
-//! M-CConv layers on the micelles of the step, a position head and a scale head.
+//! The Micelle network (METHOD.md §4): particle-level obstacle conv, M-CConv layers
+//! on the micelles of the step, a position head and a scale head — forward and
+//! backward side by side, and its training loss (METHOD §5).
 //!
 //! ```text
 //! h0 = [CConv_obs(n_B) | MConv0([1, v*]) | Dense0([1, v*])]      (96)
@@ -10,19 +11,23 @@
 //!
 //! Micelles come from the velocity-entropy gridding on the first frame and from the
 //! scale factors predicted at the previous step afterwards (METHOD §6); with NN-RK2
-//! (§7) one network step gives two frames. Training of this network is not
-//! implemented yet: [`MicelleNet::init`] gives random weights, which `micelle
-//! bench` uses to time the architecture.
+//! (§7) one network step gives two frames. Tensor names follow the CConv model's
+//! (`conv0_fluid`, `dense1`, …) plus `scale_head`, so CConv weights can start a
+//! Micelle net.
 
 use crate::cconv::geometry::{ConvConfig, ConvGeometry, DLF_EXTENT, Radius, radius_of_extent};
-use crate::cconv::op::conv_forward;
-use crate::mcconv::{MCConv, MCConvGeometry, micelle_features};
-use crate::net::{ConvLayer, DenseLayer};
-use crate::net::{concat_layer0, relu};
+use crate::cconv::op::{conv_backward, conv_forward};
+use crate::mcconv::{
+    K_NEAREST, MCConv, MCConvGeometry, micelle_features, micelle_features_backward,
+};
+use crate::net::{CConvNet, ConvLayer, DenseLayer, concat_layer0, explicit_step, relu};
+use crate::tensors::TensorFile;
+use crate::train::{LossParts, Model, Sample, step_loss, through_step2};
 use micelle_core::gridding::{
     GriddingParams, Micelles, ScaleGriddingParams, grid_by_scales, grid_by_velocity_entropy,
 };
-use micelle_core::neighbors::PointGrid;
+use micelle_core::neighbors::{PointGrid, SearchParams, search_within};
+use std::collections::BTreeMap;
 use std::time::Instant;
 
 /// The Micelle network's parameters and settings.
@@ -42,10 +47,31 @@ pub struct MicelleNet {
     pub gravity: [f32; 3],
     /// Time step (s).
     pub dt: f32,
-    /// Gridding of the first frame (and of training labels).
+    /// Weight λ of the scale cross-entropy in the loss (METHOD §5, **(choice)** 1).
+    pub lambda: f32,
+    /// Gridding of the first frame and of training steps and labels.
     pub gridding: GriddingParams,
     /// Gridding from predicted scales.
     pub scale_gridding: ScaleGriddingParams,
+}
+
+/// The settings of a Micelle net kept in its model file's `micelle` metadata.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct MicelleSettings {
+    /// Exact gridding (METHOD §2).
+    pub gridding: GriddingParams,
+    /// Inference gridding (METHOD §6).
+    pub scale_gridding: ScaleGriddingParams,
+    /// Scale-loss weight λ.
+    pub lambda: f32,
+    /// Gravity centres interpolated per particle.
+    pub k_nearest: usize,
+    /// Filter radius of a micelle.
+    pub micelle_radius: String,
+    /// Kind of scale head.
+    pub scale_head: String,
+    /// Micelles used in training steps.
+    pub training_micelles: String,
 }
 
 /// Where a step's time goes (s).
@@ -57,6 +83,34 @@ pub struct MicelleStageSeconds {
     pub geometry: f64,
     /// Convolutions and dense layers.
     pub network: f64,
+}
+
+/// What a step keeps for its backward pass.
+#[derive(Clone, Debug, Default)]
+pub struct MicelleTrace {
+    /// x* of the explicit step.
+    pub pos_pred: Vec<[f32; 3]>,
+    /// [1, v*] (n × 4).
+    pub fluid_feats: Vec<f32>,
+    /// h0 (n × 96), h1, h2 (n × 64).
+    pub h: [Vec<f32>; 3],
+    /// Scale logits (n × classes).
+    pub logits: Vec<f32>,
+    /// Micelle conv geometry.
+    pub micelle_geometry: MCConvGeometry,
+    /// Walls → fluid conv geometry.
+    pub wall_geometry: ConvGeometry,
+}
+
+/// What [`MicelleNet::forward`] computes: h0, h1, h2, h3 (= 128 Δx), logits.
+#[derive(Clone, Debug, Default)]
+pub struct MicelleForward {
+    /// h0 (n × 96), h1, h2 (n × 64).
+    pub h: [Vec<f32>; 3],
+    /// Position head (n × 3).
+    pub h3: Vec<f32>,
+    /// Scale logits (n × classes).
+    pub logits: Vec<f32>,
 }
 
 /// Output of one Micelle-net step.
@@ -72,52 +126,113 @@ pub struct MicelleStep {
     pub micelles: Micelles,
     /// Stage timings.
     pub seconds: MicelleStageSeconds,
+    /// Intermediates for training.
+    pub trace: MicelleTrace,
 }
 
 impl MicelleNet {
-    /// Random weights (CCONV_SPEC §1.4's initialisation).
+    /// Random weights (CCONV_SPEC §1.4's initialisation) with the METHOD defaults.
     pub fn init(seed: u64) -> MicelleNet {
+        MicelleNet::from_cconv(&CConvNet::init(seed), seed)
+    }
+
+    /// A Micelle net whose shared layers start from a CConv network's weights (the
+    /// shapes agree layer by layer) and whose scale head is Glorot-initialised.
+    pub fn from_cconv(c: &CConvNet, seed: u64) -> MicelleNet {
         use rand::SeedableRng;
-        let mut rng = rand_pcg::Pcg64::seed_from_u64(seed);
-        let (c0o, c0f) = (
-            ConvLayer::random(3, 32, &mut rng),
-            ConvLayer::random(4, 32, &mut rng),
-        );
-        let (k1, k2, k3) = (
-            ConvLayer::random(96, 64, &mut rng),
-            ConvLayer::random(64, 64, &mut rng),
-            ConvLayer::random(64, 3, &mut rng),
-        );
-        let mut dense = |cin: usize, cout: usize| DenseLayer::glorot(cin, cout, &mut rng);
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(seed ^ 0x5CA1E);
         let gridding = GriddingParams::default();
+        let layer = |k: usize| MCConv {
+            conv: c.convs[k].clone(),
+            dense: c.denses[k].clone(),
+        };
         MicelleNet {
-            conv0_obstacle: c0o,
-            conv0_fluid: c0f,
-            dense0: dense(4, 32),
-            layers: [
-                MCConv {
-                    conv: k1,
-                    dense: dense(96, 64),
-                },
-                MCConv {
-                    conv: k2,
-                    dense: dense(64, 64),
-                },
-                MCConv {
-                    conv: k3,
-                    dense: dense(64, 3),
-                },
-            ],
-            scale_head: dense(64, gridding.max_depth as usize + 1),
-            gravity: [0.0, -9.81, 0.0],
-            dt: 0.02,
+            conv0_obstacle: c.conv0_obstacle.clone(),
+            conv0_fluid: c.conv0_fluid.clone(),
+            dense0: c.dense0_fluid.clone(),
+            layers: [layer(0), layer(1), layer(2)],
+            scale_head: DenseLayer::glorot(64, gridding.max_depth as usize + 1, &mut rng),
+            gravity: c.gravity,
+            dt: c.dt,
+            lambda: 1.0,
             gridding,
             scale_gridding: ScaleGriddingParams::default(),
         }
     }
 
+    /// The settings recorded in a model file.
+    pub fn settings(&self) -> MicelleSettings {
+        MicelleSettings {
+            gridding: self.gridding,
+            scale_gridding: self.scale_gridding,
+            lambda: self.lambda,
+            k_nearest: K_NEAREST,
+            micelle_radius: "half-diagonal of the micelle's cell".into(),
+            scale_head: "dense 64 -> max_depth + 1".into(),
+            training_micelles: "velocity-entropy gridding of each step's (x*, v*); labels from the ground truth of the predicted frame".into(),
+        }
+    }
+
+    /// Trainable parameter count.
+    pub fn num_parameters(&self) -> usize {
+        self.named_params_impl().iter().map(|p| p.2.len()).sum()
+    }
+
+    fn named_params_impl(&self) -> Vec<(String, Vec<usize>, &[f32])> {
+        fn conv<'a>(name: &str, l: &'a ConvLayer) -> [(String, Vec<usize>, &'a [f32]); 2] {
+            [
+                (
+                    format!("{name}.kernel"),
+                    vec![4, 4, 4, l.cin, l.cout],
+                    &l.kernel[..],
+                ),
+                (format!("{name}.bias"), vec![l.cout], &l.bias[..]),
+            ]
+        }
+        fn dense<'a>(name: &str, l: &'a DenseLayer) -> [(String, Vec<usize>, &'a [f32]); 2] {
+            [
+                (format!("{name}.weight"), vec![l.cout, l.cin], &l.weight[..]),
+                (format!("{name}.bias"), vec![l.cout], &l.bias[..]),
+            ]
+        }
+        let mut out: Vec<(String, Vec<usize>, &[f32])> = Vec::new();
+        out.extend(conv("conv0_fluid", &self.conv0_fluid));
+        out.extend(conv("conv0_obstacle", &self.conv0_obstacle));
+        out.extend(dense("dense0_fluid", &self.dense0));
+        for (k, l) in self.layers.iter().enumerate() {
+            out.extend(conv(&format!("conv{}", k + 1), &l.conv));
+            out.extend(dense(&format!("dense{}", k + 1), &l.dense));
+        }
+        out.extend(dense("scale_head", &self.scale_head));
+        out
+    }
+
+    /// Loads a Micelle model file: the CConv-named layers, `scale_head`, and the
+    /// settings in its `micelle` metadata.
+    pub fn from_file(file: &TensorFile) -> Result<MicelleNet, String> {
+        let settings: MicelleSettings = match file.metadata.get("micelle") {
+            Some(m) => serde_json::from_str(m).map_err(|e| format!("metadata \"micelle\": {e}"))?,
+            None => return Err("no \"micelle\" metadata: not a Micelle model file".into()),
+        };
+        let base = CConvNet::from_tensors(file, "")?;
+        let classes = settings.gridding.max_depth as usize + 1;
+        let w = file.get("scale_head.weight", &[classes, 64])?;
+        let b = file.get("scale_head.bias", &[classes])?;
+        let mut net = MicelleNet::from_cconv(&base, 0);
+        net.scale_head = DenseLayer {
+            weight: w.data.clone(),
+            bias: b.data.clone(),
+            cin: 64,
+            cout: classes,
+        };
+        net.lambda = settings.lambda;
+        net.gridding = settings.gridding;
+        net.scale_gridding = settings.scale_gridding;
+        Ok(net)
+    }
+
     /// One step from (x, v); `scales` are the previous step's predictions (None on
-    /// the first frame: exact velocity-entropy gridding).
+    /// the first frame and in training: exact velocity-entropy gridding of (x*, v*)).
     pub fn step(
         &self,
         pos: &[[f32; 3]],
@@ -127,9 +242,8 @@ impl MicelleNet {
         walls: &PointGrid,
         scales: Option<&[u8]>,
     ) -> MicelleStep {
-        let n = pos.len();
         let (dt, g) = (self.dt, self.gravity);
-        let (xs, vs) = crate::net::explicit_step(pos, vel, dt, g);
+        let (xs, vs) = explicit_step(pos, vel, dt, g);
         let t0 = Instant::now();
         let micelles = match scales {
             Some(s) => grid_by_scales(&xs, s, &self.scale_gridding),
@@ -148,51 +262,13 @@ impl MicelleNet {
         let t2 = Instant::now();
         let f: Vec<f32> = vs.iter().flat_map(|v| [1.0, v[0], v[1], v[2]]).collect();
         let normals: Vec<f32> = box_normals.iter().flatten().copied().collect();
-        let mut c_obs = vec![0f32; n * 32];
-        conv_forward(
-            &wall_geom,
-            &normals,
-            3,
-            &self.conv0_obstacle.kernel,
-            &self.conv0_obstacle.bias,
-            32,
-            &mut c_obs,
-        );
-        let (c_fl, _) = micelle_features(&self.conv0_fluid, &mg, &f);
-        let mut d_fl = vec![0f32; n * 32];
-        self.dense0.forward(&f, &mut d_fl);
-        let h0 = concat_layer0(&c_obs, &c_fl, &d_fl);
-        let (h1, _) = self.layers[0].forward(&mg, &relu(&h0));
-        let (mut h2, _) = self.layers[1].forward(&mg, &relu(&h1));
-        for (a, b) in h2.iter_mut().zip(&h1) {
-            *a += b;
-        }
-        let a2 = relu(&h2);
-        let (h3, _) = self.layers[2].forward(&mg, &a2);
+        let fw = self.forward(&mg, &wall_geom, &normals, &f);
         let classes = self.scale_head.cout;
-        let mut logits = vec![0f32; n * classes];
-        self.scale_head.forward(&a2, &mut logits);
-        let scales: Vec<u8> = logits
-            .chunks_exact(classes)
-            .map(|l| {
-                l.iter()
-                    .enumerate()
-                    .fold((0usize, f32::NEG_INFINITY), |b, (k, &v)| {
-                        if v > b.1 { (k, v) } else { b }
-                    })
-                    .0 as u8
-            })
-            .collect();
+        let scales: Vec<u8> = fw.logits.chunks_exact(classes).map(argmax).collect();
         let new_pos: Vec<[f32; 3]> = xs
             .iter()
-            .zip(h3.chunks_exact(3))
-            .map(|(p, d)| {
-                [
-                    p[0] + d[0] / 128.0,
-                    p[1] + d[1] / 128.0,
-                    p[2] + d[2] / 128.0,
-                ]
-            })
+            .zip(fw.h3.chunks_exact(3))
+            .map(|(p, d)| std::array::from_fn(|k| p[k] + d[k] / 128.0))
             .collect();
         let new_vel: Vec<[f32; 3]> = new_pos
             .iter()
@@ -210,8 +286,305 @@ impl MicelleNet {
                 geometry: (t2 - t1).as_secs_f64(),
                 network: (t3 - t2).as_secs_f64(),
             },
+            trace: MicelleTrace {
+                pos_pred: xs,
+                fluid_feats: f,
+                h: fw.h,
+                logits: fw.logits,
+                micelle_geometry: mg,
+                wall_geometry: wall_geom,
+            },
         }
     }
+
+    /// The network on fixed geometry: layer 0 from the wall normals and the
+    /// fluid features `f` = [1, v*] (n × 4), the three M-CConv layers, both heads.
+    pub fn forward(
+        &self,
+        mg: &MCConvGeometry,
+        wall_geom: &ConvGeometry,
+        normals: &[f32],
+        f: &[f32],
+    ) -> MicelleForward {
+        let n = mg.n_particles();
+        let mut c_obs = vec![0f32; n * 32];
+        conv_forward(
+            wall_geom,
+            normals,
+            3,
+            &self.conv0_obstacle.kernel,
+            &self.conv0_obstacle.bias,
+            32,
+            &mut c_obs,
+        );
+        let (c_fl, _) = micelle_features(&self.conv0_fluid, mg, f);
+        let mut d_fl = vec![0f32; n * 32];
+        self.dense0.forward(f, &mut d_fl);
+        let h0 = concat_layer0(&c_obs, &c_fl, &d_fl);
+        let (h1, _) = self.layers[0].forward(mg, &relu(&h0));
+        let (mut h2, _) = self.layers[1].forward(mg, &relu(&h1));
+        add(&mut h2, &h1);
+        let a2 = relu(&h2);
+        let (h3, _) = self.layers[2].forward(mg, &a2);
+        let mut logits = vec![0f32; n * self.scale_head.cout];
+        self.scale_head.forward(&a2, &mut logits);
+        MicelleForward {
+            h: [h0, h1, h2],
+            h3,
+            logits,
+        }
+    }
+
+    /// Backward of [`MicelleNet::forward`] for upstream dL/dh3 (n × 3) and
+    /// dL/dlogits (n × classes): accumulates the parameter gradients into `grad`
+    /// and returns dL/df (n × 4). Positions inside the convolutions and the
+    /// micelles get no gradient, as in CConv (CCONV_SPEC §2.7).
+    #[allow(clippy::too_many_arguments)]
+    pub fn backward(
+        &self,
+        mg: &MCConvGeometry,
+        wall_geom: &ConvGeometry,
+        normals: &[f32],
+        f: &[f32],
+        h: &[Vec<f32>; 3],
+        dh3: &[f32],
+        g_logits: &[f32],
+        grad: &mut MicelleNet,
+    ) -> Vec<f32> {
+        let mask = |d: &mut [f32], h: &[f32]| {
+            d.iter_mut().zip(h).for_each(|(g, h)| {
+                if *h <= 0.0 {
+                    *g = 0.0
+                }
+            })
+        };
+        // Heads: h3 = MCConv3(a2), logits = Dense(a2), a2 = relu h2.
+        let a2 = relu(&h[2]);
+        let mut da2 = self.layers[2].backward(mg, &a2, dh3, &mut grad.layers[2]);
+        add(
+            &mut da2,
+            &self
+                .scale_head
+                .backward(&a2, g_logits, &mut grad.scale_head),
+        );
+        mask(&mut da2, &h[2]);
+        let dh2 = da2;
+        // h2 = MCConv2(relu h1) + h1
+        let mut dh1 = self.layers[1].backward(mg, &relu(&h[1]), &dh2, &mut grad.layers[1]);
+        mask(&mut dh1, &h[1]);
+        add(&mut dh1, &dh2);
+        // h1 = MCConv1(relu h0)
+        let mut dh0 = self.layers[0].backward(mg, &relu(&h[0]), &dh1, &mut grad.layers[0]);
+        mask(&mut dh0, &h[0]);
+        let split = |lo: usize| -> Vec<f32> {
+            dh0.chunks_exact(96)
+                .flat_map(|r| r[lo..lo + 32].iter().copied())
+                .collect()
+        };
+        let (d_obs, d_cfl, d_dfl) = (split(0), split(32), split(64));
+        let go = conv_backward(
+            wall_geom,
+            normals,
+            3,
+            &self.conv0_obstacle.kernel,
+            32,
+            &d_obs,
+            false,
+        );
+        add(&mut grad.conv0_obstacle.kernel, &go.kernel);
+        add(&mut grad.conv0_obstacle.bias, &go.bias);
+        let mut df =
+            micelle_features_backward(&self.conv0_fluid, mg, f, &d_cfl, &mut grad.conv0_fluid);
+        add(&mut df, &self.dense0.backward(f, &d_dfl, &mut grad.dense0));
+        df
+    }
+
+    /// Backward pass of one step: given dL/dx_out (n × 3) and dL/dlogits
+    /// accumulates the parameter gradients into `grad` and returns dL/dv* (n × 3).
+    pub fn step_backward(
+        &self,
+        out: &MicelleStep,
+        box_normals: &[[f32; 3]],
+        g_out: &[[f32; 3]],
+        g_logits: &[f32],
+        grad: &mut MicelleNet,
+    ) -> Vec<[f32; 3]> {
+        let t = &out.trace;
+        // x_out = x* + h3/128  →  dh3 = dx_out / 128
+        let dh3: Vec<f32> = g_out.iter().flat_map(|g| g.map(|c| c / 128.0)).collect();
+        let normals: Vec<f32> = box_normals.iter().flatten().copied().collect();
+        let df = self.backward(
+            &t.micelle_geometry,
+            &t.wall_geometry,
+            &normals,
+            &t.fluid_feats,
+            &t.h,
+            &dh3,
+            g_logits,
+            grad,
+        );
+        df.chunks_exact(4).map(|r| [r[1], r[2], r[3]]).collect()
+    }
+
+    /// The loss weights of CCONV_SPEC §3.3: fluid neighbours of each particle at x*
+    /// within the CConv radius (self excluded), by the ordinary radius search —
+    /// only training needs it (METHOD §4).
+    fn fluid_counts(pos_pred: &[[f32; 3]]) -> Vec<f32> {
+        let list = search_within(
+            pos_pred,
+            SearchParams::new(radius_of_extent(DLF_EXTENT)).ignore_query_point(true),
+        );
+        (0..pos_pred.len()).map(|q| list.count(q) as f32).collect()
+    }
+
+    /// Scale labels of a ground-truth frame: the leaf depths of the exact gridding
+    /// of its own (x*, v*) (METHOD §5).
+    pub fn labels(&self, pos: &[[f32; 3]], vel: &[[f32; 3]]) -> Vec<u8> {
+        let (xs, vs) = explicit_step(pos, vel, self.dt, self.gravity);
+        grid_by_velocity_entropy(&xs, &vs, &self.gridding).label
+    }
+
+    /// Forward + backward of the loss of one sample (METHOD §5): CConv's 2-step
+    /// position loss plus λ times the scale cross-entropy of both steps, as
+    /// `weight · (128 · ½ (L1 + L2) + λ · ½ (CE1 + CE2))`.
+    pub fn two_step_loss(&self, s: &Sample, weight: f64, grad: &mut MicelleNet) -> LossParts {
+        let walls = PointGrid::new(&s.box_pos, radius_of_extent(DLF_EXTENT));
+        let o1 = self.step(&s.pos0, &s.vel0, &s.box_pos, &s.box_normals, &walls, None);
+        let o2 = self.step(&o1.pos, &o1.vel, &s.box_pos, &s.box_normals, &walls, None);
+        let scale = weight * 128.0 * 0.5;
+        let (l1, g1) = step_loss(
+            &o1.pos,
+            &s.pos1,
+            &Self::fluid_counts(&o1.trace.pos_pred),
+            scale,
+        );
+        let (l2, g2) = step_loss(
+            &o2.pos,
+            &s.pos2,
+            &Self::fluid_counts(&o2.trace.pos_pred),
+            scale,
+        );
+        let ce_scale = weight * self.lambda as f64 * 0.5;
+        let classes = self.scale_head.cout;
+        let (ce1, gl1) = cross_entropy(
+            &o1.trace.logits,
+            &self.labels(&s.pos1, &s.vel1),
+            classes,
+            ce_scale,
+        );
+        let (ce2, gl2) = cross_entropy(
+            &o2.trace.logits,
+            &self.labels(&s.pos2, &s.vel2),
+            classes,
+            ce_scale,
+        );
+        let dv2 = self.step_backward(&o2, &s.box_normals, &g2, &gl2, grad);
+        let g1_total = through_step2(&g1, &g2, &dv2, self.dt);
+        let _ = self.step_backward(&o1, &s.box_normals, &g1_total, &gl1, grad);
+        LossParts {
+            position: scale * (l1 + l2),
+            scale: ce_scale * (ce1 + ce2),
+        }
+    }
+}
+
+impl Model for MicelleNet {
+    const ARCH: &'static str = "micelle";
+
+    fn named_params(&self) -> Vec<(String, Vec<usize>, &[f32])> {
+        self.named_params_impl()
+    }
+
+    fn params_mut(&mut self) -> Vec<&mut [f32]> {
+        let mut out: Vec<&mut [f32]> = vec![
+            &mut self.conv0_fluid.kernel,
+            &mut self.conv0_fluid.bias,
+            &mut self.conv0_obstacle.kernel,
+            &mut self.conv0_obstacle.bias,
+            &mut self.dense0.weight,
+            &mut self.dense0.bias,
+        ];
+        for l in self.layers.iter_mut() {
+            out.push(&mut l.conv.kernel);
+            out.push(&mut l.conv.bias);
+            out.push(&mut l.dense.weight);
+            out.push(&mut l.dense.bias);
+        }
+        out.push(&mut self.scale_head.weight);
+        out.push(&mut self.scale_head.bias);
+        out
+    }
+
+    fn zeros_like(&self) -> Self {
+        MicelleNet {
+            conv0_obstacle: self.conv0_obstacle.zeros_like(),
+            conv0_fluid: self.conv0_fluid.zeros_like(),
+            dense0: self.dense0.zeros_like(),
+            layers: [
+                self.layers[0].zeros_like(),
+                self.layers[1].zeros_like(),
+                self.layers[2].zeros_like(),
+            ],
+            scale_head: self.scale_head.zeros_like(),
+            ..self.clone()
+        }
+    }
+
+    fn sample_loss(&self, s: &Sample, weight: f64, grad: &mut Self) -> LossParts {
+        self.two_step_loss(s, weight, grad)
+    }
+
+    fn from_tensors(file: &TensorFile) -> Result<Self, String> {
+        MicelleNet::from_file(file)
+    }
+
+    fn metadata(&self) -> BTreeMap<String, String> {
+        let mut m = BTreeMap::new();
+        m.insert(
+            "micelle".to_owned(),
+            serde_json::to_string(&self.settings()).unwrap_or_default(),
+        );
+        m
+    }
+}
+
+fn add(a: &mut [f32], b: &[f32]) {
+    for (x, y) in a.iter_mut().zip(b) {
+        *x += y;
+    }
+}
+
+fn argmax(l: &[f32]) -> u8 {
+    l.iter()
+        .enumerate()
+        .fold((0usize, f32::NEG_INFINITY), |b, (k, &v)| {
+            if v > b.1 { (k, v) } else { b }
+        })
+        .0 as u8
+}
+
+/// Mean softmax cross-entropy of `logits` (n × classes) against `labels`, and its
+/// gradient wrt the logits scaled by `scale`. Labels past the last class count
+/// as the last class.
+pub fn cross_entropy(logits: &[f32], labels: &[u8], classes: usize, scale: f64) -> (f64, Vec<f32>) {
+    let n = labels.len().max(1) as f64;
+    let mut loss = 0.0;
+    let mut grad = vec![0f32; logits.len()];
+    for ((l, g), &y) in logits
+        .chunks_exact(classes)
+        .zip(grad.chunks_exact_mut(classes))
+        .zip(labels)
+    {
+        let y = (y as usize).min(classes - 1);
+        let m = l.iter().fold(f32::NEG_INFINITY, |a, &b| a.max(b)) as f64;
+        let z: f64 = l.iter().map(|&v| (v as f64 - m).exp()).sum();
+        loss += m + z.ln() - l[y] as f64;
+        for (k, (gk, &lk)) in g.iter_mut().zip(l).enumerate() {
+            let p = (lk as f64 - m).exp() / z;
+            *gk = (scale / n * (p - (k == y) as u8 as f64)) as f32;
+        }
+    }
+    (loss / n, grad)
 }
 
 /// NN-RK2 (METHOD §7): from frames n and n+1, the frame n+2 without a network
@@ -228,6 +601,58 @@ pub fn nn_rk2(
             .collect(),
         vel.to_vec(),
     )
+}
+
+/// The state a Micelle-net rollout carries between frames: the scale factors
+/// predicted by the last network call and, with NN-RK2, the frame before it.
+#[derive(Clone, Debug, Default)]
+pub struct MicelleRollout {
+    /// Scales predicted at the last network call (None before the first).
+    pub scales: Option<Vec<u8>>,
+    /// x^n of the last network call while its NN-RK2 frame is still due.
+    pub rk2_from: Option<Vec<[f32; 3]>>,
+}
+
+/// A Micelle net used as a simulator, with or without NN-RK2.
+#[derive(Clone, Debug)]
+pub struct MicelleSolver {
+    /// The network.
+    pub net: MicelleNet,
+    /// Two frames per network call (METHOD §7).
+    pub rk2: bool,
+}
+
+impl MicelleSolver {
+    /// Advances one 1/50 s frame: a network step, or with NN-RK2 every other frame
+    /// the extrapolation `x^{n+2} = 2 x^{n+1} - x^n`. Returns the new state and,
+    /// when the network ran, its step (micelles, scales, timings).
+    #[allow(clippy::too_many_arguments)]
+    pub fn advance(
+        &self,
+        walls: &PointGrid,
+        state: &mut MicelleRollout,
+        pos: &[[f32; 3]],
+        vel: &[[f32; 3]],
+        box_pos: &[[f32; 3]],
+        box_normals: &[[f32; 3]],
+    ) -> (Vec<[f32; 3]>, Vec<[f32; 3]>, Option<MicelleStep>) {
+        // Particles emitted since the last network call void the carried state:
+        // then the network runs, on the exact gridding.
+        if let Some(x0) = state.rk2_from.take()
+            && x0.len() == pos.len()
+        {
+            let (x, v) = nn_rk2(&x0, pos, vel);
+            return (x, v, None);
+        }
+        let scales = state.scales.as_deref().filter(|s| s.len() == pos.len());
+        let mut out = self.net.step(pos, vel, box_pos, box_normals, walls, scales);
+        state.scales = Some(std::mem::take(&mut out.scales));
+        if self.rk2 {
+            state.rk2_from = Some(pos.to_vec());
+        }
+        let (x, v) = (std::mem::take(&mut out.pos), std::mem::take(&mut out.vel));
+        (x, v, Some(out))
+    }
 }
 
 #[cfg(test)]
@@ -276,5 +701,202 @@ mod tests {
             }
         }
         assert_eq!(v3, s2.vel);
+    }
+
+    /// A small block falling towards a floor, with walls in reach of its bottom.
+    fn falling_block() -> Sample {
+        let pos: Vec<[f32; 3]> = (0..600)
+            .map(|i| {
+                let (x, z, y) = (i % 10, (i / 10) % 10, i / 100);
+                [
+                    -0.25 + 0.05 * x as f32 + 0.003 * (i % 7) as f32,
+                    0.06 + 0.05 * y as f32,
+                    -0.25 + 0.05 * z as f32,
+                ]
+            })
+            .collect();
+        let vel: Vec<[f32; 3]> = pos
+            .iter()
+            .map(|p| [0.5 * p[2], -0.3 - p[1], -0.5 * p[0]])
+            .collect();
+        let step = |p: &[[f32; 3]], dy: f32| -> Vec<[f32; 3]> {
+            p.iter().map(|q| [q[0], q[1] - dy, q[2]]).collect()
+        };
+        let box_pos: Vec<[f32; 3]> = (0..900)
+            .map(|i| {
+                [
+                    -0.6 + 0.04 * (i % 30) as f32,
+                    0.0,
+                    -0.6 + 0.04 * (i / 30) as f32,
+                ]
+            })
+            .collect();
+        Sample {
+            pos1: step(&pos, 0.01),
+            pos2: step(&pos, 0.025),
+            vel1: vel.clone(),
+            vel2: vel.clone(),
+            pos0: pos,
+            vel0: vel,
+            box_normals: vec![[0.0, 1.0, 0.0]; box_pos.len()],
+            box_pos,
+        }
+    }
+
+    #[test]
+    fn backward_matches_finite_differences_on_fixed_geometry() {
+        let mut net = MicelleNet::init(3);
+        net.gridding.max_pts = 40;
+        // Positive biases keep most pre-activations away from the ReLU kink, so
+        // central differences see the same linear pieces as the gradient.
+        let names: Vec<String> = net.named_params().iter().map(|p| p.0.clone()).collect();
+        for (name, p) in names.iter().zip(net.params_mut()) {
+            if name.ends_with(".bias") {
+                p.iter_mut()
+                    .enumerate()
+                    .for_each(|(i, b)| *b = 0.5 + 0.01 * (i % 5) as f32);
+            }
+        }
+        // Two layers of the block: few particles, so few ReLU kinks within a step.
+        let mut s = falling_block();
+        s.pos0.truncate(200);
+        s.vel0.truncate(200);
+        let walls = PointGrid::new(&s.box_pos, radius_of_extent(DLF_EXTENT));
+        let step = net.step(&s.pos0, &s.vel0, &s.box_pos, &s.box_normals, &walls, None);
+        let t = &step.trace;
+        let normals: Vec<f32> = s.box_normals.iter().flatten().copied().collect();
+        let n = s.pos0.len();
+        // Upstream gradients on every 10th particle only: a small loss keeps the
+        // float rounding of the central differences small.
+        let sparse = |i: usize, c: usize, v: f32| if (i / c).is_multiple_of(10) { v } else { 0.0 };
+        let up: Vec<f32> = (0..n * 3)
+            .map(|i| sparse(i, 3, ((i * 7919) % 13) as f32 / 6.0 - 1.0))
+            .collect();
+        let ul: Vec<f32> = (0..n * 11)
+            .map(|i| sparse(i, 11, ((i * 104_729) % 17) as f32 / 8.0 - 1.0))
+            .collect();
+        let loss = |m: &MicelleNet, f: &[f32]| -> f64 {
+            let o = m.forward(&t.micelle_geometry, &t.wall_geometry, &normals, f);
+            let a: f64 =
+                o.h3.iter()
+                    .zip(&up)
+                    .map(|(x, y)| *x as f64 * *y as f64)
+                    .sum();
+            let b: f64 = o
+                .logits
+                .iter()
+                .zip(&ul)
+                .map(|(x, y)| *x as f64 * *y as f64)
+                .sum();
+            a + b
+        };
+        let mut grad = net.zeros_like();
+        let df = net.backward(
+            &t.micelle_geometry,
+            &t.wall_geometry,
+            &normals,
+            &t.fluid_feats,
+            &t.h,
+            &up,
+            &ul,
+            &mut grad,
+        );
+        let grads: Vec<Vec<f32>> = grad.named_params().iter().map(|p| p.2.to_vec()).collect();
+        let check = |what: &str, an: f64, fd: f64| {
+            eprintln!("{what}: analytic {an:.5e}, finite difference {fd:.5e}");
+            approx::assert_relative_eq!(an, fd, max_relative = 2e-2, epsilon = 1e-2);
+        };
+        // In every tensor, the entry with the largest gradient (so the finite
+        // difference stands well above float noise).
+        let e = 1e-3f32;
+        for ti in 0..grads.len() {
+            let idx = (0..grads[ti].len())
+                .max_by(|&a, &b| grads[ti][a].abs().total_cmp(&grads[ti][b].abs()))
+                .unwrap();
+            let at = |d: f32| {
+                let mut m = net.clone();
+                m.params_mut()[ti][idx] += d;
+                loss(&m, &t.fluid_feats)
+            };
+            check(
+                &format!("{} [{idx}]", names[ti]),
+                grads[ti][idx] as f64,
+                (at(e) - at(-e)) / (2.0 * e as f64),
+            );
+        }
+        // The velocity features (dL/dv*, which carries step 2's gradient to step 1).
+        for idx in [1usize, 2, 43, 402, 603] {
+            let at = |d: f32| {
+                let mut f = t.fluid_feats.clone();
+                f[idx] += d;
+                loss(&net, &f)
+            };
+            check(
+                &format!("f[{idx}]"),
+                df[idx] as f64,
+                (at(e) - at(-e)) / (2.0 * e as f64),
+            );
+        }
+    }
+
+    #[test]
+    fn two_step_loss_is_finite_and_has_both_parts() {
+        let net = MicelleNet::init(3);
+        let s = falling_block();
+        let mut grad = net.zeros_like();
+        let l = net.two_step_loss(&s, 1.0, &mut grad);
+        assert!(l.position > 0.0 && l.scale > 0.0 && l.total().is_finite());
+        let norm: f64 = grad
+            .named_params()
+            .iter()
+            .flat_map(|p| p.2.iter())
+            .map(|g| (*g as f64).powi(2))
+            .sum();
+        assert!(norm > 0.0 && norm.is_finite());
+    }
+
+    #[test]
+    fn cross_entropy_gradient_is_softmax_minus_one_hot() {
+        let logits = [1.0f32, 2.0, 0.5, -1.0, 0.0, 3.0];
+        let (l, g) = cross_entropy(&logits, &[1, 2], 3, 1.0);
+        let lse = |a: &[f32]| a.iter().map(|v| (*v as f64).exp()).sum::<f64>().ln();
+        approx::assert_relative_eq!(
+            l,
+            ((lse(&logits[..3]) - 2.0) + (lse(&logits[3..]) - 3.0)) / 2.0,
+            max_relative = 1e-9
+        );
+        for r in g.chunks_exact(3) {
+            approx::assert_abs_diff_eq!(r.iter().sum::<f32>(), 0.0, epsilon = 1e-6);
+        }
+        assert!(g[1] < 0.0 && g[5] < 0.0 && g[0] > 0.0);
+    }
+
+    #[test]
+    fn model_file_round_trips_with_its_settings() {
+        let mut net = MicelleNet::init(5);
+        net.gridding.criterion = micelle_core::gridding::Criterion::DensityOnly;
+        net.scale_gridding.epsilon = 0.6;
+        let tensors: Vec<(String, Vec<usize>, Vec<f32>)> = net
+            .named_params()
+            .into_iter()
+            .map(|(n, s, d)| (n, s, d.to_vec()))
+            .collect();
+        let dir = std::env::temp_dir().join(format!("micelle_rt_{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("m.safetensors");
+        crate::tensors::write_f32(&path, &tensors, net.metadata()).unwrap();
+        let back = MicelleNet::from_file(&TensorFile::read(&path).unwrap()).unwrap();
+        assert_eq!(back, net);
+        // A CConv file is not a Micelle file.
+        let c = CConvNet::init(1);
+        let ct: Vec<(String, Vec<usize>, Vec<f32>)> = c
+            .named_params()
+            .into_iter()
+            .map(|(n, s, d)| (n, s, d.to_vec()))
+            .collect();
+        crate::tensors::write_f32(&path, &ct, BTreeMap::new()).unwrap();
+        let e = MicelleNet::from_file(&TensorFile::read(&path).unwrap()).unwrap_err();
+        assert!(e.contains("micelle"), "{e}");
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 }

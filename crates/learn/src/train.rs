@@ -23,7 +23,8 @@ use micelle_core::neighbors::PointGrid;
 use rayon::prelude::*;
 
 impl ConvLayer {
-    fn zeros_like(&self) -> ConvLayer {
+    /// The same shape with every parameter 0.
+    pub fn zeros_like(&self) -> ConvLayer {
         ConvLayer {
             kernel: vec![0.0; self.kernel.len()],
             bias: vec![0.0; self.bias.len()],
@@ -34,7 +35,8 @@ impl ConvLayer {
 }
 
 impl DenseLayer {
-    fn zeros_like(&self) -> DenseLayer {
+    /// The same shape with every parameter 0.
+    pub fn zeros_like(&self) -> DenseLayer {
         DenseLayer {
             weight: vec![0.0; self.weight.len()],
             bias: vec![0.0; self.bias.len()],
@@ -297,12 +299,85 @@ pub struct Sample {
     pub vel0: Vec<[f32; 3]>,
     /// Frame t+1 positions.
     pub pos1: Vec<[f32; 3]>,
+    /// Frame t+1 velocities (the Micelle net's scale labels).
+    pub vel1: Vec<[f32; 3]>,
     /// Frame t+2 positions.
     pub pos2: Vec<[f32; 3]>,
+    /// Frame t+2 velocities.
+    pub vel2: Vec<[f32; 3]>,
     /// Wall particles.
     pub box_pos: Vec<[f32; 3]>,
     /// Wall normals.
     pub box_normals: Vec<[f32; 3]>,
+}
+
+/// A network the trainer optimises: named parameter tensors in a fixed order and
+/// the loss of one training sample with its gradient. Both architectures share
+/// the sampler, Adam, the schedule and the checkpoints through it.
+pub trait Model: Clone {
+    /// The `arch` metadata value of its model files.
+    const ARCH: &'static str;
+    /// Every parameter tensor with its name and shape, in a fixed order.
+    fn named_params(&self) -> Vec<(String, Vec<usize>, &[f32])>;
+    /// Mutable views in [`Model::named_params`] order.
+    fn params_mut(&mut self) -> Vec<&mut [f32]>;
+    /// The same shape with every parameter 0 (a gradient buffer).
+    fn zeros_like(&self) -> Self;
+    /// Loss of one sample times `weight`; accumulates its gradient into `grad`.
+    fn sample_loss(&self, s: &Sample, weight: f64, grad: &mut Self) -> LossParts;
+    /// Loads the parameters (and settings kept in metadata) of a model file.
+    fn from_tensors(file: &crate::tensors::TensorFile) -> Result<Self, String>;
+    /// Settings to keep in the model file's metadata besides the tensors.
+    fn metadata(&self) -> std::collections::BTreeMap<String, String>;
+}
+
+/// A sample's (weighted) loss: the 2-step position loss and, for the Micelle
+/// net, the scale cross-entropy.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct LossParts {
+    /// `weight · 128 · (½ L1 + ½ L2)`.
+    pub position: f64,
+    /// `weight · λ · (½ CE1 + ½ CE2)` (0 for CConv).
+    pub scale: f64,
+}
+
+impl LossParts {
+    /// Total loss.
+    pub fn total(&self) -> f64 {
+        self.position + self.scale
+    }
+}
+
+impl std::ops::AddAssign for LossParts {
+    fn add_assign(&mut self, o: LossParts) {
+        self.position += o.position;
+        self.scale += o.scale;
+    }
+}
+
+impl Model for CConvNet {
+    const ARCH: &'static str = "cconv";
+    fn named_params(&self) -> Vec<(String, Vec<usize>, &[f32])> {
+        CConvNet::named_params(self)
+    }
+    fn params_mut(&mut self) -> Vec<&mut [f32]> {
+        CConvNet::params_mut(self)
+    }
+    fn zeros_like(&self) -> Self {
+        CConvNet::zeros_like(self)
+    }
+    fn sample_loss(&self, s: &Sample, weight: f64, grad: &mut Self) -> LossParts {
+        LossParts {
+            position: two_step_loss(self, s, weight, grad),
+            scale: 0.0,
+        }
+    }
+    fn from_tensors(file: &crate::tensors::TensorFile) -> Result<Self, String> {
+        CConvNet::from_tensors(file, "")
+    }
+    fn metadata(&self) -> std::collections::BTreeMap<String, String> {
+        std::collections::BTreeMap::new()
+    }
 }
 
 /// Forward + backward of the 2-step loss for one sample; the loss is
@@ -317,16 +392,21 @@ pub fn two_step_loss(net: &CConvNet, s: &Sample, weight: f64, grad: &mut CConvNe
     let (l2, g2) = step_loss(&o2.pos, &s.pos2, &o2.trace.fluid_counts, scale);
     // Step 2: dL/dx*2 = dL/dx2, and dL/dv*2 from the features.
     let dv2 = net.step_backward(&o2, &s.box_normals, &g2, grad);
-    // x*2 = 2 x1 - x0 + c, v*2 = (x1 - x0)/dt + c  →  dL/dx1 += 2 g2 + dv2 / dt
-    let inv_dt = 1.0 / net.dt;
-    let g1_total: Vec<[f32; 3]> = g1
-        .iter()
-        .zip(&g2)
-        .zip(&dv2)
-        .map(|((a, b), c)| std::array::from_fn(|k| a[k] + 2.0 * b[k] + inv_dt * c[k]))
-        .collect();
+    let g1_total = through_step2(&g1, &g2, &dv2, net.dt);
     let _ = net.step_backward(&o1, &s.box_normals, &g1_total, grad);
     scale * (l1 + l2)
+}
+
+/// dL/dx1 of the 2-step unroll: step 2 starts from x1 with v1 = (x1 - x0)/dt, so
+/// x*2 = 2 x1 - x0 + c and v*2 = (x1 - x0)/dt + c, and
+/// `dL/dx1 = g1 + 2 dL/dx*2 + dL/dv*2 / dt` (dL/dx*2 = dL/dx2).
+pub fn through_step2(g1: &[[f32; 3]], g2: &[[f32; 3]], dv2: &[[f32; 3]], dt: f32) -> Vec<[f32; 3]> {
+    let inv_dt = 1.0 / dt;
+    g1.iter()
+        .zip(g2)
+        .zip(dv2)
+        .map(|((a, b), c)| std::array::from_fn(|k| a[k] + 2.0 * b[k] + inv_dt * c[k]))
+        .collect()
 }
 
 /// Adam (Kingma & Ba 2015) with PyTorch's conventions: `eps` outside the square
@@ -349,7 +429,7 @@ pub struct Adam {
 
 impl Adam {
     /// Zero moments for the parameters of `net`.
-    pub fn new(net: &CConvNet) -> Adam {
+    pub fn new<M: Model>(net: &M) -> Adam {
         let sizes: Vec<usize> = net.named_params().iter().map(|p| p.2.len()).collect();
         Adam {
             m: sizes.iter().map(|&n| vec![0.0; n]).collect(),
@@ -362,7 +442,7 @@ impl Adam {
     }
 
     /// One update of `net` with gradient `grad` and learning rate `lr`.
-    pub fn step(&mut self, net: &mut CConvNet, grad: &CConvNet, lr: f32) {
+    pub fn step<M: Model>(&mut self, net: &mut M, grad: &M, lr: f32) {
         self.t += 1;
         let bc1 = 1.0 - (self.beta1 as f64).powi(self.t as i32);
         let bc2 = 1.0 - (self.beta2 as f64).powi(self.t as i32);
@@ -515,7 +595,9 @@ pub fn draw_sample(files: &[TrainFile], cfg: &TrainConfig, it: u64, k: usize) ->
         pos0: rotate_y(&f.pos[w], c, s),
         vel0: rotate_y(&f.vel[w], c, s),
         pos1: rotate_y(&f.pos[w + 1], c, s),
+        vel1: rotate_y(&f.vel[w + 1], c, s),
         pos2: rotate_y(&f.pos[w + 2], c, s),
+        vel2: rotate_y(&f.vel[w + 2], c, s),
         box_pos: rotate_y(&f.box_pos, c, s),
         box_normals: rotate_y(&f.box_normals, c, s),
     }
@@ -523,18 +605,18 @@ pub fn draw_sample(files: &[TrainFile], cfg: &TrainConfig, it: u64, k: usize) ->
 
 /// A training run's state: weights, optimiser, completed iterations.
 #[derive(Clone, Debug)]
-pub struct TrainState {
+pub struct TrainState<M: Model> {
     /// Current weights.
-    pub net: CConvNet,
+    pub net: M,
     /// Optimiser state.
     pub adam: Adam,
     /// Completed iterations.
     pub iteration: u64,
 }
 
-impl TrainState {
+impl<M: Model> TrainState<M> {
     /// Starts from `net`.
-    pub fn new(net: CConvNet) -> TrainState {
+    pub fn new(net: M) -> TrainState<M> {
         let adam = Adam::new(&net);
         TrainState {
             net,
@@ -544,14 +626,14 @@ impl TrainState {
     }
 
     /// Runs one iteration (a batch) and returns its loss, DLF's
-    /// `128 · Σ_b (½ L1 + ½ L2) / B`.
-    pub fn iterate(&mut self, files: &[TrainFile], cfg: &TrainConfig) -> f64 {
+    /// `128 · Σ_b (½ L1 + ½ L2) / B` (plus the scale term of the Micelle net).
+    pub fn iterate(&mut self, files: &[TrainFile], cfg: &TrainConfig) -> LossParts {
         let mut grad = self.net.zeros_like();
-        let mut loss = 0.0;
+        let mut loss = LossParts::default();
         let weight = 1.0 / cfg.batch.max(1) as f64;
         for k in 0..cfg.batch.max(1) {
             let s = draw_sample(files, cfg, self.iteration, k);
-            loss += two_step_loss(&self.net, &s, weight, &mut grad);
+            loss += self.net.sample_loss(&s, weight, &mut grad);
         }
         let lr = cfg.lr * lr_factor(self.iteration, cfg.iterations);
         self.adam.step(&mut self.net, &grad, lr);
@@ -584,8 +666,8 @@ impl TrainState {
 
     /// Restores a state written by [`TrainState::tensors`] with optimizer moments
     /// and the metadata keys `iteration` and `adam_t`.
-    pub fn from_checkpoint(file: &crate::tensors::TensorFile) -> Result<TrainState, String> {
-        let net = CConvNet::from_tensors(file, "")?;
+    pub fn from_checkpoint(file: &crate::tensors::TensorFile) -> Result<TrainState<M>, String> {
+        let net = M::from_tensors(file)?;
         let mut st = TrainState::new(net);
         let names: Vec<String> = st.net.named_params().into_iter().map(|p| p.0).collect();
         for (i, n) in names.iter().enumerate() {

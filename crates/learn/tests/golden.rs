@@ -215,6 +215,7 @@ fn two_step_loss_and_every_parameter_gradient() {
         pos2: z["gt_pos2"].vec3(),
         box_pos: m["box"].vec3(),
         box_normals: m["box_normals"].vec3(),
+        ..Sample::default()
     };
     let mut grad = net.zeros_like();
     let loss = two_step_loss(&net, &sample, 1.0, &mut grad);

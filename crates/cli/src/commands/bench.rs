@@ -33,6 +33,9 @@ pub struct Args {
     /// CConv model
     #[arg(long, default_value = "models/cconv-dlf.safetensors")]
     model: std::path::PathBuf,
+    /// Micelle model (untrained weights time the architecture when the file is missing)
+    #[arg(long, default_value = "models/micelle-6k.safetensors")]
+    micelle_model: std::path::PathBuf,
     /// Batch of the training-throughput row (6K-particle samples; 0 for none)
     #[arg(long, default_value_t = 16)]
     train_batch: usize,
@@ -169,44 +172,57 @@ fn gemm_peak_gflops() -> f64 {
     3.0 * 2.0 * (m * k * n) as f64 / t.elapsed().as_secs_f64() / 1e9
 }
 
-/// Times the (untrained) Micelle network on `n` particles with a swirling
-/// velocity field, gridded by velocity entropy every step; with NN-RK2 a network
-/// step makes two frames.
-fn bench_micelle(walls: &[[f32; 3]], normals: &[[f32; 3]], n: usize) -> Vec<serde_json::Value> {
-    let net = micelle_learn::micelle_net::MicelleNet::init(0);
+/// Times a Micelle-net rollout of `n` particles at rest in Box.obj, as
+/// `simulate` runs it: the first frame gridded by velocity entropy (not timed),
+/// later frames by the predicted scales; with NN-RK2 every other frame costs no
+/// network call. Stages are per frame; micelle statistics of the last call.
+fn bench_micelle(
+    net: &micelle_learn::micelle_net::MicelleNet,
+    weights: &str,
+    walls: &[[f32; 3]],
+    normals: &[[f32; 3]],
+    n: usize,
+) -> Vec<serde_json::Value> {
+    use micelle_learn::micelle_net::{MicelleRollout, MicelleSolver, MicelleStageSeconds};
     let (pos, kind) = fluid(n);
-    let vel: Vec<[f32; 3]> = pos
-        .iter()
-        .map(|p| {
-            [
-                2.0 * (3.0 * p[1] + p[2]).sin(),
-                2.0 * (3.0 * p[2] + p[0]).sin(),
-                2.0 * (3.0 * p[0] + p[1]).sin(),
-            ]
-        })
-        .collect();
-    let grid = micelle_core::neighbors::PointGrid::new(walls, 0.1125);
-    let first = net.step(&pos, &vel, walls, normals, &grid, None);
-    let reps = if n > 50_000 { 2 } else { 5 };
-    let mut st = micelle_learn::micelle_net::MicelleStageSeconds::default();
-    let t = Instant::now();
-    for _ in 0..reps {
-        let o = net.step(&pos, &vel, walls, normals, &grid, None);
-        st.gridding += o.seconds.gridding;
-        st.geometry += o.seconds.geometry;
-        st.network += o.seconds.network;
-    }
-    let ms = t.elapsed().as_secs_f64() * 1e3 / reps as f64;
-    let per = |x: f64| 1e3 * x / reps as f64;
-    let m = &first.micelles;
+    let grid = micelle_core::neighbors::PointGrid::new(walls, CCONV_RADIUS);
+    let frames = if n > 50_000 { 4 } else { 10 };
     [false, true]
         .iter()
         .map(|&rk2| {
-            let f = if rk2 { 0.5 } else { 1.0 };
+            let sim = MicelleSolver {
+                net: net.clone(),
+                rk2,
+            };
+            let mut ro = MicelleRollout::default();
+            let (mut x, mut v) = (pos.clone(), vec![[0.0f32; 3]; pos.len()]);
+            let mut advance = |x: &mut Vec<[f32; 3]>, v: &mut Vec<[f32; 3]>| {
+                let (x1, v1, o) = sim.advance(&grid, &mut ro, x, v, walls, normals);
+                *x = x1;
+                *v = v1;
+                o
+            };
+            for _ in 0..2 {
+                advance(&mut x, &mut v);
+            }
+            let mut st = MicelleStageSeconds::default();
+            let mut last = None;
+            let t = Instant::now();
+            for _ in 0..frames {
+                if let Some(o) = advance(&mut x, &mut v) {
+                    st.gridding += o.seconds.gridding;
+                    st.geometry += o.seconds.geometry;
+                    st.network += o.seconds.network;
+                    last = Some(o.micelles);
+                }
+            }
+            let ms = t.elapsed().as_secs_f64() * 1e3 / frames as f64;
+            let per = |x: f64| 1e3 * x / frames as f64;
+            let m = last.unwrap_or_default();
             json!({
-                "solver": "micelle", "rk2": rk2, "particles": n, "fluid": kind, "weights": "untrained (architecture timing)",
-                "ms_per_frame": f * ms,
-                "stages": {"gridding": f * per(st.gridding), "search_geometry": f * per(st.geometry), "network": f * per(st.network)},
+                "solver": "micelle", "rk2": rk2, "particles": n, "fluid": kind, "weights": weights,
+                "ms_per_frame": ms,
+                "stages": {"gridding": per(st.gridding), "search_geometry": per(st.geometry), "network": per(st.network)},
                 "micelles": m.len(), "mean_particles_per_micelle": m.mean_size(), "depth_histogram": m.depth_histogram(),
             })
         })
@@ -383,10 +399,23 @@ pub fn run(a: Args) -> Result<()> {
             }
             solver_rows.push(row);
         }
+        let (micelle_net, weights) = if super::eval::resolve(&a.micelle_model).is_file() {
+            match super::eval::load_model(&a.micelle_model)? {
+                super::eval::LoadedModel::Micelle(m) => (m, a.micelle_model.display().to_string()),
+                super::eval::LoadedModel::Cconv(_) => {
+                    bail!("{}: not a Micelle model", a.micelle_model.display())
+                }
+            }
+        } else {
+            (
+                micelle_learn::micelle_net::MicelleNet::init(0),
+                "untrained (architecture timing)".to_owned(),
+            )
+        };
         if !a.json {
             println!();
             println!(
-                "micelle net (untrained weights: architecture timing; velocity-entropy gridding each step)"
+                "micelle net ({weights}; first frame by velocity entropy, then by predicted scales)"
             );
             println!(
                 "{:>8} {:>6} {:>10} {:>10} {:>10} {:>10} {:>10} {:>12}",
@@ -401,7 +430,7 @@ pub fn run(a: Args) -> Result<()> {
             );
         }
         for &n in &cconv_sizes {
-            for row in bench_micelle(&walls, &normals, n) {
+            for row in bench_micelle(&micelle_net, &weights, &walls, &normals, n) {
                 if !a.json {
                     let s = &row["stages"];
                     let f = |v: &serde_json::Value| v.as_f64().unwrap_or(0.0);
@@ -466,10 +495,6 @@ pub fn run(a: Args) -> Result<()> {
             "gemm_peak_gflops": peak,
             "training": training,
         }));
-    } else {
-        println!(
-            "(micelle rows: untrained weights, so they time the architecture, not a usable model)"
-        );
     }
     Ok(())
 }

@@ -6,8 +6,10 @@ use crate::progress;
 use anyhow::{Context, Result, bail};
 use micelle_io::Rollout;
 use micelle_io::rollout::scene_names;
-use micelle_learn::eval::{GtScene, evaluate};
+use micelle_learn::eval::{EvalReport, GtScene, Simulator, evaluate};
+use micelle_learn::micelle_net::{MicelleNet, MicelleSolver};
 use micelle_learn::net::CConvNet;
+use micelle_learn::projection::Projected;
 use micelle_learn::tensors::TensorFile;
 use serde_json::json;
 use std::path::{Path, PathBuf};
@@ -23,6 +25,8 @@ pub struct Args {
     /// Every k-th frame starts an n+1/n+2 window and is compared in the rollout
     #[arg(long, default_value_t = 5)]
     frame_skip: usize,
+    #[command(flatten)]
+    micelle: RolloutOptions,
     /// Print one JSON object instead of the summary
     #[arg(long)]
     json: bool,
@@ -41,19 +45,103 @@ pub fn resolve(path: &Path) -> PathBuf {
     if repo.exists() { repo } else { path.to_owned() }
 }
 
-/// Loads a model file as a CConv network (the only learned architecture so far).
-pub fn load_cconv(path: &Path) -> Result<CConvNet> {
+/// Options of a learned rollout (the Micelle ones are ignored for CConv).
+#[derive(clap::Args, Clone, Debug, Default)]
+pub struct RolloutOptions {
+    /// Project particles back inside the container box after every frame
+    #[arg(long)]
+    pub project: bool,
+    /// Micelle net: NN-RK2, two frames per network call
+    #[arg(long)]
+    pub rk2: bool,
+    /// Micelle net: variance threshold ε of the inference gridding (model's if unset)
+    #[arg(long)]
+    pub epsilon: Option<f32>,
+    /// Micelle net: deepest octree level at inference (model's if unset)
+    #[arg(long)]
+    pub max_depth: Option<u8>,
+    /// Micelle net: most particles per micelle at inference (model's if unset)
+    #[arg(long)]
+    pub max_pts: Option<usize>,
+}
+
+impl RolloutOptions {
+    /// The solver for `net` with these options applied to both griddings.
+    pub fn solver(&self, mut net: MicelleNet) -> MicelleSolver {
+        if let Some(e) = self.epsilon {
+            net.scale_gridding.epsilon = e;
+        }
+        if let Some(d) = self.max_depth {
+            net.scale_gridding.max_depth = d;
+            net.gridding.max_depth = d;
+        }
+        if let Some(m) = self.max_pts {
+            net.scale_gridding.max_pts = m;
+            net.gridding.max_pts = m;
+        }
+        MicelleSolver { net, rk2: self.rk2 }
+    }
+}
+
+/// A model file of either architecture.
+pub enum LoadedModel {
+    /// CConv (the published weights or `micelle train --arch cconv`).
+    Cconv(CConvNet),
+    /// Micelle net (`micelle train --arch micelle`).
+    Micelle(MicelleNet),
+}
+
+/// Loads a model file; its `arch` metadata picks the architecture (none: CConv,
+/// as in DeepLagrangianFluids' files).
+pub fn load_model(path: &Path) -> Result<LoadedModel> {
     let path = &resolve(path);
     let file = TensorFile::read(path).map_err(anyhow::Error::msg)?;
-    if let Some(arch) = file.metadata.get("arch")
-        && arch != "cconv"
-    {
-        bail!(
-            "{}: architecture {arch:?} is not supported by this build (only cconv)",
+    let err = |e: String| anyhow::anyhow!("{}: {e}", path.display());
+    match file.metadata.get("arch").map(String::as_str) {
+        None | Some("cconv") => Ok(LoadedModel::Cconv(
+            CConvNet::from_tensors(&file, "").map_err(err)?,
+        )),
+        Some("micelle") => Ok(LoadedModel::Micelle(
+            MicelleNet::from_file(&file).map_err(err)?,
+        )),
+        Some(other) => bail!(
+            "{}: unknown architecture {other:?} (cconv or micelle)",
             path.display()
-        );
+        ),
     }
-    CConvNet::from_tensors(&file, "").map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))
+}
+
+/// Loads a model file that must be a CConv network.
+pub fn load_cconv(path: &Path) -> Result<CConvNet> {
+    match load_model(path)? {
+        LoadedModel::Cconv(c) => Ok(c),
+        LoadedModel::Micelle(_) => bail!(
+            "{}: a Micelle model where a CConv model is needed",
+            resolve(path).display()
+        ),
+    }
+}
+
+/// Evaluates a model file of either architecture.
+pub fn evaluate_model(
+    model: &LoadedModel,
+    opts: &RolloutOptions,
+    scenes: &[GtScene],
+    frame_skip: usize,
+) -> EvalReport {
+    fn run<S: Simulator>(sim: S, project: bool, scenes: &[GtScene], skip: usize) -> EvalReport {
+        if project {
+            evaluate(&Projected::new(sim), scenes, skip)
+        } else {
+            evaluate(&sim, scenes, skip)
+        }
+    }
+    match model {
+        LoadedModel::Cconv(net) => run(net.clone(), opts.project, scenes, frame_skip),
+        LoadedModel::Micelle(net) => {
+            run(opts.solver(net.clone()), opts.project, scenes, frame_skip)
+        }
+    }
 }
 
 /// Ground-truth scenes of a data folder, one per scene name.
@@ -93,10 +181,10 @@ pub fn load_scenes(data: &Path) -> Result<Vec<GtScene>> {
 }
 
 pub fn run(a: Args) -> Result<()> {
-    let net = load_cconv(&a.model)?;
+    let model = load_model(&a.model)?;
     let scenes = load_scenes(&a.data)?;
     let bar = progress::bar(0, "eval", true);
-    let report = evaluate(&net, &scenes, a.frame_skip);
+    let report = evaluate_model(&model, &a.micelle, &scenes, a.frame_skip);
     bar.finish_and_clear();
     let r = &report.all;
     if a.json {
@@ -105,6 +193,8 @@ pub fn run(a: Args) -> Result<()> {
             "err_n1_mm": r.err_n1_mm, "err_n2_mm": r.err_n2_mm, "whole_seq_mm": r.whole_seq_mm,
             "whole_seq_dlf_mm": r.whole_seq_dlf_mm, "ms_per_frame": r.ms_per_frame, "left_box_frac": r.left_box_frac,
             "frame_skip": a.frame_skip, "per_scene": report.per_scene,
+            "arch": match model { LoadedModel::Cconv(_) => "cconv", LoadedModel::Micelle(_) => "micelle" },
+            "rk2": a.micelle.rk2, "project": a.micelle.project, "epsilon": a.micelle.epsilon, "max_depth": a.micelle.max_depth, "max_pts": a.micelle.max_pts,
         }));
     } else {
         println!(

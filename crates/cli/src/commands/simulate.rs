@@ -1,6 +1,7 @@
 //! `micelle simulate`: roll out a scene (a scene file or frame 0 of a record) with a
 //! solver and write every frame as records and/or per-frame exports.
 
+use super::eval::LoadedModel;
 use super::{OutFormat, create_dir, parse_formats, print_json};
 use crate::progress;
 use anyhow::{Context, Result, bail};
@@ -10,6 +11,8 @@ use micelle_dfsph::{DfsphParams, DfsphSolver, StepStats};
 use micelle_io::record::DLF_ZSTD_LEVEL;
 use micelle_io::rollout::FRAMES_PER_FILE;
 use micelle_io::{Boundary, ExportFormat, RecordWriter};
+use micelle_learn::eval::Simulator;
+use micelle_learn::projection::{inner_bounds, project_into};
 use serde_json::json;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -20,6 +23,8 @@ pub enum SolverKind {
     Dfsph,
     /// The CConv network (Ummenhofer et al. 2020), one step per frame
     Cconv,
+    /// The Micelle net (with --rk2: two frames per network call)
+    Micelle,
 }
 
 #[derive(clap::Args)]
@@ -33,9 +38,12 @@ pub struct Args {
     /// Start from frame 0 of this record file (its pos, vel and box)
     #[arg(long)]
     init: Option<PathBuf>,
-    /// Model of a learned solver (.safetensors)
-    #[arg(long, default_value = "models/cconv-dlf.safetensors")]
-    model: PathBuf,
+    /// Model of a learned solver (.safetensors; default models/cconv-dlf.safetensors
+    /// for cconv, models/micelle-6k.safetensors for micelle)
+    #[arg(long)]
+    model: Option<PathBuf>,
+    #[command(flatten)]
+    micelle: super::eval::RolloutOptions,
     /// Container mesh of an --init record (file or built-in name)
     #[arg(long, default_value = "Box.obj")]
     container: String,
@@ -377,35 +385,41 @@ pub fn run_dfsph(
     }))
 }
 
-/// Rolls out `start` with the CConv network (one step per 1/50 s frame), writing
-/// frames 0..=frames as they come; stops with an error at a non-finite state.
-pub fn run_cconv(
+/// Rolls out `start` with a learned simulator (one call per 1/50 s frame),
+/// writing frames 0..=frames as they come; stops with an error at a non-finite
+/// state.
+pub fn run_learned<S: Simulator>(
     start: &Start,
-    net: &micelle_learn::net::CConvNet,
-    frames: usize,
+    sim: &S,
+    run: &LearnedRun,
     out: &Path,
     formats: &[OutFormat],
     bar: &indicatif::ProgressBar,
 ) -> Result<serde_json::Value> {
     let mut sink = FrameSink::new(start, out, formats);
     let (bp, bn) = (&start.boundary.pos, &start.boundary.normals);
-    let walls = net.wall_grid(bp);
+    let scene_state = sim.prepare(bp);
+    let (lo, hi) = inner_bounds(bp, micelle_core::PARTICLE_RADIUS);
+    let mut projected = 0usize;
+    let mut rollout = S::RolloutState::default();
     let (mut x, mut v) = (start.pos.clone(), start.vel.clone());
     sink.write(0, &x, &v)?;
     let t0 = Instant::now();
     let mut failure = None;
     let mut done = 0;
-    for k in 1..=frames {
+    for k in 1..=run.frames {
         if let Some(scene) = &start.scene {
             let (ex, ev) = scene.emitted_at(k as u32);
             x.extend(ex);
             v.extend(ev);
         }
-        let o = net.step(&x, &v, bp, bn, &walls);
-        if let Some(i) = o
-            .pos
+        let (mut x1, mut v1) = sim.step(&scene_state, &mut rollout, &x, &v, bp, bn);
+        if run.project {
+            projected += project_into(&mut x1, &mut v1, lo, hi);
+        }
+        if let Some(i) = x1
             .iter()
-            .chain(&o.vel)
+            .chain(&v1)
             .position(|p| !p.iter().all(|c| c.is_finite()))
         {
             failure = Some(format!(
@@ -414,8 +428,8 @@ pub fn run_cconv(
             ));
             break;
         }
-        x = o.pos;
-        v = o.vel;
+        x = x1;
+        v = v1;
         sink.write(k, &x, &v)?;
         done = k;
         bar.inc(1);
@@ -423,16 +437,36 @@ pub fn run_cconv(
     let files = sink.finish()?;
     let run_s = t0.elapsed().as_secs_f64();
     Ok(json!({
-        "solver": "cconv", "scene_id": start.scene_id, "fluid_particles": x.len(), "frames": done,
+        "solver": run.label, "scene_id": start.scene_id, "fluid_particles": x.len(), "frames": done,
+        "project": run.project, "projected_particle_frames": projected,
         "run_s": run_s, "seconds_per_frame": run_s / done.max(1) as f64, "ms_per_frame": 1e3 * run_s / done.max(1) as f64,
         "files": files, "error": failure,
     }))
 }
 
+/// What a learned rollout does besides stepping.
+pub struct LearnedRun {
+    /// Solver name in the summary ("cconv", "micelle", "micelle+rk2").
+    pub label: String,
+    /// Frames after frame 0.
+    pub frames: usize,
+    /// Project particles back into the container box after every frame.
+    pub project: bool,
+}
+
+/// The model file a learned solver uses when none is given.
+pub fn default_model(solver: SolverKind) -> PathBuf {
+    PathBuf::from(match solver {
+        SolverKind::Micelle => "models/micelle-6k.safetensors",
+        _ => "models/cconv-dlf.safetensors",
+    })
+}
+
 pub fn run(a: Args) -> Result<()> {
     let formats = parse_formats(&a.format)?;
-    if a.solver == SolverKind::Cconv {
-        let net = super::eval::load_cconv(&a.model)?;
+    if a.solver != SolverKind::Dfsph {
+        let model_path = a.model.clone().unwrap_or_else(|| default_model(a.solver));
+        let model = super::eval::load_model(&model_path)?;
         let start = load_start(
             a.scene.as_deref(),
             a.init.as_deref(),
@@ -440,8 +474,35 @@ pub fn run(a: Args) -> Result<()> {
             a.scene_id.as_deref(),
         )?;
         create_dir(&a.out)?;
-        let bar = progress::bar(a.frames as u64, "cconv", a.json);
-        let summary = run_cconv(&start, &net, a.frames, &a.out, &formats, &bar)?;
+        let label = match (&model, a.micelle.rk2) {
+            (LoadedModel::Cconv(_), _) => "cconv",
+            (LoadedModel::Micelle(_), false) => "micelle",
+            (LoadedModel::Micelle(_), true) => "micelle+rk2",
+        };
+        if (a.solver == SolverKind::Micelle) != matches!(model, LoadedModel::Micelle(_)) {
+            bail!(
+                "{}: a {} model, but --solver {}",
+                model_path.display(),
+                if label == "cconv" { "CConv" } else { "Micelle" },
+                if a.solver == SolverKind::Micelle {
+                    "micelle"
+                } else {
+                    "cconv"
+                }
+            );
+        }
+        let bar = progress::bar(a.frames as u64, label, a.json);
+        let run = LearnedRun {
+            label: label.to_owned(),
+            frames: a.frames,
+            project: a.micelle.project,
+        };
+        let summary = match model {
+            LoadedModel::Cconv(net) => run_learned(&start, &net, &run, &a.out, &formats, &bar)?,
+            LoadedModel::Micelle(net) => {
+                run_learned(&start, &a.micelle.solver(net), &run, &a.out, &formats, &bar)?
+            }
+        };
         bar.finish_and_clear();
         let info = a.out.join(format!("{}.simulate.json", start.scene_id));
         std::fs::write(&info, serde_json::to_string_pretty(&summary)? + "\n")
@@ -457,7 +518,7 @@ pub fn run(a: Args) -> Result<()> {
             print_json(&summary);
         } else {
             println!(
-                "cconv: {} particles, {} frames in {:.1} s = {:.1} ms/frame; wrote {}",
+                "{label}: {} particles, {} frames in {:.1} s = {:.1} ms/frame; wrote {}",
                 summary["fluid_particles"],
                 summary["frames"],
                 summary["run_s"].as_f64().unwrap_or(0.0),

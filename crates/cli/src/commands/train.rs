@@ -1,14 +1,17 @@
-//! `micelle train --arch cconv --data DIR --out W`: trains the CConv network with
-//! the 2-step loss (CCONV_SPEC §3) on ground-truth records, checkpointing
+//! `micelle train --arch cconv|micelle --data DIR --out W`: trains the CConv network
+//! with the 2-step loss (CCONV_SPEC §3), or the Micelle net with that loss plus the
+//! scale cross-entropy (METHOD §5), on ground-truth records, checkpointing
 //! atomically and resuming exactly; logs the loss to `W.loss.csv` and a PNG plot.
 
 use super::print_json;
 use crate::progress;
 use anyhow::{Context, Result, bail};
+use micelle_core::gridding::Criterion;
 use micelle_io::plot::{PALETTE, Plot, Series};
+use micelle_learn::micelle_net::MicelleNet;
 use micelle_learn::net::CConvNet;
 use micelle_learn::tensors::{TensorFile, write_f32};
-use micelle_learn::train::{TrainConfig, TrainFile, TrainState};
+use micelle_learn::train::{Model, TrainConfig, TrainFile, TrainState};
 use serde_json::json;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -18,6 +21,16 @@ use std::time::Instant;
 pub enum Arch {
     /// The CConv network of Ummenhofer et al. 2020
     Cconv,
+    /// The Micelle net (multi-scale micelles, scale head)
+    Micelle,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum Split {
+    /// Split cells on velocity entropy and particle count (METHOD §2)
+    VelocityEntropy,
+    /// Split on the particle count only (the paper's Table 2 ablation)
+    DensityOnly,
 }
 
 #[derive(clap::Args)]
@@ -43,9 +56,13 @@ pub struct Args {
     /// Seed of the initialisation and of the sample draws
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// Start from these weights (fine-tuning) instead of a random initialisation
+    /// Start from these weights (fine-tuning) instead of a random initialisation;
+    /// for --arch micelle a CConv file starts its shared layers
     #[arg(long)]
     init: Option<PathBuf>,
+    /// Micelle net: how the octree splits cells (training micelles and labels)
+    #[arg(long, value_enum, default_value = "velocity-entropy")]
+    split: Split,
     /// Iterations between checkpoints
     #[arg(long, default_value_t = 25)]
     checkpoint_every: u64,
@@ -114,33 +131,43 @@ fn git_commit() -> String {
         .unwrap_or_else(|| "unknown".into())
 }
 
-fn save(
+fn save<M: Model>(
     path: &Path,
-    st: &TrainState,
+    st: &TrainState<M>,
     with_optimizer: bool,
     meta: &BTreeMap<String, String>,
 ) -> Result<()> {
     let mut m = meta.clone();
     m.insert("iteration".into(), st.iteration.to_string());
     m.insert("adam_t".into(), st.adam.t.to_string());
+    m.extend(st.net.metadata());
     write_f32(path, &st.tensors(with_optimizer), m).map_err(anyhow::Error::msg)
 }
 
-fn write_log(csv: &Path, png: &Path, rows: &[(u64, f64, f32, f64)]) -> Result<()> {
-    let mut text = String::from("iteration,loss,lr,seconds\n");
-    for (i, l, lr, s) in rows {
-        text.push_str(&format!("{i},{l},{lr},{s}\n"));
+/// One logged iteration: (iteration, loss, lr, seconds, scale cross-entropy part).
+type Row = (u64, f64, f32, f64, f64);
+
+fn write_log(csv: &Path, png: &Path, rows: &[Row]) -> Result<()> {
+    let mut text = String::from("iteration,loss,lr,seconds,scale_loss\n");
+    for (i, l, lr, s, c) in rows {
+        text.push_str(&format!("{i},{l},{lr},{s},{c}\n"));
     }
     micelle_io::record::write_atomic(csv, text.as_bytes())?;
     let plot = Plot {
-        title: "training loss (128 x 2-step loss)".into(),
+        title: "training loss (128 x 2-step loss [+ scale cross-entropy])".into(),
         x_label: "iteration".into(),
         y_label: "loss".into(),
-        series: vec![Series {
+        series: std::iter::once(Series {
             label: "loss".into(),
             points: rows.iter().map(|r| (r.0 as f64, r.1)).collect(),
             colour: PALETTE[0],
-        }],
+        })
+        .chain(rows.iter().any(|r| r.4 > 0.0).then(|| Series {
+            label: "scale cross-entropy part".into(),
+            points: rows.iter().map(|r| (r.0 as f64, r.4)).collect(),
+            colour: PALETTE[1],
+        }))
+        .collect(),
         log_y: true,
     };
     plot.render(720, 360)
@@ -149,6 +176,32 @@ fn write_log(csv: &Path, png: &Path, rows: &[(u64, f64, f32, f64)]) -> Result<()
 }
 
 pub fn run(a: Args) -> Result<()> {
+    match a.arch {
+        Arch::Cconv => {
+            let init = match &a.init {
+                Some(p) => super::eval::load_cconv(p)?,
+                None => CConvNet::init(a.seed),
+            };
+            train(a, init)
+        }
+        Arch::Micelle => {
+            let mut init = match &a.init {
+                Some(p) => match super::eval::load_model(p)? {
+                    super::eval::LoadedModel::Micelle(m) => m,
+                    super::eval::LoadedModel::Cconv(c) => MicelleNet::from_cconv(&c, a.seed),
+                },
+                None => MicelleNet::init(a.seed),
+            };
+            init.gridding.criterion = match a.split {
+                Split::VelocityEntropy => Criterion::VelocityEntropy,
+                Split::DensityOnly => Criterion::DensityOnly,
+            };
+            train(a, init)
+        }
+    }
+}
+
+fn train<M: Model>(a: Args, init: M) -> Result<()> {
     if a.iterations == 0 || a.batch == 0 {
         bail!("--iterations and --batch must be positive");
     }
@@ -175,11 +228,12 @@ pub fn run(a: Args) -> Result<()> {
         .map(|p| format!("fine-tuned from {}", p.display()))
         .unwrap_or_else(|| format!("random initialisation, seed {}", a.seed));
     let mut meta = BTreeMap::new();
-    meta.insert("arch".to_owned(), "cconv".to_owned());
+    meta.insert("arch".to_owned(), M::ARCH.to_owned());
+    meta.extend(init.metadata());
     meta.insert("config".to_owned(), serde_json::to_string(&cfg)?);
     meta.insert("data".to_owned(), a.data.display().to_string());
     meta.insert("init".to_owned(), init_desc.clone());
-    let mut rows: Vec<(u64, f64, f32, f64)> = Vec::new();
+    let mut rows: Vec<Row> = Vec::new();
     let mut st = if ckpt.is_file() {
         if !a.resume {
             bail!(
@@ -188,14 +242,16 @@ pub fn run(a: Args) -> Result<()> {
             );
         }
         let file = TensorFile::read(&ckpt).map_err(anyhow::Error::msg)?;
-        if file.metadata.get("config") != meta.get("config") {
+        if file.metadata.get("config") != meta.get("config")
+            || file.metadata.get("micelle") != meta.get("micelle")
+        {
             bail!(
                 "{}: checkpoint was made with other settings ({})",
                 ckpt.display(),
                 file.metadata.get("config").cloned().unwrap_or_default()
             );
         }
-        let st = TrainState::from_checkpoint(&file)
+        let st = TrainState::<M>::from_checkpoint(&file)
             .map_err(|e| anyhow::anyhow!("{}: {e}", ckpt.display()))?;
         if let Ok(text) = std::fs::read_to_string(&csv) {
             for line in text.lines().skip(1) {
@@ -210,17 +266,14 @@ pub fn run(a: Args) -> Result<()> {
                     )
                     && i <= st.iteration
                 {
-                    rows.push((i, l, lr, s));
+                    let c = v.get(4).and_then(|c| c.parse::<f64>().ok()).unwrap_or(0.0);
+                    rows.push((i, l, lr, s, c));
                 }
             }
         }
         st
     } else {
-        let net = match &a.init {
-            Some(p) => super::eval::load_cconv(p)?,
-            None => CConvNet::init(a.seed),
-        };
-        TrainState::new(net)
+        TrainState::new(init)
     };
     let start_it = st.iteration;
     let bar = progress::bar(a.iterations, "train", a.json);
@@ -232,7 +285,8 @@ pub fn run(a: Args) -> Result<()> {
         .map_or(a.iterations, |k| (start_it + k).min(a.iterations));
     while st.iteration < stop_at {
         let lr = a.lr * micelle_learn::train::lr_factor(st.iteration, a.iterations);
-        let loss = st.iterate(&files, &cfg);
+        let parts = st.iterate(&files, &cfg);
+        let loss = parts.total();
         if !loss.is_finite() {
             save(&ckpt, &st, true, &meta)?;
             bail!(
@@ -241,7 +295,13 @@ pub fn run(a: Args) -> Result<()> {
                 ckpt.display()
             );
         }
-        rows.push((st.iteration, loss, lr, offset + t0.elapsed().as_secs_f64()));
+        rows.push((
+            st.iteration,
+            loss,
+            lr,
+            offset + t0.elapsed().as_secs_f64(),
+            parts.scale,
+        ));
         bar.set_message(format!("{loss:.4}"));
         bar.inc(1);
         if st.iteration.is_multiple_of(a.checkpoint_every) || st.iteration == stop_at {
