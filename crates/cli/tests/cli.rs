@@ -71,13 +71,17 @@ fn demo_simulates_and_writes_records_ply_pngs_and_a_gif() {
     let out = dir.path().join("demo");
     let text = ok(&micelle(&[
         "demo",
+        "--solver",
+        "dfsph",
         "--out",
         out.to_str().unwrap(),
         "--frames",
         "2",
+        "--picture-every",
+        "1",
     ]));
     assert!(
-        text.contains("8000 fluid particles simulated with DFSPH"),
+        text.contains("8000 fluid particles, DFSPH ground truth"),
         "{text}"
     );
     let r = micelle_io::Rollout::load(&out.join("default_box")).unwrap();
@@ -88,6 +92,32 @@ fn demo_simulates_and_writes_records_ply_pngs_and_a_gif() {
     let mean_y = |p: &[[f32; 3]]| p.iter().map(|q| q[1] as f64).sum::<f64>() / p.len() as f64;
     assert!((mean_y(&r.pos[0]) - mean_y(&r.pos[2]) - 0.5 * 9.81 * 0.04 * 0.04).abs() < 1e-3);
     for f in ["frame_000002.ply", "png/frame_000002.png", "demo.gif"] {
+        assert!(out.join(f).is_file(), "{f}");
+    }
+}
+
+#[test]
+fn demo_rolls_out_the_shipped_micelle_net_with_rk2() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("demo");
+    let v: serde_json::Value = serde_json::from_str(&ok(&micelle(&[
+        "demo",
+        "--out",
+        out.to_str().unwrap(),
+        "--frames",
+        "6",
+        "--compare-frames",
+        "1",
+        "--json",
+    ])))
+    .unwrap();
+    assert_eq!(v["solver"], "micelle+rk2");
+    assert!(v["ms_per_frame"].as_f64().unwrap() > 0.0);
+    assert!(v["speedup_vs_cconv"].as_f64().unwrap() > 0.0);
+    let r = micelle_io::Rollout::load(&out.join("default_box")).unwrap();
+    assert_eq!(r.len(), 7);
+    assert!(r.pos.iter().flatten().flatten().all(|c| c.is_finite()));
+    for f in ["frame_000006.ply", "png/frame_000004.png", "demo.gif"] {
         assert!(out.join(f).is_file(), "{f}");
     }
 }
@@ -491,7 +521,102 @@ fn check_reference_eval_and_cconv_rollout() {
 }
 
 #[test]
-fn train_checkpoints_and_resumes_exactly() {
+fn train_cconv_checkpoints_and_resumes_exactly() {
+    train_resumes_exactly("cconv");
+}
+
+#[test]
+fn train_micelle_resumes_exactly_and_rolls_out_with_rk2() {
+    let (dir, model) = train_resumes_exactly("micelle");
+    let f = micelle_learn::tensors::TensorFile::read(&model).unwrap();
+    let settings: serde_json::Value = serde_json::from_str(&f.metadata["micelle"]).unwrap();
+    assert_eq!(settings["k_nearest"], 3);
+    assert_eq!(settings["lambda"], 1.0);
+    let data = dir.path().join("data");
+    let e: serde_json::Value = serde_json::from_str(&ok(&micelle(&[
+        "eval",
+        "--model",
+        model.to_str().unwrap(),
+        "--data",
+        data.to_str().unwrap(),
+        "--rk2",
+        "--json",
+    ])))
+    .unwrap();
+    assert_eq!(
+        (e["arch"].as_str(), e["rk2"].as_bool()),
+        (Some("micelle"), Some(true))
+    );
+    assert!(e["err_n1_mm"].as_f64().unwrap().is_finite());
+    let init = data.join("sim_0001_00.msgpack.zst");
+    let roll = |out: &Path, extra: &[&str]| -> serde_json::Value {
+        let mut args = vec![
+            "simulate",
+            "--solver",
+            "micelle",
+            "--model",
+            model.to_str().unwrap(),
+            "--init",
+            init.to_str().unwrap(),
+            "--frames",
+            "4",
+            "--out",
+            out.to_str().unwrap(),
+            "--json",
+        ];
+        args.extend_from_slice(extra);
+        serde_json::from_str(&ok(&micelle(&args))).unwrap()
+    };
+    let out = dir.path().join("roll");
+    let s = roll(&out, &["--rk2"]);
+    assert_eq!(
+        (s["frames"].as_u64(), s["solver"].as_str()),
+        (Some(4), Some("micelle+rk2"))
+    );
+    let r = micelle_io::Rollout::load(&out).unwrap();
+    // NN-RK2: frame 2 = 2 x1 - x0 and frame 4 = 2 x3 - x2 (no network call).
+    for (a, b, c) in [(0, 1, 2), (2, 3, 4)] {
+        for (i, p) in r.pos[c].iter().enumerate() {
+            for k in 0..3 {
+                assert_eq!(p[k], 2.0 * r.pos[b][i][k] - r.pos[a][i][k]);
+            }
+        }
+    }
+    // With the projection every particle stays inside the box (inset by r).
+    let projected = dir.path().join("projected");
+    roll(&projected, &["--project"]);
+    let r = micelle_io::Rollout::load(&projected).unwrap();
+    let walls = &r.boundary.as_ref().unwrap().pos;
+    let (lo, hi) = micelle_learn::projection::inner_bounds(walls, 0.025);
+    assert!(
+        r.pos
+            .iter()
+            .flatten()
+            .all(|p| (0..3).all(|k| p[k] >= lo[k] && p[k] <= hi[k]))
+    );
+    // A CConv file is refused by --solver micelle, with the file named.
+    let cconv = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/cconv-dlf.safetensors");
+    fails_with(
+        &micelle(&[
+            "simulate",
+            "--solver",
+            "micelle",
+            "--model",
+            cconv.to_str().unwrap(),
+            "--init",
+            init.to_str().unwrap(),
+            "--frames",
+            "1",
+            "--out",
+            out.to_str().unwrap(),
+        ]),
+        &["cconv-dlf.safetensors"],
+    );
+}
+
+/// Trains 4 iterations in one go and 2 + 2 with a resume; both must agree to the
+/// bit. Returns the folder and the finished model.
+fn train_resumes_exactly(arch: &str) -> (tempfile::TempDir, PathBuf) {
     let dir = tempfile::tempdir().unwrap();
     let data = dir.path().join("data");
     std::fs::create_dir(&data).unwrap();
@@ -505,7 +630,7 @@ fn train_checkpoints_and_resumes_exactly() {
         let mut args = vec![
             "train",
             "--arch",
-            "cconv",
+            arch,
             "--data",
             data.to_str().unwrap(),
             "--out",
@@ -532,6 +657,8 @@ fn train_checkpoints_and_resumes_exactly() {
     // Without --resume an existing checkpoint is refused, not overwritten.
     let mut args = vec![
         "train",
+        "--arch",
+        arch,
         "--data",
         data.to_str().unwrap(),
         "--out",
@@ -570,7 +697,7 @@ fn train_checkpoints_and_resumes_exactly() {
     assert!(dir.path().join("a.loss.png").is_file());
     // The model records its recipe and loads for evaluation.
     let f = micelle_learn::tensors::TensorFile::read(&a).unwrap();
-    assert_eq!(f.metadata["arch"], "cconv");
+    assert_eq!(f.metadata["arch"], arch);
     let recipe: serde_json::Value = serde_json::from_str(&f.metadata["recipe"]).unwrap();
     assert_eq!(
         (recipe["iterations"].as_u64(), recipe["batch"].as_u64()),
@@ -583,4 +710,5 @@ fn train_checkpoints_and_resumes_exactly() {
         "--data",
         data.to_str().unwrap(),
     ]));
+    (dir, a)
 }

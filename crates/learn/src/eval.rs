@@ -228,6 +228,27 @@ fn bounds(p: &[[f32; 3]]) -> ([f32; 3], [f32; 3]) {
     (lo, hi)
 }
 
+impl<S: Simulator> Simulator for &S {
+    type SceneState = S::SceneState;
+    type RolloutState = S::RolloutState;
+
+    fn prepare(&self, box_pos: &[[f32; 3]]) -> Self::SceneState {
+        (*self).prepare(box_pos)
+    }
+
+    fn step(
+        &self,
+        scene: &Self::SceneState,
+        rollout: &mut Self::RolloutState,
+        pos: &[[f32; 3]],
+        vel: &[[f32; 3]],
+        box_pos: &[[f32; 3]],
+        box_normals: &[[f32; 3]],
+    ) -> (Vec<[f32; 3]>, Vec<[f32; 3]>) {
+        (*self).step(scene, rollout, pos, vel, box_pos, box_normals)
+    }
+}
+
 impl Simulator for crate::net::CConvNet {
     type SceneState = micelle_core::neighbors::PointGrid;
     type RolloutState = ();

@@ -614,15 +614,65 @@ pub struct MicelleRollout {
 }
 
 /// A Micelle net used as a simulator, with or without NN-RK2.
-#[derive(Clone, Debug)]
+#[derive(Debug)]
 pub struct MicelleSolver {
     /// The network.
     pub net: MicelleNet,
     /// Two frames per network call (METHOD §7).
     pub rk2: bool,
+    /// Statistics of the micelles of every network call so far.
+    pub stats: std::sync::Mutex<MicelleStats>,
+}
+
+/// Micelle statistics over network calls (METHOD §8).
+#[derive(Clone, Debug, Default, PartialEq, serde::Serialize)]
+pub struct MicelleStats {
+    /// Network calls.
+    pub calls: usize,
+    /// Micelles summed over calls.
+    pub micelles: usize,
+    /// Particles summed over calls.
+    pub particles: usize,
+    /// Micelles per depth summed over calls.
+    pub depth_histogram: Vec<usize>,
+}
+
+impl MicelleStats {
+    /// Adds one call's micelles.
+    pub fn add(&mut self, m: &Micelles) {
+        self.calls += 1;
+        self.micelles += m.len();
+        self.particles += m.order.len();
+        let h = m.depth_histogram();
+        if self.depth_histogram.len() < h.len() {
+            self.depth_histogram.resize(h.len(), 0);
+        }
+        for (a, b) in self.depth_histogram.iter_mut().zip(&h) {
+            *a += b;
+        }
+    }
+
+    /// Mean micelles per call.
+    pub fn mean_micelles(&self) -> f64 {
+        self.micelles as f64 / self.calls.max(1) as f64
+    }
+
+    /// Mean particles per micelle.
+    pub fn mean_size(&self) -> f64 {
+        self.particles as f64 / self.micelles.max(1) as f64
+    }
 }
 
 impl MicelleSolver {
+    /// A solver with empty statistics.
+    pub fn new(net: MicelleNet, rk2: bool) -> MicelleSolver {
+        MicelleSolver {
+            net,
+            rk2,
+            stats: Default::default(),
+        }
+    }
+
     /// Advances one 1/50 s frame: a network step, or with NN-RK2 every other frame
     /// the extrapolation `x^{n+2} = 2 x^{n+1} - x^n`. Returns the new state and,
     /// when the network ran, its step (micelles, scales, timings).
@@ -647,6 +697,9 @@ impl MicelleSolver {
         let scales = state.scales.as_deref().filter(|s| s.len() == pos.len());
         let mut out = self.net.step(pos, vel, box_pos, box_normals, walls, scales);
         state.scales = Some(std::mem::take(&mut out.scales));
+        if let Ok(mut st) = self.stats.lock() {
+            st.add(&out.micelles);
+        }
         if self.rk2 {
             state.rk2_from = Some(pos.to_vec());
         }

@@ -190,10 +190,7 @@ fn bench_micelle(
     [false, true]
         .iter()
         .map(|&rk2| {
-            let sim = MicelleSolver {
-                net: net.clone(),
-                rk2,
-            };
+            let sim = MicelleSolver::new(net.clone(), rk2);
             let mut ro = MicelleRollout::default();
             let (mut x, mut v) = (pos.clone(), vec![[0.0f32; 3]; pos.len()]);
             let mut advance = |x: &mut Vec<[f32; 3]>, v: &mut Vec<[f32; 3]>| {

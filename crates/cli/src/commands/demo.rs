@@ -1,29 +1,67 @@
-//! `micelle demo`: the main job. Until the learned models ship, it rolls out the
-//! default box scene (DeepLagrangianFluids' example scene) with the DFSPH ground
-//! truth solver and writes records, PLY frames, PNG frames and an animated GIF.
+//! `micelle demo`: the main job. The default box scene (DeepLagrangianFluids'
+//! example scene) rolled out with the shipped Micelle net and NN-RK2 for 10 s of
+//! simulated time, written as records, PLY frames, PNG frames and an animated GIF,
+//! with its speed beside CConv's on the same scene. `--solver dfsph` runs the
+//! ground-truth solver instead, `--solver cconv` the CConv network.
 
+use super::eval::{LoadedModel, RolloutOptions, load_model};
 use super::render::{render_frames, save_pngs};
-use super::simulate::{DfsphRun, Start, run_dfsph};
+use super::simulate::{
+    DfsphRun, LearnedRun, SolverKind, Start, default_model, run_dfsph, run_learned,
+};
 use super::{OutFormat, print_json};
 use crate::progress;
 use anyhow::{Result, bail};
 use micelle_core::scene::{Scene, SceneOptions};
 use micelle_dfsph::DfsphParams;
 use micelle_io::{ExportFormat, RenderOptions, Rollout};
+use micelle_learn::eval::Simulator;
 use serde_json::json;
 use std::path::PathBuf;
+use std::time::Instant;
 
 #[derive(clap::Args)]
 pub struct Args {
     /// Output folder
     #[arg(long, default_value = "out/demo")]
     out: PathBuf,
-    /// Frames to simulate (50 fps)
-    #[arg(long, default_value_t = 50)]
+    /// Frames to simulate (50 fps; 500 = 10 s)
+    #[arg(long, default_value_t = 500)]
     frames: usize,
+    /// Solver
+    #[arg(long, value_enum, default_value = "micelle")]
+    solver: SolverKind,
+    /// Model file (default: the shipped model of the solver)
+    #[arg(long)]
+    model: Option<PathBuf>,
+    /// Micelle net: one network call per frame instead of NN-RK2's two frames per call
+    #[arg(long)]
+    no_rk2: bool,
+    /// Keep the learned rollout inside the box by projection (off by default)
+    #[arg(long)]
+    project: bool,
+    /// CConv frames timed on the same scene for the speed comparison (0: none)
+    #[arg(long, default_value_t = 20)]
+    compare_frames: usize,
+    /// Every k-th frame goes into the GIF and the PNGs
+    #[arg(long, default_value_t = 4)]
+    picture_every: usize,
     /// Print one JSON object instead of the summary
     #[arg(long)]
     json: bool,
+}
+
+/// Milliseconds per frame of `sim` over `frames` frames of `start` (not written).
+fn time_frames<S: Simulator>(sim: &S, start: &Start, frames: usize) -> f64 {
+    let (bp, bn) = (&start.boundary.pos, &start.boundary.normals);
+    let scene = sim.prepare(bp);
+    let mut ro = S::RolloutState::default();
+    let (mut x, mut v) = (start.pos.clone(), start.vel.clone());
+    let t = Instant::now();
+    for _ in 0..frames {
+        (x, v) = sim.step(&scene, &mut ro, &x, &v, bp, bn);
+    }
+    1e3 * t.elapsed().as_secs_f64() / frames.max(1) as f64
 }
 
 pub fn run(a: Args) -> Result<()> {
@@ -33,35 +71,79 @@ pub fn run(a: Args) -> Result<()> {
         Scene::default_box(SceneOptions::default()),
     );
     super::create_dir(&a.out)?;
-    let bar = progress::bar(a.frames as u64, "dfsph", a.json);
-    let run = DfsphRun {
-        params: DfsphParams::default(),
-        frames: a.frames,
-        fps: 50.0,
-        seed: 0,
+    let formats = [OutFormat::Records, OutFormat::Frame(ExportFormat::Ply)];
+    let rk2 = a.solver == SolverKind::Micelle && !a.no_rk2;
+    let label = match a.solver {
+        SolverKind::Dfsph => "dfsph",
+        SolverKind::Cconv => "cconv",
+        SolverKind::Micelle if rk2 => "micelle+rk2",
+        SolverKind::Micelle => "micelle",
     };
-    let summary = run_dfsph(
-        &start,
-        run,
-        &a.out,
-        &[OutFormat::Records, OutFormat::Frame(ExportFormat::Ply)],
-        &bar,
-    )?;
+    let model_path = a.model.clone().unwrap_or_else(|| default_model(a.solver));
+    let bar = progress::bar(a.frames as u64, label, a.json);
+    let summary = match a.solver {
+        SolverKind::Dfsph => {
+            let run = DfsphRun {
+                params: DfsphParams::default(),
+                frames: a.frames,
+                fps: 50.0,
+                seed: 0,
+            };
+            run_dfsph(&start, run, &a.out, &formats, &bar)?
+        }
+        _ => {
+            let run = LearnedRun {
+                label: label.to_owned(),
+                frames: a.frames,
+                project: a.project,
+            };
+            match load_model(&model_path)? {
+                LoadedModel::Cconv(net) if a.solver == SolverKind::Cconv => {
+                    run_learned(&start, &net, &run, &a.out, &formats, &bar)?
+                }
+                LoadedModel::Micelle(net) if a.solver == SolverKind::Micelle => {
+                    let opts = RolloutOptions {
+                        rk2,
+                        ..RolloutOptions::default()
+                    };
+                    run_learned(&start, &opts.solver(net), &run, &a.out, &formats, &bar)?
+                }
+                _ => bail!("{}: not a model for --solver {label}", model_path.display()),
+            }
+        }
+    };
     bar.finish_and_clear();
     if let Some(e) = summary["error"].as_str() {
         bail!("{e} (frames so far are in {})", a.out.display());
     }
+    let ms = 1e3 * summary["seconds_per_frame"].as_f64().unwrap_or(0.0);
+    let cconv_ms = if a.solver != SolverKind::Dfsph && a.compare_frames > 0 {
+        let net = super::eval::load_cconv(&default_model(SolverKind::Cconv))?;
+        Some(time_frames(&net, &start, a.compare_frames))
+    } else {
+        None
+    };
     let rollout = Rollout::load(&a.out.join(&start.scene_id)).map_err(anyhow::Error::msg)?;
-    let frames: Vec<usize> = (0..rollout.len()).collect();
+    let frames: Vec<usize> = (0..rollout.len()).step_by(a.picture_every.max(1)).collect();
     let (_, images) = render_frames(&rollout, &frames, RenderOptions::default(), 50.0, a.json);
-    let pngs = save_pngs(&a.out.join("png"), &rollout.frame_ids, &images)?;
+    let ids: Vec<i64> = frames.iter().map(|&i| rollout.frame_ids[i]).collect();
+    let pngs = save_pngs(&a.out.join("png"), &ids, &images)?;
     let gif = a.out.join("demo.gif");
-    micelle_io::render::write_gif(&gif, &images, 2).map_err(anyhow::Error::msg)?;
-    let spf = summary["seconds_per_frame"].as_f64().unwrap_or(0.0);
+    let delay_cs = (2 * a.picture_every.max(1)).min(u16::MAX as usize) as u16;
+    micelle_io::render::write_gif(&gif, &images, delay_cs).map_err(anyhow::Error::msg)?;
+    let left = {
+        let (lo, hi) = micelle_learn::projection::inner_bounds(&start.boundary.pos, 0.0);
+        let last = rollout.pos.last().map(Vec::as_slice).unwrap_or(&[]);
+        last.iter()
+            .filter(|p| !(0..3).all(|k| p[k] >= lo[k] && p[k] <= hi[k]))
+            .count()
+    };
     if a.json {
         print_json(&json!({
-            "scene_id": start.scene_id, "solver": "dfsph", "fluid_particles": start.pos.len(),
-            "wall_particles": start.boundary.pos.len(), "frames": a.frames, "seconds_per_frame": spf,
+            "scene_id": start.scene_id, "solver": label, "model": (a.solver != SolverKind::Dfsph).then_some(&model_path),
+            "fluid_particles": start.pos.len(), "wall_particles": start.boundary.pos.len(), "frames": a.frames,
+            "ms_per_frame": ms, "cconv_ms_per_frame": cconv_ms, "speedup_vs_cconv": cconv_ms.map(|c| c / ms),
+            "project": a.project, "outside_box_last_frame": left,
             "gif": gif, "pngs": pngs.len(), "records": summary["files"],
         }));
         return Ok(());
@@ -69,19 +151,39 @@ pub fn run(a: Args) -> Result<()> {
     println!(
         "micelle demo: default box scene (Box.obj, Fluid.obj raised by 1 m, v = (0.3, 0, 0.2) m/s)"
     );
+    match a.solver {
+        SolverKind::Dfsph => println!(
+            "  {} fluid particles, DFSPH ground truth: {} frames at {:.3} s per frame = {:.1} ms per 1 ms step",
+            start.pos.len(),
+            a.frames,
+            ms / 1e3,
+            ms / 20.0
+        ),
+        _ => println!(
+            "  {} fluid particles, {label} ({}): {} frames ({:.1} s simulated) at {ms:.1} ms per frame{}",
+            start.pos.len(),
+            model_path.display(),
+            a.frames,
+            a.frames as f64 / 50.0,
+            if a.project {
+                ", projected into the box"
+            } else {
+                ""
+            }
+        ),
+    }
+    if let Some(c) = cconv_ms {
+        println!(
+            "  cconv (models/cconv-dlf.safetensors) on the same scene: {c:.1} ms per frame ({} frames timed) -> {label} is {:.1}x faster",
+            a.compare_frames,
+            c / ms
+        );
+    }
+    println!("  particles outside the box at the last frame: {left}");
     println!(
-        "  {} fluid particles simulated with DFSPH (the learned models are not shipped yet)",
-        start.pos.len()
-    );
-    println!(
-        "  {} frames (1/50 s each) at {:.3} s per frame = {:.1} ms per 1 ms step",
-        a.frames,
-        spf,
-        spf * 1e3 / 20.0
-    );
-    println!(
-        "  wrote records and PLY frames to {}, PNG frames to {}, animation {}",
+        "  wrote records and PLY frames to {}, {} PNG frames to {}, animation {}",
         a.out.display(),
+        pngs.len(),
         a.out.join("png").display(),
         gif.display()
     );

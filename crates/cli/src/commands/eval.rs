@@ -7,7 +7,7 @@ use anyhow::{Context, Result, bail};
 use micelle_io::Rollout;
 use micelle_io::rollout::scene_names;
 use micelle_learn::eval::{EvalReport, GtScene, Simulator, evaluate};
-use micelle_learn::micelle_net::{MicelleNet, MicelleSolver};
+use micelle_learn::micelle_net::{MicelleNet, MicelleSolver, MicelleStats};
 use micelle_learn::net::CConvNet;
 use micelle_learn::projection::Projected;
 use micelle_learn::tensors::TensorFile;
@@ -79,7 +79,7 @@ impl RolloutOptions {
             net.scale_gridding.max_pts = m;
             net.gridding.max_pts = m;
         }
-        MicelleSolver { net, rk2: self.rk2 }
+        MicelleSolver::new(net, self.rk2)
     }
 }
 
@@ -122,24 +122,27 @@ pub fn load_cconv(path: &Path) -> Result<CConvNet> {
     }
 }
 
-/// Evaluates a model file of either architecture.
+/// Evaluates a model file of either architecture; for a Micelle net also the
+/// statistics of the micelles of all its network calls.
 pub fn evaluate_model(
     model: &LoadedModel,
     opts: &RolloutOptions,
     scenes: &[GtScene],
     frame_skip: usize,
-) -> EvalReport {
-    fn run<S: Simulator>(sim: S, project: bool, scenes: &[GtScene], skip: usize) -> EvalReport {
+) -> (EvalReport, Option<MicelleStats>) {
+    fn run<S: Simulator>(sim: &S, project: bool, scenes: &[GtScene], skip: usize) -> EvalReport {
         if project {
             evaluate(&Projected::new(sim), scenes, skip)
         } else {
-            evaluate(&sim, scenes, skip)
+            evaluate(sim, scenes, skip)
         }
     }
     match model {
-        LoadedModel::Cconv(net) => run(net.clone(), opts.project, scenes, frame_skip),
+        LoadedModel::Cconv(net) => (run(net, opts.project, scenes, frame_skip), None),
         LoadedModel::Micelle(net) => {
-            run(opts.solver(net.clone()), opts.project, scenes, frame_skip)
+            let sim = opts.solver(net.clone());
+            let r = run(&sim, opts.project, scenes, frame_skip);
+            (r, sim.stats.lock().ok().map(|s| s.clone()))
         }
     }
 }
@@ -184,7 +187,7 @@ pub fn run(a: Args) -> Result<()> {
     let model = load_model(&a.model)?;
     let scenes = load_scenes(&a.data)?;
     let bar = progress::bar(0, "eval", true);
-    let report = evaluate_model(&model, &a.micelle, &scenes, a.frame_skip);
+    let (report, stats) = evaluate_model(&model, &a.micelle, &scenes, a.frame_skip);
     bar.finish_and_clear();
     let r = &report.all;
     if a.json {
@@ -194,6 +197,10 @@ pub fn run(a: Args) -> Result<()> {
             "whole_seq_dlf_mm": r.whole_seq_dlf_mm, "ms_per_frame": r.ms_per_frame, "left_box_frac": r.left_box_frac,
             "frame_skip": a.frame_skip, "per_scene": report.per_scene,
             "arch": match model { LoadedModel::Cconv(_) => "cconv", LoadedModel::Micelle(_) => "micelle" },
+            "micelle_stats": stats.as_ref().map(|s| json!({
+                "network_calls": s.calls, "mean_micelles": s.mean_micelles(),
+                "mean_particles_per_micelle": s.mean_size(), "depth_histogram": s.depth_histogram,
+            })),
             "rk2": a.micelle.rk2, "project": a.micelle.project, "epsilon": a.micelle.epsilon, "max_depth": a.micelle.max_depth, "max_pts": a.micelle.max_pts,
         }));
     } else {
@@ -218,6 +225,15 @@ pub fn run(a: Args) -> Result<()> {
             r.frames,
             r.ms_per_frame
         );
+        if let Some(st) = &stats {
+            println!(
+                "micelles: {:.0} per network call, {:.1} particles per micelle, micelles per depth {:?} (over {} calls)",
+                st.mean_micelles(),
+                st.mean_size(),
+                st.depth_histogram,
+                st.calls
+            );
+        }
     }
     Ok(())
 }
