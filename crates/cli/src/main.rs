@@ -27,9 +27,9 @@ enum Command {
     Scene(commands::scene::Args),
     /// Make ground truth: random 6K-box scenes simulated with DFSPH, as records (train/, valid/)
     Generate(commands::generate::Args),
-    /// Roll out a scene with a solver (dfsph) and write its frames
+    /// Roll out a scene with a solver (dfsph, cconv, micelle [--rk2]) and write its frames
     Simulate(commands::simulate::Args),
-    /// Train a learned simulator (cconv) on ground-truth records; checkpoints and resumes
+    /// Train a learned simulator (cconv or micelle) on ground-truth records; checkpoints and resumes
     Train(commands::train::Args),
     /// Evaluate a learned model on ground truth: n+1, n+2, whole-sequence errors, speed
     Eval(commands::eval::Args),
@@ -41,8 +41,10 @@ enum Command {
     Render(commands::render::Args),
     /// Check the CConv op and network against golden vectors (Open3D + published weights)
     CheckReference(commands::check_reference::Args),
-    /// Time the pipeline's stages on this machine (neighbour search so far)
+    /// Time the pipeline's stages on this machine: neighbour search, DFSPH, CConv, Micelle net, training
     Bench(commands::bench::Args),
+    /// A Micelle net's error and speed against its inference gridding settings (paper Figure 5)
+    Sweep(commands::sweep::Args),
 }
 
 fn main() -> ExitCode {
@@ -59,6 +61,7 @@ fn main() -> ExitCode {
         Command::Render(a) => commands::render::run(a),
         Command::CheckReference(a) => commands::check_reference::run(a),
         Command::Bench(a) => commands::bench::run(a),
+        Command::Sweep(a) => commands::sweep::run(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

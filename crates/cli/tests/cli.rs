@@ -60,6 +60,7 @@ fn help_lists_exactly_the_commands_that_exist() {
             "render",
             "check-reference",
             "bench",
+            "sweep",
             "help"
         ]
     );
@@ -594,6 +595,29 @@ fn train_micelle_resumes_exactly_and_rolls_out_with_rk2() {
             .flatten()
             .all(|p| (0..3).all(|k| p[k] >= lo[k] && p[k] <= hi[k]))
     );
+    // The Figure 5 sweep: one row per value, a table and plots.
+    let sweep = dir.path().join("sweep");
+    ok(&micelle(&[
+        "sweep",
+        "--model",
+        model.to_str().unwrap(),
+        "--data",
+        data.to_str().unwrap(),
+        "--out",
+        sweep.to_str().unwrap(),
+        "--epsilon",
+        "0.4,0.8",
+        "--max-depth",
+        "6",
+        "--max-pts",
+        "",
+    ]));
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(sweep.join("sweep.json")).unwrap()).unwrap();
+    assert_eq!(v["rows"].as_array().unwrap().len(), 3);
+    for f in ["sweep.md", "epsilon_error.png", "max_depth_ms.png"] {
+        assert!(sweep.join(f).is_file(), "{f}");
+    }
     // A CConv file is refused by --solver micelle, with the file named.
     let cconv = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/cconv-dlf.safetensors");
     fails_with(

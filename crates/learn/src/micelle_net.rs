@@ -55,6 +55,13 @@ pub struct MicelleNet {
     pub scale_gridding: ScaleGriddingParams,
 }
 
+/// The frame interval of the data (50 fps).
+pub const FRAME_DT: f32 = 0.02;
+
+fn frame_dt() -> f32 {
+    FRAME_DT
+}
+
 /// The settings of a Micelle net kept in its model file's `micelle` metadata.
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct MicelleSettings {
@@ -72,6 +79,9 @@ pub struct MicelleSettings {
     pub scale_head: String,
     /// Micelles used in training steps.
     pub training_micelles: String,
+    /// Time step of one network step (s): 0.02, or 0.04 for a stride-2 model.
+    #[serde(default = "frame_dt")]
+    pub dt: f32,
 }
 
 /// Where a step's time goes (s).
@@ -160,6 +170,12 @@ impl MicelleNet {
         }
     }
 
+    /// Output frames (1/50 s) one network step spans: 1, or 2 for a model
+    /// trained with `--stride 2` (dt = 0.04 s).
+    pub fn frames_per_step(&self) -> usize {
+        ((self.dt / FRAME_DT).round() as usize).max(1)
+    }
+
     /// The settings recorded in a model file.
     pub fn settings(&self) -> MicelleSettings {
         MicelleSettings {
@@ -170,6 +186,7 @@ impl MicelleNet {
             micelle_radius: "half-diagonal of the micelle's cell".into(),
             scale_head: "dense 64 -> max_depth + 1".into(),
             training_micelles: "velocity-entropy gridding of each step's (x*, v*); labels from the ground truth of the predicted frame".into(),
+            dt: self.dt,
         }
     }
 
@@ -226,6 +243,7 @@ impl MicelleNet {
             cout: classes,
         };
         net.lambda = settings.lambda;
+        net.dt = settings.dt;
         net.gridding = settings.gridding;
         net.scale_gridding = settings.scale_gridding;
         Ok(net)
@@ -611,6 +629,9 @@ pub struct MicelleRollout {
     pub scales: Option<Vec<u8>>,
     /// x^n of the last network call while its NN-RK2 frame is still due.
     pub rk2_from: Option<Vec<[f32; 3]>>,
+    /// A model with dt = 2/50 s ("Euler 2Δt"): the frame its last call made,
+    /// due after the interpolated frame in between.
+    pub stride_next: Option<(Vec<[f32; 3]>, Vec<[f32; 3]>)>,
 }
 
 /// A Micelle net used as a simulator, with or without NN-RK2.
@@ -694,6 +715,11 @@ impl MicelleSolver {
             let (x, v) = nn_rk2(&x0, pos, vel);
             return (x, v, None);
         }
+        if let Some((x2, v2)) = state.stride_next.take()
+            && x2.len() == pos.len()
+        {
+            return (x2, v2, None);
+        }
         let scales = state.scales.as_deref().filter(|s| s.len() == pos.len());
         let mut out = self.net.step(pos, vel, box_pos, box_normals, walls, scales);
         state.scales = Some(std::mem::take(&mut out.scales));
@@ -704,6 +730,17 @@ impl MicelleSolver {
             state.rk2_from = Some(pos.to_vec());
         }
         let (x, v) = (std::mem::take(&mut out.pos), std::mem::take(&mut out.vel));
+        if self.net.frames_per_step() == 2 {
+            // The call made frame n+2; frame n+1 is the midpoint, moving at the
+            // call's velocity.
+            let mid: Vec<[f32; 3]> = pos
+                .iter()
+                .zip(&x)
+                .map(|(a, b)| std::array::from_fn(|k| 0.5 * (a[k] + b[k])))
+                .collect();
+            state.stride_next = Some((x, v.clone()));
+            return (mid, v, Some(out));
+        }
         (x, v, Some(out))
     }
 }
@@ -951,5 +988,39 @@ mod tests {
         let e = MicelleNet::from_file(&TensorFile::read(&path).unwrap()).unwrap_err();
         assert!(e.contains("micelle"), "{e}");
         std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn a_stride_two_model_makes_the_midpoint_then_its_own_frame() {
+        let mut net = MicelleNet::init(2);
+        net.dt = 2.0 * FRAME_DT;
+        assert_eq!(net.frames_per_step(), 2);
+        let s = falling_block();
+        let walls = PointGrid::new(&s.box_pos, radius_of_extent(DLF_EXTENT));
+        let direct = net.step(&s.pos0, &s.vel0, &s.box_pos, &s.box_normals, &walls, None);
+        let sim = MicelleSolver::new(net, false);
+        let mut ro = MicelleRollout::default();
+        let (x1, _, o1) = sim.advance(
+            &walls,
+            &mut ro,
+            &s.pos0,
+            &s.vel0,
+            &s.box_pos,
+            &s.box_normals,
+        );
+        let (x2, v2, o2) = sim.advance(&walls, &mut ro, &x1, &s.vel0, &s.box_pos, &s.box_normals);
+        assert!(o1.is_some() && o2.is_none());
+        assert_eq!(x2, direct.pos);
+        assert_eq!(v2, direct.vel);
+        for i in 0..x1.len() {
+            for k in 0..3 {
+                approx::assert_abs_diff_eq!(
+                    x1[i][k],
+                    0.5 * (s.pos0[i][k] + x2[i][k]),
+                    epsilon = 1e-6
+                );
+            }
+        }
+        assert_eq!(sim.stats.lock().unwrap().calls, 1);
     }
 }

@@ -526,9 +526,9 @@ pub struct TrainFile {
 }
 
 impl TrainFile {
-    /// Windows (t, t+1, t+2) inside this file.
-    pub fn windows(&self) -> usize {
-        self.pos.len().saturating_sub(2)
+    /// Windows (t, t+s, t+2s) inside this file for stride s.
+    pub fn windows(&self, stride: usize) -> usize {
+        self.pos.len().saturating_sub(2 * stride.max(1))
     }
 }
 
@@ -546,6 +546,18 @@ pub struct TrainConfig {
     pub seed: u64,
     /// Rotate each sample about y by U[0, 2π) (DLF's 6k-box setting).
     pub random_rotation: bool,
+    /// Frames between the three frames of a sample (1: consecutive; 2 trains a
+    /// model with dt' = 2 dt, the "Euler 2Δt" of the paper's Table 3).
+    #[serde(default = "one", skip_serializing_if = "is_one")]
+    pub stride: usize,
+}
+
+fn one() -> usize {
+    1
+}
+
+fn is_one(s: &usize) -> bool {
+    *s == 1
 }
 
 impl Default for TrainConfig {
@@ -556,6 +568,7 @@ impl Default for TrainConfig {
             lr: 1e-3,
             seed: 0,
             random_rotation: true,
+            stride: 1,
         }
     }
 }
@@ -574,13 +587,14 @@ pub fn draw_sample(files: &[TrainFile], cfg: &TrainConfig, it: u64, k: usize) ->
     let mut rng = rand_pcg::Pcg64::seed_from_u64(
         cfg.seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ (it << 16) ^ k as u64,
     );
-    let total: usize = files.iter().map(|f| f.windows()).sum();
+    let st = cfg.stride.max(1);
+    let total: usize = files.iter().map(|f| f.windows(st)).sum();
     let mut w = rng.random_range(0..total.max(1));
     let f = files.iter().find(|f| {
-        if w < f.windows() {
+        if w < f.windows(st) {
             true
         } else {
-            w -= f.windows();
+            w -= f.windows(st);
             false
         }
     });
@@ -594,10 +608,10 @@ pub fn draw_sample(files: &[TrainFile], cfg: &TrainConfig, it: u64, k: usize) ->
     Sample {
         pos0: rotate_y(&f.pos[w], c, s),
         vel0: rotate_y(&f.vel[w], c, s),
-        pos1: rotate_y(&f.pos[w + 1], c, s),
-        vel1: rotate_y(&f.vel[w + 1], c, s),
-        pos2: rotate_y(&f.pos[w + 2], c, s),
-        vel2: rotate_y(&f.vel[w + 2], c, s),
+        pos1: rotate_y(&f.pos[w + st], c, s),
+        vel1: rotate_y(&f.vel[w + st], c, s),
+        pos2: rotate_y(&f.pos[w + 2 * st], c, s),
+        vel2: rotate_y(&f.vel[w + 2 * st], c, s),
         box_pos: rotate_y(&f.box_pos, c, s),
         box_normals: rotate_y(&f.box_normals, c, s),
     }

@@ -10,6 +10,7 @@ pub mod generate;
 pub mod render;
 pub mod scene;
 pub mod simulate;
+pub mod sweep;
 pub mod train;
 
 use anyhow::{Context, Result, bail};

@@ -60,6 +60,10 @@ pub struct Args {
     /// for --arch micelle a CConv file starts its shared layers
     #[arg(long)]
     init: Option<PathBuf>,
+    /// Frames between a sample's frames; the model's time step is stride / 50 s
+    /// (2: the "Euler 2Δt" ablation)
+    #[arg(long, default_value_t = 1)]
+    stride: usize,
     /// Micelle net: how the octree splits cells (training micelles and labels)
     #[arg(long, value_enum, default_value = "velocity-entropy")]
     split: Split,
@@ -114,7 +118,7 @@ pub fn load_train_files(data: &Path) -> Result<Vec<TrainFile>> {
             box_normals: b.normals,
         });
     }
-    if files.iter().all(|f| f.windows() == 0) {
+    if files.iter().all(|f| f.windows(1) == 0) {
         bail!("{}: no file has 3 consecutive frames", dir.display());
     }
     Ok(files)
@@ -176,8 +180,14 @@ fn write_log(csv: &Path, png: &Path, rows: &[Row]) -> Result<()> {
 }
 
 pub fn run(a: Args) -> Result<()> {
+    if a.stride == 0 {
+        bail!("--stride must be positive");
+    }
     match a.arch {
         Arch::Cconv => {
+            if a.stride != 1 {
+                bail!("--stride is implemented for --arch micelle only");
+            }
             let init = match &a.init {
                 Some(p) => super::eval::load_cconv(p)?,
                 None => CConvNet::init(a.seed),
@@ -192,6 +202,7 @@ pub fn run(a: Args) -> Result<()> {
                 },
                 None => MicelleNet::init(a.seed),
             };
+            init.dt = micelle_learn::micelle_net::FRAME_DT * a.stride as f32;
             init.gridding.criterion = match a.split {
                 Split::VelocityEntropy => Criterion::VelocityEntropy,
                 Split::DensityOnly => Criterion::DensityOnly,
@@ -206,13 +217,22 @@ fn train<M: Model>(a: Args, init: M) -> Result<()> {
         bail!("--iterations and --batch must be positive");
     }
     let files = load_train_files(&a.data)?;
-    let windows: usize = files.iter().map(|f| f.windows()).sum();
+    let windows: usize = files.iter().map(|f| f.windows(a.stride)).sum();
+    if windows == 0 {
+        bail!(
+            "{}: no file has frames t, t+{}, t+{}",
+            a.data.display(),
+            a.stride,
+            2 * a.stride
+        );
+    }
     let cfg = TrainConfig {
         iterations: a.iterations,
         batch: a.batch,
         lr: a.lr,
         seed: a.seed,
         random_rotation: true,
+        stride: a.stride,
     };
     let (ckpt, csv, png) = (
         sibling(&a.out, ".ckpt.safetensors"),
