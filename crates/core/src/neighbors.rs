@@ -280,7 +280,9 @@ impl PointGrid {
         let mut cell = radius as f64 * (1.0 + 1e-4);
         let max_cells = (MAX_CELLS_PER_POINT * n).max(4096);
         let dims = loop {
-            let d = [0, 1, 2].map(|a| ((hi[a] - lo[a]) / cell).floor() as usize + 1);
+            // Capped before the cast: a point flung 1e20 m away must enlarge the
+            // cells, not wrap the count to zero.
+            let d = [0, 1, 2].map(|a| ((hi[a] - lo[a]) / cell).floor().min(1e12) as usize + 1);
             if d[0].saturating_mul(d[1]).saturating_mul(d[2]) <= max_cells {
                 break d;
             }
@@ -517,6 +519,18 @@ pub fn k_nearest(
 mod tests {
     use super::*;
     use proptest::prelude::*;
+
+    #[test]
+    fn a_point_flung_far_away_does_not_break_the_grid() {
+        let mut points: Vec<[f32; 3]> = (0..100).map(|i| [0.01 * i as f32, 0.0, 0.0]).collect();
+        points.push([1e20, -3e25, 0.0]);
+        let got = search_within(&points, SearchParams::new(0.015));
+        let want = search_naive(&points, &points, SearchParams::new(0.015));
+        assert_eq!(got.row_splits, want.row_splits);
+        assert_eq!(got.count(100), 0);
+        let nearest = nearest_distances(&points[..100], &points[100..], 0.05);
+        assert!(nearest[0] > 1e19);
+    }
 
     #[test]
     fn k_nearest_matches_sorting_all_distances() {

@@ -641,6 +641,9 @@ pub struct MicelleSolver {
     pub net: MicelleNet,
     /// Two frames per network call (METHOD §7).
     pub rk2: bool,
+    /// Grid every network call by velocity entropy (METHOD §2) instead of by the
+    /// predicted scales (§6): slower, and what the network saw in training.
+    pub exact_gridding: bool,
     /// Statistics of the micelles of every network call so far.
     pub stats: std::sync::Mutex<MicelleStats>,
 }
@@ -690,6 +693,7 @@ impl MicelleSolver {
         MicelleSolver {
             net,
             rk2,
+            exact_gridding: false,
             stats: Default::default(),
         }
     }
@@ -720,7 +724,10 @@ impl MicelleSolver {
         {
             return (x2, v2, None);
         }
-        let scales = state.scales.as_deref().filter(|s| s.len() == pos.len());
+        let scales = state
+            .scales
+            .as_deref()
+            .filter(|s| s.len() == pos.len() && !self.exact_gridding);
         let mut out = self.net.step(pos, vel, box_pos, box_normals, walls, scales);
         state.scales = Some(std::mem::take(&mut out.scales));
         if let Ok(mut st) = self.stats.lock() {

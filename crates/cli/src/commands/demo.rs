@@ -1,8 +1,9 @@
 //! `micelle demo`: the main job. The default box scene (DeepLagrangianFluids'
 //! example scene) rolled out with the shipped Micelle net and NN-RK2 for 10 s of
 //! simulated time, written as records, PLY frames, PNG frames and an animated GIF,
-//! with its speed beside CConv's on the same scene. `--solver dfsph` runs the
-//! ground-truth solver instead, `--solver cconv` the CConv network.
+//! with its speed beside CConv's on the same scene. Learned rollouts are projected
+//! back into the box after every frame unless `--no-project`. `--solver dfsph`
+//! runs the ground-truth solver instead, `--solver cconv` the CConv network.
 
 use super::eval::{LoadedModel, RolloutOptions, load_model};
 use super::render::{render_frames, save_pngs};
@@ -37,9 +38,10 @@ pub struct Args {
     /// Micelle net: one network call per frame instead of NN-RK2's two frames per call
     #[arg(long)]
     no_rk2: bool,
-    /// Keep the learned rollout inside the box by projection (off by default)
+    /// Let the learned rollout run without the projection back into the box (the
+    /// shipped micelle-6k then explodes within a few seconds; see the README)
     #[arg(long)]
-    project: bool,
+    no_project: bool,
     /// CConv frames timed on the same scene for the speed comparison (0: none)
     #[arg(long, default_value_t = 20)]
     compare_frames: usize,
@@ -95,7 +97,7 @@ pub fn run(a: Args) -> Result<()> {
             let run = LearnedRun {
                 label: label.to_owned(),
                 frames: a.frames,
-                project: a.project,
+                project: !a.no_project,
             };
             match load_model(&model_path)? {
                 LoadedModel::Cconv(net) if a.solver == SolverKind::Cconv => {
@@ -131,19 +133,25 @@ pub fn run(a: Args) -> Result<()> {
     let gif = a.out.join("demo.gif");
     let delay_cs = (2 * a.picture_every.max(1)).min(u16::MAX as usize) as u16;
     micelle_io::render::write_gif(&gif, &images, delay_cs).map_err(anyhow::Error::msg)?;
-    let left = {
-        let (lo, hi) = micelle_learn::projection::inner_bounds(&start.boundary.pos, 0.0);
-        let last = rollout.pos.last().map(Vec::as_slice).unwrap_or(&[]);
-        last.iter()
-            .filter(|p| !(0..3).all(|k| p[k] >= lo[k] && p[k] <= hi[k]))
-            .count()
-    };
+    // Particles outside the walls' box: at the last frame and the most in any frame.
+    let (lo, hi) = micelle_learn::projection::inner_bounds(&start.boundary.pos, 0.0);
+    let outside: Vec<usize> = rollout
+        .pos
+        .iter()
+        .map(|f| {
+            f.iter()
+                .filter(|p| !(0..3).all(|k| p[k] >= lo[k] && p[k] <= hi[k]))
+                .count()
+        })
+        .collect();
+    let left = outside.last().copied().unwrap_or(0);
+    let most = outside.iter().copied().max().unwrap_or(0);
     if a.json {
         print_json(&json!({
             "scene_id": start.scene_id, "solver": label, "model": (a.solver != SolverKind::Dfsph).then_some(&model_path),
             "fluid_particles": start.pos.len(), "wall_particles": start.boundary.pos.len(), "frames": a.frames,
             "ms_per_frame": ms, "cconv_ms_per_frame": cconv_ms, "speedup_vs_cconv": cconv_ms.map(|c| c / ms),
-            "project": a.project, "outside_box_last_frame": left,
+            "project": a.solver != SolverKind::Dfsph && !a.no_project, "outside_box_last_frame": left, "outside_box_max": most,
             "gif": gif, "pngs": pngs.len(), "records": summary["files"],
         }));
         return Ok(());
@@ -165,10 +173,10 @@ pub fn run(a: Args) -> Result<()> {
             model_path.display(),
             a.frames,
             a.frames as f64 / 50.0,
-            if a.project {
-                ", projected into the box"
-            } else {
+            if a.no_project {
                 ""
+            } else {
+                ", projected into the box"
             }
         ),
     }
@@ -179,7 +187,7 @@ pub fn run(a: Args) -> Result<()> {
             c / ms
         );
     }
-    println!("  particles outside the box at the last frame: {left}");
+    println!("  particles outside the box: {left} at the last frame, at most {most} in any frame");
     println!(
         "  wrote records and PLY frames to {}, {} PNG frames to {}, animation {}",
         a.out.display(),

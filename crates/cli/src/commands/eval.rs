@@ -54,6 +54,9 @@ pub struct RolloutOptions {
     /// Micelle net: NN-RK2, two frames per network call
     #[arg(long)]
     pub rk2: bool,
+    /// Micelle net: grid every frame by velocity entropy, not by the predicted scales
+    #[arg(long)]
+    pub exact_gridding: bool,
     /// Micelle net: variance threshold ε of the inference gridding (model's if unset)
     #[arg(long)]
     pub epsilon: Option<f32>,
@@ -79,7 +82,9 @@ impl RolloutOptions {
             net.scale_gridding.max_pts = m;
             net.gridding.max_pts = m;
         }
-        MicelleSolver::new(net, self.rk2)
+        let mut s = MicelleSolver::new(net, self.rk2);
+        s.exact_gridding = self.exact_gridding;
+        s
     }
 }
 
@@ -201,7 +206,7 @@ pub fn run(a: Args) -> Result<()> {
                 "network_calls": s.calls, "mean_micelles": s.mean_micelles(),
                 "mean_particles_per_micelle": s.mean_size(), "depth_histogram": s.depth_histogram,
             })),
-            "rk2": a.micelle.rk2, "project": a.micelle.project, "epsilon": a.micelle.epsilon, "max_depth": a.micelle.max_depth, "max_pts": a.micelle.max_pts,
+            "rk2": a.micelle.rk2, "exact_gridding": a.micelle.exact_gridding, "project": a.micelle.project, "epsilon": a.micelle.epsilon, "max_depth": a.micelle.max_depth, "max_pts": a.micelle.max_pts,
         }));
     } else {
         println!(

@@ -428,6 +428,15 @@ pub fn run_learned<S: Simulator>(
             ));
             break;
         }
+        if let Some(i) = v1
+            .iter()
+            .position(|v| v[0] * v[0] + v[1] * v[1] + v[2] * v[2] > MAX_SPEED * MAX_SPEED)
+        {
+            failure = Some(format!(
+                "frame {k}: the rollout exploded (particle {i} moves faster than {MAX_SPEED} m/s)"
+            ));
+            break;
+        }
         x = x1;
         v = v1;
         sink.write(k, &x, &v)?;
@@ -443,6 +452,10 @@ pub fn run_learned<S: Simulator>(
         "files": files, "error": failure,
     }))
 }
+
+/// A learned rollout with a particle faster than this (m/s) has exploded: free
+/// fall reaches it only after 100 s.
+pub const MAX_SPEED: f32 = 1000.0;
 
 /// What a learned rollout does besides stepping.
 pub struct LearnedRun {

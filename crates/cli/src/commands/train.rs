@@ -124,6 +124,26 @@ pub fn load_train_files(data: &Path) -> Result<Vec<TrainFile>> {
     Ok(files)
 }
 
+/// Scene seeds of a generated data folder (from its `<scene>.info.json` files).
+fn data_seeds(data: &Path) -> Vec<u64> {
+    let dir = if data.join("train").is_dir() {
+        data.join("train")
+    } else {
+        data.to_owned()
+    };
+    let mut seeds: Vec<u64> = std::fs::read_dir(&dir)
+        .into_iter()
+        .flatten()
+        .flatten()
+        .filter(|e| e.file_name().to_string_lossy().ends_with(".info.json"))
+        .filter_map(|e| std::fs::read_to_string(e.path()).ok())
+        .filter_map(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+        .filter_map(|v| v["seed"].as_u64())
+        .collect();
+    seeds.sort_unstable();
+    seeds
+}
+
 fn git_commit() -> String {
     std::process::Command::new("git")
         .args(["rev-parse", "--short", "HEAD"])
@@ -349,7 +369,8 @@ fn train<M: Model>(a: Args, init: M) -> Result<()> {
     let final_loss = tail.iter().map(|r| r.1).sum::<f64>() / tail.len().max(1) as f64;
     let secs = rows.last().map(|r| r.3).unwrap_or(0.0);
     let recipe = json!({
-        "data": a.data, "train_files": files.len(), "windows": windows, "iterations": a.iterations, "batch": a.batch,
+        "data": a.data, "data_seeds": data_seeds(&a.data), "train_files": files.len(), "windows": windows,
+        "stride": a.stride, "iterations": a.iterations, "batch": a.batch,
         "lr": a.lr, "seed": a.seed, "init": init_desc, "final_loss_mean_last10": final_loss, "seconds": secs,
         "seconds_per_iteration": secs / a.iterations as f64, "commit": git_commit(),
         "budget_vs_paper": format!("{} x {} vs 50000 x 16", a.iterations, a.batch),
