@@ -621,6 +621,9 @@ pub fn nn_rk2(
     )
 }
 
+/// Positions and velocities of one frame.
+pub type Frame = (Vec<[f32; 3]>, Vec<[f32; 3]>);
+
 /// The state a Micelle-net rollout carries between frames: the scale factors
 /// predicted by the last network call and, with NN-RK2, the frame before it.
 #[derive(Clone, Debug, Default)]
@@ -631,7 +634,7 @@ pub struct MicelleRollout {
     pub rk2_from: Option<Vec<[f32; 3]>>,
     /// A model with dt = 2/50 s ("Euler 2Δt"): the frame its last call made,
     /// due after the interpolated frame in between.
-    pub stride_next: Option<(Vec<[f32; 3]>, Vec<[f32; 3]>)>,
+    pub stride_next: Option<Frame>,
 }
 
 /// A Micelle net used as a simulator, with or without NN-RK2.
