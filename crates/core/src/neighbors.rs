@@ -511,6 +511,26 @@ pub fn k_nearest(
         }
         pending = still;
         radius *= 2.0;
+        if !(radius < 1e12) {
+            // Points flung this far (an exploding rollout) overflow f32 squared
+            // distances; the rest is found by brute force in f64.
+            for &q in &pending {
+                let mut c: Vec<(u32, f64)> = points
+                    .iter()
+                    .enumerate()
+                    .map(|(i, p)| {
+                        let d: f64 = (0..3)
+                            .map(|a| (p[a] as f64 - queries[q][a] as f64).powi(2))
+                            .sum();
+                        (i as u32, d.sqrt())
+                    })
+                    .collect();
+                c.sort_unstable_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
+                c.truncate(want);
+                out[q] = c.into_iter().map(|(i, d)| (i, d as f32)).collect();
+            }
+            break;
+        }
     }
     out
 }
@@ -530,6 +550,10 @@ mod tests {
         assert_eq!(got.count(100), 0);
         let nearest = nearest_distances(&points[..100], &points[100..], 0.05);
         assert!(nearest[0] > 1e19);
+        // Even where squared distances overflow f32.
+        let far = k_nearest(&points[..100], &[[3e25, 0.0, 0.0]], 3, 0.05);
+        assert_eq!(far[0].len(), 3);
+        assert!((far[0][0].1 / 3e25 - 1.0).abs() < 1e-6);
     }
 
     #[test]

@@ -70,6 +70,19 @@ pub struct EvalErrors {
     pub frames: usize,
     /// Number of (scene, f0) n+1/n+2 entries.
     pub n_entries: usize,
+    /// Scenes whose rollout exploded (a non-finite state or a particle faster
+    /// than [`EXPLODED_SPEED`]); their whole-sequence errors cover the frames
+    /// before it.
+    pub exploded: Vec<(String, usize)>,
+}
+
+/// A rollout with a particle faster than this (m/s) has exploded.
+pub const EXPLODED_SPEED: f32 = 1000.0;
+
+fn exploded(x: &[[f32; 3]], v: &[[f32; 3]]) -> bool {
+    x.iter().chain(v).any(|p| !p.iter().all(|c| c.is_finite()))
+        || v.iter()
+            .any(|v| v[0] * v[0] + v[1] * v[1] + v[2] * v[2] > EXPLODED_SPEED * EXPLODED_SPEED)
 }
 
 /// The full report.
@@ -142,8 +155,13 @@ pub fn evaluate<S: Simulator>(sim: &S, scenes: &[GtScene], frame_skip: usize) ->
         let (mut ws, mut wsd) = (Vec::new(), Vec::new());
         let (mut x, mut v) = (s.pos[0].clone(), s.vel[0].clone());
         let mut ro = S::RolloutState::default();
+        let mut blew = None;
         for k in 1..nf {
             let (x1, v1) = timed(&mut ro, &x, &v);
+            if exploded(&x1, &v1) {
+                blew = Some(k);
+                break;
+            }
             // x1 is the prediction for frame k; DLF compares it with frame k-1.
             if k % skip == 0 {
                 ws.push(mean_nearest(&s.pos[k], &x1));
@@ -154,7 +172,7 @@ pub fn evaluate<S: Simulator>(sim: &S, scenes: &[GtScene], frame_skip: usize) ->
             x = x1;
             v = v1;
         }
-        if nf > 1 && (nf - 1) % skip == 0 {
+        if blew.is_none() && nf > 1 && (nf - 1) % skip == 0 {
             // DLF's last compared frame needs one more application.
             let (x1, _) = timed(&mut ro, &x, &v);
             wsd.push(mean_nearest(&s.pos[nf - 1], &x1));
@@ -183,6 +201,7 @@ pub fn evaluate<S: Simulator>(sim: &S, scenes: &[GtScene], frame_skip: usize) ->
             left_box_frac: out as f64 / x.len().max(1) as f64,
             frames: nf,
             n_entries: n1.len(),
+            exploded: blew.map(|k| (s.scene_id.clone(), k)).into_iter().collect(),
         });
         n1_all.extend(n1);
         n2_all.extend(n2);
@@ -211,6 +230,7 @@ pub fn evaluate<S: Simulator>(sim: &S, scenes: &[GtScene], frame_skip: usize) ->
             left_box_frac: left.0 as f64 / left.1.max(1) as f64,
             frames: per_scene.iter().map(|p| p.frames).sum(),
             n_entries: n1_all.len(),
+            exploded: per_scene.iter().flat_map(|p| p.exploded.clone()).collect(),
         },
         per_scene,
     }

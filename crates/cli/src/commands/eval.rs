@@ -200,7 +200,7 @@ pub fn run(a: Args) -> Result<()> {
             "model": a.model, "data": a.data, "scenes": scenes.len(), "frames": r.frames,
             "err_n1_mm": r.err_n1_mm, "err_n2_mm": r.err_n2_mm, "whole_seq_mm": r.whole_seq_mm,
             "whole_seq_dlf_mm": r.whole_seq_dlf_mm, "ms_per_frame": r.ms_per_frame, "left_box_frac": r.left_box_frac,
-            "frame_skip": a.frame_skip, "per_scene": report.per_scene,
+            "frame_skip": a.frame_skip, "per_scene": report.per_scene, "exploded": r.exploded,
             "arch": match model { LoadedModel::Cconv(_) => "cconv", LoadedModel::Micelle(_) => "micelle" },
             "micelle_stats": stats.as_ref().map(|s| json!({
                 "network_calls": s.calls, "mean_micelles": s.mean_micelles(),
@@ -230,6 +230,11 @@ pub fn run(a: Args) -> Result<()> {
             r.frames,
             r.ms_per_frame
         );
+        for (scene, k) in &r.exploded {
+            println!(
+                "{scene}: the rollout exploded at frame {k}; its whole-sequence error covers the frames before"
+            );
+        }
         if let Some(st) = &stats {
             println!(
                 "micelles: {:.0} per network call, {:.1} particles per micelle, micelles per depth {:?} (over {} calls)",

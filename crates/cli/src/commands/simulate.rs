@@ -401,6 +401,9 @@ pub fn run_learned<S: Simulator>(
     let scene_state = sim.prepare(bp);
     let (lo, hi) = inner_bounds(bp, micelle_core::PARTICLE_RADIUS);
     let mut projected = 0usize;
+    // Solver time only: writing records (zstd level 22) and exports is reported
+    // apart, as it can cost more than a learned step.
+    let mut step_s = 0f64;
     let mut rollout = S::RolloutState::default();
     let (mut x, mut v) = (start.pos.clone(), start.vel.clone());
     sink.write(0, &x, &v)?;
@@ -413,7 +416,9 @@ pub fn run_learned<S: Simulator>(
             x.extend(ex);
             v.extend(ev);
         }
+        let t_step = Instant::now();
         let (mut x1, mut v1) = sim.step(&scene_state, &mut rollout, &x, &v, bp, bn);
+        step_s += t_step.elapsed().as_secs_f64();
         if run.project {
             projected += project_into(&mut x1, &mut v1, lo, hi);
         }
@@ -448,7 +453,8 @@ pub fn run_learned<S: Simulator>(
     Ok(json!({
         "solver": run.label, "scene_id": start.scene_id, "fluid_particles": x.len(), "frames": done,
         "project": run.project, "projected_particle_frames": projected,
-        "run_s": run_s, "seconds_per_frame": run_s / done.max(1) as f64, "ms_per_frame": 1e3 * run_s / done.max(1) as f64,
+        "run_s": run_s, "solver_s": step_s, "output_s": (run_s - step_s).max(0.0),
+        "seconds_per_frame": step_s / done.max(1) as f64, "ms_per_frame": 1e3 * step_s / done.max(1) as f64,
         "files": files, "error": failure,
     }))
 }

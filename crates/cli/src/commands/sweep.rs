@@ -69,7 +69,7 @@ pub fn run(a: Args) -> Result<()> {
     let model = LoadedModel::Micelle(net.clone());
     let mut rows = Vec::new();
     let mut md = String::from(
-        "| parameter | value | n+1 mm | n+2 mm | whole-seq mm | ms/frame | micelles | per micelle |\n|---|---:|---:|---:|---:|---:|---:|---:|\n",
+        "| parameter | value | n+1 mm | n+2 mm | whole-seq mm | ms/frame | micelles | per micelle | exploded scenes |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|\n",
     );
     for (name, vals) in &params {
         let mut points = Vec::new();
@@ -87,13 +87,14 @@ pub fn run(a: Args) -> Result<()> {
             let st = stats.unwrap_or_default();
             let e = &r.all;
             md.push_str(&format!(
-                "| {name} | {v} | {:.3} | {:.3} | {:.1} | {:.1} | {:.0} | {:.1} |\n",
+                "| {name} | {v} | {:.3} | {:.3} | {:.1} | {:.1} | {:.0} | {:.1} | {} |\n",
                 e.err_n1_mm,
                 e.err_n2_mm,
                 e.whole_seq_mm,
                 e.ms_per_frame,
                 st.mean_micelles(),
-                st.mean_size()
+                st.mean_size(),
+                e.exploded.len()
             ));
             if !a.json {
                 eprintln!(
@@ -110,7 +111,7 @@ pub fn run(a: Args) -> Result<()> {
             rows.push(json!({
                 "parameter": name, "value": v, "err_n1_mm": e.err_n1_mm, "err_n2_mm": e.err_n2_mm,
                 "whole_seq_mm": e.whole_seq_mm, "whole_seq_dlf_mm": e.whole_seq_dlf_mm,
-                "ms_per_frame": e.ms_per_frame, "mean_micelles": st.mean_micelles(),
+                "ms_per_frame": e.ms_per_frame, "mean_micelles": st.mean_micelles(), "exploded": e.exploded,
                 "mean_particles_per_micelle": st.mean_size(), "depth_histogram": st.depth_histogram,
             }));
         }
