@@ -511,7 +511,7 @@ pub fn k_nearest(
         }
         pending = still;
         radius *= 2.0;
-        if !(radius < 1e12) {
+        if !radius.is_finite() || radius >= 1e12 {
             // Points flung this far (an exploding rollout) overflow f32 squared
             // distances; the rest is found by brute force in f64.
             for &q in &pending {
