@@ -248,6 +248,19 @@ fn build(pos: &[[f32; 3]], split: impl Fn(&[u32], u8) -> bool) -> Micelles {
     m
 }
 
+/// The part of a split decision both griddings share: never at `max_depth` or
+/// below `min_pts` particles, always above `max_pts`; `None` leaves it to the
+/// criterion.
+fn count_rule(n: usize, depth: u8, min_pts: usize, max_pts: usize, max_depth: u8) -> Option<bool> {
+    if depth >= max_depth || n < min_pts {
+        Some(false)
+    } else if n > max_pts {
+        Some(true)
+    } else {
+        None
+    }
+}
+
 /// Exact gridding of one frame by velocity entropy (or density only), METHOD §2.
 pub fn grid_by_velocity_entropy(
     pos: &[[f32; 3]],
@@ -260,14 +273,9 @@ pub fn grid_by_velocity_entropy(
         "positions and velocities differ in length"
     );
     build(pos, |members, depth| {
-        let n = members.len();
-        if depth >= p.max_depth || n < p.min_pts {
-            return false;
-        }
-        if n > p.max_pts {
-            return true;
-        }
-        p.criterion == Criterion::VelocityEntropy && velocity_entropy(vel, members) > p.delta
+        count_rule(members.len(), depth, p.min_pts, p.max_pts, p.max_depth).unwrap_or_else(|| {
+            p.criterion == Criterion::VelocityEntropy && velocity_entropy(vel, members) > p.delta
+        })
     })
 }
 
@@ -276,13 +284,10 @@ pub fn grid_by_velocity_entropy(
 pub fn grid_by_scales(pos: &[[f32; 3]], scales: &[u8], p: &ScaleGriddingParams) -> Micelles {
     assert_eq!(pos.len(), scales.len(), "one scale factor per particle");
     build(pos, |members, depth| {
+        if let Some(split) = count_rule(members.len(), depth, p.min_pts, p.max_pts, p.max_depth) {
+            return split;
+        }
         let n = members.len();
-        if depth >= p.max_depth || n < p.min_pts {
-            return false;
-        }
-        if n > p.max_pts {
-            return true;
-        }
         let mean = members
             .iter()
             .map(|&i| scales[i as usize] as f64)

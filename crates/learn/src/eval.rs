@@ -9,6 +9,7 @@
 //!   aligned (after k steps) and in DeepLagrangianFluids' variant (after k+1
 //!   steps, their issue #29).
 
+use crate::projection::{count_outside, inner_bounds};
 use micelle_core::neighbors::nearest_distances;
 use serde::Serialize;
 use std::time::Instant;
@@ -79,10 +80,24 @@ pub struct EvalErrors {
 /// A rollout with a particle faster than this (m/s) has exploded.
 pub const EXPLODED_SPEED: f32 = 1000.0;
 
-fn exploded(x: &[[f32; 3]], v: &[[f32; 3]]) -> bool {
-    x.iter().chain(v).any(|p| !p.iter().all(|c| c.is_finite()))
-        || v.iter()
-            .any(|v| v[0] * v[0] + v[1] * v[1] + v[2] * v[2] > EXPLODED_SPEED * EXPLODED_SPEED)
+/// Why a rolled-out state `(x, v)` is broken, naming the first bad particle: a
+/// non-finite position or velocity, or a speed over [`EXPLODED_SPEED`].
+pub fn blowup(x: &[[f32; 3]], v: &[[f32; 3]]) -> Option<String> {
+    if let Some(i) = x
+        .iter()
+        .chain(v)
+        .position(|p| !p.iter().all(|c| c.is_finite()))
+    {
+        return Some(format!(
+            "particle {} has a non-finite position or velocity",
+            i % x.len().max(1)
+        ));
+    }
+    v.iter()
+        .position(|v| v[0] * v[0] + v[1] * v[1] + v[2] * v[2] > EXPLODED_SPEED * EXPLODED_SPEED)
+        .map(|i| {
+            format!("the rollout exploded (particle {i} moves faster than {EXPLODED_SPEED} m/s)")
+        })
 }
 
 /// The full report.
@@ -158,7 +173,7 @@ pub fn evaluate<S: Simulator>(sim: &S, scenes: &[GtScene], frame_skip: usize) ->
         let mut blew = None;
         for k in 1..nf {
             let (x1, v1) = timed(&mut ro, &x, &v);
-            if exploded(&x1, &v1) {
+            if blowup(&x1, &v1).is_some() {
                 blew = Some(k);
                 break;
             }
@@ -177,11 +192,8 @@ pub fn evaluate<S: Simulator>(sim: &S, scenes: &[GtScene], frame_skip: usize) ->
             let (x1, _) = timed(&mut ro, &x, &v);
             wsd.push(mean_nearest(&s.pos[nf - 1], &x1));
         }
-        let (lo, hi) = bounds(&s.box_pos);
-        let out = x
-            .iter()
-            .filter(|p| !(0..3).all(|a| p[a] >= lo[a] && p[a] <= hi[a]))
-            .count();
+        let (lo, hi) = inner_bounds(&s.box_pos, 0.0);
+        let out = count_outside(&x, lo, hi);
         left.0 += out;
         left.1 += x.len();
         let mean = |v: &[f64]| {
@@ -234,18 +246,6 @@ pub fn evaluate<S: Simulator>(sim: &S, scenes: &[GtScene], frame_skip: usize) ->
         },
         per_scene,
     }
-}
-
-fn bounds(p: &[[f32; 3]]) -> ([f32; 3], [f32; 3]) {
-    let mut lo = [f32::INFINITY; 3];
-    let mut hi = [f32::NEG_INFINITY; 3];
-    for q in p {
-        for a in 0..3 {
-            lo[a] = lo[a].min(q[a]);
-            hi[a] = hi[a].max(q[a]);
-        }
-    }
-    (lo, hi)
 }
 
 impl<S: Simulator> Simulator for &S {

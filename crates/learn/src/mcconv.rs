@@ -13,8 +13,8 @@
 //! It reuses the CConv geometry and tiled kernels ([`crate::cconv`]).
 
 use crate::cconv::geometry::{ConvConfig, ConvGeometry, Radius};
-use crate::cconv::op::{conv_backward, conv_forward};
-use crate::net::{ConvLayer, DenseLayer};
+use crate::cconv::op::conv_forward;
+use crate::net::{ConvLayer, DenseLayer, accumulate};
 use micelle_core::gridding::Micelles;
 use micelle_core::neighbors::{NeighborList, k_nearest};
 
@@ -81,10 +81,9 @@ pub struct MCConv {
     pub dense: DenseLayer,
 }
 
-/// The micelle part of an M-CConv without the dense stream: `(f', F)` with
-/// F (micelles × cout) the conv at the gravity centres and f' (n × cout) its
-/// interpolation to the particles.
-pub fn micelle_features(conv: &ConvLayer, g: &MCConvGeometry, f: &[f32]) -> (Vec<f32>, Vec<f32>) {
+/// The micelle part of an M-CConv without the dense stream: F (micelles × cout),
+/// the conv at the gravity centres, interpolated to the particles as f' (n × cout).
+pub fn micelle_features(conv: &ConvLayer, g: &MCConvGeometry, f: &[f32]) -> Vec<f32> {
     let cout = conv.cout;
     let mut big = vec![0f32; g.conv.n_out() * cout];
     conv_forward(
@@ -108,20 +107,17 @@ pub fn micelle_features(conv: &ConvLayer, g: &MCConvGeometry, f: &[f32]) -> (Vec
             }
         }
     }
-    (out, big)
+    out
 }
 
 impl MCConv {
-    /// Forward: `out (n × cout)` for particle features `f (n × cin)`; also returns
-    /// the micelle features F (micelles × cout).
-    pub fn forward(&self, g: &MCConvGeometry, f: &[f32]) -> (Vec<f32>, Vec<f32>) {
-        let (mut out, big) = micelle_features(&self.conv, g, f);
+    /// Forward: `out (n × cout)` for particle features `f (n × cin)`.
+    pub fn forward(&self, g: &MCConvGeometry, f: &[f32]) -> Vec<f32> {
+        let mut out = micelle_features(&self.conv, g, f);
         let mut dense = vec![0f32; out.len()];
         self.dense.forward(f, &mut dense);
-        for (x, y) in out.iter_mut().zip(&dense) {
-            *x += y;
-        }
-        (out, big)
+        accumulate(&mut out, &dense);
+        out
     }
 
     /// Backward for upstream `dout (n × cout)`: accumulates the parameter
@@ -135,9 +131,7 @@ impl MCConv {
     ) -> Vec<f32> {
         let mut feats = self.dense.backward(f, dout, &mut grad.dense);
         let df = micelle_features_backward(&self.conv, g, f, dout, &mut grad.conv);
-        for (x, y) in feats.iter_mut().zip(&df) {
-            *x += y;
-        }
+        accumulate(&mut feats, &df);
         feats
     }
 
@@ -173,30 +167,14 @@ pub fn micelle_features_backward(
             }
         }
     }
-    let cg = conv_backward(&g.conv, f, conv.cin, &conv.kernel, cout, &dbig, true);
-    for (a, b) in grad.kernel.iter_mut().zip(&cg.kernel) {
-        *a += b;
-    }
-    for (a, b) in grad.bias.iter_mut().zip(&cg.bias) {
-        *a += b;
-    }
-    cg.feats
+    conv.backward(&g.conv, f, &dbig, grad, true)
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::cconv::op::tests::data;
     use micelle_core::gridding::{GriddingParams, grid_by_velocity_entropy};
-
-    fn data(len: usize, salt: u32) -> Vec<f32> {
-        (0..len)
-            .map(|i| {
-                (((i as u32).wrapping_mul(2654435761).wrapping_add(salt) >> 8) % 2001) as f32
-                    / 1000.0
-                    - 1.0
-            })
-            .collect()
-    }
 
     fn setup() -> (Vec<[f32; 3]>, MCConvGeometry, MCConv) {
         let pos: Vec<[f32; 3]> = (0..400)
@@ -265,7 +243,6 @@ mod tests {
         let up = data(pos.len() * cout, 10);
         let loss = |l: &MCConv, f: &[f32]| -> f64 {
             l.forward(&g, f)
-                .0
                 .iter()
                 .zip(&up)
                 .map(|(a, b)| *a as f64 * *b as f64)

@@ -16,11 +16,14 @@
 //! Micelle net.
 
 use crate::cconv::geometry::{ConvConfig, ConvGeometry, DLF_EXTENT, Radius, radius_of_extent};
-use crate::cconv::op::{conv_backward, conv_forward};
+use crate::cconv::op::conv_forward;
 use crate::mcconv::{
     K_NEAREST, MCConv, MCConvGeometry, micelle_features, micelle_features_backward,
 };
-use crate::net::{CConvNet, ConvLayer, DenseLayer, concat_layer0, explicit_step, relu};
+use crate::net::{
+    CConvNet, ConvLayer, DenseLayer, accumulate, concat_layer0, corrected_step, explicit_step,
+    relu, relu_backward, split_layer0,
+};
 use crate::tensors::TensorFile;
 use crate::train::{LossParts, Model, Sample, step_loss, through_step2};
 use micelle_core::gridding::{
@@ -192,36 +195,7 @@ impl MicelleNet {
 
     /// Trainable parameter count.
     pub fn num_parameters(&self) -> usize {
-        self.named_params_impl().iter().map(|p| p.2.len()).sum()
-    }
-
-    fn named_params_impl(&self) -> Vec<(String, Vec<usize>, &[f32])> {
-        fn conv<'a>(name: &str, l: &'a ConvLayer) -> [(String, Vec<usize>, &'a [f32]); 2] {
-            [
-                (
-                    format!("{name}.kernel"),
-                    vec![4, 4, 4, l.cin, l.cout],
-                    &l.kernel[..],
-                ),
-                (format!("{name}.bias"), vec![l.cout], &l.bias[..]),
-            ]
-        }
-        fn dense<'a>(name: &str, l: &'a DenseLayer) -> [(String, Vec<usize>, &'a [f32]); 2] {
-            [
-                (format!("{name}.weight"), vec![l.cout, l.cin], &l.weight[..]),
-                (format!("{name}.bias"), vec![l.cout], &l.bias[..]),
-            ]
-        }
-        let mut out: Vec<(String, Vec<usize>, &[f32])> = Vec::new();
-        out.extend(conv("conv0_fluid", &self.conv0_fluid));
-        out.extend(conv("conv0_obstacle", &self.conv0_obstacle));
-        out.extend(dense("dense0_fluid", &self.dense0));
-        for (k, l) in self.layers.iter().enumerate() {
-            out.extend(conv(&format!("conv{}", k + 1), &l.conv));
-            out.extend(dense(&format!("dense{}", k + 1), &l.dense));
-        }
-        out.extend(dense("scale_head", &self.scale_head));
-        out
+        self.named_params().iter().map(|p| p.2.len()).sum()
     }
 
     /// Loads a Micelle model file: the CConv-named layers, `scale_head`, and the
@@ -283,16 +257,7 @@ impl MicelleNet {
         let fw = self.forward(&mg, &wall_geom, &normals, &f);
         let classes = self.scale_head.cout;
         let scales: Vec<u8> = fw.logits.chunks_exact(classes).map(argmax).collect();
-        let new_pos: Vec<[f32; 3]> = xs
-            .iter()
-            .zip(fw.h3.chunks_exact(3))
-            .map(|(p, d)| std::array::from_fn(|k| p[k] + d[k] / 128.0))
-            .collect();
-        let new_vel: Vec<[f32; 3]> = new_pos
-            .iter()
-            .zip(pos)
-            .map(|(a, b)| std::array::from_fn(|k| (a[k] - b[k]) / dt))
-            .collect();
+        let (new_pos, new_vel) = corrected_step(pos, &xs, &fw.h3, dt);
         let t3 = Instant::now();
         MicelleStep {
             pos: new_pos,
@@ -335,15 +300,15 @@ impl MicelleNet {
             32,
             &mut c_obs,
         );
-        let (c_fl, _) = micelle_features(&self.conv0_fluid, mg, f);
+        let c_fl = micelle_features(&self.conv0_fluid, mg, f);
         let mut d_fl = vec![0f32; n * 32];
         self.dense0.forward(f, &mut d_fl);
         let h0 = concat_layer0(&c_obs, &c_fl, &d_fl);
-        let (h1, _) = self.layers[0].forward(mg, &relu(&h0));
-        let (mut h2, _) = self.layers[1].forward(mg, &relu(&h1));
-        add(&mut h2, &h1);
+        let h1 = self.layers[0].forward(mg, &relu(&h0));
+        let mut h2 = self.layers[1].forward(mg, &relu(&h1));
+        accumulate(&mut h2, &h1);
         let a2 = relu(&h2);
-        let (h3, _) = self.layers[2].forward(mg, &a2);
+        let h3 = self.layers[2].forward(mg, &a2);
         let mut logits = vec![0f32; n * self.scale_head.cout];
         self.scale_head.forward(&a2, &mut logits);
         MicelleForward {
@@ -369,51 +334,27 @@ impl MicelleNet {
         g_logits: &[f32],
         grad: &mut MicelleNet,
     ) -> Vec<f32> {
-        let mask = |d: &mut [f32], h: &[f32]| {
-            d.iter_mut().zip(h).for_each(|(g, h)| {
-                if *h <= 0.0 {
-                    *g = 0.0
-                }
-            })
-        };
         // Heads: h3 = MCConv3(a2), logits = Dense(a2), a2 = relu h2.
         let a2 = relu(&h[2]);
-        let mut da2 = self.layers[2].backward(mg, &a2, dh3, &mut grad.layers[2]);
-        add(
-            &mut da2,
-            &self
-                .scale_head
-                .backward(&a2, g_logits, &mut grad.scale_head),
-        );
-        mask(&mut da2, &h[2]);
-        let dh2 = da2;
+        let mut dh2 = self.layers[2].backward(mg, &a2, dh3, &mut grad.layers[2]);
+        let dl = self
+            .scale_head
+            .backward(&a2, g_logits, &mut grad.scale_head);
+        accumulate(&mut dh2, &dl);
+        relu_backward(&mut dh2, &h[2]);
         // h2 = MCConv2(relu h1) + h1
         let mut dh1 = self.layers[1].backward(mg, &relu(&h[1]), &dh2, &mut grad.layers[1]);
-        mask(&mut dh1, &h[1]);
-        add(&mut dh1, &dh2);
+        relu_backward(&mut dh1, &h[1]);
+        accumulate(&mut dh1, &dh2);
         // h1 = MCConv1(relu h0)
         let mut dh0 = self.layers[0].backward(mg, &relu(&h[0]), &dh1, &mut grad.layers[0]);
-        mask(&mut dh0, &h[0]);
-        let split = |lo: usize| -> Vec<f32> {
-            dh0.chunks_exact(96)
-                .flat_map(|r| r[lo..lo + 32].iter().copied())
-                .collect()
-        };
-        let (d_obs, d_cfl, d_dfl) = (split(0), split(32), split(64));
-        let go = conv_backward(
-            wall_geom,
-            normals,
-            3,
-            &self.conv0_obstacle.kernel,
-            32,
-            &d_obs,
-            false,
-        );
-        add(&mut grad.conv0_obstacle.kernel, &go.kernel);
-        add(&mut grad.conv0_obstacle.bias, &go.bias);
+        relu_backward(&mut dh0, &h[0]);
+        let [d_obs, d_cfl, d_dfl] = split_layer0(&dh0);
+        self.conv0_obstacle
+            .backward(wall_geom, normals, &d_obs, &mut grad.conv0_obstacle, false);
         let mut df =
             micelle_features_backward(&self.conv0_fluid, mg, f, &d_cfl, &mut grad.conv0_fluid);
-        add(&mut df, &self.dense0.backward(f, &d_dfl, &mut grad.dense0));
+        accumulate(&mut df, &self.dense0.backward(f, &d_dfl, &mut grad.dense0));
         df
     }
 
@@ -510,7 +451,32 @@ impl Model for MicelleNet {
     const ARCH: &'static str = "micelle";
 
     fn named_params(&self) -> Vec<(String, Vec<usize>, &[f32])> {
-        self.named_params_impl()
+        fn conv<'a>(name: &str, l: &'a ConvLayer) -> [(String, Vec<usize>, &'a [f32]); 2] {
+            [
+                (
+                    format!("{name}.kernel"),
+                    vec![4, 4, 4, l.cin, l.cout],
+                    &l.kernel[..],
+                ),
+                (format!("{name}.bias"), vec![l.cout], &l.bias[..]),
+            ]
+        }
+        fn dense<'a>(name: &str, l: &'a DenseLayer) -> [(String, Vec<usize>, &'a [f32]); 2] {
+            [
+                (format!("{name}.weight"), vec![l.cout, l.cin], &l.weight[..]),
+                (format!("{name}.bias"), vec![l.cout], &l.bias[..]),
+            ]
+        }
+        let mut out: Vec<(String, Vec<usize>, &[f32])> = Vec::new();
+        out.extend(conv("conv0_fluid", &self.conv0_fluid));
+        out.extend(conv("conv0_obstacle", &self.conv0_obstacle));
+        out.extend(dense("dense0_fluid", &self.dense0));
+        for (k, l) in self.layers.iter().enumerate() {
+            out.extend(conv(&format!("conv{}", k + 1), &l.conv));
+            out.extend(dense(&format!("dense{}", k + 1), &l.dense));
+        }
+        out.extend(dense("scale_head", &self.scale_head));
+        out
     }
 
     fn params_mut(&mut self) -> Vec<&mut [f32]> {
@@ -563,12 +529,6 @@ impl Model for MicelleNet {
             serde_json::to_string(&self.settings()).unwrap_or_default(),
         );
         m
-    }
-}
-
-fn add(a: &mut [f32], b: &[f32]) {
-    for (x, y) in a.iter_mut().zip(b) {
-        *x += y;
     }
 }
 

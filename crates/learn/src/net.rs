@@ -209,6 +209,52 @@ pub(crate) fn concat_layer0(c_obs: &[f32], c_fl: &[f32], d_fl: &[f32]) -> Vec<f3
         .collect()
 }
 
+/// The inverse of [`concat_layer0`]: dL/dh0 (n × 96) split into its three n × 32
+/// blocks [obstacle, fluid conv, dense].
+pub(crate) fn split_layer0(dh0: &[f32]) -> [Vec<f32>; 3] {
+    [0, 32, 64].map(|lo| {
+        dh0.chunks_exact(96)
+            .flat_map(|r| r[lo..lo + 32].iter().copied())
+            .collect()
+    })
+}
+
+/// `a += b`, elementwise.
+pub(crate) fn accumulate(a: &mut [f32], b: &[f32]) {
+    for (x, y) in a.iter_mut().zip(b) {
+        *x += y;
+    }
+}
+
+/// Backward of `relu`: zeroes the gradient `d` where the pre-activation `h` ≤ 0.
+pub(crate) fn relu_backward(d: &mut [f32], h: &[f32]) {
+    d.iter_mut().zip(h).for_each(|(g, h)| {
+        if *h <= 0.0 {
+            *g = 0.0
+        }
+    })
+}
+
+/// The end of a step (§1.2): `x^{n+1} = x* + h3/128`, `v^{n+1} = (x^{n+1} - x^n)/dt`.
+pub(crate) fn corrected_step(
+    pos: &[[f32; 3]],
+    pos_pred: &[[f32; 3]],
+    h3: &[f32],
+    dt: f32,
+) -> (Vec<[f32; 3]>, Vec<[f32; 3]>) {
+    let new_pos: Vec<[f32; 3]> = pos_pred
+        .iter()
+        .zip(h3.chunks_exact(3))
+        .map(|(p, d)| std::array::from_fn(|k| p[k] + d[k] / 128.0))
+        .collect();
+    let new_vel = new_pos
+        .iter()
+        .zip(pos)
+        .map(|(x1, x0)| std::array::from_fn(|k| (x1[k] - x0[k]) / dt))
+        .collect();
+    (new_pos, new_vel)
+}
+
 pub(crate) fn relu(x: &[f32]) -> Vec<f32> {
     x.par_iter()
         .with_min_len(4096)
@@ -367,22 +413,7 @@ impl CConvNet {
             .chunks_exact(3)
             .map(|c| [c[0] / 128.0, c[1] / 128.0, c[2] / 128.0])
             .collect();
-        let new_pos: Vec<[f32; 3]> = pos_pred
-            .iter()
-            .zip(&pos_correction)
-            .map(|(p, d)| [p[0] + d[0], p[1] + d[1], p[2] + d[2]])
-            .collect();
-        let new_vel: Vec<[f32; 3]> = new_pos
-            .iter()
-            .zip(pos)
-            .map(|(x1, x0)| {
-                [
-                    (x1[0] - x0[0]) / dt,
-                    (x1[1] - x0[1]) / dt,
-                    (x1[2] - x0[2]) / dt,
-                ]
-            })
-            .collect();
+        let (new_pos, new_vel) = corrected_step(pos, &pos_pred, &h[3], dt);
         sec.convs = conv_time.get();
         sec.dense = dense_time.get();
         sec.other =

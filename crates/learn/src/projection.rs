@@ -39,6 +39,13 @@ pub fn inner_bounds(box_pos: &[[f32; 3]], margin: f32) -> ([f32; 3], [f32; 3]) {
     (lo.map(|l| l + margin), hi.map(|h| h - margin))
 }
 
+/// Particles not inside `[lo, hi]` (on every axis).
+pub fn count_outside(pos: &[[f32; 3]], lo: [f32; 3], hi: [f32; 3]) -> usize {
+    pos.iter()
+        .filter(|p| !(0..3).all(|a| p[a] >= lo[a] && p[a] <= hi[a]))
+        .count()
+}
+
 /// Clamps each particle into `[lo, hi]`; zeroes the velocity along a clamped
 /// axis. Returns how many particles were moved.
 pub fn project_into(

@@ -16,9 +16,12 @@
 //! explicit paths do: step 2 starts from x1 with v1 = (x1 - x0)/dt, so
 //! x*2 = 2 x1 - x0 + dt² g / 2 and v*2 = (x1 - x0)/dt + dt g.
 
+use crate::cconv::geometry::ConvGeometry;
 use crate::cconv::op::conv_backward;
 use crate::gemm::sgemm;
-use crate::net::{CConvNet, ConvLayer, DenseLayer, StepOutput, relu};
+use crate::net::{
+    CConvNet, ConvLayer, DenseLayer, StepOutput, accumulate, relu, relu_backward, split_layer0,
+};
 use micelle_core::neighbors::PointGrid;
 use rayon::prelude::*;
 
@@ -31,6 +34,25 @@ impl ConvLayer {
             cin: self.cin,
             cout: self.cout,
         }
+    }
+}
+
+impl ConvLayer {
+    /// Backward of the conv `y = conv(x)` on `geom` for upstream `dy` (n_out ×
+    /// cout): accumulates dkernel, dbias into `grad` and returns dx (n_in × cin),
+    /// empty unless `want_feats`.
+    pub fn backward(
+        &self,
+        geom: &ConvGeometry,
+        x: &[f32],
+        dy: &[f32],
+        grad: &mut ConvLayer,
+        want_feats: bool,
+    ) -> Vec<f32> {
+        let g = conv_backward(geom, x, self.cin, &self.kernel, self.cout, dy, want_feats);
+        accumulate(&mut grad.kernel, &g.kernel);
+        accumulate(&mut grad.bias, &g.bias);
+        g.feats
     }
 }
 
@@ -183,79 +205,43 @@ impl CConvNet {
         grad: &mut CConvNet,
     ) -> Vec<[f32; 3]> {
         let t = &out.trace;
-        let n = g_out.len();
-        let mask = |d: &mut [f32], h: &[f32]| {
-            d.iter_mut().zip(h).for_each(|(g, h)| {
-                if *h <= 0.0 {
-                    *g = 0.0
-                }
-            })
-        };
         // x_out = x* + h3/128  →  dh3 = dx_out / 128
         let mut dh: Vec<f32> = g_out.iter().flat_map(|g| g.map(|c| c / 128.0)).collect();
-        let mut d_prev = Vec::new();
         for k in (0..3).rev() {
             // h_{k+1} = conv(relu h_k) + dense(relu h_k) [+ h_k]
             let a = relu(&t.h[k]);
-            let (c, d) = (&self.convs[k], &self.denses[k]);
-            let gc = conv_backward(&t.fluid_geometry, &a, c.cin, &c.kernel, c.cout, &dh, true);
-            add(&mut grad.convs[k].kernel, &gc.kernel);
-            add(&mut grad.convs[k].bias, &gc.bias);
-            let mut da = d.backward(&a, &dh, &mut grad.denses[k]);
-            add(&mut da, &gc.feats);
-            mask(&mut da, &t.h[k]);
+            let c = &self.convs[k];
+            let dc = c.backward(&t.fluid_geometry, &a, &dh, &mut grad.convs[k], true);
+            let mut da = self.denses[k].backward(&a, &dh, &mut grad.denses[k]);
+            accumulate(&mut da, &dc);
+            relu_backward(&mut da, &t.h[k]);
             if c.cout == c.cin {
-                add(&mut da, &dh);
+                accumulate(&mut da, &dh);
             }
-            d_prev = da;
-            if k > 0 {
-                dh = std::mem::take(&mut d_prev);
-            }
+            dh = da;
         }
-        // d_prev is dL/dh0 (n × 96) = [d c_obs | d c_fl | d d_fl]
-        let dh0 = d_prev;
-        let split = |lo: usize| -> Vec<f32> {
-            dh0.chunks_exact(96)
-                .flat_map(|r| r[lo..lo + 32].iter().copied())
-                .collect()
-        };
-        let (d_obs, d_cfl, d_dfl) = (split(0), split(32), split(64));
+        // dh is now dL/dh0 (n × 96) = [d c_obs | d c_fl | d d_fl]
+        let [d_obs, d_cfl, d_dfl] = split_layer0(&dh);
         let normals: Vec<f32> = box_normals.iter().flatten().copied().collect();
-        let go = conv_backward(
+        self.conv0_obstacle.backward(
             &t.wall_geometry,
             &normals,
-            3,
-            &self.conv0_obstacle.kernel,
-            32,
             &d_obs,
+            &mut grad.conv0_obstacle,
             false,
         );
-        add(&mut grad.conv0_obstacle.kernel, &go.kernel);
-        add(&mut grad.conv0_obstacle.bias, &go.bias);
-        let gf = conv_backward(
+        let dc = self.conv0_fluid.backward(
             &t.fluid_geometry,
             &t.fluid_feats,
-            4,
-            &self.conv0_fluid.kernel,
-            32,
             &d_cfl,
+            &mut grad.conv0_fluid,
             true,
         );
-        add(&mut grad.conv0_fluid.kernel, &gf.kernel);
-        add(&mut grad.conv0_fluid.bias, &gf.bias);
         let mut df = self
             .dense0_fluid
             .backward(&t.fluid_feats, &d_dfl, &mut grad.dense0_fluid);
-        add(&mut df, &gf.feats);
-        (0..n)
-            .map(|i| [df[4 * i + 1], df[4 * i + 2], df[4 * i + 3]])
-            .collect()
-    }
-}
-
-fn add(a: &mut [f32], b: &[f32]) {
-    for (x, y) in a.iter_mut().zip(b) {
-        *x += y;
+        accumulate(&mut df, &dc);
+        df.chunks_exact(4).map(|r| [r[1], r[2], r[3]]).collect()
     }
 }
 

@@ -16,10 +16,8 @@ use anyhow::{Result, bail};
 use micelle_core::scene::{Scene, SceneOptions};
 use micelle_dfsph::DfsphParams;
 use micelle_io::{ExportFormat, RenderOptions, Rollout};
-use micelle_learn::eval::Simulator;
 use serde_json::json;
 use std::path::PathBuf;
-use std::time::Instant;
 
 #[derive(clap::Args)]
 pub struct Args {
@@ -51,19 +49,6 @@ pub struct Args {
     /// Print one JSON object instead of the summary
     #[arg(long)]
     json: bool,
-}
-
-/// Milliseconds per frame of `sim` over `frames` frames of `start` (not written).
-fn time_frames<S: Simulator>(sim: &S, start: &Start, frames: usize) -> f64 {
-    let (bp, bn) = (&start.boundary.pos, &start.boundary.normals);
-    let scene = sim.prepare(bp);
-    let mut ro = S::RolloutState::default();
-    let (mut x, mut v) = (start.pos.clone(), start.vel.clone());
-    let t = Instant::now();
-    for _ in 0..frames {
-        (x, v) = sim.step(&scene, &mut ro, &x, &v, bp, bn);
-    }
-    1e3 * t.elapsed().as_secs_f64() / frames.max(1) as f64
 }
 
 pub fn run(a: Args) -> Result<()> {
@@ -121,7 +106,15 @@ pub fn run(a: Args) -> Result<()> {
     let ms = 1e3 * summary["seconds_per_frame"].as_f64().unwrap_or(0.0);
     let cconv_ms = if a.solver != SolverKind::Dfsph && a.compare_frames > 0 {
         let net = super::eval::load_cconv(&default_model(SolverKind::Cconv))?;
-        Some(time_frames(&net, &start, a.compare_frames))
+        let run = LearnedRun {
+            label: "cconv".into(),
+            frames: a.compare_frames,
+            project: false,
+        };
+        let hidden = indicatif::ProgressBar::hidden();
+        // No output formats: the frames are timed, not written.
+        let timed = run_learned(&start, &net, &run, &a.out, &[], &hidden)?;
+        timed["ms_per_frame"].as_f64()
     } else {
         None
     };
@@ -138,11 +131,7 @@ pub fn run(a: Args) -> Result<()> {
     let outside: Vec<usize> = rollout
         .pos
         .iter()
-        .map(|f| {
-            f.iter()
-                .filter(|p| !(0..3).all(|k| p[k] >= lo[k] && p[k] <= hi[k]))
-                .count()
-        })
+        .map(|f| micelle_learn::projection::count_outside(f, lo, hi))
         .collect();
     let left = outside.last().copied().unwrap_or(0);
     let most = outside.iter().copied().max().unwrap_or(0);

@@ -11,7 +11,7 @@ use micelle_dfsph::{DfsphParams, DfsphSolver, StepStats};
 use micelle_io::record::DLF_ZSTD_LEVEL;
 use micelle_io::rollout::FRAMES_PER_FILE;
 use micelle_io::{Boundary, ExportFormat, RecordWriter};
-use micelle_learn::eval::Simulator;
+use micelle_learn::eval::{Simulator, blowup};
 use micelle_learn::projection::{inner_bounds, project_into};
 use serde_json::json;
 use std::path::{Path, PathBuf};
@@ -422,24 +422,8 @@ pub fn run_learned<S: Simulator>(
         if run.project {
             projected += project_into(&mut x1, &mut v1, lo, hi);
         }
-        if let Some(i) = x1
-            .iter()
-            .chain(&v1)
-            .position(|p| !p.iter().all(|c| c.is_finite()))
-        {
-            failure = Some(format!(
-                "frame {k}: particle {} has a non-finite position or velocity",
-                i % x.len().max(1)
-            ));
-            break;
-        }
-        if let Some(i) = v1
-            .iter()
-            .position(|v| v[0] * v[0] + v[1] * v[1] + v[2] * v[2] > MAX_SPEED * MAX_SPEED)
-        {
-            failure = Some(format!(
-                "frame {k}: the rollout exploded (particle {i} moves faster than {MAX_SPEED} m/s)"
-            ));
+        if let Some(why) = blowup(&x1, &v1) {
+            failure = Some(format!("frame {k}: {why}"));
             break;
         }
         x = x1;
@@ -459,10 +443,6 @@ pub fn run_learned<S: Simulator>(
     }))
 }
 
-/// A learned rollout with a particle faster than this (m/s) has exploded: free
-/// fall reaches it only after 100 s.
-pub const MAX_SPEED: f32 = 1000.0;
-
 /// What a learned rollout does besides stepping.
 pub struct LearnedRun {
     /// Solver name in the summary ("cconv", "micelle", "micelle+rk2").
@@ -481,17 +461,40 @@ pub fn default_model(solver: SolverKind) -> PathBuf {
     })
 }
 
+/// Writes a rollout's summary beside its frames as `<scene>.simulate.json`; a
+/// rollout that stopped early becomes the error, after the summary is written.
+/// Returns the summary's path.
+fn write_summary(out: &Path, scene_id: &str, summary: &serde_json::Value) -> Result<PathBuf> {
+    let info = out.join(format!("{scene_id}.simulate.json"));
+    std::fs::write(&info, serde_json::to_string_pretty(summary)? + "\n")
+        .with_context(|| format!("{}: cannot write", info.display()))?;
+    if let Some(f) = summary["error"].as_str() {
+        bail!(
+            "{f} ({} frames written to {})",
+            summary["frames"].as_u64().unwrap_or(0) + 1,
+            out.display()
+        );
+    }
+    Ok(info)
+}
+
 pub fn run(a: Args) -> Result<()> {
     let formats = parse_formats(&a.format)?;
-    if a.solver != SolverKind::Dfsph {
-        let model_path = a.model.clone().unwrap_or_else(|| default_model(a.solver));
-        let model = super::eval::load_model(&model_path)?;
-        let start = load_start(
-            a.scene.as_deref(),
-            a.init.as_deref(),
-            &a.container,
-            a.scene_id.as_deref(),
-        )?;
+    if a.solver == SolverKind::Dfsph && (a.fps <= 0.0 || a.dt <= 0.0) {
+        bail!("--fps and --dt must be positive");
+    }
+    let model_path = a.model.clone().unwrap_or_else(|| default_model(a.solver));
+    let model = match a.solver {
+        SolverKind::Dfsph => None,
+        _ => Some(super::eval::load_model(&model_path)?),
+    };
+    let start = load_start(
+        a.scene.as_deref(),
+        a.init.as_deref(),
+        &a.container,
+        a.scene_id.as_deref(),
+    )?;
+    if let Some(model) = model {
         create_dir(&a.out)?;
         let label = match (&model, a.micelle.rk2) {
             (LoadedModel::Cconv(_), _) => "cconv",
@@ -523,16 +526,7 @@ pub fn run(a: Args) -> Result<()> {
             }
         };
         bar.finish_and_clear();
-        let info = a.out.join(format!("{}.simulate.json", start.scene_id));
-        std::fs::write(&info, serde_json::to_string_pretty(&summary)? + "\n")
-            .with_context(|| format!("{}: cannot write", info.display()))?;
-        if let Some(f) = summary["error"].as_str() {
-            bail!(
-                "{f} ({} frames written to {})",
-                summary["frames"].as_u64().unwrap_or(0) + 1,
-                a.out.display()
-            );
-        }
+        write_summary(&a.out, &start.scene_id, &summary)?;
         if a.json {
             print_json(&summary);
         } else {
@@ -547,15 +541,6 @@ pub fn run(a: Args) -> Result<()> {
         }
         return Ok(());
     }
-    if a.fps <= 0.0 || a.dt <= 0.0 {
-        bail!("--fps and --dt must be positive");
-    }
-    let start = load_start(
-        a.scene.as_deref(),
-        a.init.as_deref(),
-        &a.container,
-        a.scene_id.as_deref(),
-    )?;
     if start.pos.is_empty() {
         bail!("the scene has no fluid at frame 0");
     }
@@ -579,17 +564,8 @@ pub fn run(a: Args) -> Result<()> {
     };
     let summary = run_dfsph(&start, run, &a.out, &formats, &bar)?;
     bar.finish_and_clear();
-    let info = a.out.join(format!("{}.simulate.json", start.scene_id));
-    std::fs::write(&info, serde_json::to_string_pretty(&summary)? + "\n")
-        .with_context(|| format!("{}: cannot write", info.display()))?;
+    let info = write_summary(&a.out, &start.scene_id, &summary)?;
     let frames_done = summary["frames"].as_u64().unwrap_or(0);
-    if let Some(f) = summary["error"].as_str() {
-        bail!(
-            "{f} ({} frames written to {})",
-            frames_done + 1,
-            a.out.display()
-        );
-    }
     if a.json {
         let mut s = summary;
         s.as_object_mut().expect("object").remove("per_frame");

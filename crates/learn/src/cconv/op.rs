@@ -328,7 +328,7 @@ pub fn conv_forward_naive(
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use crate::cconv::geometry::{ConvConfig, Radius};
 
@@ -345,7 +345,8 @@ mod tests {
             .collect()
     }
 
-    fn data(len: usize, salt: u32) -> Vec<f32> {
+    /// Deterministic test values in [-1, 1].
+    pub(crate) fn data(len: usize, salt: u32) -> Vec<f32> {
         (0..len)
             .map(|i| {
                 (((i as u32).wrapping_mul(2654435761).wrapping_add(salt) >> 8) % 2001) as f32
