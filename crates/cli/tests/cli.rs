@@ -257,6 +257,13 @@ fn bench_prints_json_rows() {
         cconv["ms_per_frame"].as_f64().unwrap() > 0.0
             && v["gemm_peak_gflops"].as_f64().unwrap() > 1.0
     );
+    assert_eq!(
+        (
+            cconv["precision"].as_str(),
+            v["rows"][2]["precision"].as_str()
+        ),
+        (Some("f32"), Some("bf16"))
+    );
 }
 
 #[test]
@@ -487,6 +494,26 @@ fn check_reference_eval_and_cconv_rollout() {
     // The body is in free fall in these frames: the model's n+1 error is small.
     let n1 = e["err_n1_mm"].as_f64().unwrap();
     assert!(n1 > 0.0 && n1 < 5.0, "{e}");
+    // bf16 conv inputs move the n+1 error by far less than 1 %.
+    let eval_bf16 = |precision: &str| {
+        micelle(&[
+            "eval",
+            "--model",
+            model.to_str().unwrap(),
+            "--data",
+            data.to_str().unwrap(),
+            "--precision",
+            precision,
+            "--json",
+        ])
+    };
+    let b: serde_json::Value = serde_json::from_str(&ok(&eval_bf16("bf16"))).unwrap();
+    assert_eq!(b["precision"], "bf16");
+    let n1_bf16 = b["err_n1_mm"].as_f64().unwrap();
+    assert!((n1_bf16 - n1).abs() < 0.01 * n1, "{n1_bf16} vs {n1}");
+    let bad_precision = eval_bf16("f16");
+    assert!(!bad_precision.status.success());
+    assert!(String::from_utf8_lossy(&bad_precision.stderr).contains("unknown precision \"f16\""));
     // Roll out the same state with the network.
     let out = dir.path().join("roll");
     let s: serde_json::Value = serde_json::from_str(&ok(&micelle(&[

@@ -4,6 +4,7 @@
 //!
 //! - [`cconv`]: the op (geometry + tiled kernels).
 //! - [`gemm`]: matrix products used inside the kernels.
+//! - [`bf16`]: the opt-in bfloat16 products (AMX tiles where present).
 //! - [`mcconv`]: Micelle-CConv (a conv per micelle, interpolated back).
 //! - [`micelle_net`]: the Micelle network: forward, backward, loss, NN-RK2 rollouts.
 //! - [`net`]: the CConv network (inference).
@@ -17,6 +18,10 @@
 
 #![warn(missing_docs)]
 
+#[macro_use]
+mod simd;
+
+pub mod bf16;
 pub mod cconv;
 pub mod eval;
 pub mod gemm;

@@ -12,6 +12,7 @@
 //!
 //! It reuses the CConv geometry and tiled kernels ([`crate::cconv`]).
 
+use crate::bf16::Precision;
 use crate::cconv::geometry::{ConvConfig, ConvGeometry, Radius};
 use crate::cconv::op::conv_forward;
 use crate::net::{ConvLayer, DenseLayer, accumulate};
@@ -83,7 +84,12 @@ pub struct MCConv {
 
 /// The micelle part of an M-CConv without the dense stream: F (micelles × cout),
 /// the conv at the gravity centres, interpolated to the particles as f' (n × cout).
-pub fn micelle_features(conv: &ConvLayer, g: &MCConvGeometry, f: &[f32]) -> Vec<f32> {
+pub fn micelle_features(
+    conv: &ConvLayer,
+    g: &MCConvGeometry,
+    f: &[f32],
+    precision: Precision,
+) -> Vec<f32> {
     let cout = conv.cout;
     let mut big = vec![0f32; g.conv.n_out() * cout];
     conv_forward(
@@ -94,6 +100,7 @@ pub fn micelle_features(conv: &ConvLayer, g: &MCConvGeometry, f: &[f32]) -> Vec<
         &conv.bias,
         cout,
         &mut big,
+        precision,
     );
     let mut out = vec![0f32; g.n_particles() * cout];
     for (i, nb) in g.interp.iter().enumerate() {
@@ -112,8 +119,8 @@ pub fn micelle_features(conv: &ConvLayer, g: &MCConvGeometry, f: &[f32]) -> Vec<
 
 impl MCConv {
     /// Forward: `out (n × cout)` for particle features `f (n × cin)`.
-    pub fn forward(&self, g: &MCConvGeometry, f: &[f32]) -> Vec<f32> {
-        let mut out = micelle_features(&self.conv, g, f);
+    pub fn forward(&self, g: &MCConvGeometry, f: &[f32], precision: Precision) -> Vec<f32> {
+        let mut out = micelle_features(&self.conv, g, f, precision);
         let mut dense = vec![0f32; out.len()];
         self.dense.forward(f, &mut dense);
         accumulate(&mut out, &dense);
@@ -242,7 +249,7 @@ mod tests {
         let f = data(pos.len() * cin, 9);
         let up = data(pos.len() * cout, 10);
         let loss = |l: &MCConv, f: &[f32]| -> f64 {
-            l.forward(&g, f)
+            l.forward(&g, f, Precision::F32)
                 .iter()
                 .zip(&up)
                 .map(|(a, b)| *a as f64 * *b as f64)

@@ -15,6 +15,7 @@
 //! (`conv0_fluid`, `dense1`, …) plus `scale_head`, so CConv weights can start a
 //! Micelle net.
 
+use crate::bf16::Precision;
 use crate::cconv::geometry::{ConvConfig, ConvGeometry, DLF_EXTENT, Radius, radius_of_extent};
 use crate::cconv::op::conv_forward;
 use crate::mcconv::{
@@ -56,6 +57,8 @@ pub struct MicelleNet {
     pub gridding: GriddingParams,
     /// Gridding from predicted scales.
     pub scale_gridding: ScaleGriddingParams,
+    /// Arithmetic of the conv GEMMs (not stored in the file; default f32).
+    pub precision: Precision,
 }
 
 /// The frame interval of the data (50 fps).
@@ -170,6 +173,7 @@ impl MicelleNet {
             lambda: 1.0,
             gridding,
             scale_gridding: ScaleGriddingParams::default(),
+            precision: Precision::F32,
         }
     }
 
@@ -299,16 +303,17 @@ impl MicelleNet {
             &self.conv0_obstacle.bias,
             32,
             &mut c_obs,
+            self.precision,
         );
-        let c_fl = micelle_features(&self.conv0_fluid, mg, f);
+        let c_fl = micelle_features(&self.conv0_fluid, mg, f, self.precision);
         let mut d_fl = vec![0f32; n * 32];
         self.dense0.forward(f, &mut d_fl);
         let h0 = concat_layer0(&c_obs, &c_fl, &d_fl);
-        let h1 = self.layers[0].forward(mg, &relu(&h0));
-        let mut h2 = self.layers[1].forward(mg, &relu(&h1));
+        let h1 = self.layers[0].forward(mg, &relu(&h0), self.precision);
+        let mut h2 = self.layers[1].forward(mg, &relu(&h1), self.precision);
         accumulate(&mut h2, &h1);
         let a2 = relu(&h2);
-        let h3 = self.layers[2].forward(mg, &a2);
+        let h3 = self.layers[2].forward(mg, &a2, self.precision);
         let mut logits = vec![0f32; n * self.scale_head.cout];
         self.scale_head.forward(&a2, &mut logits);
         MicelleForward {

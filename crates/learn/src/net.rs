@@ -5,6 +5,7 @@
 //! Parameters use the PyTorch state-dict names and layouts of the published
 //! weights: conv kernels [4,4,4,Cin,Cout] (first axis z), dense weights [out, in].
 
+use crate::bf16::Precision;
 use crate::cconv::geometry::{ConvConfig, ConvGeometry, DLF_EXTENT, Radius, radius_of_extent};
 use crate::cconv::op::conv_forward;
 use crate::gemm::sgemm;
@@ -141,6 +142,8 @@ pub struct CConvNet {
     pub extent: f32,
     /// Convolution settings (the model's: §1.1).
     pub config: ConvConfig,
+    /// Arithmetic of the conv GEMMs (not stored in the file; default f32).
+    pub precision: Precision,
 }
 
 /// Everything a network step computes, kept for checks and for training.
@@ -315,6 +318,7 @@ impl CConvNet {
             dt: 0.02,
             extent: DLF_EXTENT,
             config: ConvConfig::default(),
+            precision: Precision::F32,
         })
     }
 
@@ -374,7 +378,16 @@ impl CConvNet {
         let conv = |geom: &ConvGeometry, l: &ConvLayer, x: &[f32]| {
             let t = std::time::Instant::now();
             let mut y = vec![0f32; n * l.cout];
-            conv_forward(geom, x, l.cin, &l.kernel, &l.bias, l.cout, &mut y);
+            conv_forward(
+                geom,
+                x,
+                l.cin,
+                &l.kernel,
+                &l.bias,
+                l.cout,
+                &mut y,
+                self.precision,
+            );
             conv_time.set(conv_time.get() + t.elapsed().as_secs_f64());
             y
         };

@@ -7,6 +7,7 @@
 //! - `network_step` files: one network step — every intermediate, the neighbour
 //!   counts, the output, and a 5-step rollout.
 
+use crate::bf16::Precision;
 use crate::cconv::geometry::{
     ConvConfig, ConvGeometry, CoordinateMapping, Radius, radius_of_extent,
 };
@@ -162,6 +163,7 @@ pub fn check_layer(name: &str, file: &TensorFile) -> Result<Vec<CaseResult>, Str
         &bias.data,
         cout,
         &mut y,
+        Precision::F32,
     );
     let g = conv_backward(
         &geom,

@@ -712,6 +712,7 @@ impl CConvNet {
             dt: 0.02,
             extent: crate::cconv::geometry::DLF_EXTENT,
             config: crate::cconv::geometry::ConvConfig::default(),
+            precision: crate::bf16::Precision::F32,
         }
     }
 }

@@ -4,6 +4,7 @@
 mod common;
 
 use common::{fixture, model, read_npz};
+use micelle_learn::bf16::Precision;
 use micelle_learn::cconv::geometry::{
     ConvConfig, ConvGeometry, CoordinateMapping, Radius, radius_of_extent,
 };
@@ -89,6 +90,7 @@ fn unit_cases_a_b_c() {
             &z[&key("bias")].f32(),
             cout,
             &mut y,
+            Precision::F32,
         );
         assert!(
             max_rel(&y, &z[&key("out")].data) < 1e-5,

@@ -36,6 +36,10 @@ pub struct Args {
     /// Micelle model (untrained weights time the architecture when the file is missing)
     #[arg(long, default_value = "models/micelle-6k.safetensors")]
     micelle_model: std::path::PathBuf,
+    /// Arithmetic of the learned solvers' conv GEMMs, each timed (comma-separated:
+    /// f32 = exact, bf16 = bfloat16 inputs with f32 sums, on AMX where present)
+    #[arg(long, default_value = "f32,bf16")]
+    precisions: String,
     /// Batch of the training-throughput row (6K-particle samples; 0 for none)
     #[arg(long, default_value_t = 16)]
     train_batch: usize,
@@ -79,6 +83,17 @@ fn fluid(n: usize) -> (Vec<[f32; 3]>, &'static str) {
 }
 
 /// Median wall-clock milliseconds of `f` over repetitions filling `seconds`.
+fn parse_precisions(list: &str) -> Result<Vec<micelle_learn::bf16::Precision>> {
+    list.split(',')
+        .filter(|s| !s.trim().is_empty())
+        .map(|s| {
+            s.trim()
+                .parse()
+                .map_err(|e: String| anyhow::anyhow!("--precisions: {e}"))
+        })
+        .collect()
+}
+
 fn parse_sizes(list: &str, what: &str) -> Result<Vec<usize>> {
     let sizes: Vec<usize> = list
         .split(',')
@@ -217,7 +232,7 @@ fn bench_micelle(
             let per = |x: f64| 1e3 * x / frames as f64;
             let m = last.unwrap_or_default();
             json!({
-                "solver": "micelle", "rk2": rk2, "particles": n, "fluid": kind, "weights": weights,
+                "solver": "micelle", "rk2": rk2, "precision": net.precision.name(), "particles": n, "fluid": kind, "weights": weights,
                 "ms_per_frame": ms,
                 "stages": {"gridding": per(st.gridding), "search_geometry": per(st.geometry), "network": per(st.network)},
                 "micelles": m.len(), "mean_particles_per_micelle": m.mean_size(), "depth_histogram": m.depth_histogram(),
@@ -251,7 +266,7 @@ fn bench_cconv(
     let ms = t.elapsed().as_secs_f64() * 1e3 / reps as f64;
     let per = |x: f64| 1e3 * x / reps as f64;
     json!({
-        "solver": "cconv", "rk2": false, "particles": n, "fluid": kind, "ms_per_frame": ms,
+        "solver": "cconv", "rk2": false, "precision": net.precision.name(), "particles": n, "fluid": kind, "ms_per_frame": ms,
         "stages": {"search_geometry": per(st.geometry), "convs": per(st.convs), "dense": per(st.dense), "other": per(st.other)},
         "conv_gflops": cconv_gemm_flops(n) / (st.convs / reps as f64) / 1e9,
     })
@@ -274,6 +289,7 @@ pub fn run(a: Args) -> Result<()> {
     let sizes = parse_sizes(&a.sizes, "--sizes")?;
     let dfsph_sizes = parse_sizes(&a.dfsph_sizes, "--dfsph-sizes")?;
     let cconv_sizes = parse_sizes(&a.cconv_sizes, "--cconv-sizes")?;
+    let precisions = parse_precisions(&a.precisions)?;
     let container = micelle_core::mesh::builtin("Box.obj").expect("built-in Box.obj");
     let mut rng = rand_pcg::Pcg64::seed_from_u64(0);
     let count = sampling::dlf_surface_count(
@@ -365,27 +381,37 @@ pub fn run(a: Args) -> Result<()> {
     }
     let mut peak = None;
     if !cconv_sizes.is_empty() {
-        let net = super::eval::load_cconv(&a.model)?;
+        let mut net = super::eval::load_cconv(&a.model)?;
         let gp = gemm_peak_gflops();
         peak = Some(gp);
         if !a.json {
             println!();
             println!(
-                "cconv ({}; Box.obj walls; GEMM peak on {threads} threads: {gp:.0} GFLOP/s)",
-                a.model.display()
+                "cconv ({}; Box.obj walls; f32 GEMM peak on {threads} threads: {gp:.0} GFLOP/s; bf16 on {})",
+                a.model.display(),
+                if micelle_learn::bf16::uses_amx() {
+                    "AMX tiles"
+                } else {
+                    "the f32 GEMM (no AMX)"
+                }
             );
             println!(
-                "{:>8} {:>10} {:>10} {:>10} {:>10} {:>10} {:>14}",
-                "fluid", "ms/frame", "geometry", "convs", "dense", "other", "conv GFLOP/s"
+                "{:>8} {:>5} {:>10} {:>10} {:>10} {:>10} {:>10} {:>14}",
+                "fluid", "prec", "ms/frame", "geometry", "convs", "dense", "other", "conv GFLOP/s"
             );
         }
-        for &n in &cconv_sizes {
+        for (&n, &precision) in cconv_sizes
+            .iter()
+            .flat_map(|n| precisions.iter().map(move |p| (n, p)))
+        {
+            net.precision = precision;
             let row = bench_cconv(&net, &walls, &normals, n);
             if !a.json {
                 let s = &row["stages"];
                 let f = |v: &serde_json::Value| v.as_f64().unwrap_or(0.0);
                 println!(
-                    "{n:>8} {:>10.1} {:>10.1} {:>10.1} {:>10.1} {:>10.1} {:>14.1}",
+                    "{n:>8} {:>5} {:>10.1} {:>10.1} {:>10.1} {:>10.1} {:>10.1} {:>14.1}",
+                    precision.name(),
                     f(&row["ms_per_frame"]),
                     f(&s["search_geometry"]),
                     f(&s["convs"]),
@@ -396,7 +422,7 @@ pub fn run(a: Args) -> Result<()> {
             }
             solver_rows.push(row);
         }
-        let (micelle_net, weights) = if super::eval::resolve(&a.micelle_model).is_file() {
+        let (mut micelle_net, weights) = if super::eval::resolve(&a.micelle_model).is_file() {
             match super::eval::load_model(&a.micelle_model)? {
                 super::eval::LoadedModel::Micelle(m) => (m, a.micelle_model.display().to_string()),
                 super::eval::LoadedModel::Cconv(_) => {
@@ -415,8 +441,9 @@ pub fn run(a: Args) -> Result<()> {
                 "micelle net ({weights}; first frame by velocity entropy, then by predicted scales)"
             );
             println!(
-                "{:>8} {:>6} {:>10} {:>10} {:>10} {:>10} {:>10} {:>12}",
+                "{:>8} {:>5} {:>6} {:>10} {:>10} {:>10} {:>10} {:>10} {:>12}",
                 "fluid",
+                "prec",
                 "rk2",
                 "ms/frame",
                 "gridding",
@@ -426,13 +453,18 @@ pub fn run(a: Args) -> Result<()> {
                 "per micelle"
             );
         }
-        for &n in &cconv_sizes {
+        for (&n, &precision) in cconv_sizes
+            .iter()
+            .flat_map(|n| precisions.iter().map(move |p| (n, p)))
+        {
+            micelle_net.precision = precision;
             for row in bench_micelle(&micelle_net, &weights, &walls, &normals, n) {
                 if !a.json {
                     let s = &row["stages"];
                     let f = |v: &serde_json::Value| v.as_f64().unwrap_or(0.0);
                     println!(
-                        "{n:>8} {:>6} {:>10.1} {:>10.1} {:>10.1} {:>10.1} {:>10} {:>12.1}",
+                        "{n:>8} {:>5} {:>6} {:>10.1} {:>10.1} {:>10.1} {:>10.1} {:>10} {:>12.1}",
+                        precision.name(),
                         row["rk2"],
                         f(&row["ms_per_frame"]),
                         f(&s["gridding"]),

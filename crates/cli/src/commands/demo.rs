@@ -40,6 +40,9 @@ pub struct Args {
     /// shipped micelle-6k then explodes within a few seconds; see the README)
     #[arg(long)]
     no_project: bool,
+    /// Arithmetic of the conv layers (f32 = exact; bf16 = AMX tiles where present)
+    #[arg(long, default_value = "f32")]
+    precision: micelle_learn::bf16::Precision,
     /// CConv frames timed on the same scene for the speed comparison (0: none)
     #[arg(long, default_value_t = 20)]
     compare_frames: usize,
@@ -84,15 +87,16 @@ pub fn run(a: Args) -> Result<()> {
                 frames: a.frames,
                 project: !a.no_project,
             };
+            let opts = RolloutOptions {
+                rk2,
+                precision: a.precision,
+                ..RolloutOptions::default()
+            };
             match load_model(&model_path)? {
                 LoadedModel::Cconv(net) if a.solver == SolverKind::Cconv => {
-                    run_learned(&start, &net, &run, &a.out, &formats, &bar)?
+                    run_learned(&start, &opts.cconv(net), &run, &a.out, &formats, &bar)?
                 }
                 LoadedModel::Micelle(net) if a.solver == SolverKind::Micelle => {
-                    let opts = RolloutOptions {
-                        rk2,
-                        ..RolloutOptions::default()
-                    };
                     run_learned(&start, &opts.solver(net), &run, &a.out, &formats, &bar)?
                 }
                 _ => bail!("{}: not a model for --solver {label}", model_path.display()),
@@ -105,7 +109,8 @@ pub fn run(a: Args) -> Result<()> {
     }
     let ms = 1e3 * summary["seconds_per_frame"].as_f64().unwrap_or(0.0);
     let cconv_ms = if a.solver != SolverKind::Dfsph && a.compare_frames > 0 {
-        let net = super::eval::load_cconv(&default_model(SolverKind::Cconv))?;
+        let mut net = super::eval::load_cconv(&default_model(SolverKind::Cconv))?;
+        net.precision = a.precision;
         let run = LearnedRun {
             label: "cconv".into(),
             frames: a.compare_frames,

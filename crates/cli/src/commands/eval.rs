@@ -6,6 +6,7 @@ use crate::progress;
 use anyhow::{Context, Result, bail};
 use micelle_io::Rollout;
 use micelle_io::rollout::scene_names;
+use micelle_learn::bf16::Precision;
 use micelle_learn::eval::{EvalReport, GtScene, Simulator, evaluate};
 use micelle_learn::micelle_net::{MicelleNet, MicelleSolver, MicelleStats};
 use micelle_learn::net::CConvNet;
@@ -66,9 +67,19 @@ pub struct RolloutOptions {
     /// Micelle net: most particles per micelle at inference (model's if unset)
     #[arg(long)]
     pub max_pts: Option<usize>,
+    /// Arithmetic of the conv layers: f32 (the same numbers as Open3D) or bf16
+    /// (inputs rounded to bfloat16, f32 sums; on AMX tiles where the CPU has them)
+    #[arg(long, default_value = "f32")]
+    pub precision: Precision,
 }
 
 impl RolloutOptions {
+    /// `net` with these options' precision.
+    pub fn cconv(&self, mut net: CConvNet) -> CConvNet {
+        net.precision = self.precision;
+        net
+    }
+
     /// The solver for `net` with these options applied to both griddings.
     pub fn solver(&self, mut net: MicelleNet) -> MicelleSolver {
         if let Some(e) = self.epsilon {
@@ -82,6 +93,7 @@ impl RolloutOptions {
             net.scale_gridding.max_pts = m;
             net.gridding.max_pts = m;
         }
+        net.precision = self.precision;
         let mut s = MicelleSolver::new(net, self.rk2);
         s.exact_gridding = self.exact_gridding;
         s
@@ -143,7 +155,10 @@ pub fn evaluate_model(
         }
     }
     match model {
-        LoadedModel::Cconv(net) => (run(net, opts.project, scenes, frame_skip), None),
+        LoadedModel::Cconv(net) => (
+            run(&opts.cconv(net.clone()), opts.project, scenes, frame_skip),
+            None,
+        ),
         LoadedModel::Micelle(net) => {
             let sim = opts.solver(net.clone());
             let r = run(&sim, opts.project, scenes, frame_skip);
@@ -206,7 +221,7 @@ pub fn run(a: Args) -> Result<()> {
                 "network_calls": s.calls, "mean_micelles": s.mean_micelles(),
                 "mean_particles_per_micelle": s.mean_size(), "depth_histogram": s.depth_histogram,
             })),
-            "rk2": a.micelle.rk2, "exact_gridding": a.micelle.exact_gridding, "project": a.micelle.project, "epsilon": a.micelle.epsilon, "max_depth": a.micelle.max_depth, "max_pts": a.micelle.max_pts,
+            "rk2": a.micelle.rk2, "exact_gridding": a.micelle.exact_gridding, "project": a.micelle.project, "epsilon": a.micelle.epsilon, "max_depth": a.micelle.max_depth, "max_pts": a.micelle.max_pts, "precision": a.micelle.precision.name(),
         }));
     } else {
         println!(

@@ -520,7 +520,9 @@ pub fn run(a: Args) -> Result<()> {
             project: a.micelle.project,
         };
         let summary = match model {
-            LoadedModel::Cconv(net) => run_learned(&start, &net, &run, &a.out, &formats, &bar)?,
+            LoadedModel::Cconv(net) => {
+                run_learned(&start, &a.micelle.cconv(net), &run, &a.out, &formats, &bar)?
+            }
             LoadedModel::Micelle(net) => {
                 run_learned(&start, &a.micelle.solver(net), &run, &a.out, &formats, &bar)?
             }

@@ -83,37 +83,61 @@ pub fn radius_of_extent(extent: f32) -> f32 {
 
 /// Volume-preserving ball → cube map of p ∈ unit ball, result in [-1, 1]³
 /// (before the ½ scaling), CCONV_SPEC §2.3 (a)+(b); f32 like Open3D's CPU op.
-#[inline]
+/// Both branches of each case are computed and one is selected, so that loops
+/// over many points vectorise; the selected value is the same expression.
+#[inline(always)]
 fn ball_to_cube_volume_preserving(p: [f32; 3]) -> [f32; 3] {
     let [px, py, pz] = p;
     let n2 = px * px + py * py + pz * pz;
-    if n2 < 1e-12 {
-        return [0.0; 3];
-    }
     let n = n2.sqrt();
     let xy2 = px * px + py * py;
-    // (a) sphere → cylinder with axis z
-    let (x, y, z) = if 1.25 * pz * pz > xy2 {
-        let s = (3.0 * n / (n + pz.abs())).sqrt();
-        (s * px, s * py, n.copysign(pz))
+    // (a) sphere → cylinder with axis z: the caps, or the side.
+    let cap = 1.25 * pz * pz > xy2;
+    let s = if cap {
+        (3.0 * n / (n + pz.abs())).sqrt()
     } else {
-        let s = n / xy2.sqrt();
-        (s * px, s * py, 1.5 * pz)
+        n / xy2.sqrt()
     };
-    // (b) cylinder → cube in x, y
-    let t2 = x * x + y * y;
-    if t2 < 1e-12 {
-        return [0.0, 0.0, z];
-    }
-    let t = t2.sqrt();
+    let (x, y) = (s * px, s * py);
+    let z = if cap { n.copysign(pz) } else { 1.5 * pz };
+    // (b) cylinder → cube in x, y: the axis |x| or |y| is the larger.
+    let t = (x * x + y * y).sqrt();
     let four_over_pi = 4.0 / std::f32::consts::PI;
-    if y.abs() <= x.abs() {
-        let cx = t.copysign(x);
-        [cx, cx * four_over_pi * (y / x).atan(), z]
+    let x_major = y.abs() <= x.abs();
+    let (major, minor) = if x_major { (x, y) } else { (y, x) };
+    let c_major = t.copysign(major);
+    let c_minor = c_major * four_over_pi * atan_unit(minor / major);
+    let (cx, cy) = if x_major {
+        (c_major, c_minor)
     } else {
-        let cy = t.copysign(y);
-        [cy * four_over_pi * (x / y).atan(), cy, z]
+        (c_minor, c_major)
+    };
+    if n2 < 1e-12 {
+        [0.0; 3]
+    } else if x * x + y * y < 1e-12 {
+        [0.0, 0.0, z]
+    } else {
+        [cx, cy, z]
     }
+}
+
+/// atan(r) for |r| ≤ 1 (the minor/major ratio above), branch-free: Cephes'
+/// single-precision reduction at tan(π/8) and its degree-9 polynomial, within
+/// 3 ulp of the C library's `atanf` (tested over [-1, 1]).
+#[inline(always)]
+fn atan_unit(r: f32) -> f32 {
+    let a = r.abs();
+    let reduce = a > 0.414_213_57;
+    let x = if reduce { (a - 1.0) / (a + 1.0) } else { a };
+    let base = if reduce {
+        std::f32::consts::FRAC_PI_4
+    } else {
+        0.0
+    };
+    let z = x * x;
+    let poly =
+        (((8.053_744e-2 * z - 1.387_768_6e-1) * z + 1.997_771_1e-1) * z - 3.333_295e-1) * z * x + x;
+    (base + poly).copysign(r)
 }
 
 /// Filter-cube coordinate q ∈ [-½, ½]³ of the relative position d = x_i - x for
@@ -159,7 +183,7 @@ pub fn trilinear(cfg: &ConvConfig, q: [f32; 3]) -> ([u16; 8], [f32; 8]) {
             }
             u
         };
-        let lo = (u.trunc() as i64).clamp(0, k as i64 - 1) as usize;
+        let lo = (u as i64).clamp(0, k as i64 - 1) as usize;
         i0[a] = lo;
         i1[a] = (lo + 1).min(k - 1);
         f[a] = (u - lo as f32).clamp(0.0, 1.0);
@@ -198,6 +222,10 @@ pub enum Radius<'a> {
 }
 
 /// Geometry of one (input points → output points) convolution.
+///
+/// Every (output point q, neighbour i) pair touches 8 filter cells; the 8·pairs
+/// (input point, coefficient) entries are stored grouped by (q, cell), so a
+/// kernel sums each cell of q in registers and writes it once.
 #[derive(Clone, Debug, Default)]
 pub struct ConvGeometry {
     /// Kernel cells D·H·W.
@@ -206,16 +234,26 @@ pub struct ConvGeometry {
     pub n_in: usize,
     /// Neighbour lists of the output points (CSR, with squared distances).
     pub neighbors: NeighborList,
-    /// Filter cells of the 8 corners, per pair.
-    pub corner_cells: Vec<[u16; 8]>,
-    /// Coefficients `a · w_j / ψ` of the 8 corners, per pair.
-    pub corner_coef: Vec<[f32; 8]>,
+    /// Entries of cell c of output point q: `cell_splits[q·cells + c] ..
+    /// cell_splits[q·cells + c + 1]` (n_out·cells + 1 offsets).
+    pub cell_splits: Vec<u32>,
+    /// Input point of each entry.
+    pub entry_input: Vec<u32>,
+    /// Coefficient `a · w_j / ψ` of each entry.
+    pub entry_coef: Vec<f32>,
 }
 
 impl ConvGeometry {
     /// Number of output points.
     pub fn n_out(&self) -> usize {
         self.neighbors.num_queries()
+    }
+
+    /// The entries of output point q's cell c.
+    #[inline(always)]
+    pub fn cell_entries(&self, q: usize, c: usize) -> std::ops::Range<usize> {
+        let k = q * self.cells + c;
+        self.cell_splits[k] as usize..self.cell_splits[k + 1] as usize
     }
 
     /// Neighbour count of every output point (as f32, e.g. the loss weights).
@@ -287,57 +325,143 @@ impl ConvGeometry {
             "one neighbour row per output point"
         );
         let n_pairs = neighbors.num_pairs();
-        let mut corner_cells = vec![[0u16; 8]; n_pairs];
-        let mut corner_coef = vec![[0f32; 8]; n_pairs];
+        let cells = cfg.cells();
+        let n_out = out.len();
+        assert!(
+            8 * n_pairs < u32::MAX as usize,
+            "too many neighbour pairs for one convolution"
+        );
+        let mut entry_input = vec![[0u32; 8]; n_pairs];
+        let mut entry_coef = vec![[0f32; 8]; n_pairs];
+        let mut cell_splits = vec![0u32; n_out * cells + 1];
+        const ROWS: usize = 128;
         let blocks = neighbors
-            .row_blocks_mut(&mut corner_cells, 128)
+            .row_blocks_mut(&mut entry_input, ROWS)
             .into_iter()
-            .zip(neighbors.row_blocks_mut(&mut corner_coef, 128));
-        blocks
-            .collect::<Vec<_>>()
-            .into_par_iter()
-            .for_each(|((r0, r1, cc), (_, _, cf))| {
-                let base = neighbors.row_splits[r0];
-                for q in r0..r1 {
-                    let r = match &radius {
-                        Radius::Fixed(r) => *r,
-                        Radius::PerPoint(rs) => rs[q],
-                    };
-                    let inv_r = 1.0 / r;
-                    let inv_r2 = 1.0 / (r * r);
-                    let (s0, s1) = (neighbors.row_splits[q], neighbors.row_splits[q + 1]);
-                    let mut psi = 0.0f32;
-                    for s in s0..s1 {
-                        let i = neighbors.indices[s] as usize;
-                        let d = [
-                            inp[i][0] - out[q][0],
-                            inp[i][1] - out[q][1],
-                            inp[i][2] - out[q][2],
-                        ];
-                        let a = if cfg.window {
-                            window(neighbors.dist_sq[s] * inv_r2)
-                        } else {
-                            1.0
-                        };
-                        psi += a;
-                        let (cells, w) = trilinear(cfg, map_to_cube(cfg.mapping, d, inv_r));
-                        cc[s - base] = cells;
-                        cf[s - base] = w.map(|wj| a * wj);
-                    }
-                    if cfg.normalize && psi != 0.0 {
-                        let inv = 1.0 / psi;
-                        for s in s0..s1 {
-                            cf[s - base] = cf[s - base].map(|c| c * inv);
-                        }
-                    }
-                }
-            });
+            .zip(neighbors.row_blocks_mut(&mut entry_coef, ROWS))
+            .zip(cell_splits[..n_out * cells].chunks_mut(ROWS * cells));
+        blocks.collect::<Vec<_>>().into_par_iter().for_each_init(
+            BlockScratch::default,
+            |tmp, (((r0, r1, ei), (_, _, ec)), splits)| {
+                let block = Block {
+                    rows: r0..r1,
+                    input: ei.as_flattened_mut(),
+                    coef: ec.as_flattened_mut(),
+                    splits,
+                };
+                fill_block(&neighbors, inp, out, &radius, cfg, block, tmp);
+            },
+        );
+        cell_splits[n_out * cells] = (8 * n_pairs) as u32;
         ConvGeometry {
-            cells: cfg.cells(),
+            cells,
             n_in: inp.len(),
             neighbors,
-            corner_cells,
-            corner_coef,
+            cell_splits,
+            entry_input: entry_input.into_flattened(),
+            entry_coef: entry_coef.into_flattened(),
+        }
+    }
+}
+
+/// The part of the geometry that one task fills: rows `rows`, their entries
+/// (from entry 8·row_splits[rows.start]) and their cell offsets.
+struct Block<'a> {
+    rows: std::ops::Range<usize>,
+    input: &'a mut [u32],
+    coef: &'a mut [f32],
+    splits: &'a mut [u32],
+}
+
+/// A task's reusable buffers: per pair of the current row, the cube coordinate
+/// and window value, then the 8 corners.
+#[derive(Default)]
+struct BlockScratch {
+    cube: Vec<[f32; 3]>,
+    window: Vec<f32>,
+    corners: Vec<([u16; 8], [f32; 8])>,
+    cursor: Vec<u32>,
+}
+
+dispatch!(fill_block(nb: &NeighborList, inp: &[[f32; 3]], out: &[[f32; 3]], radius: &Radius<'_>, cfg: &ConvConfig, block: Block<'_>, tmp: &mut BlockScratch) => fill_block_body);
+
+/// Coefficients of the rows of one block (§2.3–2.6), sorted by cell per row.
+#[inline(always)]
+fn fill_block_body(
+    nb: &NeighborList,
+    inp: &[[f32; 3]],
+    out: &[[f32; 3]],
+    radius: &Radius<'_>,
+    cfg: &ConvConfig,
+    block: Block<'_>,
+    tmp: &mut BlockScratch,
+) {
+    let cells = cfg.cells();
+    let Block {
+        rows,
+        input: ei,
+        coef: ec,
+        splits,
+    } = block;
+    let r0 = rows.start;
+    let block_base = 8 * nb.row_splits[r0];
+    tmp.cursor.resize(cells, 0);
+    for q in rows {
+        let r = match radius {
+            Radius::Fixed(r) => *r,
+            Radius::PerPoint(rs) => rs[q],
+        };
+        let inv_r = 1.0 / r;
+        let inv_r2 = 1.0 / (r * r);
+        let (s0, s1) = (nb.row_splits[q], nb.row_splits[q + 1]);
+        let o = out[q];
+        // Pass 1, vectorisable over the pairs: cube coordinates and windows.
+        tmp.cube.clear();
+        tmp.cube.extend(nb.indices[s0..s1].iter().map(|&i| {
+            let p = inp[i as usize];
+            map_to_cube(cfg.mapping, [p[0] - o[0], p[1] - o[1], p[2] - o[2]], inv_r)
+        }));
+        tmp.window.clear();
+        tmp.window.extend(
+            nb.dist_sq[s0..s1]
+                .iter()
+                .map(|&d2| if cfg.window { window(d2 * inv_r2) } else { 1.0 }),
+        );
+        let psi: f32 = tmp.window.iter().sum();
+        let scale = if cfg.normalize && psi != 0.0 {
+            1.0 / psi
+        } else {
+            1.0
+        };
+        // Pass 2: corners, then a counting sort of the row's entries by cell.
+        tmp.corners.clear();
+        tmp.corners
+            .extend(tmp.cube.iter().zip(&tmp.window).map(|(c, &a)| {
+                let (cells8, w) = trilinear(cfg, *c);
+                (cells8, w.map(|wj| a * wj * scale))
+            }));
+        let starts = &mut splits[(q - r0) * cells..][..cells];
+        starts.fill(0);
+        for (c8, _) in &tmp.corners {
+            for &c in c8 {
+                starts[c as usize] += 1;
+            }
+        }
+        let mut at = (8 * s0) as u32;
+        for (st, cur) in starts.iter_mut().zip(tmp.cursor.iter_mut()) {
+            let count = *st;
+            *st = at;
+            *cur = at;
+            at += count;
+        }
+        for (&i, (c8, w8)) in nb.indices[s0..s1].iter().zip(&tmp.corners) {
+            for j in 0..8 {
+                let slot = &mut tmp.cursor[c8[j] as usize];
+                let e = *slot as usize - block_base;
+                *slot += 1;
+                ei[e] = i;
+                ec[e] = w8[j];
+            }
         }
     }
 }
@@ -374,6 +498,18 @@ mod tests {
                 prop_assert!(q.iter().all(|c| c.abs() <= 0.5 + 1e-5), "{m:?} {q:?}");
             }
         }
+    }
+
+    #[test]
+    fn branch_free_atan_is_within_three_ulp() {
+        let ulp = |x: f32| f32::from_bits(x.abs().to_bits() + 1) - x.abs();
+        let mut worst = 0f32;
+        for k in -100_000..=100_000 {
+            let r = k as f32 / 100_000.0;
+            let (ours, libm) = (atan_unit(r), r.atan());
+            worst = worst.max((ours - libm).abs() / ulp(libm).max(f32::MIN_POSITIVE));
+        }
+        assert!(worst <= 3.0, "{worst} ulp");
     }
 
     #[test]

@@ -15,6 +15,7 @@
 //! [D][H][W][Cin][Cout] flattened, output (n_out × Cout).
 
 use super::geometry::ConvGeometry;
+use crate::bf16::{PackedB, Precision, Scratch, matmul_bf16, matmul_bf16_rounded, padded, to_bf16};
 use crate::gemm::{matmul, sgemm};
 use rayon::prelude::*;
 
@@ -22,62 +23,117 @@ use rayon::prelude::*;
 /// the columns buffer (T × cells·Cin) stays in cache.
 pub const TILE: usize = 32;
 
-/// Runs `$body` compiled for the best instruction set this CPU has (AVX-512 or
-/// AVX2 on x86-64, chosen at run time), else for the baseline. The body is an
-/// `#[inline(always)]` call, so each variant is the same loops vectorised wider;
-/// there is no FMA contraction, so every variant gives bit-identical results.
-macro_rules! dispatch {
-    ($name:ident($($arg:ident: $ty:ty),*) => $body:ident) => {
-        fn $name($($arg: $ty),*) {
-            #[cfg(target_arch = "x86_64")]
-            {
-                #[target_feature(enable = "avx512f,avx512vl")]
-                unsafe fn wide512($($arg: $ty),*) { $body($($arg),*) }
-                #[target_feature(enable = "avx2")]
-                unsafe fn wide256($($arg: $ty),*) { $body($($arg),*) }
-                if std::arch::is_x86_feature_detected!("avx512f") && std::arch::is_x86_feature_detected!("avx512vl") {
-                    // SAFETY: the CPU reports AVX-512F/VL, the only features
-                    // `wide512` is compiled to use.
-                    return unsafe { wide512($($arg),*) };
-                }
-                if std::arch::is_x86_feature_detected!("avx2") {
-                    // SAFETY: the CPU reports AVX2, the only feature `wide256` uses.
-                    return unsafe { wide256($($arg),*) };
-                }
-            }
-            $body($($arg),*)
-        }
-    };
-}
-
-dispatch!(gather_columns(geom: &ConvGeometry, feats: &[f32], cin: usize, q0: usize, q1: usize, cols: &mut [f32]) => gather_columns_body);
+dispatch!(gather_columns(geom: &ConvGeometry, feats: &[f32], cin: usize, q0: usize, q1: usize, cols: &mut [f32], stride: usize) => gather_columns_body::<f32>);
+dispatch!(gather_columns_bf16(geom: &ConvGeometry, feats: &[f32], cin: usize, q0: usize, q1: usize, cols: &mut [u16], stride: usize) => gather_columns_body::<u16>);
 dispatch!(scatter_rows(geom: &ConvGeometry, h: &[f32], cin: usize, q0: usize, q1: usize, df: &mut [f32]) => scatter_rows_body);
 
-/// Gathers `cols (rows q0..q1) = Σ c f_i` for one tile (overwrites `cols`).
+/// What a columns buffer holds: f32, or the bf16 bits the AMX product reads.
+trait Column: Copy {
+    const ZERO: Self;
+    fn from_sum(x: f32) -> Self;
+}
+
+impl Column for f32 {
+    const ZERO: f32 = 0.0;
+    #[inline(always)]
+    fn from_sum(x: f32) -> f32 {
+        x
+    }
+}
+
+impl Column for u16 {
+    const ZERO: u16 = 0;
+    #[inline(always)]
+    fn from_sum(x: f32) -> u16 {
+        to_bf16(x)
+    }
+}
+
+/// Gathers `cols[q - q0][cell·cin + c] = Σ_entries coef · f_input[c]` for the
+/// rows q0..q1 of a tile, rows `stride` apart (anything past cells·cin in a row
+/// is set to zero). Each (point, cell) is summed in registers and stored once;
+/// the common channel counts get loops of fixed length, unrolled into vectors.
 #[inline(always)]
-fn gather_columns_body(
+fn gather_columns_body<T: Column>(
     geom: &ConvGeometry,
     feats: &[f32],
     cin: usize,
     q0: usize,
     q1: usize,
-    cols: &mut [f32],
+    cols: &mut [T],
+    stride: usize,
+) {
+    match cin {
+        3 => gather_fixed::<3, T>(geom, feats, q0, q1, cols, stride),
+        4 => gather_fixed::<4, T>(geom, feats, q0, q1, cols, stride),
+        32 => gather_fixed::<32, T>(geom, feats, q0, q1, cols, stride),
+        64 => gather_fixed::<64, T>(geom, feats, q0, q1, cols, stride),
+        96 => gather_fixed::<96, T>(geom, feats, q0, q1, cols, stride),
+        _ => gather_any(geom, feats, cin, q0, q1, cols, stride),
+    }
+}
+
+#[inline(always)]
+fn gather_fixed<const W: usize, T: Column>(
+    geom: &ConvGeometry,
+    feats: &[f32],
+    q0: usize,
+    q1: usize,
+    cols: &mut [T],
+    stride: usize,
+) {
+    let width = geom.cells * W;
+    let (input, coef) = (&geom.entry_input, &geom.entry_coef);
+    for q in q0..q1 {
+        let row = &mut cols[(q - q0) * stride..(q - q0 + 1) * stride];
+        let (row, pad) = row.split_at_mut(width);
+        pad.fill(T::ZERO);
+        for (cell, dst) in row.chunks_exact_mut(W).enumerate() {
+            let mut acc = [0f32; W];
+            for e in geom.cell_entries(q, cell) {
+                let c = coef[e];
+                let f: &[f32; W] = feats[input[e] as usize * W..][..W]
+                    .try_into()
+                    .expect("W channels");
+                for l in 0..W {
+                    acc[l] += c * f[l];
+                }
+            }
+            for (d, a) in dst.iter_mut().zip(acc) {
+                *d = T::from_sum(a);
+            }
+        }
+    }
+}
+
+#[inline(always)]
+fn gather_any<T: Column>(
+    geom: &ConvGeometry,
+    feats: &[f32],
+    cin: usize,
+    q0: usize,
+    q1: usize,
+    cols: &mut [T],
+    stride: usize,
 ) {
     let width = geom.cells * cin;
-    cols[..(q1 - q0) * width].fill(0.0);
-    let nb = &geom.neighbors;
+    let (input, coef) = (&geom.entry_input, &geom.entry_coef);
+    let mut acc = vec![0f32; cin];
     for q in q0..q1 {
-        let row = &mut cols[(q - q0) * width..(q - q0 + 1) * width];
-        for s in nb.row_splits[q]..nb.row_splits[q + 1] {
-            let f = &feats[nb.indices[s] as usize * cin..][..cin];
-            let cells = &geom.corner_cells[s];
-            let coef = &geom.corner_coef[s];
-            for j in 0..8 {
-                let c = coef[j];
-                let dst = &mut row[cells[j] as usize * cin..][..cin];
-                for (d, x) in dst.iter_mut().zip(f) {
-                    *d += c * x;
+        let row = &mut cols[(q - q0) * stride..(q - q0 + 1) * stride];
+        let (row, pad) = row.split_at_mut(width);
+        pad.fill(T::ZERO);
+        for (cell, dst) in row.chunks_exact_mut(cin).enumerate() {
+            acc.fill(0.0);
+            for e in geom.cell_entries(q, cell) {
+                let c = coef[e];
+                let f = &feats[input[e] as usize * cin..][..cin];
+                for (a, x) in acc.iter_mut().zip(f) {
+                    *a += c * x;
                 }
+            }
+            for (d, a) in dst.iter_mut().zip(&acc) {
+                *d = T::from_sum(*a);
             }
         }
     }
@@ -94,17 +150,13 @@ fn scatter_rows_body(
     q1: usize,
     df: &mut [f32],
 ) {
-    let nb = &geom.neighbors;
     let width = geom.cells * cin;
     for q in q0..q1 {
         let hq = &h[(q - q0) * width..(q - q0 + 1) * width];
-        for s in nb.row_splits[q]..nb.row_splits[q + 1] {
-            let dst = &mut df[nb.indices[s] as usize * cin..][..cin];
-            let cells = &geom.corner_cells[s];
-            let coef = &geom.corner_coef[s];
-            for j in 0..8 {
-                let c = coef[j];
-                let src = &hq[cells[j] as usize * cin..][..cin];
+        for (cell, src) in hq.chunks_exact(cin).enumerate() {
+            for e in geom.cell_entries(q, cell) {
+                let c = geom.entry_coef[e];
+                let dst = &mut df[geom.entry_input[e] as usize * cin..][..cin];
                 for (d, x) in dst.iter_mut().zip(src) {
                     *d += c * x;
                 }
@@ -114,7 +166,7 @@ fn scatter_rows_body(
 }
 
 /// Forward pass: `out (n_out × cout) = conv(feats (n_in × cin))` with `kernel`
-/// (cells·cin × cout) and `bias` (cout).
+/// (cells·cin × cout) and `bias` (cout), its GEMMs in `precision`.
 pub fn conv_forward(
     geom: &ConvGeometry,
     feats: &[f32],
@@ -123,6 +175,7 @@ pub fn conv_forward(
     bias: &[f32],
     cout: usize,
     out: &mut [f32],
+    precision: Precision,
 ) {
     let n_out = geom.n_out();
     assert_eq!(feats.len(), geom.n_in * cin, "features must be n_in × cin");
@@ -134,21 +187,57 @@ pub fn conv_forward(
     assert_eq!(bias.len(), cout, "bias must have cout entries");
     assert_eq!(out.len(), n_out * cout, "output must be n_out × cout");
     if 4 * cout <= cin {
-        return conv_forward_transform_first(geom, feats, cin, kernel, bias, cout, out);
+        return conv_forward_transform_first(geom, feats, cin, kernel, bias, cout, out, precision);
     }
     let width = geom.cells * cin;
-    out.par_chunks_mut(TILE * cout).enumerate().for_each_init(
-        || vec![0f32; TILE * width],
-        |cols, (t, out_tile)| {
-            let q0 = t * TILE;
-            let q1 = (q0 + TILE).min(n_out);
-            gather_columns(geom, feats, cin, q0, q1, cols);
-            for row in out_tile.chunks_exact_mut(cout) {
-                row.copy_from_slice(bias);
-            }
-            matmul(q1 - q0, cout, width, cols, kernel, out_tile, true);
-        },
-    );
+    let packed = (precision == Precision::Bf16).then(|| PackedB::new(kernel, width, cout));
+    out.par_chunks_mut(TILE * cout)
+        .enumerate()
+        .for_each(|(t, out_tile)| {
+            TILE_BUFFERS.with_borrow_mut(|bufs| {
+                let q0 = t * TILE;
+                let q1 = (q0 + TILE).min(n_out);
+                let rows = q1 - q0;
+                for row in out_tile.chunks_exact_mut(cout) {
+                    row.copy_from_slice(bias);
+                }
+                match &packed {
+                    None => {
+                        let cols = grown(&mut bufs.cols, rows * width, 0.0);
+                        gather_columns(geom, feats, cin, q0, q1, cols, width);
+                        matmul(rows, cout, width, cols, kernel, out_tile, true);
+                    }
+                    Some(kb) => {
+                        let (m_pad, k_pad) = padded(rows, width);
+                        let cols = grown(&mut bufs.cols_bf16, m_pad * k_pad, 0);
+                        gather_columns_bf16(geom, feats, cin, q0, q1, cols, k_pad);
+                        cols[rows * k_pad..].fill(0);
+                        matmul_bf16_rounded(rows, cols, kb, out_tile, true, &mut bufs.scratch);
+                    }
+                }
+            })
+        });
+}
+
+/// A worker's buffers, kept across tiles, layers and steps: a fresh columns
+/// buffer per tile costs more in page faults than the gather itself.
+#[derive(Default)]
+struct TileBuffers {
+    cols: Vec<f32>,
+    cols_bf16: Vec<u16>,
+    scratch: Scratch,
+}
+
+thread_local! {
+    static TILE_BUFFERS: std::cell::RefCell<TileBuffers> = Default::default();
+}
+
+/// The first `len` elements of `buf`, growing it (with `fill`) when shorter.
+fn grown<T: Copy>(buf: &mut Vec<T>, len: usize, fill: T) -> &mut [T] {
+    if buf.len() < len {
+        buf.resize(len, fill);
+    }
+    &mut buf[..len]
 }
 
 /// Forward pass for narrow outputs (cout ≪ cin, e.g. the 64 → 3 last layer):
@@ -163,6 +252,7 @@ fn conv_forward_transform_first(
     bias: &[f32],
     cout: usize,
     out: &mut [f32],
+    precision: Precision,
 ) {
     let (cells, n_in) = (geom.cells, geom.n_in);
     let wide = cells * cout;
@@ -176,22 +266,25 @@ fn conv_forward_transform_first(
     }
     let mut p = vec![0f32; n_in * wide];
     const ROWS: usize = 256;
+    let packed = (precision == Precision::Bf16).then(|| PackedB::new(&kt, cin, wide));
     p.par_chunks_mut(ROWS * wide)
         .zip(feats.par_chunks(ROWS * cin))
-        .for_each(|(pc, fc)| {
-            matmul(fc.len() / cin, wide, cin, fc, &kt, pc, false);
+        .for_each_init(Scratch::default, |scratch, (pc, fc)| {
+            let rows = fc.len() / cin;
+            match &packed {
+                None => matmul(rows, wide, cin, fc, &kt, pc, false),
+                Some(kb) => matmul_bf16(rows, fc, kb, pc, false, scratch),
+            }
         });
-    let nb = &geom.neighbors;
     out.par_chunks_mut(cout)
         .enumerate()
         .with_min_len(64)
         .for_each(|(q, y)| {
             y.copy_from_slice(bias);
-            for s in nb.row_splits[q]..nb.row_splits[q + 1] {
-                let pi = &p[nb.indices[s] as usize * wide..][..wide];
-                for j in 0..8 {
-                    let c = geom.corner_coef[s][j];
-                    let src = &pi[geom.corner_cells[s][j] as usize * cout..][..cout];
+            for cell in 0..cells {
+                for e in geom.cell_entries(q, cell) {
+                    let c = geom.entry_coef[e];
+                    let src = &p[geom.entry_input[e] as usize * wide + cell * cout..][..cout];
                     for (d, x) in y.iter_mut().zip(src) {
                         *d += c * x;
                     }
@@ -255,7 +348,7 @@ pub fn conv_backward(
                 let rows = q1 - q0;
                 let g = &grad_out[q0 * cout..q1 * cout];
                 // dK += colsᵀ · G   (the forward line was Y = cols · K)
-                gather_columns(geom, feats, cin, q0, q1, &mut buf);
+                gather_columns(geom, feats, cin, q0, q1, &mut buf[..rows * width], width);
                 sgemm(
                     width, cout, rows, &buf, 1, width, g, cout, 1, &mut dk, cout, 1, true,
                 );
@@ -306,17 +399,15 @@ pub fn conv_forward_naive(
     bias: &[f32],
     cout: usize,
 ) -> Vec<f32> {
-    let nb = &geom.neighbors;
     let mut out = vec![0f32; geom.n_out() * cout];
     for q in 0..geom.n_out() {
         let y = &mut out[q * cout..(q + 1) * cout];
         y.copy_from_slice(bias);
-        for s in nb.row_splits[q]..nb.row_splits[q + 1] {
-            let i = nb.indices[s] as usize;
-            for j in 0..8 {
-                let cell = geom.corner_cells[s][j] as usize;
+        for cell in 0..geom.cells {
+            for e in geom.cell_entries(q, cell) {
+                let i = geom.entry_input[e] as usize;
                 for ci in 0..cin {
-                    let x = geom.corner_coef[s][j] * feats[i * cin + ci];
+                    let x = geom.entry_coef[e] * feats[i * cin + ci];
                     for co in 0..cout {
                         y[co] += x * kernel[(cell * cin + ci) * cout + co];
                     }
@@ -374,11 +465,32 @@ pub(crate) mod tests {
             let k = data(64 * cin * cout, 4);
             let b = data(cout, 5);
             let mut y = vec![0.0; out.len() * cout];
-            conv_forward(&g, &feats, cin, &k, &b, cout, &mut y);
+            conv_forward(&g, &feats, cin, &k, &b, cout, &mut y, Precision::F32);
             let want = conv_forward_naive(&g, &feats, cin, &k, &b, cout);
             for (a, w) in y.iter().zip(&want) {
                 approx::assert_abs_diff_eq!(a, w, epsilon = 2e-4);
             }
+            // bf16 inputs: each term off by ≲ 2⁻⁸ relative, so the sum by at most
+            // 2⁻⁸ of the sum of absolute terms.
+            let abs_sum = conv_forward_naive(
+                &g,
+                &feats.iter().map(|x| x.abs()).collect::<Vec<_>>(),
+                cin,
+                &k.iter().map(|x| x.abs()).collect::<Vec<_>>(),
+                &b.iter().map(|x| x.abs()).collect::<Vec<_>>(),
+                cout,
+            );
+            let mut yb = vec![0.0; out.len() * cout];
+            conv_forward(&g, &feats, cin, &k, &b, cout, &mut yb, Precision::Bf16);
+            let mut worst = 0f32;
+            for ((a, w), s) in yb.iter().zip(&want).zip(&abs_sum) {
+                assert!(
+                    (a - w).abs() <= s / 256.0 + 1e-5,
+                    "bf16 {a} vs {w} (Σ|·| {s})"
+                );
+                worst = worst.max((a - w).abs());
+            }
+            assert!(worst > 0.0, "the bf16 path must round");
         }
     }
 

@@ -1,0 +1,32 @@
+//! Run-time choice of the instruction set for the hot loops.
+
+/// Runs `$body` compiled for the best instruction set this CPU has (AVX-512 or
+/// AVX2 on x86-64, chosen at run time), else for the baseline. The body is an
+/// `#[inline(always)]` call, so each variant is the same loops vectorised wider;
+/// there is no FMA contraction, so every variant gives bit-identical results.
+macro_rules! dispatch {
+    ($name:ident($($arg:ident: $ty:ty),*) => $body:path) => {
+        fn $name($($arg: $ty),*) {
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx512f,avx512vl,avx512bw")]
+                unsafe fn wide512($($arg: $ty),*) { $body($($arg),*) }
+                #[target_feature(enable = "avx2")]
+                unsafe fn wide256($($arg: $ty),*) { $body($($arg),*) }
+                if std::arch::is_x86_feature_detected!("avx512f")
+                    && std::arch::is_x86_feature_detected!("avx512vl")
+                    && std::arch::is_x86_feature_detected!("avx512bw")
+                {
+                    // SAFETY: the CPU reports AVX-512F/VL/BW, the only features
+                    // `wide512` is compiled to use.
+                    return unsafe { wide512($($arg),*) };
+                }
+                if std::arch::is_x86_feature_detected!("avx2") {
+                    // SAFETY: the CPU reports AVX2, the only feature `wide256` uses.
+                    return unsafe { wide256($($arg),*) };
+                }
+            }
+            $body($($arg),*)
+        }
+    };
+}
