@@ -24,6 +24,16 @@ pub enum Precision {
 }
 
 impl Precision {
+    /// bf16 where the CPU has the AMX tile unit, else f32 (on other CPUs bf16
+    /// only adds the rounding).
+    pub fn fastest() -> Precision {
+        if uses_amx() {
+            Precision::Bf16
+        } else {
+            Precision::F32
+        }
+    }
+
     /// `"f32"` or `"bf16"`.
     pub fn name(self) -> &'static str {
         match self {

@@ -1,9 +1,10 @@
 //! Run-time choice of the instruction set for the hot loops.
 
 /// Runs `$body` compiled for the best instruction set this CPU has (AVX-512 or
-/// AVX2 on x86-64, chosen at run time), else for the baseline. The body is an
-/// `#[inline(always)]` call, so each variant is the same loops vectorised wider;
-/// there is no FMA contraction, so every variant gives bit-identical results.
+/// AVX2 + FMA on x86-64, chosen at run time), else for the baseline. The body is
+/// an `#[inline(always)]` call, so each variant is the same loops vectorised
+/// wider. Rust never contracts `a * b + c` into an FMA, and `mul_add` is the
+/// correctly rounded FMA everywhere, so every variant gives bit-identical results.
 macro_rules! dispatch {
     ($name:ident($($arg:ident: $ty:ty),*) => $body:path) => {
         fn $name($($arg: $ty),*) {
@@ -11,7 +12,7 @@ macro_rules! dispatch {
             {
                 #[target_feature(enable = "avx512f,avx512vl,avx512bw")]
                 unsafe fn wide512($($arg: $ty),*) { $body($($arg),*) }
-                #[target_feature(enable = "avx2")]
+                #[target_feature(enable = "avx2,fma")]
                 unsafe fn wide256($($arg: $ty),*) { $body($($arg),*) }
                 if std::arch::is_x86_feature_detected!("avx512f")
                     && std::arch::is_x86_feature_detected!("avx512vl")
@@ -21,7 +22,7 @@ macro_rules! dispatch {
                     // `wide512` is compiled to use.
                     return unsafe { wide512($($arg),*) };
                 }
-                if std::arch::is_x86_feature_detected!("avx2") {
+                if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
                     // SAFETY: the CPU reports AVX2, the only feature `wide256` uses.
                     return unsafe { wide256($($arg),*) };
                 }

@@ -40,9 +40,10 @@ pub struct Args {
     /// shipped micelle-6k then explodes within a few seconds; see the README)
     #[arg(long)]
     no_project: bool,
-    /// Arithmetic of the conv layers (f32 = exact; bf16 = AMX tiles where present)
-    #[arg(long, default_value = "f32")]
-    precision: micelle_learn::bf16::Precision,
+    /// Arithmetic of the conv layers: f32 (exact) or bf16 (AMX tiles) [default:
+    /// bf16 where the CPU has AMX, else f32]
+    #[arg(long)]
+    precision: Option<micelle_learn::bf16::Precision>,
     /// CConv frames timed on the same scene for the speed comparison (0: none)
     #[arg(long, default_value_t = 20)]
     compare_frames: usize,
@@ -63,6 +64,9 @@ pub fn run(a: Args) -> Result<()> {
     super::create_dir(&a.out)?;
     let formats = [OutFormat::Records, OutFormat::Frame(ExportFormat::Ply)];
     let rk2 = a.solver == SolverKind::Micelle && !a.no_rk2;
+    let precision = a
+        .precision
+        .unwrap_or_else(micelle_learn::bf16::Precision::fastest);
     let label = match a.solver {
         SolverKind::Dfsph => "dfsph",
         SolverKind::Cconv => "cconv",
@@ -89,7 +93,7 @@ pub fn run(a: Args) -> Result<()> {
             };
             let opts = RolloutOptions {
                 rk2,
-                precision: a.precision,
+                precision,
                 ..RolloutOptions::default()
             };
             match load_model(&model_path)? {
@@ -110,7 +114,7 @@ pub fn run(a: Args) -> Result<()> {
     let ms = 1e3 * summary["seconds_per_frame"].as_f64().unwrap_or(0.0);
     let cconv_ms = if a.solver != SolverKind::Dfsph && a.compare_frames > 0 {
         let mut net = super::eval::load_cconv(&default_model(SolverKind::Cconv))?;
-        net.precision = a.precision;
+        net.precision = precision;
         let run = LearnedRun {
             label: "cconv".into(),
             frames: a.compare_frames,
@@ -144,7 +148,7 @@ pub fn run(a: Args) -> Result<()> {
         print_json(&json!({
             "scene_id": start.scene_id, "solver": label, "model": (a.solver != SolverKind::Dfsph).then_some(&model_path),
             "fluid_particles": start.pos.len(), "wall_particles": start.boundary.pos.len(), "frames": a.frames,
-            "ms_per_frame": ms, "cconv_ms_per_frame": cconv_ms, "speedup_vs_cconv": cconv_ms.map(|c| c / ms),
+            "precision": precision.name(), "ms_per_frame": ms, "cconv_ms_per_frame": cconv_ms, "speedup_vs_cconv": cconv_ms.map(|c| c / ms),
             "project": a.solver != SolverKind::Dfsph && !a.no_project, "outside_box_last_frame": left, "outside_box_max": most,
             "gif": gif, "pngs": pngs.len(), "records": summary["files"],
         }));
@@ -162,9 +166,10 @@ pub fn run(a: Args) -> Result<()> {
             ms / 20.0
         ),
         _ => println!(
-            "  {} fluid particles, {label} ({}): {} frames ({:.1} s simulated) at {ms:.1} ms per frame{}",
+            "  {} fluid particles, {label} ({}, {} convs): {} frames ({:.1} s simulated) at {ms:.1} ms per frame{}",
             start.pos.len(),
             model_path.display(),
+            precision.name(),
             a.frames,
             a.frames as f64 / 50.0,
             if a.no_project {
@@ -176,7 +181,8 @@ pub fn run(a: Args) -> Result<()> {
     }
     if let Some(c) = cconv_ms {
         println!(
-            "  cconv (models/cconv-dlf.safetensors) on the same scene: {c:.1} ms per frame ({} frames timed) -> {label} is {:.1}x faster",
+            "  cconv (models/cconv-dlf.safetensors, {} convs) on the same scene: {c:.1} ms per frame ({} frames timed) -> {label} is {:.1}x faster",
+            precision.name(),
             a.compare_frames,
             c / ms
         );

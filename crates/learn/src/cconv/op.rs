@@ -96,7 +96,7 @@ fn gather_fixed<const W: usize, T: Column>(
                     .try_into()
                     .expect("W channels");
                 for l in 0..W {
-                    acc[l] += c * f[l];
+                    acc[l] = c.mul_add(f[l], acc[l]);
                 }
             }
             for (d, a) in dst.iter_mut().zip(acc) {
@@ -129,7 +129,7 @@ fn gather_any<T: Column>(
                 let c = coef[e];
                 let f = &feats[input[e] as usize * cin..][..cin];
                 for (a, x) in acc.iter_mut().zip(f) {
-                    *a += c * x;
+                    *a = c.mul_add(*x, *a);
                 }
             }
             for (d, a) in dst.iter_mut().zip(&acc) {
