@@ -142,7 +142,7 @@ fn atan_unit(r: f32) -> f32 {
 
 /// Filter-cube coordinate q ∈ [-½, ½]³ of the relative position d = x_i - x for
 /// a ball of radius R.
-#[inline]
+#[inline(always)]
 pub fn map_to_cube(mapping: CoordinateMapping, d: [f32; 3], inv_radius: f32) -> [f32; 3] {
     let p = d.map(|c| c * inv_radius);
     match mapping {
@@ -164,7 +164,7 @@ pub fn map_to_cube(mapping: CoordinateMapping, d: [f32; 3], inv_radius: f32) -> 
 
 /// The 8 trilinear corners (cell index, weight) of q for `cfg` (§2.4–2.5,
 /// linear interpolation with clamping). Corner j = cx + 2 cy + 4 cz.
-#[inline]
+#[inline(always)]
 pub fn trilinear(cfg: &ConvConfig, q: [f32; 3]) -> ([u16; 8], [f32; 8]) {
     let [kd, kh, kw] = cfg.kernel_size;
     // Axis a of q (x, y, z) uses the kernel extent W, H, D.
@@ -205,7 +205,7 @@ pub fn trilinear(cfg: &ConvConfig, q: [f32; 3]) -> ([u16; 8], [f32; 8]) {
 }
 
 /// The window `clamp((1 - s)³, 0, 1)` of s = |d|²/R² (§2.6).
-#[inline]
+#[inline(always)]
 pub fn window(s: f32) -> f32 {
     let t = 1.0 - s;
     (t * t * t).clamp(0.0, 1.0)
@@ -377,6 +377,7 @@ struct Block<'a> {
 /// and window value, then the 8 corners.
 #[derive(Default)]
 struct BlockScratch {
+    rel: Vec<[f32; 3]>,
     cube: Vec<[f32; 3]>,
     window: Vec<f32>,
     corners: Vec<([u16; 8], [f32; 8])>,
@@ -415,31 +416,53 @@ fn fill_block_body(
         let inv_r2 = 1.0 / (r * r);
         let (s0, s1) = (nb.row_splits[q], nb.row_splits[q + 1]);
         let o = out[q];
-        // Pass 1, vectorisable over the pairs: cube coordinates and windows.
-        tmp.cube.clear();
-        tmp.cube.extend(nb.indices[s0..s1].iter().map(|&i| {
-            let p = inp[i as usize];
-            map_to_cube(cfg.mapping, [p[0] - o[0], p[1] - o[1], p[2] - o[2]], inv_r)
-        }));
-        tmp.window.clear();
-        tmp.window.extend(
-            nb.dist_sq[s0..s1]
-                .iter()
-                .map(|&d2| if cfg.window { window(d2 * inv_r2) } else { 1.0 }),
-        );
-        let psi: f32 = tmp.window.iter().sum();
+        // Pass 1: relative positions (a gather, bounds-checked), then the cube
+        // map and the window as plain loops over contiguous arrays, which the
+        // compiler vectorises (no closures: they would not inherit the target
+        // features of this function).
+        let m = s1 - s0;
+        tmp.rel.resize(m, [0.0; 3]);
+        tmp.cube.resize(m, [0.0; 3]);
+        tmp.window.resize(m, 0.0);
+        tmp.corners.resize(m, ([0; 8], [0.0; 8]));
+        for k in 0..m {
+            let p = inp[nb.indices[s0 + k] as usize];
+            tmp.rel[k] = [p[0] - o[0], p[1] - o[1], p[2] - o[2]];
+        }
+        match cfg.mapping {
+            CoordinateMapping::BallToCubeVolumePreserving => {
+                for (c, d) in tmp.cube.iter_mut().zip(&tmp.rel) {
+                    let v =
+                        ball_to_cube_volume_preserving([d[0] * inv_r, d[1] * inv_r, d[2] * inv_r]);
+                    *c = [0.5 * v[0], 0.5 * v[1], 0.5 * v[2]];
+                }
+            }
+            mapping => {
+                for (c, d) in tmp.cube.iter_mut().zip(&tmp.rel) {
+                    *c = map_to_cube(mapping, *d, inv_r);
+                }
+            }
+        }
+        let mut psi = 0.0f32;
+        for (w, &d2) in tmp.window.iter_mut().zip(&nb.dist_sq[s0..s1]) {
+            *w = if cfg.window { window(d2 * inv_r2) } else { 1.0 };
+            psi += *w;
+        }
         let scale = if cfg.normalize && psi != 0.0 {
             1.0 / psi
         } else {
             1.0
         };
         // Pass 2: corners, then a counting sort of the row's entries by cell.
-        tmp.corners.clear();
-        tmp.corners
-            .extend(tmp.cube.iter().zip(&tmp.window).map(|(c, &a)| {
-                let (cells8, w) = trilinear(cfg, *c);
-                (cells8, w.map(|wj| a * wj * scale))
-            }));
+        for k in 0..m {
+            let (cells8, w) = trilinear(cfg, tmp.cube[k]);
+            let a = tmp.window[k];
+            let mut coef = [0f32; 8];
+            for j in 0..8 {
+                coef[j] = a * w[j] * scale;
+            }
+            tmp.corners[k] = (cells8, coef);
+        }
         let starts = &mut splits[(q - r0) * cells..][..cells];
         starts.fill(0);
         for (c8, _) in &tmp.corners {

@@ -276,21 +276,72 @@ fn conv_forward_transform_first(
                 Some(kb) => matmul_bf16(rows, fc, kb, pc, false, scratch),
             }
         });
-    out.par_chunks_mut(cout)
+    const ROWS_PER_TASK: usize = 64;
+    out.par_chunks_mut(ROWS_PER_TASK * cout)
         .enumerate()
-        .with_min_len(64)
-        .for_each(|(q, y)| {
-            y.copy_from_slice(bias);
-            for cell in 0..cells {
-                for e in geom.cell_entries(q, cell) {
-                    let c = geom.entry_coef[e];
-                    let src = &p[geom.entry_input[e] as usize * wide + cell * cout..][..cout];
-                    for (d, x) in y.iter_mut().zip(src) {
-                        *d += c * x;
+        .for_each(|(t, y)| {
+            for row in y.chunks_exact_mut(cout) {
+                row.copy_from_slice(bias);
+            }
+            gather_transformed(geom, &p, cout, t * ROWS_PER_TASK, y);
+        });
+}
+
+dispatch!(gather_transformed(geom: &ConvGeometry, p: &[f32], cout: usize, q0: usize, y: &mut [f32]) => gather_transformed_body);
+
+/// `y_q += Σ_cells Σ_entries c · P[input][cell]` for the rows of `y` (from q0),
+/// P holding cells·cout values per input point. Each cell is summed apart and
+/// then added, so consecutive cells are independent chains of additions.
+#[inline(always)]
+fn gather_transformed_body(geom: &ConvGeometry, p: &[f32], cout: usize, q0: usize, y: &mut [f32]) {
+    match cout {
+        3 => gather_transformed_fixed::<3>(geom, p, q0, y),
+        _ => {
+            let wide = geom.cells * cout;
+            for (k, yq) in y.chunks_exact_mut(cout).enumerate() {
+                for cell in 0..geom.cells {
+                    for e in geom.cell_entries(q0 + k, cell) {
+                        let c = geom.entry_coef[e];
+                        let src = &p[geom.entry_input[e] as usize * wide + cell * cout..][..cout];
+                        for (d, x) in yq.iter_mut().zip(src) {
+                            *d = c.mul_add(*x, *d);
+                        }
                     }
                 }
             }
-        });
+        }
+    }
+}
+
+#[inline(always)]
+fn gather_transformed_fixed<const W: usize>(
+    geom: &ConvGeometry,
+    p: &[f32],
+    q0: usize,
+    y: &mut [f32],
+) {
+    let wide = geom.cells * W;
+    for (k, yq) in y.chunks_exact_mut(W).enumerate() {
+        let mut total = [0f32; W];
+        for cell in 0..geom.cells {
+            let mut acc = [0f32; W];
+            for e in geom.cell_entries(q0 + k, cell) {
+                let c = geom.entry_coef[e];
+                let src: &[f32; W] = p[geom.entry_input[e] as usize * wide + cell * W..][..W]
+                    .try_into()
+                    .expect("W channels");
+                for l in 0..W {
+                    acc[l] = c.mul_add(src[l], acc[l]);
+                }
+            }
+            for l in 0..W {
+                total[l] += acc[l];
+            }
+        }
+        for l in 0..W {
+            yq[l] += total[l];
+        }
+    }
 }
 
 /// Gradients of a convolution.
