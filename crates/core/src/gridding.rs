@@ -9,7 +9,8 @@
 //!   the particle count alone).
 //! - [`grid_by_scales`] (inference, Algorithm 1 top-down): a cell splits when its
 //!   particles' predicted scale factors vary (variance > ε) or ask for a finer
-//!   level (mean > depth).
+//!   level (mean > depth); [`ScaleGriddingForm::InsertionOrder`] is the algorithm
+//!   as printed, inserting the particles one by one.
 //!
 //! Storage is flat: the members of micelle h are `order[splits[h]..splits[h+1]]`.
 
@@ -69,6 +70,18 @@ impl Default for GriddingParams {
     }
 }
 
+/// How the inference gridding visits the particles (METHOD §6).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub enum ScaleGriddingForm {
+    /// Cells split top-down on all their particles at once (deterministic; the
+    /// default).
+    #[default]
+    TopDown,
+    /// The paper's Algorithm 1 as printed: particles inserted one by one, a leaf
+    /// split when an insertion meets the rule (the result depends on the order).
+    InsertionOrder,
+}
+
 /// Parameters of the inference gridding from predicted scales (METHOD §6).
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct ScaleGriddingParams {
@@ -80,6 +93,9 @@ pub struct ScaleGriddingParams {
     pub max_pts: usize,
     /// Default 10.
     pub max_depth: u8,
+    /// Top-down (default) or insertion order.
+    #[serde(default)]
+    pub form: ScaleGriddingForm,
 }
 
 impl Default for ScaleGriddingParams {
@@ -89,6 +105,7 @@ impl Default for ScaleGriddingParams {
             min_pts: 16,
             max_pts: 100,
             max_depth: 10,
+            form: ScaleGriddingForm::TopDown,
         }
     }
 }
@@ -208,44 +225,69 @@ fn build(pos: &[[f32; 3]], split: impl Fn(&[u32], u8) -> bool) -> Micelles {
     let mut stack: Vec<(Vec<u32>, [f32; 3], f32, u8)> = vec![((0..n as u32).collect(), c, half, 0)];
     while let Some((members, center, half, depth)) = stack.pop() {
         if !split(&members, depth) {
-            let h = m.depth.len() as u32;
-            let mut g = [0f64; 3];
-            for &i in &members {
-                for a in 0..3 {
-                    g[a] += pos[i as usize][a] as f64;
-                }
-                m.label[i as usize] = depth;
-                m.micelle_of[i as usize] = h;
-            }
-            let k = members.len() as f64;
-            m.gravity_center.push(g.map(|v| (v / k) as f32));
-            m.order.extend_from_slice(&members);
-            m.splits.push(m.order.len() as u32);
-            m.depth.push(depth);
-            m.cell_center.push(center);
-            m.cell_half.push(half);
+            m.push_leaf(pos, &members, center, half, depth);
             continue;
         }
-        let mut children: [Vec<u32>; 8] = Default::default();
-        for &i in &members {
-            let p = pos[i as usize];
-            let o = (p[0] >= center[0]) as usize
-                | ((p[1] >= center[1]) as usize) << 1
-                | ((p[2] >= center[2]) as usize) << 2;
-            children[o].push(i);
-        }
         let q = 0.5 * half;
+        let children = split_into_octants(pos, &members, center);
         // Pushed in reverse so that octant 0 is processed (and numbered) first.
-        for o in (0..8).rev() {
-            let ch = std::mem::take(&mut children[o]);
-            if ch.is_empty() {
-                continue;
+        for (o, ch) in children.into_iter().enumerate().rev() {
+            if !ch.is_empty() {
+                stack.push((ch, octant_center(center, q, o), q, depth + 1));
             }
-            let cc = [0, 1, 2].map(|a| center[a] + if o >> a & 1 == 1 { q } else { -q });
-            stack.push((ch, cc, q, depth + 1));
         }
     }
     m
+}
+
+/// Octant `o` of `point` relative to `center`: bit a set when coordinate a ≥ centre.
+fn octant(point: [f32; 3], center: [f32; 3]) -> usize {
+    (point[0] >= center[0]) as usize
+        | ((point[1] >= center[1]) as usize) << 1
+        | ((point[2] >= center[2]) as usize) << 2
+}
+
+/// Centre of octant `o` of a cell at `center` whose children have half size `q`.
+fn octant_center(center: [f32; 3], q: f32, o: usize) -> [f32; 3] {
+    [0, 1, 2].map(|a| center[a] + if o >> a & 1 == 1 { q } else { -q })
+}
+
+/// `members` by octant, each in its original order.
+fn split_into_octants(pos: &[[f32; 3]], members: &[u32], center: [f32; 3]) -> [Vec<u32>; 8] {
+    let mut children: [Vec<u32>; 8] = Default::default();
+    for &i in members {
+        children[octant(pos[i as usize], center)].push(i);
+    }
+    children
+}
+
+impl Micelles {
+    /// Appends a leaf cell with its members as the next micelle.
+    fn push_leaf(
+        &mut self,
+        pos: &[[f32; 3]],
+        members: &[u32],
+        center: [f32; 3],
+        half: f32,
+        depth: u8,
+    ) {
+        let h = self.depth.len() as u32;
+        let mut g = [0f64; 3];
+        for &i in members {
+            for a in 0..3 {
+                g[a] += pos[i as usize][a] as f64;
+            }
+            self.label[i as usize] = depth;
+            self.micelle_of[i as usize] = h;
+        }
+        let k = members.len() as f64;
+        self.gravity_center.push(g.map(|v| (v / k) as f32));
+        self.order.extend_from_slice(members);
+        self.splits.push(self.order.len() as u32);
+        self.depth.push(depth);
+        self.cell_center.push(center);
+        self.cell_half.push(half);
+    }
 }
 
 /// The part of a split decision both griddings share: never at `max_depth` or
@@ -279,27 +321,118 @@ pub fn grid_by_velocity_entropy(
     })
 }
 
-/// Inference gridding from predicted scale factors (METHOD §6, top-down form of
-/// the paper's Algorithm 1).
+/// The scale rule of Algorithm 1: split when the members' predicted scales vary
+/// by more than ε or their mean lies deeper than the cell.
+fn scales_want_split(scales: &[u8], members: &[u32], depth: u8, epsilon: f32) -> bool {
+    let n = members.len() as f64;
+    let mean = members
+        .iter()
+        .map(|&i| scales[i as usize] as f64)
+        .sum::<f64>()
+        / n;
+    let var = members
+        .iter()
+        .map(|&i| (scales[i as usize] as f64 - mean).powi(2))
+        .sum::<f64>()
+        / n;
+    var > epsilon as f64 || mean > depth as f64
+}
+
+/// Inference gridding from predicted scale factors (METHOD §6, the paper's
+/// Algorithm 1), in the form `p.form` names.
 pub fn grid_by_scales(pos: &[[f32; 3]], scales: &[u8], p: &ScaleGriddingParams) -> Micelles {
     assert_eq!(pos.len(), scales.len(), "one scale factor per particle");
-    build(pos, |members, depth| {
-        if let Some(split) = count_rule(members.len(), depth, p.min_pts, p.max_pts, p.max_depth) {
-            return split;
+    match p.form {
+        ScaleGriddingForm::TopDown => build(pos, |members, depth| {
+            count_rule(members.len(), depth, p.min_pts, p.max_pts, p.max_depth)
+                .unwrap_or_else(|| scales_want_split(scales, members, depth, p.epsilon))
+        }),
+        ScaleGriddingForm::InsertionOrder => grid_by_insertion(pos, scales, p),
+    }
+}
+
+/// Algorithm 1 as printed: each particle in turn goes to the leaf containing it;
+/// a leaf that already holds fewer than `min_pts` (or sits at `max_depth`) takes
+/// it; one holding more than `max_pts` splits first and the particle goes to its
+/// octant; otherwise the leaf takes it and splits if the scale rule says so.
+fn grid_by_insertion(pos: &[[f32; 3]], scales: &[u8], p: &ScaleGriddingParams) -> Micelles {
+    struct Node {
+        center: [f32; 3],
+        half: f32,
+        depth: u8,
+        members: Vec<u32>,
+        /// Index of the first of the 8 children (in octant order), once split.
+        children: Option<usize>,
+    }
+    fn subdivide(nodes: &mut Vec<Node>, pos: &[[f32; 3]], k: usize) {
+        let (center, q, depth) = (nodes[k].center, 0.5 * nodes[k].half, nodes[k].depth + 1);
+        let members = std::mem::take(&mut nodes[k].members);
+        let first = nodes.len();
+        for (o, m) in split_into_octants(pos, &members, center)
+            .into_iter()
+            .enumerate()
+        {
+            nodes.push(Node {
+                center: octant_center(center, q, o),
+                half: q,
+                depth,
+                members: m,
+                children: None,
+            });
         }
-        let n = members.len();
-        let mean = members
-            .iter()
-            .map(|&i| scales[i as usize] as f64)
-            .sum::<f64>()
-            / n as f64;
-        let var = members
-            .iter()
-            .map(|&i| (scales[i as usize] as f64 - mean).powi(2))
-            .sum::<f64>()
-            / n as f64;
-        var > p.epsilon as f64 || mean > depth as f64
-    })
+        nodes[k].children = Some(first);
+    }
+    let n = pos.len();
+    let mut m = Micelles {
+        splits: vec![0],
+        label: vec![0; n],
+        micelle_of: vec![0; n],
+        ..Micelles::default()
+    };
+    if n == 0 {
+        return m;
+    }
+    let (center, half) = root_cell(pos);
+    let mut nodes = vec![Node {
+        center,
+        half,
+        depth: 0,
+        members: Vec::new(),
+        children: None,
+    }];
+    for i in 0..n as u32 {
+        let x = pos[i as usize];
+        let mut k = 0;
+        while let Some(first) = nodes[k].children {
+            k = first + octant(x, nodes[k].center);
+        }
+        let (size, depth) = (nodes[k].members.len(), nodes[k].depth);
+        if size < p.min_pts || depth >= p.max_depth {
+            nodes[k].members.push(i);
+        } else if size > p.max_pts {
+            subdivide(&mut nodes, pos, k);
+            let child = nodes[k].children.expect("just split") + octant(x, nodes[k].center);
+            nodes[child].members.push(i);
+        } else {
+            nodes[k].members.push(i);
+            if scales_want_split(scales, &nodes[k].members, depth, p.epsilon) {
+                subdivide(&mut nodes, pos, k);
+            }
+        }
+    }
+    // Leaves depth first, octant 0 first: the numbering of the top-down form.
+    let mut stack = vec![0usize];
+    while let Some(k) = stack.pop() {
+        match nodes[k].children {
+            Some(first) => stack.extend((first..first + 8).rev()),
+            None if !nodes[k].members.is_empty() => {
+                let nd = &nodes[k];
+                m.push_leaf(pos, &nd.members, nd.center, nd.half, nd.depth);
+            }
+            None => {}
+        }
+    }
+    m
 }
 
 #[cfg(test)]
@@ -383,10 +516,89 @@ mod tests {
         fn scale_gridding_with_exact_labels_rebuilds_the_exact_tree((pos, vel) in cloud()) {
             let p = GriddingParams::default();
             let exact = grid_by_velocity_entropy(&pos, &vel, &p);
-            let s = ScaleGriddingParams { epsilon: 0.8, min_pts: p.min_pts, max_pts: p.max_pts, max_depth: p.max_depth };
+            let s = ScaleGriddingParams { epsilon: 0.8, min_pts: p.min_pts, max_pts: p.max_pts, max_depth: p.max_depth, ..ScaleGriddingParams::default() };
             let again = grid_by_scales(&pos, &exact.label, &s);
             check_invariants(&again, &pos, s.max_pts, s.max_depth)?;
             prop_assert_eq!(again, exact);
+        }
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(48))]
+
+        #[test]
+        fn insertion_order_gridding_partitions_the_particles((pos, _) in cloud(), seed in 0u32..1000) {
+            let scales: Vec<u8> = (0..pos.len() as u32)
+                .map(|i| (i.wrapping_mul(2654435761).wrapping_add(seed) >> 24) as u8 % 6)
+                .collect();
+            let p = ScaleGriddingParams { form: ScaleGriddingForm::InsertionOrder, ..ScaleGriddingParams::default() };
+            let m = grid_by_scales(&pos, &scales, &p);
+            // An insertion splits a leaf only when a particle arrives, so a leaf may
+            // end just over max_pts: no size bound here.
+            check_invariants(&m, &pos, usize::MAX, p.max_depth)?;
+        }
+    }
+
+    /// The micelles as (depth, sorted member positions) sets, independent of
+    /// numbering and of the order of the particles.
+    fn micelle_sets(m: &Micelles, pos: &[[f32; 3]]) -> Vec<(u8, Vec<[u32; 3]>)> {
+        let mut out: Vec<(u8, Vec<[u32; 3]>)> = (0..m.len())
+            .map(|h| {
+                let mc = m.get(h);
+                let mut ps: Vec<[u32; 3]> = mc
+                    .members
+                    .iter()
+                    .map(|&i| pos[i as usize].map(f32::to_bits))
+                    .collect();
+                ps.sort();
+                (mc.depth, ps)
+            })
+            .collect();
+        out.sort();
+        out
+    }
+
+    #[test]
+    fn the_two_forms_agree_on_lattices_with_uniform_scales() {
+        // 8³ lattice points: cells of 512, 64, 8 particles at depths 0, 1, 2.
+        let lattice: Vec<[f32; 3]> = (0..512)
+            .map(|i| {
+                [
+                    (i % 8) as f32 * 0.05,
+                    (i / 8 % 8) as f32 * 0.05,
+                    (i / 64) as f32 * 0.05,
+                ]
+            })
+            .collect();
+        for scale in 0..4u8 {
+            for shuffle in [0u64, 1, 7] {
+                let mut pos = lattice.clone();
+                let mut state = shuffle.wrapping_mul(6364136223846793005).wrapping_add(1);
+                for i in (1..pos.len()).rev() {
+                    state = state
+                        .wrapping_mul(6364136223846793005)
+                        .wrapping_add(1442695040888963407);
+                    pos.swap(i, (state >> 33) as usize % (i + 1));
+                }
+                let scales = vec![scale; pos.len()];
+                let top = ScaleGriddingParams::default();
+                let ins = ScaleGriddingParams {
+                    form: ScaleGriddingForm::InsertionOrder,
+                    ..top
+                };
+                let (a, b) = (
+                    grid_by_scales(&pos, &scales, &top),
+                    grid_by_scales(&pos, &scales, &ins),
+                );
+                assert_eq!(
+                    micelle_sets(&a, &pos),
+                    micelle_sets(&b, &pos),
+                    "scale {scale}, shuffle {shuffle}"
+                );
+                // Scale 0 or 1: the count rule splits the root only (8 of 64);
+                // 2 and 3: the depth-1 cells split too (64 of 8).
+                assert_eq!(a.len(), if scale < 2 { 8 } else { 64 });
+            }
         }
     }
 

@@ -71,6 +71,10 @@ pub struct RolloutOptions {
     /// if unset); larger values make fewer, bigger micelles
     #[arg(long)]
     pub min_pts: Option<usize>,
+    /// Micelle net: the paper's Algorithm 1 as printed (particles inserted one by
+    /// one) instead of the top-down form of the inference gridding
+    #[arg(long)]
+    pub insertion_order: bool,
     /// Arithmetic of the conv layers: f32 (the same numbers as Open3D) or bf16
     /// (inputs rounded to bfloat16, f32 sums; on AMX tiles where the CPU has them)
     #[arg(long, default_value = "f32")]
@@ -100,6 +104,9 @@ impl RolloutOptions {
         if let Some(m) = self.min_pts {
             net.scale_gridding.min_pts = m;
             net.gridding.min_pts = m;
+        }
+        if self.insertion_order {
+            net.scale_gridding.form = micelle_core::gridding::ScaleGriddingForm::InsertionOrder;
         }
         net.precision = self.precision;
         let mut s = MicelleSolver::new(net, self.rk2);
@@ -229,7 +236,7 @@ pub fn run(a: Args) -> Result<()> {
                 "network_calls": s.calls, "mean_micelles": s.mean_micelles(),
                 "mean_particles_per_micelle": s.mean_size(), "depth_histogram": s.depth_histogram,
             })),
-            "rk2": a.micelle.rk2, "exact_gridding": a.micelle.exact_gridding, "project": a.micelle.project, "epsilon": a.micelle.epsilon, "max_depth": a.micelle.max_depth, "max_pts": a.micelle.max_pts, "min_pts": a.micelle.min_pts, "precision": a.micelle.precision.name(),
+            "rk2": a.micelle.rk2, "exact_gridding": a.micelle.exact_gridding, "project": a.micelle.project, "epsilon": a.micelle.epsilon, "max_depth": a.micelle.max_depth, "max_pts": a.micelle.max_pts, "min_pts": a.micelle.min_pts, "insertion_order": a.micelle.insertion_order, "precision": a.micelle.precision.name(),
         }));
     } else {
         println!(
