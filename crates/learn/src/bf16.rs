@@ -126,16 +126,6 @@ impl PackedB {
             }
         }
     }
-
-    /// Rows of B (the K of the product).
-    pub fn k(&self) -> usize {
-        self.k
-    }
-
-    /// Columns of B.
-    pub fn n(&self) -> usize {
-        self.n
-    }
 }
 
 /// Rows and K of a rounded left-hand matrix as [`matmul_bf16_rounded`] takes it:
