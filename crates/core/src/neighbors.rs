@@ -462,21 +462,26 @@ pub fn nearest_distances(
 ) -> Vec<f32> {
     k_nearest(points, queries, 1, initial_radius)
         .iter()
-        .map(|nb| nb.first().map_or(f32::INFINITY, |x| x.1))
+        .map(|nb| nb.1)
         .collect()
 }
 
-/// The `k` nearest points of each query (indices and distances in m, nearest
-/// first); fewer when there are fewer than `k` points. Searches a grid at
+/// Sentinel of [`k_nearest`] for a slot with no point (fewer than `k` points).
+pub const NO_POINT: (u32, f32) = (u32::MAX, f32::INFINITY);
+
+/// The `k` nearest points of each query (index, distance in m), nearest first
+/// (ties by index): `k` slots per query, flat, query q at `q·k..(q+1)·k`, the
+/// slots past the number of points holding [`NO_POINT`]. Searches a grid at
 /// `initial_radius` and doubles it for the queries short of `k` candidates.
 pub fn k_nearest(
     points: &[[f32; 3]],
     queries: &[[f32; 3]],
     k: usize,
     initial_radius: f32,
-) -> Vec<Vec<(u32, f32)>> {
+) -> Vec<(u32, f32)> {
     let want = k.min(points.len());
-    let mut out: Vec<Vec<(u32, f32)>> = vec![Vec::new(); queries.len()];
+    // Squared distances while searching; roots at the end.
+    let mut out = vec![NO_POINT; queries.len() * k];
     if want == 0 {
         return out;
     }
@@ -484,9 +489,11 @@ pub fn k_nearest(
     let mut radius = initial_radius.max(1e-6);
     let mut list = NeighborList::default();
     let mut grid = PointGrid::default();
+    let mut qs: Vec<[f32; 3]> = Vec::new();
     while !pending.is_empty() {
         grid.build(points, radius);
-        let qs: Vec<[f32; 3]> = pending.iter().map(|&q| queries[q]).collect();
+        qs.clear();
+        qs.extend(pending.iter().map(|&q| queries[q]));
         grid.query_into(
             &qs,
             SearchParams::new(radius).ignore_query_point(false),
@@ -496,15 +503,13 @@ pub fn k_nearest(
         for (row, &q) in pending.iter().enumerate() {
             // Non-finite queries match nothing at any radius: give up on them.
             if list.count(row) >= want || !queries[q].iter().all(|c| c.is_finite()) {
-                let mut c: Vec<(u32, f32)> = list
-                    .neighbors(row)
-                    .iter()
-                    .zip(list.distances_sq(row))
-                    .map(|(&i, &d2)| (i, d2))
-                    .collect();
-                c.sort_unstable_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
-                c.truncate(want);
-                out[q] = c.into_iter().map(|(i, d2)| (i, d2.sqrt())).collect();
+                let best = &mut out[q * k..q * k + want];
+                for (&i, &d2) in list.neighbors(row).iter().zip(list.distances_sq(row)) {
+                    insert_nearest(best, (i, d2));
+                }
+                for slot in best.iter_mut().filter(|s| s.0 != NO_POINT.0) {
+                    slot.1 = slot.1.sqrt();
+                }
             } else {
                 still.push(q);
             }
@@ -515,24 +520,39 @@ pub fn k_nearest(
             // Points flung this far (an exploding rollout) overflow f32 squared
             // distances; the rest is found by brute force in f64.
             for &q in &pending {
-                let mut c: Vec<(u32, f64)> = points
-                    .iter()
-                    .enumerate()
-                    .map(|(i, p)| {
-                        let d: f64 = (0..3)
-                            .map(|a| (p[a] as f64 - queries[q][a] as f64).powi(2))
-                            .sum();
-                        (i as u32, d.sqrt())
-                    })
-                    .collect();
-                c.sort_unstable_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
-                c.truncate(want);
-                out[q] = c.into_iter().map(|(i, d)| (i, d as f32)).collect();
+                let mut best = vec![(u32::MAX, f64::INFINITY); want];
+                for (i, p) in points.iter().enumerate() {
+                    let d: f64 = (0..3)
+                        .map(|a| (p[a] as f64 - queries[q][a] as f64).powi(2))
+                        .sum();
+                    insert_nearest(&mut best, (i as u32, d.sqrt()));
+                }
+                for (slot, (i, d)) in out[q * k..].iter_mut().zip(best) {
+                    *slot = (i, d as f32);
+                }
             }
             break;
         }
     }
     out
+}
+
+/// Inserts `c` into `best` (sorted by distance, then index; unfilled slots hold
+/// an infinite distance) if it is nearer than the last entry.
+fn insert_nearest<D: PartialOrd + Copy>(best: &mut [(u32, D)], c: (u32, D)) {
+    let better = |a: (u32, D), b: (u32, D)| a.1 < b.1 || (a.1 == b.1 && a.0 < b.0);
+    let Some(last) = best.last() else {
+        return;
+    };
+    if !better(c, *last) {
+        return;
+    }
+    let mut at = best.len() - 1;
+    while at > 0 && better(c, best[at - 1]) {
+        best[at] = best[at - 1];
+        at -= 1;
+    }
+    best[at] = c;
 }
 
 #[cfg(test)]
@@ -552,8 +572,8 @@ mod tests {
         assert!(nearest[0] > 1e19);
         // Even where squared distances overflow f32.
         let far = k_nearest(&points[..100], &[[3e25, 0.0, 0.0]], 3, 0.05);
-        assert_eq!(far[0].len(), 3);
-        assert!((far[0][0].1 / 3e25 - 1.0).abs() < 1e-6);
+        assert!(far.iter().all(|x| x.0 < 100));
+        assert!((far[0].1 / 3e25 - 1.0).abs() < 1e-6);
     }
 
     #[test]
@@ -566,7 +586,7 @@ mod tests {
             .collect();
         let queries: Vec<[f32; 3]> = (0..50).map(|i| [i as f32 * 0.1 - 2.5, 0.2, 0.0]).collect();
         let got = k_nearest(&points, &queries, 3, 0.05);
-        for (q, g) in queries.iter().zip(&got) {
+        for (q, g) in queries.iter().zip(got.chunks_exact(3)) {
             let mut all: Vec<(u32, f32)> = points
                 .iter()
                 .enumerate()
@@ -575,8 +595,12 @@ mod tests {
             all.sort_unstable_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
             let want: Vec<u32> = all[..3].iter().map(|x| x.0).collect();
             assert_eq!(g.iter().map(|x| x.0).collect::<Vec<_>>(), want);
+            for (x, w) in g.iter().zip(&all) {
+                approx::assert_relative_eq!(x.1, w.1.sqrt(), max_relative = 1e-6);
+            }
         }
-        assert_eq!(k_nearest(&points[..2], &queries[..1], 3, 0.1)[0].len(), 2);
+        let two = k_nearest(&points[..2], &queries[..1], 3, 0.1);
+        assert!(two[0].0 < 2 && two[1].0 < 2 && two[2] == NO_POINT);
     }
 
     #[test]

@@ -17,7 +17,7 @@ use crate::cconv::geometry::{ConvConfig, ConvGeometry, Radius};
 use crate::cconv::op::conv_forward;
 use crate::net::{ConvLayer, DenseLayer, accumulate};
 use micelle_core::gridding::Micelles;
-use micelle_core::neighbors::{NeighborList, k_nearest};
+use micelle_core::neighbors::{NO_POINT, NeighborList, k_nearest};
 
 /// Gravity centres interpolated per particle (METHOD §3, **(choice)** k = 3).
 pub const K_NEAREST: usize = 3;
@@ -28,8 +28,10 @@ pub const K_NEAREST: usize = 3;
 pub struct MCConvGeometry {
     /// Convolution geometry, one output row per micelle.
     pub conv: ConvGeometry,
-    /// For each particle, its nearest gravity centres and weights (sum 1).
-    pub interp: Vec<Vec<(u32, f32)>>,
+    /// For each particle its `K_NEAREST` nearest gravity centres and weights
+    /// (sum 1), flat: particle i at `i·K..(i+1)·K`; with fewer centres than K the
+    /// spare slots are centre 0 at weight 0.
+    pub interp: Vec<(u32, f32)>,
 }
 
 impl MCConvGeometry {
@@ -56,20 +58,31 @@ impl MCConvGeometry {
             .map(|&h| (3f32.sqrt() * h).max(1e-6))
             .collect();
         let conv = ConvGeometry::from_neighbors(pos, centres, list, Radius::PerPoint(&radii), cfg);
-        let interp = k_nearest(centres, pos, K_NEAREST, 0.1)
-            .into_iter()
-            .map(|nb| {
-                let w: Vec<f32> = nb.iter().map(|(_, d)| 1.0 / (d + 1e-6)).collect();
-                let s: f32 = w.iter().sum();
-                nb.iter().zip(&w).map(|((h, _), wi)| (*h, wi / s)).collect()
-            })
-            .collect();
+        let mut interp = k_nearest(centres, pos, K_NEAREST, 0.1);
+        for nb in interp.chunks_exact_mut(K_NEAREST) {
+            let mut w = [0f32; K_NEAREST];
+            for (wi, &(h, d)) in w.iter_mut().zip(nb.iter()) {
+                *wi = if h == NO_POINT.0 {
+                    0.0
+                } else {
+                    1.0 / (d + 1e-6)
+                };
+            }
+            let s: f32 = w.iter().sum();
+            for (slot, wi) in nb.iter_mut().zip(w) {
+                *slot = if slot.0 == NO_POINT.0 {
+                    (0, 0.0)
+                } else {
+                    (slot.0, wi / s)
+                };
+            }
+        }
         MCConvGeometry { conv, interp }
     }
 
     /// Number of particles.
     pub fn n_particles(&self) -> usize {
-        self.interp.len()
+        self.interp.len() / K_NEAREST
     }
 }
 
@@ -103,7 +116,7 @@ pub fn micelle_features(
         precision,
     );
     let mut out = vec![0f32; g.n_particles() * cout];
-    for (i, nb) in g.interp.iter().enumerate() {
+    for (i, nb) in g.interp.chunks_exact(K_NEAREST).enumerate() {
         let o = &mut out[i * cout..(i + 1) * cout];
         for &(h, w) in nb {
             for (x, y) in o
@@ -163,7 +176,7 @@ pub fn micelle_features_backward(
 ) -> Vec<f32> {
     let cout = conv.cout;
     let mut dbig = vec![0f32; g.conv.n_out() * cout];
-    for (i, nb) in g.interp.iter().enumerate() {
+    for (i, nb) in g.interp.chunks_exact(K_NEAREST).enumerate() {
         let d = &dout[i * cout..(i + 1) * cout];
         for &(h, w) in nb {
             for (x, y) in dbig[h as usize * cout..(h as usize + 1) * cout]
@@ -232,8 +245,7 @@ mod tests {
         for q in 0..g.conv.n_out() {
             assert!(g.conv.neighbors.count(q) > 0);
         }
-        for nb in &g.interp {
-            assert_eq!(nb.len(), K_NEAREST);
+        for nb in g.interp.chunks_exact(K_NEAREST) {
             approx::assert_relative_eq!(
                 nb.iter().map(|x| x.1).sum::<f32>(),
                 1.0,
