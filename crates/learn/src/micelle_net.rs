@@ -97,8 +97,14 @@ pub struct MicelleStageSeconds {
     pub gridding: f64,
     /// Wall search, conv and interpolation geometry.
     pub geometry: f64,
-    /// Convolutions and dense layers.
+    /// Convolutions and dense layers (the two parts below and the rest: dense
+    /// branch of layer 0, scale head, corrected step).
     pub network: f64,
+    /// Of `network`: the particle-level walls → fluid conv.
+    pub obstacle_conv: f64,
+    /// Of `network`: the four M-CConv layers (conv at the centres,
+    /// interpolation, dense stream).
+    pub micelle_layers: f64,
 }
 
 /// What a step keeps for its backward pass.
@@ -127,6 +133,8 @@ pub struct MicelleForward {
     pub h3: Vec<f32>,
     /// Scale logits (n × classes).
     pub logits: Vec<f32>,
+    /// Seconds in the obstacle conv and in the M-CConv layers.
+    pub seconds: (f64, f64),
 }
 
 /// Output of one Micelle-net step.
@@ -272,6 +280,8 @@ impl MicelleNet {
                 gridding: (t1 - t0).as_secs_f64(),
                 geometry: (t2 - t1).as_secs_f64(),
                 network: (t3 - t2).as_secs_f64(),
+                obstacle_conv: fw.seconds.0,
+                micelle_layers: fw.seconds.1,
             },
             trace: MicelleTrace {
                 pos_pred: xs,
@@ -294,6 +304,7 @@ impl MicelleNet {
         f: &[f32],
     ) -> MicelleForward {
         let n = mg.n_particles();
+        let t0 = Instant::now();
         let mut c_obs = vec![0f32; n * 32];
         conv_forward(
             wall_geom,
@@ -305,21 +316,26 @@ impl MicelleNet {
             &mut c_obs,
             self.precision,
         );
+        let t1 = Instant::now();
         let c_fl = micelle_features(&self.conv0_fluid, mg, f, self.precision);
+        let t2 = Instant::now();
         let mut d_fl = vec![0f32; n * 32];
         self.dense0.forward(f, &mut d_fl);
         let h0 = concat_layer0(&c_obs, &c_fl, &d_fl);
+        let t3 = Instant::now();
         let h1 = self.layers[0].forward(mg, &relu(&h0), self.precision);
         let mut h2 = self.layers[1].forward(mg, &relu(&h1), self.precision);
         accumulate(&mut h2, &h1);
         let a2 = relu(&h2);
         let h3 = self.layers[2].forward(mg, &a2, self.precision);
+        let t4 = Instant::now();
         let mut logits = vec![0f32; n * self.scale_head.cout];
         self.scale_head.forward(&a2, &mut logits);
         MicelleForward {
             h: [h0, h1, h2],
             h3,
             logits,
+            seconds: ((t1 - t0).as_secs_f64(), (t2 - t1 + (t4 - t3)).as_secs_f64()),
         }
     }
 

@@ -225,6 +225,8 @@ fn bench_micelle(
                     st.gridding += o.seconds.gridding;
                     st.geometry += o.seconds.geometry;
                     st.network += o.seconds.network;
+                    st.obstacle_conv += o.seconds.obstacle_conv;
+                    st.micelle_layers += o.seconds.micelle_layers;
                     last = Some(o.micelles);
                 }
             }
@@ -234,7 +236,8 @@ fn bench_micelle(
             json!({
                 "solver": "micelle", "rk2": rk2, "precision": net.precision.name(), "particles": n, "fluid": kind, "weights": weights,
                 "ms_per_frame": ms,
-                "stages": {"gridding": per(st.gridding), "search_geometry": per(st.geometry), "network": per(st.network)},
+                "stages": {"gridding": per(st.gridding), "search_geometry": per(st.geometry), "network": per(st.network),
+                    "network_obstacle_conv": per(st.obstacle_conv), "network_micelle_layers": per(st.micelle_layers)},
                 "micelles": m.len(), "mean_particles_per_micelle": m.mean_size(), "depth_histogram": m.depth_histogram(),
             })
         })
@@ -441,7 +444,7 @@ pub fn run(a: Args) -> Result<()> {
                 "micelle net ({weights}; first frame by velocity entropy, then by predicted scales)"
             );
             println!(
-                "{:>8} {:>5} {:>6} {:>10} {:>10} {:>10} {:>10} {:>10} {:>12}",
+                "{:>8} {:>5} {:>6} {:>10} {:>10} {:>10} {:>10} {:>10} {:>10} {:>10} {:>12}",
                 "fluid",
                 "prec",
                 "rk2",
@@ -449,6 +452,8 @@ pub fn run(a: Args) -> Result<()> {
                 "gridding",
                 "geometry",
                 "network",
+                "(obstacle",
+                "M-CConvs)",
                 "micelles",
                 "per micelle"
             );
@@ -463,13 +468,15 @@ pub fn run(a: Args) -> Result<()> {
                     let s = &row["stages"];
                     let f = |v: &serde_json::Value| v.as_f64().unwrap_or(0.0);
                     println!(
-                        "{n:>8} {:>5} {:>6} {:>10.1} {:>10.1} {:>10.1} {:>10.1} {:>10} {:>12.1}",
+                        "{n:>8} {:>5} {:>6} {:>10.1} {:>10.1} {:>10.1} {:>10.1} {:>10.1} {:>10.1} {:>10} {:>12.1}",
                         precision.name(),
                         row["rk2"],
                         f(&row["ms_per_frame"]),
                         f(&s["gridding"]),
                         f(&s["search_geometry"]),
                         f(&s["network"]),
+                        f(&s["network_obstacle_conv"]),
+                        f(&s["network_micelle_layers"]),
                         row["micelles"],
                         f(&row["mean_particles_per_micelle"])
                     );
