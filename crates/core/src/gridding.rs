@@ -212,12 +212,7 @@ fn root_cell(pos: &[[f32; 3]]) -> ([f32; 3], f32) {
 /// Top-down octree construction with a split rule `split(members, depth)`.
 fn build(pos: &[[f32; 3]], split: impl Fn(&[u32], u8) -> bool) -> Micelles {
     let n = pos.len();
-    let mut m = Micelles {
-        splits: vec![0],
-        label: vec![0; n],
-        micelle_of: vec![0; n],
-        ..Micelles::default()
-    };
+    let mut m = Micelles::with_particles(n);
     if n == 0 {
         return m;
     }
@@ -262,6 +257,16 @@ fn split_into_octants(pos: &[[f32; 3]], members: &[u32], center: [f32; 3]) -> [V
 }
 
 impl Micelles {
+    /// No micelles yet, for `n` particles to be assigned.
+    fn with_particles(n: usize) -> Micelles {
+        Micelles {
+            splits: vec![0],
+            label: vec![0; n],
+            micelle_of: vec![0; n],
+            ..Micelles::default()
+        }
+    }
+
     /// Appends a leaf cell with its members as the next micelle.
     fn push_leaf(
         &mut self,
@@ -383,12 +388,7 @@ fn grid_by_insertion(pos: &[[f32; 3]], scales: &[u8], p: &ScaleGriddingParams) -
         nodes[k].children = Some(first);
     }
     let n = pos.len();
-    let mut m = Micelles {
-        splits: vec![0],
-        label: vec![0; n],
-        micelle_of: vec![0; n],
-        ..Micelles::default()
-    };
+    let mut m = Micelles::with_particles(n);
     if n == 0 {
         return m;
     }

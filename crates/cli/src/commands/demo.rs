@@ -64,9 +64,13 @@ pub fn run(a: Args) -> Result<()> {
     super::create_dir(&a.out)?;
     let formats = [OutFormat::Records, OutFormat::Frame(ExportFormat::Ply)];
     let rk2 = a.solver == SolverKind::Micelle && !a.no_rk2;
-    let precision = a
-        .precision
-        .unwrap_or_else(micelle_learn::bf16::Precision::fastest);
+    let opts = RolloutOptions {
+        rk2,
+        precision: a
+            .precision
+            .unwrap_or_else(micelle_learn::bf16::Precision::fastest),
+        ..RolloutOptions::default()
+    };
     let label = match a.solver {
         SolverKind::Dfsph => "dfsph",
         SolverKind::Cconv => "cconv",
@@ -91,11 +95,6 @@ pub fn run(a: Args) -> Result<()> {
                 frames: a.frames,
                 project: !a.no_project,
             };
-            let opts = RolloutOptions {
-                rk2,
-                precision,
-                ..RolloutOptions::default()
-            };
             match load_model(&model_path)? {
                 LoadedModel::Cconv(net) if a.solver == SolverKind::Cconv => {
                     run_learned(&start, &opts.cconv(net), &run, &a.out, &formats, &bar)?
@@ -113,8 +112,7 @@ pub fn run(a: Args) -> Result<()> {
     }
     let ms = 1e3 * summary["seconds_per_frame"].as_f64().unwrap_or(0.0);
     let cconv_ms = if a.solver != SolverKind::Dfsph && a.compare_frames > 0 {
-        let mut net = super::eval::load_cconv(&default_model(SolverKind::Cconv))?;
-        net.precision = precision;
+        let net = opts.cconv(super::eval::load_cconv(&default_model(SolverKind::Cconv))?);
         let run = LearnedRun {
             label: "cconv".into(),
             frames: a.compare_frames,
@@ -148,7 +146,7 @@ pub fn run(a: Args) -> Result<()> {
         print_json(&json!({
             "scene_id": start.scene_id, "solver": label, "model": (a.solver != SolverKind::Dfsph).then_some(&model_path),
             "fluid_particles": start.pos.len(), "wall_particles": start.boundary.pos.len(), "frames": a.frames,
-            "precision": precision.name(), "ms_per_frame": ms, "cconv_ms_per_frame": cconv_ms, "speedup_vs_cconv": cconv_ms.map(|c| c / ms),
+            "precision": opts.precision.name(), "ms_per_frame": ms, "cconv_ms_per_frame": cconv_ms, "speedup_vs_cconv": cconv_ms.map(|c| c / ms),
             "project": a.solver != SolverKind::Dfsph && !a.no_project, "outside_box_last_frame": left, "outside_box_max": most,
             "gif": gif, "pngs": pngs.len(), "records": summary["files"],
         }));
@@ -169,7 +167,7 @@ pub fn run(a: Args) -> Result<()> {
             "  {} fluid particles, {label} ({}, {} convs): {} frames ({:.1} s simulated) at {ms:.1} ms per frame{}",
             start.pos.len(),
             model_path.display(),
-            precision.name(),
+            opts.precision.name(),
             a.frames,
             a.frames as f64 / 50.0,
             if a.no_project {
@@ -182,7 +180,7 @@ pub fn run(a: Args) -> Result<()> {
     if let Some(c) = cconv_ms {
         println!(
             "  cconv (models/cconv-dlf.safetensors, {} convs) on the same scene: {c:.1} ms per frame ({} frames timed) -> {label} is {:.1}x faster",
-            precision.name(),
+            opts.precision.name(),
             a.compare_frames,
             c / ms
         );

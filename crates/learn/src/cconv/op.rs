@@ -63,51 +63,20 @@ fn gather_columns_body<T: Column>(
     cols: &mut [T],
     stride: usize,
 ) {
+    // Each arm passes its channel count as a constant into the inlined loop, so
+    // the compiler unrolls the channel loop into vectors for these widths.
     match cin {
-        3 => gather_fixed::<3, T>(geom, feats, q0, q1, cols, stride),
-        4 => gather_fixed::<4, T>(geom, feats, q0, q1, cols, stride),
-        32 => gather_fixed::<32, T>(geom, feats, q0, q1, cols, stride),
-        64 => gather_fixed::<64, T>(geom, feats, q0, q1, cols, stride),
-        96 => gather_fixed::<96, T>(geom, feats, q0, q1, cols, stride),
-        _ => gather_any(geom, feats, cin, q0, q1, cols, stride),
+        3 => gather_rows(geom, feats, 3, q0, q1, cols, stride),
+        4 => gather_rows(geom, feats, 4, q0, q1, cols, stride),
+        32 => gather_rows(geom, feats, 32, q0, q1, cols, stride),
+        64 => gather_rows(geom, feats, 64, q0, q1, cols, stride),
+        96 => gather_rows(geom, feats, 96, q0, q1, cols, stride),
+        _ => gather_rows(geom, feats, cin, q0, q1, cols, stride),
     }
 }
 
 #[inline(always)]
-fn gather_fixed<const W: usize, T: Column>(
-    geom: &ConvGeometry,
-    feats: &[f32],
-    q0: usize,
-    q1: usize,
-    cols: &mut [T],
-    stride: usize,
-) {
-    let width = geom.cells * W;
-    let (input, coef) = (&geom.entry_input, &geom.entry_coef);
-    for q in q0..q1 {
-        let row = &mut cols[(q - q0) * stride..(q - q0 + 1) * stride];
-        let (row, pad) = row.split_at_mut(width);
-        pad.fill(T::ZERO);
-        for (cell, dst) in row.chunks_exact_mut(W).enumerate() {
-            let mut acc = [0f32; W];
-            for e in geom.cell_entries(q, cell) {
-                let c = coef[e];
-                let f: &[f32; W] = feats[input[e] as usize * W..][..W]
-                    .try_into()
-                    .expect("W channels");
-                for l in 0..W {
-                    acc[l] = c.mul_add(f[l], acc[l]);
-                }
-            }
-            for (d, a) in dst.iter_mut().zip(acc) {
-                *d = T::from_sum(a);
-            }
-        }
-    }
-}
-
-#[inline(always)]
-fn gather_any<T: Column>(
+fn gather_rows<T: Column>(
     geom: &ConvGeometry,
     feats: &[f32],
     cin: usize,
@@ -118,7 +87,8 @@ fn gather_any<T: Column>(
 ) {
     let width = geom.cells * cin;
     let (input, coef) = (&geom.entry_input, &geom.entry_coef);
-    let mut acc = vec![0f32; cin];
+    let mut buf = Accumulator::new();
+    let acc = buf.slice(cin);
     for q in q0..q1 {
         let row = &mut cols[(q - q0) * stride..(q - q0 + 1) * stride];
         let (row, pad) = row.split_at_mut(width);
@@ -132,7 +102,7 @@ fn gather_any<T: Column>(
                     *a = c.mul_add(*x, *a);
                 }
             }
-            for (d, a) in dst.iter_mut().zip(&acc) {
+            for (d, a) in dst.iter_mut().zip(acc.iter()) {
                 *d = T::from_sum(*a);
             }
         }
@@ -294,52 +264,63 @@ dispatch!(gather_transformed(geom: &ConvGeometry, p: &[f32], cout: usize, q0: us
 /// then added, so consecutive cells are independent chains of additions.
 #[inline(always)]
 fn gather_transformed_body(geom: &ConvGeometry, p: &[f32], cout: usize, q0: usize, y: &mut [f32]) {
+    // The 64 → 3 layer's width as a constant, unrolled (see gather_columns_body).
     match cout {
-        3 => gather_transformed_fixed::<3>(geom, p, q0, y),
-        _ => {
-            let wide = geom.cells * cout;
-            for (k, yq) in y.chunks_exact_mut(cout).enumerate() {
-                for cell in 0..geom.cells {
-                    for e in geom.cell_entries(q0 + k, cell) {
-                        let c = geom.entry_coef[e];
-                        let src = &p[geom.entry_input[e] as usize * wide + cell * cout..][..cout];
-                        for (d, x) in yq.iter_mut().zip(src) {
-                            *d = c.mul_add(*x, *d);
-                        }
-                    }
-                }
-            }
-        }
+        3 => gather_transformed_rows(geom, p, 3, q0, y),
+        _ => gather_transformed_rows(geom, p, cout, q0, y),
     }
 }
 
 #[inline(always)]
-fn gather_transformed_fixed<const W: usize>(
-    geom: &ConvGeometry,
-    p: &[f32],
-    q0: usize,
-    y: &mut [f32],
-) {
-    let wide = geom.cells * W;
-    for (k, yq) in y.chunks_exact_mut(W).enumerate() {
-        let mut total = [0f32; W];
+fn gather_transformed_rows(geom: &ConvGeometry, p: &[f32], cout: usize, q0: usize, y: &mut [f32]) {
+    let wide = geom.cells * cout;
+    let mut buf = Accumulator::new();
+    let (total, acc) = buf.slice(2 * cout).split_at_mut(cout);
+    for (k, yq) in y.chunks_exact_mut(cout).enumerate() {
+        total.fill(0.0);
         for cell in 0..geom.cells {
-            let mut acc = [0f32; W];
+            acc.fill(0.0);
             for e in geom.cell_entries(q0 + k, cell) {
                 let c = geom.entry_coef[e];
-                let src: &[f32; W] = p[geom.entry_input[e] as usize * wide + cell * W..][..W]
-                    .try_into()
-                    .expect("W channels");
-                for l in 0..W {
-                    acc[l] = c.mul_add(src[l], acc[l]);
+                let src = &p[geom.entry_input[e] as usize * wide + cell * cout..][..cout];
+                for (a, x) in acc.iter_mut().zip(src) {
+                    *a = c.mul_add(*x, *a);
                 }
             }
-            for l in 0..W {
-                total[l] += acc[l];
+            for (t, a) in total.iter_mut().zip(acc.iter()) {
+                *t += a;
             }
         }
-        for l in 0..W {
-            yq[l] += total[l];
+        for (d, t) in yq.iter_mut().zip(total.iter()) {
+            *d += t;
+        }
+    }
+}
+
+/// f32 accumulators for one row of sums: on the stack for the channel counts of
+/// the networks, on the heap beyond. (A plain buffer, not a closure: a closure
+/// body would not inherit the instruction set of the dispatched kernel.)
+struct Accumulator {
+    stack: [f32; 128],
+    heap: Vec<f32>,
+}
+
+impl Accumulator {
+    #[inline(always)]
+    fn new() -> Accumulator {
+        Accumulator {
+            stack: [0.0; 128],
+            heap: Vec::new(),
+        }
+    }
+
+    #[inline(always)]
+    fn slice(&mut self, len: usize) -> &mut [f32] {
+        if len <= self.stack.len() {
+            &mut self.stack[..len]
+        } else {
+            self.heap.resize(len, 0.0);
+            &mut self.heap
         }
     }
 }
