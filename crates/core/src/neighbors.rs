@@ -452,15 +452,10 @@ impl NeighborSearch {
 }
 
 /// Distance (m) from each query to its nearest point — the "ground truth to
-/// closest prediction" distance of CCONV_SPEC §5.2. Searches a grid at
-/// `initial_radius` and doubles the radius for the queries that found nothing;
-/// infinite for every query when `points` is empty.
-pub fn nearest_distances(
-    points: &[[f32; 3]],
-    queries: &[[f32; 3]],
-    initial_radius: f32,
-) -> Vec<f32> {
-    k_nearest(points, queries, 1, initial_radius)
+/// closest prediction" distance of CCONV_SPEC §5.2 (see [`k_nearest`] for
+/// `cell_size`); infinite for every query when `points` is empty.
+pub fn nearest_distances(points: &[[f32; 3]], queries: &[[f32; 3]], cell_size: f32) -> Vec<f32> {
+    k_nearest(points, queries, 1, cell_size)
         .iter()
         .map(|nb| nb.1)
         .collect()
@@ -471,70 +466,101 @@ pub const NO_POINT: (u32, f32) = (u32::MAX, f32::INFINITY);
 
 /// The `k` nearest points of each query (index, distance in m), nearest first
 /// (ties by index): `k` slots per query, flat, query q at `q·k..(q+1)·k`, the
-/// slots past the number of points holding [`NO_POINT`]. Searches a grid at
-/// `initial_radius` and doubles it for the queries short of `k` candidates.
+/// slots past the number of points holding [`NO_POINT`]; a non-finite query gets
+/// no points. One grid of `cell_size` (about the distance to the k-th nearest
+/// point) is searched ring by ring around each query until no unvisited cell can
+/// hold a nearer point.
 pub fn k_nearest(
     points: &[[f32; 3]],
     queries: &[[f32; 3]],
     k: usize,
-    initial_radius: f32,
+    cell_size: f32,
 ) -> Vec<(u32, f32)> {
     let want = k.min(points.len());
-    // Squared distances while searching; roots at the end.
     let mut out = vec![NO_POINT; queries.len() * k];
     if want == 0 {
         return out;
     }
-    let mut pending: Vec<usize> = (0..queries.len()).collect();
-    let mut radius = initial_radius.max(1e-6);
-    let mut list = NeighborList::default();
-    let mut grid = PointGrid::default();
-    let mut qs: Vec<[f32; 3]> = Vec::new();
-    while !pending.is_empty() {
-        grid.build(points, radius);
-        qs.clear();
-        qs.extend(pending.iter().map(|&q| queries[q]));
-        grid.query_into(
-            &qs,
-            SearchParams::new(radius).ignore_query_point(false),
-            &mut list,
-        );
-        let mut still = Vec::new();
-        for (row, &q) in pending.iter().enumerate() {
-            // Non-finite queries match nothing at any radius: give up on them.
-            if list.count(row) >= want || !queries[q].iter().all(|c| c.is_finite()) {
-                let best = &mut out[q * k..q * k + want];
-                for (&i, &d2) in list.neighbors(row).iter().zip(list.distances_sq(row)) {
-                    insert_nearest(best, (i, d2));
-                }
-                for slot in best.iter_mut().filter(|s| s.0 != NO_POINT.0) {
-                    slot.1 = slot.1.sqrt();
-                }
-            } else {
-                still.push(q);
+    let grid = PointGrid::new(points, cell_size.max(1e-6));
+    out.par_chunks_mut(k)
+        .zip(queries.par_iter())
+        .with_min_len(64)
+        .for_each(|(slots, q)| {
+            if !q.iter().all(|c| c.is_finite()) {
+                return;
             }
-        }
-        pending = still;
-        radius *= 2.0;
-        if !radius.is_finite() || radius >= 1e12 {
-            // Points flung this far (an exploding rollout) overflow f32 squared
-            // distances; the rest is found by brute force in f64.
-            for &q in &pending {
-                let mut best = vec![(u32::MAX, f64::INFINITY); want];
+            let best = &mut slots[..want];
+            grid.nearest_into(q, best);
+            if best.iter().any(|s| !s.1.is_finite()) {
+                // Squared distances overflowed f32 (points flung ~1e19 m by an
+                // exploding rollout): brute force in f64.
+                let mut far = vec![(u32::MAX, f64::INFINITY); want];
                 for (i, p) in points.iter().enumerate() {
-                    let d: f64 = (0..3)
-                        .map(|a| (p[a] as f64 - queries[q][a] as f64).powi(2))
-                        .sum();
-                    insert_nearest(&mut best, (i as u32, d.sqrt()));
+                    let d: f64 = (0..3).map(|a| (p[a] as f64 - q[a] as f64).powi(2)).sum();
+                    insert_nearest(&mut far, (i as u32, d.sqrt()));
                 }
-                for (slot, (i, d)) in out[q * k..].iter_mut().zip(best) {
+                for (slot, (i, d)) in best.iter_mut().zip(far) {
                     *slot = (i, d as f32);
                 }
+                return;
             }
-            break;
+            for slot in best.iter_mut() {
+                slot.1 = slot.1.sqrt();
+            }
+        });
+    out
+}
+
+impl PointGrid {
+    /// The nearest grid points of `q` by f32 squared distance (ties by index)
+    /// into `best`, which holds [`NO_POINT`]s on entry. Cells are visited in
+    /// rings of growing Chebyshev distance r from q's cell (q clamped into the
+    /// grid); every cell outside ring r is at least r cells away along some
+    /// axis, so (projecting q into the grid, which only brings it nearer) at
+    /// least r · cell from q, and the search stops once the k-th candidate is
+    /// nearer than that with a margin for the f32 rounding of squared distances.
+    fn nearest_into(&self, q: &[f32; 3], best: &mut [(u32, f32)]) {
+        let dims = self.dims.map(|d| d as isize);
+        let c: [isize; 3] = [0, 1, 2].map(|a| self.axis_cell(q[a], a).clamp(0, dims[a] - 1));
+        let reach = (0..3)
+            .map(|a| c[a].max(dims[a] - 1 - c[a]))
+            .max()
+            .unwrap_or(0);
+        let cell = 1.0 / self.inv_cell;
+        let visit = |best: &mut [(u32, f32)], row: usize, x0: isize, x1: isize| {
+            let start = self.cell_start[row + x0 as usize] as usize;
+            let end = self.cell_start[row + x1 as usize + 1] as usize;
+            for s in start..end {
+                insert_nearest(
+                    best,
+                    (self.sorted_index[s], dist_sq(q, &self.sorted_pos[s])),
+                );
+            }
+        };
+        for r in 0..=reach {
+            for z in (c[2] - r).max(0)..=(c[2] + r).min(dims[2] - 1) {
+                for y in (c[1] - r).max(0)..=(c[1] + r).min(dims[1] - 1) {
+                    let row = (dims[0] * (y + dims[1] * z)) as usize;
+                    let (x0, x1) = ((c[0] - r).max(0), (c[0] + r).min(dims[0] - 1));
+                    if (z - c[2]).abs() == r || (y - c[1]).abs() == r {
+                        visit(best, row, x0, x1);
+                    } else {
+                        if c[0] - r >= 0 {
+                            visit(best, row, x0, x0);
+                        }
+                        if c[0] + r < dims[0] {
+                            visit(best, row, x1, x1);
+                        }
+                    }
+                }
+            }
+            let last = best[best.len() - 1];
+            let bound = r as f64 * cell;
+            if last.0 != NO_POINT.0 && (last.1 as f64) < bound * bound * (1.0 - 1e-4) {
+                return;
+            }
         }
     }
-    out
 }
 
 /// Inserts `c` into `best` (sorted by distance, then index; unfilled slots hold
@@ -761,6 +787,28 @@ mod tests {
             let fast = search(&points, &queries, params);
             let naive = search_naive(&points, &queries, params);
             prop_assert_eq!(canonical(&fast), canonical(&naive));
+        }
+
+        #[test]
+        fn k_nearest_equals_brute_force(
+            points in cloud(300),
+            queries in cloud(200),
+            k in 1usize..6,
+            cell in prop::sample::select(vec![0.01f32, 0.1, 0.7, 5.0]),
+        ) {
+            let got = k_nearest(&points, &queries, k, cell);
+            for (q, g) in queries.iter().zip(got.chunks_exact(k)) {
+                let mut all: Vec<(u32, f32)> = points
+                    .iter()
+                    .enumerate()
+                    .map(|(i, p)| (i as u32, dist_sq(q, p)))
+                    .collect();
+                all.sort_unstable_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
+                let want: Vec<(u32, f32)> = (0..k)
+                    .map(|j| all.get(j).map_or(NO_POINT, |&(i, d2)| (i, d2.sqrt())))
+                    .collect();
+                prop_assert_eq!(g, &want[..]);
+            }
         }
 
         #[test]
