@@ -23,8 +23,90 @@ use rayon::prelude::*;
 /// the columns buffer (T × cells·Cin) stays in cache.
 pub const TILE: usize = 32;
 
-dispatch!(gather_columns(geom: &ConvGeometry, feats: &[f32], cin: usize, q0: usize, q1: usize, cols: &mut [f32], stride: usize) => gather_columns_body::<f32>);
-dispatch!(gather_columns_bf16(geom: &ConvGeometry, feats: &[f32], cin: usize, q0: usize, q1: usize, cols: &mut [u16], stride: usize) => gather_columns_body::<u16>);
+dispatch!(gather_columns(geom: &ConvGeometry, feats: &[f32], cin: usize, q0: usize, q1: usize, cols: &mut [f32], stride: usize) => gather_columns_body::<f32, Portable>);
+dispatch!(gather_columns_bf16_portable(geom: &ConvGeometry, feats: &[f32], cin: usize, q0: usize, q1: usize, cols: &mut [u16], stride: usize) => gather_columns_body::<u16, Portable>);
+
+/// [`gather_columns`] into bf16 columns, rounding each row with the CPU's
+/// VCVTNEPS2BF16 where it has AVX512-BF16 (one instruction per 16 sums instead
+/// of the bit arithmetic of [`to_bf16`]; the same round-to-nearest-even, except
+/// that the instruction flushes subnormals, below 1.2e-38, to zero).
+fn gather_columns_bf16(
+    geom: &ConvGeometry,
+    feats: &[f32],
+    cin: usize,
+    q0: usize,
+    q1: usize,
+    cols: &mut [u16],
+    stride: usize,
+) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::is_x86_feature_detected as has;
+        if has!("avx512f") && has!("avx512vl") && has!("avx512bw") && has!("avx512bf16") {
+            #[target_feature(enable = "avx512f,avx512vl,avx512bw,avx512bf16")]
+            unsafe fn native(
+                geom: &ConvGeometry,
+                feats: &[f32],
+                cin: usize,
+                q0: usize,
+                q1: usize,
+                cols: &mut [u16],
+                stride: usize,
+            ) {
+                gather_columns_body::<u16, NativeBf16>(geom, feats, cin, q0, q1, cols, stride)
+            }
+            // SAFETY: the CPU reports every feature `native` is compiled for.
+            return unsafe { native(geom, feats, cin, q0, q1, cols, stride) };
+        }
+    }
+    gather_columns_bf16_portable(geom, feats, cin, q0, q1, cols, stride)
+}
+
+/// How a row of f32 sums is stored into a columns buffer of `T`.
+trait StoreRow<T> {
+    fn store(dst: &mut [T], acc: &[f32]);
+}
+
+/// Element by element through [`Column::from_sum`] (vectorised by the compiler).
+struct Portable;
+
+impl<T: Column> StoreRow<T> for Portable {
+    #[inline(always)]
+    fn store(dst: &mut [T], acc: &[f32]) {
+        for (d, a) in dst.iter_mut().zip(acc) {
+            *d = T::from_sum(*a);
+        }
+    }
+}
+
+/// Sixteen sums at a time through VCVTNEPS2BF16; only instantiated inside
+/// `gather_columns_bf16`'s `native`, which is compiled with AVX512-BF16.
+#[cfg(target_arch = "x86_64")]
+struct NativeBf16;
+
+#[cfg(target_arch = "x86_64")]
+impl StoreRow<u16> for NativeBf16 {
+    #[inline(always)]
+    fn store(dst: &mut [u16], acc: &[f32]) {
+        use std::arch::x86_64::*;
+        let len = dst.len().min(acc.len());
+        for k in (0..len).step_by(16) {
+            let mask = if len - k >= 16 {
+                0xFFFF
+            } else {
+                (1u16 << (len - k)) - 1
+            };
+            // SAFETY: inlined only into `native` (AVX-512F/VL/BW and BF16, checked
+            // at run time before it is called); the masked load and store touch
+            // only the `len - k` lanes that lie inside `acc` and `dst`.
+            unsafe {
+                let v = _mm512_maskz_loadu_ps(mask, acc.as_ptr().add(k));
+                let h: __m256i = std::mem::transmute(_mm512_cvtneps_pbh(v));
+                _mm256_mask_storeu_epi16(dst.as_mut_ptr().add(k) as *mut i16, mask, h);
+            }
+        }
+    }
+}
 dispatch!(scatter_rows(geom: &ConvGeometry, h: &[f32], cin: usize, q0: usize, q1: usize, df: &mut [f32]) => scatter_rows_body);
 
 /// What a columns buffer holds: f32, or the bf16 bits the AMX product reads.
@@ -54,7 +136,7 @@ impl Column for u16 {
 /// is set to zero). Each (point, cell) is summed in registers and stored once;
 /// the common channel counts get loops of fixed length, unrolled into vectors.
 #[inline(always)]
-fn gather_columns_body<T: Column>(
+fn gather_columns_body<T: Column, S: StoreRow<T>>(
     geom: &ConvGeometry,
     feats: &[f32],
     cin: usize,
@@ -66,17 +148,17 @@ fn gather_columns_body<T: Column>(
     // Each arm passes its channel count as a constant into the inlined loop, so
     // the compiler unrolls the channel loop into vectors for these widths.
     match cin {
-        3 => gather_rows(geom, feats, 3, q0, q1, cols, stride),
-        4 => gather_rows(geom, feats, 4, q0, q1, cols, stride),
-        32 => gather_rows(geom, feats, 32, q0, q1, cols, stride),
-        64 => gather_rows(geom, feats, 64, q0, q1, cols, stride),
-        96 => gather_rows(geom, feats, 96, q0, q1, cols, stride),
-        _ => gather_rows(geom, feats, cin, q0, q1, cols, stride),
+        3 => gather_rows::<T, S>(geom, feats, 3, q0, q1, cols, stride),
+        4 => gather_rows::<T, S>(geom, feats, 4, q0, q1, cols, stride),
+        32 => gather_rows::<T, S>(geom, feats, 32, q0, q1, cols, stride),
+        64 => gather_rows::<T, S>(geom, feats, 64, q0, q1, cols, stride),
+        96 => gather_rows::<T, S>(geom, feats, 96, q0, q1, cols, stride),
+        _ => gather_rows::<T, S>(geom, feats, cin, q0, q1, cols, stride),
     }
 }
 
 #[inline(always)]
-fn gather_rows<T: Column>(
+fn gather_rows<T: Column, S: StoreRow<T>>(
     geom: &ConvGeometry,
     feats: &[f32],
     cin: usize,
@@ -102,9 +184,7 @@ fn gather_rows<T: Column>(
                     *a = c.mul_add(*x, *a);
                 }
             }
-            for (d, a) in dst.iter_mut().zip(acc.iter()) {
-                *d = T::from_sum(*a);
-            }
+            S::store(dst, acc);
         }
     }
 }
@@ -523,6 +603,24 @@ pub(crate) mod tests {
                 worst = worst.max((a - w).abs());
             }
             assert!(worst > 0.0, "the bf16 path must round");
+        }
+    }
+
+    #[test]
+    fn native_bf16_rounding_equals_the_portable_one() {
+        let inp = scene(300, 3);
+        let g = ConvGeometry::build(&inp, &inp, Radius::Fixed(0.1125), &ConvConfig::default());
+        for cin in [3, 4, 64, 96, 5] {
+            let mut feats = data(inp.len() * cin, 9);
+            feats[1] = 3.0e30;
+            let width = 64 * cin;
+            let (mut native, mut portable) = (vec![7u16; TILE * width], vec![9u16; TILE * width]);
+            for q0 in (0..g.n_out()).step_by(TILE) {
+                let q1 = (q0 + TILE).min(g.n_out());
+                gather_columns_bf16(&g, &feats, cin, q0, q1, &mut native, width);
+                gather_columns_bf16_portable(&g, &feats, cin, q0, q1, &mut portable, width);
+                assert_eq!(native, portable, "cin {cin}, rows {q0}..{q1}");
+            }
         }
     }
 
