@@ -481,32 +481,24 @@ fn check_reference_eval_and_cconv_rollout() {
     )
     .unwrap();
     let model = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/cconv-dlf.safetensors");
-    let e: serde_json::Value = serde_json::from_str(&ok(&micelle(&[
-        "eval",
-        "--model",
-        model.to_str().unwrap(),
-        "--data",
-        data.to_str().unwrap(),
-        "--json",
-    ])))
-    .unwrap();
-    assert_eq!(e["scenes"], 1);
-    // The body is in free fall in these frames: the model's n+1 error is small.
-    let n1 = e["err_n1_mm"].as_f64().unwrap();
-    assert!(n1 > 0.0 && n1 < 5.0, "{e}");
-    // bf16 conv inputs move the n+1 error by far less than 1 %.
-    let eval_bf16 = |precision: &str| {
-        micelle(&[
+    let eval = |extra: &[&str]| {
+        let args = [
             "eval",
             "--model",
             model.to_str().unwrap(),
             "--data",
             data.to_str().unwrap(),
-            "--precision",
-            precision,
             "--json",
-        ])
+        ];
+        micelle(&[&args[..], extra].concat())
     };
+    let e: serde_json::Value = serde_json::from_str(&ok(&eval(&[]))).unwrap();
+    assert_eq!(e["scenes"], 1);
+    // The body is in free fall in these frames: the model's n+1 error is small.
+    let n1 = e["err_n1_mm"].as_f64().unwrap();
+    assert!(n1 > 0.0 && n1 < 5.0, "{e}");
+    // bf16 conv inputs move the n+1 error by far less than 1 %.
+    let eval_bf16 = |precision: &str| eval(&["--precision", precision]);
     let b: serde_json::Value = serde_json::from_str(&ok(&eval_bf16("bf16"))).unwrap();
     assert_eq!(b["precision"], "bf16");
     let n1_bf16 = b["err_n1_mm"].as_f64().unwrap();

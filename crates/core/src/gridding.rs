@@ -407,16 +407,18 @@ fn grid_by_insertion(pos: &[[f32; 3]], scales: &[u8], p: &ScaleGriddingParams) -
             k = first + octant(x, nodes[k].center);
         }
         let (size, depth) = (nodes[k].members.len(), nodes[k].depth);
-        if size < p.min_pts || depth >= p.max_depth {
-            nodes[k].members.push(i);
-        } else if size > p.max_pts {
-            subdivide(&mut nodes, pos, k);
-            let child = nodes[k].children.expect("just split") + octant(x, nodes[k].center);
-            nodes[child].members.push(i);
-        } else {
-            nodes[k].members.push(i);
-            if scales_want_split(scales, &nodes[k].members, depth, p.epsilon) {
+        match count_rule(size, depth, p.min_pts, p.max_pts, p.max_depth) {
+            Some(false) => nodes[k].members.push(i),
+            Some(true) => {
                 subdivide(&mut nodes, pos, k);
+                let child = nodes[k].children.expect("just split") + octant(x, nodes[k].center);
+                nodes[child].members.push(i);
+            }
+            None => {
+                nodes[k].members.push(i);
+                if scales_want_split(scales, &nodes[k].members, depth, p.epsilon) {
+                    subdivide(&mut nodes, pos, k);
+                }
             }
         }
     }

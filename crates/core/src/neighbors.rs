@@ -602,6 +602,20 @@ mod tests {
         assert!((far[0].1 / 3e25 - 1.0).abs() < 1e-6);
     }
 
+    /// The k nearest of `points` to `q` by sorting every f32 squared distance
+    /// (ties by index), distances rooted, padded with [`NO_POINT`].
+    fn brute_k_nearest(points: &[[f32; 3]], q: &[f32; 3], k: usize) -> Vec<(u32, f32)> {
+        let mut all: Vec<(u32, f32)> = points
+            .iter()
+            .enumerate()
+            .map(|(i, p)| (i as u32, dist_sq(q, p)))
+            .collect();
+        all.sort_unstable_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
+        (0..k)
+            .map(|j| all.get(j).map_or(NO_POINT, |&(i, d2)| (i, d2.sqrt())))
+            .collect()
+    }
+
     #[test]
     fn k_nearest_matches_sorting_all_distances() {
         let points: Vec<[f32; 3]> = (0..200)
@@ -613,16 +627,13 @@ mod tests {
         let queries: Vec<[f32; 3]> = (0..50).map(|i| [i as f32 * 0.1 - 2.5, 0.2, 0.0]).collect();
         let got = k_nearest(&points, &queries, 3, 0.05);
         for (q, g) in queries.iter().zip(got.chunks_exact(3)) {
-            let mut all: Vec<(u32, f32)> = points
-                .iter()
-                .enumerate()
-                .map(|(i, p)| (i as u32, dist_sq(q, p)))
-                .collect();
-            all.sort_unstable_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
-            let want: Vec<u32> = all[..3].iter().map(|x| x.0).collect();
-            assert_eq!(g.iter().map(|x| x.0).collect::<Vec<_>>(), want);
-            for (x, w) in g.iter().zip(&all) {
-                approx::assert_relative_eq!(x.1, w.1.sqrt(), max_relative = 1e-6);
+            let want = brute_k_nearest(&points, q, 3);
+            assert_eq!(
+                g.iter().map(|x| x.0).collect::<Vec<_>>(),
+                want.iter().map(|x| x.0).collect::<Vec<_>>()
+            );
+            for (x, w) in g.iter().zip(&want) {
+                approx::assert_relative_eq!(x.1, w.1, max_relative = 1e-6);
             }
         }
         let two = k_nearest(&points[..2], &queries[..1], 3, 0.1);
@@ -798,16 +809,7 @@ mod tests {
         ) {
             let got = k_nearest(&points, &queries, k, cell);
             for (q, g) in queries.iter().zip(got.chunks_exact(k)) {
-                let mut all: Vec<(u32, f32)> = points
-                    .iter()
-                    .enumerate()
-                    .map(|(i, p)| (i as u32, dist_sq(q, p)))
-                    .collect();
-                all.sort_unstable_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
-                let want: Vec<(u32, f32)> = (0..k)
-                    .map(|j| all.get(j).map_or(NO_POINT, |&(i, d2)| (i, d2.sqrt())))
-                    .collect();
-                prop_assert_eq!(g, &want[..]);
+                prop_assert_eq!(g, &brute_k_nearest(&points, q, k)[..]);
             }
         }
 

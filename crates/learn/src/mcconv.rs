@@ -60,20 +60,19 @@ impl MCConvGeometry {
         let conv = ConvGeometry::from_neighbors(pos, centres, list, Radius::PerPoint(&radii), cfg);
         let mut interp = k_nearest(centres, pos, K_NEAREST, 0.1);
         for nb in interp.chunks_exact_mut(K_NEAREST) {
-            let mut w = [0f32; K_NEAREST];
-            for (wi, &(h, d)) in w.iter_mut().zip(nb.iter()) {
-                *wi = if h == NO_POINT.0 {
+            let w = |&(h, d): &(u32, f32)| {
+                if h == NO_POINT.0 {
                     0.0
                 } else {
                     1.0 / (d + 1e-6)
-                };
-            }
-            let s: f32 = w.iter().sum();
-            for (slot, wi) in nb.iter_mut().zip(w) {
+                }
+            };
+            let s: f32 = nb.iter().map(w).sum();
+            for slot in nb.iter_mut() {
                 *slot = if slot.0 == NO_POINT.0 {
                     (0, 0.0)
                 } else {
-                    (slot.0, wi / s)
+                    (slot.0, w(slot) / s)
                 };
             }
         }

@@ -30,4 +30,26 @@ macro_rules! dispatch {
             $body($($arg),*)
         }
     };
+    // `$name` runs `$bf16_body` on CPUs that also have AVX512-BF16 and otherwise
+    // `$portable`, the tiers above over `$body` (defined here too).
+    ($name:ident($($arg:ident: $ty:ty),*) => avx512bf16: $bf16_body:path, else $portable:ident: $body:path) => {
+        dispatch!($portable($($arg: $ty),*) => $body);
+        fn $name($($arg: $ty),*) {
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx512f,avx512vl,avx512bw,avx512bf16")]
+                unsafe fn bf16_512($($arg: $ty),*) { $bf16_body($($arg),*) }
+                if std::arch::is_x86_feature_detected!("avx512f")
+                    && std::arch::is_x86_feature_detected!("avx512vl")
+                    && std::arch::is_x86_feature_detected!("avx512bw")
+                    && std::arch::is_x86_feature_detected!("avx512bf16")
+                {
+                    // SAFETY: the CPU reports AVX-512F/VL/BW and AVX512-BF16, the
+                    // only features `bf16_512` is compiled to use.
+                    return unsafe { bf16_512($($arg),*) };
+                }
+            }
+            $portable($($arg),*)
+        }
+    };
 }

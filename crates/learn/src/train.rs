@@ -35,9 +35,7 @@ impl ConvLayer {
             cout: self.cout,
         }
     }
-}
 
-impl ConvLayer {
     /// Backward of the conv `y = conv(x)` on `geom` for upstream `dy` (n_out ×
     /// cout): accumulates dkernel, dbias into `grad` and returns dx (n_in × cin),
     /// empty unless `want_feats`.

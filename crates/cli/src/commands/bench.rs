@@ -383,6 +383,11 @@ pub fn run(a: Args) -> Result<()> {
         solver_rows.push(row);
     }
     let mut peak = None;
+    // Each learned solver is timed at every (size, precision).
+    let runs: Vec<(usize, micelle_learn::bf16::Precision)> = cconv_sizes
+        .iter()
+        .flat_map(|&n| precisions.iter().map(move |&p| (n, p)))
+        .collect();
     if !cconv_sizes.is_empty() {
         let mut net = super::eval::load_cconv(&a.model)?;
         let gp = gemm_peak_gflops();
@@ -403,10 +408,7 @@ pub fn run(a: Args) -> Result<()> {
                 "fluid", "prec", "ms/frame", "geometry", "convs", "dense", "other", "conv GFLOP/s"
             );
         }
-        for (&n, &precision) in cconv_sizes
-            .iter()
-            .flat_map(|n| precisions.iter().map(move |p| (n, p)))
-        {
+        for &(n, precision) in &runs {
             net.precision = precision;
             let row = bench_cconv(&net, &walls, &normals, n);
             if !a.json {
@@ -458,10 +460,7 @@ pub fn run(a: Args) -> Result<()> {
                 "per micelle"
             );
         }
-        for (&n, &precision) in cconv_sizes
-            .iter()
-            .flat_map(|n| precisions.iter().map(move |p| (n, p)))
-        {
+        for &(n, precision) in &runs {
             micelle_net.precision = precision;
             for row in bench_micelle(&micelle_net, &weights, &walls, &normals, n) {
                 if !a.json {

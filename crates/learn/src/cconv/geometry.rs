@@ -429,12 +429,11 @@ fn fill_block_body(
             let p = inp[nb.indices[s0 + k] as usize];
             tmp.rel[k] = [p[0] - o[0], p[1] - o[1], p[2] - o[2]];
         }
+        // The networks' mapping as a constant, so that its loop has no match.
         match cfg.mapping {
             CoordinateMapping::BallToCubeVolumePreserving => {
                 for (c, d) in tmp.cube.iter_mut().zip(&tmp.rel) {
-                    let v =
-                        ball_to_cube_volume_preserving([d[0] * inv_r, d[1] * inv_r, d[2] * inv_r]);
-                    *c = [0.5 * v[0], 0.5 * v[1], 0.5 * v[2]];
+                    *c = map_to_cube(CoordinateMapping::BallToCubeVolumePreserving, *d, inv_r);
                 }
             }
             mapping => {

@@ -23,69 +23,57 @@ use rayon::prelude::*;
 /// the columns buffer (T × cells·Cin) stays in cache.
 pub const TILE: usize = 32;
 
-dispatch!(gather_columns(geom: &ConvGeometry, feats: &[f32], cin: usize, q0: usize, q1: usize, cols: &mut [f32], stride: usize) => gather_columns_body::<f32, Portable>);
-dispatch!(gather_columns_bf16_portable(geom: &ConvGeometry, feats: &[f32], cin: usize, q0: usize, q1: usize, cols: &mut [u16], stride: usize) => gather_columns_body::<u16, Portable>);
+dispatch!(gather_columns(geom: &ConvGeometry, feats: &[f32], cin: usize, q0: usize, q1: usize, cols: &mut [f32], stride: usize) => gather_columns_body::<F32Columns>);
+// bf16 columns: rounded by VCVTNEPS2BF16 where the CPU has AVX512-BF16 (one
+// instruction per 16 sums instead of the bit arithmetic of `to_bf16`; the same
+// round-to-nearest-even, except that the instruction flushes subnormals, below
+// 1.2e-38, to zero).
+dispatch!(gather_columns_bf16(geom: &ConvGeometry, feats: &[f32], cin: usize, q0: usize, q1: usize, cols: &mut [u16], stride: usize)
+    => avx512bf16: gather_columns_body::<NativeBf16Columns>, else gather_columns_bf16_portable: gather_columns_body::<Bf16Columns>);
 
-/// [`gather_columns`] into bf16 columns, rounding each row with the CPU's
-/// VCVTNEPS2BF16 where it has AVX512-BF16 (one instruction per 16 sums instead
-/// of the bit arithmetic of [`to_bf16`]; the same round-to-nearest-even, except
-/// that the instruction flushes subnormals, below 1.2e-38, to zero).
-fn gather_columns_bf16(
-    geom: &ConvGeometry,
-    feats: &[f32],
-    cin: usize,
-    q0: usize,
-    q1: usize,
-    cols: &mut [u16],
-    stride: usize,
-) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        use std::arch::is_x86_feature_detected as has;
-        if has!("avx512f") && has!("avx512vl") && has!("avx512bw") && has!("avx512bf16") {
-            #[target_feature(enable = "avx512f,avx512vl,avx512bw,avx512bf16")]
-            unsafe fn native(
-                geom: &ConvGeometry,
-                feats: &[f32],
-                cin: usize,
-                q0: usize,
-                q1: usize,
-                cols: &mut [u16],
-                stride: usize,
-            ) {
-                gather_columns_body::<u16, NativeBf16>(geom, feats, cin, q0, q1, cols, stride)
-            }
-            // SAFETY: the CPU reports every feature `native` is compiled for.
-            return unsafe { native(geom, feats, cin, q0, q1, cols, stride) };
-        }
-    }
-    gather_columns_bf16_portable(geom, feats, cin, q0, q1, cols, stride)
+/// What a columns buffer holds and how a row of f32 sums is stored into it.
+trait Columns {
+    type Elem: Copy;
+    const ZERO: Self::Elem;
+    fn store(dst: &mut [Self::Elem], acc: &[f32]);
 }
 
-/// How a row of f32 sums is stored into a columns buffer of `T`.
-trait StoreRow<T> {
-    fn store(dst: &mut [T], acc: &[f32]);
-}
+/// The sums as they are.
+struct F32Columns;
 
-/// Element by element through [`Column::from_sum`] (vectorised by the compiler).
-struct Portable;
-
-impl<T: Column> StoreRow<T> for Portable {
+impl Columns for F32Columns {
+    type Elem = f32;
+    const ZERO: f32 = 0.0;
     #[inline(always)]
-    fn store(dst: &mut [T], acc: &[f32]) {
+    fn store(dst: &mut [f32], acc: &[f32]) {
+        dst.copy_from_slice(acc);
+    }
+}
+
+/// The bf16 bits the AMX product reads, rounded by [`to_bf16`] (vectorised by
+/// the compiler).
+struct Bf16Columns;
+
+impl Columns for Bf16Columns {
+    type Elem = u16;
+    const ZERO: u16 = 0;
+    #[inline(always)]
+    fn store(dst: &mut [u16], acc: &[f32]) {
         for (d, a) in dst.iter_mut().zip(acc) {
-            *d = T::from_sum(*a);
+            *d = to_bf16(*a);
         }
     }
 }
 
-/// Sixteen sums at a time through VCVTNEPS2BF16; only instantiated inside
-/// `gather_columns_bf16`'s `native`, which is compiled with AVX512-BF16.
+/// The same bits, sixteen sums at a time through VCVTNEPS2BF16; only
+/// instantiated in `gather_columns_bf16`'s AVX512-BF16 tier.
 #[cfg(target_arch = "x86_64")]
-struct NativeBf16;
+struct NativeBf16Columns;
 
 #[cfg(target_arch = "x86_64")]
-impl StoreRow<u16> for NativeBf16 {
+impl Columns for NativeBf16Columns {
+    type Elem = u16;
+    const ZERO: u16 = 0;
     #[inline(always)]
     fn store(dst: &mut [u16], acc: &[f32]) {
         use std::arch::x86_64::*;
@@ -96,9 +84,10 @@ impl StoreRow<u16> for NativeBf16 {
             } else {
                 (1u16 << (len - k)) - 1
             };
-            // SAFETY: inlined only into `native` (AVX-512F/VL/BW and BF16, checked
-            // at run time before it is called); the masked load and store touch
-            // only the `len - k` lanes that lie inside `acc` and `dst`.
+            // SAFETY: inlined only into the AVX512-BF16 tier of
+            // `gather_columns_bf16` (AVX-512F/VL/BW and BF16, checked at run time
+            // before it is called); the masked load and store touch only the
+            // `len - k` lanes that lie inside `acc` and `dst`.
             unsafe {
                 let v = _mm512_maskz_loadu_ps(mask, acc.as_ptr().add(k));
                 let h: __m256i = std::mem::transmute(_mm512_cvtneps_pbh(v));
@@ -109,62 +98,40 @@ impl StoreRow<u16> for NativeBf16 {
 }
 dispatch!(scatter_rows(geom: &ConvGeometry, h: &[f32], cin: usize, q0: usize, q1: usize, df: &mut [f32]) => scatter_rows_body);
 
-/// What a columns buffer holds: f32, or the bf16 bits the AMX product reads.
-trait Column: Copy {
-    const ZERO: Self;
-    fn from_sum(x: f32) -> Self;
-}
-
-impl Column for f32 {
-    const ZERO: f32 = 0.0;
-    #[inline(always)]
-    fn from_sum(x: f32) -> f32 {
-        x
-    }
-}
-
-impl Column for u16 {
-    const ZERO: u16 = 0;
-    #[inline(always)]
-    fn from_sum(x: f32) -> u16 {
-        to_bf16(x)
-    }
-}
-
 /// Gathers `cols[q - q0][cell·cin + c] = Σ_entries coef · f_input[c]` for the
 /// rows q0..q1 of a tile, rows `stride` apart (anything past cells·cin in a row
 /// is set to zero). Each (point, cell) is summed in registers and stored once;
 /// the common channel counts get loops of fixed length, unrolled into vectors.
 #[inline(always)]
-fn gather_columns_body<T: Column, S: StoreRow<T>>(
+fn gather_columns_body<C: Columns>(
     geom: &ConvGeometry,
     feats: &[f32],
     cin: usize,
     q0: usize,
     q1: usize,
-    cols: &mut [T],
+    cols: &mut [C::Elem],
     stride: usize,
 ) {
     // Each arm passes its channel count as a constant into the inlined loop, so
     // the compiler unrolls the channel loop into vectors for these widths.
     match cin {
-        3 => gather_rows::<T, S>(geom, feats, 3, q0, q1, cols, stride),
-        4 => gather_rows::<T, S>(geom, feats, 4, q0, q1, cols, stride),
-        32 => gather_rows::<T, S>(geom, feats, 32, q0, q1, cols, stride),
-        64 => gather_rows::<T, S>(geom, feats, 64, q0, q1, cols, stride),
-        96 => gather_rows::<T, S>(geom, feats, 96, q0, q1, cols, stride),
-        _ => gather_rows::<T, S>(geom, feats, cin, q0, q1, cols, stride),
+        3 => gather_rows::<C>(geom, feats, 3, q0, q1, cols, stride),
+        4 => gather_rows::<C>(geom, feats, 4, q0, q1, cols, stride),
+        32 => gather_rows::<C>(geom, feats, 32, q0, q1, cols, stride),
+        64 => gather_rows::<C>(geom, feats, 64, q0, q1, cols, stride),
+        96 => gather_rows::<C>(geom, feats, 96, q0, q1, cols, stride),
+        _ => gather_rows::<C>(geom, feats, cin, q0, q1, cols, stride),
     }
 }
 
 #[inline(always)]
-fn gather_rows<T: Column, S: StoreRow<T>>(
+fn gather_rows<C: Columns>(
     geom: &ConvGeometry,
     feats: &[f32],
     cin: usize,
     q0: usize,
     q1: usize,
-    cols: &mut [T],
+    cols: &mut [C::Elem],
     stride: usize,
 ) {
     let width = geom.cells * cin;
@@ -174,7 +141,7 @@ fn gather_rows<T: Column, S: StoreRow<T>>(
     for q in q0..q1 {
         let row = &mut cols[(q - q0) * stride..(q - q0 + 1) * stride];
         let (row, pad) = row.split_at_mut(width);
-        pad.fill(T::ZERO);
+        pad.fill(C::ZERO);
         for (cell, dst) in row.chunks_exact_mut(cin).enumerate() {
             acc.fill(0.0);
             for e in geom.cell_entries(q, cell) {
@@ -184,7 +151,7 @@ fn gather_rows<T: Column, S: StoreRow<T>>(
                     *a = c.mul_add(*x, *a);
                 }
             }
-            S::store(dst, acc);
+            C::store(dst, acc);
         }
     }
 }
