@@ -8,6 +8,14 @@ mod progress;
 use clap::{Parser, Subcommand};
 use std::process::ExitCode;
 
+/// mimalloc, not the system allocator: every learned step allocates its conv
+/// geometry and activations afresh (about 30 MB for CConv at 6K particles), and
+/// glibc hands them back to the kernel between steps, so each step paid some
+/// 8,000 page faults to get them again; mimalloc keeps the pages for reuse
+/// (docs/bench_allocator.txt).
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 #[derive(Parser)]
 #[command(
     name = "micelle",

@@ -512,13 +512,37 @@ pub fn k_nearest(
 }
 
 impl PointGrid {
+    /// A lower bound on the distance from `q` to any point in a cell outside the
+    /// block of cells within Chebyshev distance `r` of cell `c` (q's cell,
+    /// clamped into the grid): the nearest face of the block beyond which the
+    /// grid has cells. A point outside the block lies past such a face along
+    /// some axis (a point clamped into an edge cell lies further out still).
+    /// Infinite when the block covers the grid.
+    fn outside_distance(&self, q: &[f32; 3], c: [isize; 3], r: isize) -> f64 {
+        let cell = 1.0 / self.inv_cell;
+        (0..3)
+            .map(|a| {
+                let below = if c[a] - r > 0 {
+                    q[a] as f64 - (self.origin[a] + (c[a] - r) as f64 * cell)
+                } else {
+                    f64::INFINITY
+                };
+                let above = if c[a] + r < self.dims[a] as isize - 1 {
+                    self.origin[a] + (c[a] + r + 1) as f64 * cell - q[a] as f64
+                } else {
+                    f64::INFINITY
+                };
+                below.min(above)
+            })
+            .fold(f64::INFINITY, f64::min)
+    }
+
     /// The nearest grid points of `q` by f32 squared distance (ties by index)
     /// into `best`, which holds [`NO_POINT`]s on entry. Cells are visited in
     /// rings of growing Chebyshev distance r from q's cell (q clamped into the
-    /// grid); every cell outside ring r is at least r cells away along some
-    /// axis, so (projecting q into the grid, which only brings it nearer) at
-    /// least r · cell from q, and the search stops once the k-th candidate is
-    /// nearer than that with a margin for the f32 rounding of squared distances.
+    /// grid), and the search stops once the k-th candidate is nearer than any
+    /// unvisited cell can be ([`PointGrid::outside_distance`]), with a margin for
+    /// the f32 rounding of squared distances.
     fn nearest_into(&self, q: &[f32; 3], best: &mut [(u32, f32)]) {
         let dims = self.dims.map(|d| d as isize);
         let c: [isize; 3] = [0, 1, 2].map(|a| self.axis_cell(q[a], a).clamp(0, dims[a] - 1));
@@ -526,7 +550,6 @@ impl PointGrid {
             .map(|a| c[a].max(dims[a] - 1 - c[a]))
             .max()
             .unwrap_or(0);
-        let cell = 1.0 / self.inv_cell;
         let visit = |best: &mut [(u32, f32)], row: usize, x0: isize, x1: isize| {
             let start = self.cell_start[row + x0 as usize] as usize;
             let end = self.cell_start[row + x1 as usize + 1] as usize;
@@ -555,7 +578,7 @@ impl PointGrid {
                 }
             }
             let last = best[best.len() - 1];
-            let bound = r as f64 * cell;
+            let bound = self.outside_distance(q, c, r);
             if last.0 != NO_POINT.0 && (last.1 as f64) < bound * bound * (1.0 - 1e-4) {
                 return;
             }

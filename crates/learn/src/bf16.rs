@@ -12,6 +12,7 @@
 //! GEMM on the rounded inputs, the same sum in another order.
 
 use crate::gemm::matmul;
+use rayon::prelude::*;
 
 /// Which arithmetic the conv layers use.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
@@ -102,13 +103,17 @@ impl PackedB {
         assert_eq!(b.len(), k * n, "B must be k × n");
         let (k_pad, n_pad) = (k.next_multiple_of(BLOCK), n.next_multiple_of(BLOCK));
         if tiles {
+            // Row pair (2p, 2p+1) becomes one row of n_pad u16 pairs, low half
+            // from the even row; whole u32 stores so that the loop vectorises,
+            // rows in parallel (the packing is redone for every conv call).
             let mut pairs = vec![0u16; k_pad * n_pad];
-            for kk in 0..k {
-                let row = &mut pairs[(kk / 2) * n_pad * 2..][..n_pad * 2];
-                for (j, x) in b[kk * n..(kk + 1) * n].iter().enumerate() {
-                    row[j * 2 + kk % 2] = to_bf16(*x);
-                }
-            }
+            pairs
+                .par_chunks_mut(2 * n_pad)
+                .zip(b.par_chunks(2 * n))
+                .for_each(|(out, rows)| {
+                    let (even, odd) = rows.split_at(n);
+                    pack_row_pair(even, odd, &mut out[..2 * n]);
+                });
             PackedB {
                 k,
                 n,
@@ -124,6 +129,25 @@ impl PackedB {
                 pairs: Vec::new(),
                 rounded: b.iter().map(|x| from_bf16(to_bf16(*x))).collect(),
             }
+        }
+    }
+}
+
+dispatch!(pack_row_pair(even: &[f32], odd: &[f32], out: &mut [u16]) => pack_row_pair_body);
+
+/// `out[2j] = bf16(even[j])`, `out[2j + 1] = bf16(odd[j])` (0 past the end of
+/// `odd`, the last row of an odd K).
+#[inline(always)]
+fn pack_row_pair_body(even: &[f32], odd: &[f32], out: &mut [u16]) {
+    let out = out.chunks_exact_mut(2);
+    if odd.is_empty() {
+        for (pair, x) in out.zip(even) {
+            pair[0] = to_bf16(*x);
+        }
+    } else {
+        for ((pair, x), y) in out.zip(even).zip(odd) {
+            pair[0] = to_bf16(*x);
+            pair[1] = to_bf16(*y);
         }
     }
 }

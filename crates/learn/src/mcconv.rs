@@ -18,6 +18,7 @@ use crate::cconv::op::conv_forward;
 use crate::net::{ConvLayer, DenseLayer, accumulate};
 use micelle_core::gridding::Micelles;
 use micelle_core::neighbors::{NO_POINT, NeighborList, k_nearest};
+use rayon::prelude::*;
 
 /// Gravity centres interpolated per particle (METHOD §3, **(choice)** k = 3).
 pub const K_NEAREST: usize = 3;
@@ -102,6 +103,19 @@ pub fn micelle_features(
     f: &[f32],
     precision: Precision,
 ) -> Vec<f32> {
+    let mut out = vec![0f32; g.n_particles() * conv.cout];
+    add_micelle_features(conv, g, f, precision, &mut out);
+    out
+}
+
+/// `out += f'`, the [`micelle_features`] of `f`.
+fn add_micelle_features(
+    conv: &ConvLayer,
+    g: &MCConvGeometry,
+    f: &[f32],
+    precision: Precision,
+    out: &mut [f32],
+) {
     let cout = conv.cout;
     let mut big = vec![0f32; g.conv.n_out() * cout];
     conv_forward(
@@ -114,28 +128,24 @@ pub fn micelle_features(
         &mut big,
         precision,
     );
-    let mut out = vec![0f32; g.n_particles() * cout];
-    for (i, nb) in g.interp.chunks_exact(K_NEAREST).enumerate() {
-        let o = &mut out[i * cout..(i + 1) * cout];
-        for &(h, w) in nb {
-            for (x, y) in o
-                .iter_mut()
-                .zip(&big[h as usize * cout..(h as usize + 1) * cout])
-            {
-                *x += w * y;
+    out.par_chunks_mut(cout)
+        .zip(g.interp.par_chunks(K_NEAREST))
+        .with_min_len(256)
+        .for_each(|(o, nb)| {
+            for &(h, w) in nb {
+                for (x, y) in o.iter_mut().zip(&big[h as usize * cout..][..cout]) {
+                    *x += w * y;
+                }
             }
-        }
-    }
-    out
+        });
 }
 
 impl MCConv {
     /// Forward: `out (n × cout)` for particle features `f (n × cin)`.
     pub fn forward(&self, g: &MCConvGeometry, f: &[f32], precision: Precision) -> Vec<f32> {
-        let mut out = micelle_features(&self.conv, g, f, precision);
-        let mut dense = vec![0f32; out.len()];
-        self.dense.forward(f, &mut dense);
-        accumulate(&mut out, &dense);
+        let mut out = vec![0f32; g.n_particles() * self.conv.cout];
+        self.dense.forward(f, &mut out);
+        add_micelle_features(&self.conv, g, f, precision, &mut out);
         out
     }
 

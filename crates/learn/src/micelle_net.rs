@@ -265,8 +265,8 @@ impl MicelleNet {
         );
         let t2 = Instant::now();
         let f: Vec<f32> = vs.iter().flat_map(|v| [1.0, v[0], v[1], v[2]]).collect();
-        let normals: Vec<f32> = box_normals.iter().flatten().copied().collect();
-        let fw = self.forward(&mg, &wall_geom, &normals, &f);
+        let normals = box_normals.as_flattened();
+        let fw = self.forward(&mg, &wall_geom, normals, &f);
         let classes = self.scale_head.cout;
         let scales: Vec<u8> = fw.logits.chunks_exact(classes).map(argmax).collect();
         let (new_pos, new_vel) = corrected_step(pos, &xs, &fw.h3, dt);
@@ -392,11 +392,11 @@ impl MicelleNet {
         let t = &out.trace;
         // x_out = x* + h3/128  →  dh3 = dx_out / 128
         let dh3: Vec<f32> = g_out.iter().flat_map(|g| g.map(|c| c / 128.0)).collect();
-        let normals: Vec<f32> = box_normals.iter().flatten().copied().collect();
+        let normals = box_normals.as_flattened();
         let df = self.backward(
             &t.micelle_geometry,
             &t.wall_geometry,
-            &normals,
+            normals,
             &t.fluid_feats,
             &t.h,
             &dh3,
@@ -845,7 +845,7 @@ mod tests {
         let walls = PointGrid::new(&s.box_pos, radius_of_extent(DLF_EXTENT));
         let step = net.step(&s.pos0, &s.vel0, &s.box_pos, &s.box_normals, &walls, None);
         let t = &step.trace;
-        let normals: Vec<f32> = s.box_normals.iter().flatten().copied().collect();
+        let normals = s.box_normals.as_flattened();
         let n = s.pos0.len();
         // Upstream gradients on every 10th particle only: a small loss keeps the
         // float rounding of the central differences small.
@@ -857,7 +857,7 @@ mod tests {
             .map(|i| sparse(i, 11, ((i * 104_729) % 17) as f32 / 8.0 - 1.0))
             .collect();
         let loss = |m: &MicelleNet, f: &[f32]| -> f64 {
-            let o = m.forward(&t.micelle_geometry, &t.wall_geometry, &normals, f);
+            let o = m.forward(&t.micelle_geometry, &t.wall_geometry, normals, f);
             let a: f64 =
                 o.h3.iter()
                     .zip(&up)
@@ -875,7 +875,7 @@ mod tests {
         let df = net.backward(
             &t.micelle_geometry,
             &t.wall_geometry,
-            &normals,
+            normals,
             &t.fluid_feats,
             &t.h,
             &up,

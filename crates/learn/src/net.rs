@@ -204,12 +204,18 @@ pub struct StepOutput {
 
 /// Layer 0's output `[obstacle | fluid | dense]` (n × 96) from three n × 32 blocks.
 pub(crate) fn concat_layer0(c_obs: &[f32], c_fl: &[f32], d_fl: &[f32]) -> Vec<f32> {
-    c_obs
-        .chunks_exact(32)
-        .zip(c_fl.chunks_exact(32))
-        .zip(d_fl.chunks_exact(32))
-        .flat_map(|((a, b), c)| a.iter().chain(b).chain(c).copied())
-        .collect()
+    let mut h0 = vec![0f32; 3 * c_obs.len()];
+    h0.par_chunks_mut(96)
+        .zip(c_obs.par_chunks(32))
+        .zip(c_fl.par_chunks(32))
+        .zip(d_fl.par_chunks(32))
+        .with_min_len(256)
+        .for_each(|(((row, a), b), c)| {
+            row[..32].copy_from_slice(a);
+            row[32..64].copy_from_slice(b);
+            row[64..].copy_from_slice(c);
+        });
+    h0
 }
 
 /// The inverse of [`concat_layer0`]: dL/dh0 (n × 96) split into its three n × 32
@@ -224,9 +230,10 @@ pub(crate) fn split_layer0(dh0: &[f32]) -> [Vec<f32>; 3] {
 
 /// `a += b`, elementwise.
 pub(crate) fn accumulate(a: &mut [f32], b: &[f32]) {
-    for (x, y) in a.iter_mut().zip(b) {
-        *x += y;
-    }
+    a.par_iter_mut()
+        .zip(b)
+        .with_min_len(16384)
+        .for_each(|(x, y)| *x += y);
 }
 
 /// Backward of `relu`: zeroes the gradient `d` where the pre-activation `h` ≤ 0.
@@ -373,7 +380,7 @@ impl CConvNet {
             .iter()
             .flat_map(|v| [1.0, v[0], v[1], v[2]])
             .collect();
-        let normals: Vec<f32> = box_normals.iter().flatten().copied().collect();
+        let normals = box_normals.as_flattened();
 
         let conv = |geom: &ConvGeometry, l: &ConvLayer, x: &[f32]| {
             let t = std::time::Instant::now();
@@ -398,7 +405,7 @@ impl CConvNet {
             dense_time.set(dense_time.get() + t.elapsed().as_secs_f64());
             y
         };
-        let c_obs = conv(&wall_geom, &self.conv0_obstacle, &normals);
+        let c_obs = conv(&wall_geom, &self.conv0_obstacle, normals);
         let c_fl = conv(&fluid_geom, &self.conv0_fluid, &fluid_feats);
         let d_fl = dense(&self.dense0_fluid, &fluid_feats);
         let mut h = [
@@ -410,15 +417,10 @@ impl CConvNet {
         for k in 0..3 {
             let x = relu(&h[k]);
             let mut y = conv(&fluid_geom, &self.convs[k], &x);
-            let d = dense(&self.denses[k], &x);
-            for (a, b) in y.iter_mut().zip(&d) {
-                *a += b;
-            }
+            accumulate(&mut y, &dense(&self.denses[k], &x));
             // The residual adds the pre-activation input where the widths match.
             if self.convs[k].cout == self.convs[k].cin {
-                for (a, b) in y.iter_mut().zip(&h[k]) {
-                    *a += b;
-                }
+                accumulate(&mut y, &h[k]);
             }
             h[k + 1] = y;
         }

@@ -220,10 +220,10 @@ impl CConvNet {
         }
         // dh is now dL/dh0 (n × 96) = [d c_obs | d c_fl | d d_fl]
         let [d_obs, d_cfl, d_dfl] = split_layer0(&dh);
-        let normals: Vec<f32> = box_normals.iter().flatten().copied().collect();
+        let normals = box_normals.as_flattened();
         self.conv0_obstacle.backward(
             &t.wall_geometry,
-            &normals,
+            normals,
             &d_obs,
             &mut grad.conv0_obstacle,
             false,

@@ -188,54 +188,63 @@ fn gemm_peak_gflops() -> f64 {
 }
 
 /// Times a Micelle-net rollout of `n` particles at rest in Box.obj, as
-/// `simulate` runs it: the first frame gridded by velocity entropy (not timed),
-/// later frames by the predicted scales; with NN-RK2 every other frame costs no
-/// network call. Stages are per frame; micelle statistics of the last call.
+/// `simulate` runs it: the first frame gridded by velocity entropy, later frames
+/// by the predicted scales; with NN-RK2 every other frame costs no network call.
+/// Frames 2..12 of the rollout are timed, and the rollout is restarted from rest
+/// until `seconds` have passed (at least 3 times), so that every run times the
+/// same states, as the CConv rows time the same resting state. Stages are per
+/// frame; micelle statistics of the last call.
 fn bench_micelle(
     net: &micelle_learn::micelle_net::MicelleNet,
     weights: &str,
     walls: &[[f32; 3]],
     normals: &[[f32; 3]],
     n: usize,
+    seconds: f64,
 ) -> Vec<serde_json::Value> {
     use micelle_learn::micelle_net::{MicelleRollout, MicelleSolver, MicelleStageSeconds};
     let (pos, kind) = fluid(n);
     let grid = micelle_core::neighbors::PointGrid::new(walls, CCONV_RADIUS);
-    let frames = if n > 50_000 { 4 } else { 10 };
+    let (frames, min_runs) = if n > 50_000 { (4, 1) } else { (10, 3) };
     [false, true]
         .iter()
         .map(|&rk2| {
             let sim = MicelleSolver::new(net.clone(), rk2);
-            let mut ro = MicelleRollout::default();
-            let (mut x, mut v) = (pos.clone(), vec![[0.0f32; 3]; pos.len()]);
-            let mut advance = |x: &mut Vec<[f32; 3]>, v: &mut Vec<[f32; 3]>| {
-                let (x1, v1, o) = sim.advance(&grid, &mut ro, x, v, walls, normals);
-                *x = x1;
-                *v = v1;
-                o
-            };
-            for _ in 0..2 {
-                advance(&mut x, &mut v);
-            }
             let mut st = MicelleStageSeconds::default();
             let mut last = None;
-            let t = Instant::now();
-            for _ in 0..frames {
-                if let Some(o) = advance(&mut x, &mut v) {
-                    st.gridding += o.seconds.gridding;
-                    st.geometry += o.seconds.geometry;
-                    st.network += o.seconds.network;
-                    st.obstacle_conv += o.seconds.obstacle_conv;
-                    st.micelle_layers += o.seconds.micelle_layers;
-                    last = Some(o.micelles);
+            let (mut timed, mut runs) = (0.0, 0);
+            while runs < min_runs || timed < seconds {
+                let mut ro = MicelleRollout::default();
+                let (mut x, mut v) = (pos.clone(), vec![[0.0f32; 3]; pos.len()]);
+                let mut advance = |x: &mut Vec<[f32; 3]>, v: &mut Vec<[f32; 3]>| {
+                    let (x1, v1, o) = sim.advance(&grid, &mut ro, x, v, walls, normals);
+                    *x = x1;
+                    *v = v1;
+                    o
+                };
+                for _ in 0..2 {
+                    advance(&mut x, &mut v);
                 }
+                let t = Instant::now();
+                for _ in 0..frames {
+                    if let Some(o) = advance(&mut x, &mut v) {
+                        st.gridding += o.seconds.gridding;
+                        st.geometry += o.seconds.geometry;
+                        st.network += o.seconds.network;
+                        st.obstacle_conv += o.seconds.obstacle_conv;
+                        st.micelle_layers += o.seconds.micelle_layers;
+                        last = Some(o.micelles);
+                    }
+                }
+                timed += t.elapsed().as_secs_f64();
+                runs += 1;
             }
-            let ms = t.elapsed().as_secs_f64() * 1e3 / frames as f64;
-            let per = |x: f64| 1e3 * x / frames as f64;
+            let timed_frames = (frames * runs) as f64;
+            let per = |x: f64| 1e3 * x / timed_frames;
             let m = last.unwrap_or_default();
             json!({
                 "solver": "micelle", "rk2": rk2, "precision": net.precision.name(), "particles": n, "fluid": kind, "weights": weights,
-                "ms_per_frame": ms,
+                "ms_per_frame": per(timed), "timed_frames": timed_frames,
                 "stages": {"gridding": per(st.gridding), "search_geometry": per(st.geometry), "network": per(st.network),
                     "network_obstacle_conv": per(st.obstacle_conv), "network_micelle_layers": per(st.micelle_layers)},
                 "micelles": m.len(), "mean_particles_per_micelle": m.mean_size(), "depth_histogram": m.depth_histogram(),
@@ -462,7 +471,7 @@ pub fn run(a: Args) -> Result<()> {
         }
         for &(n, precision) in &runs {
             micelle_net.precision = precision;
-            for row in bench_micelle(&micelle_net, &weights, &walls, &normals, n) {
+            for row in bench_micelle(&micelle_net, &weights, &walls, &normals, n, a.seconds) {
                 if !a.json {
                     let s = &row["stages"];
                     let f = |v: &serde_json::Value| v.as_f64().unwrap_or(0.0);

@@ -203,7 +203,7 @@ pub fn conv_forward(
     );
     assert_eq!(bias.len(), cout, "bias must have cout entries");
     assert_eq!(out.len(), n_out * cout, "output must be n_out × cout");
-    if 4 * cout <= cin {
+    if 4 * cout <= cin && geom.n_in <= n_out {
         return conv_forward_transform_first(geom, feats, cin, kernel, bias, cout, out, precision);
     }
     let width = geom.cells * cin;
@@ -217,6 +217,11 @@ pub fn conv_forward(
                 let rows = q1 - q0;
                 for row in out_tile.chunks_exact_mut(cout) {
                     row.copy_from_slice(bias);
+                }
+                // A tile without neighbours is its bias: e.g. the walls → fluid
+                // conv, where most particles are away from the walls.
+                if geom.neighbors.row_splits[q1] == geom.neighbors.row_splits[q0] {
+                    return;
                 }
                 match &packed {
                     None => {
@@ -528,18 +533,39 @@ pub(crate) mod tests {
 
     #[test]
     fn tiled_forward_equals_the_naive_sum() {
-        let inp = scene(300, 1);
-        let out = scene(140, 2);
-        let (cin, cout) = (5, 7);
-        for cfg in [
+        // Both paths: columns (5 → 7, and 16 → 3 onto fewer outputs than inputs,
+        // as M-CConv has) and transform-first (16 → 3 onto as many or more); and
+        // outputs whose first tiles have no neighbours (moved 10 m away).
+        let (a, b) = (scene(300, 1), scene(140, 2));
+        let far: Vec<[f32; 3]> = b
+            .iter()
+            .enumerate()
+            .map(|(i, p)| {
+                if i < 70 {
+                    [p[0] + 10.0, p[1], p[2]]
+                } else {
+                    *p
+                }
+            })
+            .collect();
+        let cases = [
+            (&a, &b, 5, 7),
+            (&a, &b, 16, 3),
+            (&b, &a, 16, 3),
+            (&a, &far, 5, 7),
+        ];
+        for (cfg, (inp, out, cin, cout)) in [
             ConvConfig::default(),
             ConvConfig {
                 normalize: true,
                 window: false,
                 ..ConvConfig::default()
             },
-        ] {
-            let g = ConvGeometry::build(&inp, &out, Radius::Fixed(0.1125), &cfg);
+        ]
+        .into_iter()
+        .flat_map(|cfg| cases.map(|c| (cfg, c)))
+        {
+            let g = ConvGeometry::build(inp, out, Radius::Fixed(0.1125), &cfg);
             let feats = data(inp.len() * cin, 3);
             let k = data(64 * cin * cout, 4);
             let b = data(cout, 5);
