@@ -196,8 +196,8 @@ fn render_a_record_to_gif_and_pngs_and_export_it() {
         "ply,bgeo",
     ]));
     assert!(plys.join("frame_000002.ply").is_file() && plys.join("frame_000002.bgeo").is_file());
-    // Micelle gravity centres drawn over the fluid.
-    let marked = dir.path().join("micelles.png");
+    // Micelle gravity centres drawn over the fluid, into a folder made for it.
+    let marked = dir.path().join("new/folder/micelles.png");
     let text = ok(&micelle(&[
         "render",
         rec.to_str().unwrap(),

@@ -136,6 +136,11 @@ pub fn run(a: Args) -> Result<()> {
     let (renderer, images) =
         render_frames_marked(&rollout, &frames, opts, a.fps, a.json, a.micelles);
     let ids: Vec<i64> = frames.iter().map(|&i| rollout.frame_ids[i]).collect();
+    if matches!(ext.as_deref(), Some("gif" | "png"))
+        && let Some(dir) = a.out.parent().filter(|d| !d.as_os_str().is_empty())
+    {
+        create_dir(dir)?;
+    }
     match ext.as_deref() {
         Some("gif") => {
             let delay = ((100.0 * a.every as f32 / a.fps).round() as u16).max(2);
