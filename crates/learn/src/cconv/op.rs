@@ -203,6 +203,9 @@ pub fn conv_forward(
     );
     assert_eq!(bias.len(), cout, "bias must have cout entries");
     assert_eq!(out.len(), n_out * cout, "output must be n_out × cout");
+    // Transform-first multiplies every input point, the columns every output
+    // point: only worth it when the outputs are not fewer (CConv's 64 → 3; not
+    // M-CConv, with about four particles per micelle).
     if 4 * cout <= cin && geom.n_in <= n_out {
         return conv_forward_transform_first(geom, feats, cin, kernel, bias, cout, out, precision);
     }
