@@ -107,6 +107,16 @@ pub struct MicelleStageSeconds {
     pub micelle_layers: f64,
 }
 
+impl std::ops::AddAssign for MicelleStageSeconds {
+    fn add_assign(&mut self, o: MicelleStageSeconds) {
+        self.gridding += o.gridding;
+        self.geometry += o.geometry;
+        self.network += o.network;
+        self.obstacle_conv += o.obstacle_conv;
+        self.micelle_layers += o.micelle_layers;
+    }
+}
+
 /// What a step keeps for its backward pass.
 #[derive(Clone, Debug, Default)]
 pub struct MicelleTrace {

@@ -191,6 +191,15 @@ pub struct StageSeconds {
     pub other: f64,
 }
 
+impl std::ops::AddAssign for StageSeconds {
+    fn add_assign(&mut self, o: StageSeconds) {
+        self.geometry += o.geometry;
+        self.convs += o.convs;
+        self.dense += o.dense;
+        self.other += o.other;
+    }
+}
+
 /// Output of one step.
 #[derive(Clone, Debug, Default)]
 pub struct StepOutput {

@@ -228,11 +228,7 @@ fn bench_micelle(
                 let t = Instant::now();
                 for _ in 0..frames {
                     if let Some(o) = advance(&mut x, &mut v) {
-                        st.gridding += o.seconds.gridding;
-                        st.geometry += o.seconds.geometry;
-                        st.network += o.seconds.network;
-                        st.obstacle_conv += o.seconds.obstacle_conv;
-                        st.micelle_layers += o.seconds.micelle_layers;
+                        st += o.seconds;
                         last = Some(o.micelles);
                     }
                 }
@@ -268,12 +264,7 @@ fn bench_cconv(
     let mut st = micelle_learn::net::StageSeconds::default();
     let t = Instant::now();
     for _ in 0..reps {
-        let o = net.step(&pos, &vel, walls, normals, &grid);
-        let s = o.trace.seconds;
-        st.geometry += s.geometry;
-        st.convs += s.convs;
-        st.dense += s.dense;
-        st.other += s.other;
+        st += net.step(&pos, &vel, walls, normals, &grid).trace.seconds;
     }
     let ms = t.elapsed().as_secs_f64() * 1e3 / reps as f64;
     let per = |x: f64| 1e3 * x / reps as f64;

@@ -249,6 +249,13 @@ impl ConvGeometry {
         self.neighbors.num_queries()
     }
 
+    /// Whether any of the output points q0..q1 has a neighbour. A tile without
+    /// any is its bias in the forward pass and adds nothing in the backward one
+    /// (e.g. the walls → fluid conv, where most particles are away from the walls).
+    pub fn has_pairs(&self, q0: usize, q1: usize) -> bool {
+        self.neighbors.row_splits[q1] > self.neighbors.row_splits[q0]
+    }
+
     /// The entries of output point q's cell c.
     #[inline(always)]
     pub fn cell_entries(&self, q: usize, c: usize) -> std::ops::Range<usize> {

@@ -221,9 +221,7 @@ pub fn conv_forward(
                 for row in out_tile.chunks_exact_mut(cout) {
                     row.copy_from_slice(bias);
                 }
-                // A tile without neighbours is its bias: e.g. the walls → fluid
-                // conv, where most particles are away from the walls.
-                if geom.neighbors.row_splits[q1] == geom.neighbors.row_splits[q0] {
+                if !geom.has_pairs(q0, q1) {
                     return;
                 }
                 match &packed {
@@ -432,6 +430,9 @@ pub fn conv_backward(
             for t in c * per_chunk..((c + 1) * per_chunk).min(n_tiles) {
                 let q0 = t * TILE;
                 let q1 = (q0 + TILE).min(n_out);
+                if !geom.has_pairs(q0, q1) {
+                    continue;
+                }
                 let rows = q1 - q0;
                 let g = &grad_out[q0 * cout..q1 * cout];
                 // dK += colsᵀ · G   (the forward line was Y = cols · K)
