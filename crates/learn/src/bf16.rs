@@ -103,9 +103,10 @@ impl PackedB {
         assert_eq!(b.len(), k * n, "B must be k × n");
         let (k_pad, n_pad) = (k.next_multiple_of(BLOCK), n.next_multiple_of(BLOCK));
         if tiles {
-            // Row pair (2p, 2p+1) becomes one row of n_pad u16 pairs, low half
-            // from the even row; whole u32 stores so that the loop vectorises,
-            // rows in parallel (the packing is redone for every conv call).
+            // Row pair (2p, 2p+1) becomes one row of n_pad u16 pairs, the even
+            // row's value first; one pass per pair of rows so that the loop
+            // vectorises, rows in parallel (the packing is redone for every conv
+            // call).
             let mut pairs = vec![0u16; k_pad * n_pad];
             pairs
                 .par_chunks_mut(2 * n_pad)

@@ -61,19 +61,16 @@ impl MCConvGeometry {
         let conv = ConvGeometry::from_neighbors(pos, centres, list, Radius::PerPoint(&radii), cfg);
         let mut interp = k_nearest(centres, pos, K_NEAREST, interpolation_cell(micelles));
         for nb in interp.chunks_exact_mut(K_NEAREST) {
-            let w = |&(h, d): &(u32, f32)| {
-                if h == NO_POINT.0 {
-                    0.0
-                } else {
-                    1.0 / (d + 1e-6)
-                }
-            };
-            let s: f32 = nb.iter().map(w).sum();
-            for slot in nb.iter_mut() {
+            let w: [f32; K_NEAREST] = std::array::from_fn(|k| match nb[k] {
+                (h, _) if h == NO_POINT.0 => 0.0,
+                (_, d) => 1.0 / (d + 1e-6),
+            });
+            let s: f32 = w.iter().sum();
+            for (slot, wk) in nb.iter_mut().zip(w) {
                 *slot = if slot.0 == NO_POINT.0 {
                     (0, 0.0)
                 } else {
-                    (slot.0, w(slot) / s)
+                    (slot.0, wk / s)
                 };
             }
         }
