@@ -47,7 +47,7 @@ def write_bgeo(path, pos, vel=None):
         f.write(bytes(out))
 
 
-def scene_json(particle_file, box_obj, velocity, stop_at):
+def scene_json(particle_file, box_obj, velocity, stop_at, viscosity, divergence):
     return {
         "Configuration": {
             "particleRadius": 0.025, "timeStepSize": 0.001, "cflMethod": 0, "cflFactor": 1,
@@ -55,11 +55,11 @@ def scene_json(particle_file, box_obj, velocity, stop_at):
             "boundaryHandlingMethod": 0, "enableZSort": True, "numberOfStepsPerRenderUpdate": 1,
             "stopAt": stop_at,
             "DFSPH": {"minIterations": 2, "maxIterations": 100, "maxError": 0.01,
-                      "maxIterationsV": 100, "maxErrorV": 0.1, "enableDivergenceSolver": True},
+                      "maxIterationsV": 100, "maxErrorV": 0.1, "enableDivergenceSolver": divergence},
         },
         "Materials": [{
             "id": "Fluid", "density0": 1000.0, "viscosityMethod": 2,
-            "Bender and Koschier 2017": {"viscosity": 0.01, "viscoMaxIter": 200, "viscoMaxError": 0.05},
+            "Bender and Koschier 2017": {"viscosity": viscosity, "viscoMaxIter": 200, "viscoMaxError": 0.05},
             "surfaceTensionMethod": 0, "vorticityMethod": 0, "dragMethod": 0, "elasticityMethod": 0,
             "XSPH": {"xsph": 0.0, "xsphBoundary": 0.0},
         }],
@@ -79,6 +79,8 @@ def main():
     ap.add_argument("--frames", type=int, default=100)
     ap.add_argument("--steps-per-frame", type=int, default=20, help="1 ms solver steps per output frame")
     ap.add_argument("--out", required=True)
+    ap.add_argument("--viscosity", type=float, default=0.01, help="Bender & Koschier 2017 coefficient")
+    ap.add_argument("--no-divergence-solver", action="store_true")
     ap.add_argument("--box", default=os.path.join(os.path.dirname(__file__), "..", "assets", "geometry", "Box.obj"))
     a = ap.parse_args()
 
@@ -90,10 +92,10 @@ def main():
     os.makedirs(a.out, exist_ok=True)
     work = tempfile.mkdtemp(prefix="sph_")
     # One velocity per body goes in the scene (as DLF's generator does); anything
-    # else as a per-particle `v` attribute of the particle file.
-    write_bgeo(os.path.join(work, "fluid.bgeo"), pos0, None if uniform else vel0)
+    # else is set particle by particle after the scene is loaded (below).
+    write_bgeo(os.path.join(work, "fluid.bgeo"), pos0)
     scene_path = os.path.join(work, "scene.json")
-    json.dump(scene_json("fluid.bgeo", os.path.abspath(a.box), vel0[0] if uniform else [0.0, 0.0, 0.0], a.frames * 0.001 * a.steps_per_frame + 0.0005), open(scene_path, "w"))
+    json.dump(scene_json("fluid.bgeo", os.path.abspath(a.box), vel0[0] if uniform else [0.0, 0.0, 0.0], a.frames * 0.001 * a.steps_per_frame + 0.0005, a.viscosity, not a.no_divergence_solver), open(scene_path, "w"))
 
     base = sph.Exec.SimulatorBase()
     base.init(sceneFile=scene_path, useCache=False, outputDir=work, initialPause=False, useGui=False, stopAt=a.frames * 0.001 * a.steps_per_frame + 0.0005)
@@ -144,9 +146,18 @@ def main():
             clock[0] = time.perf_counter()
 
     base.setTimeStepCB(after_step)
-    # The wheel crashes while tearing down after run(); the outputs are written
-    # from the callback as soon as the last frame is in, before that.
-    base.run()
+    # SimulatorBase.run() is initSimulation() + runSimulation() + cleanup(). The
+    # wheel ignores a `v` attribute of the particle file, so per-particle
+    # velocities are set between the first two. It also crashes while tearing
+    # down; the outputs are written from the callback as soon as the last frame is
+    # in, before that.
+    base.initSimulation()
+    if not uniform:
+        fm = sph.Simulation.getCurrent().getFluidModel(0)
+        for i in range(fm.numActiveParticles()):
+            fm.setVelocity(i, vel0[i].astype(np.float64))
+    base.runSimulation()
+    base.cleanup()
 
 
 

@@ -8,10 +8,10 @@
 //! ω = ½ with the clamp on p (rather than ω = 1 with the clamp on the residual,
 //! the other form found in SPlisHSPlasH's sources) is what SPlisHSPlasH 2.19 runs:
 //! with it this solver needs the same iterations as pysplishsplash 2.19 on the
-//! same states — 60 density and 4 divergence iterations for the first two steps
-//! of a resting block, 2.115 / 2.268 density iterations per step on the two
-//! reference scenes against 2.116 / 2.295 logged there — where the unrelaxed form
-//! needs half as many.
+//! same states — 60 density iterations for the first two steps of a resting
+//! block, 2.114 / 2.293 density and 1.000 / 1.023 divergence iterations per step
+//! on the two reference scenes against 2.116 / 2.295 and 1.000 / 1.023 logged
+//! there — where the unrelaxed form needs half as many.
 //!
 //! Both solves — constant density (Algorithm 3) and divergence-free (Algorithm 2)
 //! — share [`pressure_accel`] and [`aij_pj`]; they differ in the source term and
@@ -24,8 +24,9 @@ use rayon::prelude::*;
 /// (SPlisHSPlasH's `m_eps`).
 pub const EPS: f32 = 1e-5;
 
-/// Particles with fewer neighbours (fluid + wall) skip the divergence solve, as in
-/// SPlisHSPlasH (particle deficiency at the free surface).
+/// Particles with fewer neighbours (fluid + wall) start the divergence solve at
+/// zero pressure and are left out of its error, as in SPlisHSPlasH (particle
+/// deficiency at the free surface). Their pressures are still iterated.
 pub const MIN_NEIGHBORS_DIVERGENCE: usize = 20;
 
 /// The DFSPH factor of [BK17] Eq. (11), without ρ0 (SPlisHSPlasH's multiphase form):
@@ -137,14 +138,17 @@ pub const RELAXATION: f32 = 0.5;
 
 /// One relaxed Jacobi sweep, `p_i ← max(p_i - ω r_i α_i, 0)` with the residual
 /// `r_i = s_i - scale·Σ_j a_ij p_j` (`α_i` already holds the time scaling);
-/// returns Σ_i -ρ0 min(r_i, 0), the summed compression error.
+/// returns Σ_i -ρ0 min(r_i, 0) over the particles not `uncounted`, the summed
+/// compression error. An uncounted particle is still updated: SPlisHSPlasH
+/// leaves the divergence error of a particle with too few neighbours out of the
+/// sum and zeroes its source, but its pressure still answers its neighbours'.
 fn jacobi_sweep(
     pairs: &Pairs,
     volume: f32,
     density0: f32,
     scale: f32,
     source: impl Fn(usize) -> f32 + Sync,
-    skip: impl Fn(usize) -> bool + Sync,
+    uncounted: impl Fn(usize) -> bool + Sync,
     factor: &[f32],
     scratch: &mut SolverScratch,
     p: &mut [f32],
@@ -155,13 +159,13 @@ fn jacobi_sweep(
         .enumerate()
         .with_min_len(256)
         .map(|(i, pi)| {
-            let residual = if skip(i) {
+            let residual = source(i) - aij_pj(pairs, volume, accel, i) * scale;
+            *pi = (*pi - RELAXATION * residual * factor[i]).max(0.0);
+            if uncounted(i) {
                 0.0
             } else {
-                source(i) - aij_pj(pairs, volume, accel, i) * scale
-            };
-            *pi = (*pi - RELAXATION * residual * factor[i]).max(0.0);
-            -(density0 * residual.min(0.0)) as f64
+                -(density0 * residual.min(0.0)) as f64
+            }
         })
         .sum()
 }
@@ -256,6 +260,14 @@ pub fn pressure_solve(
 
 /// Divergence-free solve ([BK17] Algorithm 2): on return `v` is (nearly)
 /// divergence free, `pv` holds the pressures times dt, `factor` is unchanged.
+///
+/// As in SPlisHSPlasH 2.19, the source of the sweeps is the raw density change
+/// rate of every particle; its clamp to compression and the deficiency cut
+/// decide only the warm start and which errors count. Sweeping with the clamped,
+/// cut rate instead leaves splash particles uncorrected: the fluid then kept
+/// about 25 % more kinetic energy after an impact than SPlisHSPlasH's, and one
+/// step from a splash differed from pysplishsplash's by up to 0.11 m/s far from
+/// the walls (tests/splishsplash.rs; now < 1e-4).
 pub fn divergence_solve(
     pairs: &Pairs,
     factor: &mut [f32],
@@ -280,11 +292,10 @@ pub fn divergence_solve(
             .enumerate()
             .with_min_len(256)
             .for_each(|(i, ((adv, f), pi))| {
-                let mut d = density_change(pairs, vol, vel, i).max(0.0);
-                if deficient(i) {
-                    d = 0.0;
-                }
-                *adv = d;
+                *adv = density_change(pairs, vol, vel, i);
+                // Only the start value sees the clamped, deficiency-cut rate;
+                // the sweeps use the raw one (SPlisHSPlasH clamps a copy).
+                let d = if deficient(i) { 0.0 } else { adv.max(0.0) };
                 *f *= inv_dt;
                 *pi = if sp.warm_start {
                     if d > 0.0 {

@@ -77,6 +77,9 @@ pub struct Args {
     /// Start each divergence solve without the previous step's pressures
     #[arg(long)]
     no_warm_start_v: bool,
+    /// Skip DFSPH's divergence-free solve (SPlisHSPlasH's `enableDivergenceSolver` false)
+    #[arg(long)]
+    no_divergence_solver: bool,
     /// Stop with an error when a pressure solve does not converge (default: report and go on)
     #[arg(long)]
     strict: bool,
@@ -552,6 +555,7 @@ pub fn run(a: Args) -> Result<()> {
         cfl: a.cfl,
         warm_start: !a.no_warm_start,
         warm_start_v: !a.no_warm_start_v,
+        divergence_solver: !a.no_divergence_solver,
         strict: a.strict,
         ..DfsphParams::default()
     };
