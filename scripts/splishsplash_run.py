@@ -4,7 +4,8 @@ depend on it.
 
     python3 -m venv /tmp/sphvenv && /tmp/sphvenv/bin/pip install "numpy<2" pysplishsplash==2.19.0 msgpack msgpack-numpy zstandard
     LD_PRELOAD=/lib/x86_64-linux-gnu/libGLdispatch.so.0 OMP_NUM_THREADS=2 \
-        /tmp/sphvenv/bin/python scripts/splishsplash_run.py RECORD.msgpack.zst --frames 100 --out DIR [--box assets/geometry/Box.obj]
+        /tmp/sphvenv/bin/python scripts/splishsplash_run.py RECORD.msgpack.zst --frames 100 --out DIR \
+        [--box assets/geometry/Box.obj] [--steps-per-frame 20] [--viscosity 0.01] [--no-divergence-solver]
 
 (The LD_PRELOAD works around the wheel's bundled libGLdispatch crashing on import
 on headless Debian.) Settings are those of shared/reference/dfsph/README.md. Writes
@@ -32,16 +33,12 @@ def read_record(path):
     return msgpack.unpackb(raw, raw=False, object_hook=msgpack_numpy.decode)
 
 
-def write_bgeo(path, pos, vel=None):
-    """Classic (partio) BGEO with positions and, if given, a `v` (velocity) attribute."""
+def write_bgeo(path, pos):
+    """Classic (partio) BGEO with positions only."""
     out = bytearray(b"Bgeo") + b"V"
-    out += struct.pack(">9i", 5, len(pos), 0, 0, 0, 0 if vel is None else 1, 0, 0, 0)
-    if vel is not None:
-        out += struct.pack(">H", 1) + b"v" + struct.pack(">Hi3f", 3, 5, 0.0, 0.0, 0.0)
-    for k, p in enumerate(pos):
+    out += struct.pack(">9i", 5, len(pos), 0, 0, 0, 0, 0, 0, 0)
+    for p in pos:
         out += struct.pack(">4f", float(p[0]), float(p[1]), float(p[2]), 1.0)
-        if vel is not None:
-            out += struct.pack(">3f", *(float(c) for c in vel[k]))
     out += b"\x00\xff"
     with gzip.open(path, "wb") as f:
         f.write(bytes(out))

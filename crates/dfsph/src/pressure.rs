@@ -141,7 +141,7 @@ pub const RELAXATION: f32 = 0.5;
 /// returns Σ_i -ρ0 min(r_i, 0) over the particles not `uncounted`, the summed
 /// compression error. An uncounted particle is still updated: SPlisHSPlasH
 /// leaves the divergence error of a particle with too few neighbours out of the
-/// sum and zeroes its source, but its pressure still answers its neighbours'.
+/// sum, but iterates its pressure like any other's.
 fn jacobi_sweep(
     pairs: &Pairs,
     volume: f32,
