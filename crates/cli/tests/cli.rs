@@ -428,10 +428,18 @@ fn simulate_and_compare_a_record() {
         "compare",
         rec.to_str().unwrap(),
         out.to_str().unwrap(),
+        "--energy-from",
+        "1",
         "--json",
     ])))
     .unwrap();
     assert_eq!(c["frames"], serde_json::json!([0, 1, 2]));
+    let ke = &c["kinetic_energy_mean"];
+    let (ka, kb) = (
+        ke["reference"].as_f64().unwrap(),
+        ke["candidate"].as_f64().unwrap(),
+    );
+    assert!(ka > 0.0 && (ka - kb).abs() < 1e-4 * ka, "{c}");
     assert!(c["mean_mm"].as_f64().unwrap() < 0.01, "{c}");
     assert!(c["com_max_dev_mm"].as_f64().unwrap() < 0.01);
     assert!(dir.path().join("sim/compare.png").is_file());

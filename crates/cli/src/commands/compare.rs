@@ -24,6 +24,10 @@ pub struct Args {
     /// Only frames below this index
     #[arg(long)]
     max_frame: Option<i64>,
+    /// First frame of the summary's mean kinetic energies (in the 2 s reference
+    /// scenes the fall and the first impact are over by frame 40)
+    #[arg(long, default_value_t = 40)]
+    energy_from: i64,
     /// Print one JSON object instead of the table
     #[arg(long)]
     json: bool,
@@ -89,6 +93,33 @@ pub fn compare(a: &Rollout, b: &Rollout, max_frame: Option<i64>) -> Vec<Row> {
     rows
 }
 
+/// Kinetic-energy summary of both rollouts: the peak (frame, J/kg) and the mean
+/// over the frames from `from` on (NaN when there are none).
+pub struct EnergySummary {
+    /// Frame and value of the largest kinetic energy, reference then candidate.
+    pub peak: [(i64, f64); 2],
+    /// Mean kinetic energy from the given frame on, reference then candidate.
+    pub mean_from: [f64; 2],
+}
+
+/// The [`EnergySummary`] of compared `rows`.
+pub fn energy_summary(rows: &[Row], from: i64) -> EnergySummary {
+    let side = |k: usize| {
+        let e = |r: &Row| if k == 0 { r.ke.0 } else { r.ke.1 };
+        let peak = rows
+            .iter()
+            .map(|r| (r.frame, e(r)))
+            .fold((0, f64::NEG_INFINITY), |a, b| if b.1 > a.1 { b } else { a });
+        let late: Vec<f64> = rows.iter().filter(|r| r.frame >= from).map(e).collect();
+        (peak, late.iter().sum::<f64>() / late.len() as f64)
+    };
+    let (a, b) = (side(0), side(1));
+    EnergySummary {
+        peak: [a.0, b.0],
+        mean_from: [a.1, b.1],
+    }
+}
+
 /// Last path component, for plot titles.
 fn name(p: &std::path::Path) -> String {
     p.file_name()
@@ -115,6 +146,7 @@ pub fn run(a: Args) -> Result<()> {
         .filter(|r| r.frame <= 50)
         .map(|r| r.com_mm)
         .fold(0.0, f64::max);
+    let energy = energy_summary(&rows, a.energy_from);
     let plot_path = a.plot.clone().unwrap_or_else(|| {
         let base = if a.candidate.is_dir() {
             a.candidate.clone()
@@ -165,6 +197,12 @@ pub fn run(a: Args) -> Result<()> {
             "com_dev_mm": rows.iter().map(|r| r.com_mm).collect::<Vec<_>>(),
             "kinetic_energy_reference": rows.iter().map(|r| r.ke.0).collect::<Vec<_>>(),
             "kinetic_energy_candidate": rows.iter().map(|r| r.ke.1).collect::<Vec<_>>(),
+            "kinetic_energy_peak": {
+                "reference": {"frame": energy.peak[0].0, "j_per_kg": energy.peak[0].1},
+                "candidate": {"frame": energy.peak[1].0, "j_per_kg": energy.peak[1].1},
+            },
+            "kinetic_energy_mean_from": a.energy_from,
+            "kinetic_energy_mean": {"reference": energy.mean_from[0], "candidate": energy.mean_from[1]},
             "plot": plot_path,
         }));
     } else {
@@ -183,6 +221,34 @@ pub fn run(a: Args) -> Result<()> {
             rows.len(),
             plot_path.display()
         );
+        let [(fa, pa), (fb, pb)] = energy.peak;
+        let [ma, mb] = energy.mean_from;
+        println!(
+            "kinetic energy (J/kg), reference / candidate: peak {pa:.3} (frame {fa}) / {pb:.3} (frame {fb}); mean over frames >= {}: {ma:.3} / {mb:.3}",
+            a.energy_from
+        );
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn energy_summary_finds_the_peaks_and_the_late_means() {
+        let rows: Vec<Row> = [(0, 1.0, 2.0), (1, 4.0, 3.0), (2, 2.0, 5.0), (3, 1.0, 1.0)]
+            .into_iter()
+            .map(|(frame, a, b)| Row {
+                frame,
+                mean_mm: 0.0,
+                com_mm: 0.0,
+                ke: (a, b),
+            })
+            .collect();
+        let e = energy_summary(&rows, 2);
+        assert_eq!(e.peak, [(1, 4.0), (2, 5.0)]);
+        assert_eq!(e.mean_from, [1.5, 3.0]);
+        assert!(energy_summary(&rows, 9).mean_from[0].is_nan());
+    }
 }
