@@ -8,10 +8,10 @@
 //! ω = ½ with the clamp on p (rather than ω = 1 with the clamp on the residual,
 //! the other form found in SPlisHSPlasH's sources) is what SPlisHSPlasH 2.19 runs:
 //! with it this solver needs the same iterations as pysplishsplash 2.19 on the
-//! same states — 60 density iterations for the first two steps of a resting
-//! block, 2.114 / 2.293 density and 1.000 / 1.023 divergence iterations per step
-//! on the two reference scenes against 2.116 / 2.295 and 1.000 / 1.023 logged
-//! there — where the unrelaxed form needs half as many.
+//! same states — 60 density and 4 divergence iterations for the first two steps
+//! of a resting block, 2.114 / 2.293 density and 1.000 / 1.023 divergence
+//! iterations per step on the two reference scenes against 2.116 / 2.295 and
+//! 1.000 / 1.023 logged there — where the unrelaxed form needs half as many.
 //!
 //! Both solves — constant density (Algorithm 3) and divergence-free (Algorithm 2)
 //! — share [`pressure_accel`] and [`aij_pj`]; they differ in the source term and
