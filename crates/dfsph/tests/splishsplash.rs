@@ -12,18 +12,11 @@ use micelle_core::mesh;
 use micelle_dfsph::{DfsphParams, DfsphSolver};
 use std::path::Path;
 
-/// Distance from `x` to the nearest wall of Box.obj (x, z in [-1, 1], y in [0, 4]).
-fn wall_distance(x: [f32; 3]) -> f32 {
-    [
-        x[0] + 1.0,
-        1.0 - x[0],
-        x[2] + 1.0,
-        1.0 - x[2],
-        x[1],
-        4.0 - x[1],
-    ]
-    .into_iter()
-    .fold(f32::INFINITY, f32::min)
+/// Distance from `x` to the nearest face of the box `lo`..`hi`.
+fn wall_distance(x: [f32; 3], (lo, hi): ([f64; 3], [f64; 3])) -> f32 {
+    (0..3)
+        .flat_map(|a| [x[a] as f64 - lo[a], hi[a] - x[a] as f64])
+        .fold(f64::INFINITY, f64::min) as f32
 }
 
 #[test]
@@ -33,6 +26,7 @@ fn one_step_far_from_the_walls_matches_splishsplash() {
     let frames = micelle_io::record::read_record(&path).unwrap();
     let (start, theirs) = (&frames[0], &frames[1]);
     let walls = mesh::builtin("Box.obj").unwrap();
+    let bounds = walls.bounds();
     let mut s = DfsphSolver::new(
         &walls,
         start.pos.clone(),
@@ -44,7 +38,7 @@ fn one_step_far_from_the_walls_matches_splishsplash() {
     let (_, v) = s.state();
     let (mut count, mut worst, mut moved) = (0, 0f32, 0f32);
     for i in 0..v.len() {
-        if wall_distance(start.pos[i]) <= 0.3 {
+        if wall_distance(start.pos[i], bounds) <= 0.3 {
             continue;
         }
         count += 1;

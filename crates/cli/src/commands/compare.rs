@@ -61,7 +61,7 @@ pub struct Row {
     /// |COM(A) - COM(B)| (mm).
     pub com_mm: f64,
     /// Kinetic energy per unit mass of A and B (J/kg).
-    pub ke: (f64, f64),
+    pub ke: [f64; 2],
 }
 
 /// Compares the frames both rollouts have.
@@ -87,7 +87,7 @@ pub fn compare(a: &Rollout, b: &Rollout, max_frame: Option<i64>) -> Vec<Row> {
             frame: f,
             mean_mm: 1e3 * mean,
             com_mm: 1e3 * com,
-            ke: (kinetic_energy(&a.vel[ka]), kinetic_energy(&b.vel[kb])),
+            ke: [kinetic_energy(&a.vel[ka]), kinetic_energy(&b.vel[kb])],
         });
     }
     rows
@@ -104,19 +104,20 @@ pub struct EnergySummary {
 
 /// The [`EnergySummary`] of compared `rows`.
 pub fn energy_summary(rows: &[Row], from: i64) -> EnergySummary {
-    let side = |k: usize| {
-        let e = |r: &Row| if k == 0 { r.ke.0 } else { r.ke.1 };
-        let peak = rows
-            .iter()
-            .map(|r| (r.frame, e(r)))
-            .fold((0, f64::NEG_INFINITY), |a, b| if b.1 > a.1 { b } else { a });
-        let late: Vec<f64> = rows.iter().filter(|r| r.frame >= from).map(e).collect();
-        (peak, late.iter().sum::<f64>() / late.len() as f64)
-    };
-    let (a, b) = (side(0), side(1));
     EnergySummary {
-        peak: [a.0, b.0],
-        mean_from: [a.1, b.1],
+        peak: std::array::from_fn(|k| {
+            rows.iter()
+                .map(|r| (r.frame, r.ke[k]))
+                .fold((0, f64::NEG_INFINITY), |a, b| if b.1 > a.1 { b } else { a })
+        }),
+        mean_from: std::array::from_fn(|k| {
+            let late: Vec<f64> = rows
+                .iter()
+                .filter(|r| r.frame >= from)
+                .map(|r| r.ke[k])
+                .collect();
+            late.iter().sum::<f64>() / late.len() as f64
+        }),
     }
 }
 
@@ -179,8 +180,8 @@ pub fn run(a: Args) -> Result<()> {
         x_label: "frame".into(),
         y_label: "J/kg".into(),
         series: vec![
-            series("reference", 2, &|r| r.ke.0),
-            series("candidate", 3, &|r| r.ke.1),
+            series("reference", 2, &|r| r.ke[0]),
+            series("candidate", 3, &|r| r.ke[1]),
         ],
         log_y: false,
     }
@@ -195,8 +196,8 @@ pub fn run(a: Args) -> Result<()> {
             "frames": rows.iter().map(|r| r.frame).collect::<Vec<_>>(),
             "com_max_dev_mm": com_max, "com_max_dev_first50_mm": com_max_50,
             "com_dev_mm": rows.iter().map(|r| r.com_mm).collect::<Vec<_>>(),
-            "kinetic_energy_reference": rows.iter().map(|r| r.ke.0).collect::<Vec<_>>(),
-            "kinetic_energy_candidate": rows.iter().map(|r| r.ke.1).collect::<Vec<_>>(),
+            "kinetic_energy_reference": rows.iter().map(|r| r.ke[0]).collect::<Vec<_>>(),
+            "kinetic_energy_candidate": rows.iter().map(|r| r.ke[1]).collect::<Vec<_>>(),
             "kinetic_energy_peak": {
                 "reference": {"frame": energy.peak[0].0, "j_per_kg": energy.peak[0].1},
                 "candidate": {"frame": energy.peak[1].0, "j_per_kg": energy.peak[1].1},
@@ -213,7 +214,7 @@ pub fn run(a: Args) -> Result<()> {
         for r in &rows {
             println!(
                 "{:>6} {:>12.2} {:>10.2} {:>12.4} {:>12.4}",
-                r.frame, r.mean_mm, r.com_mm, r.ke.0, r.ke.1
+                r.frame, r.mean_mm, r.com_mm, r.ke[0], r.ke[1]
             );
         }
         println!(
@@ -243,7 +244,7 @@ mod tests {
                 frame,
                 mean_mm: 0.0,
                 com_mm: 0.0,
-                ke: (a, b),
+                ke: [a, b],
             })
             .collect();
         let e = energy_summary(&rows, 2);
