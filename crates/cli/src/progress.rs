@@ -17,3 +17,18 @@ pub fn bar(len: u64, what: &str, quiet: bool) -> ProgressBar {
     pb.set_message(what.to_owned());
     pb
 }
+
+/// A bar as the library's progress reports.
+pub struct Bar(pub ProgressBar);
+
+impl micelle_sim::Progress for Bar {
+    fn advance(&self, n: u64) {
+        self.0.inc(n);
+    }
+    fn message(&self, msg: &str) {
+        self.0.set_message(msg.to_owned());
+    }
+    fn warn(&self, msg: &str) {
+        self.0.println(format!("warning: {msg}"));
+    }
+}

@@ -1,6 +1,7 @@
 //! Geometry for micelle: particles, fixed-radius neighbour search, meshes, sampling
 //! and scenes. Knows nothing of neural networks (DESIGN.md, "Workspace").
 //!
+//! - [`frames`]: wall particles and ground-truth sequences, shared by every crate.
 //! - [`neighbors`]: the uniform-grid fixed-radius search shared by every solver.
 //! - [`gridding`]: the velocity-entropy octree into micelles (and the inference
 //!   gridding from predicted scales).
@@ -13,6 +14,7 @@
 
 #![warn(missing_docs)]
 
+pub mod frames;
 pub mod gridding;
 pub mod mesh;
 pub mod neighbors;
@@ -20,6 +22,7 @@ pub mod random_scene;
 pub mod sampling;
 pub mod scene;
 
+pub use frames::{GroundTruth, Walls};
 pub use gridding::{Micelle, Micelles};
 pub use mesh::{MeshError, TriMesh};
 pub use neighbors::{NeighborList, NeighborSearch, PointGrid, SearchParams};

@@ -59,7 +59,7 @@ pub enum RandomSceneError {
 
 /// Parameters of the generator. `Default` is the "6K box" setting
 /// (`--default-box --const-fluid-particles 6000`, CCONV_SPEC §4.4 and §4.6).
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct RandomSceneParams {
     /// Exact number of fluid particles; 0 keeps every sampled particle. Default 6000.
     pub particles: usize,

@@ -10,14 +10,16 @@
 
 #![warn(missing_docs)]
 
+pub mod error;
 pub mod export;
 pub mod plot;
 pub mod record;
 pub mod render;
 pub mod rollout;
 
+pub use error::IoError;
 pub use export::ExportFormat;
-pub use record::{Boundary, Frame, RecordError, read_record, write_record};
+pub use record::{Frame, RecordError, Walls, read_record, write_record};
 pub use render::{RenderOptions, Renderer};
 pub use rollout::{RecordWriter, Rollout};
 

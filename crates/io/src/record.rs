@@ -58,20 +58,14 @@ pub struct NdArray {
     pub data: Vec<u8>,
 }
 
-/// The static particles of a file's first frame: `box` and `box_normals`.
-#[derive(Clone, Debug, PartialEq, Default)]
-pub struct Boundary {
-    /// Wall particle positions (m).
-    pub pos: Vec<[f32; 3]>,
-    /// Their unit normals, pointing into the container.
-    pub normals: Vec<[f32; 3]>,
-}
+/// The static particles of a file's first frame (`box` and `box_normals`).
+pub use micelle_core::Walls;
 
 /// One frame of a record.
 #[derive(Clone, Debug, PartialEq, Default)]
 pub struct Frame {
     /// `box`/`box_normals`: present in a file's first frame.
-    pub boundary: Option<Boundary>,
+    pub boundary: Option<Walls>,
     /// Frame index within the scene (0-based, continues across files).
     pub frame_id: i64,
     /// Scene name, e.g. `"sim_0001"`.
@@ -456,7 +450,7 @@ fn decode_frame(item: &Value) -> Result<Frame, String> {
         ));
     }
     let boundary = match (decode_vec3(map, "box")?, decode_vec3(map, "box_normals")?) {
-        (Some(pos), Some(normals)) if pos.len() == normals.len() => Some(Boundary { pos, normals }),
+        (Some(pos), Some(normals)) if pos.len() == normals.len() => Some(Walls { pos, normals }),
         (Some(b), Some(n)) => {
             return Err(format!(
                 "'box' has {} rows, 'box_normals' has {}",
@@ -525,7 +519,7 @@ mod tests {
             .collect();
         vec![
             Frame {
-                boundary: Some(Boundary {
+                boundary: Some(Walls {
                     pos: vec![[1.0, 2.0, 3.0]; 70_000],
                     normals: vec![[0.0, 1.0, 0.0]; 70_000],
                 }),

@@ -44,7 +44,7 @@ pub struct Image {
 
 impl Image {
     /// Writes the image as PNG (atomically).
-    pub fn save_png(&self, path: &Path) -> Result<(), String> {
+    pub fn save_png(&self, path: &Path) -> Result<(), crate::IoError> {
         let mut bytes = Vec::new();
         image::codecs::png::PngEncoder::new(&mut bytes)
             .write_image(
@@ -53,8 +53,8 @@ impl Image {
                 self.height,
                 image::ExtendedColorType::Rgb8,
             )
-            .map_err(|e| format!("{}: {e}", path.display()))?;
-        crate::record::write_atomic(path, &bytes).map_err(|e| e.to_string())
+            .map_err(|e| crate::IoError::Encode(e.to_string()).in_file(path))?;
+        Ok(crate::record::write_atomic(path, &bytes)?)
     }
 
     /// The colour of pixel (x, y).
@@ -475,9 +475,10 @@ pub fn speed_percentile(frames: &[&[[f32; 3]]], q: f32) -> f32 {
 
 /// Writes `frames` as an animated GIF (looping, `delay_cs` hundredths of a second
 /// per frame), atomically. Colour quantisation runs in parallel.
-pub fn write_gif(path: &Path, frames: &[Image], delay_cs: u16) -> Result<(), String> {
+pub fn write_gif(path: &Path, frames: &[Image], delay_cs: u16) -> Result<(), crate::IoError> {
+    let encode = |e: String| crate::IoError::Encode(e).in_file(path);
     let Some(first) = frames.first() else {
-        return Err(format!("{}: no frames to write", path.display()));
+        return Err(encode("no frames to write".into()));
     };
     let (w, h) = (first.width as u16, first.height as u16);
     let quantised: Vec<gif::Frame<'static>> = frames
@@ -491,15 +492,15 @@ pub fn write_gif(path: &Path, frames: &[Image], delay_cs: u16) -> Result<(), Str
     let mut bytes = Vec::new();
     {
         let mut enc = gif::Encoder::new(&mut bytes, w, h, &[])
-            .map_err(|e| format!("{}: {e}", path.display()))?;
+            .map_err(|e| encode(e.to_string()))?;
         enc.set_repeat(gif::Repeat::Infinite)
-            .map_err(|e| format!("{}: {e}", path.display()))?;
+            .map_err(|e| encode(e.to_string()))?;
         for f in &quantised {
             enc.write_frame(f)
-                .map_err(|e| format!("{}: {e}", path.display()))?;
+                .map_err(|e| encode(e.to_string()))?;
         }
     }
-    crate::record::write_atomic(path, &bytes).map_err(|e| e.to_string())
+    Ok(crate::record::write_atomic(path, &bytes)?)
 }
 
 pub(crate) mod font {

@@ -3,7 +3,9 @@
 //! record files (one scene, files in name order), a `.ply` frame, or a folder of
 //! `.ply` frames.
 
-use crate::record::{self, Boundary, Frame};
+use crate::IoError;
+use crate::record::{self, Frame, Walls};
+use micelle_core::GroundTruth;
 use std::path::{Path, PathBuf};
 
 /// Frames of one rollout.
@@ -12,7 +14,7 @@ pub struct Rollout {
     /// Where it was read from, for messages.
     pub source: PathBuf,
     /// Wall particles of the first record file, if any.
-    pub boundary: Option<Boundary>,
+    pub boundary: Option<Walls>,
     /// Frame index of each frame.
     pub frame_ids: Vec<i64>,
     /// Positions per frame (m).
@@ -46,7 +48,7 @@ impl Rollout {
 
     /// Loads a rollout from `path` (see the module docs). Errors are one line and
     /// name the file at fault.
-    pub fn load(path: &Path) -> Result<Rollout, String> {
+    pub fn load(path: &Path) -> Result<Rollout, IoError> {
         let mut r = Rollout {
             source: path.to_owned(),
             ..Rollout::default()
@@ -69,45 +71,45 @@ impl Rollout {
                 })
                 .collect();
             if files.is_empty() {
-                return Err(format!(
+                return Err(IoError::Rollout(format!(
                     "{}: no such file, folder or scene ({stem}_NN.msgpack.zst)",
                     path.display()
-                ));
+                )));
             }
             for f in files {
-                r.push_record_frames(record::read_record(&f).map_err(|e| e.to_string())?);
+                r.push_record_frames(record::read_record(&f)?);
             }
             return Ok(r);
         }
         if path.is_dir() {
-            let records = record::record_files(path).map_err(|e| e.to_string())?;
+            let records = record::record_files(path)?;
             let scenes = scene_names(&records);
             if scenes.len() > 1 {
-                return Err(format!(
+                return Err(IoError::Rollout(format!(
                     "{}: folder holds several scenes ({}); name one as {}/{}",
                     path.display(),
                     scenes.join(", "),
                     path.display(),
                     scenes[0]
-                ));
+                )));
             }
             if !records.is_empty() {
                 for f in records {
-                    r.push_record_frames(record::read_record(&f).map_err(|e| e.to_string())?);
+                    r.push_record_frames(record::read_record(&f)?);
                 }
                 return Ok(r);
             }
             let mut plys: Vec<PathBuf> = std::fs::read_dir(path)
-                .map_err(|e| format!("{}: {e}", path.display()))?
+                .map_err(|e| IoError::file(path, e))?
                 .filter_map(|e| e.ok().map(|e| e.path()))
                 .filter(|p| is_ply(p))
                 .collect();
             plys.sort();
             if plys.is_empty() {
-                return Err(format!(
+                return Err(IoError::Rollout(format!(
                     "{}: no record (.msgpack.zst) or .ply files in this folder",
                     path.display()
-                ));
+                )));
             }
             for (k, p) in plys.iter().enumerate() {
                 r.push_ply(p, k as i64)?;
@@ -117,12 +119,12 @@ impl Rollout {
         if is_ply(path) {
             r.push_ply(path, 0)?;
         } else {
-            r.push_record_frames(record::read_record(path).map_err(|e| e.to_string())?);
+            r.push_record_frames(record::read_record(path)?);
         }
         Ok(r)
     }
 
-    fn push_ply(&mut self, path: &Path, id: i64) -> Result<(), String> {
+    fn push_ply(&mut self, path: &Path, id: i64) -> Result<(), IoError> {
         let (pos, vel) = crate::export::ply::read(path)?;
         self.frame_ids.push(id);
         self.pos.push(pos);
@@ -188,7 +190,7 @@ pub const FRAMES_PER_FILE: usize = 50;
 pub struct RecordWriter {
     dir: PathBuf,
     scene_id: String,
-    boundary: Boundary,
+    boundary: Walls,
     per_file: usize,
     level: i32,
     pending: Vec<Frame>,
@@ -202,7 +204,7 @@ impl RecordWriter {
     pub fn new(
         dir: &Path,
         scene_id: &str,
-        boundary: Boundary,
+        boundary: Walls,
         per_file: usize,
         level: i32,
     ) -> RecordWriter {
@@ -233,7 +235,7 @@ impl RecordWriter {
         frame_id: i64,
         pos: &[[f32; 3]],
         vel: &[[f32; 3]],
-    ) -> Result<(), String> {
+    ) -> Result<(), IoError> {
         if !self.pending.is_empty() && self.file_of(frame_id) != self.file_index {
             self.flush()?;
         }
@@ -251,7 +253,7 @@ impl RecordWriter {
         Ok(())
     }
 
-    fn flush(&mut self) -> Result<(), String> {
+    fn flush(&mut self) -> Result<(), IoError> {
         if self.pending.is_empty() {
             return Ok(());
         }
@@ -259,14 +261,14 @@ impl RecordWriter {
             "{}_{:02}.msgpack.zst",
             self.scene_id, self.file_index
         ));
-        record::write_record(&path, &self.pending, self.level).map_err(|e| e.to_string())?;
+        record::write_record(&path, &self.pending, self.level)?;
         self.pending.clear();
         self.files.push(path);
         Ok(())
     }
 
     /// Writes the last (possibly partial) file and returns every file written.
-    pub fn finish(mut self) -> Result<Vec<PathBuf>, String> {
+    pub fn finish(mut self) -> Result<Vec<PathBuf>, IoError> {
         self.flush()?;
         Ok(self.files)
     }
@@ -280,12 +282,12 @@ impl Rollout {
         scene_id: &str,
         frames_per_file: usize,
         level: i32,
-    ) -> Result<Vec<PathBuf>, String> {
+    ) -> Result<Vec<PathBuf>, IoError> {
         let boundary = self.boundary.as_ref().ok_or_else(|| {
-            format!(
+            IoError::Rollout(format!(
                 "{}: records need the container's wall particles, and this rollout has none",
                 self.source.display()
-            )
+            ))
         })?;
         let mut w = RecordWriter::new(dir, scene_id, boundary.clone(), frames_per_file, level);
         for i in 0..self.len() {
@@ -299,15 +301,74 @@ impl Rollout {
         &self,
         dir: &Path,
         format: crate::ExportFormat,
-    ) -> Result<Vec<PathBuf>, String> {
+    ) -> Result<Vec<PathBuf>, IoError> {
         let mut files = Vec::with_capacity(self.len());
         for i in 0..self.len() {
             let path = format.frame_path(dir, self.frame_ids[i].max(0) as usize);
             format
                 .write(&path, &self.pos[i], &self.vel[i])
-                .map_err(|e| format!("{}: {e}", path.display()))?;
+                .map_err(|e| IoError::file(&path, e))?;
             files.push(path);
         }
         Ok(files)
+    }
+}
+
+impl Rollout {
+    /// The rollout as ground truth named `scene_id`: it must hold the walls and
+    /// the same particles in every frame.
+    pub fn ground_truth(self, scene_id: &str) -> Result<GroundTruth, IoError> {
+        let bad = |why: &str| IoError::Rollout(format!("{}: {why}", self.source.display()));
+        let Some(walls) = self.boundary.clone() else {
+            return Err(bad("no box particles in the records"));
+        };
+        if self.pos.iter().any(|p| p.len() != self.pos[0].len()) {
+            return Err(bad("the particle count changes between frames"));
+        }
+        Ok(GroundTruth {
+            scene_id: scene_id.to_owned(),
+            pos: self.pos,
+            vel: self.vel,
+            walls,
+        })
+    }
+}
+
+/// How [`load_ground_truth`] groups a folder's record files.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Grouping {
+    /// One sequence per scene (all its files): evaluation.
+    Scene,
+    /// One sequence per record file (windows never cross files): training, as
+    /// DeepLagrangianFluids samples.
+    File,
+}
+
+/// The ground-truth sequences of the record files in `dir`, in name order.
+pub fn load_ground_truth(dir: &Path, grouping: Grouping) -> Result<Vec<GroundTruth>, IoError> {
+    let files = record::record_files(dir)?;
+    if files.is_empty() {
+        return Err(IoError::Rollout(format!(
+            "{}: no record files",
+            dir.display()
+        )));
+    }
+    match grouping {
+        Grouping::Scene => scene_names(&files)
+            .iter()
+            .map(|name| Rollout::load(&dir.join(name))?.ground_truth(name))
+            .collect(),
+        Grouping::File => files
+            .iter()
+            .map(|f| {
+                let mut r = Rollout {
+                    source: f.clone(),
+                    ..Rollout::default()
+                };
+                r.push_record_frames(record::read_record(f)?);
+                let name = f.file_name().and_then(|n| n.to_str()).unwrap_or("record");
+                r.ground_truth(name)
+            })
+            .collect(),
     }
 }

@@ -1,18 +1,20 @@
 //! Learned fluids for micelle: the continuous convolution (forward and backward),
-//! the CConv network of Ummenhofer et al. 2020 with its published weights, and
-//! the reference checks against Open3D's golden vectors.
+//! the CConv network of Ummenhofer et al. 2020 with its published weights, the
+//! Micelle net, one trainer for both, and the reference checks against Open3D's
+//! golden vectors.
 //!
 //! - [`cconv`]: the op (geometry + tiled kernels).
 //! - [`gemm`]: matrix products used inside the kernels.
 //! - [`bf16`]: the opt-in bfloat16 products (AMX tiles where present).
+//! - [`layers`]: conv and dense layers, forward and backward side by side.
+//! - [`cconv_net`]: the CConv network, forward and backward.
 //! - [`mcconv`]: Micelle-CConv (a conv per micelle, interpolated back).
-//! - [`micelle_net`]: the Micelle network: forward, backward, loss, NN-RK2 rollouts.
-//! - [`net`]: the CConv network (inference).
-//! - [`projection`]: optional projection of a rollout back into its container.
+//! - [`micelle_net`]: the Micelle network: forward, backward, NN-RK2 rollouts.
+//! - [`train`]: the trainer both networks share (loss, sampler, Adam,
+//!   checkpoints).
 //! - [`tensors`]: safetensors reading and writing.
 //! - [`reference`]: checks against Open3D's golden vectors.
-//! - [`eval`]: n+1, n+2 and whole-sequence errors on ground-truth scenes.
-//! - [`train`]: the CConv backward pass, the 2-step loss, Adam, the trainer.
+//! - [`error`]: the crate's error type.
 //!
 //! No cargo features.
 
@@ -23,12 +25,17 @@ mod simd;
 
 pub mod bf16;
 pub mod cconv;
-pub mod eval;
+pub mod cconv_net;
+pub mod error;
 pub mod gemm;
+pub mod layers;
 pub mod mcconv;
 pub mod micelle_net;
-pub mod net;
-pub mod projection;
 pub mod reference;
 pub mod tensors;
 pub mod train;
+
+pub use cconv_net::CConvNet;
+pub use error::LearnError;
+pub use micelle_net::{MicelleNet, MicelleSolver};
+pub use train::Trainable;

@@ -15,7 +15,7 @@
 use crate::bf16::Precision;
 use crate::cconv::geometry::{ConvConfig, ConvGeometry, Radius};
 use crate::cconv::op::conv_forward;
-use crate::net::{ConvLayer, DenseLayer, accumulate};
+use crate::layers::{ConvLayer, DenseLayer, accumulate};
 use micelle_core::gridding::Micelles;
 use micelle_core::neighbors::{NO_POINT, NeighborList, k_nearest};
 use rayon::prelude::*;
@@ -176,14 +176,6 @@ impl MCConv {
         accumulate(&mut feats, &df);
         feats
     }
-
-    /// The same shape with every parameter 0.
-    pub fn zeros_like(&self) -> MCConv {
-        MCConv {
-            conv: self.conv.zeros_like(),
-            dense: self.dense.zeros_like(),
-        }
-    }
 }
 
 /// Backward of [`micelle_features`] for upstream `dout (n × cout)`: the
@@ -248,6 +240,7 @@ mod tests {
             conv: ConvLayer {
                 kernel: data(64 * cin * cout, 1).iter().map(|v| 0.1 * v).collect(),
                 bias: data(cout, 2),
+                size: [4, 4, 4],
                 cin,
                 cout,
             },

@@ -17,16 +17,18 @@
 
 use crate::bf16::Precision;
 use crate::cconv::geometry::{ConvConfig, ConvGeometry, DLF_EXTENT, Radius, radius_of_extent};
-use crate::cconv::op::conv_forward;
+use crate::cconv_net::CConvNet;
+use crate::error::LearnError;
+use crate::layers::{
+    ConvLayer, DenseLayer, Layer, accumulate, concat_layer0, correction_backward, corrected_step,
+    explicit_step, relu, relu_backward, split_layer0,
+};
 use crate::mcconv::{
     K_NEAREST, MCConv, MCConvGeometry, micelle_features, micelle_features_backward,
 };
-use crate::net::{
-    CConvNet, ConvLayer, DenseLayer, accumulate, concat_layer0, corrected_step, explicit_step,
-    relu, relu_backward, split_layer0,
-};
 use crate::tensors::TensorFile;
-use crate::train::{LossParts, Model, Sample, step_loss, through_step2};
+use crate::train::{TrainStep, Trainable, cross_entropy};
+use micelle_core::Walls;
 use micelle_core::gridding::{
     GriddingParams, Micelles, ScaleGriddingParams, grid_by_scales, grid_by_velocity_entropy,
 };
@@ -215,17 +217,17 @@ impl MicelleNet {
         }
     }
 
-    /// Trainable parameter count.
-    pub fn num_parameters(&self) -> usize {
-        self.named_params().iter().map(|p| p.2.len()).sum()
-    }
-
     /// Loads a Micelle model file: the CConv-named layers, `scale_head`, and the
     /// settings in its `micelle` metadata.
-    pub fn from_file(file: &TensorFile) -> Result<MicelleNet, String> {
+    pub fn from_file(file: &TensorFile) -> Result<MicelleNet, LearnError> {
         let settings: MicelleSettings = match file.metadata.get("micelle") {
-            Some(m) => serde_json::from_str(m).map_err(|e| format!("metadata \"micelle\": {e}"))?,
-            None => return Err("no \"micelle\" metadata: not a Micelle model file".into()),
+            Some(m) => serde_json::from_str(m)
+                .map_err(|e| LearnError::Metadata(format!("metadata \"micelle\": {e}")))?,
+            None => {
+                return Err(LearnError::Metadata(
+                    "no \"micelle\" metadata: not a Micelle model file".into(),
+                ));
+            }
         };
         let base = CConvNet::from_tensors(file, "")?;
         let classes = settings.gridding.max_depth as usize + 1;
@@ -315,17 +317,7 @@ impl MicelleNet {
     ) -> MicelleForward {
         let n = mg.n_particles();
         let t0 = Instant::now();
-        let mut c_obs = vec![0f32; n * 32];
-        conv_forward(
-            wall_geom,
-            normals,
-            3,
-            &self.conv0_obstacle.kernel,
-            &self.conv0_obstacle.bias,
-            32,
-            &mut c_obs,
-            self.precision,
-        );
+        let c_obs = self.conv0_obstacle.forward(wall_geom, normals, self.precision);
         let t1 = Instant::now();
         let c_fl = micelle_features(&self.conv0_fluid, mg, f, self.precision);
         let t2 = Instant::now();
@@ -400,8 +392,7 @@ impl MicelleNet {
         grad: &mut MicelleNet,
     ) -> Vec<[f32; 3]> {
         let t = &out.trace;
-        // x_out = x* + h3/128  →  dh3 = dx_out / 128
-        let dh3: Vec<f32> = g_out.iter().flat_map(|g| g.map(|c| c / 128.0)).collect();
+        let dh3 = correction_backward(g_out);
         let normals = box_normals.as_flattened();
         let df = self.backward(
             &t.micelle_geometry,
@@ -433,123 +424,88 @@ impl MicelleNet {
         let (xs, vs) = explicit_step(pos, vel, self.dt, self.gravity);
         grid_by_velocity_entropy(&xs, &vs, &self.gridding).label
     }
-
-    /// Forward + backward of the loss of one sample (METHOD §5): CConv's 2-step
-    /// position loss plus λ times the scale cross-entropy of both steps, as
-    /// `weight · (128 · ½ (L1 + L2) + λ · ½ (CE1 + CE2))`.
-    pub fn two_step_loss(&self, s: &Sample, weight: f64, grad: &mut MicelleNet) -> LossParts {
-        let walls = PointGrid::new(&s.box_pos, radius_of_extent(DLF_EXTENT));
-        let o1 = self.step(&s.pos0, &s.vel0, &s.box_pos, &s.box_normals, &walls, None);
-        let o2 = self.step(&o1.pos, &o1.vel, &s.box_pos, &s.box_normals, &walls, None);
-        let scale = weight * 128.0 * 0.5;
-        let (l1, g1) = step_loss(
-            &o1.pos,
-            &s.pos1,
-            &Self::fluid_counts(&o1.trace.pos_pred),
-            scale,
-        );
-        let (l2, g2) = step_loss(
-            &o2.pos,
-            &s.pos2,
-            &Self::fluid_counts(&o2.trace.pos_pred),
-            scale,
-        );
-        let ce_scale = weight * self.lambda as f64 * 0.5;
-        let classes = self.scale_head.cout;
-        let (ce1, gl1) = cross_entropy(
-            &o1.trace.logits,
-            &self.labels(&s.pos1, &s.vel1),
-            classes,
-            ce_scale,
-        );
-        let (ce2, gl2) = cross_entropy(
-            &o2.trace.logits,
-            &self.labels(&s.pos2, &s.vel2),
-            classes,
-            ce_scale,
-        );
-        let dv2 = self.step_backward(&o2, &s.box_normals, &g2, &gl2, grad);
-        let g1_total = through_step2(&g1, &g2, &dv2, self.dt);
-        let _ = self.step_backward(&o1, &s.box_normals, &g1_total, &gl1, grad);
-        LossParts {
-            position: scale * (l1 + l2),
-            scale: ce_scale * (ce1 + ce2),
-        }
-    }
 }
 
-impl Model for MicelleNet {
+impl Trainable for MicelleNet {
     const ARCH: &'static str = "micelle";
+    type Trace = MicelleStep;
 
-    fn named_params(&self) -> Vec<(String, Vec<usize>, &[f32])> {
-        fn conv<'a>(name: &str, l: &'a ConvLayer) -> [(String, Vec<usize>, &'a [f32]); 2] {
-            [
-                (
-                    format!("{name}.kernel"),
-                    vec![4, 4, 4, l.cin, l.cout],
-                    &l.kernel[..],
-                ),
-                (format!("{name}.bias"), vec![l.cout], &l.bias[..]),
-            ]
-        }
-        fn dense<'a>(name: &str, l: &'a DenseLayer) -> [(String, Vec<usize>, &'a [f32]); 2] {
-            [
-                (format!("{name}.weight"), vec![l.cout, l.cin], &l.weight[..]),
-                (format!("{name}.bias"), vec![l.cout], &l.bias[..]),
-            ]
-        }
-        let mut out: Vec<(String, Vec<usize>, &[f32])> = Vec::new();
-        out.extend(conv("conv0_fluid", &self.conv0_fluid));
-        out.extend(conv("conv0_obstacle", &self.conv0_obstacle));
-        out.extend(dense("dense0_fluid", &self.dense0));
-        for (k, l) in self.layers.iter().enumerate() {
-            out.extend(conv(&format!("conv{}", k + 1), &l.conv));
-            out.extend(dense(&format!("dense{}", k + 1), &l.dense));
-        }
-        out.extend(dense("scale_head", &self.scale_head));
-        out
-    }
-
-    fn params_mut(&mut self) -> Vec<&mut [f32]> {
-        let mut out: Vec<&mut [f32]> = vec![
-            &mut self.conv0_fluid.kernel,
-            &mut self.conv0_fluid.bias,
-            &mut self.conv0_obstacle.kernel,
-            &mut self.conv0_obstacle.bias,
-            &mut self.dense0.weight,
-            &mut self.dense0.bias,
+    fn layers_mut(&mut self) -> Vec<(String, Layer<'_>)> {
+        let mut out = vec![
+            ("conv0_fluid".to_owned(), Layer::Conv(&mut self.conv0_fluid)),
+            (
+                "conv0_obstacle".to_owned(),
+                Layer::Conv(&mut self.conv0_obstacle),
+            ),
+            ("dense0_fluid".to_owned(), Layer::Dense(&mut self.dense0)),
         ];
-        for l in self.layers.iter_mut() {
-            out.push(&mut l.conv.kernel);
-            out.push(&mut l.conv.bias);
-            out.push(&mut l.dense.weight);
-            out.push(&mut l.dense.bias);
+        for (k, l) in self.layers.iter_mut().enumerate() {
+            out.push((format!("conv{}", k + 1), Layer::Conv(&mut l.conv)));
+            out.push((format!("dense{}", k + 1), Layer::Dense(&mut l.dense)));
         }
-        out.push(&mut self.scale_head.weight);
-        out.push(&mut self.scale_head.bias);
+        out.push(("scale_head".to_owned(), Layer::Dense(&mut self.scale_head)));
         out
     }
 
-    fn zeros_like(&self) -> Self {
-        MicelleNet {
-            conv0_obstacle: self.conv0_obstacle.zeros_like(),
-            conv0_fluid: self.conv0_fluid.zeros_like(),
-            dense0: self.dense0.zeros_like(),
-            layers: [
-                self.layers[0].zeros_like(),
-                self.layers[1].zeros_like(),
-                self.layers[2].zeros_like(),
-            ],
-            scale_head: self.scale_head.zeros_like(),
-            ..self.clone()
+    fn dt(&self) -> f32 {
+        self.dt
+    }
+
+    fn wall_radius(&self) -> f32 {
+        radius_of_extent(DLF_EXTENT)
+    }
+
+    /// A step on the exact gridding of its own (x*, v*) (docs/micelle.md,
+    /// "Training"); the loss weights by the ordinary radius search.
+    fn forward_step(
+        &self,
+        pos: &[[f32; 3]],
+        vel: &[[f32; 3]],
+        walls: &Walls,
+        grid: &PointGrid,
+    ) -> TrainStep<MicelleStep> {
+        let mut o = self.step(pos, vel, &walls.pos, &walls.normals, grid, None);
+        TrainStep {
+            pos: std::mem::take(&mut o.pos),
+            vel: std::mem::take(&mut o.vel),
+            neighbour_counts: Self::fluid_counts(&o.trace.pos_pred),
+            trace: o,
         }
     }
 
-    fn sample_loss(&self, s: &Sample, weight: f64, grad: &mut Self) -> LossParts {
-        self.two_step_loss(s, weight, grad)
+    fn extra_loss_scale(&self, weight: f64) -> f64 {
+        weight * self.lambda as f64 * 0.5
     }
 
-    fn from_tensors(file: &TensorFile) -> Result<Self, String> {
+    /// The scale cross-entropy against the labels of the predicted frame's
+    /// ground truth (docs/micelle.md, "Training").
+    fn extra_loss(
+        &self,
+        trace: &MicelleStep,
+        gt_pos: &[[f32; 3]],
+        gt_vel: &[[f32; 3]],
+        scale: f64,
+    ) -> (f64, Vec<f32>) {
+        cross_entropy(
+            &trace.trace.logits,
+            &self.labels(gt_pos, gt_vel),
+            self.scale_head.cout,
+            scale,
+        )
+    }
+
+    fn backward_step(
+        &self,
+        trace: &MicelleStep,
+        walls: &Walls,
+        g_pos: &[[f32; 3]],
+        g_extra: &[f32],
+        grad: &mut Self,
+    ) -> Vec<[f32; 3]> {
+        self.step_backward(trace, &walls.normals, g_pos, g_extra, grad)
+    }
+
+    fn from_tensors(file: &TensorFile) -> Result<Self, LearnError> {
         MicelleNet::from_file(file)
     }
 
@@ -570,30 +526,6 @@ fn argmax(l: &[f32]) -> u8 {
             if v > b.1 { (k, v) } else { b }
         })
         .0 as u8
-}
-
-/// Mean softmax cross-entropy of `logits` (n × classes) against `labels`, and its
-/// gradient wrt the logits scaled by `scale`. Labels past the last class count
-/// as the last class.
-pub fn cross_entropy(logits: &[f32], labels: &[u8], classes: usize, scale: f64) -> (f64, Vec<f32>) {
-    let n = labels.len().max(1) as f64;
-    let mut loss = 0.0;
-    let mut grad = vec![0f32; logits.len()];
-    for ((l, g), &y) in logits
-        .chunks_exact(classes)
-        .zip(grad.chunks_exact_mut(classes))
-        .zip(labels)
-    {
-        let y = (y as usize).min(classes - 1);
-        let m = l.iter().fold(f32::NEG_INFINITY, |a, &b| a.max(b)) as f64;
-        let z: f64 = l.iter().map(|&v| (v as f64 - m).exp()).sum();
-        loss += m + z.ln() - l[y] as f64;
-        for (k, (gk, &lk)) in g.iter_mut().zip(l).enumerate() {
-            let p = (lk as f64 - m).exp() / z;
-            *gk = (scale / n * (p - (k == y) as u8 as f64)) as f32;
-        }
-    }
-    (loss / n, grad)
 }
 
 /// NN-RK2 (METHOD §7): from frames n and n+1, the frame n+2 without a network
@@ -666,6 +598,19 @@ impl MicelleStats {
             self.depth_histogram.resize(h.len(), 0);
         }
         for (a, b) in self.depth_histogram.iter_mut().zip(&h) {
+            *a += b;
+        }
+    }
+
+    /// Adds the calls of `other` (statistics of several rollouts).
+    pub fn merge(&mut self, other: &MicelleStats) {
+        self.calls += other.calls;
+        self.micelles += other.micelles;
+        self.particles += other.particles;
+        if self.depth_histogram.len() < other.depth_histogram.len() {
+            self.depth_histogram.resize(other.depth_histogram.len(), 0);
+        }
+        for (a, b) in self.depth_histogram.iter_mut().zip(&other.depth_histogram) {
             *a += b;
         }
     }
@@ -749,6 +694,7 @@ impl MicelleSolver {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::train::Sample;
 
     #[test]
     fn forward_is_finite_and_uses_predicted_scales_after_the_first_frame() {
@@ -829,8 +775,10 @@ mod tests {
             vel2: vel.clone(),
             pos0: pos,
             vel0: vel,
-            box_normals: vec![[0.0, 1.0, 0.0]; box_pos.len()],
-            box_pos,
+            walls: Walls {
+                normals: vec![[0.0, 1.0, 0.0]; box_pos.len()],
+                pos: box_pos,
+            },
         }
     }
 
@@ -852,10 +800,10 @@ mod tests {
         let mut s = falling_block();
         s.pos0.truncate(200);
         s.vel0.truncate(200);
-        let walls = PointGrid::new(&s.box_pos, radius_of_extent(DLF_EXTENT));
-        let step = net.step(&s.pos0, &s.vel0, &s.box_pos, &s.box_normals, &walls, None);
+        let walls = PointGrid::new(&s.walls.pos, radius_of_extent(DLF_EXTENT));
+        let step = net.step(&s.pos0, &s.vel0, &s.walls.pos, &s.walls.normals, &walls, None);
         let t = &step.trace;
-        let normals = s.box_normals.as_flattened();
+        let normals = s.walls.normals.as_flattened();
         let n = s.pos0.len();
         // Upstream gradients on every 10th particle only: a small loss keeps the
         // float rounding of the central differences small.
@@ -935,7 +883,7 @@ mod tests {
         let net = MicelleNet::init(3);
         let s = falling_block();
         let mut grad = net.zeros_like();
-        let l = net.two_step_loss(&s, 1.0, &mut grad);
+        let l = crate::train::two_step_loss(&net, &s, 1.0, &mut grad);
         assert!(l.position > 0.0 && l.scale > 0.0 && l.total().is_finite());
         let norm: f64 = grad
             .named_params()
@@ -947,31 +895,11 @@ mod tests {
     }
 
     #[test]
-    fn cross_entropy_gradient_is_softmax_minus_one_hot() {
-        let logits = [1.0f32, 2.0, 0.5, -1.0, 0.0, 3.0];
-        let (l, g) = cross_entropy(&logits, &[1, 2], 3, 1.0);
-        let lse = |a: &[f32]| a.iter().map(|v| (*v as f64).exp()).sum::<f64>().ln();
-        approx::assert_relative_eq!(
-            l,
-            ((lse(&logits[..3]) - 2.0) + (lse(&logits[3..]) - 3.0)) / 2.0,
-            max_relative = 1e-9
-        );
-        for r in g.chunks_exact(3) {
-            approx::assert_abs_diff_eq!(r.iter().sum::<f32>(), 0.0, epsilon = 1e-6);
-        }
-        assert!(g[1] < 0.0 && g[5] < 0.0 && g[0] > 0.0);
-    }
-
-    #[test]
     fn model_file_round_trips_with_its_settings() {
         let mut net = MicelleNet::init(5);
         net.gridding.criterion = micelle_core::gridding::Criterion::DensityOnly;
         net.scale_gridding.epsilon = 0.6;
-        let tensors: Vec<(String, Vec<usize>, Vec<f32>)> = net
-            .named_params()
-            .into_iter()
-            .map(|(n, s, d)| (n, s, d.to_vec()))
-            .collect();
+        let tensors = net.named_params();
         let dir = std::env::temp_dir().join(format!("micelle_rt_{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let path = dir.join("m.safetensors");
@@ -980,14 +908,10 @@ mod tests {
         assert_eq!(back, net);
         // A CConv file is not a Micelle file.
         let c = CConvNet::init(1);
-        let ct: Vec<(String, Vec<usize>, Vec<f32>)> = c
-            .named_params()
-            .into_iter()
-            .map(|(n, s, d)| (n, s, d.to_vec()))
-            .collect();
+        let ct = c.named_params();
         crate::tensors::write_f32(&path, &ct, BTreeMap::new()).unwrap();
         let e = MicelleNet::from_file(&TensorFile::read(&path).unwrap()).unwrap_err();
-        assert!(e.contains("micelle"), "{e}");
+        assert!(e.to_string().contains("micelle"), "{e}");
         std::fs::remove_dir_all(&dir).unwrap();
     }
 
@@ -997,8 +921,8 @@ mod tests {
         net.dt = 2.0 * FRAME_DT;
         assert_eq!(net.frames_per_step(), 2);
         let s = falling_block();
-        let walls = PointGrid::new(&s.box_pos, radius_of_extent(DLF_EXTENT));
-        let direct = net.step(&s.pos0, &s.vel0, &s.box_pos, &s.box_normals, &walls, None);
+        let walls = PointGrid::new(&s.walls.pos, radius_of_extent(DLF_EXTENT));
+        let direct = net.step(&s.pos0, &s.vel0, &s.walls.pos, &s.walls.normals, &walls, None);
         let sim = MicelleSolver::new(net, false);
         let mut ro = MicelleRollout::default();
         let (x1, _, o1) = sim.advance(
@@ -1006,10 +930,10 @@ mod tests {
             &mut ro,
             &s.pos0,
             &s.vel0,
-            &s.box_pos,
-            &s.box_normals,
+            &s.walls.pos,
+            &s.walls.normals,
         );
-        let (x2, v2, o2) = sim.advance(&walls, &mut ro, &x1, &s.vel0, &s.box_pos, &s.box_normals);
+        let (x2, v2, o2) = sim.advance(&walls, &mut ro, &x1, &s.vel0, &s.walls.pos, &s.walls.normals);
         assert!(o1.is_some() && o2.is_none());
         assert_eq!(x2, direct.pos);
         assert_eq!(v2, direct.vel);

@@ -8,11 +8,12 @@
 //!   counts, the output, and a 5-step rollout.
 
 use crate::bf16::Precision;
+use crate::error::LearnError;
 use crate::cconv::geometry::{
     ConvConfig, ConvGeometry, CoordinateMapping, Radius, radius_of_extent,
 };
 use crate::cconv::op::{conv_backward, conv_forward};
-use crate::net::CConvNet;
+use crate::cconv_net::CConvNet;
 use crate::tensors::{Tensor, TensorFile};
 use serde::Serialize;
 use std::path::Path;
@@ -89,7 +90,7 @@ fn flat3(t: &Tensor) -> Vec<[f32; 3]> {
 }
 
 /// Reads the JSON `config` metadata into a layer configuration.
-fn layer_config(meta: &serde_json::Value) -> Result<ConvConfig, String> {
+fn layer_config(meta: &serde_json::Value) -> Result<ConvConfig, LearnError> {
     let mut cfg = ConvConfig::default();
     if let Some(k) = meta["kernel_size"].as_array() {
         let v: Vec<usize> = k
@@ -97,13 +98,15 @@ fn layer_config(meta: &serde_json::Value) -> Result<ConvConfig, String> {
             .filter_map(|x| x.as_u64().map(|x| x as usize))
             .collect();
         if v.len() != 3 {
-            return Err("config kernel_size must have 3 entries".into());
+            return Err(LearnError::Reference(
+                "config kernel_size must have 3 entries".into(),
+            ));
         }
         cfg.kernel_size = [v[0], v[1], v[2]];
     }
     if let Some(m) = meta["coordinate_mapping"].as_str() {
         cfg.mapping = CoordinateMapping::parse(m)
-            .ok_or_else(|| format!("unknown coordinate mapping {m:?}"))?;
+            .ok_or_else(|| LearnError::Reference(format!("unknown coordinate mapping {m:?}")))?;
     }
     if let Some(b) = meta["align_corners"].as_bool() {
         cfg.align_corners = b;
@@ -123,17 +126,18 @@ fn layer_config(meta: &serde_json::Value) -> Result<ConvConfig, String> {
     Ok(cfg)
 }
 
-fn config_of(file: &TensorFile) -> Result<serde_json::Value, String> {
+fn config_of(file: &TensorFile) -> Result<serde_json::Value, LearnError> {
     match file.metadata.get("config") {
         Some(c) => {
-            serde_json::from_str(c).map_err(|e| format!("config metadata is not JSON ({e})"))
+            serde_json::from_str(c)
+            .map_err(|e| LearnError::Metadata(format!("config metadata is not JSON ({e})")))
         }
         None => Ok(serde_json::Value::Null),
     }
 }
 
 /// Checks a `cconv_layer` file.
-pub fn check_layer(name: &str, file: &TensorFile) -> Result<Vec<CaseResult>, String> {
+pub fn check_layer(name: &str, file: &TensorFile) -> Result<Vec<CaseResult>, LearnError> {
     let cfg = layer_config(&config_of(file)?)?;
     let inp = flat3(file.any("inp_positions")?);
     let out = flat3(file.any("out_positions")?);
@@ -142,16 +146,16 @@ pub fn check_layer(name: &str, file: &TensorFile) -> Result<Vec<CaseResult>, Str
         .shape
         .get(1)
         .copied()
-        .ok_or("inp_features must be 2-D")?;
+        .ok_or_else(|| LearnError::Reference("inp_features must be 2-D".into()))?;
     let kernel = file.any("kernel")?;
-    let cout = *kernel.shape.last().ok_or("kernel has no shape")?;
+    let cout = *kernel.shape.last().ok_or_else(|| LearnError::Reference("kernel has no shape".into()))?;
     let bias = file.get("bias", &[cout])?;
     let extent = file
         .any("extent")?
         .data
         .first()
         .copied()
-        .ok_or("extent is empty")?;
+        .ok_or_else(|| LearnError::Reference("extent is empty".into()))?;
     let grad_out = file.get("grad_out_features", &[out.len(), cout])?;
     let geom = ConvGeometry::build(&inp, &out, Radius::Fixed(radius_of_extent(extent)), &cfg);
     let mut y = vec![0f32; out.len() * cout];
@@ -272,7 +276,7 @@ pub fn check_layer(name: &str, file: &TensorFile) -> Result<Vec<CaseResult>, Str
 }
 
 /// Checks a `network_step` file.
-pub fn check_network_step(name: &str, file: &TensorFile) -> Result<Vec<CaseResult>, String> {
+pub fn check_network_step(name: &str, file: &TensorFile) -> Result<Vec<CaseResult>, LearnError> {
     let mut net = CConvNet::from_tensors(file, "param.")?;
     let config = config_of(file)?;
     if let Some(dt) = config["timestep_s"].as_f64() {
@@ -349,7 +353,7 @@ pub fn check_network_step(name: &str, file: &TensorFile) -> Result<Vec<CaseResul
 
 /// Checks one golden file, choosing the case by its `case` metadata (or its
 /// tensor names).
-pub fn check_file(path: &Path) -> Result<Vec<CaseResult>, String> {
+pub fn check_file(path: &Path) -> Result<Vec<CaseResult>, LearnError> {
     let file = TensorFile::read(path)?;
     let name = path
         .file_name()
@@ -366,21 +370,27 @@ pub fn check_file(path: &Path) -> Result<Vec<CaseResult>, String> {
     let r = match case.as_str() {
         "cconv_layer" => check_layer(&name, &file),
         "network_step" => check_network_step(&name, &file),
-        other => Err(format!("unknown case {other:?}")),
+        other => Err(LearnError::Reference(format!("unknown case {other:?}"))),
     };
-    r.map_err(|e| format!("{}: {e}", path.display()))
+    r.map_err(|e| e.in_file(path))
 }
 
 /// Checks every `*.safetensors` file of `dir` (in name order).
-pub fn check_dir(dir: &Path) -> Result<Vec<CaseResult>, String> {
+pub fn check_dir(dir: &Path) -> Result<Vec<CaseResult>, LearnError> {
     let mut files: Vec<_> = std::fs::read_dir(dir)
-        .map_err(|e| format!("{}: {e}", dir.display()))?
+        .map_err(|error| LearnError::Io {
+            path: dir.to_owned(),
+            error,
+        })?
         .filter_map(|e| e.ok().map(|e| e.path()))
         .filter(|p| p.extension().and_then(|e| e.to_str()) == Some("safetensors"))
         .collect();
     files.sort();
     if files.is_empty() {
-        return Err(format!("{}: no .safetensors golden files", dir.display()));
+        return Err(LearnError::Reference(format!(
+            "{}: no .safetensors golden files",
+            dir.display()
+        )));
     }
     let mut all = Vec::new();
     for f in files {

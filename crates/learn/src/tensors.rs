@@ -1,6 +1,7 @@
 //! Named f32 tensors in safetensors files (the published weights, golden vectors,
 //! our models): reading with dtype conversion and writing with metadata.
 
+use crate::error::LearnError;
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -27,7 +28,7 @@ pub struct TensorFile {
     pub metadata: BTreeMap<String, String>,
 }
 
-fn convert(view: &TensorView<'_>) -> Result<Tensor, String> {
+fn convert(name: &str, view: &TensorView<'_>) -> Result<Tensor, LearnError> {
     let b = view.data();
     let shape = view.shape().to_vec();
     let t = match view.dtype() {
@@ -76,30 +77,35 @@ fn convert(view: &TensorView<'_>) -> Result<Tensor, String> {
                 f64s: None,
             }
         }
-        d => return Err(format!("unsupported dtype {d:?}")),
+        d => {
+            return Err(LearnError::Dtype {
+                name: name.to_owned(),
+                dtype: format!("{d:?}"),
+            });
+        }
     };
     Ok(t)
 }
 
 impl TensorFile {
     /// Reads a safetensors file; errors name the file.
-    pub fn read(path: &Path) -> Result<TensorFile, String> {
-        let bytes = std::fs::read(path).map_err(|e| format!("{}: {e}", path.display()))?;
-        Self::parse(&bytes).map_err(|e| format!("{}: {e}", path.display()))
+    pub fn read(path: &Path) -> Result<TensorFile, LearnError> {
+        let bytes = std::fs::read(path).map_err(|error| LearnError::Io {
+            path: path.to_owned(),
+            error,
+        })?;
+        Self::parse(&bytes).map_err(|e| e.in_file(path))
     }
 
     /// Parses safetensors bytes.
-    pub fn parse(bytes: &[u8]) -> Result<TensorFile, String> {
+    pub fn parse(bytes: &[u8]) -> Result<TensorFile, LearnError> {
         let (_, meta) = SafeTensors::read_metadata(bytes)
-            .map_err(|e| format!("not a safetensors file ({e})"))?;
-        let st =
-            SafeTensors::deserialize(bytes).map_err(|e| format!("not a safetensors file ({e})"))?;
+            .map_err(|e| LearnError::Safetensors(e.to_string()))?;
+        let st = SafeTensors::deserialize(bytes)
+            .map_err(|e| LearnError::Safetensors(e.to_string()))?;
         let mut tensors = BTreeMap::new();
         for (name, view) in st.tensors() {
-            tensors.insert(
-                name.clone(),
-                convert(&view).map_err(|e| format!("tensor {name}: {e}"))?,
-            );
+            tensors.insert(name.clone(), convert(&name, &view)?);
         }
         let metadata = meta
             .metadata()
@@ -111,25 +117,23 @@ impl TensorFile {
     }
 
     /// The tensor `name` with the given shape.
-    pub fn get(&self, name: &str, shape: &[usize]) -> Result<&Tensor, String> {
-        let t = self
-            .tensors
-            .get(name)
-            .ok_or_else(|| format!("missing tensor {name:?}"))?;
+    pub fn get(&self, name: &str, shape: &[usize]) -> Result<&Tensor, LearnError> {
+        let t = self.any(name)?;
         if t.shape != shape {
-            return Err(format!(
-                "tensor {name:?} has shape {:?}, expected {shape:?}",
-                t.shape
-            ));
+            return Err(LearnError::Shape {
+                name: name.to_owned(),
+                found: t.shape.clone(),
+                expected: shape.to_vec(),
+            });
         }
         Ok(t)
     }
 
     /// The tensor `name`, any shape.
-    pub fn any(&self, name: &str) -> Result<&Tensor, String> {
+    pub fn any(&self, name: &str) -> Result<&Tensor, LearnError> {
         self.tensors
             .get(name)
-            .ok_or_else(|| format!("missing tensor {name:?}"))
+            .ok_or_else(|| LearnError::MissingTensor(name.to_owned()))
     }
 }
 
@@ -138,7 +142,7 @@ pub fn write_f32(
     path: &Path,
     tensors: &[(String, Vec<usize>, Vec<f32>)],
     metadata: BTreeMap<String, String>,
-) -> Result<(), String> {
+) -> Result<(), LearnError> {
     let bytes: Vec<Vec<u8>> = tensors
         .iter()
         .map(|(_, _, d)| d.iter().flat_map(|v| v.to_le_bytes()).collect())
@@ -149,11 +153,11 @@ pub fn write_f32(
         .map(|((n, s, _), b)| {
             TensorView::new(Dtype::F32, s.clone(), b)
                 .map(|v| (n.clone(), v))
-                .map_err(|e| format!("{n}: {e}"))
+                .map_err(|e| LearnError::Safetensors(format!("{n}: {e}")))
         })
         .collect::<Result<_, _>>()?;
     let data = safetensors::serialize(views, Some(metadata.into_iter().collect()))
-        .map_err(|e| format!("{}: {e}", path.display()))?;
+        .map_err(|e| LearnError::Safetensors(e.to_string()).in_file(path))?;
     let dir = path
         .parent()
         .filter(|p| !p.as_os_str().is_empty())
@@ -165,8 +169,11 @@ pub fn write_f32(
     ));
     std::fs::write(&tmp, &data)
         .and_then(|_| std::fs::rename(&tmp, path))
-        .map_err(|e| {
+        .map_err(|error| {
             let _ = std::fs::remove_file(&tmp);
-            format!("{}: {e}", path.display())
+            LearnError::Io {
+                path: path.to_owned(),
+                error,
+            }
         })
 }

@@ -89,7 +89,7 @@ fn parse_precisions(list: &str) -> Result<Vec<micelle_learn::bf16::Precision>> {
         .map(|s| {
             s.trim()
                 .parse()
-                .map_err(|e: String| anyhow::anyhow!("--precisions: {e}"))
+                .map_err(|e: micelle_learn::LearnError| anyhow::anyhow!("--precisions: {e}"))
         })
         .collect()
 }
@@ -251,7 +251,7 @@ fn bench_micelle(
 
 /// Times the CConv network on `n` particles in Box.obj (mean of a few steps).
 fn bench_cconv(
-    net: &micelle_learn::net::CConvNet,
+    net: &micelle_learn::cconv_net::CConvNet,
     walls: &[[f32; 3]],
     normals: &[[f32; 3]],
     n: usize,
@@ -261,7 +261,7 @@ fn bench_cconv(
     let grid = net.wall_grid(walls);
     let _ = net.step(&pos, &vel, walls, normals, &grid);
     let reps = if n > 50_000 { 2 } else { 5 };
-    let mut st = micelle_learn::net::StageSeconds::default();
+    let mut st = micelle_learn::cconv_net::StageSeconds::default();
     let t = Instant::now();
     for _ in 0..reps {
         st += net.step(&pos, &vel, walls, normals, &grid).trace.seconds;
@@ -389,7 +389,7 @@ pub fn run(a: Args) -> Result<()> {
         .flat_map(|&n| precisions.iter().map(move |&p| (n, p)))
         .collect();
     if !cconv_sizes.is_empty() {
-        let mut net = super::eval::load_cconv(&a.model)?;
+        let mut net = micelle_sim::Model::load_cconv(&a.model)?;
         let gp = gemm_peak_gflops();
         peak = Some(gp);
         if !a.json {
@@ -427,10 +427,10 @@ pub fn run(a: Args) -> Result<()> {
             }
             solver_rows.push(row);
         }
-        let (mut micelle_net, weights) = if super::eval::resolve(&a.micelle_model).is_file() {
-            match super::eval::load_model(&a.micelle_model)? {
-                super::eval::LoadedModel::Micelle(m) => (m, a.micelle_model.display().to_string()),
-                super::eval::LoadedModel::Cconv(_) => {
+        let (mut micelle_net, weights) = if micelle_sim::model::resolve(&a.micelle_model).is_file() {
+            match micelle_sim::Model::load(&a.micelle_model)? {
+                micelle_sim::Model::Micelle(m) => (m, a.micelle_model.display().to_string()),
+                micelle_sim::Model::Cconv(_) => {
                     bail!("{}: not a Micelle model", a.micelle_model.display())
                 }
             }
@@ -486,7 +486,7 @@ pub fn run(a: Args) -> Result<()> {
     }
     let mut training = None;
     if a.train_batch > 0 {
-        let net = super::eval::load_cconv(&a.model)?;
+        let net = micelle_sim::Model::load_cconv(&a.model)?;
         let (pos, _) = fluid(6000);
         // Three frames of a falling block: the loss value does not matter here.
         let shift = |dy: f32| {
@@ -494,11 +494,14 @@ pub fn run(a: Args) -> Result<()> {
                 .map(|p| [p[0], p[1] - dy, p[2]])
                 .collect::<Vec<_>>()
         };
-        let file = micelle_learn::train::TrainFile {
+        let file = micelle_core::GroundTruth {
+            scene_id: "falling block".into(),
             pos: vec![pos.clone(), shift(0.002), shift(0.008)],
             vel: vec![vec![[0.0, -0.1, 0.0]; pos.len()]; 3],
-            box_pos: walls.clone(),
-            box_normals: normals,
+            walls: micelle_core::Walls {
+                pos: walls.clone(),
+                normals,
+            },
         };
         let cfg = micelle_learn::train::TrainConfig {
             iterations: 1000,

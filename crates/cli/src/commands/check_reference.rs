@@ -18,7 +18,7 @@ pub struct Args {
 }
 
 pub fn run(a: Args) -> Result<()> {
-    let cases = check_dir(&a.dir).map_err(anyhow::Error::msg)?;
+    let cases = check_dir(&a.dir)?;
     let failed = cases.iter().filter(|c| !c.pass).count();
     if a.json {
         print_json(&json!({ "cases": cases, "failed": failed }));

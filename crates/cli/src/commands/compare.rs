@@ -1,15 +1,14 @@
 //! `micelle compare A B`: how far rollout B is from reference A, per frame: the
 //! mean distance from each reference particle to the nearest particle of B (the
-//! whole-sequence metric of CCONV_SPEC §5.2, no correspondence needed), the
+//! whole-sequence metric of docs/cconv.md, "Evaluation", no correspondence needed), the
 //! centre-of-mass offset and both kinetic energies. Writes a PNG plot.
 
 use super::print_json;
 use anyhow::{Result, bail};
-use micelle_core::neighbors::nearest_distances;
 use micelle_io::Rollout;
 use micelle_io::plot::{PALETTE, Plot, Series};
+use micelle_sim::metrics::{compare, energy_summary};
 use serde_json::json;
-use std::collections::HashMap;
 use std::path::PathBuf;
 
 #[derive(clap::Args)]
@@ -33,94 +32,6 @@ pub struct Args {
     json: bool,
 }
 
-fn centre_of_mass(p: &[[f32; 3]]) -> [f64; 3] {
-    let mut c = [0.0; 3];
-    for x in p {
-        for a in 0..3 {
-            c[a] += x[a] as f64;
-        }
-    }
-    c.map(|v| v / p.len().max(1) as f64)
-}
-
-/// Kinetic energy per unit mass, ½ mean |v|² (J/kg).
-fn kinetic_energy(v: &[[f32; 3]]) -> f64 {
-    0.5 * v
-        .iter()
-        .map(|v| (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]) as f64)
-        .sum::<f64>()
-        / v.len().max(1) as f64
-}
-
-/// Per-frame comparison row.
-pub struct Row {
-    /// Frame index.
-    pub frame: i64,
-    /// Mean reference-to-nearest-candidate distance (mm).
-    pub mean_mm: f64,
-    /// |COM(A) - COM(B)| (mm).
-    pub com_mm: f64,
-    /// Kinetic energy per unit mass of A and B (J/kg).
-    pub ke: [f64; 2],
-}
-
-/// Compares the frames both rollouts have.
-pub fn compare(a: &Rollout, b: &Rollout, max_frame: Option<i64>) -> Vec<Row> {
-    let index: HashMap<i64, usize> = b
-        .frame_ids
-        .iter()
-        .enumerate()
-        .map(|(k, &f)| (f, k))
-        .collect();
-    let mut rows = Vec::new();
-    for (ka, &f) in a.frame_ids.iter().enumerate() {
-        if max_frame.is_some_and(|m| f >= m) {
-            continue;
-        }
-        let Some(&kb) = index.get(&f) else { continue };
-        let d = nearest_distances(&b.pos[kb], &a.pos[ka], 0.05);
-        let mean = d.iter().map(|&x| x as f64).sum::<f64>() / d.len().max(1) as f64;
-        let (ca, cb) = (centre_of_mass(&a.pos[ka]), centre_of_mass(&b.pos[kb]));
-        let com =
-            ((ca[0] - cb[0]).powi(2) + (ca[1] - cb[1]).powi(2) + (ca[2] - cb[2]).powi(2)).sqrt();
-        rows.push(Row {
-            frame: f,
-            mean_mm: 1e3 * mean,
-            com_mm: 1e3 * com,
-            ke: [kinetic_energy(&a.vel[ka]), kinetic_energy(&b.vel[kb])],
-        });
-    }
-    rows
-}
-
-/// Kinetic-energy summary of both rollouts: the peak (frame, J/kg) and the mean
-/// over the frames from `from` on (NaN when there are none).
-pub struct EnergySummary {
-    /// Frame and value of the largest kinetic energy, reference then candidate.
-    pub peak: [(i64, f64); 2],
-    /// Mean kinetic energy from the given frame on, reference then candidate.
-    pub mean_from: [f64; 2],
-}
-
-/// The [`EnergySummary`] of compared `rows`.
-pub fn energy_summary(rows: &[Row], from: i64) -> EnergySummary {
-    EnergySummary {
-        peak: std::array::from_fn(|k| {
-            rows.iter()
-                .map(|r| (r.frame, r.ke[k]))
-                .fold((0, f64::NEG_INFINITY), |a, b| if b.1 > a.1 { b } else { a })
-        }),
-        mean_from: std::array::from_fn(|k| {
-            let late: Vec<f64> = rows
-                .iter()
-                .filter(|r| r.frame >= from)
-                .map(|r| r.ke[k])
-                .collect();
-            late.iter().sum::<f64>() / late.len() as f64
-        }),
-    }
-}
-
 /// Last path component, for plot titles.
 fn name(p: &std::path::Path) -> String {
     p.file_name()
@@ -129,8 +40,8 @@ fn name(p: &std::path::Path) -> String {
 }
 
 pub fn run(a: Args) -> Result<()> {
-    let ra = Rollout::load(&a.reference).map_err(anyhow::Error::msg)?;
-    let rb = Rollout::load(&a.candidate).map_err(anyhow::Error::msg)?;
+    let ra = Rollout::load(&a.reference)?;
+    let rb = Rollout::load(&a.candidate)?;
     let rows = compare(&ra, &rb, a.max_frame);
     if rows.is_empty() {
         bail!(
@@ -159,7 +70,7 @@ pub fn run(a: Args) -> Result<()> {
         };
         base.join("compare.png")
     });
-    let series = |label: &str, k: usize, f: &dyn Fn(&Row) -> f64| Series {
+    let series = |label: &str, k: usize, f: &dyn Fn(&micelle_sim::metrics::FrameComparison) -> f64| Series {
         label: label.into(),
         points: rows.iter().map(|r| (r.frame as f64, f(r))).collect(),
         colour: PALETTE[k],
@@ -189,7 +100,7 @@ pub fn run(a: Args) -> Result<()> {
     let mut both = top.clone();
     both.height += bottom.height;
     both.rgb.extend_from_slice(&bottom.rgb);
-    both.save_png(&plot_path).map_err(anyhow::Error::msg)?;
+    both.save_png(&plot_path)?;
     if a.json {
         print_json(&json!({
             "mean_mm": mean_mm, "per_frame_mm": rows.iter().map(|r| r.mean_mm).collect::<Vec<_>>(),

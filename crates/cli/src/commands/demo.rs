@@ -5,17 +5,17 @@
 //! back into the box after every frame unless `--no-project`. `--solver dfsph`
 //! runs the ground-truth solver instead, `--solver cconv` the CConv network.
 
-use super::eval::{LoadedModel, RolloutOptions, load_model};
+use super::print_json;
 use super::render::{render_frames, save_pngs};
-use super::simulate::{
-    DfsphRun, LearnedRun, SolverKind, Start, default_model, run_dfsph, run_learned,
-};
-use super::{OutFormat, print_json};
-use crate::progress;
+use super::simulate::{SolverKind, default_model};
+use crate::progress::{self, Bar};
 use anyhow::{Result, bail};
-use micelle_core::scene::{Scene, SceneOptions};
-use micelle_dfsph::DfsphParams;
 use micelle_io::{ExportFormat, RenderOptions, Rollout};
+use micelle_sim::dfsph::{DfsphRun, DfsphSim};
+use micelle_sim::learned::CConvSim;
+use micelle_sim::projection::count_outside;
+use micelle_sim::rollout::{Discard, FileSink, Quiet};
+use micelle_sim::{LearnedOptions, Model, Start, rollout};
 use serde_json::json;
 use std::path::PathBuf;
 
@@ -57,19 +57,23 @@ pub struct Args {
 
 pub fn run(a: Args) -> Result<()> {
     // The default scene emits everything at step 0, so no later emissions are due.
-    let start = Start::from_scene(
-        "default_box".into(),
-        Scene::default_box(SceneOptions::default()),
-    );
+    let start = Start::default_box();
     super::create_dir(&a.out)?;
-    let formats = [OutFormat::Records, OutFormat::Frame(ExportFormat::Ply)];
+    let mut sink = FileSink::new(
+        &a.out,
+        &start.scene_id,
+        &start.walls,
+        true,
+        &[ExportFormat::Ply],
+    );
     let rk2 = a.solver == SolverKind::Micelle && !a.no_rk2;
-    let opts = RolloutOptions {
+    let opts = LearnedOptions {
         rk2,
+        project: !a.no_project,
         precision: a
             .precision
             .unwrap_or_else(micelle_learn::bf16::Precision::fastest),
-        ..RolloutOptions::default()
+        ..LearnedOptions::default()
     };
     let label = match a.solver {
         SolverKind::Dfsph => "dfsph",
@@ -78,77 +82,65 @@ pub fn run(a: Args) -> Result<()> {
         SolverKind::Micelle => "micelle",
     };
     let model_path = a.model.clone().unwrap_or_else(|| default_model(a.solver));
-    let bar = progress::bar(a.frames as u64, label, a.json);
+    let bar = Bar(progress::bar(a.frames as u64, label, a.json));
     let summary = match a.solver {
         SolverKind::Dfsph => {
-            let run = DfsphRun {
-                params: DfsphParams::default(),
-                frames: a.frames,
-                fps: 50.0,
-                seed: 0,
-            };
-            run_dfsph(&start, run, &a.out, &formats, &bar)?
+            let mut sim = DfsphSim::new(&start, DfsphRun::default(), &bar);
+            rollout(&mut sim, &start, a.frames, &mut sink, &bar)?
         }
         _ => {
-            let run = LearnedRun {
-                label: label.to_owned(),
-                frames: a.frames,
-                project: !a.no_project,
-            };
-            match load_model(&model_path)? {
-                LoadedModel::Cconv(net) if a.solver == SolverKind::Cconv => {
-                    run_learned(&start, &opts.cconv(net), &run, &a.out, &formats, &bar)?
-                }
-                LoadedModel::Micelle(net) if a.solver == SolverKind::Micelle => {
-                    run_learned(&start, &opts.solver(net), &run, &a.out, &formats, &bar)?
-                }
-                _ => bail!("{}: not a model for --solver {label}", model_path.display()),
+            let model = Model::load(&model_path)?;
+            if (a.solver == SolverKind::Micelle) != matches!(model, Model::Micelle(_)) {
+                bail!("{}: not a model for --solver {label}", model_path.display());
             }
+            let mut sim = opts.simulator(&model, &start.walls);
+            rollout(&mut sim, &start, a.frames, &mut sink, &bar)?
         }
     };
-    bar.finish_and_clear();
-    if let Some(e) = summary["error"].as_str() {
+    bar.0.finish_and_clear();
+    if let Some(e) = &summary.error {
         bail!("{e} (frames so far are in {})", a.out.display());
     }
-    let ms = 1e3 * summary["seconds_per_frame"].as_f64().unwrap_or(0.0);
+    let ms = 1e3 * summary.seconds_per_frame;
     let cconv_ms = if a.solver != SolverKind::Dfsph && a.compare_frames > 0 {
-        let net = opts.cconv(super::eval::load_cconv(&default_model(SolverKind::Cconv))?);
-        let run = LearnedRun {
-            label: "cconv".into(),
-            frames: a.compare_frames,
-            project: false,
-        };
-        let hidden = indicatif::ProgressBar::hidden();
-        // No output formats: the frames are timed, not written.
-        let timed = run_learned(&start, &net, &run, &a.out, &[], &hidden)?;
-        timed["ms_per_frame"].as_f64()
+        let net = opts.cconv(Model::load_cconv(&default_model(SolverKind::Cconv))?);
+        let mut sim = CConvSim::new(net, &start.walls);
+        // No output: the frames are timed, not written.
+        let timed = rollout(
+            &mut sim,
+            &start,
+            a.compare_frames,
+            &mut Discard,
+            &Quiet,
+        )?;
+        Some(timed.ms_per_frame)
     } else {
         None
     };
-    let rollout = Rollout::load(&a.out.join(&start.scene_id)).map_err(anyhow::Error::msg)?;
+    let rollout = Rollout::load(&a.out.join(&start.scene_id))?;
     let frames: Vec<usize> = (0..rollout.len()).step_by(a.picture_every.max(1)).collect();
     let (_, images) = render_frames(&rollout, &frames, RenderOptions::default(), 50.0, a.json);
     let ids: Vec<i64> = frames.iter().map(|&i| rollout.frame_ids[i]).collect();
     let pngs = save_pngs(&a.out.join("png"), &ids, &images)?;
     let gif = a.out.join("demo.gif");
     let delay_cs = (2 * a.picture_every.max(1)).min(u16::MAX as usize) as u16;
-    micelle_io::render::write_gif(&gif, &images, delay_cs).map_err(anyhow::Error::msg)?;
+    micelle_io::render::write_gif(&gif, &images, delay_cs)?;
     // Particles outside the walls' box: at the last frame and the most in any frame.
-    let (lo, hi) = micelle_learn::projection::inner_bounds(&start.boundary.pos, 0.0);
+    let (lo, hi) = start.walls.inner_bounds(0.0);
     let outside: Vec<usize> = rollout
         .pos
         .iter()
-        .map(|f| micelle_learn::projection::count_outside(f, lo, hi))
+        .map(|f| count_outside(f, lo, hi))
         .collect();
     let left = outside.last().copied().unwrap_or(0);
     let most = outside.iter().copied().max().unwrap_or(0);
     if a.json {
         print_json(&json!({
             "scene_id": start.scene_id, "solver": label, "model": (a.solver != SolverKind::Dfsph).then_some(&model_path),
-            "fluid_particles": start.pos.len(), "wall_particles": start.boundary.pos.len(), "frames": a.frames,
+            "fluid_particles": start.state.len(), "wall_particles": start.walls.len(), "frames": a.frames,
             "precision": opts.precision.name(), "ms_per_frame": ms, "cconv_ms_per_frame": cconv_ms, "speedup_vs_cconv": cconv_ms.map(|c| c / ms),
             "project": a.solver != SolverKind::Dfsph && !a.no_project, "outside_box_last_frame": left, "outside_box_max": most,
-            "gif": gif, "pngs": pngs.len(), "records": summary["files"],
+            "gif": gif, "pngs": pngs.len(), "records": summary.files,
         }));
         return Ok(());
     }
@@ -158,14 +150,14 @@ pub fn run(a: Args) -> Result<()> {
     match a.solver {
         SolverKind::Dfsph => println!(
             "  {} fluid particles, DFSPH ground truth: {} frames at {:.3} s per frame = {:.1} ms per 1 ms step",
-            start.pos.len(),
+            start.state.len(),
             a.frames,
             ms / 1e3,
             ms / 20.0
         ),
         _ => println!(
             "  {} fluid particles, {label} ({}, {} convs): {} frames ({:.1} s simulated) at {ms:.1} ms per frame{}",
-            start.pos.len(),
+            start.state.len(),
             model_path.display(),
             opts.precision.name(),
             a.frames,

@@ -26,7 +26,7 @@ pub struct Args {
 
 pub fn run(a: Args) -> Result<()> {
     let formats = parse_formats(&a.format)?;
-    let rollout = Rollout::load(&a.input).map_err(anyhow::Error::msg)?;
+    let rollout = Rollout::load(&a.input)?;
     let stem = a
         .input
         .file_name()

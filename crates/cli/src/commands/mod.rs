@@ -53,6 +53,75 @@ pub fn create_dir(dir: &Path) -> Result<()> {
 }
 
 /// Prints `value` as one JSON line on stdout.
-pub fn print_json(value: &serde_json::Value) {
-    println!("{value}");
+pub fn print_json(value: &impl serde::Serialize) {
+    println!(
+        "{}",
+        serde_json::to_string(value).expect("a summary serialises")
+    );
+}
+
+/// Whether `formats` asks for records, and the per-frame exports it asks for.
+pub fn split_formats(formats: &[OutFormat]) -> (bool, Vec<ExportFormat>) {
+    (
+        formats.contains(&OutFormat::Records),
+        formats
+            .iter()
+            .filter_map(|f| match f {
+                OutFormat::Frame(e) => Some(*e),
+                OutFormat::Records => None,
+            })
+            .collect(),
+    )
+}
+
+/// The options of a learned rollout, as flags.
+#[derive(clap::Args, Clone, Debug, Default)]
+pub struct RolloutFlags {
+    /// Project particles back inside the container box after every frame
+    #[arg(long)]
+    pub project: bool,
+    /// Micelle net: NN-RK2, two frames per network call
+    #[arg(long)]
+    pub rk2: bool,
+    /// Micelle net: grid every frame by velocity entropy, not by the predicted scales
+    #[arg(long)]
+    pub exact_gridding: bool,
+    /// Micelle net: variance threshold ε of the inference gridding (model's if unset)
+    #[arg(long)]
+    pub epsilon: Option<f32>,
+    /// Micelle net: deepest octree level at inference (model's if unset)
+    #[arg(long)]
+    pub max_depth: Option<u8>,
+    /// Micelle net: most particles per micelle at inference (model's if unset)
+    #[arg(long)]
+    pub max_pts: Option<usize>,
+    /// Micelle net: fewest particles a cell needs to split at inference (model's
+    /// if unset); larger values make fewer, bigger micelles
+    #[arg(long)]
+    pub min_pts: Option<usize>,
+    /// Micelle net: the paper's Algorithm 1 as printed (particles inserted one by
+    /// one) instead of the top-down form of the inference gridding
+    #[arg(long)]
+    pub insertion_order: bool,
+    /// Arithmetic of the conv layers: f32 (the same numbers as Open3D) or bf16
+    /// (inputs rounded to bfloat16, f32 sums; on AMX tiles where the CPU has them)
+    #[arg(long, default_value = "f32")]
+    pub precision: micelle_learn::bf16::Precision,
+}
+
+impl RolloutFlags {
+    /// The library's options.
+    pub fn options(&self) -> micelle_sim::LearnedOptions {
+        micelle_sim::LearnedOptions {
+            project: self.project,
+            rk2: self.rk2,
+            exact_gridding: self.exact_gridding,
+            epsilon: self.epsilon,
+            max_depth: self.max_depth,
+            max_pts: self.max_pts,
+            min_pts: self.min_pts,
+            insertion_order: self.insertion_order,
+            precision: self.precision,
+        }
+    }
 }

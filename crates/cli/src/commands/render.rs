@@ -107,7 +107,7 @@ pub fn save_pngs(dir: &Path, ids: &[i64], images: &[Image]) -> Result<Vec<PathBu
         .zip(images)
         .map(|(id, img)| {
             let p = dir.join(format!("frame_{:06}.png", id.max(&0)));
-            img.save_png(&p).map_err(anyhow::Error::msg)?;
+            img.save_png(&p)?;
             Ok(p)
         })
         .collect()
@@ -117,7 +117,7 @@ pub fn run(a: Args) -> Result<()> {
     if a.every == 0 || a.width < 16 || a.height < 16 || a.fps <= 0.0 {
         bail!("--every must be at least 1, --width/--height at least 16, --fps positive");
     }
-    let rollout = Rollout::load(&a.input).map_err(anyhow::Error::msg)?;
+    let rollout = Rollout::load(&a.input)?;
     let ext = a
         .out
         .extension()
@@ -144,9 +144,9 @@ pub fn run(a: Args) -> Result<()> {
     match ext.as_deref() {
         Some("gif") => {
             let delay = ((100.0 * a.every as f32 / a.fps).round() as u16).max(2);
-            render::write_gif(&a.out, &images, delay).map_err(anyhow::Error::msg)?
+            render::write_gif(&a.out, &images, delay)?
         }
-        Some("png") => images[0].save_png(&a.out).map_err(anyhow::Error::msg)?,
+        Some("png") => images[0].save_png(&a.out)?,
         _ => {
             save_pngs(&a.out, &ids, &images)?;
         }

@@ -1,21 +1,15 @@
 //! `micelle simulate`: roll out a scene (a scene file or frame 0 of a record) with a
 //! solver and write every frame as records and/or per-frame exports.
 
-use super::eval::LoadedModel;
-use super::{OutFormat, create_dir, parse_formats, print_json};
-use crate::progress;
+use super::{RolloutFlags, create_dir, parse_formats, print_json, split_formats};
+use crate::progress::{self, Bar};
 use anyhow::{Context, Result, bail};
-use micelle_core::mesh::{self, TriMesh};
-use micelle_core::scene::{Scene, SceneOptions};
-use micelle_dfsph::{DfsphParams, DfsphSolver, StepStats};
-use micelle_io::record::DLF_ZSTD_LEVEL;
-use micelle_io::rollout::FRAMES_PER_FILE;
-use micelle_io::{Boundary, ExportFormat, RecordWriter};
-use micelle_learn::eval::{Simulator, blowup};
-use micelle_learn::projection::{inner_bounds, project_into};
-use serde_json::json;
+use micelle_dfsph::DfsphParams;
+use micelle_sim::dfsph::{DfsphRun, DfsphSim};
+use micelle_sim::model::{DEFAULT_CCONV, DEFAULT_MICELLE};
+use micelle_sim::rollout::FileSink;
+use micelle_sim::{Model, RolloutSummary, SolverReport, Start, rollout};
 use std::path::{Path, PathBuf};
-use std::time::Instant;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
 pub enum SolverKind {
@@ -43,7 +37,7 @@ pub struct Args {
     #[arg(long)]
     model: Option<PathBuf>,
     #[command(flatten)]
-    micelle: super::eval::RolloutOptions,
+    micelle: RolloutFlags,
     /// Container mesh of an --init record (file or built-in name)
     #[arg(long, default_value = "Box.obj")]
     container: String,
@@ -94,52 +88,12 @@ pub struct Args {
     json: bool,
 }
 
-/// Where a simulation starts: walls, network wall particles, initial fluid and
-/// later emissions.
-pub struct Start {
-    /// Scene name.
-    pub scene_id: String,
-    /// Container mesh (all walls).
-    pub walls: TriMesh,
-    /// The network's wall particles (DLF sampling), written into records.
-    pub boundary: Boundary,
-    /// Frame-0 fluid.
-    pub pos: Vec<[f32; 3]>,
-    /// Frame-0 velocities.
-    pub vel: Vec<[f32; 3]>,
-    /// Scene file with emitters, if any (particles added at later frames).
-    pub scene: Option<Scene>,
-}
-
-impl Start {
-    /// Frame 0 of a loaded scene: its walls as one mesh, their DLF wall particles,
-    /// the fluid emitted at step 0, and the scene kept for later emissions.
-    pub fn from_scene(scene_id: String, s: Scene) -> Start {
-        let (pos, vel) = s.emitted_at(0);
-        let b = s.boundary();
-        Start {
-            scene_id,
-            walls: merge_walls(&s),
-            boundary: Boundary {
-                pos: b.pos,
-                normals: b.normals,
-            },
-            pos,
-            vel,
-            scene: Some(s),
-        }
-    }
-}
-
-fn merge_walls(scene: &Scene) -> TriMesh {
-    let mut m = TriMesh::default();
-    for w in &scene.walls {
-        let base = m.vertices.len() as u32;
-        m.vertices.extend_from_slice(&w.mesh.vertices);
-        m.triangles
-            .extend(w.mesh.triangles.iter().map(|t| t.map(|i| i + base)));
-    }
-    m
+/// The model file a learned solver uses when none is given.
+pub fn default_model(solver: SolverKind) -> PathBuf {
+    PathBuf::from(match solver {
+        SolverKind::Micelle => DEFAULT_MICELLE,
+        _ => DEFAULT_CCONV,
+    })
 }
 
 /// Reads the start state from a scene file or a record.
@@ -150,331 +104,29 @@ pub fn load_start(
     scene_id: Option<&str>,
 ) -> Result<Start> {
     if let Some(path) = scene {
-        let s = Scene::load(path, SceneOptions::default())?;
-        if s.walls.is_empty() {
-            bail!(
-                "{}: scene has no walls to contain the fluid",
-                path.display()
-            );
-        }
-        let name = scene_id.map(str::to_owned).unwrap_or_else(|| {
-            path.file_stem()
-                .and_then(|s| s.to_str())
-                .unwrap_or("scene")
-                .to_owned()
-        });
-        return Ok(Start::from_scene(name, s));
+        return Ok(Start::from_scene_file(path, scene_id)?);
     }
     let path = init.context("give --scene or --init")?;
-    let frames = micelle_io::read_record(path)?;
-    let f0 = frames.into_iter().next().context("record has no frames")?;
-    if f0.frame_id != 0 {
+    let start = Start::from_record(path, container, scene_id)?;
+    if let micelle_sim::start::Origin::Record { frame_id, .. } = start.origin
+        && frame_id != 0
+    {
         eprintln!(
-            "note: {} starts at frame {}; simulating from there",
-            path.display(),
-            f0.frame_id
+            "note: {} starts at frame {frame_id}; simulating from there",
+            path.display()
         );
     }
-    let boundary = f0.boundary.with_context(|| {
-        format!(
-            "{}: first frame has no 'box' (wall particles)",
-            path.display()
-        )
-    })?;
-    let walls = match mesh::builtin(container) {
-        Some(m) => m,
-        None => TriMesh::read_obj(Path::new(container))?,
-    };
-    Ok(Start {
-        scene_id: scene_id.map(str::to_owned).unwrap_or(f0.scene_id),
-        walls,
-        boundary,
-        pos: f0.pos,
-        vel: f0.vel,
-        scene: None,
-    })
+    Ok(start)
 }
 
-/// Where a rollout's frames go: DLF records (written file by file) and/or one
-/// export file per frame.
-pub struct FrameSink {
-    records: Option<RecordWriter>,
-    frames: Vec<ExportFormat>,
-    out: PathBuf,
-}
-
-impl FrameSink {
-    /// A sink writing `formats` into `out`, records with the start's wall particles.
-    pub fn new(start: &Start, out: &Path, formats: &[OutFormat]) -> FrameSink {
-        FrameSink {
-            records: formats.contains(&OutFormat::Records).then(|| {
-                RecordWriter::new(
-                    out,
-                    &start.scene_id,
-                    start.boundary.clone(),
-                    FRAMES_PER_FILE,
-                    DLF_ZSTD_LEVEL,
-                )
-            }),
-            frames: formats
-                .iter()
-                .filter_map(|f| {
-                    if let OutFormat::Frame(e) = f {
-                        Some(*e)
-                    } else {
-                        None
-                    }
-                })
-                .collect(),
-            out: out.to_owned(),
-        }
-    }
-
-    /// Writes frame `k`.
-    pub fn write(&mut self, k: usize, x: &[[f32; 3]], v: &[[f32; 3]]) -> Result<()> {
-        if let Some(w) = self.records.as_mut() {
-            w.push(k as i64, x, v).map_err(anyhow::Error::msg)?;
-        }
-        for f in &self.frames {
-            let p = f.frame_path(&self.out, k);
-            f.write(&p, x, v).with_context(|| p.display().to_string())?;
-        }
-        Ok(())
-    }
-
-    /// Writes the last record file; returns every record file written.
-    pub fn finish(self) -> Result<Vec<PathBuf>> {
-        match self.records {
-            Some(w) => w.finish().map_err(anyhow::Error::msg),
-            None => Ok(Vec::new()),
-        }
-    }
-}
-
-/// Solver settings of a DFSPH rollout.
-#[derive(Clone, Copy, Debug)]
-pub struct DfsphRun {
-    /// Solver parameters.
-    pub params: DfsphParams,
-    /// Frames after frame 0.
-    pub frames: usize,
-    /// Output frame rate (1/s).
-    pub fps: f64,
-    /// Wall sampling seed.
-    pub seed: u64,
-}
-
-/// Rolls out `start` with DFSPH, writing frames 0..=frames to `out` as they come.
-/// Returns the run's summary (with `"error"` set, and the frames written so far
-/// kept on disk, if the solver failed).
-pub fn run_dfsph(
-    start: &Start,
-    run: DfsphRun,
-    out: &Path,
-    formats: &[OutFormat],
-    bar: &indicatif::ProgressBar,
-) -> Result<serde_json::Value> {
-    let params = run.params;
-    let t_init = Instant::now();
-    let mut solver = DfsphSolver::new(
-        &start.walls,
-        start.pos.clone(),
-        start.vel.clone(),
-        params,
-        run.seed,
-    );
-    let init_s = t_init.elapsed().as_secs_f64();
-
-    let mut sink = FrameSink::new(start, out, formats);
-    sink.write(0, &start.pos, &start.vel)?;
-
-    let frame_dt = 1.0 / run.fps;
-    let max_dt = params.dt;
-    // Fixed steps: exactly round(frame_dt / dt) per frame, so frame k is the
-    // state after k·20 steps at the defaults.
-    let n_fixed = (frame_dt / max_dt as f64).round().max(1.0) as usize;
-    let mut per_frame = Vec::with_capacity(run.frames);
-    let (mut steps_total, mut p_iter, mut v_iter, mut visc_iter) = (0usize, 0usize, 0usize, 0usize);
-    let (mut max_err, mut sum_err, mut max_p_iter) = (0f32, 0f64, 0usize);
-    let t_run = Instant::now();
-    let mut failure = None;
-    let mut unconverged: Vec<String> = Vec::new();
-    let mut unconverged_count = 0usize;
-    'frames: for k in 1..=run.frames {
-        if let Some(scene) = &start.scene {
-            let (x, v) = scene.emitted_at(k as u32);
-            if !x.is_empty() {
-                solver.add_particles(&x, &v);
-            }
-        }
-        let t_frame = Instant::now();
-        let target = k as f64 * frame_dt;
-        let mut steps = 0usize;
-        let mut last = StepStats::default();
-        while if params.cfl {
-            solver.time() < target - 1e-9
-        } else {
-            steps < n_fixed
-        } {
-            if params.cfl {
-                solver.params.dt = max_dt.min((target - solver.time()) as f32).max(1e-7);
-            }
-            match solver.step() {
-                Ok(s) => {
-                    steps += 1;
-                    steps_total += 1;
-                    p_iter += s.pressure_iterations;
-                    v_iter += s.divergence_iterations;
-                    visc_iter += s.viscosity_iterations;
-                    max_err = max_err.max(s.density_error_percent);
-                    sum_err += s.density_error_percent as f64;
-                    max_p_iter = max_p_iter.max(s.pressure_iterations);
-                    if !(s.density_converged && s.divergence_converged) {
-                        unconverged_count += 1;
-                        if unconverged.len() < 20 {
-                            let which = if s.density_converged {
-                                "divergence"
-                            } else {
-                                "density"
-                            };
-                            let msg = format!(
-                                "frame {k}, step {}: {which} solve stopped at its iteration cap (density error {:.4} %)",
-                                steps_total - 1,
-                                s.density_error_percent
-                            );
-                            if unconverged.len() < 3 {
-                                bar.println(format!("warning: {msg}"));
-                            }
-                            unconverged.push(msg);
-                        }
-                    }
-                    last = s;
-                }
-                Err(e) => {
-                    failure = Some(format!("frame {k}: {e}"));
-                    break 'frames;
-                }
-            }
-        }
-        let (x, v) = solver.state();
-        sink.write(k, &x, &v)?;
-        per_frame.push(json!({
-            "frame": k, "steps": steps, "wall_s": t_frame.elapsed().as_secs_f64(),
-            "last_pressure_iterations": last.pressure_iterations,
-            "last_density_error_percent": last.density_error_percent,
-        }));
-        bar.inc(1);
-    }
-    let files = sink.finish()?;
-    let run_s = t_run.elapsed().as_secs_f64();
-    let frames_done = per_frame.len();
-    let steps = steps_total.max(1) as f64;
-    let stages: serde_json::Map<String, serde_json::Value> = solver
-        .times
-        .named()
-        .iter()
-        .map(|(n, s)| (format!("{n}_ms_per_step"), json!(s * 1e3 / steps)))
-        .collect();
-    Ok(json!({
-        "solver": "dfsph", "scene_id": start.scene_id, "fluid_particles": solver.len(),
-        "solver_wall_particles": solver.boundary().len(), "frames": frames_done, "steps": steps_total,
-        "seconds_per_frame": run_s / frames_done.max(1) as f64, "run_s": run_s, "init_s": init_s,
-        "mean_pressure_iterations": p_iter as f64 / steps, "max_pressure_iterations": max_p_iter,
-        "mean_divergence_iterations": v_iter as f64 / steps, "mean_viscosity_iterations": visc_iter as f64 / steps,
-        "mean_density_error_percent": sum_err / steps, "max_density_error_percent": max_err,
-        "stages": stages, "params": params, "fps": run.fps, "seed": run.seed, "files": files,
-        "unconverged_steps": unconverged_count, "unconverged": unconverged,
-        "error": failure, "per_frame": per_frame,
-    }))
-}
-
-/// Rolls out `start` with a learned simulator (one call per 1/50 s frame),
-/// writing frames 0..=frames as they come; stops with an error at a non-finite
-/// state.
-pub fn run_learned<S: Simulator>(
-    start: &Start,
-    sim: &S,
-    run: &LearnedRun,
-    out: &Path,
-    formats: &[OutFormat],
-    bar: &indicatif::ProgressBar,
-) -> Result<serde_json::Value> {
-    let mut sink = FrameSink::new(start, out, formats);
-    let (bp, bn) = (&start.boundary.pos, &start.boundary.normals);
-    let scene_state = sim.prepare(bp);
-    let (lo, hi) = inner_bounds(bp, micelle_core::PARTICLE_RADIUS);
-    let mut projected = 0usize;
-    // Solver time only: writing records (zstd level 22) and exports is reported
-    // apart, as it can cost more than a learned step.
-    let mut step_s = 0f64;
-    let mut rollout = S::RolloutState::default();
-    let (mut x, mut v) = (start.pos.clone(), start.vel.clone());
-    sink.write(0, &x, &v)?;
-    let t0 = Instant::now();
-    let mut failure = None;
-    let mut done = 0;
-    for k in 1..=run.frames {
-        if let Some(scene) = &start.scene {
-            let (ex, ev) = scene.emitted_at(k as u32);
-            x.extend(ex);
-            v.extend(ev);
-        }
-        let t_step = Instant::now();
-        let (mut x1, mut v1) = sim.step(&scene_state, &mut rollout, &x, &v, bp, bn);
-        step_s += t_step.elapsed().as_secs_f64();
-        if run.project {
-            projected += project_into(&mut x1, &mut v1, lo, hi);
-        }
-        if let Some(why) = blowup(&x1, &v1) {
-            failure = Some(format!("frame {k}: {why}"));
-            break;
-        }
-        x = x1;
-        v = v1;
-        sink.write(k, &x, &v)?;
-        done = k;
-        bar.inc(1);
-    }
-    let files = sink.finish()?;
-    let run_s = t0.elapsed().as_secs_f64();
-    Ok(json!({
-        "solver": run.label, "scene_id": start.scene_id, "fluid_particles": x.len(), "frames": done,
-        "project": run.project, "projected_particle_frames": projected,
-        "run_s": run_s, "solver_s": step_s, "output_s": (run_s - step_s).max(0.0),
-        "seconds_per_frame": step_s / done.max(1) as f64, "ms_per_frame": 1e3 * step_s / done.max(1) as f64,
-        "files": files, "error": failure,
-    }))
-}
-
-/// What a learned rollout does besides stepping.
-pub struct LearnedRun {
-    /// Solver name in the summary ("cconv", "micelle", "micelle+rk2").
-    pub label: String,
-    /// Frames after frame 0.
-    pub frames: usize,
-    /// Project particles back into the container box after every frame.
-    pub project: bool,
-}
-
-/// The model file a learned solver uses when none is given.
-pub fn default_model(solver: SolverKind) -> PathBuf {
-    PathBuf::from(match solver {
-        SolverKind::Micelle => "models/micelle-6k.safetensors",
-        _ => "models/cconv-dlf.safetensors",
-    })
-}
-
-/// Writes a rollout's summary beside its frames as `<scene>.simulate.json`; a
-/// rollout that stopped early becomes the error, after the summary is written.
-/// Returns the summary's path.
-fn write_summary(out: &Path, scene_id: &str, summary: &serde_json::Value) -> Result<PathBuf> {
-    let info = out.join(format!("{scene_id}.simulate.json"));
-    std::fs::write(&info, serde_json::to_string_pretty(summary)? + "\n")
-        .with_context(|| format!("{}: cannot write", info.display()))?;
-    if let Some(f) = summary["error"].as_str() {
+/// Writes a rollout's summary beside its frames; a rollout that stopped early
+/// becomes the error, after the summary is written. Returns the summary's path.
+fn write_summary(out: &Path, summary: &RolloutSummary) -> Result<PathBuf> {
+    let info = summary.write(out)?;
+    if let Some(f) = &summary.error {
         bail!(
             "{f} ({} frames written to {})",
-            summary["frames"].as_u64().unwrap_or(0) + 1,
+            summary.frames + 1,
             out.display()
         );
     }
@@ -483,13 +135,14 @@ fn write_summary(out: &Path, scene_id: &str, summary: &serde_json::Value) -> Res
 
 pub fn run(a: Args) -> Result<()> {
     let formats = parse_formats(&a.format)?;
+    let (records, exports) = split_formats(&formats);
     if a.solver == SolverKind::Dfsph && (a.fps <= 0.0 || a.dt <= 0.0) {
         bail!("--fps and --dt must be positive");
     }
     let model_path = a.model.clone().unwrap_or_else(|| default_model(a.solver));
     let model = match a.solver {
         SolverKind::Dfsph => None,
-        _ => Some(super::eval::load_model(&model_path)?),
+        _ => Some(Model::load(&model_path)?),
     };
     let start = load_start(
         a.scene.as_deref(),
@@ -497,18 +150,18 @@ pub fn run(a: Args) -> Result<()> {
         &a.container,
         a.scene_id.as_deref(),
     )?;
+    let mut sink = FileSink::new(&a.out, &start.scene_id, &start.walls, records, &exports);
     if let Some(model) = model {
         create_dir(&a.out)?;
-        let label = match (&model, a.micelle.rk2) {
-            (LoadedModel::Cconv(_), _) => "cconv",
-            (LoadedModel::Micelle(_), false) => "micelle",
-            (LoadedModel::Micelle(_), true) => "micelle+rk2",
-        };
-        if (a.solver == SolverKind::Micelle) != matches!(model, LoadedModel::Micelle(_)) {
+        if (a.solver == SolverKind::Micelle) != matches!(model, Model::Micelle(_)) {
             bail!(
                 "{}: a {} model, but --solver {}",
                 model_path.display(),
-                if label == "cconv" { "CConv" } else { "Micelle" },
+                if model.arch() == "cconv" {
+                    "CConv"
+                } else {
+                    "Micelle"
+                },
                 if a.solver == SolverKind::Micelle {
                     "micelle"
                 } else {
@@ -516,37 +169,27 @@ pub fn run(a: Args) -> Result<()> {
                 }
             );
         }
-        let bar = progress::bar(a.frames as u64, label, a.json);
-        let run = LearnedRun {
-            label: label.to_owned(),
-            frames: a.frames,
-            project: a.micelle.project,
-        };
-        let summary = match model {
-            LoadedModel::Cconv(net) => {
-                run_learned(&start, &a.micelle.cconv(net), &run, &a.out, &formats, &bar)?
-            }
-            LoadedModel::Micelle(net) => {
-                run_learned(&start, &a.micelle.solver(net), &run, &a.out, &formats, &bar)?
-            }
-        };
-        bar.finish_and_clear();
-        write_summary(&a.out, &start.scene_id, &summary)?;
+        let mut sim = a.micelle.options().simulator(&model, &start.walls);
+        let label = sim.label();
+        let bar = Bar(progress::bar(a.frames as u64, &label, a.json));
+        let summary = rollout(&mut sim, &start, a.frames, &mut sink, &bar)?;
+        bar.0.finish_and_clear();
+        write_summary(&a.out, &summary)?;
         if a.json {
             print_json(&summary);
         } else {
             println!(
                 "{label}: {} particles, {} frames in {:.1} s = {:.1} ms/frame; wrote {}",
-                summary["fluid_particles"],
-                summary["frames"],
-                summary["run_s"].as_f64().unwrap_or(0.0),
-                summary["ms_per_frame"].as_f64().unwrap_or(0.0),
+                summary.fluid_particles,
+                summary.frames,
+                summary.run_s,
+                summary.ms_per_frame,
                 a.out.display()
             );
         }
         return Ok(());
     }
-    if start.pos.is_empty() {
+    if start.state.is_empty() {
         bail!("the scene has no fluid at frame 0");
     }
     create_dir(&a.out)?;
@@ -561,62 +204,57 @@ pub fn run(a: Args) -> Result<()> {
     };
     params.viscosity.viscosity = a.viscosity;
     params.volume_factor = a.volume_factor;
-    let bar = progress::bar(a.frames as u64, "dfsph", a.json);
+    let bar = Bar(progress::bar(a.frames as u64, "dfsph", a.json));
     let run = DfsphRun {
         params,
-        frames: a.frames,
         fps: a.fps,
         seed: a.seed,
     };
-    let summary = run_dfsph(&start, run, &a.out, &formats, &bar)?;
-    bar.finish_and_clear();
-    let info = write_summary(&a.out, &start.scene_id, &summary)?;
-    let frames_done = summary["frames"].as_u64().unwrap_or(0);
+    let mut sim = DfsphSim::new(&start, run, &bar);
+    let summary = rollout(&mut sim, &start, a.frames, &mut sink, &bar)?;
+    bar.0.finish_and_clear();
+    let info = write_summary(&a.out, &summary)?;
+    let SolverReport::Dfsph(d) = &summary.report else {
+        unreachable!("a DFSPH rollout reports DFSPH statistics")
+    };
     if a.json {
-        let mut s = summary;
-        s.as_object_mut().expect("object").remove("per_frame");
+        let mut s = summary.clone();
+        if let SolverReport::Dfsph(d) = &mut s.report {
+            d.per_frame.clear();
+        }
         print_json(&s);
     } else {
-        let g = |k: &str| summary[k].as_f64().unwrap_or(f64::NAN);
         println!(
-            "dfsph: {} particles, {frames_done} frames ({} steps) in {:.1} s = {:.3} s/frame",
-            summary["fluid_particles"],
-            summary["steps"],
-            g("run_s"),
-            g("seconds_per_frame")
+            "dfsph: {} particles, {} frames ({} steps) in {:.1} s = {:.3} s/frame",
+            summary.fluid_particles,
+            summary.frames,
+            d.steps,
+            summary.run_s,
+            summary.seconds_per_frame
         );
         println!(
             "  density error after solve: mean {:.5} %, max {:.5} % (bound {} %); pressure iterations mean {:.2}, max {}",
-            g("mean_density_error_percent"),
-            g("max_density_error_percent"),
+            d.mean_density_error_percent,
+            d.max_density_error_percent,
             params.max_error_percent,
-            g("mean_pressure_iterations"),
-            summary["max_pressure_iterations"]
+            d.mean_pressure_iterations,
+            d.max_pressure_iterations
         );
-        let st: Vec<String> = summary["stages"]
-            .as_object()
-            .map(|m| {
-                m.iter()
-                    .map(|(k, v)| {
-                        format!(
-                            "{} {:.2}",
-                            k.trim_end_matches("_ms_per_step"),
-                            v.as_f64().unwrap_or(0.0)
-                        )
-                    })
-                    .collect()
-            })
-            .unwrap_or_default();
+        let st: Vec<String> = d
+            .stages_ms_per_step
+            .iter()
+            .map(|(k, v)| format!("{k} {v:.2}"))
+            .collect();
         println!("  ms per step: {}", st.join(", "));
-        if summary["unconverged_steps"].as_u64().unwrap_or(0) > 0 {
+        if d.unconverged_steps > 0 {
             println!(
                 "  {} steps stopped at a solver's iteration cap (listed in the stats file)",
-                summary["unconverged_steps"]
+                d.unconverged_steps
             );
         }
         println!(
             "  wrote {} frames to {}; stats in {}",
-            frames_done + 1,
+            summary.frames + 1,
             a.out.display(),
             info.display()
         );

@@ -4,7 +4,9 @@
 //! parameter at a time, the others at the model's values. Writes `sweep.json`,
 //! `sweep.md` and a PNG per parameter (errors; ms/frame).
 
-use super::eval::{LoadedModel, RolloutOptions, evaluate_model, load_model, load_scenes};
+use super::RolloutFlags;
+use super::eval::{evaluate_model, load_scenes};
+use micelle_sim::Model;
 use super::print_json;
 use anyhow::{Result, bail};
 use micelle_io::plot::{PALETTE, Plot, Series};
@@ -56,7 +58,8 @@ fn values(list: &str, what: &str) -> Result<Vec<f64>> {
 }
 
 pub fn run(a: Args) -> Result<()> {
-    let LoadedModel::Micelle(net) = load_model(&a.model)? else {
+    let model = Model::load(&a.model)?;
+    let Model::Micelle(net) = &model else {
         bail!("{}: sweep needs a Micelle model", a.model.display());
     };
     let scenes = load_scenes(&a.data)?;
@@ -66,7 +69,6 @@ pub fn run(a: Args) -> Result<()> {
         ("max_depth", values(&a.max_depth, "max-depth")?),
         ("max_pts", values(&a.max_pts, "max-pts")?),
     ];
-    let model = LoadedModel::Micelle(net.clone());
     let mut rows = Vec::new();
     let mut md = String::from(
         "| parameter | value | n+1 mm | n+2 mm | whole-seq mm | ms/frame | micelles | per micelle | exploded scenes |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|\n",
@@ -74,17 +76,17 @@ pub fn run(a: Args) -> Result<()> {
     for (name, vals) in &params {
         let mut points = Vec::new();
         for &v in vals {
-            let mut opts = RolloutOptions {
+            let mut opts = RolloutFlags {
                 rk2: a.rk2,
-                ..RolloutOptions::default()
+                ..RolloutFlags::default()
             };
             match *name {
                 "epsilon" => opts.epsilon = Some(v as f32),
                 "max_depth" => opts.max_depth = Some(v.round().min(255.0) as u8),
                 _ => opts.max_pts = Some((v.round() as usize).max(1)),
             }
-            let (r, stats) = evaluate_model(&model, &opts, &scenes, a.frame_skip);
-            let st = stats.unwrap_or_default();
+            let r = evaluate_model(&model, &opts, &scenes, a.frame_skip)?;
+            let st = r.micelle_stats.clone().unwrap_or_default();
             let e = &r.all;
             md.push_str(&format!(
                 "| {name} | {v} | {:.3} | {:.3} | {:.1} | {:.1} | {:.0} | {:.1} | {} |\n",
@@ -119,7 +121,7 @@ pub fn run(a: Args) -> Result<()> {
             continue;
         }
         let series =
-            |label: &str, k: usize, f: &dyn Fn(&micelle_learn::eval::EvalErrors) -> f64| Series {
+            |label: &str, k: usize, f: &dyn Fn(&micelle_sim::eval::EvalErrors) -> f64| Series {
                 label: label.into(),
                 points: points.iter().map(|p| (p.0, f(&p.1))).collect(),
                 colour: PALETTE[k],
@@ -138,7 +140,7 @@ pub fn run(a: Args) -> Result<()> {
         errors
             .render(720, 360)
             .save_png(&a.out.join(format!("{name}_error.png")))
-            .map_err(anyhow::Error::msg)?;
+            ?;
         let speed = Plot {
             title: format!("ms per frame against {name}"),
             x_label: name.to_string(),
@@ -149,7 +151,7 @@ pub fn run(a: Args) -> Result<()> {
         speed
             .render(720, 360)
             .save_png(&a.out.join(format!("{name}_ms.png")))
-            .map_err(anyhow::Error::msg)?;
+            ?;
     }
     let report = json!({
         "model": a.model, "data": a.data, "rk2": a.rk2, "frame_skip": a.frame_skip,

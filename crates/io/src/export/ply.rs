@@ -91,13 +91,18 @@ type Element = (String, usize, Vec<(String, Option<Scalar>)>);
 
 /// Reads vertex positions and, where present (`vx vy vz`), velocities from a PLY
 /// file. Velocities are zero when absent. Errors are one line naming the file.
-pub fn read(path: &Path) -> Result<Particles, String> {
-    let bytes = std::fs::read(path).map_err(|e| format!("{}: {e}", path.display()))?;
-    parse(&bytes).map_err(|e| format!("{}: {e}", path.display()))
+pub fn read(path: &Path) -> Result<Particles, crate::IoError> {
+    let bytes = std::fs::read(path).map_err(|e| crate::IoError::file(path, e))?;
+    parse(&bytes).map_err(|e| e.in_file(path))
 }
 
 /// Parses PLY bytes; see [`read`].
-pub fn parse(bytes: &[u8]) -> Result<Particles, String> {
+pub fn parse(bytes: &[u8]) -> Result<Particles, crate::IoError> {
+    parse_message(bytes).map_err(crate::IoError::Format)
+}
+
+/// [`parse`] with the cause as a message.
+fn parse_message(bytes: &[u8]) -> Result<Particles, String> {
     let end = bytes
         .windows(11)
         .position(|w| w == b"end_header\n")

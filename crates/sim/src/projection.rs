@@ -5,38 +5,31 @@
 //! It assumes an axis-aligned box container (Box.obj: the default and 6K-box
 //! scenes); for other shapes it only bounds the fluid by the walls' box.
 
-use crate::eval::Simulator;
+use crate::simulator::{SolverReport, State};
+use crate::{SimError, Simulator};
+use micelle_core::Walls;
 
 /// A simulator whose every output frame is projected into the container box.
 #[derive(Clone, Debug)]
 pub struct Projected<S> {
     /// The learned simulator.
     pub inner: S,
-    /// Distance kept from the walls (m); the particle radius by default.
-    pub margin: f32,
+    lo: [f32; 3],
+    hi: [f32; 3],
+    moved: usize,
 }
 
 impl<S> Projected<S> {
-    /// Projection with the particle radius as margin.
-    pub fn new(inner: S) -> Projected<S> {
+    /// Projection into the box of `walls`, shrunk by the particle radius.
+    pub fn new(inner: S, walls: &Walls) -> Projected<S> {
+        let (lo, hi) = walls.inner_bounds(micelle_core::PARTICLE_RADIUS);
         Projected {
             inner,
-            margin: micelle_core::PARTICLE_RADIUS,
+            lo,
+            hi,
+            moved: 0,
         }
     }
-}
-
-/// The walls' bounding box shrunk by `margin` on every side.
-pub fn inner_bounds(box_pos: &[[f32; 3]], margin: f32) -> ([f32; 3], [f32; 3]) {
-    let mut lo = [f32::INFINITY; 3];
-    let mut hi = [f32::NEG_INFINITY; 3];
-    for p in box_pos {
-        for a in 0..3 {
-            lo[a] = lo[a].min(p[a]);
-            hi[a] = hi[a].max(p[a]);
-        }
-    }
-    (lo.map(|l| l + margin), hi.map(|h| h - margin))
 }
 
 /// Particles not inside `[lo, hi]` (on every axis).
@@ -73,28 +66,33 @@ pub fn project_into(
 }
 
 impl<S: Simulator> Simulator for Projected<S> {
-    type SceneState = (S::SceneState, [f32; 3], [f32; 3]);
-    type RolloutState = S::RolloutState;
-
-    fn prepare(&self, box_pos: &[[f32; 3]]) -> Self::SceneState {
-        let (lo, hi) = inner_bounds(box_pos, self.margin);
-        (self.inner.prepare(box_pos), lo, hi)
+    fn label(&self) -> String {
+        self.inner.label()
     }
 
-    fn step(
-        &self,
-        scene: &Self::SceneState,
-        rollout: &mut Self::RolloutState,
-        pos: &[[f32; 3]],
-        vel: &[[f32; 3]],
-        box_pos: &[[f32; 3]],
-        box_normals: &[[f32; 3]],
-    ) -> (Vec<[f32; 3]>, Vec<[f32; 3]>) {
-        let (mut x, mut v) = self
-            .inner
-            .step(&scene.0, rollout, pos, vel, box_pos, box_normals);
-        project_into(&mut x, &mut v, scene.1, scene.2);
-        (x, v)
+    fn step(&mut self, state: &mut State) -> Result<(), SimError> {
+        self.inner.step(state)?;
+        self.moved += project_into(&mut state.pos, &mut state.vel, self.lo, self.hi);
+        Ok(())
+    }
+
+    fn emit(&mut self, state: &mut State, pos: &[[f32; 3]], vel: &[[f32; 3]]) {
+        self.inner.emit(state, pos, vel)
+    }
+
+    fn restart(&mut self) {
+        self.inner.restart()
+    }
+
+    fn report(&self) -> SolverReport {
+        match self.inner.report() {
+            SolverReport::Learned(mut r) => {
+                r.project = true;
+                r.projected_particle_frames += self.moved;
+                SolverReport::Learned(r)
+            }
+            other => other,
+        }
     }
 }
 
@@ -104,8 +102,11 @@ mod tests {
 
     #[test]
     fn particles_outside_are_clamped_and_stopped_along_that_axis_only() {
-        let walls = [[-1.0, 0.0, -1.0], [1.0, 2.0, 1.0]];
-        let (lo, hi) = inner_bounds(&walls, 0.025);
+        let walls = Walls {
+            pos: vec![[-1.0, 0.0, -1.0], [1.0, 2.0, 1.0]],
+            normals: vec![[0.0, 1.0, 0.0]; 2],
+        };
+        let (lo, hi) = walls.inner_bounds(0.025);
         let mut x = vec![[0.0, 1.0, 0.0], [1.2, -0.5, 0.3]];
         let mut v = vec![[1.0, 1.0, 1.0], [2.0, -3.0, 0.5]];
         assert_eq!(project_into(&mut x, &mut v, lo, hi), 1);

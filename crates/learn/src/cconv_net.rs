@@ -1,125 +1,29 @@
-//! The CConv fluid network of Ummenhofer et al. 2020 (CCONV_SPEC §1), inference:
-//! explicit gravity step, layer 0 = obstacle conv | fluid conv | dense, three
-//! conv + dense layers with the residual, Δx = h3/128, finite-difference velocity.
+//! The CConv fluid network of Ummenhofer et al. 2020 (docs/cconv.md, "The
+//! network"), forward and backward side by side: explicit gravity step, layer 0 =
+//! obstacle conv | fluid conv | dense, three conv + dense layers with the
+//! residual, Δx = h3/128, finite-difference velocity.
+//!
+//! ```text
+//! h0 = [conv_obs(n_B) | conv0(f) | dense0(f)],  f = [1, v*]      (n × 96)
+//! h1 = conv1(relu h0) + dense1(relu h0)                           (n × 64)
+//! h2 = conv2(relu h1) + dense2(relu h1) + h1                      (n × 64)
+//! h3 = conv3(relu h2) + dense3(relu h2)                           (n × 3)
+//! x_out = x* + h3 / 128
+//! ```
 //!
 //! Parameters use the PyTorch state-dict names and layouts of the published
-//! weights: conv kernels [4,4,4,Cin,Cout] (first axis z), dense weights [out, in].
+//! weights: conv kernels [D,H,W,Cin,Cout] (first axis z; 4 × 4 × 4 published),
+//! dense weights [out, in].
 
 use crate::bf16::Precision;
 use crate::cconv::geometry::{ConvConfig, ConvGeometry, DLF_EXTENT, Radius, radius_of_extent};
-use crate::cconv::op::conv_forward;
-use crate::gemm::sgemm;
+use crate::error::LearnError;
+use crate::layers::{
+    ConvLayer, DenseLayer, Layer, accumulate, concat_layer0, correction_backward, corrected_step,
+    explicit_step, position_correction, relu, relu_backward, split_layer0,
+};
 use crate::tensors::TensorFile;
 use micelle_core::neighbors::PointGrid;
-use rayon::prelude::*;
-
-/// A continuous convolution layer's parameters.
-#[derive(Clone, Debug, PartialEq)]
-pub struct ConvLayer {
-    /// Kernel, cells·cin × cout (= [D][H][W][Cin][Cout] flattened).
-    pub kernel: Vec<f32>,
-    /// Bias (cout).
-    pub bias: Vec<f32>,
-    /// Input channels.
-    pub cin: usize,
-    /// Output channels.
-    pub cout: usize,
-}
-
-/// A dense layer's parameters, `y = x Wᵀ + b`.
-#[derive(Clone, Debug, PartialEq)]
-pub struct DenseLayer {
-    /// Weight, cout × cin (PyTorch's Linear layout).
-    pub weight: Vec<f32>,
-    /// Bias (cout).
-    pub bias: Vec<f32>,
-    /// Input channels.
-    pub cin: usize,
-    /// Output channels.
-    pub cout: usize,
-}
-
-impl ConvLayer {
-    /// A kernel uniform in [-0.05, 0.05] and a zero bias (CCONV_SPEC §1.4).
-    pub fn random(cin: usize, cout: usize, rng: &mut impl rand::Rng) -> ConvLayer {
-        ConvLayer {
-            kernel: (0..64 * cin * cout)
-                .map(|_| rng.random_range(-0.05..0.05))
-                .collect(),
-            bias: vec![0.0; cout],
-            cin,
-            cout,
-        }
-    }
-}
-
-/// The explicit gravity step of §1.2: `v* = v + dt g`, `x* = x + dt (v + v*)/2`.
-pub fn explicit_step(
-    pos: &[[f32; 3]],
-    vel: &[[f32; 3]],
-    dt: f32,
-    g: [f32; 3],
-) -> (Vec<[f32; 3]>, Vec<[f32; 3]>) {
-    let vs: Vec<[f32; 3]> = vel
-        .iter()
-        .map(|v| [v[0] + dt * g[0], v[1] + dt * g[1], v[2] + dt * g[2]])
-        .collect();
-    let xs = pos
-        .iter()
-        .zip(vel.iter().zip(&vs))
-        .map(|(x, (v, w))| {
-            [
-                x[0] + dt * (v[0] + w[0]) / 2.0,
-                x[1] + dt * (v[1] + w[1]) / 2.0,
-                x[2] + dt * (v[2] + w[2]) / 2.0,
-            ]
-        })
-        .collect();
-    (xs, vs)
-}
-
-impl DenseLayer {
-    /// Glorot-uniform weights and a zero bias (CCONV_SPEC §1.4).
-    pub fn glorot(cin: usize, cout: usize, rng: &mut impl rand::Rng) -> DenseLayer {
-        let a = (6.0 / (cin + cout) as f32).sqrt();
-        DenseLayer {
-            weight: (0..cin * cout).map(|_| rng.random_range(-a..a)).collect(),
-            bias: vec![0.0; cout],
-            cin,
-            cout,
-        }
-    }
-
-    /// `out (n × cout) = x (n × cin) Wᵀ + b`.
-    pub fn forward(&self, x: &[f32], out: &mut [f32]) {
-        let n = x.len() / self.cin;
-        assert_eq!(out.len(), n * self.cout, "dense output must be n × cout");
-        const ROWS: usize = 256;
-        out.par_chunks_mut(ROWS * self.cout)
-            .zip(x.par_chunks(ROWS * self.cin))
-            .for_each(|(o, xi)| {
-                let rows = xi.len() / self.cin;
-                for r in o.chunks_exact_mut(self.cout) {
-                    r.copy_from_slice(&self.bias);
-                }
-                sgemm(
-                    rows,
-                    self.cout,
-                    self.cin,
-                    xi,
-                    self.cin,
-                    1,
-                    &self.weight,
-                    1,
-                    self.cin,
-                    o,
-                    self.cout,
-                    1,
-                    true,
-                );
-            });
-    }
-}
 
 /// The CConv network.
 #[derive(Clone, Debug, PartialEq)]
@@ -211,92 +115,29 @@ pub struct StepOutput {
     pub trace: StepTrace,
 }
 
-/// Layer 0's output `[obstacle | fluid | dense]` (n × 96) from three n × 32 blocks.
-pub(crate) fn concat_layer0(c_obs: &[f32], c_fl: &[f32], d_fl: &[f32]) -> Vec<f32> {
-    let mut h0 = vec![0f32; 3 * c_obs.len()];
-    h0.par_chunks_mut(96)
-        .zip(c_obs.par_chunks(32))
-        .zip(c_fl.par_chunks(32))
-        .zip(d_fl.par_chunks(32))
-        .with_min_len(256)
-        .for_each(|(((row, a), b), c)| {
-            row[..32].copy_from_slice(a);
-            row[32..64].copy_from_slice(b);
-            row[64..].copy_from_slice(c);
-        });
-    h0
-}
-
-/// The inverse of [`concat_layer0`]: dL/dh0 (n × 96) split into its three n × 32
-/// blocks [obstacle, fluid conv, dense].
-pub(crate) fn split_layer0(dh0: &[f32]) -> [Vec<f32>; 3] {
-    [0, 32, 64].map(|lo| {
-        dh0.chunks_exact(96)
-            .flat_map(|r| r[lo..lo + 32].iter().copied())
-            .collect()
-    })
-}
-
-/// `a += b`, elementwise.
-pub(crate) fn accumulate(a: &mut [f32], b: &[f32]) {
-    a.par_iter_mut()
-        .zip(b)
-        .with_min_len(16384)
-        .for_each(|(x, y)| *x += y);
-}
-
-/// Backward of `relu`: zeroes the gradient `d` where the pre-activation `h` ≤ 0.
-pub(crate) fn relu_backward(d: &mut [f32], h: &[f32]) {
-    d.iter_mut().zip(h).for_each(|(g, h)| {
-        if *h <= 0.0 {
-            *g = 0.0
-        }
-    })
-}
-
-/// The end of a step (§1.2): `x^{n+1} = x* + h3/128`, `v^{n+1} = (x^{n+1} - x^n)/dt`.
-pub(crate) fn corrected_step(
-    pos: &[[f32; 3]],
-    pos_pred: &[[f32; 3]],
-    h3: &[f32],
-    dt: f32,
-) -> (Vec<[f32; 3]>, Vec<[f32; 3]>) {
-    let new_pos: Vec<[f32; 3]> = pos_pred
-        .iter()
-        .zip(h3.chunks_exact(3))
-        .map(|(p, d)| std::array::from_fn(|k| p[k] + d[k] / 128.0))
-        .collect();
-    let new_vel = new_pos
-        .iter()
-        .zip(pos)
-        .map(|(x1, x0)| std::array::from_fn(|k| (x1[k] - x0[k]) / dt))
-        .collect();
-    (new_pos, new_vel)
-}
-
-pub(crate) fn relu(x: &[f32]) -> Vec<f32> {
-    x.par_iter()
-        .with_min_len(4096)
-        .map(|v| v.max(0.0))
-        .collect()
-}
-
 impl CConvNet {
     /// Loads the network from tensors named `<prefix><torch name>` (the published
     /// weights use no prefix; the golden files use `param.`). Shapes are checked
-    /// against the architecture; a mismatch names the tensor.
-    pub fn from_tensors(file: &TensorFile, prefix: &str) -> Result<CConvNet, String> {
-        let conv = |name: &str, cin: usize, cout: usize| -> Result<ConvLayer, String> {
-            let k = file.get(&format!("{prefix}{name}.kernel"), &[4, 4, 4, cin, cout])?;
+    /// against the architecture (kernel cells from the default [`ConvConfig`]); a
+    /// mismatch names the tensor.
+    pub fn from_tensors(file: &TensorFile, prefix: &str) -> Result<CConvNet, LearnError> {
+        let config = ConvConfig::default();
+        let size = config.kernel_size;
+        let conv = |name: &str, cin: usize, cout: usize| -> Result<ConvLayer, LearnError> {
+            let k = file.get(
+                &format!("{prefix}{name}.kernel"),
+                &[size[0], size[1], size[2], cin, cout],
+            )?;
             let b = file.get(&format!("{prefix}{name}.bias"), &[cout])?;
             Ok(ConvLayer {
                 kernel: k.data.clone(),
                 bias: b.data.clone(),
+                size,
                 cin,
                 cout,
             })
         };
-        let dense = |name: &str, cin: usize, cout: usize| -> Result<DenseLayer, String> {
+        let dense = |name: &str, cin: usize, cout: usize| -> Result<DenseLayer, LearnError> {
             let w = file.get(&format!("{prefix}{name}.weight"), &[cout, cin])?;
             let b = file.get(&format!("{prefix}{name}.bias"), &[cout])?;
             Ok(DenseLayer {
@@ -309,10 +150,11 @@ impl CConvNet {
         let gravity = match file.tensors.get(&format!("{prefix}gravity")) {
             Some(g) if g.data.len() == 3 => [g.data[0], g.data[1], g.data[2]],
             Some(g) => {
-                return Err(format!(
-                    "tensor {prefix}gravity has shape {:?}, expected [3]",
-                    g.shape
-                ));
+                return Err(LearnError::Shape {
+                    name: format!("{prefix}gravity"),
+                    found: g.shape.clone(),
+                    expected: vec![3],
+                });
             }
             None => [0.0, -9.81, 0.0],
         };
@@ -333,25 +175,65 @@ impl CConvNet {
             gravity,
             dt: 0.02,
             extent: DLF_EXTENT,
-            config: ConvConfig::default(),
+            config,
             precision: Precision::F32,
         })
+    }
+
+    /// A freshly initialised network (docs/cconv.md, "Initialisation"): conv
+    /// kernels U(-0.05, 0.05), dense weights Glorot-uniform, biases 0.
+    pub fn init(seed: u64) -> CConvNet {
+        use rand::SeedableRng;
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(seed);
+        let config = ConvConfig::default();
+        let size = config.kernel_size;
+        let (c0f, c0o) = (
+            ConvLayer::random(4, 32, size, &mut rng),
+            ConvLayer::random(3, 32, size, &mut rng),
+        );
+        let convs = [
+            ConvLayer::random(96, 64, size, &mut rng),
+            ConvLayer::random(64, 64, size, &mut rng),
+            ConvLayer::random(64, 3, size, &mut rng),
+        ];
+        let mut dense = |cin: usize, cout: usize| DenseLayer::glorot(cin, cout, &mut rng);
+        CConvNet {
+            conv0_fluid: c0f,
+            conv0_obstacle: c0o,
+            dense0_fluid: dense(4, 32),
+            convs,
+            denses: [dense(96, 64), dense(64, 64), dense(64, 3)],
+            gravity: [0.0, -9.81, 0.0],
+            dt: 0.02,
+            extent: DLF_EXTENT,
+            config,
+            precision: Precision::F32,
+        }
+    }
+
+    /// Every parameter layer with its PyTorch name, in the published file's order.
+    pub fn layers_mut(&mut self) -> Vec<(String, Layer<'_>)> {
+        let mut out = vec![
+            ("conv0_fluid".to_owned(), Layer::Conv(&mut self.conv0_fluid)),
+            (
+                "conv0_obstacle".to_owned(),
+                Layer::Conv(&mut self.conv0_obstacle),
+            ),
+            (
+                "dense0_fluid".to_owned(),
+                Layer::Dense(&mut self.dense0_fluid),
+            ),
+        ];
+        for (k, (c, d)) in self.convs.iter_mut().zip(&mut self.denses).enumerate() {
+            out.push((format!("conv{}", k + 1), Layer::Conv(c)));
+            out.push((format!("dense{}", k + 1), Layer::Dense(d)));
+        }
+        out
     }
 
     /// Search radius R = extent / 2.
     pub fn radius(&self) -> f32 {
         radius_of_extent(self.extent)
-    }
-
-    /// Trainable parameter count (692,902 for the published architecture).
-    pub fn num_parameters(&self) -> usize {
-        let c = |l: &ConvLayer| l.kernel.len() + l.bias.len();
-        let d = |l: &DenseLayer| l.weight.len() + l.bias.len();
-        c(&self.conv0_fluid)
-            + c(&self.conv0_obstacle)
-            + d(&self.dense0_fluid)
-            + self.convs.iter().map(c).sum::<usize>()
-            + self.denses.iter().map(d).sum::<usize>()
     }
 
     /// One simulation step (§1.2) from `(pos, vel)` with walls `box_pos` and their
@@ -393,17 +275,7 @@ impl CConvNet {
 
         let conv = |geom: &ConvGeometry, l: &ConvLayer, x: &[f32]| {
             let t = std::time::Instant::now();
-            let mut y = vec![0f32; n * l.cout];
-            conv_forward(
-                geom,
-                x,
-                l.cin,
-                &l.kernel,
-                &l.bias,
-                l.cout,
-                &mut y,
-                self.precision,
-            );
+            let y = l.forward(geom, x, self.precision);
             conv_time.set(conv_time.get() + t.elapsed().as_secs_f64());
             y
         };
@@ -433,10 +305,7 @@ impl CConvNet {
             }
             h[k + 1] = y;
         }
-        let pos_correction: Vec<[f32; 3]> = h[3]
-            .chunks_exact(3)
-            .map(|c| [c[0] / 128.0, c[1] / 128.0, c[2] / 128.0])
-            .collect();
+        let pos_correction = position_correction(&h[3]);
         let (new_pos, new_vel) = corrected_step(pos, &pos_pred, &h[3], dt);
         sec.convs = conv_time.get();
         sec.dense = dense_time.get();
@@ -466,5 +335,120 @@ impl CConvNet {
     /// A grid over the wall particles for [`CConvNet::step`].
     pub fn wall_grid(&self, box_pos: &[[f32; 3]]) -> PointGrid {
         PointGrid::new(box_pos, self.radius())
+    }
+
+    /// Backward of [`CConvNet::step`]: given dL/dx_out (n × 3) accumulates the
+    /// parameter gradients into `grad` and returns dL/dv* (n × 3) — the gradient
+    /// wrt the velocity features. (dL/dx* equals dL/dx_out.)
+    pub fn step_backward(
+        &self,
+        out: &StepTrace,
+        box_normals: &[[f32; 3]],
+        g_out: &[[f32; 3]],
+        grad: &mut CConvNet,
+    ) -> Vec<[f32; 3]> {
+        let t = out;
+        let mut dh = correction_backward(g_out);
+        for k in (0..3).rev() {
+            // h_{k+1} = conv(relu h_k) + dense(relu h_k) [+ h_k]
+            let a = relu(&t.h[k]);
+            let c = &self.convs[k];
+            let dc = c.backward(&t.fluid_geometry, &a, &dh, &mut grad.convs[k], true);
+            let mut da = self.denses[k].backward(&a, &dh, &mut grad.denses[k]);
+            accumulate(&mut da, &dc);
+            relu_backward(&mut da, &t.h[k]);
+            if c.cout == c.cin {
+                accumulate(&mut da, &dh);
+            }
+            dh = da;
+        }
+        // dh is now dL/dh0 (n × 96) = [d c_obs | d c_fl | d d_fl]
+        let [d_obs, d_cfl, d_dfl] = split_layer0(&dh);
+        let normals = box_normals.as_flattened();
+        self.conv0_obstacle.backward(
+            &t.wall_geometry,
+            normals,
+            &d_obs,
+            &mut grad.conv0_obstacle,
+            false,
+        );
+        let dc = self.conv0_fluid.backward(
+            &t.fluid_geometry,
+            &t.fluid_feats,
+            &d_cfl,
+            &mut grad.conv0_fluid,
+            true,
+        );
+        let mut df = self
+            .dense0_fluid
+            .backward(&t.fluid_feats, &d_dfl, &mut grad.dense0_fluid);
+        accumulate(&mut df, &dc);
+        df.chunks_exact(4).map(|r| [r[1], r[2], r[3]]).collect()
+    }
+}
+
+impl crate::train::Trainable for CConvNet {
+    const ARCH: &'static str = "cconv";
+    type Trace = StepTrace;
+
+    fn layers_mut(&mut self) -> Vec<(String, Layer<'_>)> {
+        CConvNet::layers_mut(self)
+    }
+
+    fn dt(&self) -> f32 {
+        self.dt
+    }
+
+    fn wall_radius(&self) -> f32 {
+        self.radius()
+    }
+
+    fn forward_step(
+        &self,
+        pos: &[[f32; 3]],
+        vel: &[[f32; 3]],
+        walls: &micelle_core::Walls,
+        grid: &PointGrid,
+    ) -> crate::train::TrainStep<StepTrace> {
+        let mut o = self.step(pos, vel, &walls.pos, &walls.normals, grid);
+        crate::train::TrainStep {
+            pos: o.pos,
+            vel: o.vel,
+            neighbour_counts: std::mem::take(&mut o.trace.fluid_counts),
+            trace: o.trace,
+        }
+    }
+
+    fn extra_loss_scale(&self, _: f64) -> f64 {
+        0.0
+    }
+
+    fn extra_loss(
+        &self,
+        _: &StepTrace,
+        _: &[[f32; 3]],
+        _: &[[f32; 3]],
+        _: f64,
+    ) -> (f64, Vec<f32>) {
+        (0.0, Vec::new())
+    }
+
+    fn backward_step(
+        &self,
+        trace: &StepTrace,
+        walls: &micelle_core::Walls,
+        g_pos: &[[f32; 3]],
+        _: &[f32],
+        grad: &mut Self,
+    ) -> Vec<[f32; 3]> {
+        self.step_backward(trace, &walls.normals, g_pos, grad)
+    }
+
+    fn from_tensors(file: &TensorFile) -> Result<Self, LearnError> {
+        CConvNet::from_tensors(file, "")
+    }
+
+    fn metadata(&self) -> std::collections::BTreeMap<String, String> {
+        std::collections::BTreeMap::new()
     }
 }

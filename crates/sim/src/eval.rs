@@ -1,0 +1,253 @@
+//! Evaluation of a simulator on ground-truth scenes (docs/cconv.md, "Evaluation"):
+//!
+//! - n+1 / n+2 errors: from the ground-truth state of every frame f0 with
+//!   `f0 % frame_skip == 0` (with f0+2 in the scene), two model steps; the mean
+//!   distance between corresponding particles and ground truth at f0+1, f0+2;
+//! - whole-sequence error: one rollout per scene from frame 0, never re-fed with
+//!   ground truth; at every frame k > 0 with `k % frame_skip == 0`, the mean
+//!   distance from each ground-truth particle to the nearest predicted one —
+//!   aligned (after k steps) and in DeepLagrangianFluids' variant (after k+1
+//!   steps, their issue #29).
+
+use crate::metrics::mean_nearest_distance;
+use crate::projection::count_outside;
+use crate::simulator::{SolverReport, State, blowup};
+use crate::{SimError, Simulator};
+use micelle_core::{GroundTruth, Walls};
+use micelle_learn::micelle_net::MicelleStats;
+use serde::Serialize;
+use std::time::Instant;
+
+/// Errors of one scene (or the mean over scenes).
+#[derive(Clone, Debug, Default, Serialize, PartialEq)]
+pub struct EvalErrors {
+    /// Scene name ("all" for the mean).
+    pub scene: String,
+    /// Mean n+1 error (mm).
+    pub err_n1_mm: f64,
+    /// Mean n+2 error (mm).
+    pub err_n2_mm: f64,
+    /// Whole-sequence error, aligned (mm).
+    pub whole_seq_mm: f64,
+    /// Whole-sequence error, DLF-code variant (mm).
+    pub whole_seq_dlf_mm: f64,
+    /// Mean wall time per model step (ms).
+    pub ms_per_frame: f64,
+    /// Fraction of particles outside the walls' bounding box at the end of the rollout.
+    pub left_box_frac: f64,
+    /// Frames of the scene(s).
+    pub frames: usize,
+    /// Number of (scene, f0) n+1/n+2 entries.
+    pub n_entries: usize,
+    /// Scenes whose rollout exploded (a non-finite state or a particle faster
+    /// than [`EXPLODED_SPEED`]); their whole-sequence errors cover the frames
+    /// before it.
+    pub exploded: Vec<(String, usize)>,
+}
+
+/// The full report.
+#[derive(Clone, Debug, Default, Serialize, PartialEq)]
+pub struct EvalReport {
+    /// Means over the scenes' entries (n+1/n+2 over all entries, whole-sequence
+    /// over all compared frames — DLF's averaging).
+    pub all: EvalErrors,
+    /// Each scene.
+    pub per_scene: Vec<EvalErrors>,
+    /// The Micelle net's micelles over all its network calls.
+    pub micelle_stats: Option<MicelleStats>,
+}
+
+fn mean_pair_distance(a: &[[f32; 3]], b: &[[f32; 3]]) -> Option<f64> {
+    let mut sum = 0.0;
+    let mut n = 0usize;
+    for (p, q) in a.iter().zip(b) {
+        let d = ((p[0] - q[0]) as f64).powi(2)
+            + ((p[1] - q[1]) as f64).powi(2)
+            + ((p[2] - q[2]) as f64).powi(2);
+        if d.is_finite() {
+            sum += d.sqrt();
+            n += 1;
+        }
+    }
+    (n > 0).then(|| sum / n as f64)
+}
+
+/// Evaluates the simulators `make` builds, one per scene's walls, on `scenes`
+/// with the given frame skip (DLF's CLI default: 5).
+pub fn evaluate(
+    make: &mut dyn FnMut(&Walls) -> Box<dyn Simulator + '_>,
+    scenes: &[GroundTruth],
+    frame_skip: usize,
+) -> Result<EvalReport, SimError> {
+    let skip = frame_skip.max(1);
+    let mut per_scene = Vec::new();
+    let (mut n1_all, mut n2_all, mut ws_all, mut wsd_all) =
+        (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let (mut steps, mut secs) = (0usize, 0f64);
+    let mut left = (0usize, 0usize);
+    let mut stats: Option<MicelleStats> = None;
+    for s in scenes {
+        let mut sim = make(&s.walls);
+        let mut timed = |sim: &mut Box<dyn Simulator + '_>, st: &mut State| {
+            let t = Instant::now();
+            let r = sim.step(st);
+            secs += t.elapsed().as_secs_f64();
+            steps += 1;
+            r
+        };
+        let nf = s.pos.len();
+        let (mut n1, mut n2) = (Vec::new(), Vec::new());
+        for f0 in (0..nf.saturating_sub(2)).step_by(skip) {
+            sim.restart();
+            let mut st = State::new(s.pos[f0].clone(), s.vel[f0].clone());
+            timed(&mut sim, &mut st)?;
+            if let Some(e) = mean_pair_distance(&st.pos, &s.pos[f0 + 1]) {
+                n1.push(e);
+            }
+            timed(&mut sim, &mut st)?;
+            if let Some(e) = mean_pair_distance(&st.pos, &s.pos[f0 + 2]) {
+                n2.push(e);
+            }
+        }
+        // One rollout; keep the state after k steps (aligned) and compare the
+        // state after k+1 steps with frame k too (DLF variant).
+        let (mut ws, mut wsd) = (Vec::new(), Vec::new());
+        sim.restart();
+        let mut st = State::new(s.pos[0].clone(), s.vel[0].clone());
+        let mut blew = None;
+        for k in 1..nf {
+            let before = st.clone();
+            timed(&mut sim, &mut st)?;
+            if blowup(&st).is_some() {
+                blew = Some(k);
+                st = before;
+                break;
+            }
+            // st is the prediction for frame k; DLF compares it with frame k-1.
+            if k % skip == 0 {
+                ws.push(mean_nearest_distance(&s.pos[k], &st.pos));
+            }
+            if (k - 1) > 0 && (k - 1) % skip == 0 {
+                wsd.push(mean_nearest_distance(&s.pos[k - 1], &st.pos));
+            }
+        }
+        let x = st.pos.clone();
+        if blew.is_none() && nf > 1 && (nf - 1) % skip == 0 {
+            // DLF's last compared frame needs one more application.
+            timed(&mut sim, &mut st)?;
+            wsd.push(mean_nearest_distance(&s.pos[nf - 1], &st.pos));
+        }
+        if let SolverReport::Learned(r) = sim.report()
+            && let Some(m) = r.micelle_stats
+        {
+            stats.get_or_insert_with(MicelleStats::default).merge(&m);
+        }
+        let (lo, hi) = s.walls.inner_bounds(0.0);
+        let out = count_outside(&x, lo, hi);
+        left.0 += out;
+        left.1 += x.len();
+        let mean = |v: &[f64]| {
+            if v.is_empty() {
+                f64::NAN
+            } else {
+                v.iter().sum::<f64>() / v.len() as f64
+            }
+        };
+        per_scene.push(EvalErrors {
+            scene: s.scene_id.clone(),
+            err_n1_mm: 1e3 * mean(&n1),
+            err_n2_mm: 1e3 * mean(&n2),
+            whole_seq_mm: 1e3 * mean(&ws),
+            whole_seq_dlf_mm: 1e3 * mean(&wsd),
+            ms_per_frame: 0.0,
+            left_box_frac: out as f64 / x.len().max(1) as f64,
+            frames: nf,
+            n_entries: n1.len(),
+            exploded: blew.map(|k| (s.scene_id.clone(), k)).into_iter().collect(),
+        });
+        n1_all.extend(n1);
+        n2_all.extend(n2);
+        ws_all.extend(ws);
+        wsd_all.extend(wsd);
+    }
+    let ms = 1e3 * secs / steps.max(1) as f64;
+    for p in &mut per_scene {
+        p.ms_per_frame = ms;
+    }
+    let mean = |v: &[f64]| {
+        if v.is_empty() {
+            f64::NAN
+        } else {
+            v.iter().sum::<f64>() / v.len() as f64
+        }
+    };
+    Ok(EvalReport {
+        all: EvalErrors {
+            scene: "all".into(),
+            err_n1_mm: 1e3 * mean(&n1_all),
+            err_n2_mm: 1e3 * mean(&n2_all),
+            whole_seq_mm: 1e3 * mean(&ws_all),
+            whole_seq_dlf_mm: 1e3 * mean(&wsd_all),
+            ms_per_frame: ms,
+            left_box_frac: left.0 as f64 / left.1.max(1) as f64,
+            frames: per_scene.iter().map(|p| p.frames).sum(),
+            n_entries: n1_all.len(),
+            exploded: per_scene.iter().flat_map(|p| p.exploded.clone()).collect(),
+        },
+        per_scene,
+        micelle_stats: stats,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::simulator::LearnedReport;
+
+    /// Exact ballistic motion along x at the particles' velocity.
+    struct Drift;
+    impl Simulator for Drift {
+        fn label(&self) -> String {
+            "drift".into()
+        }
+        fn step(&mut self, st: &mut State) -> Result<(), SimError> {
+            for (p, v) in st.pos.iter_mut().zip(&st.vel) {
+                p[0] += 0.02 * v[0];
+            }
+            Ok(())
+        }
+        fn report(&self) -> SolverReport {
+            SolverReport::Learned(LearnedReport::default())
+        }
+    }
+
+    /// Ground truth that moves with constant velocity and the exact model: every
+    /// error is 0 except the DLF variant, which compares a prediction one frame
+    /// ahead.
+    #[test]
+    fn exact_model_scores_zero_and_dlf_variant_sees_one_frame_of_motion() {
+        let n = 50;
+        let frames = 21;
+        let scene = GroundTruth {
+            scene_id: "s".into(),
+            pos: (0..frames)
+                .map(|k| {
+                    (0..n)
+                        .map(|i| [i as f32 * 1.0 + 0.02 * k as f32, 0.0, 0.0])
+                        .collect()
+                })
+                .collect(),
+            vel: (0..frames).map(|_| vec![[1.0, 0.0, 0.0]; n]).collect(),
+            walls: Walls {
+                pos: vec![[-10.0, -10.0, -10.0], [100.0, 10.0, 10.0]],
+                normals: vec![[0.0, 1.0, 0.0]; 2],
+            },
+        };
+        let r = evaluate(&mut |_| Box::new(Drift), &[scene], 5).unwrap();
+        assert!(r.all.err_n1_mm < 1e-3 && r.all.err_n2_mm < 1e-3 && r.all.whole_seq_mm < 1e-2);
+        // One frame ahead: 0.02 m = 20 mm.
+        approx::assert_abs_diff_eq!(r.all.whole_seq_dlf_mm, 20.0, epsilon = 1e-2);
+        assert_eq!(r.all.n_entries, 4); // f0 = 0, 5, 10, 15
+        assert_eq!(r.all.left_box_frac, 0.0);
+    }
+}

@@ -1,0 +1,253 @@
+//! Ground-truth data sets: random 6K-box scenes (docs/cconv.md, "Data")
+//! simulated with DFSPH and written as DeepLagrangianFluids records under
+//! `OUT/train` and `OUT/valid`, one scene per seed.
+//!
+//! A scene is finished when its `<scene>.info.json` says `"complete": true` and
+//! every file it lists exists; re-running skips finished scenes and redoes any
+//! other (half-written or failed) one from scratch.
+
+use crate::dfsph::{DfsphRun, DfsphSim};
+use crate::rollout::{FileSink, Progress, RolloutSummary, rollout};
+use crate::start::{Origin, Start};
+use crate::SimError;
+use micelle_core::random_scene::RandomSceneParams;
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// What a data set holds.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct DataSpec {
+    /// Output folder (train/ and valid/ are made inside).
+    pub out: PathBuf,
+    /// Training scenes.
+    pub scenes: usize,
+    /// Validation scenes (seeds after the training ones).
+    pub valid: usize,
+    /// Seed of the first scene; scene k uses seed + k.
+    pub seed: u64,
+    /// Frames per scene after frame 0 (50 fps).
+    pub frames: usize,
+    /// Fluid particles per scene (exact).
+    pub particles: usize,
+}
+
+/// How a scene was made (its `info.json` "recipe").
+#[derive(Clone, Debug, Serialize)]
+pub struct SceneRecipe {
+    /// Fluid particles.
+    pub particles: usize,
+    /// Frames after frame 0.
+    pub frames: usize,
+    /// Frame rate.
+    pub fps: f64,
+    /// The random-scene parameters.
+    pub scene: RandomSceneParams,
+}
+
+/// A scene's `<scene>.info.json`.
+#[derive(Clone, Debug, Serialize)]
+pub struct SceneInfo {
+    /// Scene name.
+    pub scene_id: String,
+    /// Its seed.
+    pub seed: u64,
+    /// All its frames are written.
+    pub complete: bool,
+    /// Why it failed, if it did.
+    pub error: Option<String>,
+    /// The program that made it.
+    pub generator: String,
+    /// How it was made.
+    pub recipe: SceneRecipe,
+    /// The random scene (bodies, generation log).
+    pub origin: Origin,
+    /// Wall particles of the records.
+    pub n_box_particles: usize,
+    /// The DFSPH rollout.
+    pub solver: RolloutSummary,
+    /// Seconds to make the random scene.
+    pub scene_s: f64,
+    /// Its record files (names in the folder).
+    pub files: Vec<String>,
+}
+
+/// What `is_complete` reads of an info file.
+#[derive(Deserialize)]
+struct InfoHead {
+    complete: bool,
+    files: Vec<String>,
+}
+
+/// The seed an info file records.
+#[derive(Deserialize)]
+struct InfoSeed {
+    seed: u64,
+}
+
+/// Whether `info` describes a finished scene whose files are all present.
+fn is_complete(dir: &Path, info: &Path) -> bool {
+    let Ok(text) = std::fs::read_to_string(info) else {
+        return false;
+    };
+    serde_json::from_str::<InfoHead>(&text).is_ok_and(|h| {
+        h.complete && !h.files.is_empty() && h.files.iter().all(|f| dir.join(f).is_file())
+    })
+}
+
+/// Scene seeds of a generated data folder (from its `<scene>.info.json` files),
+/// sorted.
+pub fn data_seeds(dir: &Path) -> Vec<u64> {
+    let mut seeds: Vec<u64> = std::fs::read_dir(dir)
+        .into_iter()
+        .flatten()
+        .flatten()
+        .filter(|e| e.file_name().to_string_lossy().ends_with(".info.json"))
+        .filter_map(|e| std::fs::read_to_string(e.path()).ok())
+        .filter_map(|t| serde_json::from_str::<InfoSeed>(&t).ok())
+        .map(|i| i.seed)
+        .collect();
+    seeds.sort_unstable();
+    seeds
+}
+
+/// Removes every file of `scene_id` in `dir` (records, temporaries, info).
+fn clear_scene(dir: &Path, scene_id: &str) -> Result<(), SimError> {
+    for e in std::fs::read_dir(dir).map_err(|e| SimError::file(dir, e))? {
+        let p = e.map_err(|e| SimError::file(dir, e))?.path();
+        let name = p.file_name().and_then(|n| n.to_str()).unwrap_or("");
+        if name.starts_with(&format!("{scene_id}_"))
+            || name.starts_with(&format!(".{scene_id}_"))
+            || name == format!("{scene_id}.info.json")
+        {
+            std::fs::remove_file(&p).map_err(|e| SimError::file(&p, e))?;
+        }
+    }
+    Ok(())
+}
+
+/// Makes one scene in `dir`; returns its info (with `complete` false and an
+/// `error` if the solver failed; the scene's records are then removed).
+pub fn make_scene(
+    dir: &Path,
+    seed: u64,
+    spec: &DataSpec,
+    progress: &dyn Progress,
+) -> Result<SceneInfo, SimError> {
+    let t0 = Instant::now();
+    let params = RandomSceneParams {
+        particles: spec.particles,
+        ..RandomSceneParams::default()
+    };
+    let start = Start::random(seed, &params)?;
+    let t_scene = t0.elapsed().as_secs_f64();
+    let run = DfsphRun {
+        seed,
+        ..DfsphRun::default()
+    };
+    let mut sim = DfsphSim::new(&start, run, progress);
+    let mut sink = FileSink::new(dir, &start.scene_id, &start.walls, true, &[]);
+    let mut summary = rollout(&mut sim, &start, spec.frames, &mut sink, progress)?;
+    let failed = summary.error.is_some();
+    if failed {
+        clear_scene(dir, &start.scene_id)?;
+        summary.files.clear();
+    }
+    let files = summary
+        .files
+        .iter()
+        .filter_map(|p| p.file_name().and_then(|n| n.to_str()).map(str::to_owned))
+        .collect();
+    let info = SceneInfo {
+        scene_id: start.scene_id.clone(),
+        seed,
+        complete: !failed,
+        error: summary.error.clone(),
+        generator: format!("micelle {} generate", env!("CARGO_PKG_VERSION")),
+        recipe: SceneRecipe {
+            particles: spec.particles,
+            frames: spec.frames,
+            fps: run.fps,
+            scene: params,
+        },
+        origin: start.origin.clone(),
+        n_box_particles: start.walls.len(),
+        solver: summary,
+        scene_s: t_scene,
+        files,
+    };
+    let path = dir.join(format!("{}.info.json", info.scene_id));
+    let text = serde_json::to_string_pretty(&info).expect("an info serialises") + "\n";
+    micelle_io::record::write_atomic(&path, text.as_bytes())?;
+    Ok(info)
+}
+
+/// What [`generate`] did.
+#[derive(Clone, Debug, Serialize)]
+pub struct GenerateSummary {
+    /// Output folder.
+    pub out: PathBuf,
+    /// Scenes in the data set.
+    pub scenes: usize,
+    /// Made by this run.
+    pub made: usize,
+    /// Already complete.
+    pub skipped: usize,
+    /// Failed scenes, with why.
+    pub failed: Vec<String>,
+    /// Wall-clock seconds.
+    pub seconds: f64,
+}
+
+/// Makes every scene of `spec` that is not complete yet (resumable).
+pub fn generate(spec: &DataSpec, progress: &dyn Progress) -> Result<GenerateSummary, SimError> {
+    if spec.scenes + spec.valid == 0 || spec.frames == 0 || spec.particles == 0 {
+        return Err(SimError::Input(
+            "--scenes (or --valid), --frames and --particles must be positive".into(),
+        ));
+    }
+    let jobs = jobs(spec);
+    for (dir, _) in &jobs {
+        std::fs::create_dir_all(dir).map_err(|e| SimError::file(dir, e))?;
+    }
+    let todo: Vec<&(PathBuf, u64)> = jobs.iter().filter(|j| !job_done(j)).collect();
+    let t0 = Instant::now();
+    let mut failed = Vec::new();
+    for (dir, seed) in &todo {
+        clear_scene(dir, &format!("sim_{seed:04}"))?;
+        progress.message(&format!("sim_{seed:04}"));
+        let info = make_scene(dir, *seed, spec, progress)?;
+        if let Some(e) = &info.error {
+            progress.warn(&format!("sim_{seed:04}: {e}"));
+            failed.push(format!("sim_{seed:04} ({e})"));
+        }
+    }
+    Ok(GenerateSummary {
+        out: spec.out.clone(),
+        scenes: jobs.len(),
+        made: todo.len() - failed.len(),
+        skipped: jobs.len() - todo.len(),
+        failed,
+        seconds: t0.elapsed().as_secs_f64(),
+    })
+}
+
+/// Every scene of `spec`: its folder and seed.
+fn jobs(spec: &DataSpec) -> Vec<(PathBuf, u64)> {
+    (0..spec.scenes as u64)
+        .map(|k| (spec.out.join("train"), spec.seed + k))
+        .chain(
+            (0..spec.valid as u64)
+                .map(|k| (spec.out.join("valid"), spec.seed + spec.scenes as u64 + k)),
+        )
+        .collect()
+}
+
+fn job_done((dir, seed): &(PathBuf, u64)) -> bool {
+    is_complete(dir, &dir.join(format!("sim_{seed:04}.info.json")))
+}
+
+/// Scenes of `spec` still to make (for a progress bar's length).
+pub fn scenes_to_make(spec: &DataSpec) -> usize {
+    jobs(spec).iter().filter(|j| !job_done(j)).count()
+}

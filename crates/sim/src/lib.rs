@@ -1,0 +1,40 @@
+//! The simulation layer of micelle, on which the `micelle` binary is a thin
+//! shell (as splashsurf's CLI is on `splashsurf_lib`): one [`Simulator`]
+//! interface over DFSPH, the CConv network and the Micelle net, stepping a
+//! shared [`State`]; the [`rollout`] loop with its typed [`RolloutSummary`];
+//! where a simulation starts ([`Start`]); model files ([`Model`]); evaluation
+//! against ground truth; ground-truth data sets; and training runs on disk.
+//!
+//! - [`simulator`]: the trait, the state, blow-up detection.
+//! - [`dfsph`], [`learned`]: the solvers as simulators.
+//! - [`projection`]: projection back into the container, as a wrapper.
+//! - [`start`]: scene files, records, the default and random scenes.
+//! - [`rollout`]: the rollout loop, frame sinks, progress reports.
+//! - [`model`]: loading either architecture; rollout options.
+//! - [`eval`]: n+1, n+2 and whole-sequence errors.
+//! - [`metrics`]: distances, centre of mass, kinetic energy.
+//! - [`generate`]: ground-truth data sets.
+//! - [`training`]: a training run's files (checkpoint, log, recipe).
+//!
+//! No cargo features.
+
+#![warn(missing_docs)]
+
+pub mod dfsph;
+pub mod error;
+pub mod eval;
+pub mod generate;
+pub mod learned;
+pub mod metrics;
+pub mod model;
+pub mod projection;
+pub mod rollout;
+pub mod simulator;
+pub mod start;
+pub mod training;
+
+pub use error::SimError;
+pub use model::{LearnedOptions, Model};
+pub use rollout::{FrameSink, Progress, RolloutSummary, rollout};
+pub use simulator::{SolverReport, State, Simulator};
+pub use start::Start;

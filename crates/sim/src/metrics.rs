@@ -1,0 +1,105 @@
+//! Measures of a rollout against a reference and of a frame on its own: the
+//! nearest-particle distance (the whole-sequence error of evaluation and
+//! `compare`), the centre of mass and the kinetic energy per unit mass.
+
+use micelle_core::neighbors::nearest_distances;
+use micelle_io::Rollout;
+use std::collections::HashMap;
+
+/// Mean distance from each reference particle to the nearest candidate one (m).
+/// A non-finite distance (NaN or infinite positions) makes the mean non-finite:
+/// bad input shows, it is not averaged away.
+pub fn mean_nearest_distance(reference: &[[f32; 3]], candidate: &[[f32; 3]]) -> f64 {
+    let d = nearest_distances(candidate, reference, 0.05);
+    d.iter().map(|&x| x as f64).sum::<f64>() / d.len().max(1) as f64
+}
+
+/// Mean position of the particles (m).
+pub fn centre_of_mass(p: &[[f32; 3]]) -> [f64; 3] {
+    let mut c = [0.0; 3];
+    for q in p {
+        for a in 0..3 {
+            c[a] += q[a] as f64;
+        }
+    }
+    c.map(|x| x / p.len().max(1) as f64)
+}
+
+/// Kinetic energy per unit mass, `mean |v|² / 2` (J/kg).
+pub fn kinetic_energy(v: &[[f32; 3]]) -> f64 {
+    0.5 * v
+        .iter()
+        .map(|v| (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]) as f64)
+        .sum::<f64>()
+        / v.len().max(1) as f64
+}
+
+/// One frame both rollouts have, compared.
+#[derive(Clone, Debug, PartialEq, serde::Serialize)]
+pub struct FrameComparison {
+    /// Frame index.
+    pub frame: i64,
+    /// Mean reference-to-nearest-candidate distance (mm).
+    pub mean_mm: f64,
+    /// |COM(reference) - COM(candidate)| (mm).
+    pub com_mm: f64,
+    /// Kinetic energy per unit mass of reference and candidate (J/kg).
+    pub ke: [f64; 2],
+}
+
+/// Compares the frames both rollouts have (before `max_frame`, if given).
+pub fn compare(a: &Rollout, b: &Rollout, max_frame: Option<i64>) -> Vec<FrameComparison> {
+    let index: HashMap<i64, usize> = b
+        .frame_ids
+        .iter()
+        .enumerate()
+        .map(|(k, &f)| (f, k))
+        .collect();
+    let mut rows = Vec::new();
+    for (ka, &f) in a.frame_ids.iter().enumerate() {
+        if max_frame.is_some_and(|m| f >= m) {
+            continue;
+        }
+        let Some(&kb) = index.get(&f) else { continue };
+        let mean = mean_nearest_distance(&a.pos[ka], &b.pos[kb]);
+        let (ca, cb) = (centre_of_mass(&a.pos[ka]), centre_of_mass(&b.pos[kb]));
+        let com =
+            ((ca[0] - cb[0]).powi(2) + (ca[1] - cb[1]).powi(2) + (ca[2] - cb[2]).powi(2)).sqrt();
+        rows.push(FrameComparison {
+            frame: f,
+            mean_mm: 1e3 * mean,
+            com_mm: 1e3 * com,
+            ke: [kinetic_energy(&a.vel[ka]), kinetic_energy(&b.vel[kb])],
+        });
+    }
+    rows
+}
+
+/// Kinetic-energy summary of both rollouts: the peak (frame, J/kg) and the mean
+/// over the frames from `from` on (NaN when there are none).
+#[derive(Clone, Debug, PartialEq, serde::Serialize)]
+pub struct EnergySummary {
+    /// Frame and value of the largest kinetic energy, reference then candidate.
+    pub peak: [(i64, f64); 2],
+    /// Mean kinetic energy from the given frame on, reference then candidate.
+    pub mean_from: [f64; 2],
+}
+
+/// The [`EnergySummary`] of compared `rows`.
+pub fn energy_summary(rows: &[FrameComparison], from: i64) -> EnergySummary {
+    EnergySummary {
+        peak: std::array::from_fn(|k| {
+            rows.iter()
+                .map(|r| (r.frame, r.ke[k]))
+                .fold((0, f64::NEG_INFINITY), |a, b| if b.1 > a.1 { b } else { a })
+        }),
+        mean_from: std::array::from_fn(|k| {
+            let late: Vec<f64> = rows
+                .iter()
+                .filter(|r| r.frame >= from)
+                .map(|r| r.ke[k])
+                .collect();
+            late.iter().sum::<f64>() / late.len() as f64
+        }),
+    }
+}

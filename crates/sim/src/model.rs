@@ -1,0 +1,158 @@
+//! Model files: loading either architecture by the file's `arch` metadata, and
+//! turning a loaded model plus rollout options into a [`Simulator`].
+
+use crate::learned::{CConvSim, MicelleSim};
+use crate::projection::Projected;
+use crate::{SimError, Simulator};
+use micelle_core::Walls;
+use micelle_core::gridding::ScaleGriddingForm;
+use micelle_learn::bf16::Precision;
+use micelle_learn::micelle_net::MicelleSolver;
+use micelle_learn::tensors::TensorFile;
+use micelle_learn::{CConvNet, MicelleNet};
+use serde::Serialize;
+use std::path::{Path, PathBuf};
+
+/// The shipped CConv model (DeepLagrangianFluids' published weights).
+pub const DEFAULT_CCONV: &str = "models/cconv-dlf.safetensors";
+/// The shipped Micelle model.
+pub const DEFAULT_MICELLE: &str = "models/micelle-6k.safetensors";
+
+/// `path` itself if it exists; a relative path that does not is also looked up
+/// in the checkout micelle was built from (so `models/...` works from any folder
+/// of a development checkout).
+pub fn resolve(path: &Path) -> PathBuf {
+    if path.exists() || path.is_absolute() {
+        return path.to_owned();
+    }
+    let repo = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../..")
+        .join(path);
+    if repo.exists() { repo } else { path.to_owned() }
+}
+
+/// A model file of either architecture.
+#[derive(Clone, Debug)]
+pub enum Model {
+    /// CConv (the published weights or `micelle train --arch cconv`).
+    Cconv(CConvNet),
+    /// Micelle net (`micelle train --arch micelle`).
+    Micelle(MicelleNet),
+}
+
+impl Model {
+    /// Loads a model file (see [`resolve`]); its `arch` metadata picks the
+    /// architecture (none: CConv, as in DeepLagrangianFluids' files).
+    pub fn load(path: &Path) -> Result<Model, SimError> {
+        let path = &resolve(path);
+        let file = TensorFile::read(path)?;
+        let in_file = |e: micelle_learn::LearnError| SimError::from(e.in_file(path));
+        match file.metadata.get("arch").map(String::as_str) {
+            None | Some("cconv") => Ok(Model::Cconv(
+                CConvNet::from_tensors(&file, "").map_err(in_file)?,
+            )),
+            Some("micelle") => Ok(Model::Micelle(
+                MicelleNet::from_file(&file).map_err(in_file)?,
+            )),
+            Some(other) => Err(SimError::Input(format!(
+                "{}: unknown architecture {other:?} (cconv or micelle)",
+                path.display()
+            ))),
+        }
+    }
+
+    /// Loads a model file that must be a CConv network.
+    pub fn load_cconv(path: &Path) -> Result<CConvNet, SimError> {
+        match Model::load(path)? {
+            Model::Cconv(c) => Ok(c),
+            Model::Micelle(_) => Err(SimError::Input(format!(
+                "{}: a Micelle model where a CConv model is needed",
+                resolve(path).display()
+            ))),
+        }
+    }
+
+    /// `cconv` or `micelle`.
+    pub fn arch(&self) -> &'static str {
+        match self {
+            Model::Cconv(_) => "cconv",
+            Model::Micelle(_) => "micelle",
+        }
+    }
+}
+
+/// Options of a learned rollout (the Micelle ones are ignored for CConv).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
+pub struct LearnedOptions {
+    /// Project particles back inside the container box after every frame.
+    pub project: bool,
+    /// Micelle net: NN-RK2, two frames per network call.
+    pub rk2: bool,
+    /// Micelle net: grid every frame by velocity entropy, not by the predicted
+    /// scales.
+    pub exact_gridding: bool,
+    /// Micelle net: variance threshold ε of the inference gridding.
+    pub epsilon: Option<f32>,
+    /// Micelle net: deepest octree level at inference.
+    pub max_depth: Option<u8>,
+    /// Micelle net: most particles per micelle at inference.
+    pub max_pts: Option<usize>,
+    /// Micelle net: fewest particles a cell needs to split at inference.
+    pub min_pts: Option<usize>,
+    /// Micelle net: the paper's Algorithm 1 as printed (insertion order).
+    pub insertion_order: bool,
+    /// Arithmetic of the conv layers.
+    #[serde(serialize_with = "precision_name")]
+    pub precision: Precision,
+}
+
+fn precision_name<S: serde::Serializer>(p: &Precision, s: S) -> Result<S::Ok, S::Error> {
+    s.serialize_str(p.name())
+}
+
+impl LearnedOptions {
+    /// `net` with these options' precision.
+    pub fn cconv(&self, mut net: CConvNet) -> CConvNet {
+        net.precision = self.precision;
+        net
+    }
+
+    /// The solver for `net` with these options applied to both griddings.
+    pub fn micelle(&self, mut net: MicelleNet) -> MicelleSolver {
+        if let Some(e) = self.epsilon {
+            net.scale_gridding.epsilon = e;
+        }
+        if let Some(d) = self.max_depth {
+            net.scale_gridding.max_depth = d;
+            net.gridding.max_depth = d;
+        }
+        if let Some(m) = self.max_pts {
+            net.scale_gridding.max_pts = m;
+            net.gridding.max_pts = m;
+        }
+        if let Some(m) = self.min_pts {
+            net.scale_gridding.min_pts = m;
+            net.gridding.min_pts = m;
+        }
+        if self.insertion_order {
+            net.scale_gridding.form = ScaleGriddingForm::InsertionOrder;
+        }
+        net.precision = self.precision;
+        let mut s = MicelleSolver::new(net, self.rk2);
+        s.exact_gridding = self.exact_gridding;
+        s
+    }
+
+    /// `model` as a simulator in the container of `walls`, projected if asked.
+    pub fn simulator(&self, model: &Model, walls: &Walls) -> Box<dyn Simulator> {
+        let sim: Box<dyn Simulator> = match model {
+            Model::Cconv(net) => Box::new(CConvSim::new(self.cconv(net.clone()), walls)),
+            Model::Micelle(net) => Box::new(MicelleSim::new(self.micelle(net.clone()), walls)),
+        };
+        if self.project {
+            Box::new(Projected::new(sim, walls))
+        } else {
+            sim
+        }
+    }
+}

@@ -1,0 +1,203 @@
+//! The rollout loop: a [`Simulator`] from a [`Start`] for a number of frames,
+//! each frame handed to a [`FrameSink`] as it comes, and a typed
+//! [`RolloutSummary`] at the end. `simulate`, `demo` and `generate` all roll out
+//! through [`rollout`].
+
+use crate::simulator::{SolverReport, State, blowup};
+use crate::start::Start;
+use crate::{SimError, Simulator};
+use micelle_io::record::DLF_ZSTD_LEVEL;
+use micelle_io::rollout::FRAMES_PER_FILE;
+use micelle_io::{ExportFormat, RecordWriter, Walls};
+use serde::Serialize;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// Where a long job reports how far it is (a progress bar in the binary).
+pub trait Progress {
+    /// `n` more units of work are done.
+    fn advance(&self, _n: u64) {}
+    /// What is being worked on now.
+    fn message(&self, _msg: &str) {}
+    /// Something the user should see, without stopping the job.
+    fn warn(&self, msg: &str) {
+        eprintln!("warning: {msg}");
+    }
+}
+
+/// Reports nowhere but warnings on stderr.
+pub struct Quiet;
+
+impl Progress for Quiet {}
+
+/// Where a rollout's frames go.
+pub trait FrameSink {
+    /// Takes frame `k`.
+    fn write(&mut self, k: usize, state: &State) -> Result<(), SimError>;
+    /// Ends the rollout; returns every file written.
+    fn finish(&mut self) -> Result<Vec<PathBuf>, SimError>;
+}
+
+/// Frames go nowhere (a timed rollout).
+pub struct Discard;
+
+impl FrameSink for Discard {
+    fn write(&mut self, _: usize, _: &State) -> Result<(), SimError> {
+        Ok(())
+    }
+    fn finish(&mut self) -> Result<Vec<PathBuf>, SimError> {
+        Ok(Vec::new())
+    }
+}
+
+/// Frames written into a folder: DLF records (file by file, as each fills) and
+/// one export file per frame for each of `exports`.
+pub struct FileSink {
+    records: Option<RecordWriter>,
+    exports: Vec<ExportFormat>,
+    out: PathBuf,
+}
+
+impl FileSink {
+    /// A sink writing into `out`: records of `scene_id` with `walls` if
+    /// `records`, and per-frame `exports`.
+    pub fn new(
+        out: &Path,
+        scene_id: &str,
+        walls: &Walls,
+        records: bool,
+        exports: &[ExportFormat],
+    ) -> FileSink {
+        FileSink {
+            records: records.then(|| {
+                RecordWriter::new(
+                    out,
+                    scene_id,
+                    walls.clone(),
+                    FRAMES_PER_FILE,
+                    DLF_ZSTD_LEVEL,
+                )
+            }),
+            exports: exports.to_vec(),
+            out: out.to_owned(),
+        }
+    }
+}
+
+impl FrameSink for FileSink {
+    fn write(&mut self, k: usize, state: &State) -> Result<(), SimError> {
+        if let Some(w) = self.records.as_mut() {
+            w.push(k as i64, &state.pos, &state.vel)?;
+        }
+        for f in &self.exports {
+            let p = f.frame_path(&self.out, k);
+            f.write(&p, &state.pos, &state.vel)
+                .map_err(|e| SimError::file(&p, e))?;
+        }
+        Ok(())
+    }
+
+    fn finish(&mut self) -> Result<Vec<PathBuf>, SimError> {
+        match self.records.take() {
+            Some(w) => Ok(w.finish()?),
+            None => Ok(Vec::new()),
+        }
+    }
+}
+
+/// What a rollout did.
+#[derive(Clone, Debug, Serialize, PartialEq)]
+pub struct RolloutSummary {
+    /// The simulator's label.
+    pub solver: String,
+    /// Scene name.
+    pub scene_id: String,
+    /// Fluid particles at the end.
+    pub fluid_particles: usize,
+    /// Frames simulated after frame 0.
+    pub frames: usize,
+    /// Wall-clock seconds of the whole loop.
+    pub run_s: f64,
+    /// Of `run_s`: the simulator's steps.
+    pub solver_s: f64,
+    /// Of `run_s`: writing frames (records at zstd level 22 can cost more than
+    /// a learned step).
+    pub output_s: f64,
+    /// Solver seconds per frame.
+    pub seconds_per_frame: f64,
+    /// Solver milliseconds per frame.
+    pub ms_per_frame: f64,
+    /// Files written.
+    pub files: Vec<PathBuf>,
+    /// Why the rollout stopped early ("frame k: ..."); the frames before it are
+    /// written.
+    pub error: Option<String>,
+    /// The solver's own report.
+    #[serde(flatten)]
+    pub report: SolverReport,
+}
+
+/// Rolls `sim` out from `start` for `frames` frames after frame 0, writing every
+/// frame to `sink` as it comes. A solver failure or a broken state ends the
+/// rollout early with [`RolloutSummary::error`] set (not an `Err`); errors of the
+/// sink are returned.
+pub fn rollout<S: Simulator + ?Sized>(
+    sim: &mut S,
+    start: &Start,
+    frames: usize,
+    sink: &mut dyn FrameSink,
+    progress: &dyn Progress,
+) -> Result<RolloutSummary, SimError> {
+    let mut state = start.state.clone();
+    sink.write(0, &state)?;
+    let t0 = Instant::now();
+    let mut step_s = 0f64;
+    let mut failure = None;
+    let mut done = 0;
+    for k in 1..=frames {
+        if let Some(e) = start.emitted_at(k) {
+            sim.emit(&mut state, &e.pos, &e.vel);
+        }
+        let t = Instant::now();
+        let stepped = sim.step(&mut state);
+        step_s += t.elapsed().as_secs_f64();
+        if let Err(e) = stepped {
+            failure = Some(format!("frame {k}: {e}"));
+            break;
+        }
+        if let Some(why) = blowup(&state) {
+            failure = Some(format!("frame {k}: {why}"));
+            break;
+        }
+        sink.write(k, &state)?;
+        done = k;
+        progress.advance(1);
+    }
+    let files = sink.finish()?;
+    let run_s = t0.elapsed().as_secs_f64();
+    Ok(RolloutSummary {
+        solver: sim.label(),
+        scene_id: start.scene_id.clone(),
+        fluid_particles: state.len(),
+        frames: done,
+        run_s,
+        solver_s: step_s,
+        output_s: (run_s - step_s).max(0.0),
+        seconds_per_frame: step_s / done.max(1) as f64,
+        ms_per_frame: 1e3 * step_s / done.max(1) as f64,
+        files,
+        error: failure,
+        report: sim.report(),
+    })
+}
+
+impl RolloutSummary {
+    /// Writes the summary beside the frames as `<out>/<scene>.simulate.json`;
+    /// returns its path.
+    pub fn write(&self, out: &Path) -> Result<PathBuf, SimError> {
+        let info = out.join(format!("{}.simulate.json", self.scene_id));
+        let text = serde_json::to_string_pretty(self).expect("a summary serialises") + "\n";
+        micelle_io::record::write_atomic(&info, text.as_bytes())?;
+        Ok(info)
+    }
+}
