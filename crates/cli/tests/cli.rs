@@ -614,8 +614,7 @@ fn train_micelle_resumes_exactly_and_rolls_out_with_rk2() {
     let projected = dir.path().join("projected");
     roll(&projected, &["--project"]);
     let r = micelle_io::Rollout::load(&projected).unwrap();
-    let walls = &r.boundary.as_ref().unwrap().pos;
-    let (lo, hi) = micelle_learn::projection::inner_bounds(walls, 0.025);
+    let (lo, hi) = r.boundary.as_ref().unwrap().inner_bounds(0.025);
     assert!(
         r.pos
             .iter()

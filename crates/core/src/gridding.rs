@@ -1,4 +1,4 @@
-//! Dynamic multi-scale gridding into micelles (Liu et al., AAAI 2023, §3; METHOD.md
+//! Dynamic multi-scale gridding into micelles (Liu et al., AAAI 2023, §3; docs/method.md
 //! §2 and §6): an octree over the fluid whose leaves — the micelles — are small
 //! where the flow is complex and large where it is calm.
 //!
@@ -15,7 +15,7 @@
 //! Storage is flat: the members of micelle h are `order[splits[h]..splits[h+1]]`.
 
 /// Velocity entropy `e = Σ_{i≠j} |v_i - v_j| / (N (N - 1))` of a set of
-/// velocities: the mean pairwise L2 distance (METHOD §2). 0 for fewer than two.
+/// velocities: the mean pairwise L2 distance (docs/method.md §2). 0 for fewer than two.
 pub fn velocity_entropy(vel: &[[f32; 3]], members: &[u32]) -> f32 {
     let n = members.len();
     if n < 2 {
@@ -43,7 +43,7 @@ pub enum Criterion {
     DensityOnly,
 }
 
-/// Parameters of the exact gridding (METHOD §2 defaults).
+/// Parameters of the exact gridding (docs/method.md §2 defaults).
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct GriddingParams {
     /// Entropy threshold δ (m/s). Default 0.5.
@@ -70,7 +70,7 @@ impl Default for GriddingParams {
     }
 }
 
-/// How the inference gridding visits the particles (METHOD §6).
+/// How the inference gridding visits the particles (docs/method.md §6).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub enum ScaleGriddingForm {
     /// Cells split top-down on all their particles at once (deterministic; the
@@ -82,7 +82,7 @@ pub enum ScaleGriddingForm {
     InsertionOrder,
 }
 
-/// Parameters of the inference gridding from predicted scales (METHOD §6).
+/// Parameters of the inference gridding from predicted scales (docs/method.md §6).
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct ScaleGriddingParams {
     /// Variance threshold ε of the scale factors. Default 0.8.
@@ -308,7 +308,7 @@ fn count_rule(n: usize, depth: u8, min_pts: usize, max_pts: usize, max_depth: u8
     }
 }
 
-/// Exact gridding of one frame by velocity entropy (or density only), METHOD §2.
+/// Exact gridding of one frame by velocity entropy (or density only), docs/method.md §2.
 pub fn grid_by_velocity_entropy(
     pos: &[[f32; 3]],
     vel: &[[f32; 3]],
@@ -343,7 +343,7 @@ fn scales_want_split(scales: &[u8], members: &[u32], depth: u8, epsilon: f32) ->
     var > epsilon as f64 || mean > depth as f64
 }
 
-/// Inference gridding from predicted scale factors (METHOD §6, the paper's
+/// Inference gridding from predicted scale factors (docs/method.md §6, the paper's
 /// Algorithm 1), in the form `p.form` names.
 pub fn grid_by_scales(pos: &[[f32; 3]], scales: &[u8], p: &ScaleGriddingParams) -> Micelles {
     assert_eq!(pos.len(), scales.len(), "one scale factor per particle");

@@ -1,5 +1,5 @@
 //! Geometry for micelle: particles, fixed-radius neighbour search, meshes, sampling
-//! and scenes. Knows nothing of neural networks (DESIGN.md, "Workspace").
+//! and scenes. Knows nothing of neural networks (README, "Layout").
 //!
 //! - [`frames`]: wall particles and ground-truth sequences, shared by every crate.
 //! - [`neighbors`]: the uniform-grid fixed-radius search shared by every solver.
@@ -8,7 +8,7 @@
 //! - [`mesh`]: .obj triangle meshes and the built-in DeepLagrangianFluids geometry.
 //! - [`sampling`]: wall particles on surfaces, fluid particles in volumes.
 //! - [`scene`]: DeepLagrangianFluids scene files (walls, fluids, emitters).
-//! - [`random_scene`]: the random "6K box" scenes of CCONV_SPEC §4.4.
+//! - [`random_scene`]: the random "6K box" scenes of docs/cconv_spec.md §4.4.
 //!
 //! No cargo features.
 
@@ -29,5 +29,5 @@ pub use neighbors::{NeighborList, NeighborSearch, PointGrid, SearchParams};
 pub use sampling::OrientedPoints;
 pub use scene::{Scene, SceneError};
 
-/// Particle radius r of every DeepLagrangianFluids setting (m), CCONV_SPEC §1.1.
+/// Particle radius r of every DeepLagrangianFluids setting (m), docs/cconv_spec.md §1.1.
 pub const PARTICLE_RADIUS: f32 = 0.025;

@@ -1,4 +1,4 @@
-//! Fixed-radius neighbour search (CCONV_SPEC §2.2).
+//! Fixed-radius neighbour search (docs/cconv_spec.md §2.2).
 //!
 //! A point `x_i` is a neighbour of the query `x` iff `|x_i - x|² <= R²`, with the
 //! squared distance computed in f32 as `(dx² + dy²) + dz²` — the same inclusive test
@@ -452,7 +452,7 @@ impl NeighborSearch {
 }
 
 /// Distance (m) from each query to its nearest point — the "ground truth to
-/// closest prediction" distance of CCONV_SPEC §5.2 (see [`k_nearest`] for
+/// closest prediction" distance of docs/cconv_spec.md §5.2 (see [`k_nearest`] for
 /// `cell_size`); infinite for every query when `points` is empty.
 pub fn nearest_distances(points: &[[f32; 3]], queries: &[[f32; 3]], cell_size: f32) -> Vec<f32> {
     k_nearest(points, queries, 1, cell_size)

@@ -1,4 +1,4 @@
-//! Random "6K box" scenes (CCONV_SPEC §4.4; the recipe of
+//! Random "6K box" scenes (docs/cconv_spec.md §4.4; the recipe of
 //! `shared/reference/dfsph/README.md`): 1–3 fluid bodies of random shape, scale and
 //! rotation, each placed at the lowest free position of a random (x, z) column of
 //! the container, each with one random velocity; then trimmed to an exact particle
@@ -58,7 +58,7 @@ pub enum RandomSceneError {
 }
 
 /// Parameters of the generator. `Default` is the "6K box" setting
-/// (`--default-box --const-fluid-particles 6000`, CCONV_SPEC §4.4 and §4.6).
+/// (`--default-box --const-fluid-particles 6000`, docs/cconv_spec.md §4.4 and §4.6).
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct RandomSceneParams {
     /// Exact number of fluid particles; 0 keeps every sampled particle. Default 6000.
@@ -171,7 +171,7 @@ pub fn random_rotation(rng: &mut impl Rng) -> [[f64; 3]; 3] {
     m
 }
 
-/// Voxelised free space of the container (voxel 2.01 r, CCONV_SPEC §4.4).
+/// Voxelised free space of the container (voxel 2.01 r, docs/cconv_spec.md §4.4).
 struct FreeSpace {
     origin: [f64; 3],
     voxel: f64,

@@ -1,5 +1,5 @@
-//! Particle sampling of meshes: static wall particles on a surface (CCONV_SPEC §4.5)
-//! and fluid particles filling a closed volume (§1.6, §4.4).
+//! Particle sampling of meshes: static wall particles on a surface (docs/cconv_spec.md §4.5)
+//! and fluid particles filling a closed volume (docs/cconv_spec.md §1.6, §4.4).
 
 use crate::mesh::{TriMesh, cross, dot, norm, sub};
 use crate::neighbors::{SearchParams, search_within};
@@ -35,7 +35,7 @@ impl OrientedPoints {
 }
 
 /// DeepLagrangianFluids' wall particle count, `int(1.9 · area / (π r²))`
-/// (CCONV_SPEC §4.5): 38,706 for Box.obj at r = 0.025 m.
+/// (docs/cconv_spec.md §4.5): 38,706 for Box.obj at r = 0.025 m.
 pub fn dlf_surface_count(area: f64, radius: f64) -> usize {
     (1.9 * area / (std::f64::consts::PI * radius * radius)).floor() as usize
 }
@@ -68,7 +68,7 @@ impl Default for PoissonDiskParams {
 
 /// Samples `count` points on the surface of `mesh` with blue-noise spacing, each with
 /// the unit normal of its triangle negated — for the outward-wound container meshes
-/// of DeepLagrangianFluids that normal points into the container (CCONV_SPEC §4.5).
+/// of DeepLagrangianFluids that normal points into the container (docs/cconv_spec.md §4.5).
 /// Degenerate (zero-area) triangles are never sampled.
 pub fn sample_surface_poisson(
     mesh: &TriMesh,

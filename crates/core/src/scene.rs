@@ -1,4 +1,4 @@
-//! DeepLagrangianFluids scene files (CCONV_SPEC §1.6): static walls sampled from
+//! DeepLagrangianFluids scene files (docs/cconv_spec.md §1.6): static walls sampled from
 //! meshes, and fluid bodies volume-sampled from meshes, each with a translation, an
 //! initial velocity and an emitter schedule `range(start, stop, step)`.
 //!

@@ -1,4 +1,4 @@
-//! DeepLagrangianFluids record files (CCONV_SPEC §4.2): one zstd frame holding one
+//! DeepLagrangianFluids record files (docs/cconv_spec.md §4.2): one zstd frame holding one
 //! msgpack array of frame maps, NumPy arrays encoded the msgpack-numpy (0.4.x) way.
 //!
 //! Each frame map has, in this order: `box`, `box_normals` (first frame of a file

@@ -491,13 +491,12 @@ pub fn write_gif(path: &Path, frames: &[Image], delay_cs: u16) -> Result<(), cra
         .collect();
     let mut bytes = Vec::new();
     {
-        let mut enc = gif::Encoder::new(&mut bytes, w, h, &[])
-            .map_err(|e| encode(e.to_string()))?;
+        let mut enc =
+            gif::Encoder::new(&mut bytes, w, h, &[]).map_err(|e| encode(e.to_string()))?;
         enc.set_repeat(gif::Repeat::Infinite)
             .map_err(|e| encode(e.to_string()))?;
         for f in &quantised {
-            enc.write_frame(f)
-                .map_err(|e| encode(e.to_string()))?;
+            enc.write_frame(f).map_err(|e| encode(e.to_string()))?;
         }
     }
     Ok(crate::record::write_atomic(path, &bytes)?)

@@ -1,5 +1,5 @@
-//! The CConv fluid network of Ummenhofer et al. 2020 (docs/cconv.md, "The
-//! network"), forward and backward side by side: explicit gravity step, layer 0 =
+//! The CConv fluid network of Ummenhofer et al. 2020 (docs/cconv_spec.md §1.2,
+//! §1.3), forward and backward side by side: explicit gravity step, layer 0 =
 //! obstacle conv | fluid conv | dense, three conv + dense layers with the
 //! residual, Δx = h3/128, finite-difference velocity.
 //!
@@ -19,7 +19,7 @@ use crate::bf16::Precision;
 use crate::cconv::geometry::{ConvConfig, ConvGeometry, DLF_EXTENT, Radius, radius_of_extent};
 use crate::error::LearnError;
 use crate::layers::{
-    ConvLayer, DenseLayer, Layer, accumulate, concat_layer0, correction_backward, corrected_step,
+    ConvLayer, DenseLayer, Layer, accumulate, concat_layer0, corrected_step, correction_backward,
     explicit_step, position_correction, relu, relu_backward, split_layer0,
 };
 use crate::tensors::TensorFile;
@@ -44,7 +44,7 @@ pub struct CConvNet {
     pub dt: f32,
     /// Filter extent (m). Default 0.225.
     pub extent: f32,
-    /// Convolution settings (the model's: §1.1).
+    /// Convolution settings (the model's: docs/cconv_spec.md §1.1).
     pub config: ConvConfig,
     /// Arithmetic of the conv GEMMs (not stored in the file; default f32).
     pub precision: Precision,
@@ -180,7 +180,7 @@ impl CConvNet {
         })
     }
 
-    /// A freshly initialised network (docs/cconv.md, "Initialisation"): conv
+    /// A freshly initialised network (docs/cconv_spec.md §1.4): conv
     /// kernels U(-0.05, 0.05), dense weights Glorot-uniform, biases 0.
     pub fn init(seed: u64) -> CConvNet {
         use rand::SeedableRng;
@@ -236,7 +236,7 @@ impl CConvNet {
         radius_of_extent(self.extent)
     }
 
-    /// One simulation step (§1.2) from `(pos, vel)` with walls `box_pos` and their
+    /// One simulation step (docs/cconv_spec.md §1.2) from `(pos, vel)` with walls `box_pos` and their
     /// normals. `walls` is a grid over `box_pos` built for radius ≥ R (build it
     /// once per scene with [`CConvNet::wall_grid`]).
     pub fn step(
@@ -423,13 +423,7 @@ impl crate::train::Trainable for CConvNet {
         0.0
     }
 
-    fn extra_loss(
-        &self,
-        _: &StepTrace,
-        _: &[[f32; 3]],
-        _: &[[f32; 3]],
-        _: f64,
-    ) -> (f64, Vec<f32>) {
+    fn extra_loss(&self, _: &StepTrace, _: &[[f32; 3]], _: &[[f32; 3]], _: f64) -> (f64, Vec<f32>) {
         (0.0, Vec::new())
     }
 

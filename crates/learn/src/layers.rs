@@ -1,5 +1,5 @@
 //! The layers both networks are made of, each with its forward and backward side
-//! by side (docs/cconv.md, "The network"): the continuous convolution layer
+//! by side (docs/cconv_spec.md §1.2): the continuous convolution layer
 //! ([`ConvLayer`]), the dense layer ([`DenseLayer`]), ReLU, layer 0's
 //! concatenation, and the explicit step and correction that wrap a network step.
 //! Shapes in comments are (rows × channels), rows = particles unless said.
@@ -10,7 +10,7 @@ use crate::cconv::op::{conv_backward, conv_forward};
 use crate::gemm::sgemm;
 use rayon::prelude::*;
 
-/// The network's position output is `128 Δx` (docs/cconv.md, "The network"):
+/// The network's position output is `128 Δx` (docs/cconv_spec.md §1.2):
 /// `x^{n+1} = x* + h3 / POSITION_SCALE`, and the loss is taken times this scale.
 pub const POSITION_SCALE: f32 = 128.0;
 
@@ -55,7 +55,13 @@ impl ConvLayer {
 
     /// The kernel's tensor shape `[D, H, W, Cin, Cout]`.
     pub fn kernel_shape(&self) -> Vec<usize> {
-        vec![self.size[0], self.size[1], self.size[2], self.cin, self.cout]
+        vec![
+            self.size[0],
+            self.size[1],
+            self.size[2],
+            self.cin,
+            self.cout,
+        ]
     }
 
     /// Forward: `y (n_out × cout) = conv(x (n_in × cin))` on `geom`.
@@ -76,7 +82,7 @@ impl ConvLayer {
 
     /// Backward of [`ConvLayer::forward`] for upstream `dy` (n_out × cout):
     /// accumulates dkernel, dbias into `grad` and returns dx (n_in × cin), empty
-    /// unless `want_feats`. Positions get no gradient (docs/cconv.md, "Backward").
+    /// unless `want_feats`. Positions get no gradient (docs/cconv_spec.md §2.7).
     pub fn backward(
         &self,
         geom: &ConvGeometry,
@@ -106,7 +112,7 @@ pub struct DenseLayer {
 }
 
 impl DenseLayer {
-    /// Glorot-uniform weights and a zero bias (docs/cconv.md, "Initialisation").
+    /// Glorot-uniform weights and a zero bias (docs/cconv_spec.md §1.4).
     pub fn glorot(cin: usize, cout: usize, rng: &mut impl rand::Rng) -> DenseLayer {
         let a = (6.0 / (cin + cout) as f32).sqrt();
         DenseLayer {
@@ -281,7 +287,7 @@ pub(crate) fn relu_backward(d: &mut [f32], h: &[f32]) {
     })
 }
 
-/// The explicit gravity step (docs/cconv.md, "The network"): `v* = v + dt g`,
+/// The explicit gravity step (docs/cconv_spec.md §1.2): `v* = v + dt g`,
 /// `x* = x + dt (v + v*)/2`.
 pub fn explicit_step(
     pos: &[[f32; 3]],
@@ -314,7 +320,7 @@ pub(crate) fn position_correction(h3: &[f32]) -> Vec<[f32; 3]> {
         .collect()
 }
 
-/// The end of a step (docs/cconv.md, "The network"): `x^{n+1} = x* + Δx`,
+/// The end of a step (docs/cconv_spec.md §1.2): `x^{n+1} = x* + Δx`,
 /// `v^{n+1} = (x^{n+1} - x^n)/dt`.
 pub(crate) fn corrected_step(
     pos: &[[f32; 3]],

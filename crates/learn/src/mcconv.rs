@@ -1,11 +1,11 @@
-//! Micelle-CConv (Liu et al., AAAI 2023, §3.2; METHOD.md §3): a continuous
+//! Micelle-CConv (Liu et al., AAAI 2023, §3.2; docs/method.md §3): a continuous
 //! convolution evaluated once per micelle, at its gravity centre g_h, over exactly
 //! its members (no neighbour search), with radius R_h = the half-diagonal of its
 //! cell; the micelle features are brought back to the particles by inverse-distance
 //! weights over the k = 3 nearest gravity centres, and a dense stream is added:
 //!
 //! ```text
-//! F_h   = b + Σ_{i∈h} Σ_j c_{hij} f_i K[cell]          (the CConv sum, §2.1)
+//! F_h   = b + Σ_{i∈h} Σ_j c_{hij} f_i K[cell]          (the CConv sum, docs/cconv_spec.md §2.1)
 //! f'_i  = Σ_{h∈kNN(x_i)} w_ih F_h,   w_ih ∝ 1 / (|x_i - g_h| + 1e-6)
 //! out_i = f'_i + f_i Wᵀ + b_d
 //! ```
@@ -20,7 +20,7 @@ use micelle_core::gridding::Micelles;
 use micelle_core::neighbors::{NO_POINT, NeighborList, k_nearest};
 use rayon::prelude::*;
 
-/// Gravity centres interpolated per particle (METHOD §3, **(choice)** k = 3).
+/// Gravity centres interpolated per particle (docs/method.md §3, **(choice)** k = 3).
 pub const K_NEAREST: usize = 3;
 
 /// Geometry of one M-CConv configuration: the per-micelle convolution and the
@@ -304,7 +304,15 @@ mod tests {
                 .map(|(a, b)| *a as f64 * *b as f64)
                 .sum()
         };
-        let mut grads = layer.zeros_like();
+        let mut grads = layer.clone();
+        for p in [
+            &mut grads.conv.kernel,
+            &mut grads.conv.bias,
+            &mut grads.dense.weight,
+            &mut grads.dense.bias,
+        ] {
+            p.fill(0.0);
+        }
         let feats = layer.backward(&g, &f, &up, &mut grads);
         let e = 1e-2f32;
         for idx in [0usize, 7, 333, 1000, 1999] {

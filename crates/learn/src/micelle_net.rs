@@ -1,6 +1,6 @@
-//! The Micelle network (METHOD.md §4): particle-level obstacle conv, M-CConv layers
+//! The Micelle network (docs/method.md §4): particle-level obstacle conv, M-CConv layers
 //! on the micelles of the step, a position head and a scale head — forward and
-//! backward side by side, and its training loss (METHOD §5).
+//! backward side by side, and its training loss (docs/method.md §5).
 //!
 //! ```text
 //! h0 = [CConv_obs(n_B) | MConv0([1, v*]) | Dense0([1, v*])]      (96)
@@ -10,7 +10,7 @@
 //! ```
 //!
 //! Micelles come from the velocity-entropy gridding on the first frame and from the
-//! scale factors predicted at the previous step afterwards (METHOD §6); with NN-RK2
+//! scale factors predicted at the previous step afterwards (docs/method.md §6); with NN-RK2
 //! (§7) one network step gives two frames. Tensor names follow the CConv model's
 //! (`conv0_fluid`, `dense1`, …) plus `scale_head`, so CConv weights can start a
 //! Micelle net.
@@ -20,7 +20,7 @@ use crate::cconv::geometry::{ConvConfig, ConvGeometry, DLF_EXTENT, Radius, radiu
 use crate::cconv_net::CConvNet;
 use crate::error::LearnError;
 use crate::layers::{
-    ConvLayer, DenseLayer, Layer, accumulate, concat_layer0, correction_backward, corrected_step,
+    ConvLayer, DenseLayer, Layer, accumulate, concat_layer0, corrected_step, correction_backward,
     explicit_step, relu, relu_backward, split_layer0,
 };
 use crate::mcconv::{
@@ -53,7 +53,7 @@ pub struct MicelleNet {
     pub gravity: [f32; 3],
     /// Time step (s).
     pub dt: f32,
-    /// Weight λ of the scale cross-entropy in the loss (METHOD §5, **(choice)** 1).
+    /// Weight λ of the scale cross-entropy in the loss (docs/method.md §5, **(choice)** 1).
     pub lambda: f32,
     /// Gridding of the first frame and of training steps and labels.
     pub gridding: GriddingParams,
@@ -73,9 +73,9 @@ fn frame_dt() -> f32 {
 /// The settings of a Micelle net kept in its model file's `micelle` metadata.
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct MicelleSettings {
-    /// Exact gridding (METHOD §2).
+    /// Exact gridding (docs/method.md §2).
     pub gridding: GriddingParams,
-    /// Inference gridding (METHOD §6).
+    /// Inference gridding (docs/method.md §6).
     pub scale_gridding: ScaleGriddingParams,
     /// Scale-loss weight λ.
     pub lambda: f32,
@@ -167,7 +167,7 @@ pub struct MicelleStep {
 }
 
 impl MicelleNet {
-    /// Random weights (CCONV_SPEC §1.4's initialisation) with the METHOD defaults.
+    /// Random weights (docs/cconv_spec.md §1.4's initialisation) with the defaults of docs/method.md.
     pub fn init(seed: u64) -> MicelleNet {
         MicelleNet::from_cconv(&CConvNet::init(seed), seed)
     }
@@ -317,7 +317,9 @@ impl MicelleNet {
     ) -> MicelleForward {
         let n = mg.n_particles();
         let t0 = Instant::now();
-        let c_obs = self.conv0_obstacle.forward(wall_geom, normals, self.precision);
+        let c_obs = self
+            .conv0_obstacle
+            .forward(wall_geom, normals, self.precision);
         let t1 = Instant::now();
         let c_fl = micelle_features(&self.conv0_fluid, mg, f, self.precision);
         let t2 = Instant::now();
@@ -344,7 +346,7 @@ impl MicelleNet {
     /// Backward of [`MicelleNet::forward`] for upstream dL/dh3 (n × 3) and
     /// dL/dlogits (n × classes): accumulates the parameter gradients into `grad`
     /// and returns dL/df (n × 4). Positions inside the convolutions and the
-    /// micelles get no gradient, as in CConv (CCONV_SPEC §2.7).
+    /// micelles get no gradient, as in CConv (docs/cconv_spec.md §2.7).
     #[allow(clippy::too_many_arguments)]
     pub fn backward(
         &self,
@@ -407,9 +409,9 @@ impl MicelleNet {
         df.chunks_exact(4).map(|r| [r[1], r[2], r[3]]).collect()
     }
 
-    /// The loss weights of CCONV_SPEC §3.3: fluid neighbours of each particle at x*
+    /// The loss weights of docs/cconv_spec.md §3.3: fluid neighbours of each particle at x*
     /// within the CConv radius (self excluded), by the ordinary radius search —
-    /// only training needs it (METHOD §4).
+    /// only training needs it (docs/method.md §4).
     fn fluid_counts(pos_pred: &[[f32; 3]]) -> Vec<f32> {
         let list = search_within(
             pos_pred,
@@ -419,7 +421,7 @@ impl MicelleNet {
     }
 
     /// Scale labels of a ground-truth frame: the leaf depths of the exact gridding
-    /// of its own (x*, v*) (METHOD §5).
+    /// of its own (x*, v*) (docs/method.md §5).
     pub fn labels(&self, pos: &[[f32; 3]], vel: &[[f32; 3]]) -> Vec<u8> {
         let (xs, vs) = explicit_step(pos, vel, self.dt, self.gravity);
         grid_by_velocity_entropy(&xs, &vs, &self.gridding).label
@@ -478,7 +480,7 @@ impl Trainable for MicelleNet {
     }
 
     /// The scale cross-entropy against the labels of the predicted frame's
-    /// ground truth (docs/micelle.md, "Training").
+    /// ground truth (docs/method.md §5).
     fn extra_loss(
         &self,
         trace: &MicelleStep,
@@ -528,7 +530,7 @@ fn argmax(l: &[f32]) -> u8 {
         .0 as u8
 }
 
-/// NN-RK2 (METHOD §7): from frames n and n+1, the frame n+2 without a network
+/// NN-RK2 (docs/method.md §7): from frames n and n+1, the frame n+2 without a network
 /// call, `x^{n+2} = 2 x^{n+1} - x^n`, `v^{n+2} = v^{n+1}`.
 pub fn nn_rk2(
     prev: &[[f32; 3]],
@@ -565,16 +567,16 @@ pub struct MicelleRollout {
 pub struct MicelleSolver {
     /// The network.
     pub net: MicelleNet,
-    /// Two frames per network call (METHOD §7).
+    /// Two frames per network call (docs/method.md §7).
     pub rk2: bool,
-    /// Grid every network call by velocity entropy (METHOD §2) instead of by the
-    /// predicted scales (§6): slower, and what the network saw in training.
+    /// Grid every network call by velocity entropy (docs/method.md §2) instead of by the
+    /// predicted scales (docs/method.md §6): slower, and what the network saw in training.
     pub exact_gridding: bool,
     /// Statistics of the micelles of every network call so far.
     pub stats: std::sync::Mutex<MicelleStats>,
 }
 
-/// Micelle statistics over network calls (METHOD §8).
+/// Micelle statistics over network calls (docs/method.md §8).
 #[derive(Clone, Debug, Default, PartialEq, serde::Serialize)]
 pub struct MicelleStats {
     /// Network calls.
@@ -801,7 +803,14 @@ mod tests {
         s.pos0.truncate(200);
         s.vel0.truncate(200);
         let walls = PointGrid::new(&s.walls.pos, radius_of_extent(DLF_EXTENT));
-        let step = net.step(&s.pos0, &s.vel0, &s.walls.pos, &s.walls.normals, &walls, None);
+        let step = net.step(
+            &s.pos0,
+            &s.vel0,
+            &s.walls.pos,
+            &s.walls.normals,
+            &walls,
+            None,
+        );
         let t = &step.trace;
         let normals = s.walls.normals.as_flattened();
         let n = s.pos0.len();
@@ -922,7 +931,14 @@ mod tests {
         assert_eq!(net.frames_per_step(), 2);
         let s = falling_block();
         let walls = PointGrid::new(&s.walls.pos, radius_of_extent(DLF_EXTENT));
-        let direct = net.step(&s.pos0, &s.vel0, &s.walls.pos, &s.walls.normals, &walls, None);
+        let direct = net.step(
+            &s.pos0,
+            &s.vel0,
+            &s.walls.pos,
+            &s.walls.normals,
+            &walls,
+            None,
+        );
         let sim = MicelleSolver::new(net, false);
         let mut ro = MicelleRollout::default();
         let (x1, _, o1) = sim.advance(
@@ -933,7 +949,14 @@ mod tests {
             &s.walls.pos,
             &s.walls.normals,
         );
-        let (x2, v2, o2) = sim.advance(&walls, &mut ro, &x1, &s.vel0, &s.walls.pos, &s.walls.normals);
+        let (x2, v2, o2) = sim.advance(
+            &walls,
+            &mut ro,
+            &x1,
+            &s.vel0,
+            &s.walls.pos,
+            &s.walls.normals,
+        );
         assert!(o1.is_some() && o2.is_none());
         assert_eq!(x2, direct.pos);
         assert_eq!(v2, direct.vel);

@@ -8,12 +8,12 @@
 //!   counts, the output, and a 5-step rollout.
 
 use crate::bf16::Precision;
-use crate::error::LearnError;
 use crate::cconv::geometry::{
     ConvConfig, ConvGeometry, CoordinateMapping, Radius, radius_of_extent,
 };
 use crate::cconv::op::{conv_backward, conv_forward};
 use crate::cconv_net::CConvNet;
+use crate::error::LearnError;
 use crate::tensors::{Tensor, TensorFile};
 use serde::Serialize;
 use std::path::Path;
@@ -128,10 +128,8 @@ fn layer_config(meta: &serde_json::Value) -> Result<ConvConfig, LearnError> {
 
 fn config_of(file: &TensorFile) -> Result<serde_json::Value, LearnError> {
     match file.metadata.get("config") {
-        Some(c) => {
-            serde_json::from_str(c)
-            .map_err(|e| LearnError::Metadata(format!("config metadata is not JSON ({e})")))
-        }
+        Some(c) => serde_json::from_str(c)
+            .map_err(|e| LearnError::Metadata(format!("config metadata is not JSON ({e})"))),
         None => Ok(serde_json::Value::Null),
     }
 }
@@ -148,7 +146,10 @@ pub fn check_layer(name: &str, file: &TensorFile) -> Result<Vec<CaseResult>, Lea
         .copied()
         .ok_or_else(|| LearnError::Reference("inp_features must be 2-D".into()))?;
     let kernel = file.any("kernel")?;
-    let cout = *kernel.shape.last().ok_or_else(|| LearnError::Reference("kernel has no shape".into()))?;
+    let cout = *kernel
+        .shape
+        .last()
+        .ok_or_else(|| LearnError::Reference("kernel has no shape".into()))?;
     let bias = file.get("bias", &[cout])?;
     let extent = file
         .any("extent")?

@@ -101,8 +101,8 @@ impl TensorFile {
     pub fn parse(bytes: &[u8]) -> Result<TensorFile, LearnError> {
         let (_, meta) = SafeTensors::read_metadata(bytes)
             .map_err(|e| LearnError::Safetensors(e.to_string()))?;
-        let st = SafeTensors::deserialize(bytes)
-            .map_err(|e| LearnError::Safetensors(e.to_string()))?;
+        let st =
+            SafeTensors::deserialize(bytes).map_err(|e| LearnError::Safetensors(e.to_string()))?;
         let mut tensors = BTreeMap::new();
         for (name, view) in st.tensors() {
             tensors.insert(name.clone(), convert(&name, &view)?);

@@ -4,12 +4,13 @@
 mod common;
 
 use common::{fixture, model, read_npz};
+use micelle_learn::CConvNet;
+use micelle_learn::Trainable;
 use micelle_learn::bf16::Precision;
 use micelle_learn::cconv::geometry::{
     ConvConfig, ConvGeometry, CoordinateMapping, Radius, radius_of_extent,
 };
 use micelle_learn::cconv::op::{conv_backward, conv_forward};
-use micelle_learn::net::CConvNet;
 use micelle_learn::reference::check_file;
 use micelle_learn::tensors::TensorFile;
 
@@ -122,14 +123,14 @@ fn published_weights_load_with_the_right_shapes() {
     let w = TensorFile::read(&model("cconv-dlf.safetensors")).unwrap();
     let net = CConvNet::from_tensors(&w, "").unwrap();
     assert_eq!(net.num_parameters(), 692_902);
-    // Sanity values of CCONV_SPEC §6.
+    // Sanity values of docs/cconv_spec.md §6.
     approx::assert_abs_diff_eq!(net.conv0_fluid.bias[0], 0.038642, epsilon = 1e-6);
     approx::assert_abs_diff_eq!(net.denses[2].bias[1], 0.084319, epsilon = 1e-6);
     assert_eq!(net.gravity, [0.0, -9.81, 0.0]);
     // A file of the wrong shape is a one-line error naming the tensor.
     let mut bad = w.clone();
     bad.tensors.get_mut("conv1.kernel").unwrap().shape = vec![4, 4, 4, 95, 64];
-    let e = CConvNet::from_tensors(&bad, "").unwrap_err();
+    let e = CConvNet::from_tensors(&bad, "").unwrap_err().to_string();
     assert!(
         e.contains("conv1.kernel") && e.contains("[4, 4, 4, 95, 64]"),
         "{e}"
@@ -215,17 +216,19 @@ fn two_step_loss_and_every_parameter_gradient() {
         vel0: m["vel0"].vec3(),
         pos1: z["gt_pos1"].vec3(),
         pos2: z["gt_pos2"].vec3(),
-        box_pos: m["box"].vec3(),
-        box_normals: m["box_normals"].vec3(),
+        walls: micelle_core::Walls {
+            pos: m["box"].vec3(),
+            normals: m["box_normals"].vec3(),
+        },
         ..Sample::default()
     };
     let mut grad = net.zeros_like();
-    let loss = two_step_loss(&net, &sample, 1.0, &mut grad);
+    let loss = two_step_loss(&net, &sample, 1.0, &mut grad).total();
     approx::assert_relative_eq!(loss, z["total_loss"].data[0], max_relative = 1e-5);
     for (name, shape, g) in grad.named_params() {
         let want = &z[&format!("grad/{name}")];
         assert_eq!(want.shape, shape, "{name}");
-        let e = max_rel(g, &want.data);
+        let e = max_rel(&g, &want.data);
         eprintln!("grad {name}: max rel {e:.2e}");
         assert!(e < 1e-4, "grad {name}: {e:e}");
     }

@@ -188,9 +188,7 @@ impl Simulator for DfsphSim<'_> {
             steps < n_fixed
         } {
             if params.cfl {
-                self.solver.params.dt = max_dt
-                    .min((target - self.solver.time()) as f32)
-                    .max(1e-7);
+                self.solver.params.dt = max_dt.min((target - self.solver.time()) as f32).max(1e-7);
             }
             let s = self.solver.step()?;
             steps += 1;

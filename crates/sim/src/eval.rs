@@ -1,4 +1,4 @@
-//! Evaluation of a simulator on ground-truth scenes (docs/cconv.md, "Evaluation"):
+//! Evaluation of a simulator on ground-truth scenes (docs/cconv_spec.md §5):
 //!
 //! - n+1 / n+2 errors: from the ground-truth state of every frame f0 with
 //!   `f0 % frame_skip == 0` (with f0+2 in the scene), two model steps; the mean

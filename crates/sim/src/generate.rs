@@ -1,4 +1,4 @@
-//! Ground-truth data sets: random 6K-box scenes (docs/cconv.md, "Data")
+//! Ground-truth data sets: random 6K-box scenes (docs/cconv_spec.md §4.4)
 //! simulated with DFSPH and written as DeepLagrangianFluids records under
 //! `OUT/train` and `OUT/valid`, one scene per seed.
 //!
@@ -6,10 +6,10 @@
 //! every file it lists exists; re-running skips finished scenes and redoes any
 //! other (half-written or failed) one from scratch.
 
+use crate::SimError;
 use crate::dfsph::{DfsphRun, DfsphSim};
 use crate::rollout::{FileSink, Progress, RolloutSummary, rollout};
 use crate::start::{Origin, Start};
-use crate::SimError;
 use micelle_core::random_scene::RandomSceneParams;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};

@@ -5,9 +5,9 @@
 use crate::simulator::{LearnedReport, SolverReport, State};
 use crate::{SimError, Simulator};
 use micelle_core::{PointGrid, Walls};
+use micelle_learn::CConvNet;
 use micelle_learn::cconv::geometry::{DLF_EXTENT, radius_of_extent};
 use micelle_learn::micelle_net::{MicelleRollout, MicelleSolver};
-use micelle_learn::CConvNet;
 
 /// The CConv network stepping a scene.
 pub struct CConvSim {

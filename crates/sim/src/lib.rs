@@ -36,5 +36,5 @@ pub mod training;
 pub use error::SimError;
 pub use model::{LearnedOptions, Model};
 pub use rollout::{FrameSink, Progress, RolloutSummary, rollout};
-pub use simulator::{SolverReport, State, Simulator};
+pub use simulator::{Simulator, SolverReport, State};
 pub use start::Start;

@@ -103,3 +103,26 @@ pub fn energy_summary(rows: &[FrameComparison], from: i64) -> EnergySummary {
         }),
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn energy_summary_finds_the_peaks_and_the_late_means() {
+        let rows: Vec<FrameComparison> =
+            [(0, 1.0, 2.0), (1, 4.0, 3.0), (2, 2.0, 5.0), (3, 1.0, 1.0)]
+                .into_iter()
+                .map(|(frame, a, b)| FrameComparison {
+                    frame,
+                    mean_mm: 0.0,
+                    com_mm: 0.0,
+                    ke: [a, b],
+                })
+                .collect();
+        let e = energy_summary(&rows, 2);
+        assert_eq!(e.peak, [(1, 4.0), (2, 5.0)]);
+        assert_eq!(e.mean_from, [1.5, 3.0]);
+        assert!(energy_summary(&rows, 9).mean_from[0].is_nan());
+    }
+}

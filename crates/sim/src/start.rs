@@ -160,9 +160,10 @@ impl Start {
         scene_id: Option<&str>,
     ) -> Result<Start, SimError> {
         let frames = micelle_io::read_record(path)?;
-        let f0 = frames.into_iter().next().ok_or_else(|| {
-            SimError::Input(format!("{}: record has no frames", path.display()))
-        })?;
+        let f0 = frames
+            .into_iter()
+            .next()
+            .ok_or_else(|| SimError::Input(format!("{}: record has no frames", path.display())))?;
         let walls = f0.boundary.ok_or_else(|| {
             SimError::Input(format!(
                 "{}: first frame has no 'box' (wall particles)",
@@ -186,7 +187,7 @@ impl Start {
         })
     }
 
-    /// The random 6K-box scene of `seed` (docs/cconv.md, "Data"), `sim_<seed>`.
+    /// The random 6K-box scene of `seed` (docs/cconv_spec.md §4.4), `sim_<seed>`.
     pub fn random(seed: u64, params: &RandomSceneParams) -> Result<Start, SimError> {
         let s = random_scene::generate(seed, params)?;
         Ok(Start {

@@ -156,13 +156,15 @@ fn write_log(csv: &Path, png: &Path, log: &LossLog) -> Result<(), SimError> {
             points: rows.iter().map(|r| (r.iteration as f64, r.loss)).collect(),
             colour: PALETTE[0],
         })
-        .chain(rows.iter().any(|r| r.scale_loss > 0.0).then(|| Series {
-            label: "scale cross-entropy part".into(),
-            points: rows
-                .iter()
-                .map(|r| (r.iteration as f64, r.scale_loss))
-                .collect(),
-            colour: PALETTE[1],
+        .chain(rows.iter().any(|r| r.scale_loss > 0.0).then(|| {
+            Series {
+                label: "scale cross-entropy part".into(),
+                points: rows
+                    .iter()
+                    .map(|r| (r.iteration as f64, r.scale_loss))
+                    .collect(),
+                colour: PALETTE[1],
+            }
         }))
         .collect(),
         log_y: true,

@@ -48,7 +48,7 @@ pub struct Args {
     json: bool,
 }
 
-/// CConv search radius: half the filter extent 0.225 m, as f32 (CCONV_SPEC §1.1).
+/// CConv search radius: half the filter extent 0.225 m, as f32 (docs/cconv_spec.md §1.1).
 const CCONV_RADIUS: f32 = 0.5 * 0.225;
 
 /// Fluid for `n` particles: a random 6K-box-style scene where one exists (up to
@@ -427,7 +427,8 @@ pub fn run(a: Args) -> Result<()> {
             }
             solver_rows.push(row);
         }
-        let (mut micelle_net, weights) = if micelle_sim::model::resolve(&a.micelle_model).is_file() {
+        let (mut micelle_net, weights) = if micelle_sim::model::resolve(&a.micelle_model).is_file()
+        {
             match micelle_sim::Model::load(&a.micelle_model)? {
                 micelle_sim::Model::Micelle(m) => (m, a.micelle_model.display().to_string()),
                 micelle_sim::Model::Cconv(_) => {

@@ -1,6 +1,6 @@
 //! `micelle compare A B`: how far rollout B is from reference A, per frame: the
 //! mean distance from each reference particle to the nearest particle of B (the
-//! whole-sequence metric of docs/cconv.md, "Evaluation", no correspondence needed), the
+//! whole-sequence metric of docs/cconv_spec.md §5, no correspondence needed), the
 //! centre-of-mass offset and both kinetic energies. Writes a PNG plot.
 
 use super::print_json;
@@ -70,11 +70,12 @@ pub fn run(a: Args) -> Result<()> {
         };
         base.join("compare.png")
     });
-    let series = |label: &str, k: usize, f: &dyn Fn(&micelle_sim::metrics::FrameComparison) -> f64| Series {
-        label: label.into(),
-        points: rows.iter().map(|r| (r.frame as f64, f(r))).collect(),
-        colour: PALETTE[k],
-    };
+    let series =
+        |label: &str, k: usize, f: &dyn Fn(&micelle_sim::metrics::FrameComparison) -> f64| Series {
+            label: label.into(),
+            points: rows.iter().map(|r| (r.frame as f64, f(r))).collect(),
+            colour: PALETTE[k],
+        };
     let top = Plot {
         title: format!("{} vs reference {}", name(&a.candidate), name(&a.reference)),
         x_label: "frame".into(),
@@ -141,26 +142,4 @@ pub fn run(a: Args) -> Result<()> {
         );
     }
     Ok(())
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn energy_summary_finds_the_peaks_and_the_late_means() {
-        let rows: Vec<Row> = [(0, 1.0, 2.0), (1, 4.0, 3.0), (2, 2.0, 5.0), (3, 1.0, 1.0)]
-            .into_iter()
-            .map(|(frame, a, b)| Row {
-                frame,
-                mean_mm: 0.0,
-                com_mm: 0.0,
-                ke: [a, b],
-            })
-            .collect();
-        let e = energy_summary(&rows, 2);
-        assert_eq!(e.peak, [(1, 4.0), (2, 5.0)]);
-        assert_eq!(e.mean_from, [1.5, 3.0]);
-        assert!(energy_summary(&rows, 9).mean_from[0].is_nan());
-    }
 }

@@ -106,13 +106,7 @@ pub fn run(a: Args) -> Result<()> {
         let net = opts.cconv(Model::load_cconv(&default_model(SolverKind::Cconv))?);
         let mut sim = CConvSim::new(net, &start.walls);
         // No output: the frames are timed, not written.
-        let timed = rollout(
-            &mut sim,
-            &start,
-            a.compare_frames,
-            &mut Discard,
-            &Quiet,
-        )?;
+        let timed = rollout(&mut sim, &start, a.compare_frames, &mut Discard, &Quiet)?;
         Some(timed.ms_per_frame)
     } else {
         None

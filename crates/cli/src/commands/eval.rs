@@ -1,13 +1,13 @@
 //! `micelle eval --model W --data DIR`: n+1, n+2 and whole-sequence errors of a
-//! learned model on ground-truth records (CCONV_SPEC §5), and its speed.
+//! learned model on ground-truth records (docs/cconv_spec.md §5), and its speed.
 
 use super::{RolloutFlags, print_json};
 use crate::progress;
 use anyhow::Result;
+use micelle_core::GroundTruth;
 use micelle_io::rollout::{Grouping, load_ground_truth};
 use micelle_sim::Model;
 use micelle_sim::eval::{EvalReport, evaluate};
-use micelle_core::GroundTruth;
 use serde_json::json;
 use std::path::{Path, PathBuf};
 

@@ -14,7 +14,7 @@ pub struct Args {
     /// A DeepLagrangianFluids scene file (walls, fluids); default: the built-in box scene
     #[arg(long, conflicts_with = "random")]
     scene: Option<PathBuf>,
-    /// Make the random 6K-box scene of this seed instead (CCONV_SPEC §4.4)
+    /// Make the random 6K-box scene of this seed instead (docs/cconv_spec.md §4.4)
     #[arg(long)]
     random: Option<u64>,
     /// Fluid particles of a random scene (exact count)
@@ -95,7 +95,10 @@ pub fn run(a: Args) -> Result<()> {
             "files": files, "info": start.origin,
         }));
     } else {
-        println!("{}: {n} fluid particles, {nb} wall particles", start.scene_id);
+        println!(
+            "{}: {n} fluid particles, {nb} wall particles",
+            start.scene_id
+        );
         for f in &files {
             println!("  wrote {}", f.display());
         }

@@ -6,10 +6,10 @@
 
 use super::RolloutFlags;
 use super::eval::{evaluate_model, load_scenes};
-use micelle_sim::Model;
 use super::print_json;
 use anyhow::{Result, bail};
 use micelle_io::plot::{PALETTE, Plot, Series};
+use micelle_sim::Model;
 use serde_json::json;
 use std::path::PathBuf;
 
@@ -139,8 +139,7 @@ pub fn run(a: Args) -> Result<()> {
         };
         errors
             .render(720, 360)
-            .save_png(&a.out.join(format!("{name}_error.png")))
-            ?;
+            .save_png(&a.out.join(format!("{name}_error.png")))?;
         let speed = Plot {
             title: format!("ms per frame against {name}"),
             x_label: name.to_string(),
@@ -150,8 +149,7 @@ pub fn run(a: Args) -> Result<()> {
         };
         speed
             .render(720, 360)
-            .save_png(&a.out.join(format!("{name}_ms.png")))
-            ?;
+            .save_png(&a.out.join(format!("{name}_ms.png")))?;
     }
     let report = json!({
         "model": a.model, "data": a.data, "rk2": a.rk2, "frame_skip": a.frame_skip,

@@ -23,7 +23,7 @@ pub enum Arch {
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
 pub enum Split {
-    /// Split cells on velocity entropy and particle count (docs/micelle.md, "Gridding")
+    /// Split cells on velocity entropy and particle count (docs/method.md §2)
     VelocityEntropy,
     /// Split on the particle count only (the paper's Table 2 ablation)
     DensityOnly,

@@ -249,6 +249,6 @@ mod tests {
     fn truncated_binary_is_an_error() {
         let bytes = encode(&[[0.0; 3]; 10], &[[0.0; 3]; 10]);
         let e = parse(&bytes[..bytes.len() - 5]).unwrap_err();
-        assert!(e.contains("truncated"), "{e}");
+        assert!(e.to_string().contains("truncated"), "{e}");
     }
 }

@@ -1,15 +1,14 @@
-//! Geometry of a continuous convolution (CCONV_SPEC §2): for every (output point,
+//! Geometry of a continuous convolution (docs/cconv_spec.md §2): for every (output point,
 //! neighbour) pair the 8 filter cells it interpolates and their coefficients
 //! `imp · a · w_j / ψ` — window a, trilinear weight w_j, normalisation ψ. It
 //! depends only on positions, so a network step builds it once per point-set pair
-//! and every layer, forward and backward, reuses it (DESIGN.md, "Performance
-//! design").
+//! and every layer, forward and backward, reuses it (docs/cconv.md, "Speed").
 
 use micelle_core::neighbors::{NeighborList, PointGrid, SearchParams};
 use rayon::prelude::*;
 
 /// How a relative position in the ball of radius R maps to the filter cube
-/// (CCONV_SPEC §2.3).
+/// (docs/cconv_spec.md §2.3).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub enum CoordinateMapping {
     /// `q = d / E`: no ball-to-cube mapping.
@@ -33,7 +32,7 @@ impl CoordinateMapping {
     }
 }
 
-/// Settings of one continuous convolution (CCONV_SPEC §1.1, §2).
+/// Settings of one continuous convolution (docs/cconv_spec.md §1.1, §2).
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct ConvConfig {
     /// Filter cells [D, H, W] along (z, y, x). Default [4, 4, 4].
@@ -73,7 +72,7 @@ impl ConvConfig {
     }
 }
 
-/// The model's filter extent `radius_scale · 6 · r` = 0.225 m, as f32 (§1.1).
+/// The model's filter extent `radius_scale · 6 · r` = 0.225 m, as f32 (docs/cconv_spec.md §1.1).
 pub const DLF_EXTENT: f32 = 0.225;
 
 /// Search radius of an extent: `0.5 · extent` in f32 (Open3D's `extent / 2`).
@@ -82,7 +81,7 @@ pub fn radius_of_extent(extent: f32) -> f32 {
 }
 
 /// Volume-preserving ball → cube map of p ∈ unit ball, result in [-1, 1]³
-/// (before the ½ scaling), CCONV_SPEC §2.3 (a)+(b); f32 like Open3D's CPU op.
+/// (before the ½ scaling), docs/cconv_spec.md §2.3 (a)+(b); f32 like Open3D's CPU op.
 /// Both branches of each case are computed and one is selected, so that loops
 /// over many points vectorise; the selected value is the same expression.
 #[inline(always)]
@@ -162,7 +161,7 @@ pub fn map_to_cube(mapping: CoordinateMapping, d: [f32; 3], inv_radius: f32) -> 
     }
 }
 
-/// The 8 trilinear corners (cell index, weight) of q for `cfg` (§2.4–2.5,
+/// The 8 trilinear corners (cell index, weight) of q for `cfg` (docs/cconv_spec.md §2.4–2.5,
 /// linear interpolation with clamping). Corner j = cx + 2 cy + 4 cz.
 #[inline(always)]
 pub fn trilinear(cfg: &ConvConfig, q: [f32; 3]) -> ([u16; 8], [f32; 8]) {
@@ -204,7 +203,7 @@ pub fn trilinear(cfg: &ConvConfig, q: [f32; 3]) -> ([u16; 8], [f32; 8]) {
     (cells, w)
 }
 
-/// The window `clamp((1 - s)³, 0, 1)` of s = |d|²/R² (§2.6).
+/// The window `clamp((1 - s)³, 0, 1)` of s = |d|²/R² (docs/cconv_spec.md §2.6).
 #[inline(always)]
 pub fn window(s: f32) -> f32 {
     let t = 1.0 - s;
@@ -393,7 +392,7 @@ struct BlockScratch {
 
 dispatch!(fill_block(nb: &NeighborList, inp: &[[f32; 3]], out: &[[f32; 3]], radius: &Radius<'_>, cfg: &ConvConfig, block: Block<'_>, tmp: &mut BlockScratch) => fill_block_body);
 
-/// Coefficients of the rows of one block (§2.3–2.6), sorted by cell per row.
+/// Coefficients of the rows of one block (docs/cconv_spec.md §2.3–2.6), sorted by cell per row.
 #[inline(always)]
 fn fill_block_body(
     nb: &NeighborList,

@@ -1,4 +1,4 @@
-//! The continuous convolution, forward and backward (CCONV_SPEC §2.1, §2.7), as
+//! The continuous convolution, forward and backward (docs/cconv_spec.md §2.1, §2.7), as
 //! tiled kernels over a prebuilt [`ConvGeometry`]:
 //!
 //! forward  `y_q = b + Σ_{i∈N(q)} Σ_j c_{qij} f_i K[cell_{qij}]`
@@ -390,7 +390,7 @@ pub struct ConvGrads {
 }
 
 /// Backward pass for upstream gradient `grad_out` (n_out × cout). Positions and
-/// the window get no gradient (Open3D's op, §2.7). `want_feats = false` skips
+/// the window get no gradient (Open3D's op, docs/cconv_spec.md §2.7). `want_feats = false` skips
 /// dL/dfeatures (for inputs that are data, like the wall normals).
 pub fn conv_backward(
     geom: &ConvGeometry,
@@ -478,7 +478,7 @@ pub fn conv_backward(
     }
 }
 
-/// Reference forward pass: the double sum of §2.1 written out, no tiles, no GEMM.
+/// Reference forward pass: the double sum of docs/cconv_spec.md §2.1 written out, no tiles, no GEMM.
 pub fn conv_forward_naive(
     geom: &ConvGeometry,
     feats: &[f32],

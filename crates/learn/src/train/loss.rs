@@ -1,4 +1,4 @@
-//! The training losses (docs/cconv.md, "Training"; docs/micelle.md, "Training"):
+//! The training losses (docs/cconv_spec.md §3; docs/method.md §5):
 //! the per-step position loss, the scale cross-entropy, and the chain rule
 //! through the second unrolled step.
 

@@ -1,5 +1,4 @@
-//! One trainer for both networks (docs/cconv.md, "Training"; docs/micelle.md,
-//! "Training"): what a trainable step model provides ([`Trainable`]: a forward
+//! One trainer for both networks (docs/cconv_spec.md §3; docs/method.md §5): what a trainable step model provides ([`Trainable`]: a forward
 //! step with its trace, its backward, the parameter layers), the generic 2-step
 //! loss with gradients through the first step's output, and a run's state
 //! ([`TrainState`]: weights, Adam, iterations).

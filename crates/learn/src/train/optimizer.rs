@@ -1,5 +1,4 @@
-//! Adam and DeepLagrangianFluids' learning-rate schedule (docs/cconv.md,
-//! "Training").
+//! Adam and DeepLagrangianFluids' learning-rate schedule (docs/cconv_spec.md §3).
 
 use super::Trainable;
 

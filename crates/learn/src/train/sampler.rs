@@ -1,5 +1,5 @@
 //! Training samples: a uniformly random window (t, t+s, t+2s) of a uniformly
-//! random ground-truth file, rotated about y (docs/cconv.md, "Training").
+//! random ground-truth file, rotated about y (docs/cconv_spec.md §3).
 
 use micelle_core::frames::rotate_y;
 use micelle_core::{GroundTruth, Walls};
@@ -23,7 +23,7 @@ pub struct Sample {
     pub walls: Walls,
 }
 
-/// Settings of a training run. `Default` follows docs/cconv.md, "Training"
+/// Settings of a training run. `Default` follows docs/cconv_spec.md §3
 /// (batch 16, lr 1e-3, Adam ε 1e-6, halving schedule); the iteration count is
 /// the budget.
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
