@@ -227,6 +227,6 @@ impl Simulator for DfsphSim<'_> {
             .iter()
             .map(|(n, s)| (n.to_string(), s * 1e3 / steps))
             .collect();
-        SolverReport::Dfsph(r)
+        SolverReport::Dfsph(Box::new(r))
     }
 }

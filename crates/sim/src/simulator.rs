@@ -107,7 +107,7 @@ impl<S: Simulator + ?Sized> Simulator for Box<S> {
 #[serde(untagged)]
 pub enum SolverReport {
     /// DFSPH's steps, iterations and density errors.
-    Dfsph(crate::dfsph::DfsphReport),
+    Dfsph(Box<crate::dfsph::DfsphReport>),
     /// A learned solver's projection and micelles.
     Learned(LearnedReport),
 }

@@ -88,7 +88,7 @@ pub enum TrainOutcome {
         /// The model file.
         out: PathBuf,
         /// Its recipe.
-        recipe: Recipe,
+        recipe: Box<Recipe>,
         /// Iteration the run resumed from (0: a fresh run).
         resumed_from: u64,
         /// The checkpoint, loss log and plot beside it.
@@ -282,7 +282,7 @@ pub fn train<M: Trainable>(
     write_log(&csv, &png, &log)?;
     Ok(TrainOutcome::Finished {
         out: run.out.clone(),
-        recipe,
+        recipe: Box::new(recipe),
         resumed_from: start_it,
         checkpoint: ckpt,
         log: csv,
