@@ -22,6 +22,9 @@ pub fn bar(len: u64, what: &str, quiet: bool) -> ProgressBar {
 pub struct Bar(pub ProgressBar);
 
 impl micelle_sim::Progress for Bar {
+    fn length(&self, n: u64) {
+        self.0.set_length(n);
+    }
     fn advance(&self, n: u64) {
         self.0.inc(n);
     }

@@ -361,14 +361,16 @@ pub fn load_ground_truth(dir: &Path, grouping: Grouping) -> Result<Vec<GroundTru
         Grouping::File => files
             .iter()
             .map(|f| {
-                let mut r = Rollout {
-                    source: f.clone(),
-                    ..Rollout::default()
-                };
-                r.push_record_frames(record::read_record(f)?);
                 let name = f.file_name().and_then(|n| n.to_str()).unwrap_or("record");
-                r.ground_truth(name)
+                Rollout::load(f)?.ground_truth(name)
             })
             .collect(),
     }
+}
+
+/// The `split` subfolder of a data folder (`train`, `valid`) if it has one, else
+/// the folder itself.
+pub fn split_dir(data: &Path, split: &str) -> PathBuf {
+    let dir = data.join(split);
+    if dir.is_dir() { dir } else { data.to_owned() }
 }

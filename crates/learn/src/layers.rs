@@ -210,12 +210,9 @@ pub enum Layer<'a> {
     Dense(&'a mut DenseLayer),
 }
 
-impl Layer<'_> {
+impl<'a> Layer<'a> {
     /// The layer's tensors as (suffix, shape, values), in file order.
-    pub fn into_tensors<'b>(self) -> [(&'static str, Vec<usize>, &'b mut Vec<f32>); 2]
-    where
-        Self: 'b,
-    {
+    pub fn into_tensors(self) -> [(&'static str, Vec<usize>, &'a mut Vec<f32>); 2] {
         match self {
             Layer::Conv(l) => {
                 let shape = l.kernel_shape();

@@ -197,6 +197,12 @@ impl MicelleNet {
         }
     }
 
+    /// Radius of the walls → fluid search (m): CConv's, as the obstacle conv is
+    /// CConv's.
+    pub fn radius(&self) -> f32 {
+        radius_of_extent(DLF_EXTENT)
+    }
+
     /// Output frames (1/50 s) one network step spans: 1, or 2 for a model
     /// trained with `--stride 2` (dt = 0.04 s).
     pub fn frames_per_step(&self) -> usize {
@@ -268,13 +274,8 @@ impl MicelleNet {
         let t1 = Instant::now();
         let cfg = ConvConfig::default();
         let mg = MCConvGeometry::build(&xs, &micelles, &cfg);
-        let wall_geom = ConvGeometry::from_grid(
-            walls,
-            box_pos,
-            &xs,
-            Radius::Fixed(radius_of_extent(DLF_EXTENT)),
-            &cfg,
-        );
+        let wall_geom =
+            ConvGeometry::from_grid(walls, box_pos, &xs, Radius::Fixed(self.radius()), &cfg);
         let t2 = Instant::now();
         let f: Vec<f32> = vs.iter().flat_map(|v| [1.0, v[0], v[1], v[2]]).collect();
         let normals = box_normals.as_flattened();
@@ -454,11 +455,11 @@ impl Trainable for MicelleNet {
     }
 
     fn wall_radius(&self) -> f32 {
-        radius_of_extent(DLF_EXTENT)
+        self.radius()
     }
 
-    /// A step on the exact gridding of its own (x*, v*) (docs/micelle.md,
-    /// "Training"); the loss weights by the ordinary radius search.
+    /// A step on the exact gridding of its own (x*, v*) (docs/method.md §5);
+    /// the loss weights by the ordinary radius search.
     fn forward_step(
         &self,
         pos: &[[f32; 3]],
@@ -784,6 +785,20 @@ mod tests {
         }
     }
 
+    /// The walls' grid and the network's step from the sample's first frame.
+    fn first_step(net: &MicelleNet, s: &Sample) -> (PointGrid, MicelleStep) {
+        let grid = s.walls.grid(net.radius());
+        let step = net.step(
+            &s.pos0,
+            &s.vel0,
+            &s.walls.pos,
+            &s.walls.normals,
+            &grid,
+            None,
+        );
+        (grid, step)
+    }
+
     #[test]
     fn backward_matches_finite_differences_on_fixed_geometry() {
         let mut net = MicelleNet::init(3);
@@ -802,15 +817,7 @@ mod tests {
         let mut s = falling_block();
         s.pos0.truncate(200);
         s.vel0.truncate(200);
-        let walls = PointGrid::new(&s.walls.pos, radius_of_extent(DLF_EXTENT));
-        let step = net.step(
-            &s.pos0,
-            &s.vel0,
-            &s.walls.pos,
-            &s.walls.normals,
-            &walls,
-            None,
-        );
+        let (_, step) = first_step(&net, &s);
         let t = &step.trace;
         let normals = s.walls.normals.as_flattened();
         let n = s.pos0.len();
@@ -930,15 +937,7 @@ mod tests {
         net.dt = 2.0 * FRAME_DT;
         assert_eq!(net.frames_per_step(), 2);
         let s = falling_block();
-        let walls = PointGrid::new(&s.walls.pos, radius_of_extent(DLF_EXTENT));
-        let direct = net.step(
-            &s.pos0,
-            &s.vel0,
-            &s.walls.pos,
-            &s.walls.normals,
-            &walls,
-            None,
-        );
+        let (walls, direct) = first_step(&net, &s);
         let sim = MicelleSolver::new(net, false);
         let mut ro = MicelleRollout::default();
         let (x1, _, o1) = sim.advance(

@@ -12,7 +12,7 @@ use std::collections::BTreeMap;
 use std::time::Instant;
 
 /// Settings of a DFSPH rollout besides the solver's own.
-#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+#[derive(Clone, Copy, Debug, PartialEq)]
 pub struct DfsphRun {
     /// Solver parameters.
     pub params: DfsphParams,
@@ -84,6 +84,15 @@ pub struct DfsphReport {
     pub per_frame: Vec<DfsphFrame>,
 }
 
+/// Sums over the steps so far, from which the report's means come.
+#[derive(Clone, Copy, Debug, Default)]
+struct Totals {
+    pressure_iterations: usize,
+    divergence_iterations: usize,
+    viscosity_iterations: usize,
+    density_error_percent: f64,
+}
+
 /// DFSPH stepping a [`State`]: the solver keeps its own (Morton-sorted) particle
 /// arrays and pressures for the warm start, so the state it is given must be the
 /// one it wrote last (a state of another length is an error).
@@ -91,7 +100,7 @@ pub struct DfsphSim<'p> {
     solver: DfsphSolver,
     run: DfsphRun,
     frame: usize,
-    sums: (usize, usize, usize, f64),
+    totals: Totals,
     report: DfsphReport,
     progress: &'p dyn Progress,
 }
@@ -120,7 +129,7 @@ impl<'p> DfsphSim<'p> {
             solver,
             run,
             frame: 0,
-            sums: (0, 0, 0, 0.0),
+            totals: Totals::default(),
             report,
             progress,
         }
@@ -129,10 +138,10 @@ impl<'p> DfsphSim<'p> {
     fn record(&mut self, s: &StepStats, k: usize) {
         let r = &mut self.report;
         r.steps += 1;
-        self.sums.0 += s.pressure_iterations;
-        self.sums.1 += s.divergence_iterations;
-        self.sums.2 += s.viscosity_iterations;
-        self.sums.3 += s.density_error_percent as f64;
+        self.totals.pressure_iterations += s.pressure_iterations;
+        self.totals.divergence_iterations += s.divergence_iterations;
+        self.totals.viscosity_iterations += s.viscosity_iterations;
+        self.totals.density_error_percent += s.density_error_percent as f64;
         r.max_density_error_percent = r.max_density_error_percent.max(s.density_error_percent);
         r.max_pressure_iterations = r.max_pressure_iterations.max(s.pressure_iterations);
         if !(s.density_converged && s.divergence_converged) {
@@ -216,10 +225,10 @@ impl Simulator for DfsphSim<'_> {
     fn report(&self) -> SolverReport {
         let mut r = self.report.clone();
         let steps = r.steps.max(1) as f64;
-        r.mean_pressure_iterations = self.sums.0 as f64 / steps;
-        r.mean_divergence_iterations = self.sums.1 as f64 / steps;
-        r.mean_viscosity_iterations = self.sums.2 as f64 / steps;
-        r.mean_density_error_percent = self.sums.3 / steps;
+        r.mean_pressure_iterations = self.totals.pressure_iterations as f64 / steps;
+        r.mean_divergence_iterations = self.totals.divergence_iterations as f64 / steps;
+        r.mean_viscosity_iterations = self.totals.viscosity_iterations as f64 / steps;
+        r.mean_density_error_percent = self.totals.density_error_percent / steps;
         r.stages_ms_per_step = self
             .solver
             .times

@@ -40,9 +40,6 @@ pub enum SimError {
     /// the file, frame or particle).
     #[error("{0}")]
     Input(String),
-    /// A rolled-out state that is not a fluid any more.
-    #[error("{0}")]
-    Blowup(String),
 }
 
 impl SimError {

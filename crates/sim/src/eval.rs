@@ -116,11 +116,12 @@ pub fn evaluate(
         let mut st = State::new(s.pos[0].clone(), s.vel[0].clone());
         let mut blew = None;
         for k in 1..nf {
-            let before = st.clone();
+            // The last sound positions, for the left-box count after a blow-up.
+            let before = st.pos.clone();
             timed(&mut sim, &mut st)?;
             if blowup(&st).is_some() {
                 blew = Some(k);
-                st = before;
+                st.pos = before;
                 break;
             }
             // st is the prediction for frame k; DLF compares it with frame k-1.

@@ -16,7 +16,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 /// What a data set holds.
-#[derive(Clone, Debug, PartialEq, Serialize)]
+#[derive(Clone, Debug, PartialEq)]
 pub struct DataSpec {
     /// Output folder (train/ and valid/ are made inside).
     pub out: PathBuf,
@@ -211,6 +211,7 @@ pub fn generate(spec: &DataSpec, progress: &dyn Progress) -> Result<GenerateSumm
         std::fs::create_dir_all(dir).map_err(|e| SimError::file(dir, e))?;
     }
     let todo: Vec<&(PathBuf, u64)> = jobs.iter().filter(|j| !job_done(j)).collect();
+    progress.length((todo.len() * spec.frames) as u64);
     let t0 = Instant::now();
     let mut failed = Vec::new();
     for (dir, seed) in &todo {
@@ -245,9 +246,4 @@ fn jobs(spec: &DataSpec) -> Vec<(PathBuf, u64)> {
 
 fn job_done((dir, seed): &(PathBuf, u64)) -> bool {
     is_complete(dir, &dir.join(format!("sim_{seed:04}.info.json")))
-}
-
-/// Scenes of `spec` still to make (for a progress bar's length).
-pub fn scenes_to_make(spec: &DataSpec) -> usize {
-    jobs(spec).iter().filter(|j| !job_done(j)).count()
 }

@@ -6,7 +6,6 @@ use crate::simulator::{LearnedReport, SolverReport, State};
 use crate::{SimError, Simulator};
 use micelle_core::{PointGrid, Walls};
 use micelle_learn::CConvNet;
-use micelle_learn::cconv::geometry::{DLF_EXTENT, radius_of_extent};
 use micelle_learn::micelle_net::{MicelleRollout, MicelleSolver};
 
 /// The CConv network stepping a scene.
@@ -63,8 +62,8 @@ impl MicelleSim {
     /// `solver` in the container of `walls`.
     pub fn new(solver: MicelleSolver, walls: &Walls) -> MicelleSim {
         MicelleSim {
+            grid: walls.grid(solver.net.radius()),
             solver,
-            grid: PointGrid::new(&walls.pos, radius_of_extent(DLF_EXTENT)),
             walls: walls.clone(),
             rollout: MicelleRollout::default(),
         }

@@ -10,7 +10,6 @@ use micelle_learn::bf16::Precision;
 use micelle_learn::micelle_net::MicelleSolver;
 use micelle_learn::tensors::TensorFile;
 use micelle_learn::{CConvNet, MicelleNet};
-use serde::Serialize;
 use std::path::{Path, PathBuf};
 
 /// The shipped CConv model (DeepLagrangianFluids' published weights).
@@ -82,7 +81,7 @@ impl Model {
 }
 
 /// Options of a learned rollout (the Micelle ones are ignored for CConv).
-#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct LearnedOptions {
     /// Project particles back inside the container box after every frame.
     pub project: bool,
@@ -102,12 +101,7 @@ pub struct LearnedOptions {
     /// Micelle net: the paper's Algorithm 1 as printed (insertion order).
     pub insertion_order: bool,
     /// Arithmetic of the conv layers.
-    #[serde(serialize_with = "precision_name")]
     pub precision: Precision,
-}
-
-fn precision_name<S: serde::Serializer>(p: &Precision, s: S) -> Result<S::Ok, S::Error> {
-    s.serialize_str(p.name())
 }
 
 impl LearnedOptions {

@@ -15,6 +15,8 @@ use std::time::Instant;
 
 /// Where a long job reports how far it is (a progress bar in the binary).
 pub trait Progress {
+    /// The job has `n` units of work in all.
+    fn length(&self, _n: u64) {}
     /// `n` more units of work are done.
     fn advance(&self, _n: u64) {}
     /// What is being worked on now.

@@ -9,7 +9,7 @@ use crate::generate::data_seeds;
 use crate::rollout::Progress;
 use micelle_core::GroundTruth;
 use micelle_io::plot::{PALETTE, Plot, Series};
-use micelle_io::rollout::{Grouping, load_ground_truth};
+use micelle_io::rollout::{Grouping, load_ground_truth, split_dir};
 use micelle_learn::train::{LossLog, LossRow, TrainConfig, TrainState, Trainable, lr_factor};
 use serde::Serialize;
 use std::collections::BTreeMap;
@@ -110,18 +110,9 @@ pub fn sibling(out: &Path, suffix: &str) -> PathBuf {
     out.with_file_name(format!("{stem}{suffix}"))
 }
 
-/// The folder training reads: `data/train` if it exists, else `data`.
-pub fn train_dir(data: &Path) -> PathBuf {
-    if data.join("train").is_dir() {
-        data.join("train")
-    } else {
-        data.to_owned()
-    }
-}
-
 /// The training files of a data folder, one sequence per record file.
 pub fn load_train_files(data: &Path, stride: usize) -> Result<Vec<GroundTruth>, SimError> {
-    let dir = train_dir(data);
+    let dir = split_dir(data, "train");
     let files = load_ground_truth(&dir, Grouping::File)?;
     if files.iter().all(|f| f.windows(stride) == 0) {
         return Err(SimError::Input(format!(
@@ -259,7 +250,7 @@ pub fn train<M: Trainable>(
     let secs = log.rows.last().map(|r| r.seconds).unwrap_or(0.0);
     let recipe = Recipe {
         data: run.data.clone(),
-        data_seeds: data_seeds(&train_dir(&run.data)),
+        data_seeds: data_seeds(&split_dir(&run.data, "train")),
         train_files: files.len(),
         windows,
         stride: cfg.stride,

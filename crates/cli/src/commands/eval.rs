@@ -5,7 +5,7 @@ use super::{RolloutFlags, print_json};
 use crate::progress;
 use anyhow::Result;
 use micelle_core::GroundTruth;
-use micelle_io::rollout::{Grouping, load_ground_truth};
+use micelle_io::rollout::{Grouping, load_ground_truth, split_dir};
 use micelle_sim::Model;
 use micelle_sim::eval::{EvalReport, evaluate};
 use serde_json::json;
@@ -46,12 +46,10 @@ pub fn evaluate_model(
 
 /// Ground-truth scenes of a data folder (its valid/ subfolder if there is one).
 pub fn load_scenes(data: &Path) -> Result<Vec<GroundTruth>> {
-    let dir = if data.join("valid").is_dir() {
-        data.join("valid")
-    } else {
-        data.to_owned()
-    };
-    Ok(load_ground_truth(&dir, Grouping::Scene)?)
+    Ok(load_ground_truth(
+        &split_dir(data, "valid"),
+        Grouping::Scene,
+    )?)
 }
 
 pub fn run(a: Args) -> Result<()> {

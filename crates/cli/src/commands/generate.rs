@@ -5,7 +5,7 @@
 use super::print_json;
 use crate::progress::{self, Bar};
 use anyhow::{Result, bail};
-use micelle_sim::generate::{DataSpec, generate, scenes_to_make};
+use micelle_sim::generate::{DataSpec, generate};
 use std::path::PathBuf;
 
 #[derive(clap::Args)]
@@ -42,11 +42,7 @@ pub fn run(a: Args) -> Result<()> {
         frames: a.frames,
         particles: a.particles,
     };
-    let bar = Bar(progress::bar(
-        (scenes_to_make(&spec) * spec.frames) as u64,
-        "generate",
-        a.json,
-    ));
+    let bar = Bar(progress::bar(0, "generate", a.json));
     let summary = generate(&spec, &bar)?;
     bar.0.finish_and_clear();
     if a.json {
