@@ -8,7 +8,7 @@
 //! a scene on every machine.
 
 use crate::mesh::{self, TriMesh};
-use crate::sampling::{self, OrientedPoints, PoissonDiskParams};
+use crate::sampling::{self, OrientedPoints};
 use rand::{Rng, SeedableRng};
 use rand_pcg::Pcg64;
 use serde::Serialize;
@@ -346,9 +346,7 @@ pub fn generate(seed: u64, params: &RandomSceneParams) -> Result<RandomScene, Ra
     let mut log = Vec::new();
     let container_name = params.containers[rng.random_range(0..params.containers.len())].clone();
     let container = builtin(&container_name)?;
-    let count = sampling::dlf_surface_count(container.surface_area(), r);
-    let boundary =
-        sampling::sample_surface_poisson(&container, count, PoissonDiskParams::default(), &mut rng);
+    let boundary = sampling::dlf_wall_particles(&container, r, &mut rng);
     let shapes: Vec<(String, TriMesh)> = params
         .shapes
         .iter()

@@ -40,6 +40,14 @@ pub fn dlf_surface_count(area: f64, radius: f64) -> usize {
     (1.9 * area / (std::f64::consts::PI * radius * radius)).floor() as usize
 }
 
+/// The wall particles of `mesh` as DeepLagrangianFluids samples them: the
+/// [`dlf_surface_count`] for `radius`, Poisson-disk spaced, normals into the
+/// container (docs/cconv_spec.md §4.5).
+pub fn dlf_wall_particles(mesh: &TriMesh, radius: f64, rng: &mut impl Rng) -> OrientedPoints {
+    let count = dlf_surface_count(mesh.surface_area(), radius);
+    sample_surface_poisson(mesh, count, PoissonDiskParams::default(), rng)
+}
+
 /// Parameters of Poisson-disk surface sampling by weighted sample elimination
 /// (Yuksel 2015, the method behind Open3D's `sample_points_poisson_disk`).
 #[derive(Clone, Copy, Debug, PartialEq)]

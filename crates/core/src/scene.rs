@@ -7,7 +7,7 @@
 //! point at `../datasets/models/Box.obj`, which is built in).
 
 use crate::mesh::{self, MeshError, TriMesh};
-use crate::sampling::{self, OrientedPoints, PoissonDiskParams};
+use crate::sampling::{self, OrientedPoints};
 use rand::SeedableRng;
 use rand_pcg::Pcg64;
 use serde::Deserialize;
@@ -207,13 +207,7 @@ impl Scene {
             let t = w.translation;
             let mesh = resolve_mesh(path, &w.path)?
                 .map_vertices(|v| [v[0] + t[0], v[1] + t[1], v[2] + t[2]]);
-            let count = sampling::dlf_surface_count(mesh.surface_area(), opts.radius);
-            let mut particles = sampling::sample_surface_poisson(
-                &mesh,
-                count,
-                PoissonDiskParams::default(),
-                &mut rng,
-            );
+            let mut particles = sampling::dlf_wall_particles(&mesh, opts.radius, &mut rng);
             if w.invert_normals {
                 for n in &mut particles.normals {
                     *n = n.map(|c| -c);

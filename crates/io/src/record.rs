@@ -47,6 +47,12 @@ pub enum RecordError {
     },
 }
 
+/// A record payload that does not decode: what is wrong, naming the frame and
+/// the key (the file is added by [`read_record`], as [`RecordError::Format`]).
+#[derive(Clone, Debug, PartialEq, thiserror::Error)]
+#[error("{0}")]
+pub struct DecodeError(pub String);
+
 /// A NumPy array as stored in a record: dtype descriptor, shape and raw bytes.
 #[derive(Clone, Debug, PartialEq)]
 pub struct NdArray {
@@ -100,7 +106,7 @@ pub fn read_record(path: &Path) -> Result<Vec<Frame>, RecordError> {
         source,
     })?;
     let payload = decompress(path, &bytes)?;
-    decode_frames(&payload).map_err(|m| format_err(path, m))
+    decode_frames(&payload).map_err(|e| format_err(path, e.0))
 }
 
 /// The msgpack payload of a record file's bytes.
@@ -345,7 +351,7 @@ fn dtype_size(dtype: &str) -> Option<usize> {
 
 impl NdArray {
     /// The values as f32 (from `<f4` or `<f8`).
-    pub fn to_f32(&self) -> Result<Vec<f32>, String> {
+    pub fn to_f32(&self) -> Result<Vec<f32>, DecodeError> {
         match self.dtype.as_str() {
             "<f4" => Ok(self
                 .data
@@ -357,7 +363,7 @@ impl NdArray {
                 .chunks_exact(8)
                 .map(|c| f64::from_le_bytes(c.try_into().expect("8 bytes")) as f32)
                 .collect()),
-            d => Err(format!("has dtype {d}, expected float32")),
+            d => Err(DecodeError(format!("has dtype {d}, expected float32"))),
         }
     }
 }
@@ -413,7 +419,11 @@ const KNOWN: [&str; 8] = [
 ];
 
 /// Decodes a record's msgpack document. Errors name the frame and the key.
-pub fn decode_frames(payload: &[u8]) -> Result<Vec<Frame>, String> {
+pub fn decode_frames(payload: &[u8]) -> Result<Vec<Frame>, DecodeError> {
+    decode_document(payload).map_err(DecodeError)
+}
+
+fn decode_document(payload: &[u8]) -> Result<Vec<Frame>, String> {
     let mut cursor = payload;
     let doc =
         rmpv::decode::read_value(&mut cursor).map_err(|e| format!("malformed msgpack ({e})"))?;
@@ -594,23 +604,25 @@ mod tests {
                 data: vec![0; 4],
             },
         ));
-        let e = decode_frames(&encode_frames(&frames)).unwrap_err();
+        let e = decode_frames(&encode_frames(&frames)).unwrap_err().0;
         assert_eq!(
             e,
             "frame 1: 'bad' has 4 data bytes, shape [3] of <f4 needs 12"
         );
         assert_eq!(
-            decode_frames(&[0x90]).unwrap_err(),
+            decode_frames(&[0x90]).unwrap_err().0,
             "record holds no frames"
         );
         assert!(
             decode_frames(&[0x91, 0x80])
                 .unwrap_err()
+                .0
                 .contains("frame 0: missing key 'pos'")
         );
         assert!(
             decode_frames(&[0x92, 0x80])
                 .unwrap_err()
+                .0
                 .starts_with("malformed msgpack")
         );
     }

@@ -28,6 +28,9 @@ pub enum SimError {
     /// The DFSPH solver failed.
     #[error(transparent)]
     Dfsph(#[from] micelle_dfsph::DfsphError),
+    /// A thread pool could not be made.
+    #[error(transparent)]
+    ThreadPool(#[from] rayon::ThreadPoolBuildError),
     /// A file or folder of ours could not be read or written.
     #[error("{}: {error}", path.display())]
     File {

@@ -15,11 +15,13 @@
 //! - [`metrics`]: distances, centre of mass, kinetic energy.
 //! - [`generate`]: ground-truth data sets.
 //! - [`training`]: a training run's files (checkpoint, log, recipe).
+//! - [`bench`]: stage timings of every solver and of training, side by side.
 //!
 //! No cargo features.
 
 #![warn(missing_docs)]
 
+pub mod bench;
 pub mod dfsph;
 pub mod error;
 pub mod eval;

@@ -1,0 +1,529 @@
+//! Stage timings on this machine, measured side by side in one run (the
+//! library behind `micelle bench`): the fixed-radius neighbour search of one
+//! CConv step — fluid→fluid (the search every fluid conv shares) and
+//! walls→fluid (the obstacle conv) at the CConv radius in Box.obj — the DFSPH
+//! ground-truth solver, the CConv network, the Micelle net with and without
+//! NN-RK2, and one training iteration. Each function times one row; the rows are
+//! typed so that a caller prints them without looking anything up by name.
+
+use crate::SimError;
+use micelle_core::neighbors::{NeighborList, NeighborSearch, PointGrid, SearchParams};
+use micelle_core::random_scene::{self, RandomSceneParams};
+use micelle_core::{GroundTruth, Walls};
+use micelle_learn::bf16::Precision;
+use micelle_learn::cconv_net::{CConvNet, StageSeconds};
+use micelle_learn::micelle_net::{MicelleNet, MicelleRollout, MicelleSolver, MicelleStageSeconds};
+use micelle_learn::train::{TrainConfig, TrainState};
+use rand::SeedableRng;
+use rayon::prelude::*;
+use serde::Serialize;
+use std::collections::BTreeMap;
+use std::time::Instant;
+
+/// CConv search radius: half the filter extent 0.225 m, as f32 (docs/cconv_spec.md §1.1).
+pub const CCONV_RADIUS: f32 = 0.5 * 0.225;
+
+/// DFSPH time steps per 50 fps frame (1 ms steps).
+const DFSPH_STEPS_PER_FRAME: f64 = 20.0;
+
+/// Everything one `micelle bench` run measured.
+#[derive(Clone, Debug, Serialize)]
+pub struct BenchReport {
+    /// Rayon threads.
+    pub threads: usize,
+    /// Solver rows: DFSPH, then CConv and the Micelle net per size and precision.
+    pub rows: Vec<SolverRow>,
+    /// Neighbour-search rows per fluid size.
+    pub neighbor_search: Vec<SearchRow>,
+    /// f32 GEMM peak of the conv-sized product (when CConv rows ran).
+    pub gemm_peak_gflops: Option<f64>,
+    /// The training-throughput row (when asked for).
+    pub training: Option<TrainingRow>,
+}
+
+/// One neighbour-search row (median milliseconds).
+#[derive(Clone, Debug, Serialize)]
+pub struct SearchRow {
+    /// Fluid particles.
+    pub particles: usize,
+    /// Wall particles of Box.obj.
+    pub wall_particles: usize,
+    /// What the fluid is.
+    pub fluid: &'static str,
+    /// Fluid→fluid search.
+    pub fluid_fluid_ms: f64,
+    /// Walls→fluid search.
+    pub walls_fluid_ms: f64,
+    /// Both searches.
+    pub total_ms: f64,
+    /// Both searches on one thread.
+    pub serial_total_ms: f64,
+    /// Mean fluid neighbours per particle.
+    pub mean_fluid_neighbors: f64,
+    /// Mean wall neighbours per particle.
+    pub mean_wall_neighbors: f64,
+}
+
+/// A solver row, tagged by `solver` in JSON.
+#[derive(Clone, Debug, Serialize)]
+#[serde(tag = "solver", rename_all = "lowercase")]
+pub enum SolverRow {
+    /// The DFSPH ground-truth solver.
+    Dfsph(DfsphRow),
+    /// The CConv network.
+    Cconv(CConvRow),
+    /// The Micelle net.
+    Micelle(MicelleRow),
+}
+
+/// DFSPH on a dam break.
+#[derive(Clone, Debug, Serialize)]
+pub struct DfsphRow {
+    /// Always false (DFSPH has no NN-RK2).
+    pub rk2: bool,
+    /// Fluid particles.
+    pub particles: usize,
+    /// Milliseconds per 1 ms time step.
+    pub ms_per_step: f64,
+    /// Milliseconds per 50 fps frame (20 steps).
+    pub ms_per_frame: f64,
+    /// Mean pressure-solver iterations per step.
+    pub mean_pressure_iterations: f64,
+    /// Stage milliseconds per step.
+    pub stages_ms_per_step: BTreeMap<&'static str, f64>,
+    /// Stage milliseconds per frame.
+    pub stages: BTreeMap<&'static str, f64>,
+}
+
+/// The CConv network's stages (milliseconds per frame).
+#[derive(Clone, Debug, Serialize)]
+pub struct CConvStages {
+    /// Neighbour search and conv geometry.
+    pub search_geometry: f64,
+    /// The five continuous convolutions.
+    pub convs: f64,
+    /// The dense layers.
+    pub dense: f64,
+    /// Everything else.
+    pub other: f64,
+}
+
+/// The CConv network on particles at rest.
+#[derive(Clone, Debug, Serialize)]
+pub struct CConvRow {
+    /// Always false.
+    pub rk2: bool,
+    /// GEMM arithmetic.
+    pub precision: &'static str,
+    /// Fluid particles.
+    pub particles: usize,
+    /// What the fluid is.
+    pub fluid: &'static str,
+    /// Milliseconds per frame (one network step).
+    pub ms_per_frame: f64,
+    /// Stage breakdown.
+    pub stages: CConvStages,
+    /// Achieved GFLOP/s of the conv GEMMs.
+    pub conv_gflops: f64,
+}
+
+/// The Micelle net's stages (milliseconds per frame).
+#[derive(Clone, Debug, Serialize)]
+pub struct MicelleStages {
+    /// Gridding into micelles.
+    pub gridding: f64,
+    /// Wall search, conv and interpolation geometry.
+    pub search_geometry: f64,
+    /// The network.
+    pub network: f64,
+    /// Of which the obstacle conv.
+    pub network_obstacle_conv: f64,
+    /// Of which the M-CConv layers.
+    pub network_micelle_layers: f64,
+}
+
+/// The Micelle net rolled out from rest.
+#[derive(Clone, Debug, Serialize)]
+pub struct MicelleRow {
+    /// NN-RK2 (every other frame without a network call).
+    pub rk2: bool,
+    /// GEMM arithmetic.
+    pub precision: &'static str,
+    /// Fluid particles.
+    pub particles: usize,
+    /// What the fluid is.
+    pub fluid: &'static str,
+    /// The weights timed.
+    pub weights: String,
+    /// Milliseconds per frame.
+    pub ms_per_frame: f64,
+    /// Frames timed.
+    pub timed_frames: f64,
+    /// Stage breakdown.
+    pub stages: MicelleStages,
+    /// Micelles of the last network call.
+    pub micelles: usize,
+    /// Mean particles per micelle of the last call.
+    pub mean_particles_per_micelle: f64,
+    /// Micelles per depth of the last call.
+    pub depth_histogram: Vec<usize>,
+}
+
+/// One training iteration of the CConv network.
+#[derive(Clone, Debug, Serialize)]
+pub struct TrainingRow {
+    /// Samples per iteration.
+    pub batch: usize,
+    /// Fluid particles per sample.
+    pub particles: usize,
+    /// Seconds per iteration.
+    pub seconds_per_iteration: f64,
+    /// Iterations per hour.
+    pub iterations_per_hour: f64,
+}
+
+/// Box.obj and its wall particles as DeepLagrangianFluids samples them (seed 0).
+pub fn box_walls() -> Walls {
+    let container = micelle_core::mesh::builtin("Box.obj").expect("built-in Box.obj");
+    let points = micelle_core::sampling::dlf_wall_particles(
+        &container,
+        micelle_core::PARTICLE_RADIUS as f64,
+        &mut rand_pcg::Pcg64::seed_from_u64(0),
+    );
+    Walls {
+        pos: points.pos,
+        normals: points.normals,
+    }
+}
+
+/// Fluid for `n` particles: a random 6K-box-style scene where one exists (up to
+/// 6000), else a dam-break block on the 2r lattice filling the box from the floor.
+pub fn fluid(n: usize) -> (Vec<[f32; 3]>, &'static str) {
+    if n <= 6000 {
+        let params = RandomSceneParams {
+            particles: n,
+            ..RandomSceneParams::default()
+        };
+        if let Ok(s) = random_scene::generate(1, &params) {
+            return (s.pos, "random 6K-box scene, seed 1");
+        }
+    }
+    let per_axis = 38;
+    (
+        lattice_block(n, per_axis, [-0.925, 0.05, -0.925]),
+        "dam-break block on the 2r lattice",
+    )
+}
+
+/// `n` particles on the 2r lattice, `side` per horizontal axis, filled from
+/// `corner` up (x fastest, then z, then y).
+fn lattice_block(n: usize, side: usize, corner: [f32; 3]) -> Vec<[f32; 3]> {
+    let d = 2.0 * micelle_core::PARTICLE_RADIUS;
+    (0..n)
+        .map(|i| {
+            let (x, z, y) = (i % side, (i / side) % side, i / (side * side));
+            [
+                corner[0] + x as f32 * d,
+                corner[1] + y as f32 * d,
+                corner[2] + z as f32 * d,
+            ]
+        })
+        .collect()
+}
+
+/// A compact block of `n` particles on the 2r lattice standing on the floor of
+/// Box.obj (a dam break: every stage of the solver is busy from the first step).
+fn dam_block(n: usize) -> Vec<[f32; 3]> {
+    let d = 2.0 * micelle_core::PARTICLE_RADIUS;
+    let side = ((n as f64 / 0.75).cbrt().ceil() as usize).clamp(1, 38);
+    let half = -0.5 * side as f32 * d;
+    lattice_block(n, side, [half, 0.1, half])
+}
+
+/// Median wall-clock milliseconds of `f` over repetitions filling `seconds`
+/// (at least 5, at most 200, after one warm-up call).
+fn time_ms(seconds: f64, mut f: impl FnMut()) -> f64 {
+    f();
+    let mut samples = Vec::new();
+    let start = Instant::now();
+    while samples.len() < 5 || (start.elapsed().as_secs_f64() < seconds && samples.len() < 200) {
+        let t = Instant::now();
+        f();
+        samples.push(t.elapsed().as_secs_f64() * 1e3);
+    }
+    samples.sort_by(f64::total_cmp);
+    samples[samples.len() / 2]
+}
+
+/// Times both neighbour searches of one CConv step for `n` fluid particles in
+/// `walls`, on all threads and on one.
+pub fn bench_search(walls: &Walls, n: usize, seconds: f64) -> Result<SearchRow, SimError> {
+    let (pos, kind) = fluid(n);
+    let mut ws = NeighborSearch::default();
+    let mut fl = NeighborList::default();
+    let mut ob = NeighborList::default();
+    let params = SearchParams::new(CCONV_RADIUS);
+    let ff = time_ms(seconds / 2.0, || {
+        ws.search_into(&pos, &pos, params, &mut fl)
+    });
+    let wf = time_ms(seconds / 2.0, || {
+        ws.search_into(&walls.pos, &pos, params, &mut ob)
+    });
+    let serial_pool = rayon::ThreadPoolBuilder::new().num_threads(1).build()?;
+    let serial = serial_pool.install(|| {
+        time_ms(seconds / 2.0, || {
+            ws.search_into(&pos, &pos, params, &mut fl);
+            ws.search_into(&walls.pos, &pos, params, &mut ob);
+        })
+    });
+    Ok(SearchRow {
+        particles: n,
+        wall_particles: walls.len(),
+        fluid: kind,
+        fluid_fluid_ms: ff,
+        walls_fluid_ms: wf,
+        total_ms: ff + wf,
+        serial_total_ms: serial,
+        mean_fluid_neighbors: fl.mean_count(),
+        mean_wall_neighbors: ob.mean_count(),
+    })
+}
+
+/// Times DFSPH on a dam break of `n` particles in Box.obj: 20 warm-up steps,
+/// then `steps`.
+pub fn bench_dfsph(n: usize, steps: usize) -> Result<DfsphRow, SimError> {
+    let container = micelle_core::mesh::builtin("Box.obj").expect("built-in Box.obj");
+    let x = dam_block(n);
+    let v = vec![[0.0f32; 3]; x.len()];
+    let mut s =
+        micelle_dfsph::DfsphSolver::new(&container, x, v, micelle_dfsph::DfsphParams::default(), 0);
+    for _ in 0..20 {
+        s.step()?;
+    }
+    s.times = Default::default();
+    let steps = steps.max(1);
+    let t = Instant::now();
+    let mut iters = 0usize;
+    for _ in 0..steps {
+        iters += s.step()?.pressure_iterations;
+    }
+    let ms_step = t.elapsed().as_secs_f64() * 1e3 / steps as f64;
+    let per_step: BTreeMap<&'static str, f64> = s
+        .times
+        .named()
+        .iter()
+        .map(|&(k, secs)| (k, secs * 1e3 / steps as f64))
+        .collect();
+    Ok(DfsphRow {
+        rk2: false,
+        particles: n,
+        ms_per_step: ms_step,
+        ms_per_frame: DFSPH_STEPS_PER_FRAME * ms_step,
+        mean_pressure_iterations: iters as f64 / steps as f64,
+        stages: per_step
+            .iter()
+            .map(|(&k, &ms)| (k, DFSPH_STEPS_PER_FRAME * ms))
+            .collect(),
+        stages_ms_per_step: per_step,
+    })
+}
+
+/// FLOPs of the five convolution GEMMs of one CConv step with `n` fluid particles
+/// (2·n·cells·cin·cout each).
+fn cconv_gemm_flops(n: usize) -> f64 {
+    [(4, 32), (3, 32), (96, 64), (64, 64), (64, 3)]
+        .iter()
+        .map(|&(ci, co)| 2.0 * n as f64 * 64.0 * ci as f64 * co as f64)
+        .sum()
+}
+
+/// Achieved GFLOP/s of the conv-sized GEMM (6000 × 6144 · 6144 × 64) on all
+/// threads: the peak the conv kernels can reach on this machine.
+pub fn gemm_peak_gflops() -> f64 {
+    let (m, k, n) = (6000usize, 6144usize, 64usize);
+    let a = vec![0.5f32; m * k];
+    let b = vec![0.25f32; k * n];
+    let mut c = vec![0f32; m * n];
+    let rows = m.div_ceil(rayon::current_num_threads().max(1));
+    let run = |c: &mut Vec<f32>| {
+        c.par_chunks_mut(rows * n)
+            .zip(a.par_chunks(rows * k))
+            .for_each(|(cc, aa)| {
+                micelle_learn::gemm::matmul(aa.len() / k, n, k, aa, &b, cc, false);
+            });
+    };
+    run(&mut c);
+    let t = Instant::now();
+    for _ in 0..3 {
+        run(&mut c);
+    }
+    3.0 * 2.0 * (m * k * n) as f64 / t.elapsed().as_secs_f64() / 1e9
+}
+
+/// Times the CConv network on `n` particles at rest in `walls` (mean of a few
+/// steps after one warm-up).
+pub fn bench_cconv(net: &CConvNet, walls: &Walls, n: usize) -> CConvRow {
+    let (pos, kind) = fluid(n);
+    let vel = vec![[0.0f32; 3]; pos.len()];
+    let grid = net.wall_grid(&walls.pos);
+    let _ = net.step(&pos, &vel, &walls.pos, &walls.normals, &grid);
+    let reps = if n > 50_000 { 2 } else { 5 };
+    let mut st = StageSeconds::default();
+    let t = Instant::now();
+    for _ in 0..reps {
+        st += net
+            .step(&pos, &vel, &walls.pos, &walls.normals, &grid)
+            .trace
+            .seconds;
+    }
+    let ms = t.elapsed().as_secs_f64() * 1e3 / reps as f64;
+    let per = |x: f64| 1e3 * x / reps as f64;
+    CConvRow {
+        rk2: false,
+        precision: net.precision.name(),
+        particles: n,
+        fluid: kind,
+        ms_per_frame: ms,
+        stages: CConvStages {
+            search_geometry: per(st.geometry),
+            convs: per(st.convs),
+            dense: per(st.dense),
+            other: per(st.other),
+        },
+        conv_gflops: cconv_gemm_flops(n) / (st.convs / reps as f64) / 1e9,
+    }
+}
+
+/// Times a Micelle-net rollout of `n` particles at rest in `walls`, as
+/// `simulate` runs it, without and with NN-RK2: the first frame gridded by
+/// velocity entropy, later frames by the predicted scales. Frames 2..12 are
+/// timed and the rollout restarted from rest until `seconds` have passed (at
+/// least 3 times), so that every run times the same states. Stages are per
+/// frame; micelle statistics of the last call.
+pub fn bench_micelle(
+    net: &MicelleNet,
+    weights: &str,
+    walls: &Walls,
+    n: usize,
+    seconds: f64,
+) -> [MicelleRow; 2] {
+    let (pos, kind) = fluid(n);
+    let grid = PointGrid::new(&walls.pos, CCONV_RADIUS);
+    let (frames, min_runs) = if n > 50_000 { (4, 1) } else { (10, 3) };
+    [false, true].map(|rk2| {
+        let sim = MicelleSolver::new(net.clone(), rk2);
+        let mut st = MicelleStageSeconds::default();
+        let mut last = None;
+        let (mut timed, mut runs) = (0.0, 0);
+        while runs < min_runs || timed < seconds {
+            let mut ro = MicelleRollout::default();
+            let (mut x, mut v) = (pos.clone(), vec![[0.0f32; 3]; pos.len()]);
+            let mut advance = |x: &mut Vec<[f32; 3]>, v: &mut Vec<[f32; 3]>| {
+                let (x1, v1, o) = sim.advance(&grid, &mut ro, x, v, &walls.pos, &walls.normals);
+                *x = x1;
+                *v = v1;
+                o
+            };
+            for _ in 0..2 {
+                advance(&mut x, &mut v);
+            }
+            let t = Instant::now();
+            for _ in 0..frames {
+                if let Some(o) = advance(&mut x, &mut v) {
+                    st += o.seconds;
+                    last = Some(o.micelles);
+                }
+            }
+            timed += t.elapsed().as_secs_f64();
+            runs += 1;
+        }
+        let timed_frames = (frames * runs) as f64;
+        let per = |x: f64| 1e3 * x / timed_frames;
+        let m = last.unwrap_or_default();
+        MicelleRow {
+            rk2,
+            precision: net.precision.name(),
+            particles: n,
+            fluid: kind,
+            weights: weights.to_owned(),
+            ms_per_frame: per(timed),
+            timed_frames,
+            stages: MicelleStages {
+                gridding: per(st.gridding),
+                search_geometry: per(st.geometry),
+                network: per(st.network),
+                network_obstacle_conv: per(st.obstacle_conv),
+                network_micelle_layers: per(st.micelle_layers),
+            },
+            micelles: m.len(),
+            mean_particles_per_micelle: m.mean_size(),
+            depth_histogram: m.depth_histogram(),
+        }
+    })
+}
+
+/// Times one training iteration of `net` with `batch` samples of 6K particles
+/// (two-step unroll, forward + backward + Adam) on three frames of a falling
+/// block in `walls`: the loss value does not matter here.
+pub fn bench_training(net: CConvNet, walls: &Walls, batch: usize) -> TrainingRow {
+    let (pos, _) = fluid(6000);
+    let shift = |dy: f32| {
+        pos.iter()
+            .map(|p| [p[0], p[1] - dy, p[2]])
+            .collect::<Vec<_>>()
+    };
+    let file = GroundTruth {
+        scene_id: "falling block".into(),
+        pos: vec![pos.clone(), shift(0.002), shift(0.008)],
+        vel: vec![vec![[0.0, -0.1, 0.0]; pos.len()]; 3],
+        walls: walls.clone(),
+    };
+    let cfg = TrainConfig {
+        iterations: 1000,
+        batch,
+        ..Default::default()
+    };
+    let mut st = TrainState::new(net);
+    let t = Instant::now();
+    st.iterate(std::slice::from_ref(&file), &cfg);
+    let secs = t.elapsed().as_secs_f64();
+    TrainingRow {
+        batch,
+        particles: pos.len(),
+        seconds_per_iteration: secs,
+        iterations_per_hour: 3600.0 / secs,
+    }
+}
+
+/// Each (size, precision) pair the learned solvers are timed at.
+pub fn learned_runs(sizes: &[usize], precisions: &[Precision]) -> Vec<(usize, Precision)> {
+    sizes
+        .iter()
+        .flat_map(|&n| precisions.iter().map(move |&p| (n, p)))
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn dam_block_stands_on_the_floor_inside_the_box() {
+        let b = dam_block(1000);
+        assert_eq!(b.len(), 1000);
+        let lo = b.iter().map(|p| p[1]).fold(f32::INFINITY, f32::min);
+        assert!((lo - 0.1).abs() < 1e-6);
+        assert!(b.iter().all(|p| p[0].abs() < 1.0 && p[2].abs() < 1.0));
+    }
+
+    #[test]
+    fn dfsph_row_stages_per_frame_are_twenty_steps() {
+        let row = bench_dfsph(200, 2).unwrap();
+        for (k, ms) in &row.stages {
+            assert!((ms - 20.0 * row.stages_ms_per_step[k]).abs() < 1e-9);
+        }
+        let json = serde_json::to_value(SolverRow::Dfsph(row)).unwrap();
+        assert_eq!(json["solver"], "dfsph");
+        assert!(json["stages"]["viscosity"].is_f64());
+    }
+}
