@@ -41,7 +41,7 @@ enum Command {
     Train(commands::train::Args),
     /// Evaluate a learned model on ground truth: n+1, n+2, whole-sequence errors, speed
     Eval(commands::eval::Args),
-    /// Compare a rollout with a reference, frame by frame (distance, centre of mass, energy)
+    /// Compare a rollout with a reference, frame by frame (distance, centre of mass, energy, height, compression, escapes)
     Compare(commands::compare::Args),
     /// Convert a rollout (records or .ply frames) to per-frame ply/vtk/bgeo files or records
     Export(commands::export::Args),
@@ -51,6 +51,8 @@ enum Command {
     CheckReference(commands::check_reference::Args),
     /// Time the pipeline's stages on this machine: neighbour search, DFSPH, CConv, Micelle net, training
     Bench(commands::bench::Args),
+    /// A data set's velocity-entropy depth labels and micelle sizes, calm frames apart from moving ones
+    GridStats(commands::grid_stats::Args),
     /// A Micelle net's error and speed against its inference gridding settings (paper Figure 5)
     Sweep(commands::sweep::Args),
 }
@@ -70,6 +72,7 @@ fn main() -> ExitCode {
         Command::CheckReference(a) => commands::check_reference::run(a),
         Command::Bench(a) => commands::bench::run(a),
         Command::Sweep(a) => commands::sweep::run(a),
+        Command::GridStats(a) => commands::grid_stats::run(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -61,6 +61,7 @@ fn help_lists_exactly_the_commands_that_exist() {
             "check-reference",
             "bench",
             "sweep",
+            "grid-stats",
             "help"
         ]
     );

@@ -64,6 +64,19 @@ impl Pairs {
         );
     }
 
+    /// SPH density of fluid particle i (kg/m³) with fluid volume `volume` and
+    /// `w0` = W(0): `ρ0 (V W(0) + V Σ_j W_ij + Σ_k V_k W_ik)`, walls by their
+    /// Akinci volumes.
+    pub fn density(&self, i: usize, volume: f32, density0: f32, w0: f32) -> f32 {
+        let fluid: f32 = self.w[self.fluid.row_splits[i]..self.fluid.row_splits[i + 1]]
+            .iter()
+            .sum();
+        let wall: f32 = self.wall_vw[self.wall.row_splits[i]..self.wall.row_splits[i + 1]]
+            .iter()
+            .sum();
+        density0 * (volume * w0 + volume * fluid + wall)
+    }
+
     /// Fluid plus wall neighbours of particle i.
     pub fn count(&self, i: usize) -> usize {
         self.fluid.count(i) + self.wall.count(i)

@@ -410,16 +410,7 @@ impl DfsphSolver {
             .par_iter_mut()
             .enumerate()
             .with_min_len(256)
-            .for_each(|(i, d)| {
-                let fluid: f32 = pairs.w[pairs.fluid.row_splits[i]..pairs.fluid.row_splits[i + 1]]
-                    .iter()
-                    .sum();
-                let wall: f32 = pairs.wall_vw
-                    [pairs.wall.row_splits[i]..pairs.wall.row_splits[i + 1]]
-                    .iter()
-                    .sum();
-                *d = rho0 * (vol * w0 + vol * fluid + wall);
-            });
+            .for_each(|(i, d)| *d = pairs.density(i, vol, rho0, w0));
         pressure::compute_factors(pairs, vol, &mut self.factor);
         let t2 = Instant::now();
 

@@ -472,6 +472,16 @@ fn decode_frame(item: &Value) -> Result<Frame, String> {
         _ => return Err("'box' and 'box_normals' must come together".into()),
     };
     let frame_id = decode_frame_id(lookup(map, "frame_id").ok_or("missing key 'frame_id'")?)?;
+    // A NaN or infinite particle is bad input, reported here rather than
+    // averaged into an error or a plot downstream.
+    for (key, rows) in [("pos", &pos), ("vel", &vel)] {
+        if let Some(i) = rows.iter().position(|r| !r.iter().all(|c| c.is_finite())) {
+            return Err(format!(
+                "(frame_id {frame_id}) '{key}' of particle {i} is not finite: {:?}",
+                rows[i]
+            ));
+        }
+    }
     let scene_id = match lookup(map, "scene_id") {
         Some(v) => as_text(v).ok_or("'scene_id' is not a string")?.to_owned(),
         None => return Err("missing key 'scene_id'".into()),
@@ -618,6 +628,13 @@ mod tests {
                 .unwrap_err()
                 .0
                 .contains("frame 0: missing key 'pos'")
+        );
+        let mut nan = frames.clone();
+        nan[1].extra.clear();
+        nan[1].pos[1][2] = f32::NAN;
+        assert_eq!(
+            decode_frames(&encode_frames(&nan)).unwrap_err().0,
+            "frame 1: (frame_id 300) 'pos' of particle 1 is not finite: [0.01, -0.5, NaN]"
         );
         assert!(
             decode_frames(&[0x92, 0x80])

@@ -356,7 +356,7 @@ pub fn load_ground_truth(dir: &Path, grouping: Grouping) -> Result<Vec<GroundTru
     match grouping {
         Grouping::Scene => scene_names(&files)
             .iter()
-            .map(|name| Rollout::load(&dir.join(name))?.ground_truth(name))
+            .map(|name| load_scene(dir, name))
             .collect(),
         Grouping::File => files
             .iter()
@@ -366,6 +366,12 @@ pub fn load_ground_truth(dir: &Path, grouping: Grouping) -> Result<Vec<GroundTru
             })
             .collect(),
     }
+}
+
+/// The ground truth of scene `name` in `dir` (its files `name_NN.msgpack.zst`),
+/// one scene at a time where a data set is too large to hold at once.
+pub fn load_scene(dir: &Path, name: &str) -> Result<GroundTruth, IoError> {
+    Rollout::load(&dir.join(name))?.ground_truth(name)
 }
 
 /// The `split` subfolder of a data folder (`train`, `valid`) if it has one, else

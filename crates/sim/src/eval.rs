@@ -7,9 +7,13 @@
 //!   ground truth; at every frame k > 0 with `k % frame_skip == 0`, the mean
 //!   distance from each ground-truth particle to the nearest predicted one —
 //!   aligned (after k steps) and in DeepLagrangianFluids' variant (after k+1
-//!   steps, their issue #29).
+//!   steps, their issue #29) — and split into the splash (frames up to 2 s)
+//!   and the rest, so that a calm-phase failure cannot hide behind the splash;
+//! - the plausibility (docs/method.md §8.2) of every rollout frame and of the
+//!   ground truth, side by side.
 
 use crate::metrics::mean_nearest_distance;
+use crate::plausibility::{Plausibility, PlausibilitySummary};
 use crate::projection::count_outside;
 use crate::simulator::{SolverReport, State, blowup};
 use crate::{SimError, Simulator};
@@ -31,6 +35,11 @@ pub struct EvalErrors {
     pub whole_seq_mm: f64,
     /// Whole-sequence error, DLF-code variant (mm).
     pub whole_seq_dlf_mm: f64,
+    /// Whole-sequence error (aligned) over frames 1..=100, the first 2 s (mm).
+    pub whole_seq_first_2s_mm: f64,
+    /// Whole-sequence error (aligned) over the frames after 2 s (mm; NaN for
+    /// scenes of 2 s or less).
+    pub whole_seq_after_2s_mm: f64,
     /// Mean wall time per model step (ms).
     pub ms_per_frame: f64,
     /// Fraction of particles outside the walls' bounding box at the end of the rollout.
@@ -55,6 +64,32 @@ pub struct EvalReport {
     pub per_scene: Vec<EvalErrors>,
     /// The Micelle net's micelles over all its network calls.
     pub micelle_stats: Option<MicelleStats>,
+    /// Plausibility of each scene's rollout against its ground truth.
+    pub plausibility: Vec<ScenePlausibility>,
+}
+
+/// One scene's whole-sequence rollout and its ground truth, as plausibility
+/// summaries over all their frames.
+#[derive(Clone, Debug, Serialize, PartialEq)]
+pub struct ScenePlausibility {
+    /// Scene name.
+    pub scene: String,
+    /// Of the rollout (up to a blow-up).
+    pub rollout: PlausibilitySummary,
+    /// Of the ground truth.
+    pub ground_truth: PlausibilitySummary,
+}
+
+/// Frames of the splash phase: 2 s at 50 fps.
+pub const SPLASH_FRAMES: usize = 100;
+
+/// The mean of `v`; NaN when empty (no frame to compare is not a zero error).
+fn mean(v: &[f64]) -> f64 {
+    if v.is_empty() {
+        f64::NAN
+    } else {
+        v.iter().sum::<f64>() / v.len() as f64
+    }
 }
 
 fn mean_pair_distance(a: &[[f32; 3]], b: &[[f32; 3]]) -> Option<f64> {
@@ -86,6 +121,8 @@ pub fn evaluate(
     let (mut steps, mut secs) = (0usize, 0f64);
     let mut left = (0usize, 0usize);
     let mut stats: Option<MicelleStats> = None;
+    let mut plausibility = Vec::new();
+    let (mut early_all, mut late_all) = (Vec::new(), Vec::new());
     for s in scenes {
         let mut sim = make(&s.walls);
         let mut timed = |sim: &mut Box<dyn Simulator + '_>, st: &mut State| {
@@ -112,8 +149,11 @@ pub fn evaluate(
         // One rollout; keep the state after k steps (aligned) and compare the
         // state after k+1 steps with frame k too (DLF variant).
         let (mut ws, mut wsd) = (Vec::new(), Vec::new());
+        let (mut ws_early, mut ws_late) = (Vec::new(), Vec::new());
         sim.restart();
         let mut st = State::new(s.pos[0].clone(), s.vel[0].clone());
+        let mut measure = Plausibility::new(&s.walls);
+        let mut rolled = vec![measure.frame(0, &st.pos, &st.vel)];
         let mut blew = None;
         for k in 1..nf {
             // The last sound positions, for the left-box count after a blow-up.
@@ -124,9 +164,16 @@ pub fn evaluate(
                 st.pos = before;
                 break;
             }
+            rolled.push(measure.frame(k as i64, &st.pos, &st.vel));
             // st is the prediction for frame k; DLF compares it with frame k-1.
             if k % skip == 0 {
-                ws.push(mean_nearest_distance(&s.pos[k], &st.pos));
+                let e = mean_nearest_distance(&s.pos[k], &st.pos);
+                ws.push(e);
+                if k <= SPLASH_FRAMES {
+                    ws_early.push(e);
+                } else {
+                    ws_late.push(e);
+                }
             }
             if (k - 1) > 0 && (k - 1) % skip == 0 {
                 wsd.push(mean_nearest_distance(&s.pos[k - 1], &st.pos));
@@ -143,23 +190,26 @@ pub fn evaluate(
         {
             stats.get_or_insert_with(MicelleStats::default).merge(&m);
         }
+        let truth: Vec<_> = (0..nf)
+            .map(|k| measure.frame(k as i64, &s.pos[k], &s.vel[k]))
+            .collect();
+        plausibility.push(ScenePlausibility {
+            scene: s.scene_id.clone(),
+            rollout: PlausibilitySummary::of(&rolled),
+            ground_truth: PlausibilitySummary::of(&truth),
+        });
         let (lo, hi) = s.walls.inner_bounds(0.0);
         let out = count_outside(&x, lo, hi);
         left.0 += out;
         left.1 += x.len();
-        let mean = |v: &[f64]| {
-            if v.is_empty() {
-                f64::NAN
-            } else {
-                v.iter().sum::<f64>() / v.len() as f64
-            }
-        };
         per_scene.push(EvalErrors {
             scene: s.scene_id.clone(),
             err_n1_mm: 1e3 * mean(&n1),
             err_n2_mm: 1e3 * mean(&n2),
             whole_seq_mm: 1e3 * mean(&ws),
             whole_seq_dlf_mm: 1e3 * mean(&wsd),
+            whole_seq_first_2s_mm: 1e3 * mean(&ws_early),
+            whole_seq_after_2s_mm: 1e3 * mean(&ws_late),
             ms_per_frame: 0.0,
             left_box_frac: out as f64 / x.len().max(1) as f64,
             frames: nf,
@@ -170,18 +220,13 @@ pub fn evaluate(
         n2_all.extend(n2);
         ws_all.extend(ws);
         wsd_all.extend(wsd);
+        early_all.extend(ws_early);
+        late_all.extend(ws_late);
     }
     let ms = 1e3 * secs / steps.max(1) as f64;
     for p in &mut per_scene {
         p.ms_per_frame = ms;
     }
-    let mean = |v: &[f64]| {
-        if v.is_empty() {
-            f64::NAN
-        } else {
-            v.iter().sum::<f64>() / v.len() as f64
-        }
-    };
     Ok(EvalReport {
         all: EvalErrors {
             scene: "all".into(),
@@ -189,6 +234,8 @@ pub fn evaluate(
             err_n2_mm: 1e3 * mean(&n2_all),
             whole_seq_mm: 1e3 * mean(&ws_all),
             whole_seq_dlf_mm: 1e3 * mean(&wsd_all),
+            whole_seq_first_2s_mm: 1e3 * mean(&early_all),
+            whole_seq_after_2s_mm: 1e3 * mean(&late_all),
             ms_per_frame: ms,
             left_box_frac: left.0 as f64 / left.1.max(1) as f64,
             frames: per_scene.iter().map(|p| p.frames).sum(),
@@ -197,6 +244,7 @@ pub fn evaluate(
         },
         per_scene,
         micelle_stats: stats,
+        plausibility,
     })
 }
 

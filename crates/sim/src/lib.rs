@@ -11,9 +11,12 @@
 //! - [`start`]: scene files, records, the default and random scenes.
 //! - [`rollout`]: the rollout loop, frame sinks, progress reports.
 //! - [`model`]: loading either architecture; rollout options.
+//! - [`compare`]: one rollout against another, frame by frame.
 //! - [`eval`]: n+1, n+2 and whole-sequence errors.
 //! - [`metrics`]: distances, centre of mass, kinetic energy.
+//! - [`plausibility`]: energy, height, compression, escapes of a frame.
 //! - [`generate`]: ground-truth data sets.
+//! - [`labels`]: the depth labels and micelle sizes of a data set.
 //! - [`training`]: a training run's files (checkpoint, log, recipe).
 //! - [`bench`]: stage timings of every solver and of training, side by side.
 //!
@@ -22,13 +25,16 @@
 #![warn(missing_docs)]
 
 pub mod bench;
+pub mod compare;
 pub mod dfsph;
 pub mod error;
 pub mod eval;
 pub mod generate;
+pub mod labels;
 pub mod learned;
 pub mod metrics;
 pub mod model;
+pub mod plausibility;
 pub mod projection;
 pub mod rollout;
 pub mod simulator;

@@ -3,6 +3,7 @@
 //! [`RolloutSummary`] at the end. `simulate`, `demo` and `generate` all roll out
 //! through [`rollout`].
 
+use crate::plausibility::{Plausibility, PlausibilityReport};
 use crate::simulator::{SolverReport, State, blowup};
 use crate::start::Start;
 use crate::{SimError, Simulator};
@@ -125,6 +126,8 @@ pub struct RolloutSummary {
     /// Of `run_s`: writing frames (records at zstd level 22 can cost more than
     /// a learned step).
     pub output_s: f64,
+    /// Of `run_s`: measuring each frame's plausibility.
+    pub plausibility_s: f64,
     /// Solver seconds per frame.
     pub seconds_per_frame: f64,
     /// Solver milliseconds per frame.
@@ -134,6 +137,9 @@ pub struct RolloutSummary {
     /// Why the rollout stopped early ("frame k: ..."); the frames before it are
     /// written.
     pub error: Option<String>,
+    /// Kinetic energy, height, compression and escapes of every frame written
+    /// (docs/method.md §8.2).
+    pub plausibility: PlausibilityReport,
     /// The solver's own report.
     #[serde(flatten)]
     pub report: SolverReport,
@@ -153,6 +159,9 @@ pub fn rollout<S: Simulator + ?Sized>(
     let mut state = start.state.clone();
     sink.write(0, &state)?;
     let t0 = Instant::now();
+    let mut measure = Plausibility::new(&start.walls);
+    let mut measured = vec![measure.frame(0, &state.pos, &state.vel)];
+    let mut plausibility_s = t0.elapsed().as_secs_f64();
     let mut step_s = 0f64;
     let mut failure = None;
     let mut done = 0;
@@ -171,6 +180,9 @@ pub fn rollout<S: Simulator + ?Sized>(
             failure = Some(format!("frame {k}: {why}"));
             break;
         }
+        let t = Instant::now();
+        measured.push(measure.frame(k as i64, &state.pos, &state.vel));
+        plausibility_s += t.elapsed().as_secs_f64();
         sink.write(k, &state)?;
         done = k;
         progress.advance(1);
@@ -184,11 +196,13 @@ pub fn rollout<S: Simulator + ?Sized>(
         frames: done,
         run_s,
         solver_s: step_s,
-        output_s: (run_s - step_s).max(0.0),
+        output_s: (run_s - step_s - plausibility_s).max(0.0),
+        plausibility_s,
         seconds_per_frame: step_s / done.max(1) as f64,
         ms_per_frame: 1e3 * step_s / done.max(1) as f64,
         files,
         error: failure,
+        plausibility: PlausibilityReport::new(measured),
         report: sim.report(),
     })
 }

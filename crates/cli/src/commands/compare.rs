@@ -1,14 +1,16 @@
-//! `micelle compare A B`: how far rollout B is from reference A, per frame: the
-//! mean distance from each reference particle to the nearest particle of B (the
-//! whole-sequence metric of docs/cconv_spec.md §5, no correspondence needed), the
-//! centre-of-mass offset and both kinetic energies. Writes a PNG plot.
+//! `micelle compare A B`: how far rollout B is from reference A, per frame
+//! (`micelle_sim::compare`): the mean distance from each reference particle to
+//! the nearest particle of B (the whole-sequence metric of docs/cconv_spec.md §5,
+//! no correspondence needed), the centre-of-mass offset, and both rollouts'
+//! kinetic energy, height, compression and escapes. Writes a PNG plot.
 
 use super::print_json;
 use anyhow::{Result, bail};
 use micelle_io::Rollout;
 use micelle_io::plot::{PALETTE, Plot, Series};
-use micelle_sim::metrics::{compare, energy_summary};
-use serde_json::json;
+use micelle_io::render::Image;
+use micelle_sim::compare::Comparison;
+use micelle_sim::plausibility::FramePlausibility;
 use std::path::PathBuf;
 
 #[derive(clap::Args)]
@@ -42,23 +44,13 @@ fn name(p: &std::path::Path) -> String {
 pub fn run(a: Args) -> Result<()> {
     let ra = Rollout::load(&a.reference)?;
     let rb = Rollout::load(&a.candidate)?;
-    let rows = compare(&ra, &rb, a.max_frame);
-    if rows.is_empty() {
+    let Some(c) = Comparison::new(&ra, &rb, a.max_frame, a.energy_from) else {
         bail!(
             "{} and {} share no frame index",
             a.reference.display(),
             a.candidate.display()
         );
-    }
-    let n = rows.len() as f64;
-    let mean_mm = rows.iter().map(|r| r.mean_mm).sum::<f64>() / n;
-    let com_max = rows.iter().map(|r| r.com_mm).fold(0.0, f64::max);
-    let com_max_50 = rows
-        .iter()
-        .filter(|r| r.frame <= 50)
-        .map(|r| r.com_mm)
-        .fold(0.0, f64::max);
-    let energy = energy_summary(&rows, a.energy_from);
+    };
     let plot_path = a.plot.clone().unwrap_or_else(|| {
         let base = if a.candidate.is_dir() {
             a.candidate.clone()
@@ -70,76 +62,143 @@ pub fn run(a: Args) -> Result<()> {
         };
         base.join("compare.png")
     });
-    let series =
-        |label: &str, k: usize, f: &dyn Fn(&micelle_sim::metrics::FrameComparison) -> f64| Series {
-            label: label.into(),
-            points: rows.iter().map(|r| (r.frame as f64, f(r))).collect(),
-            colour: PALETTE[k],
-        };
-    let top = Plot {
-        title: format!("{} vs reference {}", name(&a.candidate), name(&a.reference)),
-        x_label: "frame".into(),
-        y_label: "mm".into(),
-        series: vec![
-            series("mean dist to nearest", 0, &|r| r.mean_mm),
-            series("centre of mass", 1, &|r| r.com_mm),
-        ],
-        log_y: false,
-    }
-    .render(720, 320);
-    let bottom = Plot {
-        title: "kinetic energy".into(),
-        x_label: "frame".into(),
-        y_label: "J/kg".into(),
-        series: vec![
-            series("reference", 2, &|r| r.ke[0]),
-            series("candidate", 3, &|r| r.ke[1]),
-        ],
-        log_y: false,
-    }
-    .render(720, 320);
-    let mut both = top.clone();
-    both.height += bottom.height;
-    both.rgb.extend_from_slice(&bottom.rgb);
-    both.save_png(&plot_path)?;
+    plot(
+        &c,
+        &format!("{} vs reference {}", name(&a.candidate), name(&a.reference)),
+    )
+    .save_png(&plot_path)?;
     if a.json {
-        print_json(&json!({
-            "mean_mm": mean_mm, "per_frame_mm": rows.iter().map(|r| r.mean_mm).collect::<Vec<_>>(),
-            "frames": rows.iter().map(|r| r.frame).collect::<Vec<_>>(),
-            "com_max_dev_mm": com_max, "com_max_dev_first50_mm": com_max_50,
-            "com_dev_mm": rows.iter().map(|r| r.com_mm).collect::<Vec<_>>(),
-            "kinetic_energy_reference": rows.iter().map(|r| r.ke[0]).collect::<Vec<_>>(),
-            "kinetic_energy_candidate": rows.iter().map(|r| r.ke[1]).collect::<Vec<_>>(),
-            "kinetic_energy_peak": {
-                "reference": {"frame": energy.peak[0].0, "j_per_kg": energy.peak[0].1},
-                "candidate": {"frame": energy.peak[1].0, "j_per_kg": energy.peak[1].1},
-            },
-            "kinetic_energy_mean_from": a.energy_from,
-            "kinetic_energy_mean": {"reference": energy.mean_from[0], "candidate": energy.mean_from[1]},
-            "plot": plot_path,
-        }));
-    } else {
-        println!(
-            "{:>6} {:>12} {:>10} {:>12} {:>12}",
-            "frame", "mean mm", "COM mm", "KE ref", "KE cand"
-        );
-        for r in &rows {
-            println!(
-                "{:>6} {:>12.2} {:>10.2} {:>12.4} {:>12.4}",
-                r.frame, r.mean_mm, r.com_mm, r.ke[0], r.ke[1]
-            );
+        #[derive(serde::Serialize)]
+        struct Out<'a> {
+            #[serde(flatten)]
+            comparison: &'a Comparison,
+            plot: &'a PathBuf,
         }
+        print_json(&Out {
+            comparison: &c,
+            plot: &plot_path,
+        });
+        return Ok(());
+    }
+    let (pa, pb) = (
+        &c.plausibility.reference.frames,
+        &c.plausibility.candidate.frames,
+    );
+    println!(
+        "{:>6} {:>10} {:>8} {:>10} {:>10} {:>8} {:>8} {:>8} {:>8} {:>6} {:>6}",
+        "frame",
+        "mean mm",
+        "COM mm",
+        "KE ref",
+        "KE cand",
+        "h ref",
+        "h cand",
+        "cmp ref",
+        "cmp cand",
+        "out r",
+        "out c"
+    );
+    for (k, r) in c.rows.iter().enumerate() {
         println!(
-            "mean over {} frames: {mean_mm:.2} mm; centre of mass: max {com_max:.2} mm (frames <= 50: {com_max_50:.2} mm); plot {}",
-            rows.len(),
-            plot_path.display()
-        );
-        let [(fa, pa), (fb, pb)] = energy.peak;
-        let [ma, mb] = energy.mean_from;
-        println!(
-            "kinetic energy (J/kg), reference / candidate: peak {pa:.3} (frame {fa}) / {pb:.3} (frame {fb}); mean over frames >= {}: {ma:.3} / {mb:.3}",
-            a.energy_from
+            "{:>6} {:>10.2} {:>8.2} {:>10.4} {:>10.4} {:>8.3} {:>8.3} {:>7.3}% {:>7.3}% {:>6} {:>6}",
+            r.frame,
+            r.mean_mm,
+            r.com_mm,
+            r.ke[0],
+            r.ke[1],
+            pa[k].height_m,
+            pb[k].height_m,
+            pa[k].compression_mean_pct,
+            pb[k].compression_mean_pct,
+            pa[k].outside,
+            pb[k].outside
         );
     }
+    println!(
+        "mean over {} frames: {:.2} mm; centre of mass: max {:.2} mm (frames <= 50: {:.2} mm); plot {}",
+        c.rows.len(),
+        c.mean_mm,
+        c.com_max_dev_mm,
+        c.com_max_dev_first50_mm,
+        plot_path.display()
+    );
+    let (ea, eb) = (
+        c.kinetic_energy_peak.reference,
+        c.kinetic_energy_peak.candidate,
+    );
+    println!(
+        "kinetic energy (J/kg), reference / candidate: peak {:.3} (frame {}) / {:.3} (frame {}); mean over frames >= {}: {:.3} / {:.3}",
+        ea.j_per_kg,
+        ea.frame,
+        eb.j_per_kg,
+        eb.frame,
+        a.energy_from,
+        c.kinetic_energy_mean.reference,
+        c.kinetic_energy_mean.candidate
+    );
+    println!("reference {}:", name(&a.reference));
+    super::print_plausibility(&c.plausibility.reference.summary);
+    println!("candidate {}:", name(&a.candidate));
+    super::print_plausibility(&c.plausibility.candidate.summary);
     Ok(())
+}
+
+/// Five panels, one above the other: distance and centre-of-mass offset, then
+/// kinetic energy, height, mean compression and particles outside, reference
+/// against candidate.
+fn plot(c: &Comparison, title: &str) -> Image {
+    let frames = |f: &dyn Fn(usize) -> f64| -> Vec<(f64, f64)> {
+        (0..c.rows.len())
+            .map(|k| (c.rows[k].frame as f64, f(k)))
+            .collect()
+    };
+    let line = |label: &str, colour: usize, points| Series {
+        label: label.into(),
+        points,
+        colour: PALETTE[colour],
+    };
+    let (pa, pb) = (
+        &c.plausibility.reference.frames,
+        &c.plausibility.candidate.frames,
+    );
+    let pair = |title: &str, unit: &str, f: fn(&FramePlausibility) -> f64| Plot {
+        title: title.into(),
+        x_label: "frame".into(),
+        y_label: unit.into(),
+        series: vec![
+            line("reference", 2, frames(&|k| f(&pa[k]))),
+            line("candidate", 3, frames(&|k| f(&pb[k]))),
+        ],
+        log_y: false,
+    };
+    let panels = [
+        Plot {
+            title: title.into(),
+            x_label: "frame".into(),
+            y_label: "mm".into(),
+            series: vec![
+                line("mean dist to nearest", 0, frames(&|k| c.rows[k].mean_mm)),
+                line("centre of mass", 1, frames(&|k| c.rows[k].com_mm)),
+            ],
+            log_y: false,
+        },
+        pair("kinetic energy", "J/kg", |p| p.kinetic_energy),
+        pair("height (95th percentile above the floor)", "m", |p| {
+            p.height_m
+        }),
+        pair("mean compression", "%", |p| p.compression_mean_pct),
+        pair("particles outside the box", "count", |p| p.outside as f64),
+    ];
+    let mut out: Option<Image> = None;
+    for p in &panels {
+        let img = p.render(720, 260);
+        match out.as_mut() {
+            None => out = Some(img),
+            Some(o) => {
+                o.height += img.height;
+                o.rgb.extend_from_slice(&img.rgb);
+            }
+        }
+    }
+    out.expect("five panels")
 }

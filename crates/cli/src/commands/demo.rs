@@ -13,7 +13,6 @@ use anyhow::{Result, bail};
 use micelle_io::{ExportFormat, RenderOptions, Rollout};
 use micelle_sim::dfsph::{DfsphRun, DfsphSim};
 use micelle_sim::learned::CConvSim;
-use micelle_sim::projection::count_outside;
 use micelle_sim::rollout::{Discard, FileSink, Quiet};
 use micelle_sim::{LearnedOptions, Model, Start, rollout};
 use serde_json::json;
@@ -119,21 +118,13 @@ pub fn run(a: Args) -> Result<()> {
     let gif = a.out.join("demo.gif");
     let delay_cs = (2 * a.picture_every.max(1)).min(u16::MAX as usize) as u16;
     micelle_io::render::write_gif(&gif, &images, delay_cs)?;
-    // Particles outside the walls' box: at the last frame and the most in any frame.
-    let (lo, hi) = start.walls.inner_bounds(0.0);
-    let outside: Vec<usize> = rollout
-        .pos
-        .iter()
-        .map(|f| count_outside(f, lo, hi))
-        .collect();
-    let left = outside.last().copied().unwrap_or(0);
-    let most = outside.iter().copied().max().unwrap_or(0);
+    let plausibility = &summary.plausibility.summary;
     if a.json {
         print_json(&json!({
             "scene_id": start.scene_id, "solver": label, "model": (a.solver != SolverKind::Dfsph).then_some(&model_path),
             "fluid_particles": start.state.len(), "wall_particles": start.walls.len(), "frames": a.frames,
             "precision": opts.precision.name(), "ms_per_frame": ms, "cconv_ms_per_frame": cconv_ms, "speedup_vs_cconv": cconv_ms.map(|c| c / ms),
-            "project": a.solver != SolverKind::Dfsph && !a.no_project, "outside_box_last_frame": left, "outside_box_max": most,
+            "project": a.solver != SolverKind::Dfsph && !a.no_project, "outside_box_last_frame": plausibility.outside_final, "outside_box_max": plausibility.outside_max, "plausibility": plausibility,
             "gif": gif, "pngs": pngs.len(), "records": summary.files,
         }));
         return Ok(());
@@ -171,7 +162,7 @@ pub fn run(a: Args) -> Result<()> {
             c / ms
         );
     }
-    println!("  particles outside the box: {left} at the last frame, at most {most} in any frame");
+    super::print_plausibility(plausibility);
     println!(
         "  wrote records and PLY frames to {}, {} PNG frames to {}, animation {}",
         a.out.display(),

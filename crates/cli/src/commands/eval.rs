@@ -64,7 +64,8 @@ pub fn run(a: Args) -> Result<()> {
         print_json(&json!({
             "model": a.model, "data": a.data, "scenes": scenes.len(), "frames": r.frames,
             "err_n1_mm": r.err_n1_mm, "err_n2_mm": r.err_n2_mm, "whole_seq_mm": r.whole_seq_mm,
-            "whole_seq_dlf_mm": r.whole_seq_dlf_mm, "ms_per_frame": r.ms_per_frame, "left_box_frac": r.left_box_frac,
+            "whole_seq_dlf_mm": r.whole_seq_dlf_mm, "whole_seq_first_2s_mm": r.whole_seq_first_2s_mm,
+            "whole_seq_after_2s_mm": r.whole_seq_after_2s_mm, "plausibility": report.plausibility, "ms_per_frame": r.ms_per_frame, "left_box_frac": r.left_box_frac,
             "frame_skip": a.frame_skip, "per_scene": report.per_scene, "exploded": r.exploded,
             "arch": model.arch(),
             "micelle_stats": stats.as_ref().map(|s| json!({
@@ -75,18 +76,56 @@ pub fn run(a: Args) -> Result<()> {
         }));
     } else {
         println!(
-            "{:<12} {:>10} {:>10} {:>14} {:>14} {:>10}",
-            "scene", "n+1 mm", "n+2 mm", "whole-seq mm", "DLF-var mm", "left box"
+            "{:<12} {:>10} {:>10} {:>14} {:>12} {:>12} {:>14} {:>10}",
+            "scene",
+            "n+1 mm",
+            "n+2 mm",
+            "whole-seq mm",
+            "<= 2 s mm",
+            "> 2 s mm",
+            "DLF-var mm",
+            "left box"
         );
         for p in report.per_scene.iter().chain([r]) {
             println!(
-                "{:<12} {:>10.3} {:>10.3} {:>14.2} {:>14.2} {:>10.4}",
+                "{:<12} {:>10.3} {:>10.3} {:>14.2} {:>12.2} {:>12.2} {:>14.2} {:>10.4}",
                 p.scene,
                 p.err_n1_mm,
                 p.err_n2_mm,
                 p.whole_seq_mm,
+                p.whole_seq_first_2s_mm,
+                p.whole_seq_after_2s_mm,
                 p.whole_seq_dlf_mm,
                 p.left_box_frac
+            );
+        }
+        println!(
+            "{:<12} {:>22} {:>22} {:>22} {:>18}",
+            "plausibility",
+            "KE last 1 s J/kg",
+            "height final m",
+            "compression last 1 s",
+            "outside max"
+        );
+        println!(
+            "{:<12} {:>22} {:>22} {:>22} {:>18}",
+            "", "model / truth", "model / truth", "model / truth %", "model / truth"
+        );
+        for p in &report.plausibility {
+            let (m, t) = (&p.rollout, &p.ground_truth);
+            println!(
+                "{:<12} {:>22} {:>22} {:>22} {:>18}",
+                p.scene,
+                format!(
+                    "{:.4} / {:.4}",
+                    m.kinetic_energy_late, t.kinetic_energy_late
+                ),
+                format!("{:.3} / {:.3}", m.height_final_m, t.height_final_m),
+                format!(
+                    "{:.3} / {:.3}",
+                    m.compression_late_pct, t.compression_late_pct
+                ),
+                format!("{} / {}", m.outside_max, t.outside_max)
             );
         }
         println!(

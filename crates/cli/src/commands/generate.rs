@@ -19,8 +19,9 @@ pub struct Args {
     /// Seed of the first scene; scene k uses seed + k (valid scenes follow the training ones)
     #[arg(long, default_value_t = 1)]
     seed: u64,
-    /// Frames per scene after frame 0 (50 fps)
-    #[arg(long, default_value_t = 100)]
+    /// Frames per scene after frame 0 (50 fps): 800 = 16 s, DeepLagrangianFluids'
+    /// length, with the splash and the calm phase
+    #[arg(long, default_value_t = 800)]
     frames: usize,
     /// Fluid particles per scene (exact)
     #[arg(long, default_value_t = 6000)]

@@ -7,6 +7,7 @@ pub mod demo;
 pub mod eval;
 pub mod export;
 pub mod generate;
+pub mod grid_stats;
 pub mod render;
 pub mod scene;
 pub mod simulate;
@@ -57,6 +58,28 @@ pub fn print_json(value: &impl serde::Serialize) {
     println!(
         "{}",
         serde_json::to_string(value).expect("a summary serialises")
+    );
+}
+
+/// Prints a rollout's plausibility summary as two indented lines.
+pub fn print_plausibility(s: &micelle_sim::plausibility::PlausibilitySummary) {
+    println!(
+        "  kinetic energy: max {:.3} J/kg, last second {:.4} J/kg ({} of {} frames calm); height: final {:.3} m, max {:.3} m, last-second range {:.4} m",
+        s.kinetic_energy_max,
+        s.kinetic_energy_late,
+        s.calm_frames,
+        s.frames,
+        s.height_final_m,
+        s.height_max_m,
+        s.height_late_range_m
+    );
+    println!(
+        "  compression: mean {:.3} %, last second {:.3} %, 99th percentile up to {:.2} %; outside the box: {} at the end, at most {} in a frame",
+        s.compression_mean_pct,
+        s.compression_late_pct,
+        s.compression_p99_max_pct,
+        s.outside_final,
+        s.outside_max
     );
 }
 

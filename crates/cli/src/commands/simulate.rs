@@ -186,6 +186,7 @@ pub fn run(a: Args) -> Result<()> {
                 summary.ms_per_frame,
                 a.out.display()
             );
+            super::print_plausibility(&summary.plausibility.summary);
         }
         return Ok(());
     }
@@ -246,6 +247,7 @@ pub fn run(a: Args) -> Result<()> {
             .map(|(k, v)| format!("{k} {v:.2}"))
             .collect();
         println!("  ms per step: {}", st.join(", "));
+        super::print_plausibility(&summary.plausibility.summary);
         if d.unconverged_steps > 0 {
             println!(
                 "  {} steps stopped at a solver's iteration cap (listed in the stats file)",
