@@ -60,8 +60,8 @@ fn help_lists_exactly_the_commands_that_exist() {
             "render",
             "check-reference",
             "bench",
-            "sweep",
             "grid-stats",
+            "sweep",
             "help"
         ]
     );
@@ -401,6 +401,31 @@ fn generate_writes_resumable_scenes() {
 }
 
 #[test]
+fn a_record_with_a_nan_position_is_bad_input_naming_file_and_frame() {
+    let dir = tempfile::tempdir().unwrap();
+    let rec = fixture("sim_0001_00_first3.msgpack.zst");
+    let mut frames = micelle_io::read_record(&rec).unwrap();
+    frames[2].pos[17][1] = f32::NAN;
+    let bad = dir.path().join("nan_00.msgpack.zst");
+    micelle_io::write_record(&bad, &frames, 1).unwrap();
+    let id = frames[2].frame_id.to_string();
+    for args in [
+        vec!["compare", rec.to_str().unwrap(), bad.to_str().unwrap()],
+        vec!["grid-stats", dir.path().to_str().unwrap()],
+    ] {
+        fails_with(
+            &micelle(&args),
+            &[
+                "nan_00.msgpack.zst",
+                &format!("frame_id {id}"),
+                "particle 17",
+                "not finite",
+            ],
+        );
+    }
+}
+
+#[test]
 fn simulate_and_compare_a_record() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("sim");
@@ -422,6 +447,17 @@ fn simulate_and_compare_a_record() {
     .unwrap();
     assert_eq!(v["frames"], 2);
     assert_eq!(v["steps"], 40);
+    // Plausibility of every frame, named so a reader finds it.
+    let p = &v["plausibility"];
+    assert_eq!(p["frames"].as_array().unwrap().len(), 3);
+    for key in [
+        "kinetic_energy_max",
+        "height_final_m",
+        "compression_mean_pct",
+        "outside_max",
+    ] {
+        assert!(p["summary"][key].is_number(), "{key} in {p}");
+    }
     assert!(out.join("frame_000002.ply").is_file());
     // Frames 1 and 2 of the reference are ballistic (the body is in the air), so
     // the solver reproduces them to float rounding.
@@ -443,6 +479,15 @@ fn simulate_and_compare_a_record() {
     assert!(ka > 0.0 && (ka - kb).abs() < 1e-4 * ka, "{c}");
     assert!(c["mean_mm"].as_f64().unwrap() < 0.01, "{c}");
     assert!(c["com_max_dev_mm"].as_f64().unwrap() < 0.01);
+    // The same frames measured the same way: identical plausibility.
+    let (pr, pc) = (
+        &c["plausibility"]["reference"]["frames"],
+        &c["plausibility"]["candidate"]["frames"],
+    );
+    assert_eq!(pr.as_array().unwrap().len(), 3);
+    let h = |p: &serde_json::Value| p[0]["height_m"].as_f64().unwrap();
+    assert_eq!(h(pr), h(pc));
+    assert_eq!(pr[0]["outside"], 0);
     assert!(dir.path().join("sim/compare.png").is_file());
     // A broken init record is a one-line error naming the file.
     let bad = dir.path().join("bad.msgpack.zst");
@@ -561,6 +606,10 @@ fn train_micelle_resumes_exactly_and_rolls_out_with_rk2() {
     let settings: serde_json::Value = serde_json::from_str(&f.metadata["micelle"]).unwrap();
     assert_eq!(settings["k_nearest"], 3);
     assert_eq!(settings["lambda"], 1.0);
+    // A new model grids from the container's cube and trains step 2 on its
+    // own predicted micelles (docs/method.md §2, §5).
+    assert_eq!(settings["root"], "Container");
+    assert_eq!(settings["train_micelles"], "Predicted");
     let data = dir.path().join("data");
     let e: serde_json::Value = serde_json::from_str(&ok(&micelle(&[
         "eval",
@@ -602,12 +651,21 @@ fn train_micelle_resumes_exactly_and_rolls_out_with_rk2() {
         (s["frames"].as_u64(), s["solver"].as_str()),
         (Some(4), Some("micelle+rk2"))
     );
-    let r = micelle_io::Rollout::load(&out).unwrap();
-    // NN-RK2: frame 2 = 2 x1 - x0 and frame 4 = 2 x3 - x2 (no network call).
-    for (a, b, c) in [(0, 1, 2), (2, 3, 4)] {
-        for (i, p) in r.pos[c].iter().enumerate() {
-            for k in 0..3 {
-                assert_eq!(p[k], 2.0 * r.pos[b][i][k] - r.pos[a][i][k]);
+    // NN-RK2: frame 2 = 2 x1 - x0 + g dt² and frame 4 = 2 x3 - x2 + g dt² (no
+    // network call); the paper's form drops g dt².
+    let paper = dir.path().join("paper");
+    roll(&paper, &["--rk2", "--rk2-paper"]);
+    for (folder, g) in [(&out, -9.81f32), (&paper, 0.0)] {
+        let r = micelle_io::Rollout::load(folder).unwrap();
+        for (a, b, c) in [(0, 1, 2), (2, 3, 4)] {
+            for (i, p) in r.pos[c].iter().enumerate() {
+                for k in 0..3 {
+                    let gk = if k == 1 { g } else { 0.0 };
+                    assert_eq!(
+                        p[k],
+                        2.0 * r.pos[b][i][k] - r.pos[a][i][k] + gk * 0.02 * 0.02
+                    );
+                }
             }
         }
     }

@@ -190,34 +190,115 @@ impl Micelles {
     }
 }
 
-/// The root cell: the cube bounding all positions (side = largest extent,
-/// centred on the bounding box), slightly enlarged so boundary points are inside.
-fn root_cell(pos: &[[f32; 3]]) -> ([f32; 3], f32) {
+/// Which cube the octree's root cell is (docs/method.md §2), as a model's
+/// setting.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub enum RootKind {
+    /// The cube bounding the container, fixed for the scene (the default): a
+    /// particle's micelle depends only on the particles near it.
+    #[default]
+    Container,
+    /// The cube bounding the frame's fluid (the paper's form): every label
+    /// depends on the fluid's extent.
+    Fluid,
+}
+
+/// The octree's root cell for one gridding.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Root {
+    /// The cube bounding the particles being gridded.
+    Fluid,
+    /// A fixed cube (centre, half side). Particles outside it are left out of the
+    /// tree: each is a micelle of its own at the deepest level.
+    Cube([f32; 3], f32),
+}
+
+/// The cube bounding `points` (side = largest extent, centred on the bounding
+/// box), slightly enlarged so boundary points are inside; `None` without points.
+fn bounding_cube(points: &[[f32; 3]]) -> Option<([f32; 3], f32)> {
     let mut lo = [f32::INFINITY; 3];
     let mut hi = [f32::NEG_INFINITY; 3];
-    for p in pos {
+    for p in points.iter().filter(|p| p.iter().all(|c| c.is_finite())) {
         for a in 0..3 {
             lo[a] = lo[a].min(p[a]);
             hi[a] = hi[a].max(p[a]);
         }
     }
-    if pos.is_empty() {
-        return ([0.0; 3], 0.0);
+    if lo[0] > hi[0] {
+        return None;
     }
     let c = [0, 1, 2].map(|a| 0.5 * (lo[a] + hi[a]));
     let half = (0..3).map(|a| 0.5 * (hi[a] - lo[a])).fold(0.0f32, f32::max);
-    (c, half * (1.0 + 1e-6) + 1e-7)
+    Some((c, half * (1.0 + 1e-6) + 1e-7))
 }
 
-/// Top-down octree construction with a split rule `split(members, depth)`.
-fn build(pos: &[[f32; 3]], split: impl Fn(&[u32], u8) -> bool) -> Micelles {
+impl Root {
+    /// The root `kind` names for a scene whose container has the wall particles
+    /// `walls` (without walls, the fluid's cube).
+    pub fn new(kind: RootKind, walls: &[[f32; 3]]) -> Root {
+        match (kind, bounding_cube(walls)) {
+            (RootKind::Container, Some((c, half))) => Root::Cube(c, half),
+            _ => Root::Fluid,
+        }
+    }
+
+    /// The root cell for `pos` and the particles inside it.
+    fn cell(&self, pos: &[[f32; 3]]) -> ([f32; 3], f32, Vec<u32>) {
+        let all = || (0..pos.len() as u32).collect();
+        match *self {
+            Root::Fluid => {
+                let (c, half) = bounding_cube(pos).unwrap_or(([0.0; 3], 0.0));
+                (c, half, all())
+            }
+            Root::Cube(c, half) => {
+                let inside = |p: &[f32; 3]| (0..3).all(|a| (p[a] - c[a]).abs() <= half);
+                (
+                    c,
+                    half,
+                    (0..pos.len() as u32)
+                        .filter(|&i| inside(&pos[i as usize]))
+                        .collect(),
+                )
+            }
+        }
+    }
+}
+
+/// The leaves for the particles outside the root cube: one micelle each at
+/// `max_depth`, in index order, after the tree's.
+fn push_outsiders(m: &mut Micelles, pos: &[[f32; 3]], inside: &[u32], half: f32, max_depth: u8) {
+    if inside.len() == pos.len() {
+        return;
+    }
+    let mut is_inside = vec![false; pos.len()];
+    for &i in inside {
+        is_inside[i as usize] = true;
+    }
+    let leaf_half = half / (1u64 << max_depth.min(62)) as f32;
+    for i in (0..pos.len() as u32).filter(|&i| !is_inside[i as usize]) {
+        m.push_leaf(pos, &[i], pos[i as usize], leaf_half, max_depth);
+    }
+}
+
+/// Top-down octree construction from `root` with a split rule
+/// `split(members, depth)`.
+fn build(
+    pos: &[[f32; 3]],
+    root: Root,
+    max_depth: u8,
+    split: impl Fn(&[u32], u8) -> bool,
+) -> Micelles {
     let n = pos.len();
     let mut m = Micelles::with_particles(n);
     if n == 0 {
         return m;
     }
-    let (c, half) = root_cell(pos);
-    let mut stack: Vec<(Vec<u32>, [f32; 3], f32, u8)> = vec![((0..n as u32).collect(), c, half, 0)];
+    let (c, half, inside) = root.cell(pos);
+    let outsiders = (inside.len() < n).then(|| inside.clone());
+    let mut stack: Vec<(Vec<u32>, [f32; 3], f32, u8)> = Vec::new();
+    if !inside.is_empty() {
+        stack.push((inside, c, half, 0));
+    }
     while let Some((members, center, half, depth)) = stack.pop() {
         if !split(&members, depth) {
             m.push_leaf(pos, &members, center, half, depth);
@@ -231,6 +312,9 @@ fn build(pos: &[[f32; 3]], split: impl Fn(&[u32], u8) -> bool) -> Micelles {
                 stack.push((ch, octant_center(center, q, o), q, depth + 1));
             }
         }
+    }
+    if let Some(inside) = outsiders {
+        push_outsiders(&mut m, pos, &inside, half, max_depth);
     }
     m
 }
@@ -308,18 +392,20 @@ fn count_rule(n: usize, depth: u8, min_pts: usize, max_pts: usize, max_depth: u8
     }
 }
 
-/// Exact gridding of one frame by velocity entropy (or density only), docs/method.md §2.
+/// Exact gridding of one frame by velocity entropy (or density only) from
+/// `root`, docs/method.md §2.
 pub fn grid_by_velocity_entropy(
     pos: &[[f32; 3]],
     vel: &[[f32; 3]],
     p: &GriddingParams,
+    root: Root,
 ) -> Micelles {
     assert_eq!(
         pos.len(),
         vel.len(),
         "positions and velocities differ in length"
     );
-    build(pos, |members, depth| {
+    build(pos, root, p.max_depth, |members, depth| {
         count_rule(members.len(), depth, p.min_pts, p.max_pts, p.max_depth).unwrap_or_else(|| {
             p.criterion == Criterion::VelocityEntropy && velocity_entropy(vel, members) > p.delta
         })
@@ -344,15 +430,20 @@ fn scales_want_split(scales: &[u8], members: &[u32], depth: u8, epsilon: f32) ->
 }
 
 /// Inference gridding from predicted scale factors (docs/method.md §6, the paper's
-/// Algorithm 1), in the form `p.form` names.
-pub fn grid_by_scales(pos: &[[f32; 3]], scales: &[u8], p: &ScaleGriddingParams) -> Micelles {
+/// Algorithm 1) from `root`, in the form `p.form` names.
+pub fn grid_by_scales(
+    pos: &[[f32; 3]],
+    scales: &[u8],
+    p: &ScaleGriddingParams,
+    root: Root,
+) -> Micelles {
     assert_eq!(pos.len(), scales.len(), "one scale factor per particle");
     match p.form {
-        ScaleGriddingForm::TopDown => build(pos, |members, depth| {
+        ScaleGriddingForm::TopDown => build(pos, root, p.max_depth, |members, depth| {
             count_rule(members.len(), depth, p.min_pts, p.max_pts, p.max_depth)
                 .unwrap_or_else(|| scales_want_split(scales, members, depth, p.epsilon))
         }),
-        ScaleGriddingForm::InsertionOrder => grid_by_insertion(pos, scales, p),
+        ScaleGriddingForm::InsertionOrder => grid_by_insertion(pos, scales, p, root),
     }
 }
 
@@ -360,7 +451,12 @@ pub fn grid_by_scales(pos: &[[f32; 3]], scales: &[u8], p: &ScaleGriddingParams) 
 /// a leaf that already holds fewer than `min_pts` (or sits at `max_depth`) takes
 /// it; one holding more than `max_pts` splits first and the particle goes to its
 /// octant; otherwise the leaf takes it and splits if the scale rule says so.
-fn grid_by_insertion(pos: &[[f32; 3]], scales: &[u8], p: &ScaleGriddingParams) -> Micelles {
+fn grid_by_insertion(
+    pos: &[[f32; 3]],
+    scales: &[u8],
+    p: &ScaleGriddingParams,
+    root: Root,
+) -> Micelles {
     struct Node {
         center: [f32; 3],
         half: f32,
@@ -392,7 +488,7 @@ fn grid_by_insertion(pos: &[[f32; 3]], scales: &[u8], p: &ScaleGriddingParams) -
     if n == 0 {
         return m;
     }
-    let (center, half) = root_cell(pos);
+    let (center, half, inside) = root.cell(pos);
     let mut nodes = vec![Node {
         center,
         half,
@@ -400,7 +496,7 @@ fn grid_by_insertion(pos: &[[f32; 3]], scales: &[u8], p: &ScaleGriddingParams) -
         members: Vec::new(),
         children: None,
     }];
-    for i in 0..n as u32 {
+    for &i in &inside {
         let x = pos[i as usize];
         let mut k = 0;
         while let Some(first) = nodes[k].children {
@@ -434,6 +530,7 @@ fn grid_by_insertion(pos: &[[f32; 3]], scales: &[u8], p: &ScaleGriddingParams) -
             None => {}
         }
     }
+    push_outsiders(&mut m, pos, &inside, half, p.max_depth);
     m
 }
 
@@ -455,6 +552,19 @@ mod tests {
                 ),
             )
         })
+    }
+
+    /// The fluid's cube, a container cube holding the whole cloud, and one that
+    /// leaves part of it outside.
+    fn roots() -> impl Strategy<Value = Root> {
+        prop_oneof![
+            Just(Root::Fluid),
+            Just(Root::new(
+                RootKind::Container,
+                &[[-1.0, 0.0, -1.0], [1.0, 1.0, 1.0]]
+            )),
+            Just(Root::Cube([0.2, 0.5, 0.0], 0.6)),
+        ]
     }
 
     fn check_invariants(
@@ -504,24 +614,50 @@ mod tests {
         #![proptest_config(ProptestConfig::with_cases(48))]
 
         #[test]
-        fn velocity_entropy_gridding_partitions_the_particles((pos, vel) in cloud(), delta in 0.1f32..2.0, max_pts in 20usize..120) {
+        fn velocity_entropy_gridding_partitions_the_particles((pos, vel) in cloud(), delta in 0.1f32..2.0, max_pts in 20usize..120, root in roots()) {
             let p = GriddingParams { delta, max_pts, ..GriddingParams::default() };
-            let m = grid_by_velocity_entropy(&pos, &vel, &p);
+            let m = grid_by_velocity_entropy(&pos, &vel, &p, root);
             check_invariants(&m, &pos, max_pts, p.max_depth)?;
-            let d = grid_by_velocity_entropy(&pos, &vel, &GriddingParams { criterion: Criterion::DensityOnly, ..p });
+            let d = grid_by_velocity_entropy(&pos, &vel, &GriddingParams { criterion: Criterion::DensityOnly, ..p }, root);
             check_invariants(&d, &pos, max_pts, p.max_depth)?;
             // The entropy test only adds splits.
             prop_assert!(m.len() >= d.len());
         }
 
         #[test]
-        fn scale_gridding_with_exact_labels_rebuilds_the_exact_tree((pos, vel) in cloud()) {
+        fn scale_gridding_with_exact_labels_rebuilds_the_exact_tree((pos, vel) in cloud(), root in roots()) {
             let p = GriddingParams::default();
-            let exact = grid_by_velocity_entropy(&pos, &vel, &p);
+            let exact = grid_by_velocity_entropy(&pos, &vel, &p, root);
             let s = ScaleGriddingParams { epsilon: 0.8, min_pts: p.min_pts, max_pts: p.max_pts, max_depth: p.max_depth, ..ScaleGriddingParams::default() };
-            let again = grid_by_scales(&pos, &exact.label, &s);
+            let again = grid_by_scales(&pos, &exact.label, &s, root);
             check_invariants(&again, &pos, s.max_pts, s.max_depth)?;
             prop_assert_eq!(again, exact);
+        }
+
+        /// With the container's cube as root, moving one particle anywhere leaves
+        /// every micelle of the root octants that held it neither before nor after
+        /// untouched, for the exact and the predicted gridding (docs/method.md §2).
+        /// With the fluid's cube as root this fails: the root moves with the particle.
+        #[test]
+        fn a_moved_particle_changes_only_the_octants_on_its_paths((pos, vel) in cloud(), to in (-1.0f32..1.0, 0.0f32..1.0, -1.0f32..1.0), j in 0usize..700) {
+            prop_assume!(pos.len() > 200);
+            let j = j % pos.len();
+            let root = Root::new(RootKind::Container, &[[-1.0, 0.0, -1.0], [1.0, 1.0, 1.0]]);
+            let Root::Cube(c, _) = root else { unreachable!() };
+            let mut moved = pos.clone();
+            moved[j] = [to.0, to.1, to.2];
+            let touched = [octant(pos[j], c), octant(moved[j], c)];
+            let off_path = |m: &Micelles, p: &[[f32; 3]]| {
+                let keep: Vec<usize> = (0..m.len()).filter(|&h| !touched.contains(&octant(m.get(h).cell_center, c))).collect();
+                micelle_sets_of(m, p, &keep)
+            };
+            let p = GriddingParams::default();
+            let (a, b) = (grid_by_velocity_entropy(&pos, &vel, &p, root), grid_by_velocity_entropy(&moved, &vel, &p, root));
+            prop_assert_eq!(off_path(&a, &pos), off_path(&b, &moved));
+            let s = ScaleGriddingParams::default();
+            let scales: Vec<u8> = (0..pos.len()).map(|i| (i % 5) as u8).collect();
+            let (a, b) = (grid_by_scales(&pos, &scales, &s, root), grid_by_scales(&moved, &scales, &s, root));
+            prop_assert_eq!(off_path(&a, &pos), off_path(&b, &moved));
         }
     }
 
@@ -534,7 +670,7 @@ mod tests {
                 .map(|i| (i.wrapping_mul(2654435761).wrapping_add(seed) >> 24) as u8 % 6)
                 .collect();
             let p = ScaleGriddingParams { form: ScaleGriddingForm::InsertionOrder, ..ScaleGriddingParams::default() };
-            let m = grid_by_scales(&pos, &scales, &p);
+            let m = grid_by_scales(&pos, &scales, &p, Root::Fluid);
             // An insertion splits a leaf only when a particle arrives, so a leaf may
             // end just over max_pts: no size bound here.
             check_invariants(&m, &pos, usize::MAX, p.max_depth)?;
@@ -544,8 +680,18 @@ mod tests {
     /// The micelles as (depth, sorted member positions) sets, independent of
     /// numbering and of the order of the particles.
     fn micelle_sets(m: &Micelles, pos: &[[f32; 3]]) -> Vec<(u8, Vec<[u32; 3]>)> {
-        let mut out: Vec<(u8, Vec<[u32; 3]>)> = (0..m.len())
-            .map(|h| {
+        micelle_sets_of(m, pos, &(0..m.len()).collect::<Vec<_>>())
+    }
+
+    /// [`micelle_sets`] of the micelles `which`.
+    fn micelle_sets_of(
+        m: &Micelles,
+        pos: &[[f32; 3]],
+        which: &[usize],
+    ) -> Vec<(u8, Vec<[u32; 3]>)> {
+        let mut out: Vec<(u8, Vec<[u32; 3]>)> = which
+            .iter()
+            .map(|&h| {
                 let mc = m.get(h);
                 let mut ps: Vec<[u32; 3]> = mc
                     .members
@@ -589,8 +735,8 @@ mod tests {
                     ..top
                 };
                 let (a, b) = (
-                    grid_by_scales(&pos, &scales, &top),
-                    grid_by_scales(&pos, &scales, &ins),
+                    grid_by_scales(&pos, &scales, &top, Root::Fluid),
+                    grid_by_scales(&pos, &scales, &ins, Root::Fluid),
                 );
                 assert_eq!(
                     micelle_sets(&a, &pos),
@@ -629,7 +775,7 @@ mod tests {
             let t = i as f32 * 1.7;
             vel.push([3.0 * t.sin(), 3.0 * (1.3 * t).cos(), 3.0 * (0.7 * t).sin()]);
         }
-        let m = grid_by_velocity_entropy(&pos, &vel, &GriddingParams::default());
+        let m = grid_by_velocity_entropy(&pos, &vel, &GriddingParams::default(), Root::Fluid);
         let calm: Vec<u8> = (0..pos.len()).step_by(2).map(|i| m.label[i]).collect();
         let wild: Vec<u8> = (1..pos.len()).step_by(2).map(|i| m.label[i]).collect();
         let mean = |v: &[u8]| v.iter().map(|&d| d as f64).sum::<f64>() / v.len() as f64;
@@ -640,5 +786,30 @@ mod tests {
             mean(&wild)
         );
         assert!(m.depth_histogram().iter().sum::<usize>() == m.len());
+    }
+
+    #[test]
+    fn particles_outside_the_container_cube_are_micelles_of_their_own() {
+        let pos = vec![
+            [0.0, 0.5, 0.0],
+            [0.1, 0.5, 0.0],
+            [0.0, 9.0, 0.0],
+            [-7.0, 0.5, 0.0],
+        ];
+        let vel = vec![[0.0; 3]; 4];
+        let p = GriddingParams::default();
+        let root = Root::new(RootKind::Container, &[[-1.0, 0.0, -1.0], [1.0, 1.0, 1.0]]);
+        let m = grid_by_velocity_entropy(&pos, &vel, &p, root);
+        assert_eq!(m.len(), 3);
+        assert_eq!(m.micelle_of[0], m.micelle_of[1]);
+        assert_eq!(m.label[0], 0);
+        assert_eq!(&m.label[2..], &[p.max_depth, p.max_depth]);
+        assert_eq!(m.get(1).gravity_center, pos[2]);
+        assert_eq!(m.get(2).members, &[3]);
+        // The fluid's root grows with the escapee; the container's does not.
+        let fluid = grid_by_velocity_entropy(&pos, &vel, &p, Root::Fluid);
+        assert!(fluid.cell_half[0] > 4.0 && m.cell_half[0] < 1.1);
+        // Without walls there is no container: the fluid's cube.
+        assert_eq!(Root::new(RootKind::Container, &[]), Root::Fluid);
     }
 }

@@ -409,6 +409,7 @@ impl crate::train::Trainable for CConvNet {
         vel: &[[f32; 3]],
         walls: &micelle_core::Walls,
         grid: &PointGrid,
+        _: Option<&StepTrace>,
     ) -> crate::train::TrainStep<StepTrace> {
         let mut o = self.step(pos, vel, &walls.pos, &walls.normals, grid);
         crate::train::TrainStep {
@@ -423,7 +424,14 @@ impl crate::train::Trainable for CConvNet {
         0.0
     }
 
-    fn extra_loss(&self, _: &StepTrace, _: &[[f32; 3]], _: &[[f32; 3]], _: f64) -> (f64, Vec<f32>) {
+    fn extra_loss(
+        &self,
+        _: &StepTrace,
+        _: &[[f32; 3]],
+        _: &[[f32; 3]],
+        _: &micelle_core::Walls,
+        _: f64,
+    ) -> (f64, Vec<f32>) {
         (0.0, Vec::new())
     }
 

@@ -208,7 +208,7 @@ pub fn micelle_features_backward(
 mod tests {
     use super::*;
     use crate::cconv::op::tests::data;
-    use micelle_core::gridding::{GriddingParams, grid_by_velocity_entropy};
+    use micelle_core::gridding::{GriddingParams, Root, grid_by_velocity_entropy};
 
     fn setup() -> (Vec<[f32; 3]>, MCConvGeometry, MCConv) {
         let pos: Vec<[f32; 3]> = (0..400)
@@ -232,6 +232,7 @@ mod tests {
                 max_pts: 40,
                 ..GriddingParams::default()
             },
+            Root::Fluid,
         );
         assert!(micelles.len() > 5);
         let g = MCConvGeometry::build(&pos, &micelles, &ConvConfig::default());
@@ -274,7 +275,8 @@ mod tests {
         let (pos, _, _) = setup();
         // At rest the octree splits on count only: larger micelles than setup()'s.
         let vel = vec![[0.0; 3]; pos.len()];
-        let micelles = grid_by_velocity_entropy(&pos, &vel, &GriddingParams::default());
+        let micelles =
+            grid_by_velocity_entropy(&pos, &vel, &GriddingParams::default(), Root::Fluid);
         let cell = interpolation_cell(&micelles);
         assert!(cell > 0.02 && cell < 1.0, "{cell}");
         let centres = &micelles.gravity_center;

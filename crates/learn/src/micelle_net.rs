@@ -30,7 +30,8 @@ use crate::tensors::TensorFile;
 use crate::train::{TrainStep, Trainable, cross_entropy};
 use micelle_core::Walls;
 use micelle_core::gridding::{
-    GriddingParams, Micelles, ScaleGriddingParams, grid_by_scales, grid_by_velocity_entropy,
+    GriddingParams, Micelles, Root, RootKind, ScaleGriddingParams, grid_by_scales,
+    grid_by_velocity_entropy,
 };
 use micelle_core::neighbors::{PointGrid, SearchParams, search_within};
 use std::collections::BTreeMap;
@@ -59,6 +60,10 @@ pub struct MicelleNet {
     pub gridding: GriddingParams,
     /// Gridding from predicted scales.
     pub scale_gridding: ScaleGriddingParams,
+    /// The octree's root: the container's cube or the fluid's (docs/method.md §2).
+    pub root: RootKind,
+    /// Micelles of the second training step (docs/method.md §5).
+    pub train_micelles: TrainMicelles,
     /// Arithmetic of the conv GEMMs (not stored in the file; default f32).
     pub precision: Precision,
 }
@@ -68,6 +73,28 @@ pub const FRAME_DT: f32 = 0.02;
 
 fn frame_dt() -> f32 {
     FRAME_DT
+}
+
+/// Model files from before the root was a setting gridded from the fluid's cube.
+fn fluid_root() -> RootKind {
+    RootKind::Fluid
+}
+
+/// Which micelles the second step of the training unroll runs on
+/// (docs/method.md §5).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub enum TrainMicelles {
+    /// The inference gridding from the scales step 1 predicted, as a rollout
+    /// grids every frame after the first (the default).
+    #[default]
+    Predicted,
+    /// The exact velocity-entropy gridding of each step (what models before the
+    /// setting were trained with).
+    Exact,
+}
+
+fn exact_training_micelles() -> TrainMicelles {
+    TrainMicelles::Exact
 }
 
 /// The settings of a Micelle net kept in its model file's `micelle` metadata.
@@ -85,11 +112,17 @@ pub struct MicelleSettings {
     pub micelle_radius: String,
     /// Kind of scale head.
     pub scale_head: String,
-    /// Micelles used in training steps.
+    /// Micelles used in training steps, in words.
     pub training_micelles: String,
+    /// Micelles of the second training step.
+    #[serde(default = "exact_training_micelles")]
+    pub train_micelles: TrainMicelles,
     /// Time step of one network step (s): 0.02, or 0.04 for a stride-2 model.
     #[serde(default = "frame_dt")]
     pub dt: f32,
+    /// The octree's root.
+    #[serde(default = "fluid_root")]
+    pub root: RootKind,
 }
 
 /// Where a step's time goes (s).
@@ -193,6 +226,8 @@ impl MicelleNet {
             lambda: 1.0,
             gridding,
             scale_gridding: ScaleGriddingParams::default(),
+            root: RootKind::default(),
+            train_micelles: TrainMicelles::default(),
             precision: Precision::F32,
         }
     }
@@ -218,8 +253,14 @@ impl MicelleNet {
             k_nearest: K_NEAREST,
             micelle_radius: "half-diagonal of the micelle's cell".into(),
             scale_head: "dense 64 -> max_depth + 1".into(),
-            training_micelles: "velocity-entropy gridding of each step's (x*, v*); labels from the ground truth of the predicted frame".into(),
+            training_micelles: match self.train_micelles {
+                TrainMicelles::Exact => "velocity-entropy gridding of each step's (x*, v*); labels from the ground truth of the predicted frame",
+                TrainMicelles::Predicted => "step 1: velocity-entropy gridding of its (x*, v*); step 2: the gridding of step 1's predicted scales; labels from the ground truth of the predicted frame",
+            }
+            .into(),
+            train_micelles: self.train_micelles,
             dt: self.dt,
+            root: self.root,
         }
     }
 
@@ -250,6 +291,8 @@ impl MicelleNet {
         net.dt = settings.dt;
         net.gridding = settings.gridding;
         net.scale_gridding = settings.scale_gridding;
+        net.root = settings.root;
+        net.train_micelles = settings.train_micelles;
         Ok(net)
     }
 
@@ -267,9 +310,10 @@ impl MicelleNet {
         let (dt, g) = (self.dt, self.gravity);
         let (xs, vs) = explicit_step(pos, vel, dt, g);
         let t0 = Instant::now();
+        let root = Root::new(self.root, box_pos);
         let micelles = match scales {
-            Some(s) => grid_by_scales(&xs, s, &self.scale_gridding),
-            None => grid_by_velocity_entropy(&xs, &vs, &self.gridding),
+            Some(s) => grid_by_scales(&xs, s, &self.scale_gridding, root),
+            None => grid_by_velocity_entropy(&xs, &vs, &self.gridding, root),
         };
         let t1 = Instant::now();
         let cfg = ConvConfig::default();
@@ -421,11 +465,12 @@ impl MicelleNet {
         (0..pos_pred.len()).map(|q| list.count(q) as f32).collect()
     }
 
-    /// Scale labels of a ground-truth frame: the leaf depths of the exact gridding
-    /// of its own (x*, v*) (docs/method.md §5).
-    pub fn labels(&self, pos: &[[f32; 3]], vel: &[[f32; 3]]) -> Vec<u8> {
+    /// Scale labels of a ground-truth frame in a container with wall particles
+    /// `walls`: the leaf depths of the exact gridding of its own (x*, v*)
+    /// (docs/method.md §5).
+    pub fn labels(&self, pos: &[[f32; 3]], vel: &[[f32; 3]], walls: &[[f32; 3]]) -> Vec<u8> {
         let (xs, vs) = explicit_step(pos, vel, self.dt, self.gravity);
-        grid_by_velocity_entropy(&xs, &vs, &self.gridding).label
+        grid_by_velocity_entropy(&xs, &vs, &self.gridding, Root::new(self.root, walls)).label
     }
 }
 
@@ -458,16 +503,22 @@ impl Trainable for MicelleNet {
         self.radius()
     }
 
-    /// A step on the exact gridding of its own (x*, v*) (docs/method.md §5);
-    /// the loss weights by the ordinary radius search.
+    /// A step on the exact gridding of its own (x*, v*), or after a first step
+    /// on the gridding of that step's predicted scales (docs/method.md §5); the
+    /// loss weights by the ordinary radius search.
     fn forward_step(
         &self,
         pos: &[[f32; 3]],
         vel: &[[f32; 3]],
         walls: &Walls,
         grid: &PointGrid,
+        prev: Option<&MicelleStep>,
     ) -> TrainStep<MicelleStep> {
-        let mut o = self.step(pos, vel, &walls.pos, &walls.normals, grid, None);
+        let scales = match (self.train_micelles, prev) {
+            (TrainMicelles::Predicted, Some(p)) => Some(&p.scales[..]),
+            _ => None,
+        };
+        let mut o = self.step(pos, vel, &walls.pos, &walls.normals, grid, scales);
         TrainStep {
             pos: std::mem::take(&mut o.pos),
             vel: std::mem::take(&mut o.vel),
@@ -487,11 +538,12 @@ impl Trainable for MicelleNet {
         trace: &MicelleStep,
         gt_pos: &[[f32; 3]],
         gt_vel: &[[f32; 3]],
+        walls: &Walls,
         scale: f64,
     ) -> (f64, Vec<f32>) {
         cross_entropy(
             &trace.trace.logits,
-            &self.labels(gt_pos, gt_vel),
+            &self.labels(gt_pos, gt_vel, &walls.pos),
             self.scale_head.cout,
             scale,
         )
@@ -531,19 +583,41 @@ fn argmax(l: &[f32]) -> u8 {
         .0 as u8
 }
 
-/// NN-RK2 (docs/method.md §7): from frames n and n+1, the frame n+2 without a network
-/// call, `x^{n+2} = 2 x^{n+1} - x^n`, `v^{n+2} = v^{n+1}`.
+/// How NN-RK2 makes the frame without a network call (docs/method.md §7).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub enum Rk2Form {
+    /// `x^{n+2} = 2 x^{n+1} − x^n + g dt²`, `v^{n+2} = v^{n+1} + g dt`: the
+    /// known external acceleration is not dropped, so free flight is exact
+    /// (the default).
+    #[default]
+    Gravity,
+    /// The paper's `x^{n+2} = 2 x^{n+1} − x^n`, `v^{n+2} = v^{n+1}`: every
+    /// skipped frame loses g dt² and g dt (free fall at about g/2).
+    Paper,
+}
+
+/// NN-RK2 (docs/method.md §7): from frames n and n+1, the frame n+2 without a
+/// network call, in `form`, with gravity `g` and frame interval `dt`.
 pub fn nn_rk2(
     prev: &[[f32; 3]],
     pos: &[[f32; 3]],
     vel: &[[f32; 3]],
+    form: Rk2Form,
+    g: [f32; 3],
+    dt: f32,
 ) -> (Vec<[f32; 3]>, Vec<[f32; 3]>) {
+    let g = match form {
+        Rk2Form::Gravity => g,
+        Rk2Form::Paper => [0.0; 3],
+    };
     (
         pos.iter()
             .zip(prev)
-            .map(|(x1, x0)| std::array::from_fn(|k| 2.0 * x1[k] - x0[k]))
+            .map(|(x1, x0)| std::array::from_fn(|k| 2.0 * x1[k] - x0[k] + g[k] * dt * dt))
             .collect(),
-        vel.to_vec(),
+        vel.iter()
+            .map(|v| std::array::from_fn(|k| v[k] + g[k] * dt))
+            .collect(),
     )
 }
 
@@ -570,6 +644,8 @@ pub struct MicelleSolver {
     pub net: MicelleNet,
     /// Two frames per network call (docs/method.md §7).
     pub rk2: bool,
+    /// The extrapolation of the frame without a call.
+    pub rk2_form: Rk2Form,
     /// Grid every network call by velocity entropy (docs/method.md §2) instead of by the
     /// predicted scales (docs/method.md §6): slower, and what the network saw in training.
     pub exact_gridding: bool,
@@ -635,13 +711,14 @@ impl MicelleSolver {
         MicelleSolver {
             net,
             rk2,
+            rk2_form: Rk2Form::default(),
             exact_gridding: false,
             stats: Default::default(),
         }
     }
 
     /// Advances one 1/50 s frame: a network step, or with NN-RK2 every other frame
-    /// the extrapolation `x^{n+2} = 2 x^{n+1} - x^n`. Returns the new state and,
+    /// the extrapolation [`nn_rk2`]. Returns the new state and,
     /// when the network ran, its step (micelles, scales, timings).
     #[allow(clippy::too_many_arguments)]
     pub fn advance(
@@ -658,7 +735,7 @@ impl MicelleSolver {
         if let Some(x0) = state.rk2_from.take()
             && x0.len() == pos.len()
         {
-            let (x, v) = nn_rk2(&x0, pos, vel);
+            let (x, v) = nn_rk2(&x0, pos, vel, self.rk2_form, self.net.gravity, FRAME_DT);
             return (x, v, None);
         }
         if let Some((x2, v2)) = state.stride_next.take()
@@ -730,7 +807,7 @@ mod tests {
         assert!(s1.scales.iter().all(|&s| s <= net.gridding.max_depth));
         let s2 = net.step(&s1.pos, &s1.vel, &walls, &normals, &grid, Some(&s1.scales));
         assert_eq!(s2.pos.len(), pos.len());
-        let (x3, v3) = nn_rk2(&s1.pos, &s2.pos, &s2.vel);
+        let (x3, v3) = nn_rk2(&s1.pos, &s2.pos, &s2.vel, Rk2Form::Paper, net.gravity, 0.02);
         for i in 0..pos.len() {
             for k in 0..3 {
                 approx::assert_abs_diff_eq!(
@@ -741,6 +818,29 @@ mod tests {
             }
         }
         assert_eq!(v3, s2.vel);
+    }
+
+    /// Free flight under gravity: semi-implicit Euler frames n, n+1 and the
+    /// NN-RK2 frame n+2. With gravity the extrapolation is the next Euler frame;
+    /// the paper's form falls g dt² short and keeps the velocity.
+    #[test]
+    fn nn_rk2_with_gravity_continues_free_flight_and_the_paper_form_does_not() {
+        let (g, dt) = ([0.0, -9.81, 0.0], 0.02f32);
+        let euler = |x: [f32; 3], v: [f32; 3]| {
+            let v1: [f32; 3] = std::array::from_fn(|k| v[k] + g[k] * dt);
+            (std::array::from_fn::<f32, 3, _>(|k| x[k] + dt * v1[k]), v1)
+        };
+        let (x0, v0) = ([0.1, 2.0, -0.3], [0.5, 1.0, 0.0]);
+        let (x1, v1) = euler(x0, v0);
+        let (x2, v2) = euler(x1, v1);
+        let (x, v) = nn_rk2(&[x0], &[x1], &[v1], Rk2Form::Gravity, g, dt);
+        for k in 0..3 {
+            approx::assert_abs_diff_eq!(x[0][k], x2[k], epsilon = 1e-6);
+            approx::assert_abs_diff_eq!(v[0][k], v2[k], epsilon = 1e-6);
+        }
+        let (xp, vp) = nn_rk2(&[x0], &[x1], &[v1], Rk2Form::Paper, g, dt);
+        approx::assert_abs_diff_eq!(x2[1] - xp[0][1], -9.81 * dt * dt, epsilon = 1e-6);
+        assert_eq!(vp[0], v1);
     }
 
     /// A small block falling towards a floor, with walls in reach of its bottom.

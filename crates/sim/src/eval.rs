@@ -298,5 +298,35 @@ mod tests {
         approx::assert_abs_diff_eq!(r.all.whole_seq_dlf_mm, 20.0, epsilon = 1e-2);
         assert_eq!(r.all.n_entries, 4); // f0 = 0, 5, 10, 15
         assert_eq!(r.all.left_box_frac, 0.0);
+        // A 21-frame scene is all splash.
+        assert_eq!(r.all.whole_seq_first_2s_mm, r.all.whole_seq_mm);
+        assert!(r.all.whole_seq_after_2s_mm.is_nan());
+    }
+
+    /// Fluid at rest for 2 s that then drifts: a model that never moves is exact
+    /// in the first 2 s and wrong after, and the split says so.
+    #[test]
+    fn the_whole_sequence_error_splits_at_two_seconds() {
+        let (n, frames) = (20, 151);
+        let at = |k: usize| -> Vec<[f32; 3]> {
+            let dx = 0.001 * k.saturating_sub(SPLASH_FRAMES) as f32;
+            (0..n).map(|i| [i as f32 + dx, 0.5, 0.0]).collect()
+        };
+        let scene = GroundTruth {
+            scene_id: "late".into(),
+            pos: (0..frames).map(at).collect(),
+            vel: vec![vec![[0.0; 3]; n]; frames],
+            walls: Walls {
+                pos: vec![[-10.0, 0.0, -10.0], [100.0, 10.0, 10.0]],
+                normals: vec![[0.0, 1.0, 0.0]; 2],
+            },
+        };
+        let r = evaluate(&mut |_| Box::new(Drift), &[scene], 5).unwrap();
+        assert!(r.all.whole_seq_first_2s_mm < 1e-6);
+        // Frames 105..150 drift 5..50 mm: mean 27.5 mm.
+        approx::assert_abs_diff_eq!(r.all.whole_seq_after_2s_mm, 27.5, epsilon = 1e-2);
+        let p = &r.plausibility[0];
+        assert_eq!(p.rollout.frames, frames);
+        assert_eq!(p.ground_truth.kinetic_energy_max, 0.0);
     }
 }

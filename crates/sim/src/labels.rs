@@ -8,7 +8,7 @@ use crate::SimError;
 use crate::metrics::kinetic_energy;
 use crate::plausibility::CALM_KINETIC_ENERGY;
 use crate::rollout::Progress;
-use micelle_core::gridding::{GriddingParams, grid_by_velocity_entropy};
+use micelle_core::gridding::{GriddingParams, Root, RootKind, grid_by_velocity_entropy};
 use micelle_io::record::record_files;
 use micelle_io::rollout::{load_scene, scene_names, split_dir};
 use rayon::prelude::*;
@@ -73,6 +73,8 @@ impl LabelHistogram {
 pub struct LabelStats {
     /// The gridding that made the labels.
     pub gridding: GriddingParams,
+    /// Its root cell.
+    pub root: RootKind,
     /// Scenes read (train and valid).
     pub scenes: usize,
     /// Every `every`-th frame was gridded.
@@ -86,8 +88,13 @@ pub struct LabelStats {
 }
 
 /// The histogram of one frame's exact gridding.
-fn frame_histogram(pos: &[[f32; 3]], vel: &[[f32; 3]], p: &GriddingParams) -> LabelHistogram {
-    let m = grid_by_velocity_entropy(pos, vel, p);
+fn frame_histogram(
+    pos: &[[f32; 3]],
+    vel: &[[f32; 3]],
+    p: &GriddingParams,
+    root: Root,
+) -> LabelHistogram {
+    let m = grid_by_velocity_entropy(pos, vel, p, root);
     let mut h = LabelHistogram {
         frames: 1,
         particles: pos.len() as u64,
@@ -109,10 +116,12 @@ fn frame_histogram(pos: &[[f32; 3]], vel: &[[f32; 3]], p: &GriddingParams) -> La
 }
 
 /// Grids every `every`-th frame of every scene of `data` (its `train/` and
-/// `valid/` folders, or the folder itself), one scene in memory at a time.
+/// `valid/` folders, or the folder itself) from the `root` of each scene's
+/// container, one scene in memory at a time.
 pub fn label_stats(
     data: &Path,
     gridding: &GriddingParams,
+    root: RootKind,
     every: usize,
     progress: &dyn Progress,
 ) -> Result<LabelStats, SimError> {
@@ -137,6 +146,7 @@ pub fn label_stats(
     progress.length(scenes.len() as u64);
     let mut stats = LabelStats {
         gridding: *gridding,
+        root,
         scenes: scenes.len(),
         every,
         calm_below_j_per_kg: CALM_KINETIC_ENERGY,
@@ -146,6 +156,7 @@ pub fn label_stats(
     for (dir, name) in &scenes {
         progress.message(name);
         let gt = load_scene(dir, name)?;
+        let scene_root = Root::new(root, &gt.walls.pos);
         let frames: Vec<(bool, LabelHistogram)> = (0..gt.pos.len())
             .step_by(every)
             .collect::<Vec<_>>()
@@ -153,7 +164,7 @@ pub fn label_stats(
             .map(|k| {
                 (
                     kinetic_energy(&gt.vel[k]) < CALM_KINETIC_ENERGY,
-                    frame_histogram(&gt.pos[k], &gt.vel[k], gridding),
+                    frame_histogram(&gt.pos[k], &gt.vel[k], gridding, scene_root),
                 )
             })
             .collect();
@@ -186,7 +197,7 @@ mod tests {
             .collect();
         let still = vec![[0.0; 3]; pos.len()];
         let p = GriddingParams::default();
-        let h = frame_histogram(&pos, &still, &p);
+        let h = frame_histogram(&pos, &still, &p, Root::Fluid);
         assert_eq!(h.particles, 512);
         assert_eq!(h.particles_by_depth.iter().sum::<u64>(), 512);
         assert_eq!(h.micelles_by_size.iter().sum::<u64>(), h.micelles);
@@ -196,6 +207,6 @@ mod tests {
         assert_eq!(h.mean_depth(), 1.0);
         // Shearing the block makes finer labels.
         let sheared: Vec<[f32; 3]> = pos.iter().map(|p| [20.0 * p[1], 0.0, 0.0]).collect();
-        assert!(frame_histogram(&pos, &sheared, &p).mean_depth() > 1.5);
+        assert!(frame_histogram(&pos, &sheared, &p, Root::Fluid).mean_depth() > 1.5);
     }
 }

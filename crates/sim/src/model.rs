@@ -87,6 +87,9 @@ pub struct LearnedOptions {
     pub project: bool,
     /// Micelle net: NN-RK2, two frames per network call.
     pub rk2: bool,
+    /// Micelle net: NN-RK2 as printed in the paper (without gravity on the
+    /// skipped frame).
+    pub rk2_paper: bool,
     /// Micelle net: grid every frame by velocity entropy, not by the predicted
     /// scales.
     pub exact_gridding: bool,
@@ -134,6 +137,9 @@ impl LearnedOptions {
         net.precision = self.precision;
         let mut s = MicelleSolver::new(net, self.rk2);
         s.exact_gridding = self.exact_gridding;
+        if self.rk2_paper {
+            s.rk2_form = micelle_learn::micelle_net::Rk2Form::Paper;
+        }
         s
     }
 

@@ -3,7 +3,9 @@
 //! settled fluid has a kinetic energy near zero, a flat height and almost no
 //! compression; a boiling or exploding one does not.
 //!
-//! - kinetic energy per unit mass, `mean |v|² / 2` (J/kg);
+//! - kinetic energy per unit mass, `mean |v|² / 2` (J/kg), of the particles
+//!   inside the container (a particle that left it falls without end and would
+//!   outweigh the fluid; it is counted as outside) and of all particles;
 //! - height: the 95th-percentile particle y above the container floor (the
 //!   lowest wall particle), so that a few splashing particles do not count;
 //! - compression: `max(ρ_i / ρ0 − 1, 0)` per particle, ρ_i the SPH density of
@@ -19,7 +21,6 @@
 //! - the centre of mass.
 
 use crate::metrics::{centre_of_mass, kinetic_energy};
-use crate::projection::count_outside;
 use micelle_core::Walls;
 use micelle_dfsph::DfsphParams;
 use micelle_dfsph::boundary::AkinciBoundary;
@@ -35,8 +36,10 @@ pub const CALM_KINETIC_ENERGY: f64 = 0.1;
 pub struct FramePlausibility {
     /// Frame index.
     pub frame: i64,
-    /// Kinetic energy per unit mass (J/kg).
+    /// Kinetic energy per unit mass of the particles inside the container (J/kg).
     pub kinetic_energy: f64,
+    /// Kinetic energy per unit mass of all particles (J/kg).
+    pub kinetic_energy_all: f64,
     /// 95th-percentile height above the container floor (m).
     pub height_m: f64,
     /// Mean compression over all particles (%).
@@ -97,10 +100,16 @@ impl Plausibility {
             (f64::NAN, f64::NAN)
         };
         let compression_particles = self.compression.len();
+        let (lo, hi) = self.bounds;
+        let inside: Vec<usize> = (0..pos.len())
+            .filter(|&i| (0..3).all(|a| pos[i][a] >= lo[a] && pos[i][a] <= hi[a]))
+            .collect();
+        let inside_vel: Vec<[f32; 3]> = inside.iter().map(|&i| vel[i]).collect();
         let mut heights: Vec<f32> = pos.iter().map(|p| p[1] - self.floor).collect();
         FramePlausibility {
             frame,
-            kinetic_energy: kinetic_energy(vel),
+            kinetic_energy: kinetic_energy(&inside_vel),
+            kinetic_energy_all: kinetic_energy(vel),
             height_m: if finite {
                 percentile(&mut heights, 0.95) as f64
             } else {
@@ -109,7 +118,7 @@ impl Plausibility {
             compression_mean_pct,
             compression_p99_pct,
             compression_particles,
-            outside: count_outside(pos, self.bounds.0, self.bounds.1),
+            outside: pos.len() - inside.len(),
             centre_of_mass: centre_of_mass(pos),
         }
     }
@@ -314,10 +323,16 @@ mod tests {
         let f = Plausibility::new(&walls).frame(25, &pos, &vel);
         let expected = 0.5 * (9.81 * 0.5f64).powi(2);
         assert!((f.kinetic_energy - expected).abs() < 1e-4 * expected);
-        let mut out = pos.clone();
+        assert_eq!(f.kinetic_energy, f.kinetic_energy_all);
+        // Two escapees, one of them fast: counted outside, not in the fluid's energy.
+        let (mut out, mut v) = (pos.clone(), vel.clone());
         out[0][1] = -5.0;
         out[1][0] = 7.0;
-        assert_eq!(Plausibility::new(&walls).frame(0, &out, &vel).outside, 2);
+        v[0] = [0.0, -80.0, 0.0];
+        let g = Plausibility::new(&walls).frame(0, &out, &v);
+        assert_eq!(g.outside, 2);
+        assert!((g.kinetic_energy - expected).abs() < 1e-4 * expected);
+        assert!(g.kinetic_energy_all > 2.0 * expected);
     }
 
     #[test]

@@ -35,6 +35,9 @@ pub struct Args {
     /// Micelle net: one network call per frame instead of NN-RK2's two frames per call
     #[arg(long)]
     no_rk2: bool,
+    /// Micelle net: NN-RK2 as the paper prints it (no gravity on the skipped frame)
+    #[arg(long, conflicts_with = "no_rk2")]
+    rk2_paper: bool,
     /// Let the learned rollout run without the projection back into the box (the
     /// shipped micelle-6k then explodes within a few seconds; see the README)
     #[arg(long)]
@@ -68,6 +71,7 @@ pub fn run(a: Args) -> Result<()> {
     let rk2 = a.solver == SolverKind::Micelle && !a.no_rk2;
     let opts = LearnedOptions {
         rk2,
+        rk2_paper: a.rk2_paper,
         project: !a.no_project,
         precision: a
             .precision
@@ -97,8 +101,15 @@ pub fn run(a: Args) -> Result<()> {
         }
     };
     bar.0.finish_and_clear();
+    // The summary (with every frame's plausibility) is kept, also for a
+    // rollout that blew up.
+    let info = summary.write(&a.out)?;
     if let Some(e) = &summary.error {
-        bail!("{e} (frames so far are in {})", a.out.display());
+        bail!(
+            "{e} (frames so far are in {}, their summary in {})",
+            a.out.display(),
+            info.display()
+        );
     }
     let ms = 1e3 * summary.seconds_per_frame;
     let cconv_ms = if a.solver != SolverKind::Dfsph && a.compare_frames > 0 {

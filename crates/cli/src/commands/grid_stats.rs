@@ -2,6 +2,7 @@
 //! exact velocity-entropy gridding, calm frames apart from moving ones
 //! (`micelle_sim::labels`).
 
+use super::RootArg;
 use super::print_json;
 use crate::progress::{self, Bar};
 use anyhow::Result;
@@ -28,6 +29,10 @@ pub struct Args {
     /// Deepest level
     #[arg(long, default_value_t = GriddingParams::default().max_depth)]
     max_depth: u8,
+    /// The octree's root: the container's cube (the default) or the fluid's
+    /// (the paper's form, what models before the change were trained with)
+    #[arg(long, value_enum, default_value = "container")]
+    root: RootArg,
     /// Print one JSON object instead of the tables
     #[arg(long)]
     json: bool,
@@ -47,7 +52,7 @@ pub fn run(a: Args) -> Result<()> {
         ..GriddingParams::default()
     };
     let bar = Bar(progress::bar(0, "grid-stats", a.json));
-    let s = label_stats(&a.data, &gridding, a.every, &bar)?;
+    let s = label_stats(&a.data, &gridding, a.root.into(), a.every, &bar)?;
     bar.0.finish_and_clear();
     if a.json {
         print_json(&s);
@@ -55,10 +60,11 @@ pub fn run(a: Args) -> Result<()> {
     }
     let (c, m) = (&s.calm, &s.moving);
     println!(
-        "{}: {} scenes, every {} frame(s); calm = kinetic energy < {} J/kg: {} calm frames, {} moving",
+        "{}: {} scenes, every {} frame(s), root {:?}; calm = kinetic energy < {} J/kg: {} calm frames, {} moving",
         a.data.display(),
         s.scenes,
         s.every,
+        s.root,
         s.calm_below_j_per_kg,
         c.frames,
         m.frames

@@ -18,6 +18,24 @@ use anyhow::{Context, Result, bail};
 use micelle_io::ExportFormat;
 use std::path::Path;
 
+/// The octree's root cell (docs/method.md §2), as a flag.
+#[derive(Clone, Copy, Debug, clap::ValueEnum)]
+pub enum RootArg {
+    /// The cube bounding the container
+    Container,
+    /// The cube bounding the frame's fluid (the paper's form)
+    Fluid,
+}
+
+impl From<RootArg> for micelle_core::gridding::RootKind {
+    fn from(r: RootArg) -> Self {
+        match r {
+            RootArg::Container => Self::Container,
+            RootArg::Fluid => Self::Fluid,
+        }
+    }
+}
+
 /// An output format of per-frame writers: a frame export or DLF records.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum OutFormat {
@@ -106,6 +124,10 @@ pub struct RolloutFlags {
     /// Micelle net: NN-RK2, two frames per network call
     #[arg(long)]
     pub rk2: bool,
+    /// Micelle net: NN-RK2 as the paper prints it, x2 = 2 x1 - x0 and v2 = v1,
+    /// without the gravity of the skipped frame (the default adds g dt², g dt)
+    #[arg(long, requires = "rk2")]
+    pub rk2_paper: bool,
     /// Micelle net: grid every frame by velocity entropy, not by the predicted scales
     #[arg(long)]
     pub exact_gridding: bool,
@@ -138,6 +160,7 @@ impl RolloutFlags {
         micelle_sim::LearnedOptions {
             project: self.project,
             rk2: self.rk2,
+            rk2_paper: self.rk2_paper,
             exact_gridding: self.exact_gridding,
             epsilon: self.epsilon,
             max_depth: self.max_depth,

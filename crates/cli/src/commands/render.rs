@@ -70,6 +70,9 @@ pub fn render_frames_marked(
         .unwrap_or_else(|| render::speed_percentile(&vel, 0.99).max(1.0));
     let renderer = Renderer::new(lo, hi, max_speed, opts);
     let bar = progress::bar(frames.len() as u64, "render", quiet);
+    // The exact gridding from the container's cube, where the rollout has walls.
+    let walls = rollout.boundary.as_ref().map_or(&[][..], |w| &w.pos[..]);
+    let root = micelle_core::gridding::Root::new(Default::default(), walls);
     let images = frames
         .par_iter()
         .map(|&i| {
@@ -84,6 +87,7 @@ pub fn render_frames_marked(
                     &rollout.pos[i],
                     &rollout.vel[i],
                     &Default::default(),
+                    root,
                 );
                 let label = format!("{label}  micelles {} ({:.1} per)", m.len(), m.mean_size());
                 let mut img = renderer.render(&rollout.pos[i], &rollout.vel[i], &label);

@@ -7,6 +7,7 @@ use super::print_json;
 use crate::progress::{self, Bar};
 use anyhow::{Result, bail};
 use micelle_core::gridding::Criterion;
+use micelle_learn::micelle_net::TrainMicelles;
 use micelle_learn::train::{TrainConfig, Trainable};
 use micelle_learn::{CConvNet, MicelleNet};
 use micelle_sim::Model;
@@ -27,6 +28,14 @@ pub enum Split {
     VelocityEntropy,
     /// Split on the particle count only (the paper's Table 2 ablation)
     DensityOnly,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum TrainMicellesArg {
+    /// Step 2 on the gridding of step 1's predicted scales (docs/method.md §5)
+    Predicted,
+    /// Both steps on the exact velocity-entropy gridding
+    Exact,
 }
 
 #[derive(clap::Args)]
@@ -63,6 +72,15 @@ pub struct Args {
     /// Micelle net: how the octree splits cells (training micelles and labels)
     #[arg(long, value_enum, default_value = "velocity-entropy")]
     split: Split,
+    /// Micelle net: the octree's root (a model given by --init keeps its own
+    /// unless this is given)
+    #[arg(long, value_enum)]
+    root: Option<super::RootArg>,
+    /// Micelle net: the micelles of the second unrolled step: the gridding of
+    /// step 1's predicted scales, as inference, or the exact gridding (a model
+    /// given by --init keeps its own unless this is given)
+    #[arg(long, value_enum)]
+    train_micelles: Option<TrainMicellesArg>,
     /// Iterations between checkpoints
     #[arg(long, default_value_t = 25)]
     checkpoint_every: u64,
@@ -105,6 +123,15 @@ pub fn run(a: Args) -> Result<()> {
                 Split::VelocityEntropy => Criterion::VelocityEntropy,
                 Split::DensityOnly => Criterion::DensityOnly,
             };
+            if let Some(r) = a.root {
+                init.root = r.into();
+            }
+            if let Some(t) = a.train_micelles {
+                init.train_micelles = match t {
+                    TrainMicellesArg::Predicted => TrainMicelles::Predicted,
+                    TrainMicellesArg::Exact => TrainMicelles::Exact,
+                };
+            }
             run_training(a, init)
         }
     }

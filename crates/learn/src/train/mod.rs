@@ -58,13 +58,16 @@ pub trait Trainable: Clone {
     fn dt(&self) -> f32;
     /// Radius of the walls → fluid search (m).
     fn wall_radius(&self) -> f32;
-    /// One network step from (x, v), keeping its trace.
+    /// One network step from (x, v), keeping its trace. `prev` is the step
+    /// before it in the unroll, if any: the Micelle net grids on its predicted
+    /// scales as inference does (docs/method.md §5).
     fn forward_step(
         &self,
         pos: &[[f32; 3]],
         vel: &[[f32; 3]],
         walls: &Walls,
         grid: &PointGrid,
+        prev: Option<&Self::Trace>,
     ) -> TrainStep<Self::Trace>;
     /// Weight of the extra loss term for a sample of `weight` (0: none).
     fn extra_loss_scale(&self, weight: f64) -> f64;
@@ -76,6 +79,7 @@ pub trait Trainable: Clone {
         trace: &Self::Trace,
         gt_pos: &[[f32; 3]],
         gt_vel: &[[f32; 3]],
+        walls: &Walls,
         scale: f64,
     ) -> (f64, Vec<f32>);
     /// Backward of [`Trainable::forward_step`] for dL/dx^{n+1} and the extra
@@ -134,14 +138,14 @@ pub trait Trainable: Clone {
 /// gradients into `grad`.
 pub fn two_step_loss<M: Trainable>(net: &M, s: &Sample, weight: f64, grad: &mut M) -> LossParts {
     let grid = s.walls.grid(net.wall_radius());
-    let o1 = net.forward_step(&s.pos0, &s.vel0, &s.walls, &grid);
-    let o2 = net.forward_step(&o1.pos, &o1.vel, &s.walls, &grid);
+    let o1 = net.forward_step(&s.pos0, &s.vel0, &s.walls, &grid, None);
+    let o2 = net.forward_step(&o1.pos, &o1.vel, &s.walls, &grid, Some(&o1.trace));
     let scale = weight * POSITION_SCALE as f64 * 0.5;
     let (l1, g1) = step_loss(&o1.pos, &s.pos1, &o1.neighbour_counts, scale);
     let (l2, g2) = step_loss(&o2.pos, &s.pos2, &o2.neighbour_counts, scale);
     let extra_scale = net.extra_loss_scale(weight);
-    let (e1, ge1) = net.extra_loss(&o1.trace, &s.pos1, &s.vel1, extra_scale);
-    let (e2, ge2) = net.extra_loss(&o2.trace, &s.pos2, &s.vel2, extra_scale);
+    let (e1, ge1) = net.extra_loss(&o1.trace, &s.pos1, &s.vel1, &s.walls, extra_scale);
+    let (e2, ge2) = net.extra_loss(&o2.trace, &s.pos2, &s.vel2, &s.walls, extra_scale);
     // Step 2: dL/dx*2 = dL/dx2, and dL/dv*2 from the features.
     let dv2 = net.backward_step(&o2.trace, &s.walls, &g2, &ge2, grad);
     let g1_total = through_step2(&g1, &g2, &dv2, net.dt());
