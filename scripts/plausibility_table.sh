@@ -1,30 +1,41 @@
 #!/usr/bin/env bash
-# Plausibility of the published CConv and the shipped models (issue 16): eval on
-# the 10 s SPlisHSPlasH scene (shared/reference/dfsph_long) and on our DFSPH's
-# 10 s rollout from its frame 0, and 10 s demo rollouts with and without
-# projection. Usage: scripts/plausibility_table.sh BIN LONG_REF OURS_LONG OUT
-# (LONG_REF: the dfsph_long folder; OURS_LONG: the folder of
-# `micelle simulate --solver dfsph --init LONG_REF/sim_0003_00.msgpack.zst --frames 500`).
+# Plausibility of the published CConv and the shipped models (issue 16):
+# eval on the 10 s SPlisHSPlasH scene (LONG_REF = shared/reference/dfsph_long)
+# and on our DFSPH's 10 s rollout from its frame 0 (OURS_LONG, made by
+# `micelle simulate --solver dfsph --init LONG_REF/sim_0003_00.msgpack.zst
+# --frames 500 --out OURS_LONG`), and 10 s demo rollouts with and without
+# projection, each compared with DFSPH on the demo scene.
+# Usage: scripts/plausibility_table.sh BIN LONG_REF OURS_LONG OUT
+# A step whose output exists is skipped, so an interrupted run resumes.
 set -euo pipefail
 bin=$1 ref=$2 ours=$3 out=$4
 mkdir -p "$out"
 models=(cconv-dlf cconv-6k micelle-6k)
+run() { # OUTPUT COMMAND...: run COMMAND > OUTPUT unless OUTPUT exists
+  local o=$1; shift
+  [[ -s $o ]] || { "$@" > "$o.tmp" && mv "$o.tmp" "$o"; }
+}
 for m in "${models[@]}"; do
   extra=()
   [[ $m == micelle-* ]] && extra=(--rk2)
-  "$bin" eval --model "models/$m.safetensors" --data "$ref" --frame-skip 5 "${extra[@]}" --json > "$out/eval_splishsplash_long_$m.json"
-  "$bin" eval --model "models/$m.safetensors" --data "$ours" --frame-skip 5 "${extra[@]}" --json > "$out/eval_ours_long_$m.json"
+  run "$out/eval_splishsplash_long_$m.json" "$bin" eval --model "models/$m.safetensors" --data "$ref" --frame-skip 5 "${extra[@]}" --json
+  run "$out/eval_ours_long_$m.json" "$bin" eval --model "models/$m.safetensors" --data "$ours" --frame-skip 5 "${extra[@]}" --json
 done
-"$bin" demo --solver dfsph --frames 500 --compare-frames 0 --out "$out/demo_dfsph" --json > "$out/demo_dfsph.json"
+run "$out/eval_splishsplash_long_micelle-6k_rk2-paper.json" "$bin" eval --model models/micelle-6k.safetensors --data "$ref" --frame-skip 5 --rk2 --rk2-paper --json
+[[ -s $out/demo_dfsph/default_box.simulate.json ]] ||
+  "$bin" demo --solver dfsph --frames 500 --compare-frames 0 --out "$out/demo_dfsph" --json > /dev/null
 for m in "${models[@]}"; do
   solver=cconv
   [[ $m == micelle-* ]] && solver=micelle
   for proj in project no-project; do
     flag=()
     [[ $proj == no-project ]] && flag=(--no-project)
-    # A rollout that explodes ends the demo with an error; its summary is kept.
-    "$bin" demo --solver $solver --model "models/$m.safetensors" --precision f32 --frames 500 \
-      --compare-frames 0 --out "$out/demo_${m}_$proj" "${flag[@]}" --json \
-      > "$out/demo_${m}_$proj.json" 2> "$out/demo_${m}_$proj.err" || true
+    d="$out/demo_${m}_$proj"
+    # A rollout that explodes ends the demo with an error; its frames and summary are kept.
+    [[ -s $d/default_box.simulate.json ]] ||
+      "$bin" demo --solver $solver --model "models/$m.safetensors" --precision f32 --frames 500 \
+        --compare-frames 0 --out "$d" "${flag[@]}" --json > /dev/null 2> "$d.err" || true
+    run "$out/compare_demo_${m}_$proj.json" "$bin" compare "$out/demo_dfsph/default_box" "$d/default_box" \
+      --plot "$out/compare_demo_${m}_$proj.png" --energy-from 400 --json
   done
 done
