@@ -310,11 +310,7 @@ impl MicelleNet {
         let (dt, g) = (self.dt, self.gravity);
         let (xs, vs) = explicit_step(pos, vel, dt, g);
         let t0 = Instant::now();
-        let root = Root::new(self.root, box_pos);
-        let micelles = match scales {
-            Some(s) => grid_by_scales(&xs, s, &self.scale_gridding, root),
-            None => grid_by_velocity_entropy(&xs, &vs, &self.gridding, root),
-        };
+        let micelles = self.grid(&xs, &vs, box_pos, scales);
         let t1 = Instant::now();
         let cfg = ConvConfig::default();
         let mg = MCConvGeometry::build(&xs, &micelles, &cfg);
@@ -465,12 +461,41 @@ impl MicelleNet {
         (0..pos_pred.len()).map(|q| list.count(q) as f32).collect()
     }
 
+    /// The micelles of a step's (x*, v*) in the container of wall particles
+    /// `walls`: by `scales` (docs/method.md §6) or, without, by velocity entropy
+    /// (§2).
+    fn grid(
+        &self,
+        xs: &[[f32; 3]],
+        vs: &[[f32; 3]],
+        walls: &[[f32; 3]],
+        scales: Option<&[u8]>,
+    ) -> Micelles {
+        let root = Root::new(self.root, walls);
+        match scales {
+            Some(s) => grid_by_scales(xs, s, &self.scale_gridding, root),
+            None => grid_by_velocity_entropy(xs, vs, &self.gridding, root),
+        }
+    }
+
+    /// The micelles a step from (x, v) runs on: [`MicelleNet::grid`] of its
+    /// explicit step.
+    pub fn micelles(
+        &self,
+        pos: &[[f32; 3]],
+        vel: &[[f32; 3]],
+        walls: &[[f32; 3]],
+        scales: Option<&[u8]>,
+    ) -> Micelles {
+        let (xs, vs) = explicit_step(pos, vel, self.dt, self.gravity);
+        self.grid(&xs, &vs, walls, scales)
+    }
+
     /// Scale labels of a ground-truth frame in a container with wall particles
     /// `walls`: the leaf depths of the exact gridding of its own (x*, v*)
     /// (docs/method.md §5).
     pub fn labels(&self, pos: &[[f32; 3]], vel: &[[f32; 3]], walls: &[[f32; 3]]) -> Vec<u8> {
-        let (xs, vs) = explicit_step(pos, vel, self.dt, self.gravity);
-        grid_by_velocity_entropy(&xs, &vs, &self.gridding, Root::new(self.root, walls)).label
+        self.micelles(pos, vel, walls, None).label
     }
 }
 

@@ -17,6 +17,7 @@
 //! - [`plausibility`]: energy, height, compression, escapes of a frame.
 //! - [`generate`]: ground-truth data sets.
 //! - [`labels`]: the depth labels and micelle sizes of a data set.
+//! - [`scales`]: a Micelle net's predicted scales against the exact labels.
 //! - [`training`]: a training run's files (checkpoint, log, recipe).
 //! - [`bench`]: stage timings of every solver and of training, side by side.
 //!
@@ -37,6 +38,7 @@ pub mod model;
 pub mod plausibility;
 pub mod projection;
 pub mod rollout;
+pub mod scales;
 pub mod simulator;
 pub mod start;
 pub mod training;

@@ -24,6 +24,10 @@ pub struct Args {
     frame_skip: usize,
     #[command(flatten)]
     micelle: RolloutFlags,
+    /// Micelle net: the scale head's confusion matrix against the next frame's
+    /// exact labels, and predicted against exact micelle sizes on calm and moving frames
+    #[arg(long)]
+    scales: bool,
     /// Print one JSON object instead of the summary
     #[arg(long)]
     json: bool,
@@ -58,6 +62,18 @@ pub fn run(a: Args) -> Result<()> {
     let bar = progress::bar(0, "eval", true);
     let report = evaluate_model(&model, &a.micelle, &scenes, a.frame_skip)?;
     let stats = &report.micelle_stats;
+    let scales = match (&model, a.scales) {
+        (Model::Micelle(net), true) => Some(micelle_sim::scales::scale_report(
+            net,
+            &scenes,
+            a.frame_skip,
+        )),
+        (Model::Cconv(_), true) => anyhow::bail!(
+            "{}: --scales needs a Micelle model (a CConv network has no scale head)",
+            a.model.display()
+        ),
+        _ => None,
+    };
     bar.finish_and_clear();
     let r = &report.all;
     if a.json {
@@ -65,7 +81,7 @@ pub fn run(a: Args) -> Result<()> {
             "model": a.model, "data": a.data, "scenes": scenes.len(), "frames": r.frames,
             "err_n1_mm": r.err_n1_mm, "err_n2_mm": r.err_n2_mm, "whole_seq_mm": r.whole_seq_mm,
             "whole_seq_dlf_mm": r.whole_seq_dlf_mm, "whole_seq_first_2s_mm": r.whole_seq_first_2s_mm,
-            "whole_seq_after_2s_mm": r.whole_seq_after_2s_mm, "plausibility": report.plausibility, "ms_per_frame": r.ms_per_frame, "left_box_frac": r.left_box_frac,
+            "whole_seq_after_2s_mm": r.whole_seq_after_2s_mm, "plausibility": report.plausibility, "scales": scales, "ms_per_frame": r.ms_per_frame, "left_box_frac": r.left_box_frac,
             "frame_skip": a.frame_skip, "per_scene": report.per_scene, "exploded": r.exploded,
             "arch": model.arch(),
             "micelle_stats": stats.as_ref().map(|s| json!({
@@ -138,6 +154,24 @@ pub fn run(a: Args) -> Result<()> {
             println!(
                 "{scene}: the rollout exploded at frame {k}; its whole-sequence error covers the frames before"
             );
+        }
+        if let Some(sc) = &scales {
+            println!(
+                "scale head: {:.1} % of the particles get the next frame's exact label; rows exact, columns predicted:",
+                100.0 * sc.accuracy
+            );
+            for (d, row) in sc.confusion.iter().enumerate() {
+                if row.iter().any(|&n| n > 0) || sc.confusion.iter().any(|r| r[d] > 0) {
+                    let cells: Vec<String> = row.iter().map(|n| format!("{n:>8}")).collect();
+                    println!("  {d:>2} {}", cells.join(""));
+                }
+            }
+            for (name, m) in [("calm", &sc.calm), ("moving", &sc.moving)] {
+                println!(
+                    "  {name} frames ({}): {:.1} particles per micelle predicted, {:.1} exact",
+                    m.frames, m.predicted_particles_per_micelle, m.exact_particles_per_micelle
+                );
+            }
         }
         if let Some(st) = stats {
             println!(

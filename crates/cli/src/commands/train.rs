@@ -81,6 +81,10 @@ pub struct Args {
     /// given by --init keeps its own unless this is given)
     #[arg(long, value_enum)]
     train_micelles: Option<TrainMicellesArg>,
+    /// Standard deviation (m) of the random-walk noise on each sample's input
+    /// frame (x += δ, v += δ/dt; 0: none)
+    #[arg(long, default_value_t = 0.0)]
+    input_noise: f32,
     /// Iterations between checkpoints
     #[arg(long, default_value_t = 25)]
     checkpoint_every: u64,
@@ -147,6 +151,7 @@ fn run_training<M: Trainable>(a: Args, init: M) -> Result<()> {
             seed: a.seed,
             random_rotation: true,
             stride: a.stride,
+            input_noise: a.input_noise,
         },
         init: a
             .init

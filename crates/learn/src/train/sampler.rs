@@ -42,6 +42,17 @@ pub struct TrainConfig {
     /// model with dt' = 2 dt, the "Euler 2Δt" of the paper's Table 3).
     #[serde(default = "one", skip_serializing_if = "is_one")]
     pub stride: usize,
+    /// Standard deviation σ (m) of the noise on each sample's input frame, as
+    /// if the step before it had gone wrong by δ ~ N(0, σ²) per coordinate:
+    /// x_t += δ, v_t += δ / dt (random-walk input noise, Sanchez-Gonzalez et al.
+    /// 2020). The targets stay the ground truth, so the network learns to correct
+    /// its own drift. 0 (the default) draws nothing.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub input_noise: f32,
+}
+
+fn is_zero(x: &f32) -> bool {
+    *x == 0.0
 }
 
 fn one() -> usize {
@@ -61,8 +72,16 @@ impl Default for TrainConfig {
             seed: 0,
             random_rotation: true,
             stride: 1,
+            input_noise: 0.0,
         }
     }
+}
+
+/// One draw of N(0, 1) (Box–Muller; no extra dependency).
+fn standard_normal(rng: &mut impl rand::Rng) -> f32 {
+    let u1: f32 = rng.random_range(f32::MIN_POSITIVE..1.0);
+    let u2: f32 = rng.random_range(0.0..1.0);
+    (-2.0 * u1.ln()).sqrt() * (std::f32::consts::TAU * u2).cos()
 }
 
 /// Draws sample `k` of iteration `it`: a uniformly random window of a uniformly
@@ -92,9 +111,20 @@ pub fn draw_sample(files: &[GroundTruth], cfg: &TrainConfig, it: u64, k: usize) 
     } else {
         (1.0, 0.0)
     };
+    let (mut pos0, mut vel0) = (rotate_y(&f.pos[w], c, s), rotate_y(&f.vel[w], c, s));
+    if cfg.input_noise > 0.0 {
+        let dt = crate::micelle_net::FRAME_DT * st as f32;
+        for (x, v) in pos0.iter_mut().zip(vel0.iter_mut()) {
+            for k in 0..3 {
+                let d = cfg.input_noise * standard_normal(&mut rng);
+                x[k] += d;
+                v[k] += d / dt;
+            }
+        }
+    }
     Sample {
-        pos0: rotate_y(&f.pos[w], c, s),
-        vel0: rotate_y(&f.vel[w], c, s),
+        pos0,
+        vel0,
         pos1: rotate_y(&f.pos[w + st], c, s),
         vel1: rotate_y(&f.vel[w + st], c, s),
         pos2: rotate_y(&f.pos[w + 2 * st], c, s),
@@ -103,5 +133,63 @@ pub fn draw_sample(files: &[GroundTruth], cfg: &TrainConfig, it: u64, k: usize) 
             pos: rotate_y(&f.walls.pos, c, s),
             normals: rotate_y(&f.walls.normals, c, s),
         },
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn scene() -> GroundTruth {
+        let frame = |k: usize| -> Vec<[f32; 3]> {
+            (0..500)
+                .map(|i| [i as f32 * 0.01, 0.5 + 0.01 * k as f32, 0.0])
+                .collect()
+        };
+        GroundTruth {
+            scene_id: "s".into(),
+            pos: (0..4).map(frame).collect(),
+            vel: vec![vec![[0.0, 0.5, 0.0]; 500]; 4],
+            walls: Walls::default(),
+        }
+    }
+
+    #[test]
+    fn input_noise_perturbs_frame_t_only_with_the_asked_spread() {
+        let files = [scene()];
+        let clean = TrainConfig {
+            random_rotation: false,
+            ..TrainConfig::default()
+        };
+        let noisy = TrainConfig {
+            input_noise: 1e-3,
+            ..clean
+        };
+        let (a, b) = (
+            draw_sample(&files, &clean, 3, 1),
+            draw_sample(&files, &noisy, 3, 1),
+        );
+        assert_eq!(
+            (a.pos1.clone(), a.pos2.clone()),
+            (b.pos1.clone(), b.pos2.clone())
+        );
+        let d: Vec<f32> = a
+            .pos0
+            .iter()
+            .zip(&b.pos0)
+            .flat_map(|(p, q)| (0..3).map(move |k| q[k] - p[k]))
+            .collect();
+        let rms = (d.iter().map(|x| x * x).sum::<f32>() / d.len() as f32).sqrt();
+        assert!((rms - 1e-3).abs() < 1e-4, "{rms}");
+        // The velocity moves as if the last step had gone wrong by the same δ.
+        let (i, k) = (7, 1);
+        let dv = b.vel0[i][k] - a.vel0[i][k];
+        approx::assert_relative_eq!(
+            dv,
+            (b.pos0[i][k] - a.pos0[i][k]) / 0.02,
+            max_relative = 1e-3
+        );
+        // The same draw again: a resumed run continues the same stream.
+        assert_eq!(draw_sample(&files, &noisy, 3, 1).pos0, b.pos0);
     }
 }
