@@ -97,6 +97,7 @@ impl Plausibility {
         let (compression_mean_pct, compression_p99_pct) = if finite {
             self.compression(pos)
         } else {
+            self.compression.clear();
             (f64::NAN, f64::NAN)
         };
         let compression_particles = self.compression.len();
@@ -345,6 +346,7 @@ mod tests {
         let good = m.frame(0, &pos[4..], &vel[4..]);
         let bad = m.frame(1, &pos, &vel);
         assert!(bad.height_m.is_nan() && bad.compression_mean_pct.is_nan());
+        assert_eq!(bad.compression_particles, 0);
         let s = PlausibilitySummary::of(&[good, bad]);
         assert!(s.height_max_m.is_nan() && s.height_final_m.is_nan());
         assert_eq!(s.frames, 2);
