@@ -22,6 +22,7 @@ use crate::layers::{
     ConvLayer, DenseLayer, Layer, accumulate, concat_layer0, corrected_step, correction_backward,
     explicit_step, position_correction, relu, relu_backward, split_layer0,
 };
+use crate::profile::{self, Stage};
 use crate::tensors::TensorFile;
 use micelle_core::neighbors::PointGrid;
 
@@ -258,9 +259,12 @@ impl CConvNet {
         let (pos_pred, vel_pred) = explicit_step(pos, vel, dt, g);
         let t_start = std::time::Instant::now();
         let r = self.radius();
-        let fluid_geom = ConvGeometry::build(&pos_pred, &pos_pred, Radius::Fixed(r), &self.config);
-        let wall_geom =
-            ConvGeometry::from_grid(walls, box_pos, &pos_pred, Radius::Fixed(r), &self.config);
+        let (fluid_geom, wall_geom) = profile::timed(Stage::SearchGeometry, || {
+            (
+                ConvGeometry::build(&pos_pred, &pos_pred, Radius::Fixed(r), &self.config),
+                ConvGeometry::from_grid(walls, box_pos, &pos_pred, Radius::Fixed(r), &self.config),
+            )
+        });
         let mut sec = StageSeconds {
             geometry: t_start.elapsed().as_secs_f64(),
             ..StageSeconds::default()

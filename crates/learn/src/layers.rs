@@ -8,6 +8,7 @@ use crate::bf16::Precision;
 use crate::cconv::geometry::ConvGeometry;
 use crate::cconv::op::{conv_backward, conv_forward};
 use crate::gemm::sgemm;
+use crate::profile::{self, Stage};
 use rayon::prelude::*;
 
 /// The network's position output is `128 Δx` (docs/cconv_spec.md §1.2):
@@ -66,18 +67,20 @@ impl ConvLayer {
 
     /// Forward: `y (n_out × cout) = conv(x (n_in × cin))` on `geom`.
     pub fn forward(&self, geom: &ConvGeometry, x: &[f32], precision: Precision) -> Vec<f32> {
-        let mut y = vec![0f32; geom.n_out() * self.cout];
-        conv_forward(
-            geom,
-            x,
-            self.cin,
-            &self.kernel,
-            &self.bias,
-            self.cout,
-            &mut y,
-            precision,
-        );
-        y
+        profile::timed(Stage::ForwardConvs, || {
+            let mut y = vec![0f32; geom.n_out() * self.cout];
+            conv_forward(
+                geom,
+                x,
+                self.cin,
+                &self.kernel,
+                &self.bias,
+                self.cout,
+                &mut y,
+                precision,
+            );
+            y
+        })
     }
 
     /// Backward of [`ConvLayer::forward`] for upstream `dy` (n_out × cout):
@@ -91,10 +94,12 @@ impl ConvLayer {
         grad: &mut ConvLayer,
         want_feats: bool,
     ) -> Vec<f32> {
-        let g = conv_backward(geom, x, self.cin, &self.kernel, self.cout, dy, want_feats);
-        accumulate(&mut grad.kernel, &g.kernel);
-        accumulate(&mut grad.bias, &g.bias);
-        g.feats
+        profile::timed(Stage::BackwardConvs, || {
+            let g = conv_backward(geom, x, self.cin, &self.kernel, self.cout, dy, want_feats);
+            accumulate(&mut grad.kernel, &g.kernel);
+            accumulate(&mut grad.bias, &g.bias);
+            g.feats
+        })
     }
 }
 
@@ -125,6 +130,10 @@ impl DenseLayer {
 
     /// Forward: `out (n × cout) = x (n × cin) Wᵀ + b`.
     pub fn forward(&self, x: &[f32], out: &mut [f32]) {
+        profile::timed(Stage::ForwardDense, || self.forward_untimed(x, out))
+    }
+
+    fn forward_untimed(&self, x: &[f32], out: &mut [f32]) {
         let n = x.len() / self.cin;
         assert_eq!(out.len(), n * self.cout, "dense output must be n × cout");
         out.par_chunks_mut(ROWS * self.cout)
@@ -155,6 +164,10 @@ impl DenseLayer {
     /// Backward of [`DenseLayer::forward`] for upstream `dy` (n × cout):
     /// accumulates dW, db into `grad` and returns dx (n × cin).
     pub fn backward(&self, x: &[f32], dy: &[f32], grad: &mut DenseLayer) -> Vec<f32> {
+        profile::timed(Stage::BackwardDense, || self.backward_untimed(x, dy, grad))
+    }
+
+    fn backward_untimed(&self, x: &[f32], dy: &[f32], grad: &mut DenseLayer) -> Vec<f32> {
         let n = x.len() / self.cin;
         // dW (cout × cin) += dyᵀ · x
         sgemm(

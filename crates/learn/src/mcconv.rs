@@ -16,6 +16,7 @@ use crate::bf16::Precision;
 use crate::cconv::geometry::{ConvConfig, ConvGeometry, Radius};
 use crate::cconv::op::conv_forward;
 use crate::layers::{ConvLayer, DenseLayer, accumulate};
+use crate::profile::{self, Stage};
 use micelle_core::gridding::Micelles;
 use micelle_core::neighbors::{NO_POINT, NeighborList, k_nearest};
 use rayon::prelude::*;
@@ -129,6 +130,18 @@ fn add_micelle_features(
     precision: Precision,
     out: &mut [f32],
 ) {
+    profile::timed(Stage::ForwardConvs, || {
+        add_micelle_features_untimed(conv, g, f, precision, out)
+    })
+}
+
+fn add_micelle_features_untimed(
+    conv: &ConvLayer,
+    g: &MCConvGeometry,
+    f: &[f32],
+    precision: Precision,
+    out: &mut [f32],
+) {
     let cout = conv.cout;
     let mut big = vec![0f32; g.conv.n_out() * cout];
     conv_forward(
@@ -182,6 +195,18 @@ impl MCConv {
 /// interpolation transposed (`dF_h = Σ_i w_ih dout_i`), then the conv backward.
 /// Accumulates dkernel, dbias into `grad`; returns dL/df (n × cin).
 pub fn micelle_features_backward(
+    conv: &ConvLayer,
+    g: &MCConvGeometry,
+    f: &[f32],
+    dout: &[f32],
+    grad: &mut ConvLayer,
+) -> Vec<f32> {
+    profile::timed(Stage::BackwardConvs, || {
+        micelle_features_backward_untimed(conv, g, f, dout, grad)
+    })
+}
+
+fn micelle_features_backward_untimed(
     conv: &ConvLayer,
     g: &MCConvGeometry,
     f: &[f32],

@@ -26,6 +26,7 @@ use crate::layers::{
 use crate::mcconv::{
     K_NEAREST, MCConv, MCConvGeometry, micelle_features, micelle_features_backward,
 };
+use crate::profile::{self, Stage};
 use crate::tensors::TensorFile;
 use crate::train::{TrainStep, Trainable, cross_entropy};
 use micelle_core::Walls;
@@ -313,9 +314,12 @@ impl MicelleNet {
         let micelles = self.grid(&xs, &vs, box_pos, scales);
         let t1 = Instant::now();
         let cfg = ConvConfig::default();
-        let mg = MCConvGeometry::build(&xs, &micelles, &cfg);
-        let wall_geom =
-            ConvGeometry::from_grid(walls, box_pos, &xs, Radius::Fixed(self.radius()), &cfg);
+        let (mg, wall_geom) = profile::timed(Stage::SearchGeometry, || {
+            (
+                MCConvGeometry::build(&xs, &micelles, &cfg),
+                ConvGeometry::from_grid(walls, box_pos, &xs, Radius::Fixed(self.radius()), &cfg),
+            )
+        });
         let t2 = Instant::now();
         let f: Vec<f32> = vs.iter().flat_map(|v| [1.0, v[0], v[1], v[2]]).collect();
         let normals = box_normals.as_flattened();
@@ -454,11 +458,13 @@ impl MicelleNet {
     /// within the CConv radius (self excluded), by the ordinary radius search —
     /// only training needs it (docs/method.md §4).
     fn fluid_counts(pos_pred: &[[f32; 3]]) -> Vec<f32> {
-        let list = search_within(
-            pos_pred,
-            SearchParams::new(radius_of_extent(DLF_EXTENT)).ignore_query_point(true),
-        );
-        (0..pos_pred.len()).map(|q| list.count(q) as f32).collect()
+        profile::timed(Stage::SearchGeometry, || {
+            let list = search_within(
+                pos_pred,
+                SearchParams::new(radius_of_extent(DLF_EXTENT)).ignore_query_point(true),
+            );
+            (0..pos_pred.len()).map(|q| list.count(q) as f32).collect()
+        })
     }
 
     /// The micelles of a step's (x*, v*) in the container of wall particles
@@ -472,10 +478,10 @@ impl MicelleNet {
         scales: Option<&[u8]>,
     ) -> Micelles {
         let root = Root::new(self.root, walls);
-        match scales {
+        profile::timed(Stage::Gridding, || match scales {
             Some(s) => grid_by_scales(xs, s, &self.scale_gridding, root),
             None => grid_by_velocity_entropy(xs, vs, &self.gridding, root),
-        }
+        })
     }
 
     /// The micelles a step from (x, v) runs on: [`MicelleNet::grid`] of its

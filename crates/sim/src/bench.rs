@@ -13,7 +13,8 @@ use micelle_core::{GroundTruth, Walls};
 use micelle_learn::bf16::Precision;
 use micelle_learn::cconv_net::{CConvNet, StageSeconds};
 use micelle_learn::micelle_net::{MicelleNet, MicelleRollout, MicelleSolver, MicelleStageSeconds};
-use micelle_learn::train::{TrainConfig, TrainState};
+use micelle_learn::profile;
+use micelle_learn::train::{TrainConfig, TrainState, Trainable};
 use rand::SeedableRng;
 use rayon::prelude::*;
 use serde::Serialize;
@@ -37,8 +38,9 @@ pub struct BenchReport {
     pub neighbor_search: Vec<SearchRow>,
     /// f32 GEMM peak of the conv-sized product (when CConv rows ran).
     pub gemm_peak_gflops: Option<f64>,
-    /// The training-throughput row (when asked for).
-    pub training: Option<TrainingRow>,
+    /// Training iterations of each architecture with their stage breakdown
+    /// (when asked for).
+    pub training: Vec<TrainingRow>,
 }
 
 /// One neighbour-search row (median milliseconds).
@@ -169,17 +171,27 @@ pub struct MicelleRow {
     pub depth_histogram: Vec<usize>,
 }
 
-/// One training iteration of the CConv network.
+/// Training iterations of one architecture, timed by stage
+/// (`micelle_learn::profile`).
 #[derive(Clone, Debug, Serialize)]
 pub struct TrainingRow {
+    /// `cconv` or `micelle`.
+    pub arch: &'static str,
     /// Samples per iteration.
     pub batch: usize,
-    /// Fluid particles per sample.
+    /// Mean fluid particles per sample.
     pub particles: usize,
+    /// Where the samples come from.
+    pub data: String,
+    /// Iterations timed (after one untimed).
+    pub iterations: usize,
     /// Seconds per iteration.
     pub seconds_per_iteration: f64,
     /// Iterations per hour.
     pub iterations_per_hour: f64,
+    /// Seconds per iteration of each stage; `other` is the rest (activations,
+    /// concatenation, integration, gradient bookkeeping).
+    pub stages: BTreeMap<&'static str, f64>,
 }
 
 /// Box.obj and its wall particles as DeepLagrangianFluids samples them (seed 0).
@@ -462,36 +474,67 @@ pub fn bench_micelle(
     })
 }
 
-/// Times one training iteration of `net` with `batch` samples of 6K particles
-/// (two-step unroll, forward + backward + Adam) on three frames of a falling
-/// block in `walls`: the loss value does not matter here.
-pub fn bench_training(net: CConvNet, walls: &Walls, batch: usize) -> TrainingRow {
+/// Three frames of a block of 6K particles falling in `walls`: training data
+/// for timing when no data set is given (the loss value does not matter).
+pub fn falling_block(walls: &Walls) -> GroundTruth {
     let (pos, _) = fluid(6000);
     let shift = |dy: f32| {
         pos.iter()
             .map(|p| [p[0], p[1] - dy, p[2]])
             .collect::<Vec<_>>()
     };
-    let file = GroundTruth {
+    GroundTruth {
         scene_id: "falling block".into(),
         pos: vec![pos.clone(), shift(0.002), shift(0.008)],
         vel: vec![vec![[0.0, -0.1, 0.0]; pos.len()]; 3],
         walls: walls.clone(),
-    };
+    }
+}
+
+/// Times `iterations` training iterations of `net` (after one untimed) with
+/// `batch` samples from `files` (two-step unroll, forward + backward + Adam),
+/// stage by stage.
+pub fn bench_training<M: Trainable>(
+    net: M,
+    files: &[GroundTruth],
+    data: &str,
+    batch: usize,
+    iterations: usize,
+) -> TrainingRow {
     let cfg = TrainConfig {
         iterations: 1000,
         batch,
         ..Default::default()
     };
     let mut st = TrainState::new(net);
+    st.iterate(files, &cfg);
+    let iterations = iterations.max(1);
+    profile::start();
     let t = Instant::now();
-    st.iterate(std::slice::from_ref(&file), &cfg);
-    let secs = t.elapsed().as_secs_f64();
+    for _ in 0..iterations {
+        st.iterate(files, &cfg);
+    }
+    let secs = t.elapsed().as_secs_f64() / iterations as f64;
+    let totals = profile::stop();
+    let mut stages: BTreeMap<&'static str, f64> = profile::ALL
+        .iter()
+        .map(|&s| (s.name(), totals.get(s) / iterations as f64))
+        .collect();
+    stages.insert("other", (secs - totals.sum() / iterations as f64).max(0.0));
+    let particles = files
+        .iter()
+        .map(|f| f.pos.first().map_or(0, Vec::len))
+        .sum::<usize>()
+        / files.len().max(1);
     TrainingRow {
+        arch: M::ARCH,
         batch,
-        particles: pos.len(),
+        particles,
+        data: data.to_owned(),
+        iterations,
         seconds_per_iteration: secs,
         iterations_per_hour: 3600.0 / secs,
+        stages,
     }
 }
 

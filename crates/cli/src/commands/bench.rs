@@ -33,9 +33,16 @@ pub struct Args {
     /// f32 = exact, bf16 = bfloat16 inputs with f32 sums, on AMX where present)
     #[arg(long, default_value = "f32,bf16")]
     precisions: String,
-    /// Batch of the training-throughput row (6K-particle samples; 0 for none)
+    /// Batch of the training rows, CConv and the Micelle net (0 for none)
     #[arg(long, default_value_t = 16)]
     train_batch: usize,
+    /// Training iterations timed per architecture (after one untimed)
+    #[arg(long, default_value_t = 1)]
+    train_iterations: usize,
+    /// Ground truth the training rows sample from (its train/ subfolder if there
+    /// is one); default: three frames of a falling 6K block
+    #[arg(long)]
+    train_data: Option<std::path::PathBuf>,
     /// Print one JSON object instead of the table
     #[arg(long)]
     json: bool,
@@ -93,7 +100,7 @@ pub fn run(a: Args) -> Result<()> {
         rows: Vec::new(),
         neighbor_search: Vec::new(),
         gemm_peak_gflops: None,
-        training: None,
+        training: Vec::new(),
     };
     if table {
         println!(
@@ -235,19 +242,49 @@ pub fn run(a: Args) -> Result<()> {
         }
     }
     if a.train_batch > 0 {
-        let net = micelle_sim::Model::load_cconv(&a.model)?;
-        let r = bench::bench_training(net, &walls, a.train_batch);
-        if table {
-            println!();
-            println!(
-                "training: {:.2} s per iteration of batch {} (6K particles, 2-step unroll, forward + backward + Adam) = {:.0} iterations/hour = {:.2} % of the paper's 50,000",
-                r.seconds_per_iteration,
-                r.batch,
-                r.iterations_per_hour,
-                100.0 * r.iterations_per_hour / 50_000.0
-            );
+        let (files, data) = match &a.train_data {
+            Some(d) => (
+                micelle_sim::training::load_train_files(d, 1)?,
+                d.display().to_string(),
+            ),
+            None => (
+                vec![bench::falling_block(&walls)],
+                "three frames of a falling 6K block".to_owned(),
+            ),
+        };
+        let cconv = micelle_sim::Model::load_cconv(&a.model)?;
+        let micelle = micelle_learn::MicelleNet::from_cconv(&cconv, 0);
+        let rows = [
+            bench::bench_training(cconv, &files, &data, a.train_batch, a.train_iterations),
+            bench::bench_training(micelle, &files, &data, a.train_batch, a.train_iterations),
+        ];
+        for r in rows {
+            if table {
+                println!();
+                println!(
+                    "training {}: {:.2} s per iteration of batch {} ({} particles, {}; 2-step unroll, forward + backward + Adam, f32) = {:.0} iterations/hour = {:.2} % of the paper's 50,000",
+                    r.arch,
+                    r.seconds_per_iteration,
+                    r.batch,
+                    r.particles,
+                    r.data,
+                    r.iterations_per_hour,
+                    100.0 * r.iterations_per_hour / 50_000.0
+                );
+                let st: Vec<String> = r
+                    .stages
+                    .iter()
+                    .map(|(k, s)| {
+                        format!(
+                            "{k} {s:.3} s ({:.0} %)",
+                            100.0 * s / r.seconds_per_iteration
+                        )
+                    })
+                    .collect();
+                println!("  per iteration: {}", st.join(", "));
+            }
+            report.training.push(r);
         }
-        report.training = Some(r);
     }
     if a.json {
         print_json(&report);

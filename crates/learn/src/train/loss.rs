@@ -2,10 +2,21 @@
 //! the per-step position loss, the scale cross-entropy, and the chain rule
 //! through the second unrolled step.
 
+use crate::profile::{self, Stage};
+
 /// Loss of one step: `mean_i exp(-n_i/40) (|P_i - Q_i|² + 1e-9)^¼` for predicted
 /// positions P, ground truth Q and neighbour counts n, and its gradient wrt P
 /// (scaled by `scale`).
 pub fn step_loss(
+    pred: &[[f32; 3]],
+    gt: &[[f32; 3]],
+    counts: &[f32],
+    scale: f64,
+) -> (f64, Vec<[f32; 3]>) {
+    profile::timed(Stage::Loss, || step_loss_untimed(pred, gt, counts, scale))
+}
+
+fn step_loss_untimed(
     pred: &[[f32; 3]],
     gt: &[[f32; 3]],
     counts: &[f32],
@@ -38,6 +49,17 @@ pub fn step_loss(
 /// gradient wrt the logits scaled by `scale`. Labels past the last class count
 /// as the last class.
 pub fn cross_entropy(logits: &[f32], labels: &[u8], classes: usize, scale: f64) -> (f64, Vec<f32>) {
+    profile::timed(Stage::Loss, || {
+        cross_entropy_untimed(logits, labels, classes, scale)
+    })
+}
+
+fn cross_entropy_untimed(
+    logits: &[f32],
+    labels: &[u8],
+    classes: usize,
+    scale: f64,
+) -> (f64, Vec<f32>) {
     let n = labels.len().max(1) as f64;
     let mut loss = 0.0;
     let mut grad = vec![0f32; logits.len()];

@@ -27,6 +27,7 @@ pub use sampler::{Sample, TrainConfig, draw_sample};
 
 use crate::error::LearnError;
 use crate::layers::{Layer, POSITION_SCALE};
+use crate::profile::{self, Stage};
 use crate::tensors::TensorFile;
 use micelle_core::{GroundTruth, PointGrid, Walls};
 use std::collections::BTreeMap;
@@ -185,11 +186,13 @@ impl<M: Trainable> TrainState<M> {
         let mut loss = LossParts::default();
         let weight = 1.0 / cfg.batch.max(1) as f64;
         for k in 0..cfg.batch.max(1) {
-            let s = draw_sample(files, cfg, self.iteration, k);
+            let s = profile::timed(Stage::Sample, || draw_sample(files, cfg, self.iteration, k));
             loss += two_step_loss(&self.net, &s, weight, &mut grad);
         }
         let lr = cfg.lr * lr_factor(self.iteration, cfg.iterations);
-        self.adam.step(&mut self.net, &mut grad, lr);
+        profile::timed(Stage::Optimizer, || {
+            self.adam.step(&mut self.net, &mut grad, lr)
+        });
         self.iteration += 1;
         loss
     }
