@@ -426,6 +426,57 @@ fn a_record_with_a_nan_position_is_bad_input_naming_file_and_frame() {
 }
 
 #[test]
+fn a_reused_output_folder_is_refused_replaced_whole_and_never_holds_the_input() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("p");
+    let rec = fixture("sim_0001_00_first3.msgpack.zst");
+    let sim = |frames: &str, extra: &[&str]| {
+        let mut args = vec![
+            "simulate",
+            "--solver",
+            "micelle",
+            "--init",
+            rec.to_str().unwrap(),
+            "--frames",
+            frames,
+            "--out",
+            out.to_str().unwrap(),
+        ];
+        args.extend_from_slice(extra);
+        micelle(&args)
+    };
+    ok(&sim("60", &[]));
+    assert_eq!(micelle_io::Rollout::load(&out).unwrap().len(), 61);
+    // A second run into the same folder is refused, and the first stays whole.
+    fails_with(&sim("5", &[]), &["p", "another run", "--overwrite"]);
+    assert_eq!(micelle_io::Rollout::load(&out).unwrap().len(), 61);
+    // With --overwrite the folder holds the new run only: no file of the old one.
+    ok(&sim("5", &["--overwrite"]));
+    assert_eq!(micelle_io::Rollout::load(&out).unwrap().len(), 6);
+    assert!(!out.join("sim_0001_01.msgpack.zst").exists());
+    // --out may not hold the --init record, even with --overwrite.
+    let own = out.join("own_00.msgpack.zst");
+    std::fs::copy(&rec, &own).unwrap();
+    let before = std::fs::read(&own).unwrap();
+    fails_with(
+        &micelle(&[
+            "simulate",
+            "--solver",
+            "micelle",
+            "--init",
+            own.to_str().unwrap(),
+            "--frames",
+            "2",
+            "--out",
+            out.to_str().unwrap(),
+            "--overwrite",
+        ]),
+        &["holds the input", "own_00.msgpack.zst"],
+    );
+    assert_eq!(std::fs::read(&own).unwrap(), before);
+}
+
+#[test]
 fn simulate_and_compare_a_record() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("sim");

@@ -517,6 +517,15 @@ pub fn record_files(dir: &Path) -> Result<Vec<PathBuf>, RecordError> {
         path: dir.to_owned(),
         source,
     };
+    if dir.join(crate::rollout::INCOMPLETE_MARKER).exists() {
+        return Err(format_err(
+            dir,
+            format!(
+                "the output of a run that did not finish ({} marker); run it again",
+                crate::rollout::INCOMPLETE_MARKER
+            ),
+        ));
+    }
     let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
         .map_err(io)?
         .filter_map(|e| e.ok().map(|e| e.path()))

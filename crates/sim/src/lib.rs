@@ -19,6 +19,7 @@
 //! - [`labels`]: the depth labels and micelle sizes of a data set.
 //! - [`scales`]: a Micelle net's predicted scales against the exact labels.
 //! - [`training`]: a training run's files (checkpoint, log, recipe).
+//! - [`output`]: output folders written as a whole.
 //! - [`bench`]: stage timings of every solver and of training, side by side.
 //!
 //! No cargo features.
@@ -35,6 +36,7 @@ pub mod labels;
 pub mod learned;
 pub mod metrics;
 pub mod model;
+pub mod output;
 pub mod plausibility;
 pub mod projection;
 pub mod rollout;

@@ -53,6 +53,44 @@ impl FrameSink for Discard {
     }
 }
 
+/// Frames passed on to another sink, every `every`-th (frame 0 first) also
+/// kept in memory, e.g. to draw them.
+pub struct Keep<'a> {
+    inner: &'a mut dyn FrameSink,
+    every: usize,
+    /// The kept frames (with the walls the sink was made with).
+    pub kept: micelle_io::Rollout,
+}
+
+impl<'a> Keep<'a> {
+    /// Keeps every `every`-th frame of what goes to `inner`.
+    pub fn new(inner: &'a mut dyn FrameSink, every: usize, walls: &Walls) -> Keep<'a> {
+        Keep {
+            inner,
+            every: every.max(1),
+            kept: micelle_io::Rollout {
+                boundary: Some(walls.clone()),
+                ..Default::default()
+            },
+        }
+    }
+}
+
+impl FrameSink for Keep<'_> {
+    fn write(&mut self, k: usize, state: &State) -> Result<(), SimError> {
+        if k.is_multiple_of(self.every) {
+            self.kept.frame_ids.push(k as i64);
+            self.kept.pos.push(state.pos.clone());
+            self.kept.vel.push(state.vel.clone());
+        }
+        self.inner.write(k, state)
+    }
+
+    fn finish(&mut self) -> Result<Vec<PathBuf>, SimError> {
+        self.inner.finish()
+    }
+}
+
 /// Frames written into a folder: DLF records (file by file, as each fills) and
 /// one export file per frame for each of `exports`.
 pub struct FileSink {
@@ -208,6 +246,19 @@ pub fn rollout<S: Simulator + ?Sized>(
 }
 
 impl RolloutSummary {
+    /// Ends a rollout written into `out`: the files are named where they will
+    /// be, the summary is written beside them, and the folder is put in place.
+    /// Returns the summary and its final path.
+    pub fn finish(
+        mut self,
+        out: crate::output::OutputDir,
+    ) -> Result<(RolloutSummary, PathBuf), SimError> {
+        self.files = self.files.iter().map(|f| out.final_path(f)).collect();
+        let info = out.final_path(&self.write(out.path())?);
+        out.finish()?;
+        Ok((self, info))
+    }
+
     /// Writes the summary beside the frames as `<out>/<scene>.simulate.json`;
     /// returns its path.
     pub fn write(&self, out: &Path) -> Result<PathBuf, SimError> {

@@ -10,19 +10,26 @@ use super::render::{render_frames, save_pngs};
 use super::simulate::{SolverKind, default_model};
 use crate::progress::{self, Bar};
 use anyhow::{Result, bail};
-use micelle_io::{ExportFormat, RenderOptions, Rollout};
+use micelle_io::{ExportFormat, RenderOptions};
 use micelle_sim::dfsph::{DfsphRun, DfsphSim};
 use micelle_sim::learned::CConvSim;
-use micelle_sim::rollout::{Discard, FileSink, Quiet};
+use micelle_sim::output::OutputDir;
+use micelle_sim::rollout::{Discard, FileSink, Keep, Quiet};
 use micelle_sim::{LearnedOptions, Model, Start, rollout};
 use serde_json::json;
 use std::path::PathBuf;
 
+/// Where the demo writes unless told otherwise.
+const DEFAULT_OUT: &str = "out/demo";
+
 #[derive(clap::Args)]
 pub struct Args {
-    /// Output folder
-    #[arg(long, default_value = "out/demo")]
+    /// Output folder (the demo replaces its own earlier output there)
+    #[arg(long, default_value = DEFAULT_OUT)]
     out: PathBuf,
+    /// Replace the results of another run in a --out other than the default
+    #[arg(long)]
+    overwrite: bool,
     /// Frames to simulate (50 fps; 500 = 10 s)
     #[arg(long, default_value_t = 500)]
     frames: usize,
@@ -60,14 +67,18 @@ pub struct Args {
 pub fn run(a: Args) -> Result<()> {
     // The default scene emits everything at step 0, so no later emissions are due.
     let start = Start::default_box();
-    super::create_dir(&a.out)?;
-    let mut sink = FileSink::new(
-        &a.out,
+    // The demo replaces its own earlier output in the default folder; another
+    // folder with results in it needs --overwrite.
+    let overwrite = a.overwrite || a.out == std::path::Path::new(DEFAULT_OUT);
+    let out = OutputDir::new(&a.out, overwrite, &[])?;
+    let mut files = FileSink::new(
+        out.path(),
         &start.scene_id,
         &start.walls,
         true,
         &[ExportFormat::Ply],
     );
+    let mut sink = Keep::new(&mut files, a.picture_every, &start.walls);
     let rk2 = a.solver == SolverKind::Micelle && !a.no_rk2;
     let opts = LearnedOptions {
         rk2,
@@ -101,12 +112,14 @@ pub fn run(a: Args) -> Result<()> {
         }
     };
     bar.0.finish_and_clear();
-    // The summary (with every frame's plausibility) is kept, also for a
-    // rollout that blew up.
-    let info = summary.write(&a.out)?;
-    if let Some(e) = &summary.error {
+    let shown = std::mem::take(&mut sink.kept);
+    // The frames and the summary (with every frame's plausibility) are kept,
+    // also for a rollout that blew up.
+    if summary.error.is_some() {
+        let (summary, info) = summary.finish(out)?;
         bail!(
-            "{e} (frames so far are in {}, their summary in {})",
+            "{} (frames so far are in {}, their summary in {})",
+            summary.error.unwrap_or_default(),
             a.out.display(),
             info.display()
         );
@@ -121,14 +134,13 @@ pub fn run(a: Args) -> Result<()> {
     } else {
         None
     };
-    let rollout = Rollout::load(&a.out.join(&start.scene_id))?;
-    let frames: Vec<usize> = (0..rollout.len()).step_by(a.picture_every.max(1)).collect();
-    let (_, images) = render_frames(&rollout, &frames, RenderOptions::default(), 50.0, a.json);
-    let ids: Vec<i64> = frames.iter().map(|&i| rollout.frame_ids[i]).collect();
-    let pngs = save_pngs(&a.out.join("png"), &ids, &images)?;
-    let gif = a.out.join("demo.gif");
+    let frames: Vec<usize> = (0..shown.len()).collect();
+    let (_, images) = render_frames(&shown, &frames, RenderOptions::default(), 50.0, a.json);
+    let pngs = save_pngs(&out.path().join("png"), &shown.frame_ids, &images)?;
     let delay_cs = (2 * a.picture_every.max(1)).min(u16::MAX as usize) as u16;
-    micelle_io::render::write_gif(&gif, &images, delay_cs)?;
+    micelle_io::render::write_gif(&out.path().join("demo.gif"), &images, delay_cs)?;
+    let gif = out.final_path(&out.path().join("demo.gif"));
+    let (summary, _) = summary.finish(out)?;
     let plausibility = &summary.plausibility.summary;
     if a.json {
         print_json(&json!({

@@ -3,6 +3,7 @@
 use super::{parse_formats, print_json, scene::write_all};
 use anyhow::Result;
 use micelle_io::Rollout;
+use micelle_sim::output::OutputDir;
 use serde_json::json;
 use std::path::PathBuf;
 
@@ -13,6 +14,9 @@ pub struct Args {
     /// Output folder
     #[arg(long)]
     out: PathBuf,
+    /// Replace the results of another run in --out (refused without)
+    #[arg(long)]
+    overwrite: bool,
     /// Comma-separated formats: ply, vtk, bgeo, records
     #[arg(long, default_value = "ply")]
     format: String,
@@ -36,7 +40,9 @@ pub fn run(a: Args) -> Result<()> {
         .scene_id
         .clone()
         .unwrap_or_else(|| stem.split('.').next().unwrap_or("scene").to_owned());
-    let files = write_all(&rollout, &scene_id, &a.out, &formats)?;
+    let out = OutputDir::new(&a.out, a.overwrite, &[&a.input])?;
+    let files = write_all(&rollout, &scene_id, &out, &formats)?;
+    out.finish()?;
     if a.json {
         print_json(&json!({ "frames": rollout.len(), "files": files.len(), "out": a.out }));
     } else {

@@ -19,6 +19,9 @@ pub struct Args {
     /// Also write every rendered frame as PNG into this folder
     #[arg(long)]
     png_dir: Option<PathBuf>,
+    /// Replace the results of another run in a PNG folder (refused without)
+    #[arg(long)]
+    overwrite: bool,
     /// Render every K-th frame
     #[arg(long, default_value_t = 1)]
     every: usize,
@@ -117,6 +120,21 @@ pub fn save_pngs(dir: &Path, ids: &[i64], images: &[Image]) -> Result<Vec<PathBu
         .collect()
 }
 
+/// [`save_pngs`] into a folder of their own, written whole
+/// (`micelle_sim::output`).
+fn save_png_dir(
+    dir: &Path,
+    overwrite: bool,
+    input: &Path,
+    ids: &[i64],
+    images: &[Image],
+) -> Result<()> {
+    let out = micelle_sim::output::OutputDir::new(dir, overwrite, &[input])?;
+    save_pngs(out.path(), ids, images)?;
+    out.finish()?;
+    Ok(())
+}
+
 pub fn run(a: Args) -> Result<()> {
     if a.every == 0 || a.width < 16 || a.height < 16 || a.fps <= 0.0 {
         bail!("--every must be at least 1, --width/--height at least 16, --fps positive");
@@ -151,12 +169,10 @@ pub fn run(a: Args) -> Result<()> {
             render::write_gif(&a.out, &images, delay)?
         }
         Some("png") => images[0].save_png(&a.out)?,
-        _ => {
-            save_pngs(&a.out, &ids, &images)?;
-        }
+        _ => save_png_dir(&a.out, a.overwrite, &a.input, &ids, &images)?,
     }
     if let Some(dir) = &a.png_dir {
-        save_pngs(dir, &ids, &images)?;
+        save_png_dir(dir, a.overwrite, &a.input, &ids, &images)?;
     }
     if a.json {
         print_json(

@@ -1,11 +1,12 @@
 //! `micelle scene`: a scene's initial state (frame 0), from a scene file, the
 //! built-in default scene, or a random 6K-box seed.
 
-use super::{OutFormat, create_dir, parse_formats, print_json};
+use super::{OutFormat, parse_formats, print_json};
 use anyhow::Result;
 use micelle_core::random_scene::RandomSceneParams;
 use micelle_io::{Rollout, record::DLF_ZSTD_LEVEL, rollout::FRAMES_PER_FILE};
 use micelle_sim::Start;
+use micelle_sim::output::OutputDir;
 use serde_json::json;
 use std::path::{Path, PathBuf};
 
@@ -23,6 +24,9 @@ pub struct Args {
     /// Output folder
     #[arg(long)]
     out: PathBuf,
+    /// Replace the results of another run in --out (refused without)
+    #[arg(long)]
+    overwrite: bool,
     /// Comma-separated output formats: records, ply, vtk, bgeo
     #[arg(long, default_value = "records,ply")]
     format: String,
@@ -47,23 +51,23 @@ fn frame0(start: &Start) -> Rollout {
     }
 }
 
-/// Writes a rollout in every requested format; returns the files written.
+/// Writes a rollout in every requested format into `out`; returns the files
+/// written (where they will be once `out` is finished).
 pub fn write_all(
     rollout: &Rollout,
     scene_id: &str,
-    out: &Path,
+    out: &OutputDir,
     formats: &[OutFormat],
 ) -> Result<Vec<PathBuf>> {
-    create_dir(out)?;
     let mut files = Vec::new();
     for f in formats {
         let written = match f {
             OutFormat::Records => {
-                rollout.write_records(out, scene_id, FRAMES_PER_FILE, DLF_ZSTD_LEVEL)
+                rollout.write_records(out.path(), scene_id, FRAMES_PER_FILE, DLF_ZSTD_LEVEL)
             }
-            OutFormat::Frame(e) => rollout.write_frames(out, *e),
+            OutFormat::Frame(e) => rollout.write_frames(out.path(), *e),
         };
-        files.extend(written?);
+        files.extend(written?.iter().map(|p| out.final_path(p)));
     }
     Ok(files)
 }
@@ -82,12 +86,16 @@ pub fn run(a: Args) -> Result<()> {
         (None, None) => Start::default_box(),
     };
     let rollout = frame0(&start);
-    let files = write_all(&rollout, &start.scene_id, &a.out, &formats)?;
-    let info_path = a.out.join(format!("{}.info.json", start.scene_id));
+    let inputs: Vec<&Path> = a.scene.as_deref().into_iter().collect();
+    let out = OutputDir::new(&a.out, a.overwrite, &inputs)?;
+    let files = write_all(&rollout, &start.scene_id, &out, &formats)?;
+    let info = out.path().join(format!("{}.info.json", start.scene_id));
     micelle_io::record::write_atomic(
-        &info_path,
+        &info,
         (serde_json::to_string_pretty(&start.origin)? + "\n").as_bytes(),
     )?;
+    let info_path = out.final_path(&info);
+    out.finish()?;
     let (n, nb) = (start.state.len(), start.walls.len());
     if a.json {
         print_json(&json!({

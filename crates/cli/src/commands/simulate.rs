@@ -1,12 +1,13 @@
 //! `micelle simulate`: roll out a scene (a scene file or frame 0 of a record) with a
 //! solver and write every frame as records and/or per-frame exports.
 
-use super::{RolloutFlags, create_dir, parse_formats, print_json, split_formats};
+use super::{RolloutFlags, parse_formats, print_json, split_formats};
 use crate::progress::{self, Bar};
 use anyhow::{Context, Result, bail};
 use micelle_dfsph::DfsphParams;
 use micelle_sim::dfsph::{DfsphRun, DfsphSim};
 use micelle_sim::model::{DEFAULT_CCONV, DEFAULT_MICELLE};
+use micelle_sim::output::OutputDir;
 use micelle_sim::rollout::FileSink;
 use micelle_sim::{Model, RolloutSummary, SolverReport, Start, rollout};
 use std::path::{Path, PathBuf};
@@ -83,6 +84,9 @@ pub struct Args {
     /// Scene name in record files (default: from the input)
     #[arg(long)]
     scene_id: Option<String>,
+    /// Replace the results of another run in --out (refused without)
+    #[arg(long)]
+    overwrite: bool,
     /// Print one JSON object instead of the summary
     #[arg(long)]
     json: bool,
@@ -119,18 +123,20 @@ pub fn load_start(
     Ok(start)
 }
 
-/// Writes a rollout's summary beside its frames; a rollout that stopped early
-/// becomes the error, after the summary is written. Returns the summary's path.
-fn write_summary(out: &Path, summary: &RolloutSummary) -> Result<PathBuf> {
-    let info = summary.write(out)?;
+/// Puts a rollout's folder in place with its summary beside the frames; a
+/// rollout that stopped early becomes the error, after its frames and summary
+/// are in place. Returns the summary and its path.
+fn finish(out: OutputDir, summary: RolloutSummary) -> Result<(RolloutSummary, PathBuf)> {
+    let target = out.target().to_owned();
+    let (summary, info) = summary.finish(out)?;
     if let Some(f) = &summary.error {
         bail!(
             "{f} ({} frames written to {})",
             summary.frames + 1,
-            out.display()
+            target.display()
         );
     }
-    Ok(info)
+    Ok((summary, info))
 }
 
 pub fn run(a: Args) -> Result<()> {
@@ -144,37 +150,46 @@ pub fn run(a: Args) -> Result<()> {
         SolverKind::Dfsph => None,
         _ => Some(Model::load(&model_path)?),
     };
+    if let Some(model) = &model
+        && (a.solver == SolverKind::Micelle) != matches!(model, Model::Micelle(_))
+    {
+        bail!(
+            "{}: a {} model, but --solver {}",
+            model_path.display(),
+            if model.arch() == "cconv" {
+                "CConv"
+            } else {
+                "Micelle"
+            },
+            if a.solver == SolverKind::Micelle {
+                "micelle"
+            } else {
+                "cconv"
+            }
+        );
+    }
     let start = load_start(
         a.scene.as_deref(),
         a.init.as_deref(),
         &a.container,
         a.scene_id.as_deref(),
     )?;
-    let mut sink = FileSink::new(&a.out, &start.scene_id, &start.walls, records, &exports);
+    if model.is_none() && start.state.is_empty() {
+        bail!("the scene has no fluid at frame 0");
+    }
+    let inputs: Vec<&Path> = [a.scene.as_deref(), a.init.as_deref()]
+        .into_iter()
+        .flatten()
+        .collect();
+    let out = OutputDir::new(&a.out, a.overwrite, &inputs)?;
+    let mut sink = FileSink::new(out.path(), &start.scene_id, &start.walls, records, &exports);
     if let Some(model) = model {
-        create_dir(&a.out)?;
-        if (a.solver == SolverKind::Micelle) != matches!(model, Model::Micelle(_)) {
-            bail!(
-                "{}: a {} model, but --solver {}",
-                model_path.display(),
-                if model.arch() == "cconv" {
-                    "CConv"
-                } else {
-                    "Micelle"
-                },
-                if a.solver == SolverKind::Micelle {
-                    "micelle"
-                } else {
-                    "cconv"
-                }
-            );
-        }
         let mut sim = a.micelle.options().simulator(&model, &start.walls);
         let label = sim.label();
         let bar = Bar(progress::bar(a.frames as u64, &label, a.json));
         let summary = rollout(&mut sim, &start, a.frames, &mut sink, &bar)?;
         bar.0.finish_and_clear();
-        write_summary(&a.out, &summary)?;
+        let (summary, _) = finish(out, summary)?;
         if a.json {
             print_json(&summary);
         } else {
@@ -190,10 +205,6 @@ pub fn run(a: Args) -> Result<()> {
         }
         return Ok(());
     }
-    if start.state.is_empty() {
-        bail!("the scene has no fluid at frame 0");
-    }
-    create_dir(&a.out)?;
     let mut params = DfsphParams {
         dt: a.dt,
         cfl: a.cfl,
@@ -214,7 +225,7 @@ pub fn run(a: Args) -> Result<()> {
     let mut sim = DfsphSim::new(&start, run, &bar);
     let summary = rollout(&mut sim, &start, a.frames, &mut sink, &bar)?;
     bar.0.finish_and_clear();
-    let info = write_summary(&a.out, &summary)?;
+    let (summary, info) = finish(out, summary)?;
     let SolverReport::Dfsph(d) = &summary.report else {
         unreachable!("a DFSPH rollout reports DFSPH statistics")
     };

@@ -24,6 +24,9 @@ pub struct Args {
     /// Output folder for sweep.json, sweep.md and the plots
     #[arg(long)]
     out: PathBuf,
+    /// Replace the results of another run in --out (refused without)
+    #[arg(long)]
+    overwrite: bool,
     /// Values of the scale-variance threshold ε (comma-separated; empty: skip)
     #[arg(long, default_value = "0.2,0.4,0.8,1.6,3.2")]
     epsilon: String,
@@ -63,7 +66,7 @@ pub fn run(a: Args) -> Result<()> {
         bail!("{}: sweep needs a Micelle model", a.model.display());
     };
     let scenes = load_scenes(&a.data)?;
-    super::create_dir(&a.out)?;
+    let out = micelle_sim::output::OutputDir::new(&a.out, a.overwrite, &[&a.data, &a.model])?;
     let params = [
         ("epsilon", values(&a.epsilon, "epsilon")?),
         ("max_depth", values(&a.max_depth, "max-depth")?),
@@ -139,7 +142,7 @@ pub fn run(a: Args) -> Result<()> {
         };
         errors
             .render(720, 360)
-            .save_png(&a.out.join(format!("{name}_error.png")))?;
+            .save_png(&out.path().join(format!("{name}_error.png")))?;
         let speed = Plot {
             title: format!("ms per frame against {name}"),
             x_label: name.to_string(),
@@ -149,17 +152,18 @@ pub fn run(a: Args) -> Result<()> {
         };
         speed
             .render(720, 360)
-            .save_png(&a.out.join(format!("{name}_ms.png")))?;
+            .save_png(&out.path().join(format!("{name}_ms.png")))?;
     }
     let report = json!({
         "model": a.model, "data": a.data, "rk2": a.rk2, "frame_skip": a.frame_skip,
         "model_scale_gridding": net.scale_gridding, "rows": rows,
     });
     micelle_io::record::write_atomic(
-        &a.out.join("sweep.json"),
+        &out.path().join("sweep.json"),
         (serde_json::to_string_pretty(&report)? + "\n").as_bytes(),
     )?;
-    micelle_io::record::write_atomic(&a.out.join("sweep.md"), md.as_bytes())?;
+    micelle_io::record::write_atomic(&out.path().join("sweep.md"), md.as_bytes())?;
+    out.finish()?;
     if a.json {
         print_json(&report);
     } else {
