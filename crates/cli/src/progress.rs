@@ -32,6 +32,12 @@ impl micelle_sim::Progress for Bar {
         self.0.set_message(msg.to_owned());
     }
     fn warn(&self, msg: &str) {
-        self.0.println(format!("warning: {msg}"));
+        // A hidden bar (--json, no terminal) prints nothing: warnings go to
+        // stderr themselves.
+        if self.0.is_hidden() {
+            eprintln!("warning: {msg}");
+        } else {
+            self.0.println(format!("warning: {msg}"));
+        }
     }
 }

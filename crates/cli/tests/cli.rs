@@ -398,6 +398,24 @@ fn generate_writes_resumable_scenes() {
         (Some(1), Some(1))
     );
     assert!(dir.path().join("valid/sim_0008_00.msgpack.zst").is_file());
+    // A truncated record beside its info is not counted complete: the scene is
+    // made again, with a warning saying why.
+    let rec = dir.path().join("train/sim_0007_00.msgpack.zst");
+    let bytes = std::fs::read(&rec).unwrap();
+    std::fs::write(&rec, &bytes[..bytes.len() / 2]).unwrap();
+    let out = micelle(&args);
+    let v: serde_json::Value = serde_json::from_str(&ok(&out)).unwrap();
+    assert_eq!(
+        (v["made"].as_u64(), v["skipped"].as_u64()),
+        (Some(1), Some(1))
+    );
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("sim_0007: made again"), "{err}");
+    assert_eq!(std::fs::read(&rec).unwrap(), bytes);
+    // Asked for other frames, the set is refused with the reason, not "complete".
+    let mut other = args;
+    other[8] = "60";
+    fails_with(&micelle(&other), &["sim_0007.info.json", "--frames 50", "60"]);
 }
 
 #[test]

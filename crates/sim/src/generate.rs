@@ -72,11 +72,28 @@ pub struct SceneInfo {
     pub files: Vec<String>,
 }
 
-/// What `is_complete` reads of an info file.
+/// What the resume check reads of an info file.
 #[derive(Deserialize)]
 struct InfoHead {
     complete: bool,
     files: Vec<String>,
+    recipe: RecipeHead,
+}
+
+/// The parameters of a recipe the resume check compares.
+#[derive(Deserialize)]
+struct RecipeHead {
+    particles: usize,
+    frames: usize,
+}
+
+/// What a scene's files on disk are, for a data set's spec.
+#[derive(Debug, PartialEq)]
+enum SceneState {
+    /// Finished, every record present and whole, as the spec asks.
+    Complete,
+    /// To be made (again): never started, interrupted, failed or damaged (why).
+    Redo(Option<String>),
 }
 
 /// The seed an info file records.
@@ -85,14 +102,56 @@ struct InfoSeed {
     seed: u64,
 }
 
-/// Whether `info` describes a finished scene whose files are all present.
-fn is_complete(dir: &Path, info: &Path) -> bool {
-    let Ok(text) = std::fs::read_to_string(info) else {
-        return false;
+/// The state of scene `seed` in `dir`: complete only if its info says so, it
+/// was made with the spec's particles and frames (another recipe is an error,
+/// not something to overwrite), and every record it lists decodes (zstd
+/// checksum, msgpack layout) with the scene's frames 0..=frames in order.
+fn scene_state(dir: &Path, seed: u64, spec: &DataSpec) -> Result<SceneState, SimError> {
+    let info = dir.join(format!("sim_{seed:04}.info.json"));
+    let Ok(text) = std::fs::read_to_string(&info) else {
+        return Ok(SceneState::Redo(None));
     };
-    serde_json::from_str::<InfoHead>(&text).is_ok_and(|h| {
-        h.complete && !h.files.is_empty() && h.files.iter().all(|f| dir.join(f).is_file())
-    })
+    let Ok(h) = serde_json::from_str::<InfoHead>(&text) else {
+        return Ok(SceneState::Redo(Some("its info file does not parse".into())));
+    };
+    if (h.recipe.particles, h.recipe.frames) != (spec.particles, spec.frames) {
+        return Err(SimError::Input(format!(
+            "{}: made with --particles {} --frames {}, not the {} and {} asked for; use another --out or remove the data set",
+            info.display(),
+            h.recipe.particles,
+            h.recipe.frames,
+            spec.particles,
+            spec.frames
+        )));
+    }
+    if !h.complete || h.files.is_empty() {
+        return Ok(SceneState::Redo(None));
+    }
+    let mut next = 0i64;
+    for f in &h.files {
+        let frames = match micelle_io::read_record(&dir.join(f)) {
+            Ok(frames) => frames,
+            Err(e) => return Ok(SceneState::Redo(Some(e.to_string()))),
+        };
+        for fr in frames {
+            if fr.frame_id != next || fr.pos.len() != spec.particles {
+                return Ok(SceneState::Redo(Some(format!(
+                    "{f}: frame {} of {} particles where frame {next} of {} was due",
+                    fr.frame_id,
+                    fr.pos.len(),
+                    spec.particles
+                ))));
+            }
+            next += 1;
+        }
+    }
+    if next != spec.frames as i64 + 1 {
+        return Ok(SceneState::Redo(Some(format!(
+            "its records hold {next} frames, not {}",
+            spec.frames + 1
+        ))));
+    }
+    Ok(SceneState::Complete)
 }
 
 /// Scene seeds of a generated data folder (from its `<scene>.info.json` files),
@@ -210,7 +269,18 @@ pub fn generate(spec: &DataSpec, progress: &dyn Progress) -> Result<GenerateSumm
     for (dir, _) in &jobs {
         std::fs::create_dir_all(dir).map_err(|e| SimError::file(dir, e))?;
     }
-    let todo: Vec<&(PathBuf, u64)> = jobs.iter().filter(|j| !job_done(j)).collect();
+    let mut todo: Vec<&(PathBuf, u64)> = Vec::new();
+    for job in &jobs {
+        match scene_state(&job.0, job.1, spec)? {
+            SceneState::Complete => {}
+            SceneState::Redo(why) => {
+                if let Some(why) = why {
+                    progress.warn(&format!("sim_{:04}: made again: {why}", job.1));
+                }
+                todo.push(job);
+            }
+        }
+    }
     progress.length((todo.len() * spec.frames) as u64);
     let t0 = Instant::now();
     let mut failed = Vec::new();
@@ -244,6 +314,3 @@ fn jobs(spec: &DataSpec) -> Vec<(PathBuf, u64)> {
         .collect()
 }
 
-fn job_done((dir, seed): &(PathBuf, u64)) -> bool {
-    is_complete(dir, &dir.join(format!("sim_{seed:04}.info.json")))
-}
