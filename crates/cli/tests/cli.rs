@@ -415,7 +415,10 @@ fn generate_writes_resumable_scenes() {
     // Asked for other frames, the set is refused with the reason, not "complete".
     let mut other = args;
     other[8] = "60";
-    fails_with(&micelle(&other), &["sim_0007.info.json", "--frames 50", "60"]);
+    fails_with(
+        &micelle(&other),
+        &["sim_0007.info.json", "--frames 50", "60"],
+    );
 }
 
 #[test]
@@ -492,6 +495,74 @@ fn a_reused_output_folder_is_refused_replaced_whole_and_never_holds_the_input() 
         &["holds the input", "own_00.msgpack.zst"],
     );
     assert_eq!(std::fs::read(&own).unwrap(), before);
+}
+
+#[test]
+fn flags_that_would_be_ignored_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let rec = fixture("sim_0001_00_first3.msgpack.zst");
+    let out = dir.path().join("o");
+    let sim = |extra: &[&str]| {
+        let mut args = vec![
+            "simulate",
+            "--init",
+            rec.to_str().unwrap(),
+            "--frames",
+            "1",
+            "--out",
+            out.to_str().unwrap(),
+        ];
+        args.extend_from_slice(extra);
+        micelle(&args)
+    };
+    for (extra, needles) in [
+        (
+            &["--solver", "micelle", "--fps", "0"][..],
+            &["--fps", "micelle"][..],
+        ),
+        (
+            &["--solver", "cconv", "--fps", "1e9", "--dt", "0.002"],
+            &["--fps, --dt", "cconv"],
+        ),
+        (&["--solver", "cconv", "--rk2"], &["--rk2", "cconv"]),
+        (&["--solver", "dfsph", "--project"], &["--project", "dfsph"]),
+        (&["--solver", "dfsph", "--dt", "nan"], &["--dt", "finite"]),
+    ] {
+        fails_with(&sim(extra), needles);
+    }
+    assert!(!out.exists());
+    fails_with(
+        &micelle(&[
+            "scene",
+            "--random",
+            "3",
+            "--particles",
+            "0",
+            "--out",
+            out.to_str().unwrap(),
+        ]),
+        &["--particles"],
+    );
+    // --resume without a checkpoint does not start afresh unnoticed.
+    let data = dir.path().join("data");
+    std::fs::create_dir(&data).unwrap();
+    std::fs::copy(&rec, data.join("sim_0001_00.msgpack.zst")).unwrap();
+    let w = dir.path().join("w.safetensors");
+    fails_with(
+        &micelle(&[
+            "train",
+            "--data",
+            data.to_str().unwrap(),
+            "--out",
+            w.to_str().unwrap(),
+            "--iterations",
+            "1",
+            "--batch",
+            "1",
+            "--resume",
+        ]),
+        &["no checkpoint", "--resume"],
+    );
 }
 
 #[test]

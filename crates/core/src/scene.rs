@@ -203,11 +203,18 @@ impl Scene {
         }
         let mut rng = Pcg64::seed_from_u64(opts.seed);
         let mut walls = Vec::new();
-        for w in &json.walls {
+        for (k, w) in json.walls.iter().enumerate() {
             let t = w.translation;
             let mesh = resolve_mesh(path, &w.path)?
                 .map_vertices(|v| [v[0] + t[0], v[1] + t[1], v[2] + t[2]]);
             let mut particles = sampling::dlf_wall_particles(&mesh, opts.radius, &mut rng);
+            if particles.is_empty() {
+                return Err(invalid(format!(
+                    "walls[{k}] ({}): the mesh samples to no wall particle (area {:.3e} m², degenerate)",
+                    w.path,
+                    mesh.surface_area()
+                )));
+            }
             if w.invert_normals {
                 for n in &mut particles.normals {
                     *n = n.map(|c| -c);
@@ -352,5 +359,20 @@ mod tests {
             e.starts_with("/nonexistent/scene.json: cannot read scene"),
             "{e}"
         );
+    }
+
+    #[test]
+    fn a_degenerate_wall_mesh_is_an_error_not_an_empty_container() {
+        let dir = std::env::temp_dir().join(format!("micelle-flat-wall-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        // Three collinear vertices: a triangle of zero area.
+        std::fs::write(dir.join("flat.obj"), "v 0 0 0\nv 1 0 0\nv 2 0 0\nf 1 2 3\n").unwrap();
+        let scene = dir.join("scene.json");
+        let text = r#"{"walls":[{"path":"flat.obj"}],"fluids":[{"path":"Fluid.obj"}]}"#;
+        let e = Scene::parse(text, &scene, SceneOptions::default())
+            .unwrap_err()
+            .to_string();
+        std::fs::remove_dir_all(&dir).unwrap();
+        assert!(e.contains("walls[0] (flat.obj)") && e.contains("no wall particle"), "{e}");
     }
 }

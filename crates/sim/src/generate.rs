@@ -112,7 +112,9 @@ fn scene_state(dir: &Path, seed: u64, spec: &DataSpec) -> Result<SceneState, Sim
         return Ok(SceneState::Redo(None));
     };
     let Ok(h) = serde_json::from_str::<InfoHead>(&text) else {
-        return Ok(SceneState::Redo(Some("its info file does not parse".into())));
+        return Ok(SceneState::Redo(Some(
+            "its info file does not parse".into(),
+        )));
     };
     if (h.recipe.particles, h.recipe.frames) != (spec.particles, spec.frames) {
         return Err(SimError::Input(format!(
@@ -313,4 +315,3 @@ fn jobs(spec: &DataSpec) -> Vec<(PathBuf, u64)> {
         )
         .collect()
 }
-

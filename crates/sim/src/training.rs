@@ -204,6 +204,11 @@ pub fn train<M: Trainable>(
         let st = TrainState::<M>::resume(&ckpt, &meta, &["config", "micelle"])?;
         let log = LossLog::read(&csv, st.iteration).map_err(|e| e.in_file(&csv))?;
         (st, log)
+    } else if run.resume {
+        return Err(SimError::Input(format!(
+            "{}: no checkpoint to resume (--resume); start without it",
+            ckpt.display()
+        )));
     } else {
         (TrainState::new(init), LossLog::default())
     };

@@ -74,6 +74,9 @@ pub fn write_all(
 
 pub fn run(a: Args) -> Result<()> {
     let formats = parse_formats(&a.format)?;
+    if a.particles == 0 {
+        anyhow::bail!("--particles must be positive");
+    }
     let start = match (a.random, &a.scene) {
         (Some(seed), _) => Start::random(
             seed,

@@ -92,6 +92,63 @@ pub struct Args {
     json: bool,
 }
 
+/// Refuses the flags `a.solver` would ignore, naming them: every flag either
+/// acts or is refused.
+fn refuse_unused_flags(a: &Args) -> Result<()> {
+    let m = &a.micelle;
+    let dfsph_only = [
+        ("--fps", a.fps != 50.0),
+        ("--dt", a.dt != 0.001),
+        ("--cfl", a.cfl),
+        ("--viscosity", a.viscosity != 0.01),
+        ("--volume-factor", a.volume_factor != 1.0),
+        ("--no-warm-start", a.no_warm_start),
+        ("--no-warm-start-v", a.no_warm_start_v),
+        ("--no-divergence-solver", a.no_divergence_solver),
+        ("--strict", a.strict),
+        ("--seed", a.seed != 0),
+    ];
+    let learned_only = [
+        ("--project", m.project),
+        (
+            "--precision",
+            m.precision != micelle_learn::bf16::Precision::F32,
+        ),
+        ("--model", a.model.is_some()),
+    ];
+    let micelle_only = [
+        ("--rk2", m.rk2),
+        ("--rk2-paper", m.rk2_paper),
+        ("--exact-gridding", m.exact_gridding),
+        ("--epsilon", m.epsilon.is_some()),
+        ("--max-depth", m.max_depth.is_some()),
+        ("--max-pts", m.max_pts.is_some()),
+        ("--min-pts", m.min_pts.is_some()),
+        ("--insertion-order", m.insertion_order),
+    ];
+    let ignored: Vec<&str> = match a.solver {
+        SolverKind::Dfsph => learned_only.iter().chain(&micelle_only).collect::<Vec<_>>(),
+        SolverKind::Cconv => dfsph_only.iter().chain(&micelle_only).collect(),
+        SolverKind::Micelle => dfsph_only.iter().collect(),
+    }
+    .into_iter()
+    .filter(|f| f.1)
+    .map(|f| f.0)
+    .collect();
+    if !ignored.is_empty() {
+        bail!(
+            "{} {} no effect on --solver {} (a learned model steps 1/50 s per frame; DFSPH has no network)",
+            ignored.join(", "),
+            if ignored.len() == 1 { "has" } else { "have" },
+            format!("{:?}", a.solver).to_lowercase()
+        );
+    }
+    if !(a.fps.is_finite() && a.fps > 0.0 && a.dt.is_finite() && a.dt > 0.0) {
+        bail!("--fps and --dt must be positive and finite");
+    }
+    Ok(())
+}
+
 /// The model file a learned solver uses when none is given.
 pub fn default_model(solver: SolverKind) -> PathBuf {
     PathBuf::from(match solver {
@@ -142,9 +199,7 @@ fn finish(out: OutputDir, summary: RolloutSummary) -> Result<(RolloutSummary, Pa
 pub fn run(a: Args) -> Result<()> {
     let formats = parse_formats(&a.format)?;
     let (records, exports) = split_formats(&formats);
-    if a.solver == SolverKind::Dfsph && (a.fps <= 0.0 || a.dt <= 0.0) {
-        bail!("--fps and --dt must be positive");
-    }
+    refuse_unused_flags(&a)?;
     let model_path = a.model.clone().unwrap_or_else(|| default_model(a.solver));
     let model = match a.solver {
         SolverKind::Dfsph => None,
