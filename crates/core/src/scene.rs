@@ -373,6 +373,9 @@ mod tests {
             .unwrap_err()
             .to_string();
         std::fs::remove_dir_all(&dir).unwrap();
-        assert!(e.contains("walls[0] (flat.obj)") && e.contains("no wall particle"), "{e}");
+        assert!(
+            e.contains("walls[0] (flat.obj)") && e.contains("no wall particle"),
+            "{e}"
+        );
     }
 }

@@ -109,8 +109,24 @@ pub fn read_record(path: &Path) -> Result<Vec<Frame>, RecordError> {
     decode_frames(&payload).map_err(|e| format_err(path, e.0))
 }
 
+/// The largest msgpack payload a record may inflate to: 4 GiB, or the
+/// `MICELLE_MAX_RECORD_BYTES` environment variable. A DeepLagrangianFluids
+/// record of 50 frames × 6,000 particles is about 8 MB; the limit stops a
+/// corrupt or hostile file ("zstd bomb") before it exhausts memory.
+pub fn max_record_bytes() -> u64 {
+    std::env::var("MICELLE_MAX_RECORD_BYTES")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(4 << 30)
+}
+
 /// The msgpack payload of a record file's bytes.
 pub fn decompress(path: &Path, bytes: &[u8]) -> Result<Vec<u8>, RecordError> {
+    decompress_within(path, bytes, max_record_bytes())
+}
+
+/// [`decompress`] with the payload limited to `limit` bytes.
+fn decompress_within(path: &Path, bytes: &[u8], limit: u64) -> Result<Vec<u8>, RecordError> {
     const ZSTD_MAGIC: [u8; 4] = [0x28, 0xb5, 0x2f, 0xfd];
     if bytes.is_empty() {
         return Err(format_err(path, "empty file".into()));
@@ -122,9 +138,23 @@ pub fn decompress(path: &Path, bytes: &[u8]) -> Result<Vec<u8>, RecordError> {
         path: path.to_owned(),
         message,
     };
+    let too_big = |n: u64| {
+        zerr(format!(
+            "inflates to {n} bytes or more, over the limit of {limit} (MICELLE_MAX_RECORD_BYTES)"
+        ))
+    };
+    if let Ok(Some(size)) = zstd::zstd_safe::get_frame_content_size(bytes)
+        && size > limit
+    {
+        return Err(too_big(size));
+    }
     let mut out = Vec::new();
-    let mut decoder = zstd::stream::read::Decoder::new(bytes).map_err(|e| zerr(e.to_string()))?;
-    std::io::copy(&mut decoder, &mut out).map_err(|e| zerr(e.to_string()))?;
+    let decoder = zstd::stream::read::Decoder::new(bytes).map_err(|e| zerr(e.to_string()))?;
+    std::io::copy(&mut std::io::Read::take(decoder, limit + 1), &mut out)
+        .map_err(|e| zerr(e.to_string()))?;
+    if out.len() as u64 > limit {
+        return Err(too_big(out.len() as u64));
+    }
     // A stream cut at a block boundary can decode "successfully" to a prefix; the
     // frame header's content size (written by DLF and by us) catches that.
     if let Ok(Some(size)) = zstd::zstd_safe::get_frame_content_size(bytes)
@@ -329,7 +359,10 @@ fn decode_ndarray(v: &Value) -> Result<NdArray, String> {
         Vec::new()
     };
     let item = dtype_size(&dtype).ok_or_else(|| format!("has unsupported dtype {dtype:?}"))?;
-    let expected = shape.iter().product::<usize>() * item;
+    let expected = shape
+        .iter()
+        .try_fold(item, |acc, &d| acc.checked_mul(d))
+        .ok_or_else(|| format!("has shape {shape:?}, too large to address"))?;
     if data.len() != expected {
         return Err(format!(
             "has {} data bytes, shape {shape:?} of {dtype} needs {expected}",
@@ -540,6 +573,21 @@ pub fn record_files(dir: &Path) -> Result<Vec<PathBuf>, RecordError> {
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn a_record_inflating_past_the_limit_is_refused_before_it_fills_memory() {
+        // 64 MiB of zeros compress to a few KB; a 1 MiB limit stops them.
+        let payload = vec![0u8; 64 << 20];
+        let bomb = zstd::bulk::compress(&payload, 3).unwrap();
+        assert!(bomb.len() < 100_000);
+        let e = super::decompress_within(std::path::Path::new("bomb.msgpack.zst"), &bomb, 1 << 20)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.starts_with("bomb.msgpack.zst") && e.contains("over the limit"),
+            "{e}"
+        );
+    }
+
     use super::*;
 
     fn sample_frames() -> Vec<Frame> {
@@ -628,6 +676,11 @@ mod tests {
             e,
             "frame 1: 'bad' has 4 data bytes, shape [3] of <f4 needs 12"
         );
+        // A shape whose byte count overflows is refused, not wrapped to 0 rows.
+        frames[1].extra[0].1.shape = vec![1 << 62, 3];
+        frames[1].extra[0].1.data.clear();
+        let e = decode_frames(&encode_frames(&frames)).unwrap_err().0;
+        assert!(e.contains("too large to address"), "{e}");
         assert_eq!(
             decode_frames(&[0x90]).unwrap_err().0,
             "record holds no frames"
