@@ -579,7 +579,7 @@ mod tests {
         let payload = vec![0u8; 64 << 20];
         let bomb = zstd::bulk::compress(&payload, 3).unwrap();
         assert!(bomb.len() < 100_000);
-        let e = super::decompress_within(std::path::Path::new("bomb.msgpack.zst"), &bomb, 1 << 20)
+        let e = decompress_within(Path::new("bomb.msgpack.zst"), &bomb, 1 << 20)
             .unwrap_err()
             .to_string();
         assert!(
