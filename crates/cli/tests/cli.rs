@@ -543,6 +543,21 @@ fn flags_that_would_be_ignored_are_refused() {
         ]),
         &["--particles"],
     );
+    // An image too large to hold is refused before anything is allocated.
+    let gif = dir.path().join("x.gif");
+    fails_with(
+        &micelle(&[
+            "render",
+            rec.to_str().unwrap(),
+            "--out",
+            gif.to_str().unwrap(),
+            "--width",
+            "100000",
+            "--height",
+            "100000",
+        ]),
+        &["at most 8192"],
+    );
     // --resume without a checkpoint does not start afresh unnoticed.
     let data = dir.path().join("data");
     std::fs::create_dir(&data).unwrap();

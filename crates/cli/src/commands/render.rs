@@ -135,9 +135,19 @@ fn save_png_dir(
     Ok(())
 }
 
+/// The largest image side `render` draws (pixels): 8192² RGB is 200 MB per frame.
+const MAX_SIDE: u32 = 8192;
+
 pub fn run(a: Args) -> Result<()> {
-    if a.every == 0 || a.width < 16 || a.height < 16 || a.fps <= 0.0 {
+    if a.every == 0 || a.width < 16 || a.height < 16 || !(a.fps > 0.0 && a.fps.is_finite()) {
         bail!("--every must be at least 1, --width/--height at least 16, --fps positive");
+    }
+    if a.width > MAX_SIDE || a.height > MAX_SIDE {
+        bail!(
+            "--width/--height at most {MAX_SIDE} pixels ({} × {} asked): every frame is held in memory",
+            a.width,
+            a.height
+        );
     }
     let rollout = Rollout::load(&a.input)?;
     let ext = a
