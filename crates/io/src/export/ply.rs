@@ -153,7 +153,8 @@ fn parse_message(bytes: &[u8]) -> Result<Particles, String> {
         (Some(a), Some(b), Some(c)) => Some([a, b, c]),
         _ => None,
     };
-    let mut rows: Vec<Vec<f64>> = Vec::with_capacity(*n);
+    // The header's count is not trusted for the allocation: a row takes a byte.
+    let mut rows: Vec<Vec<f64>> = Vec::with_capacity((*n).min(body.len()));
     match format {
         "ascii" => {
             let text = std::str::from_utf8(body).map_err(|_| "ascii PLY body is not text")?;
@@ -188,7 +189,10 @@ fn parse_message(bytes: &[u8]) -> Result<Particles, String> {
                     })
                     .collect::<Result<_, _>>()?;
                 let stride: usize = types.iter().map(|t| t.size()).sum();
-                let need = off + stride * count;
+                let need = stride
+                    .checked_mul(*count)
+                    .and_then(|b| b.checked_add(off))
+                    .ok_or_else(|| format!("PLY element count {count} is too large"))?;
                 if body.len() < need {
                     return Err(format!(
                         "PLY body is truncated ({} bytes, need {need})",
@@ -211,23 +215,38 @@ fn parse_message(bytes: &[u8]) -> Result<Particles, String> {
         }
         f => return Err(format!("unknown PLY format {f:?}")),
     }
-    let pos = rows
+    let pos: Vec<[f32; 3]> = rows
         .iter()
         .map(|r| [r[ix] as f32, r[iy] as f32, r[iz] as f32])
         .collect();
-    let vel = match vcols {
+    let vel: Vec<[f32; 3]> = match vcols {
         Some([a, b, c]) => rows
             .iter()
             .map(|r| [r[a] as f32, r[b] as f32, r[c] as f32])
             .collect(),
         None => vec![[0.0; 3]; rows.len()],
     };
+    for (what, rows) in [("position", &pos), ("velocity", &vel)] {
+        if let Some(i) = rows.iter().position(|r| !r.iter().all(|c| c.is_finite())) {
+            return Err(format!("vertex {i}: {what} {:?} is not finite", rows[i]));
+        }
+    }
     Ok((pos, vel))
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn non_finite_vertices_and_impossible_counts_are_errors() {
+        let nan = encode(&[[0.0, f32::NAN, 0.0]], &[[0.0; 3]]);
+        let e = parse(&nan).unwrap_err().to_string();
+        assert!(e.contains("vertex 0: position") && e.contains("not finite"), "{e}");
+        let huge = b"ply\nformat binary_little_endian 1.0\nelement vertex 18446744073709551615\nproperty float x\nproperty float y\nproperty float z\nend_header\n";
+        let e = parse(huge).unwrap_err().to_string();
+        assert!(e.contains("too large") || e.contains("truncated"), "{e}");
+    }
 
     #[test]
     fn binary_round_trip() {
