@@ -242,7 +242,10 @@ mod tests {
     fn non_finite_vertices_and_impossible_counts_are_errors() {
         let nan = encode(&[[0.0, f32::NAN, 0.0]], &[[0.0; 3]]);
         let e = parse(&nan).unwrap_err().to_string();
-        assert!(e.contains("vertex 0: position") && e.contains("not finite"), "{e}");
+        assert!(
+            e.contains("vertex 0: position") && e.contains("not finite"),
+            "{e}"
+        );
         let huge = b"ply\nformat binary_little_endian 1.0\nelement vertex 18446744073709551615\nproperty float x\nproperty float y\nproperty float z\nend_header\n";
         let e = parse(huge).unwrap_err().to_string();
         assert!(e.contains("too large") || e.contains("truncated"), "{e}");
