@@ -188,10 +188,10 @@ pub fn sample_surface_uniform(mesh: &TriMesh, count: usize, rng: &mut impl Rng) 
 /// fastest, then y, then z ("lattice order"). At scale 1 this gives the counts of
 /// `shared/reference/geometry/README.md` to within 0.5 %.
 pub fn sample_volume_lattice(mesh: &TriMesh, radius: f64) -> Vec<[f32; 3]> {
-    let (lo, hi) = mesh.bounds();
+    let (lo, _) = mesh.bounds();
     let spacing = 2.0 * radius;
     let origin = lo.map(|v| v + radius);
-    let n = [0, 1, 2].map(|a| ((hi[a] - lo[a]) / spacing + 1e-6).floor() as usize + 1);
+    let n = lattice_dims(mesh, radius);
     let inside = lattice_inside(mesh, origin, spacing, n);
     let mut out = Vec::new();
     for (i, _) in inside.iter().enumerate().filter(|(_, v)| **v) {
@@ -200,6 +200,18 @@ pub fn sample_volume_lattice(mesh: &TriMesh, radius: f64) -> Vec<[f32; 3]> {
     }
     out
 }
+
+/// The lattice points per axis that [`sample_volume_lattice`] tests for `mesh`.
+pub fn lattice_dims(mesh: &TriMesh, radius: f64) -> [usize; 3] {
+    let (lo, hi) = mesh.bounds();
+    let spacing = 2.0 * radius;
+    [0, 1, 2].map(|a| ((hi[a] - lo[a]) / spacing + 1e-6).floor() as usize + 1)
+}
+
+/// The most lattice points a fluid body may be sampled from: 200 million (a
+/// 6K-box body tests about 12,000). Past it a scene is refused before memory
+/// is taken.
+pub const MAX_LATTICE_POINTS: usize = 200_000_000;
 
 /// Which points of the lattice `origin + k·spacing` (k < n per axis, x fastest) lie
 /// strictly inside the closed mesh.

@@ -231,6 +231,15 @@ impl Scene {
                 return Err(invalid(format!("fluids[{k}]: velocity must be finite")));
             }
             let mesh = resolve_mesh(path, &f.path)?;
+            let dims = sampling::lattice_dims(&mesh, opts.radius);
+            let points = dims.iter().try_fold(1usize, |acc, &d| acc.checked_mul(d));
+            if points.is_none_or(|p| p > sampling::MAX_LATTICE_POINTS) {
+                return Err(invalid(format!(
+                    "fluids[{k}] ({}): sampling it would test {dims:?} lattice points, over the limit of {}",
+                    f.path,
+                    sampling::MAX_LATTICE_POINTS
+                )));
+            }
             let t = f.translation;
             let pos: Vec<[f32; 3]> = sampling::sample_volume_lattice(&mesh, opts.radius)
                 .into_iter()
@@ -375,6 +384,27 @@ mod tests {
         std::fs::remove_dir_all(&dir).unwrap();
         assert!(
             e.contains("walls[0] (flat.obj)") && e.contains("no wall particle"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn a_fluid_too_large_to_sample_is_refused_before_allocating() {
+        let dir = std::env::temp_dir().join(format!("micelle-huge-fluid-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        // A 200 m tetrahedron: 4000³ lattice points at r = 0.025 m.
+        std::fs::write(
+            dir.join("huge.obj"),
+            "v 0 0 0\nv 200 0 0\nv 0 200 0\nv 0 0 200\nf 1 3 2\nf 1 2 4\nf 1 4 3\nf 2 3 4\n",
+        )
+        .unwrap();
+        let text = r#"{"fluids":[{"path":"huge.obj"}]}"#;
+        let e = Scene::parse(text, &dir.join("scene.json"), SceneOptions::default())
+            .unwrap_err()
+            .to_string();
+        std::fs::remove_dir_all(&dir).unwrap();
+        assert!(
+            e.contains("fluids[0] (huge.obj)") && e.contains("over the limit"),
             "{e}"
         );
     }

@@ -72,7 +72,11 @@ fn mutated_scenes_meshes_and_models_are_errors_not_panics() {
     let scene =
         br#"{"fluids":[{"path":"Fluid.obj","translation":[0,1,0],"velocity":[0.3,0,0.2]}]}"#;
     let path = Path::new("fuzz_scene.json");
-    let base = Scene::parse(std::str::from_utf8(scene).unwrap(), path, SceneOptions::default());
+    let base = Scene::parse(
+        std::str::from_utf8(scene).unwrap(),
+        path,
+        SceneOptions::default(),
+    );
     assert!(base.is_ok(), "{:?}", base.err());
     run("scene JSON", 300, mutated(scene.to_vec()), |b| {
         std::str::from_utf8(b)
