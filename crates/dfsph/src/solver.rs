@@ -113,6 +113,10 @@ impl DfsphParams {
     }
 }
 
+/// Most fluid + wall neighbours a particle may have within the kernel support
+/// (h = 4r holds about 33 particles at rest density; 15× that is no fluid).
+pub const MAX_NEIGHBOURS: usize = 500;
+
 /// What went wrong in a step. Every variant names the step.
 #[derive(Debug, thiserror::Error, Clone, PartialEq)]
 #[non_exhaustive]
@@ -124,6 +128,19 @@ pub enum DfsphError {
         step: u64,
         /// Particle (input order).
         particle: usize,
+    },
+    /// Particles overlap so densely that no pressure can separate them (a state
+    /// the solver cannot resolve, e.g. particles stacked at one point).
+    #[error(
+        "step {step}: particle {particle} has {neighbours} neighbours within the kernel support (about 33 at rest density, at most {MAX_NEIGHBOURS} accepted): particles overlap and the state cannot be solved"
+    )]
+    Overlapping {
+        /// Step index (0-based).
+        step: u64,
+        /// Particle (input order).
+        particle: usize,
+        /// Its fluid and wall neighbours.
+        neighbours: usize,
     },
     /// A particle left the container's bounding box.
     #[error("step {step}: particle {particle} left the container at {position:?}")]
@@ -401,6 +418,16 @@ impl DfsphSolver {
         }
         let dt = if p.cfl { self.cfl_dt() } else { p.dt };
         self.pairs.update(&self.x, &self.boundary, &self.kernel);
+        if let Some((slot, neighbours)) = (0..n)
+            .map(|i| (i, self.pairs.count(i)))
+            .find(|&(_, c)| c > MAX_NEIGHBOURS)
+        {
+            return Err(DfsphError::Overlapping {
+                step: self.steps,
+                particle: self.id[slot] as usize,
+                neighbours,
+            });
+        }
         let t1 = Instant::now();
 
         let (vol, rho0) = (p.volume(), p.density0);

@@ -107,6 +107,26 @@ fn a_particle_outside_the_container_is_reported_with_its_step() {
 }
 
 #[test]
+fn particles_stacked_at_one_point_are_an_unsolvable_state_not_a_slow_success() {
+    let walls = mesh::builtin("Box.obj").unwrap();
+    // 2,000 particles within a millimetre: every one has ~2,000 neighbours.
+    let x: Vec<[f32; 3]> = (0..2000)
+        .map(|i| {
+            [
+                1e-3 * (i % 10) as f32 / 10.0,
+                0.5,
+                1e-3 * (i / 10 % 10) as f32 / 10.0,
+            ]
+        })
+        .collect();
+    let v = vec![[0.0; 3]; x.len()];
+    let mut s = DfsphSolver::new(&walls, x, v, DfsphParams::default(), 0);
+    let e = s.step().unwrap_err();
+    assert!(matches!(e, DfsphError::Overlapping { step: 0, .. }), "{e}");
+    assert!(e.to_string().contains("cannot be solved"), "{e}");
+}
+
+#[test]
 fn runs_are_deterministic() {
     let walls = mesh::builtin("Box.obj").unwrap();
     let run = || {
