@@ -389,6 +389,13 @@ pub struct ConvGrads {
     pub bias: Vec<f32>,
 }
 
+/// Most chunks a conv backward splits its output rows into.
+const MAX_CHUNKS: usize = 8;
+
+/// Output rows per chunk of a conv backward before it gets another chunk (up
+/// to [`MAX_CHUNKS`]): 6,000 fluid particles keep all 8, 800 micelles get 2.
+const ROWS_PER_CHUNK: usize = 750;
+
 /// Backward pass for upstream gradient `grad_out` (n_out × cout). Positions and
 /// the window get no gradient (Open3D's op, docs/cconv_spec.md §2.7). `want_feats = false` skips
 /// dL/dfeatures (for inputs that are data, like the wall normals).
@@ -411,12 +418,14 @@ pub fn conv_backward(
     assert_eq!(feats.len(), n_in * cin, "features must be n_in × cin");
     let width = geom.cells * cin;
     let n_tiles = n_out.div_ceil(TILE);
-    // A fixed number of chunks of consecutive tiles, each folded into its own dK
-    // and df, then added in chunk order: no two tasks write the same place, and
-    // the sums do not depend on thread scheduling (bit-identical runs, exact
-    // training resumes).
-    const CHUNKS: usize = 8;
-    let per_chunk = n_tiles.div_ceil(CHUNKS).max(1);
+    // Chunks of consecutive tiles, each folded into its own dK and df, then added
+    // in chunk order: no two tasks write the same place, and the sums do not
+    // depend on thread scheduling (bit-identical runs, exact training resumes).
+    // Every chunk zeroes and adds a whole n_in × cin df, so a conv with few
+    // output rows (a micelle layer: one row per micelle) gets fewer chunks; the
+    // count depends on the sizes only, never on the threads.
+    let chunks = n_out.div_ceil(ROWS_PER_CHUNK).clamp(2, MAX_CHUNKS);
+    let per_chunk = n_tiles.div_ceil(chunks).max(1);
     let partials: Vec<(Vec<f32>, Vec<f32>)> = (0..n_tiles.div_ceil(per_chunk))
         .into_par_iter()
         .map(|c| {
