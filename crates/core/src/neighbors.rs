@@ -191,6 +191,12 @@ pub fn search_within(points: &[[f32; 3]], params: SearchParams) -> NeighborList 
     search(points, points, params)
 }
 
+/// The number of neighbours of each point among `points` within the radius:
+/// the row lengths of [`search_within`], without building the lists.
+pub fn count_within(points: &[[f32; 3]], params: SearchParams) -> Vec<u32> {
+    PointGrid::new(points, params.radius).count_into(points, params)
+}
+
 fn assert_radius(radius: f32) {
     assert!(
         radius.is_finite() && radius > 0.0,
@@ -348,12 +354,22 @@ impl PointGrid {
         d2s: &mut Vec<f32>,
     ) -> usize {
         let before = idx.len();
+        self.visit(q, r2, ignore_query_point, |i, d2| {
+            idx.push(i);
+            d2s.push(d2);
+        });
+        idx.len() - before
+    }
+
+    /// Calls `f(index, squared distance)` for every neighbour of `q`, in the
+    /// order of [`PointGrid::query_into`].
+    fn visit(&self, q: &[f32; 3], r2: f32, ignore_query_point: bool, mut f: impl FnMut(u32, f32)) {
         let [nx, ny, nz] = self.dims.map(|d| d as isize);
         let c = [0, 1, 2].map(|a| self.axis_cell(q[a], a));
         let x0 = (c[0] - 1).max(0);
         let x1 = (c[0] + 1).min(nx - 1);
         if x0 > x1 {
-            return 0;
+            return;
         }
         for z in (c[2] - 1).max(0)..=(c[2] + 1).min(nz - 1) {
             for y in (c[1] - 1).max(0)..=(c[1] + 1).min(ny - 1) {
@@ -364,13 +380,38 @@ impl PointGrid {
                     let p = &self.sorted_pos[s];
                     let d2 = dist_sq(q, p);
                     if d2 <= r2 && !(ignore_query_point && bit_equal(p, q)) {
-                        idx.push(self.sorted_index[s]);
-                        d2s.push(d2);
+                        f(self.sorted_index[s], d2);
                     }
                 }
             }
         }
-        idx.len() - before
+    }
+
+    /// The number of neighbours of every query among the grid's points (the row
+    /// lengths of [`PointGrid::query_into`], without building the lists).
+    pub fn count_into(&self, queries: &[[f32; 3]], params: SearchParams) -> Vec<u32> {
+        assert_radius(params.radius);
+        assert!(
+            params.radius <= self.radius,
+            "query radius {} exceeds the grid's radius {}",
+            params.radius,
+            self.radius
+        );
+        let r2 = params.radius * params.radius;
+        let count = |q: &[f32; 3]| {
+            let mut n = 0u32;
+            self.visit(q, r2, params.ignore_query_point, |_, _| n += 1);
+            n
+        };
+        if params.parallel {
+            queries
+                .par_iter()
+                .with_min_len(QUERY_CHUNK)
+                .map(count)
+                .collect()
+        } else {
+            queries.iter().map(count).collect()
+        }
     }
 }
 
@@ -843,6 +884,11 @@ mod tests {
             let naive = search_naive(&points, &points, params);
             prop_assert_eq!(fast.row_splits.clone(), naive.row_splits.clone());
             prop_assert_eq!(canonical(&fast), canonical(&naive));
+            let counts = count_within(&points, params);
+            prop_assert_eq!(counts.len(), points.len());
+            for (q, &c) in counts.iter().enumerate() {
+                prop_assert_eq!(c as usize, naive.count(q));
+            }
         }
     }
 

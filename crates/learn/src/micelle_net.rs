@@ -34,7 +34,7 @@ use micelle_core::gridding::{
     GriddingParams, Micelles, Root, RootKind, ScaleGriddingParams, grid_by_scales,
     grid_by_velocity_entropy,
 };
-use micelle_core::neighbors::{PointGrid, SearchParams, search_within};
+use micelle_core::neighbors::{PointGrid, SearchParams, count_within};
 use std::collections::BTreeMap;
 use std::time::Instant;
 
@@ -459,11 +459,13 @@ impl MicelleNet {
     /// only training needs it (docs/method.md §4).
     fn fluid_counts(pos_pred: &[[f32; 3]]) -> Vec<f32> {
         profile::timed(Stage::SearchGeometry, || {
-            let list = search_within(
+            count_within(
                 pos_pred,
                 SearchParams::new(radius_of_extent(DLF_EXTENT)).ignore_query_point(true),
-            );
-            (0..pos_pred.len()).map(|q| list.count(q) as f32).collect()
+            )
+            .into_iter()
+            .map(|c| c as f32)
+            .collect()
         })
     }
 
