@@ -543,6 +543,30 @@ fn flags_that_would_be_ignored_are_refused() {
         ]),
         &["--particles"],
     );
+    // eval and demo refuse what their model or solver would ignore.
+    let cconv = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/cconv-dlf.safetensors");
+    fails_with(
+        &micelle(&[
+            "eval",
+            "--model",
+            cconv.to_str().unwrap(),
+            "--data",
+            rec.to_str().unwrap(),
+            "--rk2",
+        ]),
+        &["CConv model", "--rk2"],
+    );
+    fails_with(
+        &micelle(&[
+            "demo",
+            "--solver",
+            "cconv",
+            "--rk2-paper",
+            "--out",
+            out.to_str().unwrap(),
+        ]),
+        &["--rk2-paper", "micelle"],
+    );
     // An image too large to hold is refused before anything is allocated.
     let gif = dir.path().join("x.gif");
     fails_with(

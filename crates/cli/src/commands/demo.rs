@@ -66,6 +66,13 @@ pub struct Args {
 
 pub fn run(a: Args) -> Result<()> {
     // The default scene emits everything at step 0, so no later emissions are due.
+    if a.solver != SolverKind::Micelle && (a.no_rk2 || a.rk2_paper) {
+        bail!("--no-rk2 and --rk2-paper only act on --solver micelle");
+    }
+    if a.solver == SolverKind::Dfsph && (a.no_project || a.precision.is_some() || a.model.is_some())
+    {
+        bail!("--no-project, --precision and --model have no effect on --solver dfsph");
+    }
     let start = Start::default_box();
     // The demo replaces its own earlier output in the default folder; another
     // folder with results in it needs --overwrite.

@@ -58,6 +58,14 @@ pub fn load_scenes(data: &Path) -> Result<Vec<GroundTruth>> {
 
 pub fn run(a: Args) -> Result<()> {
     let model = Model::load(&a.model)?;
+    let ignored = a.micelle.micelle_only();
+    if matches!(model, Model::Cconv(_)) && !ignored.is_empty() {
+        anyhow::bail!(
+            "{}: a CConv model; {} only act on a Micelle model",
+            a.model.display(),
+            ignored.join(", ")
+        );
+    }
     let scenes = load_scenes(&a.data)?;
     let bar = progress::bar(0, "eval", true);
     let report = evaluate_model(&model, &a.micelle, &scenes, a.frame_skip)?;

@@ -155,6 +155,24 @@ pub struct RolloutFlags {
 }
 
 impl RolloutFlags {
+    /// The flags given that only the Micelle net uses.
+    pub fn micelle_only(&self) -> Vec<&'static str> {
+        [
+            ("--rk2", self.rk2),
+            ("--rk2-paper", self.rk2_paper),
+            ("--exact-gridding", self.exact_gridding),
+            ("--epsilon", self.epsilon.is_some()),
+            ("--max-depth", self.max_depth.is_some()),
+            ("--max-pts", self.max_pts.is_some()),
+            ("--min-pts", self.min_pts.is_some()),
+            ("--insertion-order", self.insertion_order),
+        ]
+        .into_iter()
+        .filter(|f| f.1)
+        .map(|f| f.0)
+        .collect()
+    }
+
     /// The library's options.
     pub fn options(&self) -> micelle_sim::LearnedOptions {
         micelle_sim::LearnedOptions {

@@ -116,25 +116,14 @@ fn refuse_unused_flags(a: &Args) -> Result<()> {
         ),
         ("--model", a.model.is_some()),
     ];
-    let micelle_only = [
-        ("--rk2", m.rk2),
-        ("--rk2-paper", m.rk2_paper),
-        ("--exact-gridding", m.exact_gridding),
-        ("--epsilon", m.epsilon.is_some()),
-        ("--max-depth", m.max_depth.is_some()),
-        ("--max-pts", m.max_pts.is_some()),
-        ("--min-pts", m.min_pts.is_some()),
-        ("--insertion-order", m.insertion_order),
-    ];
+    let set = |flags: &[(&'static str, bool)]| -> Vec<&'static str> {
+        flags.iter().filter(|f| f.1).map(|f| f.0).collect()
+    };
     let ignored: Vec<&str> = match a.solver {
-        SolverKind::Dfsph => learned_only.iter().chain(&micelle_only).collect::<Vec<_>>(),
-        SolverKind::Cconv => dfsph_only.iter().chain(&micelle_only).collect(),
-        SolverKind::Micelle => dfsph_only.iter().collect(),
-    }
-    .into_iter()
-    .filter(|f| f.1)
-    .map(|f| f.0)
-    .collect();
+        SolverKind::Dfsph => [set(&learned_only), m.micelle_only()].concat(),
+        SolverKind::Cconv => [set(&dfsph_only), m.micelle_only()].concat(),
+        SolverKind::Micelle => set(&dfsph_only),
+    };
     if !ignored.is_empty() {
         bail!(
             "{} {} no effect on --solver {} (a learned model steps 1/50 s per frame; DFSPH has no network)",
