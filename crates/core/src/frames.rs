@@ -4,6 +4,25 @@
 
 use crate::neighbors::PointGrid;
 
+/// The axis-aligned bounding box (lo, hi) of the finite points among `points`;
+/// `None` when there are none.
+pub fn bounding_box<'a>(
+    points: impl IntoIterator<Item = &'a [f32; 3]>,
+) -> Option<([f32; 3], [f32; 3])> {
+    let mut lo = [f32::INFINITY; 3];
+    let mut hi = [f32::NEG_INFINITY; 3];
+    for p in points
+        .into_iter()
+        .filter(|p| p.iter().all(|c| c.is_finite()))
+    {
+        for a in 0..3 {
+            lo[a] = lo[a].min(p[a]);
+            hi[a] = hi[a].max(p[a]);
+        }
+    }
+    (lo[0] <= hi[0]).then_some((lo, hi))
+}
+
 /// Wall particles with their normals (pointing into the container): the
 /// networks' obstacle input, and a record file's `box` / `box_normals`.
 #[derive(Clone, Debug, PartialEq, Default)]
@@ -32,14 +51,8 @@ impl Walls {
 
     /// The positions' axis-aligned bounding box shrunk by `margin` on every side.
     pub fn inner_bounds(&self, margin: f32) -> ([f32; 3], [f32; 3]) {
-        let mut lo = [f32::INFINITY; 3];
-        let mut hi = [f32::NEG_INFINITY; 3];
-        for p in &self.pos {
-            for a in 0..3 {
-                lo[a] = lo[a].min(p[a]);
-                hi[a] = hi[a].max(p[a]);
-            }
-        }
+        let (lo, hi) =
+            bounding_box(&self.pos).unwrap_or(([f32::INFINITY; 3], [f32::NEG_INFINITY; 3]));
         (lo.map(|l| l + margin), hi.map(|h| h - margin))
     }
 }

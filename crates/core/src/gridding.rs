@@ -216,17 +216,7 @@ pub enum Root {
 /// The cube bounding `points` (side = largest extent, centred on the bounding
 /// box), slightly enlarged so boundary points are inside; `None` without points.
 fn bounding_cube(points: &[[f32; 3]]) -> Option<([f32; 3], f32)> {
-    let mut lo = [f32::INFINITY; 3];
-    let mut hi = [f32::NEG_INFINITY; 3];
-    for p in points.iter().filter(|p| p.iter().all(|c| c.is_finite())) {
-        for a in 0..3 {
-            lo[a] = lo[a].min(p[a]);
-            hi[a] = hi[a].max(p[a]);
-        }
-    }
-    if lo[0] > hi[0] {
-        return None;
-    }
+    let (lo, hi) = crate::frames::bounding_box(points)?;
     let c = [0, 1, 2].map(|a| 0.5 * (lo[a] + hi[a]));
     let half = (0..3).map(|a| 0.5 * (hi[a] - lo[a])).fold(0.0f32, f32::max);
     Some((c, half * (1.0 + 1e-6) + 1e-7))

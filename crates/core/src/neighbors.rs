@@ -387,9 +387,8 @@ impl PointGrid {
         }
     }
 
-    /// The number of neighbours of every query among the grid's points (the row
-    /// lengths of [`PointGrid::query_into`], without building the lists).
-    pub fn count_into(&self, queries: &[[f32; 3]], params: SearchParams) -> Vec<u32> {
+    /// R² of `params`, checked to be a positive radius the grid was built for.
+    fn checked_r2(&self, params: SearchParams) -> f32 {
         assert_radius(params.radius);
         assert!(
             params.radius <= self.radius,
@@ -397,7 +396,13 @@ impl PointGrid {
             params.radius,
             self.radius
         );
-        let r2 = params.radius * params.radius;
+        params.radius * params.radius
+    }
+
+    /// The number of neighbours of every query among the grid's points (the row
+    /// lengths of [`PointGrid::query_into`], without building the lists).
+    pub fn count_into(&self, queries: &[[f32; 3]], params: SearchParams) -> Vec<u32> {
+        let r2 = self.checked_r2(params);
         let count = |q: &[f32; 3]| {
             let mut n = 0u32;
             self.visit(q, r2, params.ignore_query_point, |_, _| n += 1);
@@ -423,14 +428,7 @@ impl PointGrid {
     /// Within a query, neighbours are ordered by grid cell (z, y, x) and then by
     /// input index; the set equals [`search_naive`]'s.
     pub fn query_into(&self, queries: &[[f32; 3]], params: SearchParams, out: &mut NeighborList) {
-        assert_radius(params.radius);
-        assert!(
-            params.radius <= self.radius,
-            "query radius {} exceeds the grid's radius {}",
-            params.radius,
-            self.radius
-        );
-        let r2 = params.radius * params.radius;
+        let r2 = self.checked_r2(params);
         out.clear();
         out.row_splits.reserve(queries.len() + 1);
         out.row_splits.push(0);

@@ -370,18 +370,27 @@ mod tests {
         );
     }
 
-    #[test]
-    fn a_degenerate_wall_mesh_is_an_error_not_an_empty_container() {
-        let dir = std::env::temp_dir().join(format!("micelle-flat-wall-{}", std::process::id()));
+    /// The error of parsing scene `text` beside one mesh file `name` with `obj`.
+    fn error_with_mesh(tag: &str, name: &str, obj: &str, text: &str) -> String {
+        let dir = std::env::temp_dir().join(format!("micelle-{tag}-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
-        // Three collinear vertices: a triangle of zero area.
-        std::fs::write(dir.join("flat.obj"), "v 0 0 0\nv 1 0 0\nv 2 0 0\nf 1 2 3\n").unwrap();
-        let scene = dir.join("scene.json");
-        let text = r#"{"walls":[{"path":"flat.obj"}],"fluids":[{"path":"Fluid.obj"}]}"#;
-        let e = Scene::parse(text, &scene, SceneOptions::default())
+        std::fs::write(dir.join(name), obj).unwrap();
+        let e = Scene::parse(text, &dir.join("scene.json"), SceneOptions::default())
             .unwrap_err()
             .to_string();
         std::fs::remove_dir_all(&dir).unwrap();
+        e
+    }
+
+    #[test]
+    fn a_degenerate_wall_mesh_is_an_error_not_an_empty_container() {
+        // Three collinear vertices: a triangle of zero area.
+        let e = error_with_mesh(
+            "flat-wall",
+            "flat.obj",
+            "v 0 0 0\nv 1 0 0\nv 2 0 0\nf 1 2 3\n",
+            r#"{"walls":[{"path":"flat.obj"}],"fluids":[{"path":"Fluid.obj"}]}"#,
+        );
         assert!(
             e.contains("walls[0] (flat.obj)") && e.contains("no wall particle"),
             "{e}"
@@ -390,19 +399,13 @@ mod tests {
 
     #[test]
     fn a_fluid_too_large_to_sample_is_refused_before_allocating() {
-        let dir = std::env::temp_dir().join(format!("micelle-huge-fluid-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
         // A 200 m tetrahedron: 4000³ lattice points at r = 0.025 m.
-        std::fs::write(
-            dir.join("huge.obj"),
+        let e = error_with_mesh(
+            "huge-fluid",
+            "huge.obj",
             "v 0 0 0\nv 200 0 0\nv 0 200 0\nv 0 0 200\nf 1 3 2\nf 1 2 4\nf 1 4 3\nf 2 3 4\n",
-        )
-        .unwrap();
-        let text = r#"{"fluids":[{"path":"huge.obj"}]}"#;
-        let e = Scene::parse(text, &dir.join("scene.json"), SceneOptions::default())
-            .unwrap_err()
-            .to_string();
-        std::fs::remove_dir_all(&dir).unwrap();
+            r#"{"fluids":[{"path":"huge.obj"}]}"#,
+        );
         assert!(
             e.contains("fluids[0] (huge.obj)") && e.contains("over the limit"),
             "{e}"

@@ -6,6 +6,7 @@
 use crate::IoError;
 use crate::record::{self, Frame, Walls};
 use micelle_core::GroundTruth;
+use micelle_core::frames::bounding_box;
 use std::path::{Path, PathBuf};
 
 /// Frames of one rollout.
@@ -135,24 +136,11 @@ impl Rollout {
     /// Bounds of the container: of the wall particles if known, else of all
     /// finite particle positions of every frame.
     pub fn bounds(&self) -> ([f32; 3], [f32; 3]) {
-        let mut lo = [f32::INFINITY; 3];
-        let mut hi = [f32::NEG_INFINITY; 3];
-        let mut grow = |p: &[f32; 3]| {
-            if p.iter().all(|c| c.is_finite()) {
-                for a in 0..3 {
-                    lo[a] = lo[a].min(p[a]);
-                    hi[a] = hi[a].max(p[a]);
-                }
-            }
+        let found = match &self.boundary {
+            Some(b) if !b.pos.is_empty() => bounding_box(&b.pos),
+            _ => bounding_box(self.pos.iter().flatten()),
         };
-        match &self.boundary {
-            Some(b) if !b.pos.is_empty() => b.pos.iter().for_each(&mut grow),
-            _ => self.pos.iter().flatten().for_each(&mut grow),
-        }
-        if !lo[0].is_finite() {
-            return ([-1.0; 3], [1.0; 3]);
-        }
-        (lo, hi)
+        found.unwrap_or(([-1.0; 3], [1.0; 3]))
     }
 }
 

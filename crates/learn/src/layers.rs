@@ -130,88 +130,84 @@ impl DenseLayer {
 
     /// Forward: `out (n × cout) = x (n × cin) Wᵀ + b`.
     pub fn forward(&self, x: &[f32], out: &mut [f32]) {
-        profile::timed(Stage::ForwardDense, || self.forward_untimed(x, out))
-    }
-
-    fn forward_untimed(&self, x: &[f32], out: &mut [f32]) {
-        let n = x.len() / self.cin;
-        assert_eq!(out.len(), n * self.cout, "dense output must be n × cout");
-        out.par_chunks_mut(ROWS * self.cout)
-            .zip(x.par_chunks(ROWS * self.cin))
-            .for_each(|(o, xi)| {
-                let rows = xi.len() / self.cin;
-                for r in o.chunks_exact_mut(self.cout) {
-                    r.copy_from_slice(&self.bias);
-                }
-                sgemm(
-                    rows,
-                    self.cout,
-                    self.cin,
-                    xi,
-                    self.cin,
-                    1,
-                    &self.weight,
-                    1,
-                    self.cin,
-                    o,
-                    self.cout,
-                    1,
-                    true,
-                );
-            });
+        profile::timed(Stage::ForwardDense, || {
+            let n = x.len() / self.cin;
+            assert_eq!(out.len(), n * self.cout, "dense output must be n × cout");
+            out.par_chunks_mut(ROWS * self.cout)
+                .zip(x.par_chunks(ROWS * self.cin))
+                .for_each(|(o, xi)| {
+                    let rows = xi.len() / self.cin;
+                    for r in o.chunks_exact_mut(self.cout) {
+                        r.copy_from_slice(&self.bias);
+                    }
+                    sgemm(
+                        rows,
+                        self.cout,
+                        self.cin,
+                        xi,
+                        self.cin,
+                        1,
+                        &self.weight,
+                        1,
+                        self.cin,
+                        o,
+                        self.cout,
+                        1,
+                        true,
+                    );
+                });
+        })
     }
 
     /// Backward of [`DenseLayer::forward`] for upstream `dy` (n × cout):
     /// accumulates dW, db into `grad` and returns dx (n × cin).
     pub fn backward(&self, x: &[f32], dy: &[f32], grad: &mut DenseLayer) -> Vec<f32> {
-        profile::timed(Stage::BackwardDense, || self.backward_untimed(x, dy, grad))
-    }
-
-    fn backward_untimed(&self, x: &[f32], dy: &[f32], grad: &mut DenseLayer) -> Vec<f32> {
-        let n = x.len() / self.cin;
-        // dW (cout × cin) += dyᵀ · x
-        sgemm(
-            self.cout,
-            self.cin,
-            n,
-            dy,
-            1,
-            self.cout,
-            x,
-            self.cin,
-            1,
-            &mut grad.weight,
-            self.cin,
-            1,
-            true,
-        );
-        for row in dy.chunks_exact(self.cout) {
-            for (b, g) in grad.bias.iter_mut().zip(row) {
-                *b += g;
+        profile::timed(Stage::BackwardDense, || {
+            let n = x.len() / self.cin;
+            // dW (cout × cin) += dyᵀ · x
+            sgemm(
+                self.cout,
+                self.cin,
+                n,
+                dy,
+                1,
+                self.cout,
+                x,
+                self.cin,
+                1,
+                &mut grad.weight,
+                self.cin,
+                1,
+                true,
+            );
+            for row in dy.chunks_exact(self.cout) {
+                for (b, g) in grad.bias.iter_mut().zip(row) {
+                    *b += g;
+                }
             }
-        }
-        // dx (n × cin) = dy · W
-        let mut dx = vec![0f32; n * self.cin];
-        dx.par_chunks_mut(ROWS * self.cin)
-            .zip(dy.par_chunks(ROWS * self.cout))
-            .for_each(|(o, d)| {
-                sgemm(
-                    d.len() / self.cout,
-                    self.cin,
-                    self.cout,
-                    d,
-                    self.cout,
-                    1,
-                    &self.weight,
-                    self.cin,
-                    1,
-                    o,
-                    self.cin,
-                    1,
-                    false,
-                );
-            });
-        dx
+            // dx (n × cin) = dy · W
+            let mut dx = vec![0f32; n * self.cin];
+            dx.par_chunks_mut(ROWS * self.cin)
+                .zip(dy.par_chunks(ROWS * self.cout))
+                .for_each(|(o, d)| {
+                    sgemm(
+                        d.len() / self.cout,
+                        self.cin,
+                        self.cout,
+                        d,
+                        self.cout,
+                        1,
+                        &self.weight,
+                        self.cin,
+                        1,
+                        o,
+                        self.cin,
+                        1,
+                        false,
+                    );
+                });
+            dx
+        })
     }
 }
 

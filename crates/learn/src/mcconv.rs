@@ -131,39 +131,29 @@ fn add_micelle_features(
     out: &mut [f32],
 ) {
     profile::timed(Stage::ForwardConvs, || {
-        add_micelle_features_untimed(conv, g, f, precision, out)
-    })
-}
-
-fn add_micelle_features_untimed(
-    conv: &ConvLayer,
-    g: &MCConvGeometry,
-    f: &[f32],
-    precision: Precision,
-    out: &mut [f32],
-) {
-    let cout = conv.cout;
-    let mut big = vec![0f32; g.conv.n_out() * cout];
-    conv_forward(
-        &g.conv,
-        f,
-        conv.cin,
-        &conv.kernel,
-        &conv.bias,
-        cout,
-        &mut big,
-        precision,
-    );
-    out.par_chunks_mut(cout)
-        .zip(g.interp.par_chunks(K_NEAREST))
-        .with_min_len(256)
-        .for_each(|(o, nb)| {
-            for &(h, w) in nb {
-                for (x, y) in o.iter_mut().zip(&big[h as usize * cout..][..cout]) {
-                    *x += w * y;
+        let cout = conv.cout;
+        let mut big = vec![0f32; g.conv.n_out() * cout];
+        conv_forward(
+            &g.conv,
+            f,
+            conv.cin,
+            &conv.kernel,
+            &conv.bias,
+            cout,
+            &mut big,
+            precision,
+        );
+        out.par_chunks_mut(cout)
+            .zip(g.interp.par_chunks(K_NEAREST))
+            .with_min_len(256)
+            .for_each(|(o, nb)| {
+                for &(h, w) in nb {
+                    for (x, y) in o.iter_mut().zip(&big[h as usize * cout..][..cout]) {
+                        *x += w * y;
+                    }
                 }
-            }
-        });
+            });
+    })
 }
 
 impl MCConv {
@@ -202,31 +192,21 @@ pub fn micelle_features_backward(
     grad: &mut ConvLayer,
 ) -> Vec<f32> {
     profile::timed(Stage::BackwardConvs, || {
-        micelle_features_backward_untimed(conv, g, f, dout, grad)
-    })
-}
-
-fn micelle_features_backward_untimed(
-    conv: &ConvLayer,
-    g: &MCConvGeometry,
-    f: &[f32],
-    dout: &[f32],
-    grad: &mut ConvLayer,
-) -> Vec<f32> {
-    let cout = conv.cout;
-    let mut dbig = vec![0f32; g.conv.n_out() * cout];
-    for (i, nb) in g.interp.chunks_exact(K_NEAREST).enumerate() {
-        let d = &dout[i * cout..(i + 1) * cout];
-        for &(h, w) in nb {
-            for (x, y) in dbig[h as usize * cout..(h as usize + 1) * cout]
-                .iter_mut()
-                .zip(d)
-            {
-                *x += w * y;
+        let cout = conv.cout;
+        let mut dbig = vec![0f32; g.conv.n_out() * cout];
+        for (i, nb) in g.interp.chunks_exact(K_NEAREST).enumerate() {
+            let d = &dout[i * cout..(i + 1) * cout];
+            for &(h, w) in nb {
+                for (x, y) in dbig[h as usize * cout..(h as usize + 1) * cout]
+                    .iter_mut()
+                    .zip(d)
+                {
+                    *x += w * y;
+                }
             }
         }
-    }
-    conv.backward(&g.conv, f, &dbig, grad, true)
+        conv.backward(&g.conv, f, &dbig, grad, true)
+    })
 }
 
 #[cfg(test)]

@@ -208,23 +208,47 @@ pub fn box_walls() -> Walls {
     }
 }
 
+/// The fluid a bench row times.
+#[derive(Clone, Debug)]
+pub struct Fluid {
+    /// Particle positions (at rest).
+    pub pos: Vec<[f32; 3]>,
+    /// What it is.
+    pub kind: &'static str,
+}
+
 /// Fluid for `n` particles: a random 6K-box-style scene where one exists (up to
 /// 6000), else a dam-break block on the 2r lattice filling the box from the floor.
-pub fn fluid(n: usize) -> (Vec<[f32; 3]>, &'static str) {
+pub fn fluid(n: usize) -> Fluid {
     if n <= 6000 {
         let params = RandomSceneParams {
             particles: n,
             ..RandomSceneParams::default()
         };
         if let Ok(s) = random_scene::generate(1, &params) {
-            return (s.pos, "random 6K-box scene, seed 1");
+            return Fluid {
+                pos: s.pos,
+                kind: "random 6K-box scene, seed 1",
+            };
         }
     }
     let per_axis = 38;
-    (
-        lattice_block(n, per_axis, [-0.925, 0.05, -0.925]),
-        "dam-break block on the 2r lattice",
-    )
+    Fluid {
+        pos: lattice_block(n, per_axis, [-0.925, 0.05, -0.925]),
+        kind: "dam-break block on the 2r lattice",
+    }
+}
+
+/// The fluids of one bench run by particle count, each made once (a random
+/// scene takes about a second to make, and every row of a size times it).
+#[derive(Debug, Default)]
+pub struct Fluids(std::collections::HashMap<usize, Fluid>);
+
+impl Fluids {
+    /// The fluid of `n` particles.
+    pub fn get(&mut self, n: usize) -> &Fluid {
+        self.0.entry(n).or_insert_with(|| fluid(n))
+    }
 }
 
 /// `n` particles on the 2r lattice, `side` per horizontal axis, filled from
@@ -269,29 +293,27 @@ fn time_ms(seconds: f64, mut f: impl FnMut()) -> f64 {
 
 /// Times both neighbour searches of one CConv step for `n` fluid particles in
 /// `walls`, on all threads and on one.
-pub fn bench_search(walls: &Walls, n: usize, seconds: f64) -> Result<SearchRow, SimError> {
-    let (pos, kind) = fluid(n);
+pub fn bench_search(walls: &Walls, fluid: &Fluid, seconds: f64) -> Result<SearchRow, SimError> {
+    let (pos, n) = (&fluid.pos, fluid.pos.len());
     let mut ws = NeighborSearch::default();
     let mut fl = NeighborList::default();
     let mut ob = NeighborList::default();
     let params = SearchParams::new(CCONV_RADIUS);
-    let ff = time_ms(seconds / 2.0, || {
-        ws.search_into(&pos, &pos, params, &mut fl)
-    });
+    let ff = time_ms(seconds / 2.0, || ws.search_into(pos, pos, params, &mut fl));
     let wf = time_ms(seconds / 2.0, || {
-        ws.search_into(&walls.pos, &pos, params, &mut ob)
+        ws.search_into(&walls.pos, pos, params, &mut ob)
     });
     let serial_pool = rayon::ThreadPoolBuilder::new().num_threads(1).build()?;
     let serial = serial_pool.install(|| {
         time_ms(seconds / 2.0, || {
-            ws.search_into(&pos, &pos, params, &mut fl);
-            ws.search_into(&walls.pos, &pos, params, &mut ob);
+            ws.search_into(pos, pos, params, &mut fl);
+            ws.search_into(&walls.pos, pos, params, &mut ob);
         })
     });
     Ok(SearchRow {
         particles: n,
         wall_particles: walls.len(),
-        fluid: kind,
+        fluid: fluid.kind,
         fluid_fluid_ms: ff,
         walls_fluid_ms: wf,
         total_ms: ff + wf,
@@ -374,17 +396,17 @@ pub fn gemm_peak_gflops() -> f64 {
 
 /// Times the CConv network on `n` particles at rest in `walls` (mean of a few
 /// steps after one warm-up).
-pub fn bench_cconv(net: &CConvNet, walls: &Walls, n: usize) -> CConvRow {
-    let (pos, kind) = fluid(n);
+pub fn bench_cconv(net: &CConvNet, walls: &Walls, fluid: &Fluid) -> CConvRow {
+    let (pos, n) = (&fluid.pos, fluid.pos.len());
     let vel = vec![[0.0f32; 3]; pos.len()];
     let grid = net.wall_grid(&walls.pos);
-    let _ = net.step(&pos, &vel, &walls.pos, &walls.normals, &grid);
+    let _ = net.step(pos, &vel, &walls.pos, &walls.normals, &grid);
     let reps = if n > 50_000 { 2 } else { 5 };
     let mut st = StageSeconds::default();
     let t = Instant::now();
     for _ in 0..reps {
         st += net
-            .step(&pos, &vel, &walls.pos, &walls.normals, &grid)
+            .step(pos, &vel, &walls.pos, &walls.normals, &grid)
             .trace
             .seconds;
     }
@@ -394,7 +416,7 @@ pub fn bench_cconv(net: &CConvNet, walls: &Walls, n: usize) -> CConvRow {
         rk2: false,
         precision: net.precision.name(),
         particles: n,
-        fluid: kind,
+        fluid: fluid.kind,
         ms_per_frame: ms,
         stages: CConvStages {
             search_geometry: per(st.geometry),
@@ -416,10 +438,10 @@ pub fn bench_micelle(
     net: &MicelleNet,
     weights: &str,
     walls: &Walls,
-    n: usize,
+    fluid: &Fluid,
     seconds: f64,
 ) -> [MicelleRow; 2] {
-    let (pos, kind) = fluid(n);
+    let (pos, n) = (&fluid.pos, fluid.pos.len());
     let grid = PointGrid::new(&walls.pos, CCONV_RADIUS);
     let (frames, min_runs) = if n > 50_000 { (4, 1) } else { (10, 3) };
     [false, true].map(|rk2| {
@@ -456,7 +478,7 @@ pub fn bench_micelle(
             rk2,
             precision: net.precision.name(),
             particles: n,
-            fluid: kind,
+            fluid: fluid.kind,
             weights: weights.to_owned(),
             ms_per_frame: per(timed),
             timed_frames,
@@ -476,8 +498,8 @@ pub fn bench_micelle(
 
 /// Three frames of a block of 6K particles falling in `walls`: training data
 /// for timing when no data set is given (the loss value does not matter).
-pub fn falling_block(walls: &Walls) -> GroundTruth {
-    let (pos, _) = fluid(6000);
+pub fn falling_block(walls: &Walls, fluid: &Fluid) -> GroundTruth {
+    let pos = &fluid.pos;
     let shift = |dy: f32| {
         pos.iter()
             .map(|p| [p[0], p[1] - dy, p[2]])

@@ -14,7 +14,6 @@
 
 use crate::metrics::mean_nearest_distance;
 use crate::plausibility::{Plausibility, PlausibilitySummary};
-use crate::projection::count_outside;
 use crate::simulator::{SolverReport, State, blowup};
 use crate::{SimError, Simulator};
 use micelle_core::{GroundTruth, Walls};
@@ -107,6 +106,56 @@ fn mean_pair_distance(a: &[[f32; 3]], b: &[[f32; 3]]) -> Option<f64> {
     (n > 0).then(|| sum / n as f64)
 }
 
+/// The per-entry errors (m) behind [`EvalErrors`]: of one scene, or of all.
+#[derive(Default)]
+struct Entries {
+    n1: Vec<f64>,
+    n2: Vec<f64>,
+    whole: Vec<f64>,
+    whole_dlf: Vec<f64>,
+    early: Vec<f64>,
+    late: Vec<f64>,
+}
+
+impl Entries {
+    /// Adds a whole-sequence entry of frame `k`.
+    fn push_whole(&mut self, k: usize, e: f64) {
+        self.whole.push(e);
+        if k <= SPLASH_FRAMES {
+            self.early.push(e)
+        } else {
+            self.late.push(e)
+        }
+    }
+
+    fn extend(&mut self, o: Entries) {
+        self.n1.extend(o.n1);
+        self.n2.extend(o.n2);
+        self.whole.extend(o.whole);
+        self.whole_dlf.extend(o.whole_dlf);
+        self.early.extend(o.early);
+        self.late.extend(o.late);
+    }
+
+    /// The means in mm, with the rest of the row.
+    fn errors(&self, scene: String, left_box_frac: f64, frames: usize) -> EvalErrors {
+        EvalErrors {
+            scene,
+            err_n1_mm: 1e3 * mean(&self.n1),
+            err_n2_mm: 1e3 * mean(&self.n2),
+            whole_seq_mm: 1e3 * mean(&self.whole),
+            whole_seq_dlf_mm: 1e3 * mean(&self.whole_dlf),
+            whole_seq_first_2s_mm: 1e3 * mean(&self.early),
+            whole_seq_after_2s_mm: 1e3 * mean(&self.late),
+            ms_per_frame: 0.0,
+            left_box_frac,
+            frames,
+            n_entries: self.n1.len(),
+            exploded: Vec::new(),
+        }
+    }
+}
+
 /// Evaluates the simulators `make` builds, one per scene's walls, on `scenes`
 /// with the given frame skip (DLF's CLI default: 5).
 pub fn evaluate(
@@ -116,13 +165,11 @@ pub fn evaluate(
 ) -> Result<EvalReport, SimError> {
     let skip = frame_skip.max(1);
     let mut per_scene = Vec::new();
-    let (mut n1_all, mut n2_all, mut ws_all, mut wsd_all) =
-        (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let mut all = Entries::default();
     let (mut steps, mut secs) = (0usize, 0f64);
     let mut left = (0usize, 0usize);
     let mut stats: Option<MicelleStats> = None;
     let mut plausibility = Vec::new();
-    let (mut early_all, mut late_all) = (Vec::new(), Vec::new());
     for s in scenes {
         let mut sim = make(&s.walls);
         let mut timed = |sim: &mut Box<dyn Simulator + '_>, st: &mut State| {
@@ -133,57 +180,46 @@ pub fn evaluate(
             r
         };
         let nf = s.pos.len();
-        let (mut n1, mut n2) = (Vec::new(), Vec::new());
+        let mut e = Entries::default();
         for f0 in (0..nf.saturating_sub(2)).step_by(skip) {
             sim.restart();
             let mut st = State::new(s.pos[f0].clone(), s.vel[f0].clone());
             timed(&mut sim, &mut st)?;
-            if let Some(e) = mean_pair_distance(&st.pos, &s.pos[f0 + 1]) {
-                n1.push(e);
-            }
+            e.n1.extend(mean_pair_distance(&st.pos, &s.pos[f0 + 1]));
             timed(&mut sim, &mut st)?;
-            if let Some(e) = mean_pair_distance(&st.pos, &s.pos[f0 + 2]) {
-                n2.push(e);
-            }
+            e.n2.extend(mean_pair_distance(&st.pos, &s.pos[f0 + 2]));
         }
         // One rollout; keep the state after k steps (aligned) and compare the
         // state after k+1 steps with frame k too (DLF variant).
-        let (mut ws, mut wsd) = (Vec::new(), Vec::new());
-        let (mut ws_early, mut ws_late) = (Vec::new(), Vec::new());
         sim.restart();
         let mut st = State::new(s.pos[0].clone(), s.vel[0].clone());
         let mut measure = Plausibility::new(&s.walls);
         let mut rolled = vec![measure.frame(0, &st.pos, &st.vel)];
         let mut blew = None;
         for k in 1..nf {
-            // The last sound positions, for the left-box count after a blow-up.
-            let before = st.pos.clone();
             timed(&mut sim, &mut st)?;
             if blowup(&st).is_some() {
                 blew = Some(k);
-                st.pos = before;
                 break;
             }
             rolled.push(measure.frame(k as i64, &st.pos, &st.vel));
             // st is the prediction for frame k; DLF compares it with frame k-1.
             if k % skip == 0 {
-                let e = mean_nearest_distance(&s.pos[k], &st.pos);
-                ws.push(e);
-                if k <= SPLASH_FRAMES {
-                    ws_early.push(e);
-                } else {
-                    ws_late.push(e);
-                }
+                e.push_whole(k, mean_nearest_distance(&s.pos[k], &st.pos));
             }
             if (k - 1) > 0 && (k - 1) % skip == 0 {
-                wsd.push(mean_nearest_distance(&s.pos[k - 1], &st.pos));
+                e.whole_dlf
+                    .push(mean_nearest_distance(&s.pos[k - 1], &st.pos));
             }
         }
-        let x = st.pos.clone();
+        // The last sound frame's particles outside the walls' box.
+        let out = rolled.last().map_or(0, |f| f.outside);
+        let n = st.pos.len();
         if blew.is_none() && nf > 1 && (nf - 1) % skip == 0 {
             // DLF's last compared frame needs one more application.
             timed(&mut sim, &mut st)?;
-            wsd.push(mean_nearest_distance(&s.pos[nf - 1], &st.pos));
+            e.whole_dlf
+                .push(mean_nearest_distance(&s.pos[nf - 1], &st.pos));
         }
         if let SolverReport::Learned(r) = sim.report()
             && let Some(m) = r.micelle_stats
@@ -198,49 +234,24 @@ pub fn evaluate(
             rollout: PlausibilitySummary::of(&rolled),
             ground_truth: PlausibilitySummary::of(&truth),
         });
-        let (lo, hi) = s.walls.inner_bounds(0.0);
-        let out = count_outside(&x, lo, hi);
         left.0 += out;
-        left.1 += x.len();
+        left.1 += n;
         per_scene.push(EvalErrors {
-            scene: s.scene_id.clone(),
-            err_n1_mm: 1e3 * mean(&n1),
-            err_n2_mm: 1e3 * mean(&n2),
-            whole_seq_mm: 1e3 * mean(&ws),
-            whole_seq_dlf_mm: 1e3 * mean(&wsd),
-            whole_seq_first_2s_mm: 1e3 * mean(&ws_early),
-            whole_seq_after_2s_mm: 1e3 * mean(&ws_late),
-            ms_per_frame: 0.0,
-            left_box_frac: out as f64 / x.len().max(1) as f64,
-            frames: nf,
-            n_entries: n1.len(),
             exploded: blew.map(|k| (s.scene_id.clone(), k)).into_iter().collect(),
+            ..e.errors(s.scene_id.clone(), out as f64 / n.max(1) as f64, nf)
         });
-        n1_all.extend(n1);
-        n2_all.extend(n2);
-        ws_all.extend(ws);
-        wsd_all.extend(wsd);
-        early_all.extend(ws_early);
-        late_all.extend(ws_late);
+        all.extend(e);
     }
     let ms = 1e3 * secs / steps.max(1) as f64;
     for p in &mut per_scene {
         p.ms_per_frame = ms;
     }
+    let frames = per_scene.iter().map(|p| p.frames).sum();
     Ok(EvalReport {
         all: EvalErrors {
-            scene: "all".into(),
-            err_n1_mm: 1e3 * mean(&n1_all),
-            err_n2_mm: 1e3 * mean(&n2_all),
-            whole_seq_mm: 1e3 * mean(&ws_all),
-            whole_seq_dlf_mm: 1e3 * mean(&wsd_all),
-            whole_seq_first_2s_mm: 1e3 * mean(&early_all),
-            whole_seq_after_2s_mm: 1e3 * mean(&late_all),
             ms_per_frame: ms,
-            left_box_frac: left.0 as f64 / left.1.max(1) as f64,
-            frames: per_scene.iter().map(|p| p.frames).sum(),
-            n_entries: n1_all.len(),
             exploded: per_scene.iter().flat_map(|p| p.exploded.clone()).collect(),
+            ..all.errors("all".into(), left.0 as f64 / left.1.max(1) as f64, frames)
         },
         per_scene,
         micelle_stats: stats,

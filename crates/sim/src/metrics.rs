@@ -25,13 +25,15 @@ pub fn centre_of_mass(p: &[[f32; 3]]) -> [f64; 3] {
     c.map(|x| x / p.len().max(1) as f64)
 }
 
-/// Kinetic energy per unit mass, `mean |v|² / 2` (J/kg).
-pub fn kinetic_energy(v: &[[f32; 3]]) -> f64 {
-    0.5 * v
-        .iter()
-        .map(|v| (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]) as f64)
-        .sum::<f64>()
-        / v.len().max(1) as f64
+/// Kinetic energy per unit mass of the velocities `v`, `mean |v|² / 2` (J/kg;
+/// 0 for none).
+pub fn kinetic_energy<'a>(v: impl IntoIterator<Item = &'a [f32; 3]>) -> f64 {
+    let (mut sum, mut n) = (0.0f64, 0usize);
+    for v in v {
+        sum += (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]) as f64;
+        n += 1;
+    }
+    0.5 * sum / n.max(1) as f64
 }
 
 /// One frame both rollouts have, compared.

@@ -102,14 +102,17 @@ impl Plausibility {
         };
         let compression_particles = self.compression.len();
         let (lo, hi) = self.bounds;
-        let inside: Vec<usize> = (0..pos.len())
-            .filter(|&i| (0..3).all(|a| pos[i][a] >= lo[a] && pos[i][a] <= hi[a]))
-            .collect();
-        let inside_vel: Vec<[f32; 3]> = inside.iter().map(|&i| vel[i]).collect();
+        let is_inside = |p: &[f32; 3]| (0..3).all(|a| p[a] >= lo[a] && p[a] <= hi[a]);
+        let inside = pos.iter().filter(|p| is_inside(p)).count();
         let mut heights: Vec<f32> = pos.iter().map(|p| p[1] - self.floor).collect();
         FramePlausibility {
             frame,
-            kinetic_energy: kinetic_energy(&inside_vel),
+            kinetic_energy: kinetic_energy(
+                pos.iter()
+                    .zip(vel)
+                    .filter(|(p, _)| is_inside(p))
+                    .map(|(_, v)| v),
+            ),
             kinetic_energy_all: kinetic_energy(vel),
             height_m: if finite {
                 percentile(&mut heights, 0.95) as f64
@@ -119,7 +122,7 @@ impl Plausibility {
             compression_mean_pct,
             compression_p99_pct,
             compression_particles,
-            outside: pos.len() - inside.len(),
+            outside: pos.len() - inside,
             centre_of_mass: centre_of_mass(pos),
         }
     }

@@ -93,6 +93,7 @@ pub fn run(a: Args) -> Result<()> {
     let cconv_sizes = parse_sizes(&a.cconv_sizes, "--cconv-sizes")?;
     let precisions = parse_precisions(&a.precisions)?;
     let walls = bench::box_walls();
+    let mut fluids = bench::Fluids::default();
     let threads = rayon::current_num_threads();
     let table = !a.json;
     let mut report = BenchReport {
@@ -119,7 +120,7 @@ pub fn run(a: Args) -> Result<()> {
         );
     }
     for &n in &sizes {
-        let r = bench::bench_search(&walls, n, a.seconds)?;
+        let r = bench::bench_search(&walls, fluids.get(n), a.seconds)?;
         if table {
             println!(
                 "{n:>8}  {:>12.3} {:>12.3} {:>10.3} {:>10.3}  {:>14.1}  {:>7.2}x",
@@ -181,7 +182,7 @@ pub fn run(a: Args) -> Result<()> {
         }
         for &(n, precision) in &runs {
             net.precision = precision;
-            let r = bench::bench_cconv(&net, &walls, n);
+            let r = bench::bench_cconv(&net, &walls, fluids.get(n));
             if table {
                 let s = &r.stages;
                 println!(
@@ -220,7 +221,8 @@ pub fn run(a: Args) -> Result<()> {
         }
         for &(n, precision) in &runs {
             micelle_net.precision = precision;
-            for r in bench::bench_micelle(&micelle_net, &weights, &walls, n, a.seconds) {
+            for r in bench::bench_micelle(&micelle_net, &weights, &walls, fluids.get(n), a.seconds)
+            {
                 if table {
                     let s = &r.stages;
                     println!(
@@ -248,7 +250,7 @@ pub fn run(a: Args) -> Result<()> {
                 d.display().to_string(),
             ),
             None => (
-                vec![bench::falling_block(&walls)],
+                vec![bench::falling_block(&walls, fluids.get(6000))],
                 "three frames of a falling 6K block".to_owned(),
             ),
         };

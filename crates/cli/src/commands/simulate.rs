@@ -51,20 +51,20 @@ pub struct Args {
     /// Comma-separated output formats: records, ply, vtk, bgeo
     #[arg(long, default_value = "records")]
     format: String,
-    /// Frames per second of the output (the network's dt is 1/fps)
-    #[arg(long, default_value_t = 50.0)]
+    /// Frames per second of DFSPH's output (a learned model steps 1/50 s per frame)
+    #[arg(long, default_value_t = DfsphRun::default().fps)]
     fps: f64,
     /// DFSPH time step (s); with --cfl the largest step
-    #[arg(long, default_value_t = 0.001)]
+    #[arg(long, default_value_t = DfsphParams::default().dt)]
     dt: f32,
     /// Adaptive (CFL) time stepping instead of the fixed step
     #[arg(long)]
     cfl: bool,
     /// DFSPH viscosity coefficient (Bender & Koschier 2017)
-    #[arg(long, default_value_t = 0.01)]
+    #[arg(long, default_value_t = DfsphParams::default().viscosity.viscosity)]
     viscosity: f32,
     /// Fluid particle volume as a fraction of (2r)^3 (SPlisHSPlasH 2.19: 1)
-    #[arg(long, default_value_t = 1.0)]
+    #[arg(long, default_value_t = DfsphParams::default().volume_factor)]
     volume_factor: f32,
     /// Start each density solve without the previous step's pressures
     #[arg(long)]
@@ -79,7 +79,7 @@ pub struct Args {
     #[arg(long)]
     strict: bool,
     /// Seed of the solver's wall sampling
-    #[arg(long, default_value_t = 0)]
+    #[arg(long, default_value_t = DfsphRun::default().seed)]
     seed: u64,
     /// Scene name in record files (default: from the input)
     #[arg(long)]
@@ -96,17 +96,19 @@ pub struct Args {
 /// acts or is refused.
 fn refuse_unused_flags(a: &Args) -> Result<()> {
     let m = &a.micelle;
+    // A flag at its default value is taken as not given.
+    let (run, params) = (DfsphRun::default(), DfsphParams::default());
     let dfsph_only = [
-        ("--fps", a.fps != 50.0),
-        ("--dt", a.dt != 0.001),
+        ("--fps", a.fps != run.fps),
+        ("--dt", a.dt != params.dt),
         ("--cfl", a.cfl),
-        ("--viscosity", a.viscosity != 0.01),
-        ("--volume-factor", a.volume_factor != 1.0),
+        ("--viscosity", a.viscosity != params.viscosity.viscosity),
+        ("--volume-factor", a.volume_factor != params.volume_factor),
         ("--no-warm-start", a.no_warm_start),
         ("--no-warm-start-v", a.no_warm_start_v),
         ("--no-divergence-solver", a.no_divergence_solver),
         ("--strict", a.strict),
-        ("--seed", a.seed != 0),
+        ("--seed", a.seed != run.seed),
     ];
     let learned_only = [
         ("--project", m.project),

@@ -13,36 +13,29 @@ pub fn step_loss(
     counts: &[f32],
     scale: f64,
 ) -> (f64, Vec<[f32; 3]>) {
-    profile::timed(Stage::Loss, || step_loss_untimed(pred, gt, counts, scale))
-}
-
-fn step_loss_untimed(
-    pred: &[[f32; 3]],
-    gt: &[[f32; 3]],
-    counts: &[f32],
-    scale: f64,
-) -> (f64, Vec<[f32; 3]>) {
-    let n = pred.len().max(1) as f64;
-    let mut loss = 0.0;
-    let grad = pred
-        .iter()
-        .zip(gt)
-        .zip(counts)
-        .map(|((p, q), &c)| {
-            let d = [
-                p[0] as f64 - q[0] as f64,
-                p[1] as f64 - q[1] as f64,
-                p[2] as f64 - q[2] as f64,
-            ];
-            let d2 = d[0] * d[0] + d[1] * d[1] + d[2] * d[2] + 1e-9;
-            let w = (-(c as f64) / 40.0).exp();
-            loss += w * d2.powf(0.25);
-            // d/dP (d2)^(1/4) = ¼ d2^(-3/4) · 2 d
-            let s = scale * w / n * 0.5 * d2.powf(-0.75);
-            d.map(|x| (s * x) as f32)
-        })
-        .collect();
-    (loss / n, grad)
+    profile::timed(Stage::Loss, || {
+        let n = pred.len().max(1) as f64;
+        let mut loss = 0.0;
+        let grad = pred
+            .iter()
+            .zip(gt)
+            .zip(counts)
+            .map(|((p, q), &c)| {
+                let d = [
+                    p[0] as f64 - q[0] as f64,
+                    p[1] as f64 - q[1] as f64,
+                    p[2] as f64 - q[2] as f64,
+                ];
+                let d2 = d[0] * d[0] + d[1] * d[1] + d[2] * d[2] + 1e-9;
+                let w = (-(c as f64) / 40.0).exp();
+                loss += w * d2.powf(0.25);
+                // d/dP (d2)^(1/4) = ¼ d2^(-3/4) · 2 d
+                let s = scale * w / n * 0.5 * d2.powf(-0.75);
+                d.map(|x| (s * x) as f32)
+            })
+            .collect();
+        (loss / n, grad)
+    })
 }
 
 /// Mean softmax cross-entropy of `logits` (n × classes) against `labels`, and its
@@ -50,34 +43,25 @@ fn step_loss_untimed(
 /// as the last class.
 pub fn cross_entropy(logits: &[f32], labels: &[u8], classes: usize, scale: f64) -> (f64, Vec<f32>) {
     profile::timed(Stage::Loss, || {
-        cross_entropy_untimed(logits, labels, classes, scale)
-    })
-}
-
-fn cross_entropy_untimed(
-    logits: &[f32],
-    labels: &[u8],
-    classes: usize,
-    scale: f64,
-) -> (f64, Vec<f32>) {
-    let n = labels.len().max(1) as f64;
-    let mut loss = 0.0;
-    let mut grad = vec![0f32; logits.len()];
-    for ((l, g), &y) in logits
-        .chunks_exact(classes)
-        .zip(grad.chunks_exact_mut(classes))
-        .zip(labels)
-    {
-        let y = (y as usize).min(classes - 1);
-        let m = l.iter().fold(f32::NEG_INFINITY, |a, &b| a.max(b)) as f64;
-        let z: f64 = l.iter().map(|&v| (v as f64 - m).exp()).sum();
-        loss += m + z.ln() - l[y] as f64;
-        for (k, (gk, &lk)) in g.iter_mut().zip(l).enumerate() {
-            let p = (lk as f64 - m).exp() / z;
-            *gk = (scale / n * (p - (k == y) as u8 as f64)) as f32;
+        let n = labels.len().max(1) as f64;
+        let mut loss = 0.0;
+        let mut grad = vec![0f32; logits.len()];
+        for ((l, g), &y) in logits
+            .chunks_exact(classes)
+            .zip(grad.chunks_exact_mut(classes))
+            .zip(labels)
+        {
+            let y = (y as usize).min(classes - 1);
+            let m = l.iter().fold(f32::NEG_INFINITY, |a, &b| a.max(b)) as f64;
+            let z: f64 = l.iter().map(|&v| (v as f64 - m).exp()).sum();
+            loss += m + z.ln() - l[y] as f64;
+            for (k, (gk, &lk)) in g.iter_mut().zip(l).enumerate() {
+                let p = (lk as f64 - m).exp() / z;
+                *gk = (scale / n * (p - (k == y) as u8 as f64)) as f32;
+            }
         }
-    }
-    (loss / n, grad)
+        (loss / n, grad)
+    })
 }
 
 /// dL/dx1 of the 2-step unroll: step 2 starts from x1 with v1 = (x1 - x0)/dt, so
