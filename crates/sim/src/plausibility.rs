@@ -22,10 +22,10 @@
 
 use crate::metrics::{centre_of_mass, kinetic_energy};
 use micelle_core::Walls;
+use micelle_core::neighbors::{NeighborList, NeighborSearch, PointGrid, SearchParams};
 use micelle_dfsph::DfsphParams;
-use micelle_dfsph::boundary::AkinciBoundary;
 use micelle_dfsph::kernel::CubicSpline;
-use micelle_dfsph::pairs::Pairs;
+use rayon::prelude::*;
 use serde::Serialize;
 
 /// Kinetic energy per unit mass below which a frame is calm (J/kg).
@@ -54,15 +54,18 @@ pub struct FramePlausibility {
     pub centre_of_mass: [f64; 3],
 }
 
-/// Measures frames in one container. Holds the walls' Akinci volumes and the
-/// neighbour search, reused frame after frame.
+/// Measures frames in one container. Holds a grid over the walls and the
+/// fluid's neighbour search, reused frame after frame. The measured particles
+/// have no wall particle within h, so the walls only decide which particles
+/// count: their Akinci term is 0 and never computed.
 pub struct Plausibility {
     kernel: CubicSpline,
-    boundary: AkinciBoundary,
     params: DfsphParams,
     floor: f32,
     bounds: ([f32; 3], [f32; 3]),
-    pairs: Pairs,
+    walls: Option<PointGrid>,
+    search: NeighborSearch,
+    fluid: NeighborList,
     compression: Vec<f32>,
 }
 
@@ -79,12 +82,13 @@ impl Plausibility {
             walls.inner_bounds(0.0)
         };
         Plausibility {
-            boundary: AkinciBoundary::from_points(walls.pos.clone(), &kernel),
+            walls: (!walls.is_empty()).then(|| walls.grid(kernel.support())),
             kernel,
             params,
             floor: if walls.is_empty() { 0.0 } else { bounds.0[1] },
             bounds,
-            pairs: Pairs::default(),
+            search: NeighborSearch::default(),
+            fluid: NeighborList::default(),
             compression: Vec::new(),
         }
     }
@@ -135,17 +139,36 @@ impl Plausibility {
         if pos.is_empty() {
             return (0.0, 0.0);
         }
-        self.pairs.update(pos, &self.boundary, &self.kernel);
+        let h = self.kernel.support();
+        // The searches of the DFSPH step (`Pairs::update`): fluid pairs without
+        // the particle itself, wall pairs with any wall particle.
+        self.search
+            .search_into(pos, pos, SearchParams::new(h), &mut self.fluid);
+        let near = self
+            .walls
+            .as_ref()
+            .map(|g| g.count_into(pos, SearchParams::new(h).ignore_query_point(false)));
         let (vol, rho0, w0) = (
             self.params.volume(),
             self.params.density0,
             self.kernel.w_zero(),
         );
-        let pairs = &self.pairs;
-        self.compression.extend(
+        let (kernel, fluid) = (&self.kernel, &self.fluid);
+        // ρ_i = ρ0 (V W(0) + V Σ_j W_ij), the DFSPH density (`Pairs::density`)
+        // of a particle with no wall neighbour, summed in the same order.
+        let compression = |i: usize| {
+            let sum: f32 = fluid
+                .distances_sq(i)
+                .iter()
+                .map(|&d2| kernel.w(d2.sqrt()))
+                .sum();
+            (rho0 * (vol * w0 + vol * sum) / rho0 - 1.0).max(0.0)
+        };
+        self.compression.par_extend(
             (0..pos.len())
-                .filter(|&i| pairs.wall.count(i) == 0)
-                .map(|i| (pairs.density(i, vol, rho0, w0) / rho0 - 1.0).max(0.0)),
+                .into_par_iter()
+                .filter(|&i| near.as_ref().is_none_or(|n| n[i] == 0))
+                .map(compression),
         );
         if self.compression.is_empty() {
             return (0.0, 0.0);
