@@ -1,14 +1,17 @@
 //! Where training time goes, by stage (`micelle bench --train`): the leaf
 //! operations of a training iteration add their wall time to one counter per
-//! [`Stage`] while profiling is on for the thread that runs them. Only the
-//! outermost timed operation counts (a conv inside a timed geometry build is
-//! not counted twice), so the stages are disjoint and the rest of an iteration
-//! is "other". The state is per thread: the training loop's thread is
-//! profiled, work it hands to the thread pool counts in the operation that
-//! handed it over, and other threads (other tests, other runs) never mix in.
-//! Off (the default), a timed operation costs one thread-local read.
+//! [`Stage`] of the profiling [`Session`] of the thread that runs them. Only
+//! the outermost timed operation counts (a conv inside a timed geometry build
+//! is not counted twice), so the stages are disjoint. The session belongs to
+//! the thread that started it; the trainer hands it to the tasks that run a
+//! batch's samples side by side ([`within`]), so their stages add up as
+//! thread-seconds, and work a timed operation hands to the thread pool counts
+//! in that operation. Threads outside a session (other tests, other runs)
+//! never mix in. Off (the default), a timed operation costs one thread-local read.
 
-use std::cell::Cell;
+use std::cell::{Cell, RefCell};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::Instant;
 
 /// A stage of a training iteration.
@@ -30,7 +33,7 @@ pub enum Stage {
     BackwardDense,
     /// Position loss and scale cross-entropy with their gradients.
     Loss,
-    /// The Adam update.
+    /// Adding the samples' gradients and the Adam update.
     Optimizer,
 }
 
@@ -66,57 +69,106 @@ impl Stage {
     }
 }
 
-thread_local! {
-    static ON: Cell<bool> = const { Cell::new(false) };
-    static INSIDE: Cell<bool> = const { Cell::new(false) };
-    static SECONDS: Cell<[f64; STAGES]> = const { Cell::new([0.0; STAGES]) };
+/// The counters of one profiling run: nanoseconds per stage, summed over
+/// every thread that runs within it, and (last) of the [`task`]s.
+#[derive(Clone, Debug, Default)]
+pub struct Session(Arc<[AtomicU64; STAGES + 1]>);
+
+impl Session {
+    fn add(&self, slot: usize, seconds: f64) {
+        self.0[slot].fetch_add((seconds * 1e9) as u64, Ordering::Relaxed);
+    }
+
+    fn totals(&self) -> StageTotals {
+        let get = |k: usize| self.0[k].load(Ordering::Relaxed) as f64 * 1e-9;
+        StageTotals {
+            stages: std::array::from_fn(get),
+            tasks: get(STAGES),
+        }
+    }
 }
 
-/// Runs `f`, adding its wall time to `stage` when this thread is profiling and
-/// no other timed operation encloses it.
+thread_local! {
+    static CURRENT: RefCell<Option<Session>> = const { RefCell::new(None) };
+    static INSIDE: Cell<bool> = const { Cell::new(false) };
+}
+
+/// Runs `f`, adding its wall time to `stage` when this thread runs within a
+/// session and no other timed operation encloses it.
 pub fn timed<T>(stage: Stage, f: impl FnOnce() -> T) -> T {
-    if !ON.with(Cell::get) || INSIDE.with(Cell::get) {
+    let Some(session) = CURRENT.with_borrow(Option::clone) else {
+        return f();
+    };
+    if INSIDE.with(Cell::get) {
         return f();
     }
     INSIDE.with(|c| c.set(true));
     let t = Instant::now();
     let out = f();
-    let dt = t.elapsed().as_secs_f64();
-    SECONDS.with(|c| {
-        let mut s = c.get();
-        s[stage as usize] += dt;
-        c.set(s);
-    });
+    session.add(stage as usize, t.elapsed().as_secs_f64());
     INSIDE.with(|c| c.set(false));
     out
 }
 
-/// Seconds per stage since the last [`start`].
+/// Runs `f`, a unit of work that holds timed operations and untimed glue (a
+/// training sample), adding its wall time to the session's task total: the
+/// glue is the tasks' time that no stage took.
+pub fn task<T>(f: impl FnOnce() -> T) -> T {
+    let Some(session) = CURRENT.with_borrow(Option::clone) else {
+        return f();
+    };
+    let t = Instant::now();
+    let out = f();
+    session.add(STAGES, t.elapsed().as_secs_f64());
+    out
+}
+
+/// Seconds per stage of a session (thread-seconds where samples ran side by
+/// side), and of its tasks.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
-pub struct StageTotals(pub [f64; STAGES]);
+pub struct StageTotals {
+    /// Per stage, in [`ALL`]'s order.
+    pub stages: [f64; STAGES],
+    /// Of the [`task`]s, stages inside them included.
+    pub tasks: f64,
+}
 
 impl StageTotals {
     /// Seconds of `stage`.
     pub fn get(&self, stage: Stage) -> f64 {
-        self.0[stage as usize]
+        self.stages[stage as usize]
     }
 
     /// Seconds of all stages.
     pub fn sum(&self) -> f64 {
-        self.0.iter().sum()
+        self.stages.iter().sum()
     }
 }
 
-/// Zeroes this thread's counters and turns its profiling on.
+/// Starts a fresh session on this thread.
 pub fn start() {
-    SECONDS.with(|c| c.set([0.0; STAGES]));
-    ON.with(|c| c.set(true));
+    CURRENT.with_borrow_mut(|c| *c = Some(Session::default()));
 }
 
-/// Turns this thread's profiling off and returns its totals since [`start`].
+/// Ends this thread's session and returns its totals (zero without one).
 pub fn stop() -> StageTotals {
-    ON.with(|c| c.set(false));
-    StageTotals(SECONDS.with(Cell::get))
+    CURRENT
+        .with_borrow_mut(Option::take)
+        .map_or_else(StageTotals::default, |s| s.totals())
+}
+
+/// This thread's session, to hand to the tasks it spawns.
+pub fn current() -> Option<Session> {
+    CURRENT.with_borrow(Option::clone)
+}
+
+/// Runs `f` on this thread within `session` (none: unprofiled), then restores
+/// the thread's own.
+pub fn within<T>(session: Option<&Session>, f: impl FnOnce() -> T) -> T {
+    let own = CURRENT.with_borrow_mut(|c| std::mem::replace(c, session.cloned()));
+    let out = f();
+    CURRENT.with_borrow_mut(|c| *c = own);
+    out
 }
 
 #[cfg(test)]
@@ -141,5 +193,27 @@ mod tests {
         assert_eq!(p.get(Stage::ForwardConvs), 0.0);
         assert_eq!(p.get(Stage::Loss), 0.0);
         assert_eq!(p.sum(), p.get(Stage::SearchGeometry));
+    }
+
+    #[test]
+    fn work_handed_to_other_threads_counts_only_within_the_session() {
+        let spin = || {
+            let t = Instant::now();
+            while t.elapsed().as_micros() < 2000 {}
+        };
+        start();
+        let session = current();
+        std::thread::scope(|s| {
+            for _ in 0..2 {
+                s.spawn(|| within(session.as_ref(), || task(|| timed(Stage::Loss, spin))));
+            }
+            // A thread that was handed nothing stays out.
+            s.spawn(|| timed(Stage::Optimizer, spin));
+        });
+        let p = stop();
+        assert!(p.get(Stage::Loss) >= 0.004, "{p:?}");
+        assert!(p.tasks >= p.get(Stage::Loss));
+        assert_eq!(p.get(Stage::Optimizer), 0.0);
+        assert!(current().is_none());
     }
 }

@@ -189,8 +189,12 @@ pub struct TrainingRow {
     pub seconds_per_iteration: f64,
     /// Iterations per hour.
     pub iterations_per_hour: f64,
-    /// Seconds per iteration of each stage; `other` is the rest (activations,
-    /// concatenation, integration, gradient bookkeeping).
+    /// Thread-seconds per iteration: the samples' (which run side by side)
+    /// and the optimizer's.
+    pub thread_seconds_per_iteration: f64,
+    /// Thread-seconds per iteration of each stage; `other` is the rest of the
+    /// samples' time (activations, concatenation, integration, gradient
+    /// bookkeeping).
     pub stages: BTreeMap<&'static str, f64>,
 }
 
@@ -542,7 +546,12 @@ pub fn bench_training<M: Trainable>(
         .iter()
         .map(|&s| (s.name(), totals.get(s) / iterations as f64))
         .collect();
-    stages.insert("other", (secs - totals.sum() / iterations as f64).max(0.0));
+    let optimizer = totals.get(profile::Stage::Optimizer);
+    let thread_seconds = (totals.tasks + optimizer) / iterations as f64;
+    stages.insert(
+        "other",
+        ((totals.tasks - (totals.sum() - optimizer)) / iterations as f64).max(0.0),
+    );
     let particles = files
         .iter()
         .map(|f| f.pos.first().map_or(0, Vec::len))
@@ -556,6 +565,7 @@ pub fn bench_training<M: Trainable>(
         iterations,
         seconds_per_iteration: secs,
         iterations_per_hour: 3600.0 / secs,
+        thread_seconds_per_iteration: thread_seconds,
         stages,
     }
 }

@@ -279,11 +279,15 @@ pub fn run(a: Args) -> Result<()> {
                     .map(|(k, s)| {
                         format!(
                             "{k} {s:.3} s ({:.0} %)",
-                            100.0 * s / r.seconds_per_iteration
+                            100.0 * s / r.thread_seconds_per_iteration
                         )
                     })
                     .collect();
-                println!("  per iteration: {}", st.join(", "));
+                println!(
+                    "  per iteration, {:.2} thread-seconds (samples side by side): {}",
+                    r.thread_seconds_per_iteration,
+                    st.join(", ")
+                );
             }
             report.training.push(r);
         }

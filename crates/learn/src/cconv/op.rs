@@ -389,12 +389,48 @@ pub struct ConvGrads {
     pub bias: Vec<f32>,
 }
 
-/// Most chunks a conv backward splits its output rows into.
-const MAX_CHUNKS: usize = 8;
+/// Chunks a conv backward splits its output rows into, each with its own dK and
+/// df: two fill the two cores of the machines this runs on, and the trainer
+/// runs two samples side by side besides; more chunks only add df buffers to
+/// zero and add up.
+const CHUNKS: usize = 2;
 
-/// Output rows per chunk of a conv backward before it gets another chunk (up
-/// to [`MAX_CHUNKS`]): 6,000 fluid particles keep all 8, 800 micelles get 2.
-const ROWS_PER_CHUNK: usize = 750;
+/// Output rows per GEMM of the backward: the two products (dK and H) are
+/// shaped by the rows, and 128 amortise their packing where 32 (the forward's
+/// tile, in cache for its single product) spend a third of H's time on it.
+const BACKWARD_TILE: usize = 128;
+
+/// Buffers of finished backward passes, handed to the next (a chunk's dK and
+/// df are made on one thread and added up on another, so a thread-local
+/// buffer would not come back): fresh ones cost page faults and the kernel's
+/// zeroing, a fifth of a training iteration.
+static BACKWARD_BUFFERS: std::sync::Mutex<Vec<Vec<f32>>> = std::sync::Mutex::new(Vec::new());
+
+/// Buffers kept for reuse at most (a conv backward takes three per chunk).
+const KEPT_BUFFERS: usize = 16;
+
+/// A buffer of `len` elements from the pool (or new), its contents zero when
+/// `zeroed`, unspecified otherwise.
+fn take_buffer(len: usize, zeroed: bool) -> Vec<f32> {
+    let reused = BACKWARD_BUFFERS.lock().ok().and_then(|mut p| p.pop());
+    let mut v = reused.unwrap_or_default();
+    if zeroed {
+        v.clear();
+    }
+    v.resize(len, 0.0);
+    v
+}
+
+/// Returns buffers to the pool.
+fn give_back(bufs: impl IntoIterator<Item = Vec<f32>>) {
+    if let Ok(mut p) = BACKWARD_BUFFERS.lock() {
+        for b in bufs {
+            if p.len() < KEPT_BUFFERS && b.capacity() > 0 {
+                p.push(b);
+            }
+        }
+    }
+}
 
 /// Backward pass for upstream gradient `grad_out` (n_out × cout). Positions and
 /// the window get no gradient (Open3D's op, docs/cconv_spec.md §2.7). `want_feats = false` skips
@@ -416,29 +452,33 @@ pub fn conv_backward(
         "upstream gradient must be n_out × cout"
     );
     assert_eq!(feats.len(), n_in * cin, "features must be n_in × cin");
+    assert_eq!(kernel.len(), geom.cells * cin * cout, "kernel must be cells·cin × cout");
     let width = geom.cells * cin;
-    let n_tiles = n_out.div_ceil(TILE);
+    // Kᵀ (cout × width): H = G · Kᵀ is computed as Hᵀ = (Kᵀ)ᵀ · Gᵀ, both operands
+    // and the result contiguous along the long dimension, which the GEMM
+    // streams without packing.
+    let mut kt = take_buffer(if want_feats { cout * width } else { 0 }, false);
+    if want_feats {
+        for (w, row) in kernel.chunks_exact(cout).enumerate() {
+            for (co, k) in row.iter().enumerate() {
+                kt[co * width + w] = *k;
+            }
+        }
+    }
+    let n_tiles = n_out.div_ceil(BACKWARD_TILE);
     // Chunks of consecutive tiles, each folded into its own dK and df, then added
     // in chunk order: no two tasks write the same place, and the sums do not
     // depend on thread scheduling (bit-identical runs, exact training resumes).
-    // Every chunk zeroes and adds a whole n_in × cin df, so a conv with few
-    // output rows (a micelle layer: one row per micelle) gets fewer chunks; the
-    // count depends on the sizes only, never on the threads.
-    let chunks = n_out.div_ceil(ROWS_PER_CHUNK).clamp(2, MAX_CHUNKS);
-    let per_chunk = n_tiles.div_ceil(chunks).max(1);
-    let partials: Vec<(Vec<f32>, Vec<f32>)> = (0..n_tiles.div_ceil(per_chunk))
+    let per_chunk = n_tiles.div_ceil(CHUNKS).max(1);
+    let mut partials: Vec<(Vec<f32>, Vec<f32>)> = (0..n_tiles.div_ceil(per_chunk))
         .into_par_iter()
         .map(|c| {
-            let mut buf = vec![0f32; TILE * width];
-            let mut dk = vec![0f32; width * cout];
-            let mut df = if want_feats {
-                vec![0f32; n_in * cin]
-            } else {
-                Vec::new()
-            };
+            let mut buf = take_buffer(BACKWARD_TILE * width, false);
+            let mut dk = take_buffer(width * cout, true);
+            let mut df = take_buffer(if want_feats { n_in * cin } else { 0 }, true);
             for t in c * per_chunk..((c + 1) * per_chunk).min(n_tiles) {
-                let q0 = t * TILE;
-                let q1 = (q0 + TILE).min(n_out);
+                let q0 = t * BACKWARD_TILE;
+                let q1 = (q0 + BACKWARD_TILE).min(n_out);
                 if !geom.has_pairs(q0, q1) {
                     continue;
                 }
@@ -452,27 +492,29 @@ pub fn conv_backward(
                 if want_feats {
                     // H = G · Kᵀ (rows × cells·cin), then df_i += Σ_j c_j H[q][cell_j]
                     sgemm(
-                        rows, width, cout, g, cout, 1, kernel, 1, cout, &mut buf, width, 1, false,
+                        width, rows, cout, &kt, 1, width, g, 1, cout, &mut buf, 1, width, false,
                     );
                     scatter_rows(geom, &buf, cin, q0, q1, &mut df);
                 }
             }
+            give_back([buf]);
             (dk, df)
         })
         .collect();
-    let mut dk = vec![0f32; width * cout];
-    let mut df = if want_feats {
-        vec![0f32; n_in * cin]
+    give_back([kt]);
+    let (mut dk, mut df) = if partials.is_empty() {
+        (vec![0f32; width * cout], vec![0f32; if want_feats { n_in * cin } else { 0 }])
     } else {
-        Vec::new()
+        partials.remove(0)
     };
-    for (pk, pf) in &partials {
-        for (x, y) in dk.iter_mut().zip(pk) {
+    for (pk, pf) in partials {
+        for (x, y) in dk.iter_mut().zip(&pk) {
             *x += y;
         }
-        for (x, y) in df.iter_mut().zip(pf) {
+        for (x, y) in df.iter_mut().zip(&pf) {
             *x += y;
         }
+        give_back([pk, pf]);
     }
     let mut bias = vec![0f32; cout];
     for row in grad_out.chunks_exact(cout) {

@@ -30,6 +30,7 @@ use crate::layers::{Layer, POSITION_SCALE};
 use crate::profile::{self, Stage};
 use crate::tensors::TensorFile;
 use micelle_core::{GroundTruth, PointGrid, Walls};
+use rayon::prelude::*;
 use std::collections::BTreeMap;
 
 /// One forward step as training sees it.
@@ -47,7 +48,7 @@ pub struct TrainStep<T> {
 
 /// A network the trainer optimises. Both architectures share the sampler, the
 /// 2-step loss, Adam, the schedule and the checkpoints through it.
-pub trait Trainable: Clone {
+pub trait Trainable: Clone + Send + Sync {
     /// The `arch` metadata value of its model files.
     const ARCH: &'static str;
     /// What a forward step keeps for its backward pass.
@@ -181,14 +182,48 @@ impl<M: Trainable> TrainState<M> {
 
     /// Runs one iteration (a batch) and returns its loss, DLF's
     /// `128 · Σ_b (½ L1 + ½ L2) / B` (plus the scale term of the Micelle net).
+    ///
+    /// The samples run side by side on the thread pool (a sample's small
+    /// micelle convs and serial glue leave cores idle), each into its own
+    /// gradient; the gradients and losses are then added in sample order, so
+    /// the result does not depend on the scheduling and a resumed run repeats
+    /// an uninterrupted one bit for bit.
     pub fn iterate(&mut self, files: &[GroundTruth], cfg: &TrainConfig) -> LossParts {
-        let mut grad = self.net.zeros_like();
+        let batch = cfg.batch.max(1);
+        let weight = 1.0 / batch as f64;
+        let (net, it) = (&self.net, self.iteration);
+        let session = profile::current();
+        let per_sample: Vec<(LossParts, M)> = (0..batch)
+            .into_par_iter()
+            .map(|k| {
+                profile::within(session.as_ref(), || {
+                    profile::task(|| {
+                        let s = profile::timed(Stage::Sample, || draw_sample(files, cfg, it, k));
+                        let mut grad = net.zeros_like();
+                        let loss = two_step_loss(net, &s, weight, &mut grad);
+                        (loss, grad)
+                    })
+                })
+            })
+            .collect();
         let mut loss = LossParts::default();
-        let weight = 1.0 / cfg.batch.max(1) as f64;
-        for k in 0..cfg.batch.max(1) {
-            let s = profile::timed(Stage::Sample, || draw_sample(files, cfg, self.iteration, k));
-            loss += two_step_loss(&self.net, &s, weight, &mut grad);
-        }
+        let mut grad: Option<M> = None;
+        profile::timed(Stage::Optimizer, || {
+            for (l, mut g) in per_sample {
+                loss += l;
+                match &mut grad {
+                    None => grad = Some(g),
+                    Some(total) => {
+                        for (t, x) in total.params_mut().into_iter().zip(g.params_mut()) {
+                            for (a, b) in t.iter_mut().zip(x.iter()) {
+                                *a += b;
+                            }
+                        }
+                    }
+                }
+            }
+        });
+        let mut grad = grad.expect("a batch has at least one sample");
         let lr = cfg.lr * lr_factor(self.iteration, cfg.iterations);
         profile::timed(Stage::Optimizer, || {
             self.adam.step(&mut self.net, &mut grad, lr)
