@@ -15,7 +15,8 @@ use crate::gemm::matmul;
 use rayon::prelude::*;
 
 /// Which arithmetic the conv layers use.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
 pub enum Precision {
     /// float32 throughout: the same numbers as Open3D's op to f32 rounding.
     #[default]

@@ -357,7 +357,14 @@ impl CConvNet {
             // h_{k+1} = conv(relu h_k) + dense(relu h_k) [+ h_k]
             let a = relu(&t.h[k]);
             let c = &self.convs[k];
-            let dc = c.backward(&t.fluid_geometry, &a, &dh, &mut grad.convs[k], true);
+            let dc = c.backward(
+                &t.fluid_geometry,
+                &a,
+                &dh,
+                &mut grad.convs[k],
+                true,
+                self.precision,
+            );
             let mut da = self.denses[k].backward(&a, &dh, &mut grad.denses[k]);
             accumulate(&mut da, &dc);
             relu_backward(&mut da, &t.h[k]);
@@ -375,6 +382,7 @@ impl CConvNet {
             &d_obs,
             &mut grad.conv0_obstacle,
             false,
+            self.precision,
         );
         let dc = self.conv0_fluid.backward(
             &t.fluid_geometry,
@@ -382,6 +390,7 @@ impl CConvNet {
             &d_cfl,
             &mut grad.conv0_fluid,
             true,
+            self.precision,
         );
         let mut df = self
             .dense0_fluid
@@ -397,6 +406,10 @@ impl crate::train::Trainable for CConvNet {
 
     fn layers_mut(&mut self) -> Vec<(String, Layer<'_>)> {
         CConvNet::layers_mut(self)
+    }
+
+    fn set_precision(&mut self, precision: Precision) {
+        self.precision = precision;
     }
 
     fn dt(&self) -> f32 {

@@ -83,9 +83,10 @@ impl ConvLayer {
         })
     }
 
-    /// Backward of [`ConvLayer::forward`] for upstream `dy` (n_out × cout):
-    /// accumulates dkernel, dbias into `grad` and returns dx (n_in × cin), empty
-    /// unless `want_feats`. Positions get no gradient (docs/cconv_spec.md §2.7).
+    /// Backward of [`ConvLayer::forward`] for upstream `dy` (n_out × cout), its
+    /// GEMMs in `precision`: accumulates dkernel, dbias into `grad` and returns
+    /// dx (n_in × cin), empty unless `want_feats`. Positions get no gradient
+    /// (docs/cconv_spec.md §2.7).
     pub fn backward(
         &self,
         geom: &ConvGeometry,
@@ -93,9 +94,12 @@ impl ConvLayer {
         dy: &[f32],
         grad: &mut ConvLayer,
         want_feats: bool,
+        precision: Precision,
     ) -> Vec<f32> {
         profile::timed(Stage::BackwardConvs, || {
-            let g = conv_backward(geom, x, self.cin, &self.kernel, self.cout, dy, want_feats);
+            let g = conv_backward(
+                geom, x, self.cin, &self.kernel, self.cout, dy, want_feats, precision,
+            );
             accumulate(&mut grad.kernel, &g.kernel);
             accumulate(&mut grad.bias, &g.bias);
             g.feats

@@ -165,17 +165,19 @@ impl MCConv {
         out
     }
 
-    /// Backward for upstream `dout (n × cout)`: accumulates the parameter
-    /// gradients into `grad` and returns dL/df (n × cin).
+    /// Backward for upstream `dout (n × cout)`, the conv's GEMMs in
+    /// `precision`: accumulates the parameter gradients into `grad` and returns
+    /// dL/df (n × cin).
     pub fn backward(
         &self,
         g: &MCConvGeometry,
         f: &[f32],
         dout: &[f32],
         grad: &mut MCConv,
+        precision: Precision,
     ) -> Vec<f32> {
         let mut feats = self.dense.backward(f, dout, &mut grad.dense);
-        let df = micelle_features_backward(&self.conv, g, f, dout, &mut grad.conv);
+        let df = micelle_features_backward(&self.conv, g, f, dout, &mut grad.conv, precision);
         accumulate(&mut feats, &df);
         feats
     }
@@ -190,6 +192,7 @@ pub fn micelle_features_backward(
     f: &[f32],
     dout: &[f32],
     grad: &mut ConvLayer,
+    precision: Precision,
 ) -> Vec<f32> {
     profile::timed(Stage::BackwardConvs, || {
         let cout = conv.cout;
@@ -205,7 +208,7 @@ pub fn micelle_features_backward(
                 }
             }
         }
-        conv.backward(&g.conv, f, &dbig, grad, true)
+        conv.backward(&g.conv, f, &dbig, grad, true, precision)
     })
 }
 
@@ -320,7 +323,7 @@ mod tests {
         ] {
             p.fill(0.0);
         }
-        let feats = layer.backward(&g, &f, &up, &mut grads);
+        let feats = layer.backward(&g, &f, &up, &mut grads, Precision::F32);
         let e = 1e-2f32;
         for idx in [0usize, 7, 333, 1000, 1999] {
             let (mut fp, mut fm) = (f.clone(), f.clone());

@@ -406,24 +406,25 @@ impl MicelleNet {
     ) -> Vec<f32> {
         // Heads: h3 = MCConv3(a2), logits = Dense(a2), a2 = relu h2.
         let a2 = relu(&h[2]);
-        let mut dh2 = self.layers[2].backward(mg, &a2, dh3, &mut grad.layers[2]);
+        let p = self.precision;
+        let mut dh2 = self.layers[2].backward(mg, &a2, dh3, &mut grad.layers[2], p);
         let dl = self
             .scale_head
             .backward(&a2, g_logits, &mut grad.scale_head);
         accumulate(&mut dh2, &dl);
         relu_backward(&mut dh2, &h[2]);
         // h2 = MCConv2(relu h1) + h1
-        let mut dh1 = self.layers[1].backward(mg, &relu(&h[1]), &dh2, &mut grad.layers[1]);
+        let mut dh1 = self.layers[1].backward(mg, &relu(&h[1]), &dh2, &mut grad.layers[1], p);
         relu_backward(&mut dh1, &h[1]);
         accumulate(&mut dh1, &dh2);
         // h1 = MCConv1(relu h0)
-        let mut dh0 = self.layers[0].backward(mg, &relu(&h[0]), &dh1, &mut grad.layers[0]);
+        let mut dh0 = self.layers[0].backward(mg, &relu(&h[0]), &dh1, &mut grad.layers[0], p);
         relu_backward(&mut dh0, &h[0]);
         let [d_obs, d_cfl, d_dfl] = split_layer0(&dh0);
         self.conv0_obstacle
-            .backward(wall_geom, normals, &d_obs, &mut grad.conv0_obstacle, false);
+            .backward(wall_geom, normals, &d_obs, &mut grad.conv0_obstacle, false, p);
         let mut df =
-            micelle_features_backward(&self.conv0_fluid, mg, f, &d_cfl, &mut grad.conv0_fluid);
+            micelle_features_backward(&self.conv0_fluid, mg, f, &d_cfl, &mut grad.conv0_fluid, p);
         accumulate(&mut df, &self.dense0.backward(f, &d_dfl, &mut grad.dense0));
         df
     }
@@ -526,6 +527,10 @@ impl Trainable for MicelleNet {
         }
         out.push(("scale_head".to_owned(), Layer::Dense(&mut self.scale_head)));
         out
+    }
+
+    fn set_precision(&mut self, precision: Precision) {
+        self.precision = precision;
     }
 
     fn dt(&self) -> f32 {

@@ -178,6 +178,7 @@ pub fn check_layer(name: &str, file: &TensorFile) -> Result<Vec<CaseResult>, Lea
         cout,
         &grad_out.data,
         true,
+        Precision::F32,
     );
     let mut res = vec![
         compare(

@@ -56,6 +56,10 @@ pub struct Recipe {
     pub lr: f32,
     /// Seed.
     pub seed: u64,
+    /// Random-walk input noise σ (m).
+    pub input_noise: f32,
+    /// Arithmetic of the conv GEMMs.
+    pub precision: micelle_learn::bf16::Precision,
     /// Where the weights started.
     pub init: String,
     /// Mean loss of the last 10 iterations.
@@ -166,7 +170,7 @@ fn write_log(csv: &Path, png: &Path, log: &LossLog) -> Result<(), SimError> {
 /// Trains `init` (or resumes its checkpoint) as `run` says, on `files`.
 pub fn train<M: Trainable>(
     run: &TrainRun,
-    init: M,
+    mut init: M,
     files: &[GroundTruth],
     progress: &dyn Progress,
 ) -> Result<TrainOutcome, SimError> {
@@ -176,6 +180,7 @@ pub fn train<M: Trainable>(
             "--iterations and --batch must be positive".into(),
         ));
     }
+    init.set_precision(cfg.precision);
     let windows: usize = files.iter().map(|f| f.windows(cfg.stride)).sum();
     let (ckpt, csv, png) = (
         sibling(&run.out, ".ckpt.safetensors"),
@@ -201,7 +206,8 @@ pub fn train<M: Trainable>(
                 ckpt.display()
             )));
         }
-        let st = TrainState::<M>::resume(&ckpt, &meta, &["config", "micelle"])?;
+        let mut st = TrainState::<M>::resume(&ckpt, &meta, &["config", "micelle"])?;
+        st.net.set_precision(cfg.precision);
         let log = LossLog::read(&csv, st.iteration).map_err(|e| e.in_file(&csv))?;
         (st, log)
     } else if run.resume {
@@ -263,6 +269,8 @@ pub fn train<M: Trainable>(
         batch: cfg.batch,
         lr: cfg.lr,
         seed: cfg.seed,
+        input_noise: cfg.input_noise,
+        precision: cfg.precision,
         init: run.init.clone(),
         final_loss_mean_last10: log.tail_mean(10),
         seconds: secs,

@@ -85,6 +85,10 @@ pub struct Args {
     /// frame (x += δ, v += δ/dt; 0: none)
     #[arg(long, default_value_t = 0.0)]
     input_noise: f32,
+    /// Arithmetic of the conv GEMMs, forward and backward: f32 (exact) or bf16
+    /// inputs with f32 sums (on AMX where present; elsewhere slower than f32)
+    #[arg(long, default_value = "f32")]
+    precision: micelle_learn::bf16::Precision,
     /// Iterations between checkpoints
     #[arg(long, default_value_t = 25)]
     checkpoint_every: u64,
@@ -152,6 +156,7 @@ fn run_training<M: Trainable>(a: Args, init: M) -> Result<()> {
             random_rotation: true,
             stride: a.stride,
             input_noise: a.input_noise,
+            precision: a.precision,
         },
         init: a
             .init

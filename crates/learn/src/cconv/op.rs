@@ -432,9 +432,12 @@ fn give_back(bufs: impl IntoIterator<Item = Vec<f32>>) {
     }
 }
 
-/// Backward pass for upstream gradient `grad_out` (n_out × cout). Positions and
-/// the window get no gradient (Open3D's op, docs/cconv_spec.md §2.7). `want_feats = false` skips
-/// dL/dfeatures (for inputs that are data, like the wall normals).
+/// Backward pass for upstream gradient `grad_out` (n_out × cout), its GEMMs in
+/// `precision` (bf16: the columns, the upstream gradient and the kernel rounded,
+/// f32 sums). Positions and the window get no gradient (Open3D's op,
+/// docs/cconv_spec.md §2.7). `want_feats = false` skips dL/dfeatures (for
+/// inputs that are data, like the wall normals).
+#[allow(clippy::too_many_arguments)]
 pub fn conv_backward(
     geom: &ConvGeometry,
     feats: &[f32],
@@ -443,6 +446,7 @@ pub fn conv_backward(
     cout: usize,
     grad_out: &[f32],
     want_feats: bool,
+    precision: Precision,
 ) -> ConvGrads {
     let n_out = geom.n_out();
     let n_in = geom.n_in;
@@ -465,6 +469,8 @@ pub fn conv_backward(
             }
         }
     }
+    let bf16 = precision == Precision::Bf16;
+    let kt_packed = (bf16 && want_feats).then(|| PackedB::new(&kt, cout, width));
     let n_tiles = n_out.div_ceil(BACKWARD_TILE);
     // Chunks of consecutive tiles, each folded into its own dK and df, then added
     // in chunk order: no two tasks write the same place, and the sums do not
@@ -476,6 +482,11 @@ pub fn conv_backward(
             let mut buf = take_buffer(BACKWARD_TILE * width, false);
             let mut dk = take_buffer(width * cout, true);
             let mut df = take_buffer(if want_feats { n_in * cin } else { 0 }, true);
+            // bf16: dKᵀ (cout × width) = Gᵀ · cols, the columns as the packed
+            // right-hand side (the tile unit's layout), transposed into dK once.
+            let mut dkt = take_buffer(if bf16 { cout * width } else { 0 }, true);
+            let mut gt = Vec::new();
+            let mut scratch = Scratch::default();
             for t in c * per_chunk..((c + 1) * per_chunk).min(n_tiles) {
                 let q0 = t * BACKWARD_TILE;
                 let q1 = (q0 + BACKWARD_TILE).min(n_out);
@@ -485,19 +496,37 @@ pub fn conv_backward(
                 let rows = q1 - q0;
                 let g = &grad_out[q0 * cout..q1 * cout];
                 // dK += colsᵀ · G   (the forward line was Y = cols · K)
-                gather_columns(geom, feats, cin, q0, q1, &mut buf[..rows * width], width);
-                sgemm(
-                    width, cout, rows, &buf, 1, width, g, cout, 1, &mut dk, cout, 1, true,
-                );
+                let cols = &mut buf[..rows * width];
+                gather_columns(geom, feats, cin, q0, q1, cols, width);
+                if bf16 {
+                    gt.clear();
+                    gt.extend((0..cout * rows).map(|i| g[(i % rows) * cout + i / rows]));
+                    let packed = PackedB::new(cols, rows, width);
+                    matmul_bf16(cout, &gt, &packed, &mut dkt, true, &mut scratch);
+                } else {
+                    sgemm(
+                        width, cout, rows, cols, 1, width, g, cout, 1, &mut dk, cout, 1, true,
+                    );
+                }
                 if want_feats {
                     // H = G · Kᵀ (rows × cells·cin), then df_i += Σ_j c_j H[q][cell_j]
-                    sgemm(
-                        width, rows, cout, &kt, 1, width, g, 1, cout, &mut buf, 1, width, false,
-                    );
-                    scatter_rows(geom, &buf, cin, q0, q1, &mut df);
+                    match &kt_packed {
+                        Some(kb) => matmul_bf16(rows, g, kb, cols, false, &mut scratch),
+                        None => sgemm(
+                            width, rows, cout, &kt, 1, width, g, 1, cout, cols, 1, width, false,
+                        ),
+                    }
+                    scatter_rows(geom, cols, cin, q0, q1, &mut df);
                 }
             }
-            give_back([buf]);
+            if bf16 {
+                for (w, row) in dk.chunks_exact_mut(cout).enumerate() {
+                    for (co, d) in row.iter_mut().enumerate() {
+                        *d = dkt[co * width + w];
+                    }
+                }
+            }
+            give_back([buf, dkt]);
             (dk, df)
         })
         .collect();
@@ -673,6 +702,46 @@ pub(crate) mod tests {
     }
 
     #[test]
+    fn backward_equals_the_adjoint_summed_naively_over_many_tiles() {
+        // 300 outputs: three backward tiles in two chunks, the first 70 moved
+        // away so that a tile has no pairs; cin 5 and cout 7 (no special width).
+        let inp = scene(260, 3);
+        let out: Vec<[f32; 3]> = scene(300, 4)
+            .into_iter()
+            .enumerate()
+            .map(|(i, p)| if i < 140 { [p[0] + 10.0, p[1], p[2]] } else { p })
+            .collect();
+        let (cin, cout) = (5, 7);
+        let g = ConvGeometry::build(&inp, &out, Radius::Fixed(0.15), &ConvConfig::default());
+        let feats = data(inp.len() * cin, 5);
+        let k = data(64 * cin * cout, 6);
+        let up = data(out.len() * cout, 7);
+        let grads = conv_backward(&g, &feats, cin, &k, cout, &up, true, Precision::F32);
+        let (mut df, mut dk) = (vec![0f64; feats.len()], vec![0f64; k.len()]);
+        for q in 0..g.n_out() {
+            for cell in 0..g.cells {
+                for e in g.cell_entries(q, cell) {
+                    let (i, c) = (g.entry_input[e] as usize, g.entry_coef[e] as f64);
+                    for ci in 0..cin {
+                        for co in 0..cout {
+                            let w = (cell * cin + ci) * cout + co;
+                            let gq = up[q * cout + co] as f64;
+                            df[i * cin + ci] += c * k[w] as f64 * gq;
+                            dk[w] += c * feats[i * cin + ci] as f64 * gq;
+                        }
+                    }
+                }
+            }
+        }
+        for (got, want) in grads.feats.iter().zip(&df).chain(grads.kernel.iter().zip(&dk)) {
+            approx::assert_abs_diff_eq!(*got as f64, want, epsilon = 1e-4 * (1.0 + want.abs()));
+        }
+        assert_eq!((grads.feats.len(), grads.kernel.len()), (df.len(), dk.len()));
+        // Again: the pooled buffers of the first pass change nothing.
+        assert_eq!(conv_backward(&g, &feats, cin, &k, cout, &up, true, Precision::F32), grads);
+    }
+
+    #[test]
     fn backward_matches_finite_differences() {
         // L = Σ G ⊙ conv(f): check dL/df, dL/dK, dL/db against central
         // differences of the (linear) forward pass, in f64 on the naive sum.
@@ -685,7 +754,7 @@ pub(crate) mod tests {
         let k = data(64 * cin * cout, 2);
         let b = data(cout, 3);
         let up = data(out.len() * cout, 4);
-        let grads = conv_backward(&g, &feats, cin, &k, cout, &up, true);
+        let grads = conv_backward(&g, &feats, cin, &k, cout, &up, true, Precision::F32);
         let loss = |f: &[f32], k: &[f32], b: &[f32]| -> f64 {
             conv_forward_naive(&g, f, cin, k, b, cout)
                 .iter()

@@ -25,6 +25,7 @@ pub use loss::{LossParts, cross_entropy, step_loss, through_step2};
 pub use optimizer::{Adam, lr_factor};
 pub use sampler::{Sample, TrainConfig, draw_sample};
 
+use crate::bf16::Precision;
 use crate::error::LearnError;
 use crate::layers::{Layer, POSITION_SCALE};
 use crate::profile::{self, Stage};
@@ -58,6 +59,8 @@ pub trait Trainable: Clone + Send + Sync {
     fn layers_mut(&mut self) -> Vec<(String, Layer<'_>)>;
     /// Time step of one network step (s).
     fn dt(&self) -> f32;
+    /// Sets the arithmetic of its conv GEMMs.
+    fn set_precision(&mut self, precision: Precision);
     /// Radius of the walls → fluid search (m).
     fn wall_radius(&self) -> f32;
     /// One network step from (x, v), keeping its trace. `prev` is the step

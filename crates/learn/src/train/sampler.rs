@@ -2,6 +2,7 @@
 //! random ground-truth file, rotated about y (docs/cconv_spec.md §3).
 
 use micelle_core::frames::rotate_y;
+use crate::bf16::Precision;
 use micelle_core::{GroundTruth, Walls};
 
 /// One training sample: three ground-truth frames and the walls.
@@ -49,6 +50,14 @@ pub struct TrainConfig {
     /// its own drift. 0 (the default) draws nothing.
     #[serde(default, skip_serializing_if = "is_zero")]
     pub input_noise: f32,
+    /// Arithmetic of the conv GEMMs, forward and backward: f32 (exact, the
+    /// default) or bf16 inputs with f32 sums (docs/training/bf16/README.md).
+    #[serde(default, skip_serializing_if = "is_f32")]
+    pub precision: Precision,
+}
+
+fn is_f32(p: &Precision) -> bool {
+    *p == Precision::F32
 }
 
 fn is_zero(x: &f32) -> bool {
@@ -73,6 +82,7 @@ impl Default for TrainConfig {
             random_rotation: true,
             stride: 1,
             input_noise: 0.0,
+            precision: Precision::F32,
         }
     }
 }
