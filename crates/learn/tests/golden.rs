@@ -106,6 +106,7 @@ fn unit_cases_a_b_c() {
             cout,
             &z[&key("upstream_grad")].f32(),
             true,
+            Precision::F32,
         );
         for (name, got) in [
             ("grad_inp_feat", &g.feats),

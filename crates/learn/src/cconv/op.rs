@@ -742,6 +742,32 @@ pub(crate) mod tests {
     }
 
     #[test]
+    fn bf16_backward_is_the_f32_backward_to_bf16_rounding() {
+        // Both products (dK and H) and both layouts: 64 → 64 channels as the
+        // networks have, 300 outputs over three tiles.
+        let inp = scene(260, 11);
+        let out = scene(300, 12);
+        let (cin, cout) = (64, 64);
+        let g = ConvGeometry::build(&inp, &out, Radius::Fixed(0.15), &ConvConfig::default());
+        let feats = data(inp.len() * cin, 8);
+        let k = data(64 * cin * cout, 9);
+        let up = data(out.len() * cout, 10);
+        let exact = conv_backward(&g, &feats, cin, &k, cout, &up, true, Precision::F32);
+        let rounded = conv_backward(&g, &feats, cin, &k, cout, &up, true, Precision::Bf16);
+        let rel = |a: &[f32], b: &[f32]| {
+            let d: f64 = a.iter().zip(b).map(|(x, y)| ((x - y) as f64).powi(2)).sum();
+            let n: f64 = b.iter().map(|y| (*y as f64).powi(2)).sum();
+            (d / n).sqrt()
+        };
+        // Inputs rounded to 8 significant bits: about 2⁻⁹ relative per product.
+        for (a, b) in [(&rounded.feats, &exact.feats), (&rounded.kernel, &exact.kernel)] {
+            let e = rel(a, b);
+            assert!(e < 8e-3 && e > 0.0, "{e}");
+        }
+        assert_eq!(rounded.bias, exact.bias);
+    }
+
+    #[test]
     fn backward_matches_finite_differences() {
         // L = Σ G ⊙ conv(f): check dL/df, dL/dK, dL/db against central
         // differences of the (linear) forward pass, in f64 on the naive sum.
