@@ -55,6 +55,8 @@ enum Command {
     GridStats(commands::grid_stats::Args),
     /// A Micelle net's error and speed against its inference gridding settings (paper Figure 5)
     Sweep(commands::sweep::Args),
+    /// Plot the loss logs of training runs side by side in one PNG
+    PlotLoss(commands::plot_loss::Args),
 }
 
 fn main() -> ExitCode {
@@ -69,6 +71,7 @@ fn main() -> ExitCode {
         Command::Compare(a) => commands::compare::run(a),
         Command::Export(a) => commands::export::run(a),
         Command::Render(a) => commands::render::run(a),
+        Command::PlotLoss(a) => commands::plot_loss::run(a),
         Command::CheckReference(a) => commands::check_reference::run(a),
         Command::Bench(a) => commands::bench::run(a),
         Command::Sweep(a) => commands::sweep::run(a),

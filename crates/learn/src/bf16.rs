@@ -83,7 +83,7 @@ const BLOCK: usize = 32;
 /// The right-hand matrix B (k × n, row-major f32), rounded and laid out once for
 /// many products: AMX's pair-interleaved layout `[k/2][n][2]` where the tile
 /// unit is used, the rounded values as f32 otherwise.
-#[derive(Clone, Debug)]
+#[derive(Clone, Debug, Default)]
 pub struct PackedB {
     k: usize,
     n: usize,
@@ -97,40 +97,47 @@ pub struct PackedB {
 impl PackedB {
     /// Packs `b` (k × n, row-major) for the products this machine runs.
     pub fn new(b: &[f32], k: usize, n: usize) -> PackedB {
-        PackedB::for_backend(b, k, n, amx::available())
+        let mut p = PackedB::default();
+        p.pack(b, k, n);
+        p
     }
 
-    fn for_backend(b: &[f32], k: usize, n: usize, tiles: bool) -> PackedB {
+    /// Packs `b` (k × n) in place of what this held, reusing its memory (a
+    /// product per tile packs a fresh B each time).
+    pub fn pack(&mut self, b: &[f32], k: usize, n: usize) {
+        self.pack_for_backend(b, k, n, amx::available());
+    }
+
+    fn pack_for_backend(&mut self, b: &[f32], k: usize, n: usize, tiles: bool) {
         assert_eq!(b.len(), k * n, "B must be k × n");
         let (k_pad, n_pad) = (k.next_multiple_of(BLOCK), n.next_multiple_of(BLOCK));
+        (self.k, self.n, self.n_pad) = (k, n, n_pad);
         if tiles {
             // Row pair (2p, 2p+1) becomes one row of n_pad u16 pairs, the even
             // row's value first; one pass per pair of rows so that the loop
             // vectorises, rows in parallel (the packing is redone for every conv
-            // call).
-            let mut pairs = vec![0u16; k_pad * n_pad];
-            pairs
+            // call). Only the padding past n is zeroed; the rest is overwritten.
+            self.rounded.clear();
+            self.pairs.resize(k_pad * n_pad, 0);
+            self.pairs
                 .par_chunks_mut(2 * n_pad)
-                .zip(b.par_chunks(2 * n))
-                .for_each(|(out, rows)| {
-                    let (even, odd) = rows.split_at(n);
-                    pack_row_pair(even, odd, &mut out[..2 * n]);
+                .enumerate()
+                .for_each(|(r, out)| {
+                    let (data, pad) = out.split_at_mut((2 * n).min(out.len()));
+                    pad.fill(0);
+                    match b.get(2 * r * n..(2 * r * n + 2 * n).min(b.len())) {
+                        Some(rows) if !rows.is_empty() => {
+                            let (even, odd) = rows.split_at(n.min(rows.len()));
+                            pack_row_pair(even, odd, data);
+                        }
+                        _ => data.fill(0),
+                    }
                 });
-            PackedB {
-                k,
-                n,
-                n_pad,
-                pairs,
-                rounded: Vec::new(),
-            }
         } else {
-            PackedB {
-                k,
-                n,
-                n_pad,
-                pairs: Vec::new(),
-                rounded: b.iter().map(|x| from_bf16(to_bf16(*x))).collect(),
-            }
+            self.pairs.clear();
+            self.rounded.clear();
+            self.rounded
+                .extend(b.iter().map(|x| from_bf16(to_bf16(*x))));
         }
     }
 }
@@ -145,6 +152,7 @@ fn pack_row_pair_body(even: &[f32], odd: &[f32], out: &mut [u16]) {
     if odd.is_empty() {
         for (pair, x) in out.zip(even) {
             pair[0] = to_bf16(*x);
+            pair[1] = 0;
         }
     } else {
         for ((pair, x), y) in out.zip(even).zip(odd) {
@@ -407,15 +415,17 @@ mod tests {
     #[test]
     fn product_equals_the_f32_sum_of_rounded_inputs() {
         // Odd sizes exercise the padding of m, n and k; both back ends where the
-        // machine has the tile unit.
+        // machine has the tile unit. One B repacked for every size: what a
+        // larger B left behind must not leak into a smaller one's padding.
         let backends: &[bool] = if uses_amx() { &[true, false] } else { &[false] };
+        let mut packed = PackedB::default();
         for (&tiles, (m, k, n)) in backends
             .iter()
-            .flat_map(|t| [(37, 70, 21), (32, 64, 64), (5, 192, 32)].map(|s| (t, s)))
+            .flat_map(|t| [(32, 64, 64), (5, 192, 32), (37, 70, 21)].map(|s| (t, s)))
         {
             let a = crate::cconv::op::tests::data(m * k, 1);
             let b = crate::cconv::op::tests::data(k * n, 2);
-            let packed = PackedB::for_backend(&b, k, n, tiles);
+            packed.pack_for_backend(&b, k, n, tiles);
             let mut c = vec![0.5; m * n];
             matmul_bf16(m, &a, &packed, &mut c, true, &mut Scratch::default());
             for i in 0..m {

@@ -98,7 +98,14 @@ impl ConvLayer {
     ) -> Vec<f32> {
         profile::timed(Stage::BackwardConvs, || {
             let g = conv_backward(
-                geom, x, self.cin, &self.kernel, self.cout, dy, want_feats, precision,
+                geom,
+                x,
+                self.cin,
+                &self.kernel,
+                self.cout,
+                dy,
+                want_feats,
+                precision,
             );
             accumulate(&mut grad.kernel, &g.kernel);
             accumulate(&mut grad.bias, &g.bias);

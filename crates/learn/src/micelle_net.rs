@@ -421,8 +421,14 @@ impl MicelleNet {
         let mut dh0 = self.layers[0].backward(mg, &relu(&h[0]), &dh1, &mut grad.layers[0], p);
         relu_backward(&mut dh0, &h[0]);
         let [d_obs, d_cfl, d_dfl] = split_layer0(&dh0);
-        self.conv0_obstacle
-            .backward(wall_geom, normals, &d_obs, &mut grad.conv0_obstacle, false, p);
+        self.conv0_obstacle.backward(
+            wall_geom,
+            normals,
+            &d_obs,
+            &mut grad.conv0_obstacle,
+            false,
+            p,
+        );
         let mut df =
             micelle_features_backward(&self.conv0_fluid, mg, f, &d_cfl, &mut grad.conv0_fluid, p);
         accumulate(&mut df, &self.dense0.backward(f, &d_dfl, &mut grad.dense0));

@@ -142,29 +142,50 @@ fn git_commit() -> String {
 fn write_log(csv: &Path, png: &Path, log: &LossLog) -> Result<(), SimError> {
     micelle_io::record::write_atomic(csv, log.to_csv().as_bytes())?;
     let rows = &log.rows;
-    let plot = Plot {
+    let series = std::iter::once(loss_series("loss", log, |r| r.loss, 0))
+        .chain(
+            rows.iter()
+                .any(|r| r.scale_loss > 0.0)
+                .then(|| loss_series("scale cross-entropy part", log, |r| r.scale_loss, 1)),
+        )
+        .collect();
+    Ok(loss_plot(series).render(720, 360).save_png(png)?)
+}
+
+fn loss_series(label: &str, log: &LossLog, y: impl Fn(&LossRow) -> f64, colour: usize) -> Series {
+    Series {
+        label: label.into(),
+        points: log
+            .rows
+            .iter()
+            .map(|r| (r.iteration as f64, y(r)))
+            .collect(),
+        colour: PALETTE[colour % PALETTE.len()],
+    }
+}
+
+fn loss_plot(series: Vec<Series>) -> Plot {
+    Plot {
         title: "training loss (128 x 2-step loss [+ scale cross-entropy])".into(),
         x_label: "iteration".into(),
         y_label: "loss".into(),
-        series: std::iter::once(Series {
-            label: "loss".into(),
-            points: rows.iter().map(|r| (r.iteration as f64, r.loss)).collect(),
-            colour: PALETTE[0],
-        })
-        .chain(rows.iter().any(|r| r.scale_loss > 0.0).then(|| {
-            Series {
-                label: "scale cross-entropy part".into(),
-                points: rows
-                    .iter()
-                    .map(|r| (r.iteration as f64, r.scale_loss))
-                    .collect(),
-                colour: PALETTE[1],
-            }
-        }))
-        .collect(),
+        series,
         log_y: true,
-    };
-    Ok(plot.render(720, 360).save_png(png)?)
+    }
+}
+
+/// The loss curves of several runs in one plot (`micelle plot-loss`), each
+/// log's total loss labelled; a log that cannot be read is an error naming it.
+pub fn plot_losses(logs: &[(String, PathBuf)], png: &Path) -> Result<(), SimError> {
+    let mut series = Vec::new();
+    for (k, (label, csv)) in logs.iter().enumerate() {
+        let log = LossLog::read(csv, u64::MAX).map_err(|e| e.in_file(csv))?;
+        if log.rows.is_empty() {
+            return Err(SimError::Input(format!("{}: no loss rows", csv.display())));
+        }
+        series.push(loss_series(label, &log, |r| r.loss, k));
+    }
+    Ok(loss_plot(series).render(720, 360).save_png(png)?)
 }
 
 /// Trains `init` (or resumes its checkpoint) as `run` says, on `files`.

@@ -203,10 +203,7 @@ pub fn conv_forward(
     );
     assert_eq!(bias.len(), cout, "bias must have cout entries");
     assert_eq!(out.len(), n_out * cout, "output must be n_out × cout");
-    // Transform-first multiplies every input point, the columns every output
-    // point: only worth it when the outputs are not fewer (CConv's 64 → 3; not
-    // M-CConv, with about four particles per micelle).
-    if 4 * cout <= cin && geom.n_in <= n_out {
+    if transform_first(geom, cin, cout) {
         return conv_forward_transform_first(geom, feats, cin, kernel, bias, cout, out, precision);
     }
     let width = geom.cells * cin;
@@ -240,6 +237,30 @@ pub fn conv_forward(
                 }
             })
         });
+}
+
+/// Whether a conv multiplies by the kernel before gathering (forward) and
+/// scatters before multiplying (backward): for narrow outputs (CConv's 64 → 3),
+/// where that moves cout values per neighbour instead of cin. It multiplies
+/// every input point where the columns multiply every output point, so only
+/// when the outputs are not fewer (not M-CConv, with several particles per
+/// micelle).
+fn transform_first(geom: &ConvGeometry, cin: usize, cout: usize) -> bool {
+    4 * cout <= cin && geom.n_in <= geom.n_out()
+}
+
+/// K' (cin × cells·cout), `K'[ci][cell·cout + co] = K[(cell·cin + ci)·cout + co]`:
+/// the kernel as the transform-first products use it.
+fn kernel_by_input_channel(kernel: &[f32], cells: usize, cin: usize, cout: usize) -> Vec<f32> {
+    let wide = cells * cout;
+    let mut kt = vec![0f32; cin * wide];
+    for cell in 0..cells {
+        for ci in 0..cin {
+            kt[ci * wide + cell * cout..][..cout]
+                .copy_from_slice(&kernel[(cell * cin + ci) * cout..][..cout]);
+        }
+    }
+    kt
 }
 
 /// A worker's buffers, kept across tiles, layers and steps: a fresh columns
@@ -279,14 +300,7 @@ fn conv_forward_transform_first(
 ) {
     let (cells, n_in) = (geom.cells, geom.n_in);
     let wide = cells * cout;
-    // K'[ci][cell·cout + co] = K[(cell·cin + ci)·cout + co]
-    let mut kt = vec![0f32; cin * wide];
-    for cell in 0..cells {
-        for ci in 0..cin {
-            kt[ci * wide + cell * cout..][..cout]
-                .copy_from_slice(&kernel[(cell * cin + ci) * cout..][..cout]);
-        }
-    }
+    let kt = kernel_by_input_channel(kernel, cells, cin, cout);
     let mut p = vec![0f32; n_in * wide];
     const ROWS: usize = 256;
     let packed = (precision == Precision::Bf16).then(|| PackedB::new(&kt, cin, wide));
@@ -456,7 +470,14 @@ pub fn conv_backward(
         "upstream gradient must be n_out × cout"
     );
     assert_eq!(feats.len(), n_in * cin, "features must be n_in × cin");
-    assert_eq!(kernel.len(), geom.cells * cin * cout, "kernel must be cells·cin × cout");
+    assert_eq!(
+        kernel.len(),
+        geom.cells * cin * cout,
+        "kernel must be cells·cin × cout"
+    );
+    if transform_first(geom, cin, cout) {
+        return conv_backward_transform_first(geom, feats, cin, kernel, cout, grad_out, want_feats);
+    }
     let width = geom.cells * cin;
     // Kᵀ (cout × width): H = G · Kᵀ is computed as Hᵀ = (Kᵀ)ᵀ · Gᵀ, both operands
     // and the result contiguous along the long dimension, which the GEMM
@@ -486,6 +507,7 @@ pub fn conv_backward(
             // right-hand side (the tile unit's layout), transposed into dK once.
             let mut dkt = take_buffer(if bf16 { cout * width } else { 0 }, true);
             let mut gt = Vec::new();
+            let mut packed = PackedB::default();
             let mut scratch = Scratch::default();
             for t in c * per_chunk..((c + 1) * per_chunk).min(n_tiles) {
                 let q0 = t * BACKWARD_TILE;
@@ -501,7 +523,7 @@ pub fn conv_backward(
                 if bf16 {
                     gt.clear();
                     gt.extend((0..cout * rows).map(|i| g[(i % rows) * cout + i / rows]));
-                    let packed = PackedB::new(cols, rows, width);
+                    packed.pack(cols, rows, width);
                     matmul_bf16(cout, &gt, &packed, &mut dkt, true, &mut scratch);
                 } else {
                     sgemm(
@@ -532,7 +554,10 @@ pub fn conv_backward(
         .collect();
     give_back([kt]);
     let (mut dk, mut df) = if partials.is_empty() {
-        (vec![0f32; width * cout], vec![0f32; if want_feats { n_in * cin } else { 0 }])
+        (
+            vec![0f32; width * cout],
+            vec![0f32; if want_feats { n_in * cin } else { 0 }],
+        )
     } else {
         partials.remove(0)
     };
@@ -555,6 +580,127 @@ pub fn conv_backward(
         feats: df,
         kernel: dk,
         bias,
+    }
+}
+
+/// Backward of [`conv_forward_transform_first`], its adjoint: the upstream
+/// gradient scattered to the inputs per cell, `Z_i[cell·cout + co] = Σ c ·
+/// G_q[co]` over the entries (q, cell) of input i (n_in × cells·cout), then
+/// `dK' = Fᵀ · Z` and `df = Z · K'ᵀ` (K' as the forward's). Cout values move per
+/// neighbour where the column form moves cin. The products are small (f32 in
+/// either precision).
+fn conv_backward_transform_first(
+    geom: &ConvGeometry,
+    feats: &[f32],
+    cin: usize,
+    kernel: &[f32],
+    cout: usize,
+    grad_out: &[f32],
+    want_feats: bool,
+) -> ConvGrads {
+    let (cells, n_in, n_out) = (geom.cells, geom.n_in, geom.n_out());
+    let wide = cells * cout;
+    // Chunks of output rows, each into its own Z, added in chunk order
+    // (deterministic, as the column form's partials).
+    let per_chunk = n_out.div_ceil(CHUNKS).max(1);
+    let mut partials: Vec<Vec<f32>> = (0..n_out.div_ceil(per_chunk))
+        .into_par_iter()
+        .map(|c| {
+            let mut z = take_buffer(n_in * wide, true);
+            let (q0, q1) = (c * per_chunk, ((c + 1) * per_chunk).min(n_out));
+            scatter_transformed(geom, grad_out, cout, q0, q1, &mut z);
+            z
+        })
+        .collect();
+    let mut z = if partials.is_empty() {
+        vec![0f32; n_in * wide]
+    } else {
+        partials.remove(0)
+    };
+    for p in partials {
+        for (x, y) in z.iter_mut().zip(&p) {
+            *x += y;
+        }
+        give_back([p]);
+    }
+    // dK' (cin × wide) = Fᵀ · Z, rearranged into dK's (cell·cin + ci) rows.
+    let mut dkt = vec![0f32; cin * wide];
+    sgemm(
+        cin, wide, n_in, feats, 1, cin, &z, wide, 1, &mut dkt, wide, 1, false,
+    );
+    let mut dk = vec![0f32; cells * cin * cout];
+    for cell in 0..cells {
+        for ci in 0..cin {
+            dk[(cell * cin + ci) * cout..][..cout]
+                .copy_from_slice(&dkt[ci * wide + cell * cout..][..cout]);
+        }
+    }
+    let mut df = Vec::new();
+    if want_feats {
+        let kt = kernel_by_input_channel(kernel, cells, cin, cout);
+        df = vec![0f32; n_in * cin];
+        const ROWS: usize = 256;
+        df.par_chunks_mut(ROWS * cin)
+            .zip(z.par_chunks(ROWS * wide))
+            .for_each(|(d, zc)| {
+                let rows = zc.len() / wide;
+                sgemm(rows, cin, wide, zc, wide, 1, &kt, 1, wide, d, cin, 1, false);
+            });
+    }
+    give_back([z]);
+    let mut bias = vec![0f32; cout];
+    for row in grad_out.chunks_exact(cout) {
+        for (b, g) in bias.iter_mut().zip(row) {
+            *b += g;
+        }
+    }
+    ConvGrads {
+        feats: df,
+        kernel: dk,
+        bias,
+    }
+}
+
+dispatch!(scatter_transformed(geom: &ConvGeometry, g: &[f32], cout: usize, q0: usize, q1: usize, z: &mut [f32]) => scatter_transformed_body);
+
+/// `Z[input][cell·cout..] += c · G_q` for the entries of the rows q0..q1.
+#[inline(always)]
+fn scatter_transformed_body(
+    geom: &ConvGeometry,
+    g: &[f32],
+    cout: usize,
+    q0: usize,
+    q1: usize,
+    z: &mut [f32],
+) {
+    // The 64 → 3 layer's width as a constant, unrolled (see gather_columns_body).
+    match cout {
+        3 => scatter_transformed_rows(geom, g, 3, q0, q1, z),
+        _ => scatter_transformed_rows(geom, g, cout, q0, q1, z),
+    }
+}
+
+#[inline(always)]
+fn scatter_transformed_rows(
+    geom: &ConvGeometry,
+    g: &[f32],
+    cout: usize,
+    q0: usize,
+    q1: usize,
+    z: &mut [f32],
+) {
+    let wide = geom.cells * cout;
+    for q in q0..q1 {
+        let gq = &g[q * cout..][..cout];
+        for cell in 0..geom.cells {
+            for e in geom.cell_entries(q, cell) {
+                let c = geom.entry_coef[e];
+                let dst = &mut z[geom.entry_input[e] as usize * wide + cell * cout..][..cout];
+                for (d, x) in dst.iter_mut().zip(gq) {
+                    *d = c.mul_add(*x, *d);
+                }
+            }
+        }
     }
 }
 
@@ -701,17 +847,22 @@ pub(crate) mod tests {
         }
     }
 
-    #[test]
-    fn backward_equals_the_adjoint_summed_naively_over_many_tiles() {
-        // 300 outputs: three backward tiles in two chunks, the first 70 moved
-        // away so that a tile has no pairs; cin 5 and cout 7 (no special width).
-        let inp = scene(260, 3);
-        let out: Vec<[f32; 3]> = scene(300, 4)
+    /// The conv backward of `n_in → n_out` points against the adjoint of the
+    /// naive sum, in f64; the first 140 outputs moved away, so that a tile has
+    /// no pairs.
+    fn backward_is_the_adjoint(n_in: usize, n_out: usize, cin: usize, cout: usize) {
+        let inp = scene(n_in, 3);
+        let out: Vec<[f32; 3]> = scene(n_out, 4)
             .into_iter()
             .enumerate()
-            .map(|(i, p)| if i < 140 { [p[0] + 10.0, p[1], p[2]] } else { p })
+            .map(|(i, p)| {
+                if i < 140 {
+                    [p[0] + 10.0, p[1], p[2]]
+                } else {
+                    p
+                }
+            })
             .collect();
-        let (cin, cout) = (5, 7);
         let g = ConvGeometry::build(&inp, &out, Radius::Fixed(0.15), &ConvConfig::default());
         let feats = data(inp.len() * cin, 5);
         let k = data(64 * cin * cout, 6);
@@ -733,12 +884,31 @@ pub(crate) mod tests {
                 }
             }
         }
-        for (got, want) in grads.feats.iter().zip(&df).chain(grads.kernel.iter().zip(&dk)) {
+        assert_eq!(
+            (grads.feats.len(), grads.kernel.len()),
+            (df.len(), dk.len())
+        );
+        for (got, want) in grads
+            .feats
+            .iter()
+            .zip(&df)
+            .chain(grads.kernel.iter().zip(&dk))
+        {
             approx::assert_abs_diff_eq!(*got as f64, want, epsilon = 1e-4 * (1.0 + want.abs()));
         }
-        assert_eq!((grads.feats.len(), grads.kernel.len()), (df.len(), dk.len()));
         // Again: the pooled buffers of the first pass change nothing.
-        assert_eq!(conv_backward(&g, &feats, cin, &k, cout, &up, true, Precision::F32), grads);
+        assert_eq!(
+            conv_backward(&g, &feats, cin, &k, cout, &up, true, Precision::F32),
+            grads
+        );
+    }
+
+    #[test]
+    fn backward_equals_the_adjoint_in_both_forms() {
+        // Columns: three backward tiles in two chunks, widths without a
+        // special case; transform-first: 16 → 3 onto more outputs than inputs.
+        backward_is_the_adjoint(260, 300, 5, 7);
+        backward_is_the_adjoint(200, 300, 16, 3);
     }
 
     #[test]
@@ -760,7 +930,10 @@ pub(crate) mod tests {
             (d / n).sqrt()
         };
         // Inputs rounded to 8 significant bits: about 2⁻⁹ relative per product.
-        for (a, b) in [(&rounded.feats, &exact.feats), (&rounded.kernel, &exact.kernel)] {
+        for (a, b) in [
+            (&rounded.feats, &exact.feats),
+            (&rounded.kernel, &exact.kernel),
+        ] {
             let e = rel(a, b);
             assert!(e < 8e-3 && e > 0.0, "{e}");
         }

@@ -1,8 +1,8 @@
 //! Training samples: a uniformly random window (t, t+s, t+2s) of a uniformly
 //! random ground-truth file, rotated about y (docs/cconv_spec.md §3).
 
-use micelle_core::frames::rotate_y;
 use crate::bf16::Precision;
+use micelle_core::frames::rotate_y;
 use micelle_core::{GroundTruth, Walls};
 
 /// One training sample: three ground-truth frames and the walls.
