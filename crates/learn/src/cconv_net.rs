@@ -343,13 +343,15 @@ impl CConvNet {
 
     /// Backward of [`CConvNet::step`]: given dL/dx_out (n × 3) accumulates the
     /// parameter gradients into `grad` and returns dL/dv* (n × 3) — the gradient
-    /// wrt the velocity features. (dL/dx* equals dL/dx_out.)
+    /// wrt the velocity features — or nothing unless `want_dv`, which skips the
+    /// first conv's input gradient. (dL/dx* equals dL/dx_out.)
     pub fn step_backward(
         &self,
         out: &StepTrace,
         box_normals: &[[f32; 3]],
         g_out: &[[f32; 3]],
         grad: &mut CConvNet,
+        want_dv: bool,
     ) -> Vec<[f32; 3]> {
         let t = out;
         let mut dh = correction_backward(g_out);
@@ -389,12 +391,15 @@ impl CConvNet {
             &t.fluid_feats,
             &d_cfl,
             &mut grad.conv0_fluid,
-            true,
+            want_dv,
             self.precision,
         );
         let mut df = self
             .dense0_fluid
             .backward(&t.fluid_feats, &d_dfl, &mut grad.dense0_fluid);
+        if !want_dv {
+            return Vec::new();
+        }
         accumulate(&mut df, &dc);
         df.chunks_exact(4).map(|r| [r[1], r[2], r[3]]).collect()
     }
@@ -459,8 +464,9 @@ impl crate::train::Trainable for CConvNet {
         g_pos: &[[f32; 3]],
         _: &[f32],
         grad: &mut Self,
+        want_dv: bool,
     ) -> Vec<[f32; 3]> {
-        self.step_backward(trace, &walls.normals, g_pos, grad)
+        self.step_backward(trace, &walls.normals, g_pos, grad, want_dv)
     }
 
     fn from_tensors(file: &TensorFile) -> Result<Self, LearnError> {

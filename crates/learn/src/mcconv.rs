@@ -177,7 +177,7 @@ impl MCConv {
         precision: Precision,
     ) -> Vec<f32> {
         let mut feats = self.dense.backward(f, dout, &mut grad.dense);
-        let df = micelle_features_backward(&self.conv, g, f, dout, &mut grad.conv, precision);
+        let df = micelle_features_backward(&self.conv, g, f, dout, &mut grad.conv, true, precision);
         accumulate(&mut feats, &df);
         feats
     }
@@ -185,13 +185,15 @@ impl MCConv {
 
 /// Backward of [`micelle_features`] for upstream `dout (n × cout)`: the
 /// interpolation transposed (`dF_h = Σ_i w_ih dout_i`), then the conv backward.
-/// Accumulates dkernel, dbias into `grad`; returns dL/df (n × cin).
+/// Accumulates dkernel, dbias into `grad`; returns dL/df (n × cin), empty
+/// unless `want_feats`.
 pub fn micelle_features_backward(
     conv: &ConvLayer,
     g: &MCConvGeometry,
     f: &[f32],
     dout: &[f32],
     grad: &mut ConvLayer,
+    want_feats: bool,
     precision: Precision,
 ) -> Vec<f32> {
     profile::timed(Stage::BackwardConvs, || {
@@ -208,7 +210,7 @@ pub fn micelle_features_backward(
                 }
             }
         }
-        conv.backward(&g.conv, f, &dbig, grad, true, precision)
+        conv.backward(&g.conv, f, &dbig, grad, want_feats, precision)
     })
 }
 

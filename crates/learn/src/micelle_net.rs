@@ -390,7 +390,7 @@ impl MicelleNet {
 
     /// Backward of [`MicelleNet::forward`] for upstream dL/dh3 (n × 3) and
     /// dL/dlogits (n × classes): accumulates the parameter gradients into `grad`
-    /// and returns dL/df (n × 4). Positions inside the convolutions and the
+    /// and returns dL/df (n × 4), or nothing unless `want_df`. Positions inside the convolutions and the
     /// micelles get no gradient, as in CConv (docs/cconv_spec.md §2.7).
     #[allow(clippy::too_many_arguments)]
     pub fn backward(
@@ -403,6 +403,7 @@ impl MicelleNet {
         dh3: &[f32],
         g_logits: &[f32],
         grad: &mut MicelleNet,
+        want_df: bool,
     ) -> Vec<f32> {
         // Heads: h3 = MCConv3(a2), logits = Dense(a2), a2 = relu h2.
         let a2 = relu(&h[2]);
@@ -429,14 +430,18 @@ impl MicelleNet {
             false,
             p,
         );
-        let mut df =
-            micelle_features_backward(&self.conv0_fluid, mg, f, &d_cfl, &mut grad.conv0_fluid, p);
-        accumulate(&mut df, &self.dense0.backward(f, &d_dfl, &mut grad.dense0));
+        let cfl = &mut grad.conv0_fluid;
+        let mut df = micelle_features_backward(&self.conv0_fluid, mg, f, &d_cfl, cfl, want_df, p);
+        let d_dense = self.dense0.backward(f, &d_dfl, &mut grad.dense0);
+        if want_df {
+            accumulate(&mut df, &d_dense);
+        }
         df
     }
 
     /// Backward pass of one step: given dL/dx_out (n × 3) and dL/dlogits
-    /// accumulates the parameter gradients into `grad` and returns dL/dv* (n × 3).
+    /// accumulates the parameter gradients into `grad` and returns dL/dv* (n × 3)
+    /// (nothing unless `want_dv`).
     pub fn step_backward(
         &self,
         out: &MicelleStep,
@@ -444,6 +449,7 @@ impl MicelleNet {
         g_out: &[[f32; 3]],
         g_logits: &[f32],
         grad: &mut MicelleNet,
+        want_dv: bool,
     ) -> Vec<[f32; 3]> {
         let t = &out.trace;
         let dh3 = correction_backward(g_out);
@@ -457,6 +463,7 @@ impl MicelleNet {
             &dh3,
             g_logits,
             grad,
+            want_dv,
         );
         df.chunks_exact(4).map(|r| [r[1], r[2], r[3]]).collect()
     }
@@ -600,8 +607,9 @@ impl Trainable for MicelleNet {
         g_pos: &[[f32; 3]],
         g_extra: &[f32],
         grad: &mut Self,
+        want_dv: bool,
     ) -> Vec<[f32; 3]> {
-        self.step_backward(trace, &walls.normals, g_pos, g_extra, grad)
+        self.step_backward(trace, &walls.normals, g_pos, g_extra, grad, want_dv)
     }
 
     fn from_tensors(file: &TensorFile) -> Result<Self, LearnError> {
@@ -999,6 +1007,7 @@ mod tests {
             &up,
             &ul,
             &mut grad,
+            true,
         );
         let grads: Vec<Vec<f32>> = grad.named_params().iter().map(|p| p.2.to_vec()).collect();
         let check = |what: &str, an: f64, fd: f64| {
@@ -1036,6 +1045,22 @@ mod tests {
                 (at(e) - at(-e)) / (2.0 * e as f64),
             );
         }
+    }
+
+    #[test]
+    fn skipping_the_input_gradient_changes_no_parameter_gradient() {
+        // The trainer skips dL/dv* of the first unrolled step (its v* is data).
+        let net = MicelleNet::init(5);
+        let s = falling_block();
+        let (_, o) = first_step(&net, &s);
+        let g_out = vec![[0.1, -0.2, 0.3]; o.pos.len()];
+        let g_logits = vec![0.01; o.trace.logits.len()];
+        let (mut with, mut without) = (net.zeros_like(), net.zeros_like());
+        let dv = net.step_backward(&o, &s.walls.normals, &g_out, &g_logits, &mut with, true);
+        let none = net.step_backward(&o, &s.walls.normals, &g_out, &g_logits, &mut without, false);
+        assert_eq!((dv.len(), none.len()), (o.pos.len(), 0));
+        assert!(dv.iter().flatten().any(|x| *x != 0.0));
+        assert_eq!(with.named_params(), without.named_params());
     }
 
     #[test]

@@ -88,7 +88,8 @@ pub trait Trainable: Clone + Send + Sync {
         scale: f64,
     ) -> (f64, Vec<f32>);
     /// Backward of [`Trainable::forward_step`] for dL/dx^{n+1} and the extra
-    /// outputs' gradient: accumulates into `grad`, returns dL/dv* (n × 3).
+    /// outputs' gradient: accumulates into `grad`, returns dL/dv* (n × 3), or
+    /// nothing unless `want_dv` (the first step's v* is data).
     fn backward_step(
         &self,
         trace: &Self::Trace,
@@ -96,6 +97,7 @@ pub trait Trainable: Clone + Send + Sync {
         g_pos: &[[f32; 3]],
         g_extra: &[f32],
         grad: &mut Self,
+        want_dv: bool,
     ) -> Vec<[f32; 3]>;
     /// Loads the parameters (and settings kept in metadata) of a model file.
     fn from_tensors(file: &TensorFile) -> Result<Self, LearnError>;
@@ -152,9 +154,9 @@ pub fn two_step_loss<M: Trainable>(net: &M, s: &Sample, weight: f64, grad: &mut 
     let (e1, ge1) = net.extra_loss(&o1.trace, &s.pos1, &s.vel1, &s.walls, extra_scale);
     let (e2, ge2) = net.extra_loss(&o2.trace, &s.pos2, &s.vel2, &s.walls, extra_scale);
     // Step 2: dL/dx*2 = dL/dx2, and dL/dv*2 from the features.
-    let dv2 = net.backward_step(&o2.trace, &s.walls, &g2, &ge2, grad);
+    let dv2 = net.backward_step(&o2.trace, &s.walls, &g2, &ge2, grad, true);
     let g1_total = through_step2(&g1, &g2, &dv2, net.dt());
-    let _ = net.backward_step(&o1.trace, &s.walls, &g1_total, &ge1, grad);
+    net.backward_step(&o1.trace, &s.walls, &g1_total, &ge1, grad, false);
     LossParts {
         position: scale * (l1 + l2),
         scale: extra_scale * (e1 + e2),
