@@ -62,6 +62,7 @@ fn help_lists_exactly_the_commands_that_exist() {
             "bench",
             "grid-stats",
             "sweep",
+            "plot-loss",
             "help"
         ]
     );
@@ -902,8 +903,9 @@ fn train_micelle_resumes_exactly_and_rolls_out_with_rk2() {
     );
 }
 
-/// Trains 4 iterations in one go and 2 + 2 with a resume; both must agree to the
-/// bit. Returns the folder and the finished model.
+/// Trains 4 iterations (two samples side by side in each) in one go and 2 + 2
+/// with a resume; both must agree to the bit. Returns the folder and the
+/// finished model.
 fn train_resumes_exactly(arch: &str) -> (tempfile::TempDir, PathBuf) {
     let dir = tempfile::tempdir().unwrap();
     let data = dir.path().join("data");
@@ -926,7 +928,7 @@ fn train_resumes_exactly(arch: &str) -> (tempfile::TempDir, PathBuf) {
             "--iterations",
             "4",
             "--batch",
-            "1",
+            "2",
             "--checkpoint-every",
             "2",
             "--init",
@@ -954,7 +956,7 @@ fn train_resumes_exactly(arch: &str) -> (tempfile::TempDir, PathBuf) {
         "--iterations",
         "4",
         "--batch",
-        "1",
+        "2",
     ];
     args.extend_from_slice(&["--checkpoint-every", "2"]);
     fails_with(&micelle(&args), &["b.ckpt.safetensors", "--resume"]);
@@ -989,7 +991,7 @@ fn train_resumes_exactly(arch: &str) -> (tempfile::TempDir, PathBuf) {
     let recipe: serde_json::Value = serde_json::from_str(&f.metadata["recipe"]).unwrap();
     assert_eq!(
         (recipe["iterations"].as_u64(), recipe["batch"].as_u64()),
-        (Some(4), Some(1))
+        (Some(4), Some(2))
     );
     ok(&micelle(&[
         "eval",
@@ -999,4 +1001,52 @@ fn train_resumes_exactly(arch: &str) -> (tempfile::TempDir, PathBuf) {
         data.to_str().unwrap(),
     ]));
     (dir, a)
+}
+
+#[test]
+fn plot_loss_draws_runs_side_by_side_and_names_a_bad_log() {
+    let dir = tempfile::tempdir().unwrap();
+    let (a, b, bad) = (
+        dir.path().join("a.loss.csv"),
+        dir.path().join("b.loss.csv"),
+        dir.path().join("bad.loss.csv"),
+    );
+    let header = "iteration,loss,lr,seconds,scale_loss\n";
+    std::fs::write(
+        &a,
+        format!("{header}1,5.0,0.001,1.0,0\n2,4.0,0.001,2.0,0\n"),
+    )
+    .unwrap();
+    std::fs::write(
+        &b,
+        format!("{header}1,5.5,0.001,1.0,0\n2,4.2,0.001,2.0,0\n"),
+    )
+    .unwrap();
+    std::fs::write(&bad, format!("{header}1,five,0.001,1.0,0\n")).unwrap();
+    let png = dir.path().join("both.png");
+    let (a, b, bad, png_s) = (
+        a.to_str().unwrap(),
+        b.to_str().unwrap(),
+        bad.to_str().unwrap(),
+        png.to_str().unwrap(),
+    );
+    ok(&micelle(&[
+        "plot-loss",
+        a,
+        b,
+        "--labels",
+        "f32,bf16",
+        "--out",
+        png_s,
+    ]));
+    let bytes = std::fs::read(&png).unwrap();
+    assert!(bytes.starts_with(b"\x89PNG") && bytes.len() > 1000);
+    fails_with(
+        &micelle(&["plot-loss", a, bad, "--out", png_s]),
+        &["bad.loss.csv", "line 2"],
+    );
+    fails_with(
+        &micelle(&["plot-loss", a, b, "--labels", "f32", "--out", png_s]),
+        &["--labels"],
+    );
 }
