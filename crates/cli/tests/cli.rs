@@ -568,6 +568,49 @@ fn flags_that_would_be_ignored_are_refused() {
         ]),
         &["--rk2-paper", "micelle"],
     );
+    // train refuses the Micelle-only flags for CConv (they were silently
+    // ignored), sweep a depth or count it would have rounded or clamped.
+    let data = rec.parent().unwrap();
+    let model = dir.path().join("m.safetensors");
+    for flags in [
+        &["--split", "density-only"][..],
+        &["--root", "fluid", "--train-micelles", "exact"],
+    ] {
+        let mut args = vec![
+            "train",
+            "--arch",
+            "cconv",
+            "--data",
+            data.to_str().unwrap(),
+            "--out",
+            model.to_str().unwrap(),
+        ];
+        args.extend_from_slice(flags);
+        fails_with(&micelle(&args), &[flags[0], "--arch micelle"]);
+    }
+    assert!(!model.exists());
+    let micelle_model =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/micelle-6k.safetensors");
+    for (flag, value) in [
+        ("--max-depth", "4.5"),
+        ("--max-depth", "300"),
+        ("--max-pts", "2.5"),
+    ] {
+        fails_with(
+            &micelle(&[
+                "sweep",
+                "--model",
+                micelle_model.to_str().unwrap(),
+                "--data",
+                rec.to_str().unwrap(),
+                "--out",
+                dir.path().join("sw").to_str().unwrap(),
+                flag,
+                value,
+            ]),
+            &[flag, value],
+        );
+    }
     // An image too large to hold is refused before anything is allocated.
     let gif = dir.path().join("x.gif");
     fails_with(

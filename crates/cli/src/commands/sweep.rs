@@ -47,15 +47,26 @@ pub struct Args {
     json: bool,
 }
 
-fn values(list: &str, what: &str) -> Result<Vec<f64>> {
+/// The values of a comma-separated list: non-negative numbers, or with
+/// `whole = Some((lo, hi))` whole numbers in lo..=hi (a depth or a count is
+/// used as given, never rounded or clamped).
+fn values(list: &str, what: &str, whole: Option<(f64, f64)>) -> Result<Vec<f64>> {
     list.split(',')
         .filter(|s| !s.trim().is_empty())
         .map(|s| {
-            s.trim()
+            let v = s
+                .trim()
                 .parse::<f64>()
                 .ok()
-                .filter(|v| v.is_finite() && *v >= 0.0)
-                .ok_or_else(|| anyhow::anyhow!("--{what}: {s:?} is not a non-negative number"))
+                .filter(|v| v.is_finite() && *v >= 0.0);
+            match (v, whole) {
+                (Some(v), None) => Ok(v),
+                (Some(v), Some((lo, hi))) if v.fract() == 0.0 && (lo..=hi).contains(&v) => Ok(v),
+                (_, Some((lo, hi))) => {
+                    bail!("--{what}: {s:?} is not a whole number in {lo}..={hi}")
+                }
+                (None, None) => bail!("--{what}: {s:?} is not a non-negative number"),
+            }
         })
         .collect()
 }
@@ -65,13 +76,16 @@ pub fn run(a: Args) -> Result<()> {
     let Model::Micelle(net) = &model else {
         bail!("{}: sweep needs a Micelle model", a.model.display());
     };
+    let params = [
+        ("epsilon", values(&a.epsilon, "epsilon", None)?),
+        (
+            "max_depth",
+            values(&a.max_depth, "max-depth", Some((0.0, 255.0)))?,
+        ),
+        ("max_pts", values(&a.max_pts, "max-pts", Some((0.0, 1e9)))?),
+    ];
     let scenes = load_scenes(&a.data)?;
     let out = micelle_sim::output::OutputDir::new(&a.out, a.overwrite, &[&a.data, &a.model])?;
-    let params = [
-        ("epsilon", values(&a.epsilon, "epsilon")?),
-        ("max_depth", values(&a.max_depth, "max-depth")?),
-        ("max_pts", values(&a.max_pts, "max-pts")?),
-    ];
     let mut rows = Vec::new();
     let mut md = String::from(
         "| parameter | value | n+1 mm | n+2 mm | whole-seq mm | ms/frame | micelles | per micelle | exploded scenes |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|\n",
@@ -85,8 +99,8 @@ pub fn run(a: Args) -> Result<()> {
             };
             match *name {
                 "epsilon" => opts.epsilon = Some(v as f32),
-                "max_depth" => opts.max_depth = Some(v.round().min(255.0) as u8),
-                _ => opts.max_pts = Some((v.round() as usize).max(1)),
+                "max_depth" => opts.max_depth = Some(v as u8),
+                _ => opts.max_pts = Some(v as usize),
             }
             let r = evaluate_model(&model, &opts, &scenes, a.frame_skip)?;
             let st = r.micelle_stats.clone().unwrap_or_default();

@@ -69,9 +69,11 @@ pub struct Args {
     /// (2: the "Euler 2Δt" ablation)
     #[arg(long, default_value_t = 1)]
     stride: usize,
-    /// Micelle net: how the octree splits cells (training micelles and labels)
-    #[arg(long, value_enum, default_value = "velocity-entropy")]
-    split: Split,
+    /// Micelle net: how the octree splits cells (training micelles and labels;
+    /// velocity-entropy for a new model, a model given by --init keeps its own
+    /// unless this is given)
+    #[arg(long, value_enum)]
+    split: Option<Split>,
     /// Micelle net: the octree's root (a model given by --init keeps its own
     /// unless this is given)
     #[arg(long, value_enum)]
@@ -109,8 +111,15 @@ pub fn run(a: Args) -> Result<()> {
     }
     match a.arch {
         Arch::Cconv => {
-            if a.stride != 1 {
-                bail!("--stride is implemented for --arch micelle only");
+            let micelle_only = [
+                ("--stride", a.stride != 1),
+                ("--split", a.split.is_some()),
+                ("--root", a.root.is_some()),
+                ("--train-micelles", a.train_micelles.is_some()),
+            ];
+            let given: Vec<&str> = micelle_only.iter().filter(|f| f.1).map(|f| f.0).collect();
+            if !given.is_empty() {
+                bail!("{} act on --arch micelle only", given.join(", "));
             }
             let init = match &a.init {
                 Some(p) => Model::load_cconv(p)?,
@@ -127,10 +136,12 @@ pub fn run(a: Args) -> Result<()> {
                 None => MicelleNet::init(a.seed),
             };
             init.dt = micelle_learn::micelle_net::FRAME_DT * a.stride as f32;
-            init.gridding.criterion = match a.split {
-                Split::VelocityEntropy => Criterion::VelocityEntropy,
-                Split::DensityOnly => Criterion::DensityOnly,
-            };
+            if let Some(split) = a.split {
+                init.gridding.criterion = match split {
+                    Split::VelocityEntropy => Criterion::VelocityEntropy,
+                    Split::DensityOnly => Criterion::DensityOnly,
+                };
+            }
             if let Some(r) = a.root {
                 init.root = r.into();
             }
