@@ -25,6 +25,13 @@ static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 struct Cli {
     #[command(subcommand)]
     command: Command,
+    /// Largest payload a record may inflate to, in bytes (default 4 GiB, or
+    /// MICELLE_MAX_RECORD_BYTES): larger records are refused before the memory is taken
+    #[arg(long, global = true)]
+    max_record_bytes: Option<u64>,
+    /// Most lattice points a scene's fluid body may be sampled from (default 200 million)
+    #[arg(long, global = true)]
+    max_lattice_points: Option<usize>,
 }
 
 #[derive(Subcommand)]
@@ -61,6 +68,12 @@ enum Command {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
+    if let Some(n) = cli.max_record_bytes {
+        micelle_io::record::set_max_record_bytes(n);
+    }
+    if let Some(n) = cli.max_lattice_points {
+        micelle_core::sampling::set_max_lattice_points(n);
+    }
     let result = match cli.command {
         Command::Demo(a) => commands::demo::run(a),
         Command::Scene(a) => commands::scene::run(a),

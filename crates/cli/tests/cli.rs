@@ -626,6 +626,49 @@ fn flags_that_would_be_ignored_are_refused() {
         ]),
         &["at most 8192"],
     );
+    // Every limit is a flag: lowered, each refuses what the default accepts.
+    let small = dir.path().join("small.gif");
+    fails_with(
+        &micelle(&[
+            "render",
+            rec.to_str().unwrap(),
+            "--out",
+            small.to_str().unwrap(),
+            "--width",
+            "200",
+            "--max-side",
+            "100",
+        ]),
+        &["at most 100", "--max-side"],
+    );
+    let export = |extra: &[&str]| {
+        let o = dir.path().join("exp");
+        let mut args = vec![
+            "export",
+            rec.to_str().unwrap(),
+            "--out",
+            o.to_str().unwrap(),
+            "--overwrite",
+        ];
+        args.extend_from_slice(extra);
+        micelle(&args)
+    };
+    fails_with(
+        &export(&["--max-record-bytes", "1000"]),
+        &["sim_0001_00_first3", "--max-record-bytes"],
+    );
+    ok(&export(&[]));
+    let scene_out = dir.path().join("sc");
+    fails_with(
+        &micelle(&[
+            "scene",
+            "--max-lattice-points",
+            "1000",
+            "--out",
+            scene_out.to_str().unwrap(),
+        ]),
+        &["lattice points", "--max-lattice-points"],
+    );
     // --resume without a checkpoint does not start afresh unnoticed.
     let data = dir.path().join("data");
     std::fs::create_dir(&data).unwrap();

@@ -208,10 +208,24 @@ pub fn lattice_dims(mesh: &TriMesh, radius: f64) -> [usize; 3] {
     [0, 1, 2].map(|a| ((hi[a] - lo[a]) / spacing + 1e-6).floor() as usize + 1)
 }
 
-/// The most lattice points a fluid body may be sampled from: 200 million (a
-/// 6K-box body tests about 12,000). Past it a scene is refused before memory
-/// is taken.
+/// The most lattice points a fluid body may be sampled from by default: 200
+/// million (a 6K-box body tests about 12,000). Past the limit
+/// ([`max_lattice_points`]) a scene is refused before memory is taken.
 pub const MAX_LATTICE_POINTS: usize = 200_000_000;
+
+static LATTICE_LIMIT: std::sync::atomic::AtomicUsize =
+    std::sync::atomic::AtomicUsize::new(MAX_LATTICE_POINTS);
+
+/// The process's lattice limit: [`MAX_LATTICE_POINTS`] unless
+/// [`set_max_lattice_points`] (the CLI's `--max-lattice-points`) changed it.
+pub fn max_lattice_points() -> usize {
+    LATTICE_LIMIT.load(std::sync::atomic::Ordering::Relaxed)
+}
+
+/// Sets the process's lattice limit.
+pub fn set_max_lattice_points(limit: usize) {
+    LATTICE_LIMIT.store(limit, std::sync::atomic::Ordering::Relaxed);
+}
 
 /// Which points of the lattice `origin + k·spacing` (k < n per axis, x fastest) lie
 /// strictly inside the closed mesh.

@@ -233,11 +233,11 @@ impl Scene {
             let mesh = resolve_mesh(path, &f.path)?;
             let dims = sampling::lattice_dims(&mesh, opts.radius);
             let points = dims.iter().try_fold(1usize, |acc, &d| acc.checked_mul(d));
-            if points.is_none_or(|p| p > sampling::MAX_LATTICE_POINTS) {
+            let limit = sampling::max_lattice_points();
+            if points.is_none_or(|p| p > limit) {
                 return Err(invalid(format!(
-                    "fluids[{k}] ({}): sampling it would test {dims:?} lattice points, over the limit of {}",
-                    f.path,
-                    sampling::MAX_LATTICE_POINTS
+                    "fluids[{k}] ({}): sampling it would test {dims:?} lattice points, over the limit of {limit} (--max-lattice-points)",
+                    f.path
                 )));
             }
             let t = f.translation;
@@ -271,11 +271,11 @@ impl Scene {
 
     /// The built-in default scene: DeepLagrangianFluids' `example_scene.json`
     /// (Box.obj walls; Fluid.obj raised by 1 m with v = (0.3, 0, 0.2) m/s, added at
-    /// step 0).
-    pub fn default_box(opts: SceneOptions) -> Scene {
+    /// step 0). It fails only under limits lowered below its size
+    /// ([`sampling::set_max_lattice_points`]).
+    pub fn default_box(opts: SceneOptions) -> Result<Scene, SceneError> {
         let text = include_str!("../../../assets/geometry/example_scene.json");
-        // The embedded scene and its meshes are built in; a failure is a build defect.
-        Self::parse(text, Path::new("example_scene.json"), opts).expect("built-in scene loads")
+        Self::parse(text, Path::new("example_scene.json"), opts)
     }
 
     /// All wall particles, concatenated in file order.
@@ -305,7 +305,7 @@ mod tests {
 
     #[test]
     fn default_scene_is_the_dlf_example() {
-        let s = Scene::default_box(SceneOptions::default());
+        let s = Scene::default_box(SceneOptions::default()).unwrap();
         assert_eq!(s.walls.len(), 1);
         assert_eq!(s.boundary().len(), 38706);
         let (pos, vel) = s.emitted_at(0);

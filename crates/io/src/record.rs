@@ -109,15 +109,27 @@ pub fn read_record(path: &Path) -> Result<Vec<Frame>, RecordError> {
     decode_frames(&payload).map_err(|e| format_err(path, e.0))
 }
 
-/// The largest msgpack payload a record may inflate to: 4 GiB, or the
-/// `MICELLE_MAX_RECORD_BYTES` environment variable. A DeepLagrangianFluids
-/// record of 50 frames × 6,000 particles is about 8 MB; the limit stops a
-/// corrupt or hostile file ("zstd bomb") before it exhausts memory.
+/// The largest msgpack payload a record may inflate to: 4 GiB unless
+/// [`set_max_record_bytes`] (the CLI's `--max-record-bytes`) or the
+/// `MICELLE_MAX_RECORD_BYTES` environment variable says otherwise. A
+/// DeepLagrangianFluids record of 50 frames × 6,000 particles is about 8 MB; the
+/// limit stops a corrupt or hostile file ("zstd bomb") before it exhausts memory.
 pub fn max_record_bytes() -> u64 {
-    std::env::var("MICELLE_MAX_RECORD_BYTES")
-        .ok()
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(4 << 30)
+    match MAX_RECORD_BYTES.load(std::sync::atomic::Ordering::Relaxed) {
+        0 => std::env::var("MICELLE_MAX_RECORD_BYTES")
+            .ok()
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(4 << 30),
+        set => set,
+    }
+}
+
+/// The limit [`set_max_record_bytes`] set (0: none set).
+static MAX_RECORD_BYTES: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+
+/// Sets the process's record payload limit (bytes, at least 1).
+pub fn set_max_record_bytes(limit: u64) {
+    MAX_RECORD_BYTES.store(limit.max(1), std::sync::atomic::Ordering::Relaxed);
 }
 
 /// The msgpack payload of a record file's bytes.
@@ -140,7 +152,7 @@ fn decompress_within(path: &Path, bytes: &[u8], limit: u64) -> Result<Vec<u8>, R
     };
     let too_big = |n: u64| {
         zerr(format!(
-            "inflates to {n} bytes or more, over the limit of {limit} (MICELLE_MAX_RECORD_BYTES)"
+            "inflates to {n} bytes or more, over the limit of {limit} (--max-record-bytes)"
         ))
     };
     if let Ok(Some(size)) = zstd::zstd_safe::get_frame_content_size(bytes)

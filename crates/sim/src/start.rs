@@ -126,12 +126,12 @@ impl Start {
     }
 
     /// DeepLagrangianFluids' example scene, built in (`default_box`).
-    pub fn default_box() -> Start {
-        Start::from_scene(
+    pub fn default_box() -> Result<Start, SimError> {
+        Ok(Start::from_scene(
             "default_box".into(),
-            Scene::default_box(SceneOptions::default()),
+            Scene::default_box(SceneOptions::default())?,
             "built-in default scene".into(),
-        )
+        ))
     }
 
     /// A scene file; named after the file unless `scene_id` is given.

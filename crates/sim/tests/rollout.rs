@@ -7,7 +7,7 @@ use micelle_sim::{LearnedOptions, Model, SimError, Simulator, SolverReport, Star
 
 /// The default box scene with 300 of its fluid particles.
 fn start() -> Start {
-    let mut s = Start::default_box();
+    let mut s = Start::default_box().unwrap();
     s.state.pos.truncate(300);
     s.state.vel.truncate(300);
     s.scene = None;

@@ -73,7 +73,7 @@ pub fn run(a: Args) -> Result<()> {
     {
         bail!("--no-project, --precision and --model have no effect on --solver dfsph");
     }
-    let start = Start::default_box();
+    let start = Start::default_box()?;
     // The demo replaces its own earlier output in the default folder; another
     // folder with results in it needs --overwrite.
     let overwrite = a.overwrite || a.out == std::path::Path::new(DEFAULT_OUT);

@@ -16,6 +16,10 @@ pub struct Args {
     /// FILE.gif (animation), FILE.png (first frame), or a folder for PNG frames
     #[arg(long)]
     out: PathBuf,
+    /// Largest --width/--height accepted (pixels; 8192² RGB is 200 MB per frame,
+    /// and every frame is held in memory)
+    #[arg(long, default_value_t = 8192)]
+    max_side: u32,
     /// Also write every rendered frame as PNG into this folder
     #[arg(long)]
     png_dir: Option<PathBuf>,
@@ -135,16 +139,14 @@ fn save_png_dir(
     Ok(())
 }
 
-/// The largest image side `render` draws (pixels): 8192² RGB is 200 MB per frame.
-const MAX_SIDE: u32 = 8192;
-
 pub fn run(a: Args) -> Result<()> {
     if a.every == 0 || a.width < 16 || a.height < 16 || !(a.fps > 0.0 && a.fps.is_finite()) {
         bail!("--every must be at least 1, --width/--height at least 16, --fps positive");
     }
-    if a.width > MAX_SIDE || a.height > MAX_SIDE {
+    if a.width > a.max_side || a.height > a.max_side {
         bail!(
-            "--width/--height at most {MAX_SIDE} pixels ({} × {} asked): every frame is held in memory",
+            "--width/--height at most {} pixels ({} × {} asked; --max-side raises it): every frame is held in memory",
+            a.max_side,
             a.width,
             a.height
         );

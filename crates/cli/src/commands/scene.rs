@@ -86,7 +86,7 @@ pub fn run(a: Args) -> Result<()> {
             },
         )?,
         (None, Some(path)) => Start::from_scene_file(path, None)?,
-        (None, None) => Start::default_box(),
+        (None, None) => Start::default_box()?,
     };
     let rollout = frame0(&start);
     let inputs: Vec<&Path> = a.scene.as_deref().into_iter().collect();
