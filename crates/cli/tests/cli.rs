@@ -266,6 +266,41 @@ fn bench_prints_json_rows() {
         ),
         (Some("f32"), Some("bf16"))
     );
+    // Training rows: each architecture in each precision, the stages within
+    // the thread-seconds of the samples and the optimizer.
+    let rows: Vec<(&str, &str)> = v["training"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| {
+            (
+                r["arch"].as_str().unwrap(),
+                r["precision"].as_str().unwrap(),
+            )
+        })
+        .collect();
+    assert_eq!(
+        rows,
+        [
+            ("cconv", "f32"),
+            ("micelle", "f32"),
+            ("cconv", "bf16"),
+            ("micelle", "bf16")
+        ]
+    );
+    for r in v["training"].as_array().unwrap() {
+        let total = r["thread_seconds_per_iteration"].as_f64().unwrap();
+        let stages: f64 = r["stages"]
+            .as_object()
+            .unwrap()
+            .values()
+            .map(|x| x.as_f64().unwrap())
+            .sum();
+        assert!(
+            total > 0.0 && (stages - total).abs() < 1e-6 * total.max(1.0) + 1e-9,
+            "{r}"
+        );
+    }
 }
 
 #[test]

@@ -177,6 +177,8 @@ pub struct MicelleRow {
 pub struct TrainingRow {
     /// `cconv` or `micelle`.
     pub arch: &'static str,
+    /// Arithmetic of the conv GEMMs.
+    pub precision: Precision,
     /// Samples per iteration.
     pub batch: usize,
     /// Mean fluid particles per sample.
@@ -519,19 +521,22 @@ pub fn falling_block(walls: &Walls, fluid: &Fluid) -> GroundTruth {
 
 /// Times `iterations` training iterations of `net` (after one untimed) with
 /// `batch` samples from `files` (two-step unroll, forward + backward + Adam),
-/// stage by stage.
+/// its conv GEMMs in `precision`, stage by stage.
 pub fn bench_training<M: Trainable>(
-    net: M,
+    mut net: M,
     files: &[GroundTruth],
     data: &str,
     batch: usize,
     iterations: usize,
+    precision: Precision,
 ) -> TrainingRow {
     let cfg = TrainConfig {
         iterations: 1000,
         batch,
+        precision,
         ..Default::default()
     };
+    net.set_precision(precision);
     let mut st = TrainState::new(net);
     st.iterate(files, &cfg);
     let iterations = iterations.max(1);
@@ -559,6 +564,7 @@ pub fn bench_training<M: Trainable>(
         / files.len().max(1);
     TrainingRow {
         arch: M::ARCH,
+        precision,
         batch,
         particles,
         data: data.to_owned(),

@@ -256,16 +256,33 @@ pub fn run(a: Args) -> Result<()> {
         };
         let cconv = micelle_sim::Model::load_cconv(&a.model)?;
         let micelle = micelle_learn::MicelleNet::from_cconv(&cconv, 0);
-        let rows = [
-            bench::bench_training(cconv, &files, &data, a.train_batch, a.train_iterations),
-            bench::bench_training(micelle, &files, &data, a.train_batch, a.train_iterations),
-        ];
+        let mut rows = Vec::new();
+        for &p in &precisions {
+            let (b, it) = (a.train_batch, a.train_iterations);
+            rows.push(bench::bench_training(
+                cconv.clone(),
+                &files,
+                &data,
+                b,
+                it,
+                p,
+            ));
+            rows.push(bench::bench_training(
+                micelle.clone(),
+                &files,
+                &data,
+                b,
+                it,
+                p,
+            ));
+        }
         for r in rows {
             if table {
                 println!();
                 println!(
-                    "training {}: {:.2} s per iteration of batch {} ({} particles, {}; 2-step unroll, forward + backward + Adam, f32) = {:.0} iterations/hour = {:.2} % of the paper's 50,000",
+                    "training {} ({}): {:.2} s per iteration of batch {} ({} particles, {}; 2-step unroll, forward + backward + Adam) = {:.0} iterations/hour = {:.2} % of the paper's 50,000",
                     r.arch,
+                    r.precision.name(),
                     r.seconds_per_iteration,
                     r.batch,
                     r.particles,
