@@ -497,7 +497,7 @@ pub fn conv_backward(
     // in chunk order: no two tasks write the same place, and the sums do not
     // depend on thread scheduling (bit-identical runs, exact training resumes).
     let per_chunk = n_tiles.div_ceil(CHUNKS).max(1);
-    let mut partials: Vec<(Vec<f32>, Vec<f32>)> = (0..n_tiles.div_ceil(per_chunk))
+    let partials: Vec<(Vec<f32>, Vec<f32>)> = (0..n_tiles.div_ceil(per_chunk))
         .into_par_iter()
         .map(|c| {
             let mut buf = take_buffer(BACKWARD_TILE * width, false);
@@ -553,34 +553,39 @@ pub fn conv_backward(
         })
         .collect();
     give_back([kt]);
-    let (mut dk, mut df) = if partials.is_empty() {
-        (
-            vec![0f32; width * cout],
-            vec![0f32; if want_feats { n_in * cin } else { 0 }],
-        )
-    } else {
-        partials.remove(0)
-    };
-    for (pk, pf) in partials {
-        for (x, y) in dk.iter_mut().zip(&pk) {
-            *x += y;
-        }
-        for (x, y) in df.iter_mut().zip(&pf) {
-            *x += y;
-        }
-        give_back([pk, pf]);
+    let (dks, dfs): (Vec<_>, Vec<_>) = partials.into_iter().unzip();
+    ConvGrads {
+        feats: sum_in_order(dfs, if want_feats { n_in * cin } else { 0 }),
+        kernel: sum_in_order(dks, width * cout),
+        bias: bias_gradient(grad_out, cout),
     }
+}
+
+/// The chunks' partial sums added in chunk order (none: `len` zeros); the
+/// added buffers go back to the pool.
+fn sum_in_order(parts: Vec<Vec<f32>>, len: usize) -> Vec<f32> {
+    let mut parts = parts.into_iter();
+    let Some(mut total) = parts.next() else {
+        return vec![0f32; len];
+    };
+    for p in parts {
+        for (x, y) in total.iter_mut().zip(&p) {
+            *x += y;
+        }
+        give_back([p]);
+    }
+    total
+}
+
+/// `db = Σ_q G_q`.
+fn bias_gradient(grad_out: &[f32], cout: usize) -> Vec<f32> {
     let mut bias = vec![0f32; cout];
     for row in grad_out.chunks_exact(cout) {
         for (b, g) in bias.iter_mut().zip(row) {
             *b += g;
         }
     }
-    ConvGrads {
-        feats: df,
-        kernel: dk,
-        bias,
-    }
+    bias
 }
 
 /// Backward of [`conv_forward_transform_first`], its adjoint: the upstream
@@ -603,7 +608,7 @@ fn conv_backward_transform_first(
     // Chunks of output rows, each into its own Z, added in chunk order
     // (deterministic, as the column form's partials).
     let per_chunk = n_out.div_ceil(CHUNKS).max(1);
-    let mut partials: Vec<Vec<f32>> = (0..n_out.div_ceil(per_chunk))
+    let partials: Vec<Vec<f32>> = (0..n_out.div_ceil(per_chunk))
         .into_par_iter()
         .map(|c| {
             let mut z = take_buffer(n_in * wide, true);
@@ -612,17 +617,7 @@ fn conv_backward_transform_first(
             z
         })
         .collect();
-    let mut z = if partials.is_empty() {
-        vec![0f32; n_in * wide]
-    } else {
-        partials.remove(0)
-    };
-    for p in partials {
-        for (x, y) in z.iter_mut().zip(&p) {
-            *x += y;
-        }
-        give_back([p]);
-    }
+    let z = sum_in_order(partials, n_in * wide);
     // dK' (cin × wide) = Fᵀ · Z, rearranged into dK's (cell·cin + ci) rows.
     let mut dkt = vec![0f32; cin * wide];
     sgemm(
@@ -648,16 +643,10 @@ fn conv_backward_transform_first(
             });
     }
     give_back([z]);
-    let mut bias = vec![0f32; cout];
-    for row in grad_out.chunks_exact(cout) {
-        for (b, g) in bias.iter_mut().zip(row) {
-            *b += g;
-        }
-    }
     ConvGrads {
         feats: df,
         kernel: dk,
-        bias,
+        bias: bias_gradient(grad_out, cout),
     }
 }
 
