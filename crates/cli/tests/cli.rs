@@ -466,9 +466,23 @@ fn a_record_with_a_nan_position_is_bad_input_naming_file_and_frame() {
     let bad = dir.path().join("nan_00.msgpack.zst");
     micelle_io::write_record(&bad, &frames, 1).unwrap();
     let id = frames[2].frame_id.to_string();
+    let model = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/cconv-dlf.safetensors");
+    let w = dir.path().join("w.safetensors");
+    let d = dir.path().to_str().unwrap();
     for args in [
         vec!["compare", rec.to_str().unwrap(), bad.to_str().unwrap()],
-        vec!["grid-stats", dir.path().to_str().unwrap()],
+        vec!["grid-stats", d],
+        // eval blamed the model ("the rollout exploded at frame 1") and exited 0.
+        vec!["eval", "--model", model.to_str().unwrap(), "--data", d],
+        vec![
+            "train",
+            "--data",
+            d,
+            "--out",
+            w.to_str().unwrap(),
+            "--iterations",
+            "1",
+        ],
     ] {
         fails_with(
             &micelle(&args),
@@ -480,6 +494,7 @@ fn a_record_with_a_nan_position_is_bad_input_naming_file_and_frame() {
             ],
         );
     }
+    assert!(!w.exists());
 }
 
 #[test]
