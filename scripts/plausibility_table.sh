@@ -7,10 +7,13 @@
 # projection, each compared with DFSPH on the demo scene.
 # Usage: scripts/plausibility_table.sh BIN LONG_REF OURS_LONG OUT
 # A step whose output exists is skipped, so an interrupted run resumes.
+# MODELS (names, default "cconv-dlf cconv-6k micelle-6k") and MODEL_DIR (default
+# models) choose the models, e.g. a candidate beside the shipped ones' results.
 set -euo pipefail
 bin=$1 ref=$2 ours=$3 out=$4
 mkdir -p "$out"
-models=(cconv-dlf cconv-6k micelle-6k)
+read -r -a models <<< "${MODELS:-cconv-dlf cconv-6k micelle-6k}"
+dir=${MODEL_DIR:-models}
 run() { # OUTPUT COMMAND...: run COMMAND > OUTPUT unless OUTPUT exists
   local o=$1; shift
   [[ -s $o ]] || { "$@" > "$o.tmp" && mv "$o.tmp" "$o"; }
@@ -18,10 +21,12 @@ run() { # OUTPUT COMMAND...: run COMMAND > OUTPUT unless OUTPUT exists
 for m in "${models[@]}"; do
   extra=()
   [[ $m == micelle-* ]] && extra=(--rk2)
-  run "$out/eval_splishsplash_long_$m.json" "$bin" eval --model "models/$m.safetensors" --data "$ref" --frame-skip 5 "${extra[@]}" --json
-  run "$out/eval_ours_long_$m.json" "$bin" eval --model "models/$m.safetensors" --data "$ours" --frame-skip 5 "${extra[@]}" --json
+  run "$out/eval_splishsplash_long_$m.json" "$bin" eval --model "$dir/$m.safetensors" --data "$ref" --frame-skip 5 "${extra[@]}" --json
+  run "$out/eval_ours_long_$m.json" "$bin" eval --model "$dir/$m.safetensors" --data "$ours" --frame-skip 5 "${extra[@]}" --json
+  if [[ $m == micelle-* ]]; then
+    run "$out/eval_splishsplash_long_${m}_rk2-paper.json" "$bin" eval --model "$dir/$m.safetensors" --data "$ref" --frame-skip 5 --rk2 --rk2-paper --json
+  fi
 done
-run "$out/eval_splishsplash_long_micelle-6k_rk2-paper.json" "$bin" eval --model models/micelle-6k.safetensors --data "$ref" --frame-skip 5 --rk2 --rk2-paper --json
 [[ -s $out/demo_dfsph/default_box.simulate.json ]] ||
   "$bin" demo --solver dfsph --frames 500 --compare-frames 0 --out "$out/demo_dfsph" --json > /dev/null
 for m in "${models[@]}"; do
@@ -33,7 +38,7 @@ for m in "${models[@]}"; do
     d="$out/demo_${m}_$proj"
     # A rollout that explodes ends the demo with an error; its frames and summary are kept.
     [[ -s $d/default_box.simulate.json ]] ||
-      "$bin" demo --solver $solver --model "models/$m.safetensors" --precision f32 --frames 500 \
+      "$bin" demo --solver $solver --model "$dir/$m.safetensors" --precision f32 --frames 500 \
         --compare-frames 0 --out "$d" "${flag[@]}" --json > /dev/null 2> "$d.err" || true
     run "$out/compare_demo_${m}_$proj.json" "$bin" compare "$out/demo_dfsph/default_box" "$d/default_box" \
       --plot "$out/compare_demo_${m}_$proj.png" --energy-from 400 --json
