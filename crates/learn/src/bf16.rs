@@ -123,14 +123,17 @@ impl PackedB {
                 .par_chunks_mut(2 * n_pad)
                 .enumerate()
                 .for_each(|(r, out)| {
-                    let (data, pad) = out.split_at_mut((2 * n).min(out.len()));
+                    let (data, pad) = out.split_at_mut(2 * n);
                     pad.fill(0);
-                    match b.get(2 * r * n..(2 * r * n + 2 * n).min(b.len())) {
-                        Some(rows) if !rows.is_empty() => {
-                            let (even, odd) = rows.split_at(n.min(rows.len()));
-                            pack_row_pair(even, odd, data);
-                        }
-                        _ => data.fill(0),
+                    // Rows 2r and 2r + 1 of B: both, the last of an odd K, or
+                    // none (the padding rows past K).
+                    let rows = b.get(2 * r * n..).unwrap_or_default();
+                    let rows = &rows[..rows.len().min(2 * n)];
+                    if rows.is_empty() {
+                        data.fill(0);
+                    } else {
+                        let (even, odd) = rows.split_at(n);
+                        pack_row_pair(even, odd, data);
                     }
                 });
         } else {

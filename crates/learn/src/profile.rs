@@ -96,7 +96,7 @@ thread_local! {
 /// Runs `f`, adding its wall time to `stage` when this thread runs within a
 /// session and no other timed operation encloses it.
 pub fn timed<T>(stage: Stage, f: impl FnOnce() -> T) -> T {
-    let Some(session) = CURRENT.with_borrow(Option::clone) else {
+    let Some(session) = current() else {
         return f();
     };
     if INSIDE.with(Cell::get) {
@@ -114,7 +114,7 @@ pub fn timed<T>(stage: Stage, f: impl FnOnce() -> T) -> T {
 /// training sample), adding its wall time to the session's task total: the
 /// glue is the tasks' time that no stage took.
 pub fn task<T>(f: impl FnOnce() -> T) -> T {
-    let Some(session) = CURRENT.with_borrow(Option::clone) else {
+    let Some(session) = current() else {
         return f();
     };
     let t = Instant::now();

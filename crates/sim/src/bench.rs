@@ -523,7 +523,7 @@ pub fn falling_block(walls: &Walls, fluid: &Fluid) -> GroundTruth {
 /// `batch` samples from `files` (two-step unroll, forward + backward + Adam),
 /// its conv GEMMs in `precision`, stage by stage.
 pub fn bench_training<M: Trainable>(
-    mut net: M,
+    net: M,
     files: &[GroundTruth],
     data: &str,
     batch: usize,
@@ -536,7 +536,6 @@ pub fn bench_training<M: Trainable>(
         precision,
         ..Default::default()
     };
-    net.set_precision(precision);
     let mut st = TrainState::new(net);
     st.iterate(files, &cfg);
     let iterations = iterations.max(1);

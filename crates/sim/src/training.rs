@@ -191,7 +191,7 @@ pub fn plot_losses(logs: &[(String, PathBuf)], png: &Path) -> Result<(), SimErro
 /// Trains `init` (or resumes its checkpoint) as `run` says, on `files`.
 pub fn train<M: Trainable>(
     run: &TrainRun,
-    mut init: M,
+    init: M,
     files: &[GroundTruth],
     progress: &dyn Progress,
 ) -> Result<TrainOutcome, SimError> {
@@ -201,7 +201,6 @@ pub fn train<M: Trainable>(
             "--iterations and --batch must be positive".into(),
         ));
     }
-    init.set_precision(cfg.precision);
     let windows: usize = files.iter().map(|f| f.windows(cfg.stride)).sum();
     let (ckpt, csv, png) = (
         sibling(&run.out, ".ckpt.safetensors"),
@@ -227,8 +226,7 @@ pub fn train<M: Trainable>(
                 ckpt.display()
             )));
         }
-        let mut st = TrainState::<M>::resume(&ckpt, &meta, &["config", "micelle"])?;
-        st.net.set_precision(cfg.precision);
+        let st = TrainState::<M>::resume(&ckpt, &meta, &["config", "micelle"])?;
         let log = LossLog::read(&csv, st.iteration).map_err(|e| e.in_file(&csv))?;
         (st, log)
     } else if run.resume {

@@ -252,15 +252,22 @@ fn transform_first(geom: &ConvGeometry, cin: usize, cout: usize) -> bool {
 /// K' (cin × cells·cout), `K'[ci][cell·cout + co] = K[(cell·cin + ci)·cout + co]`:
 /// the kernel as the transform-first products use it.
 fn kernel_by_input_channel(kernel: &[f32], cells: usize, cin: usize, cout: usize) -> Vec<f32> {
-    let wide = cells * cout;
-    let mut kt = vec![0f32; cin * wide];
-    for cell in 0..cells {
-        for ci in 0..cin {
-            kt[ci * wide + cell * cout..][..cout]
-                .copy_from_slice(&kernel[(cell * cin + ci) * cout..][..cout]);
+    let mut kt = vec![0f32; kernel.len()];
+    swap_axes(kernel, cells, cin, cout, &mut kt);
+    kt
+}
+
+/// `dst[j][i][..] = src[i][j][..]` for `src` laid out as a × b blocks of `inner`
+/// values: a transpose (inner = 1), or the swap of a kernel's cell and channel
+/// axes (inner = cout).
+fn swap_axes(src: &[f32], a: usize, b: usize, inner: usize, dst: &mut [f32]) {
+    assert!(src.len() >= a * b * inner && dst.len() >= a * b * inner);
+    for i in 0..a {
+        for j in 0..b {
+            dst[(j * a + i) * inner..][..inner]
+                .copy_from_slice(&src[(i * b + j) * inner..][..inner]);
         }
     }
-    kt
 }
 
 /// A worker's buffers, kept across tiles, layers and steps: a fresh columns
@@ -484,11 +491,7 @@ pub fn conv_backward(
     // streams without packing.
     let mut kt = take_buffer(if want_feats { cout * width } else { 0 }, false);
     if want_feats {
-        for (w, row) in kernel.chunks_exact(cout).enumerate() {
-            for (co, k) in row.iter().enumerate() {
-                kt[co * width + w] = *k;
-            }
-        }
+        swap_axes(kernel, width, cout, 1, &mut kt);
     }
     let bf16 = precision == Precision::Bf16;
     let kt_packed = (bf16 && want_feats).then(|| PackedB::new(&kt, cout, width));
@@ -501,7 +504,8 @@ pub fn conv_backward(
         .into_par_iter()
         .map(|c| {
             let mut buf = take_buffer(BACKWARD_TILE * width, false);
-            let mut dk = take_buffer(width * cout, true);
+            // (bf16 writes all of dK from dKᵀ at the end, so it needs no zeroing.)
+            let mut dk = take_buffer(width * cout, !bf16);
             let mut df = take_buffer(if want_feats { n_in * cin } else { 0 }, true);
             // bf16: dKᵀ (cout × width) = Gᵀ · cols, the columns as the packed
             // right-hand side (the tile unit's layout), transposed into dK once.
@@ -521,8 +525,8 @@ pub fn conv_backward(
                 let cols = &mut buf[..rows * width];
                 gather_columns(geom, feats, cin, q0, q1, cols, width);
                 if bf16 {
-                    gt.clear();
-                    gt.extend((0..cout * rows).map(|i| g[(i % rows) * cout + i / rows]));
+                    gt.resize(cout * rows, 0.0);
+                    swap_axes(g, rows, cout, 1, &mut gt);
                     packed.pack(cols, rows, width);
                     matmul_bf16(cout, &gt, &packed, &mut dkt, true, &mut scratch);
                 } else {
@@ -542,11 +546,7 @@ pub fn conv_backward(
                 }
             }
             if bf16 {
-                for (w, row) in dk.chunks_exact_mut(cout).enumerate() {
-                    for (co, d) in row.iter_mut().enumerate() {
-                        *d = dkt[co * width + w];
-                    }
-                }
+                swap_axes(&dkt, cout, width, 1, &mut dk);
             }
             give_back([buf, dkt]);
             (dk, df)
@@ -624,12 +624,7 @@ fn conv_backward_transform_first(
         cin, wide, n_in, feats, 1, cin, &z, wide, 1, &mut dkt, wide, 1, false,
     );
     let mut dk = vec![0f32; cells * cin * cout];
-    for cell in 0..cells {
-        for ci in 0..cin {
-            dk[(cell * cin + ci) * cout..][..cout]
-                .copy_from_slice(&dkt[ci * wide + cell * cout..][..cout]);
-        }
-    }
+    swap_axes(&dkt, cin, cells, cout, &mut dk);
     let mut df = Vec::new();
     if want_feats {
         let kt = kernel_by_input_channel(kernel, cells, cin, cout);
@@ -739,6 +734,15 @@ pub(crate) mod tests {
             .collect()
     }
 
+    /// `points` with the first `count` moved 10 m away along x (outputs without
+    /// neighbours).
+    fn moved_away(mut points: Vec<[f32; 3]>, count: usize) -> Vec<[f32; 3]> {
+        for p in points.iter_mut().take(count) {
+            p[0] += 10.0;
+        }
+        points
+    }
+
     /// Deterministic test values in [-1, 1].
     pub(crate) fn data(len: usize, salt: u32) -> Vec<f32> {
         (0..len)
@@ -756,17 +760,7 @@ pub(crate) mod tests {
         // as M-CConv has) and transform-first (16 → 3 onto as many or more); and
         // outputs whose first tiles have no neighbours (moved 10 m away).
         let (a, b) = (scene(300, 1), scene(140, 2));
-        let far: Vec<[f32; 3]> = b
-            .iter()
-            .enumerate()
-            .map(|(i, p)| {
-                if i < 70 {
-                    [p[0] + 10.0, p[1], p[2]]
-                } else {
-                    *p
-                }
-            })
-            .collect();
+        let far = moved_away(b.clone(), 70);
         let cases = [
             (&a, &b, 5, 7),
             (&a, &b, 16, 3),
@@ -841,17 +835,7 @@ pub(crate) mod tests {
     /// no pairs.
     fn backward_is_the_adjoint(n_in: usize, n_out: usize, cin: usize, cout: usize) {
         let inp = scene(n_in, 3);
-        let out: Vec<[f32; 3]> = scene(n_out, 4)
-            .into_iter()
-            .enumerate()
-            .map(|(i, p)| {
-                if i < 140 {
-                    [p[0] + 10.0, p[1], p[2]]
-                } else {
-                    p
-                }
-            })
-            .collect();
+        let out = moved_away(scene(n_out, 4), 140);
         let g = ConvGeometry::build(&inp, &out, Radius::Fixed(0.15), &ConvConfig::default());
         let feats = data(inp.len() * cin, 5);
         let k = data(64 * cin * cout, 6);

@@ -194,6 +194,8 @@ impl<M: Trainable> TrainState<M> {
     /// the result does not depend on the scheduling and a resumed run repeats
     /// an uninterrupted one bit for bit.
     pub fn iterate(&mut self, files: &[GroundTruth], cfg: &TrainConfig) -> LossParts {
+        // The run's arithmetic is the config's, whatever the weights were loaded with.
+        self.net.set_precision(cfg.precision);
         let batch = cfg.batch.max(1);
         let weight = 1.0 / batch as f64;
         let (net, it) = (&self.net, self.iteration);
@@ -211,24 +213,16 @@ impl<M: Trainable> TrainState<M> {
                 })
             })
             .collect();
-        let mut loss = LossParts::default();
-        let mut grad: Option<M> = None;
+        let mut samples = per_sample.into_iter();
+        let (mut loss, mut grad) = samples.next().expect("a batch has at least one sample");
         profile::timed(Stage::Optimizer, || {
-            for (l, mut g) in per_sample {
+            for (l, mut g) in samples {
                 loss += l;
-                match &mut grad {
-                    None => grad = Some(g),
-                    Some(total) => {
-                        for (t, x) in total.params_mut().into_iter().zip(g.params_mut()) {
-                            for (a, b) in t.iter_mut().zip(x.iter()) {
-                                *a += b;
-                            }
-                        }
-                    }
+                for (total, x) in grad.params_mut().into_iter().zip(g.params_mut()) {
+                    crate::layers::accumulate(total, x);
                 }
             }
         });
-        let mut grad = grad.expect("a batch has at least one sample");
         let lr = cfg.lr * lr_factor(self.iteration, cfg.iterations);
         profile::timed(Stage::Optimizer, || {
             self.adam.step(&mut self.net, &mut grad, lr)
