@@ -42,6 +42,8 @@ enum Command {
     Scene(commands::scene::Args),
     /// Make ground truth: random 6K-box scenes simulated with DFSPH, as records (train/, valid/)
     Generate(commands::generate::Args),
+    /// A student model's own states on the training scenes, labelled by a teacher model (on-policy data for train --extra-data)
+    Onpolicy(commands::onpolicy::Args),
     /// Roll out a scene with a solver (dfsph, cconv, micelle [--rk2]) and write its frames
     Simulate(commands::simulate::Args),
     /// Train a learned simulator (cconv or micelle) on ground-truth records; checkpoints and resumes
@@ -78,6 +80,7 @@ fn main() -> ExitCode {
         Command::Demo(a) => commands::demo::run(a),
         Command::Scene(a) => commands::scene::run(a),
         Command::Generate(a) => commands::generate::run(a),
+        Command::Onpolicy(a) => commands::onpolicy::run(a),
         Command::Simulate(a) => commands::simulate::run(a),
         Command::Train(a) => commands::train::run(a),
         Command::Eval(a) => commands::eval::run(a),

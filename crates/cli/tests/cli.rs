@@ -52,6 +52,7 @@ fn help_lists_exactly_the_commands_that_exist() {
             "demo",
             "scene",
             "generate",
+            "onpolicy",
             "simulate",
             "train",
             "eval",
@@ -1037,6 +1038,83 @@ fn train_micelle_resumes_exactly_and_rolls_out_with_rk2() {
         ]),
         &["cconv-dlf.safetensors"],
     );
+}
+
+/// A student's states labelled by a teacher (one record per start, resumable),
+/// then a Micelle net with the particle-level fluid conv trained on them beside
+/// the ground truth: the recipe names the extra data and its weight, the model
+/// file its layer-0 setting.
+#[test]
+fn onpolicy_data_trains_beside_the_ground_truth() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    std::fs::create_dir(&data).unwrap();
+    std::fs::copy(
+        fixture("sim_0001_00_first3.msgpack.zst"),
+        data.join("sim_0001_00.msgpack.zst"),
+    )
+    .unwrap();
+    let model = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/cconv-dlf.safetensors");
+    let (m, d) = (model.to_str().unwrap(), data.to_str().unwrap());
+    let op = dir.path().join("op");
+    let o = op.to_str().unwrap();
+    let args = [
+        "onpolicy",
+        "--student",
+        m,
+        "--teacher",
+        m,
+        "--data",
+        d,
+        "--out",
+        o,
+        "--frames",
+        "2",
+        "--every",
+        "1",
+        "--label-frames",
+        "2",
+        "--json",
+    ];
+    let r: serde_json::Value = serde_json::from_str(&ok(&micelle(&args))).unwrap();
+    assert_eq!(
+        (r["starts"].as_u64(), r["windows"].as_u64()),
+        (Some(2), Some(2))
+    );
+    assert!(op.join("train/sim_0001-op0002_00.msgpack.zst").is_file());
+    let again: serde_json::Value = serde_json::from_str(&ok(&micelle(&args))).unwrap();
+    assert_eq!(again["skipped"], 1);
+    let out = dir.path().join("m.safetensors");
+    ok(&micelle(&[
+        "train",
+        "--arch",
+        "micelle",
+        "--data",
+        d,
+        "--extra-data",
+        o,
+        "--extra-repeat",
+        "3",
+        "--fluid-conv0",
+        "particle",
+        "--out",
+        out.to_str().unwrap(),
+        "--iterations",
+        "2",
+        "--batch",
+        "1",
+        "--init",
+        m,
+        "--json",
+    ]));
+    let f = micelle_learn::tensors::TensorFile::read(&out).unwrap();
+    let recipe: serde_json::Value = serde_json::from_str(&f.metadata["recipe"]).unwrap();
+    assert_eq!(recipe["extra_data"][0], o);
+    assert_eq!(recipe["extra_repeat"], 3);
+    // 1 ground-truth window and 2 on-policy windows listed 3 times.
+    assert_eq!(recipe["windows"], 7);
+    let settings: serde_json::Value = serde_json::from_str(&f.metadata["micelle"]).unwrap();
+    assert_eq!(settings["fluid_conv0"], "Particle");
 }
 
 /// Trains 4 iterations (two samples side by side in each) in one go and 2 + 2

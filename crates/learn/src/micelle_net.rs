@@ -65,6 +65,8 @@ pub struct MicelleNet {
     pub root: RootKind,
     /// Micelles of the second training step (docs/method.md §5).
     pub train_micelles: TrainMicelles,
+    /// Where layer 0's fluid conv runs (docs/method.md §4).
+    pub fluid_conv0: FluidConv0,
     /// Arithmetic of the conv GEMMs (not stored in the file; default f32).
     pub precision: Precision,
 }
@@ -98,6 +100,20 @@ fn exact_training_micelles() -> TrainMicelles {
     TrainMicelles::Exact
 }
 
+/// Where the fluid conv of layer 0 (`conv0_fluid`, on [1, v*]) is evaluated
+/// (docs/method.md §4).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub enum FluidConv0 {
+    /// At the micelles' gravity centres, as every M-CConv layer (the paper's form).
+    #[default]
+    Micelle,
+    /// At every particle over its fluid neighbours, as CConv's `conv0_fluid`
+    /// (**(choice)**): the micelle layers see nothing of how the particles of one
+    /// micelle sit relative to each other, so without it no feature tells a
+    /// particle that its neighbours are too close (docs/training/compression.md).
+    Particle,
+}
+
 /// The settings of a Micelle net kept in its model file's `micelle` metadata.
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct MicelleSettings {
@@ -121,6 +137,10 @@ pub struct MicelleSettings {
     /// Time step of one network step (s): 0.02, or 0.04 for a stride-2 model.
     #[serde(default = "frame_dt")]
     pub dt: f32,
+    /// Where layer 0's fluid conv runs (files from before the setting: at the
+    /// micelles).
+    #[serde(default)]
+    pub fluid_conv0: FluidConv0,
     /// The octree's root.
     #[serde(default = "fluid_root")]
     pub root: RootKind,
@@ -166,6 +186,8 @@ pub struct MicelleTrace {
     pub logits: Vec<f32>,
     /// Micelle conv geometry.
     pub micelle_geometry: MCConvGeometry,
+    /// Fluid → fluid conv geometry of layer 0 ([`FluidConv0::Particle`] only).
+    pub fluid_geometry: Option<ConvGeometry>,
     /// Walls → fluid conv geometry.
     pub wall_geometry: ConvGeometry,
 }
@@ -229,6 +251,7 @@ impl MicelleNet {
             scale_gridding: ScaleGriddingParams::default(),
             root: RootKind::default(),
             train_micelles: TrainMicelles::default(),
+            fluid_conv0: FluidConv0::default(),
             precision: Precision::F32,
         }
     }
@@ -262,6 +285,7 @@ impl MicelleNet {
             train_micelles: self.train_micelles,
             dt: self.dt,
             root: self.root,
+            fluid_conv0: self.fluid_conv0,
         }
     }
 
@@ -294,6 +318,7 @@ impl MicelleNet {
         net.scale_gridding = settings.scale_gridding;
         net.root = settings.root;
         net.train_micelles = settings.train_micelles;
+        net.fluid_conv0 = settings.fluid_conv0;
         Ok(net)
     }
 
@@ -314,16 +339,19 @@ impl MicelleNet {
         let micelles = self.grid(&xs, &vs, box_pos, scales);
         let t1 = Instant::now();
         let cfg = ConvConfig::default();
-        let (mg, wall_geom) = profile::timed(Stage::SearchGeometry, || {
+        let r = self.radius();
+        let (mg, wall_geom, fluid_geom) = profile::timed(Stage::SearchGeometry, || {
             (
                 MCConvGeometry::build(&xs, &micelles, &cfg),
-                ConvGeometry::from_grid(walls, box_pos, &xs, Radius::Fixed(self.radius()), &cfg),
+                ConvGeometry::from_grid(walls, box_pos, &xs, Radius::Fixed(r), &cfg),
+                (self.fluid_conv0 == FluidConv0::Particle)
+                    .then(|| ConvGeometry::build(&xs, &xs, Radius::Fixed(r), &cfg)),
             )
         });
         let t2 = Instant::now();
         let f: Vec<f32> = vs.iter().flat_map(|v| [1.0, v[0], v[1], v[2]]).collect();
         let normals = box_normals.as_flattened();
-        let fw = self.forward(&mg, &wall_geom, normals, &f);
+        let fw = self.forward(&mg, &wall_geom, fluid_geom.as_ref(), normals, &f);
         let classes = self.scale_head.cout;
         let scales: Vec<u8> = fw.logits.chunks_exact(classes).map(argmax).collect();
         let (new_pos, new_vel) = corrected_step(pos, &xs, &fw.h3, dt);
@@ -347,16 +375,20 @@ impl MicelleNet {
                 logits: fw.logits,
                 micelle_geometry: mg,
                 wall_geometry: wall_geom,
+                fluid_geometry: fluid_geom,
             },
         }
     }
 
     /// The network on fixed geometry: layer 0 from the wall normals and the
-    /// fluid features `f` = [1, v*] (n × 4), the three M-CConv layers, both heads.
+    /// fluid features `f` = [1, v*] (n × 4) — its fluid conv at the particles
+    /// over `fluid_geom` when given, else at the micelles — the three M-CConv
+    /// layers, both heads.
     pub fn forward(
         &self,
         mg: &MCConvGeometry,
         wall_geom: &ConvGeometry,
+        fluid_geom: Option<&ConvGeometry>,
         normals: &[f32],
         f: &[f32],
     ) -> MicelleForward {
@@ -366,7 +398,10 @@ impl MicelleNet {
             .conv0_obstacle
             .forward(wall_geom, normals, self.precision);
         let t1 = Instant::now();
-        let c_fl = micelle_features(&self.conv0_fluid, mg, f, self.precision);
+        let c_fl = match fluid_geom {
+            Some(g) => self.conv0_fluid.forward(g, f, self.precision),
+            None => micelle_features(&self.conv0_fluid, mg, f, self.precision),
+        };
         let t2 = Instant::now();
         let mut d_fl = vec![0f32; n * 32];
         self.dense0.forward(f, &mut d_fl);
@@ -397,6 +432,7 @@ impl MicelleNet {
         &self,
         mg: &MCConvGeometry,
         wall_geom: &ConvGeometry,
+        fluid_geom: Option<&ConvGeometry>,
         normals: &[f32],
         f: &[f32],
         h: &[Vec<f32>; 3],
@@ -431,7 +467,10 @@ impl MicelleNet {
             p,
         );
         let cfl = &mut grad.conv0_fluid;
-        let mut df = micelle_features_backward(&self.conv0_fluid, mg, f, &d_cfl, cfl, want_df, p);
+        let mut df = match fluid_geom {
+            Some(g) => self.conv0_fluid.backward(g, f, &d_cfl, cfl, want_df, p),
+            None => micelle_features_backward(&self.conv0_fluid, mg, f, &d_cfl, cfl, want_df, p),
+        };
         let d_dense = self.dense0.backward(f, &d_dfl, &mut grad.dense0);
         if want_df {
             accumulate(&mut df, &d_dense);
@@ -457,6 +496,7 @@ impl MicelleNet {
         let df = self.backward(
             &t.micelle_geometry,
             &t.wall_geometry,
+            t.fluid_geometry.as_ref(),
             normals,
             &t.fluid_feats,
             &t.h,
@@ -953,7 +993,17 @@ mod tests {
 
     #[test]
     fn backward_matches_finite_differences_on_fixed_geometry() {
+        backward_matches_finite_differences(FluidConv0::Micelle);
+    }
+
+    #[test]
+    fn backward_with_the_particle_level_fluid_conv_matches_finite_differences() {
+        backward_matches_finite_differences(FluidConv0::Particle);
+    }
+
+    fn backward_matches_finite_differences(fluid_conv0: FluidConv0) {
         let mut net = MicelleNet::init(3);
+        net.fluid_conv0 = fluid_conv0;
         net.gridding.max_pts = 40;
         // Positive biases keep most pre-activations away from the ReLU kink, so
         // central differences see the same linear pieces as the gradient.
@@ -971,6 +1021,10 @@ mod tests {
         s.vel0.truncate(200);
         let (_, step) = first_step(&net, &s);
         let t = &step.trace;
+        assert_eq!(
+            t.fluid_geometry.is_some(),
+            fluid_conv0 == FluidConv0::Particle
+        );
         let normals = s.walls.normals.as_flattened();
         let n = s.pos0.len();
         // Upstream gradients on every 10th particle only: a small loss keeps the
@@ -983,7 +1037,13 @@ mod tests {
             .map(|i| sparse(i, 11, ((i * 104_729) % 17) as f32 / 8.0 - 1.0))
             .collect();
         let loss = |m: &MicelleNet, f: &[f32]| -> f64 {
-            let o = m.forward(&t.micelle_geometry, &t.wall_geometry, normals, f);
+            let o = m.forward(
+                &t.micelle_geometry,
+                &t.wall_geometry,
+                t.fluid_geometry.as_ref(),
+                normals,
+                f,
+            );
             let a: f64 =
                 o.h3.iter()
                     .zip(&up)
@@ -1001,6 +1061,7 @@ mod tests {
         let df = net.backward(
             &t.micelle_geometry,
             &t.wall_geometry,
+            t.fluid_geometry.as_ref(),
             normals,
             &t.fluid_feats,
             &t.h,
@@ -1084,6 +1145,7 @@ mod tests {
         let mut net = MicelleNet::init(5);
         net.gridding.criterion = micelle_core::gridding::Criterion::DensityOnly;
         net.scale_gridding.epsilon = 0.6;
+        net.fluid_conv0 = FluidConv0::Particle;
         let tensors = net.named_params();
         let dir = std::env::temp_dir().join(format!("micelle_rt_{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();

@@ -10,13 +10,18 @@
 //!   steps, their issue #29) — and split into the splash (frames up to 2 s)
 //!   and the rest, so that a calm-phase failure cannot hide behind the splash;
 //! - the plausibility (docs/method.md §8.2) of every rollout frame and of the
-//!   ground truth, side by side.
+//!   ground truth, side by side;
+//! - the n+1 error split into the particles that start within the obstacle
+//!   conv's radius of a wall particle and the rest, so that a model which
+//!   has not learned the walls shows it before its rollouts leak.
 
 use crate::metrics::mean_nearest_distance;
 use crate::plausibility::{Plausibility, PlausibilitySummary};
 use crate::simulator::{SolverReport, State, blowup};
 use crate::{SimError, Simulator};
+use micelle_core::neighbors::{PointGrid, SearchParams};
 use micelle_core::{GroundTruth, Walls};
+use micelle_learn::cconv::geometry::{DLF_EXTENT, radius_of_extent};
 use micelle_learn::micelle_net::MicelleStats;
 use serde::Serialize;
 use std::time::Instant;
@@ -30,6 +35,11 @@ pub struct EvalErrors {
     pub err_n1_mm: f64,
     /// Mean n+2 error (mm).
     pub err_n2_mm: f64,
+    /// Mean n+1 error of the particles with a wall particle within
+    /// [`WALL_RANGE`] at the start frame (mm; NaN when there are none).
+    pub err_n1_near_walls_mm: f64,
+    /// Mean n+1 error of the other particles (mm).
+    pub err_n1_interior_mm: f64,
     /// Whole-sequence error, aligned (mm).
     pub whole_seq_mm: f64,
     /// Whole-sequence error, DLF-code variant (mm).
@@ -82,6 +92,10 @@ pub struct ScenePlausibility {
 /// Frames of the splash phase: 2 s at 50 fps.
 pub const SPLASH_FRAMES: usize = 100;
 
+/// A particle is near the walls when a wall particle is within the obstacle
+/// conv's radius (0.1125 m): the particles whose wall features are not zero.
+pub const WALL_RANGE: f32 = radius_of_extent(DLF_EXTENT);
+
 /// The mean of `v`; NaN when empty (no frame to compare is not a zero error).
 fn mean(v: &[f64]) -> f64 {
     if v.is_empty() {
@@ -92,9 +106,22 @@ fn mean(v: &[f64]) -> f64 {
 }
 
 fn mean_pair_distance(a: &[[f32; 3]], b: &[[f32; 3]]) -> Option<f64> {
+    mean_pair_distance_where(a, b, |_| true)
+}
+
+/// The mean distance over the pairs `keep` selects by index; None when it
+/// selects none that is finite.
+fn mean_pair_distance_where(
+    a: &[[f32; 3]],
+    b: &[[f32; 3]],
+    keep: impl Fn(usize) -> bool,
+) -> Option<f64> {
     let mut sum = 0.0;
     let mut n = 0usize;
-    for (p, q) in a.iter().zip(b) {
+    for (i, (p, q)) in a.iter().zip(b).enumerate() {
+        if !keep(i) {
+            continue;
+        }
         let d = ((p[0] - q[0]) as f64).powi(2)
             + ((p[1] - q[1]) as f64).powi(2)
             + ((p[2] - q[2]) as f64).powi(2);
@@ -111,6 +138,8 @@ fn mean_pair_distance(a: &[[f32; 3]], b: &[[f32; 3]]) -> Option<f64> {
 struct Entries {
     n1: Vec<f64>,
     n2: Vec<f64>,
+    n1_walls: Vec<f64>,
+    n1_interior: Vec<f64>,
     whole: Vec<f64>,
     whole_dlf: Vec<f64>,
     early: Vec<f64>,
@@ -131,6 +160,8 @@ impl Entries {
     fn extend(&mut self, o: Entries) {
         self.n1.extend(o.n1);
         self.n2.extend(o.n2);
+        self.n1_walls.extend(o.n1_walls);
+        self.n1_interior.extend(o.n1_interior);
         self.whole.extend(o.whole);
         self.whole_dlf.extend(o.whole_dlf);
         self.early.extend(o.early);
@@ -143,6 +174,8 @@ impl Entries {
             scene,
             err_n1_mm: 1e3 * mean(&self.n1),
             err_n2_mm: 1e3 * mean(&self.n2),
+            err_n1_near_walls_mm: 1e3 * mean(&self.n1_walls),
+            err_n1_interior_mm: 1e3 * mean(&self.n1_interior),
             whole_seq_mm: 1e3 * mean(&self.whole),
             whole_seq_dlf_mm: 1e3 * mean(&self.whole_dlf),
             whole_seq_first_2s_mm: 1e3 * mean(&self.early),
@@ -181,11 +214,18 @@ pub fn evaluate(
         };
         let nf = s.pos.len();
         let mut e = Entries::default();
+        let walls = PointGrid::new(&s.walls.pos, WALL_RANGE);
         for f0 in (0..nf.saturating_sub(2)).step_by(skip) {
             sim.restart();
             let mut st = State::new(s.pos[f0].clone(), s.vel[f0].clone());
             timed(&mut sim, &mut st)?;
             e.n1.extend(mean_pair_distance(&st.pos, &s.pos[f0 + 1]));
+            let near = walls.count_into(&s.pos[f0], SearchParams::new(WALL_RANGE));
+            let (p, t) = (&st.pos, &s.pos[f0 + 1]);
+            e.n1_walls
+                .extend(mean_pair_distance_where(p, t, |i| near[i] > 0));
+            e.n1_interior
+                .extend(mean_pair_distance_where(p, t, |i| near[i] == 0));
             timed(&mut sim, &mut st)?;
             e.n2.extend(mean_pair_distance(&st.pos, &s.pos[f0 + 2]));
         }
@@ -309,9 +349,56 @@ mod tests {
         approx::assert_abs_diff_eq!(r.all.whole_seq_dlf_mm, 20.0, epsilon = 1e-2);
         assert_eq!(r.all.n_entries, 4); // f0 = 0, 5, 10, 15
         assert_eq!(r.all.left_box_frac, 0.0);
+        assert!(r.all.err_n1_near_walls_mm.is_nan());
         // A 21-frame scene is all splash.
         assert_eq!(r.all.whole_seq_first_2s_mm, r.all.whole_seq_mm);
         assert!(r.all.whole_seq_after_2s_mm.is_nan());
+    }
+
+    /// The drift, except that particles with x < 0.5 do not move.
+    struct StopsBelowHalf;
+    impl Simulator for StopsBelowHalf {
+        fn label(&self) -> String {
+            "stops".into()
+        }
+        fn step(&mut self, st: &mut State) -> Result<(), SimError> {
+            for (p, v) in st.pos.iter_mut().zip(&st.vel) {
+                if p[0] >= 0.5 {
+                    p[0] += 0.02 * v[0];
+                }
+            }
+            Ok(())
+        }
+        fn report(&self) -> SolverReport {
+            SolverReport::Learned(LearnedReport::default())
+        }
+    }
+
+    /// One particle next to a wall particle, the rest far from it: the error of
+    /// the one the model gets wrong is the near-walls error, the others' is 0.
+    #[test]
+    fn the_n1_error_splits_at_the_walls() {
+        let (n, frames) = (10, 6);
+        let scene = GroundTruth {
+            scene_id: "w".into(),
+            pos: (0..frames)
+                .map(|k| {
+                    (0..n)
+                        .map(|i| [i as f32 + 0.02 * k as f32, 0.0, 0.0])
+                        .collect()
+                })
+                .collect(),
+            vel: vec![vec![[1.0, 0.0, 0.0]; n]; frames],
+            walls: Walls {
+                pos: vec![[-0.05, 0.0, 0.0], [20.0, 5.0, 5.0]],
+                normals: vec![[1.0, 0.0, 0.0]; 2],
+            },
+        };
+        let r = evaluate(&mut |_| Box::new(StopsBelowHalf), &[scene], 5).unwrap();
+        // Particle 0 stays behind by one frame of motion, 20 mm; f0 = 0 only.
+        approx::assert_abs_diff_eq!(r.all.err_n1_near_walls_mm, 20.0, epsilon = 1e-3);
+        assert!(r.all.err_n1_interior_mm < 1e-3);
+        approx::assert_abs_diff_eq!(r.all.err_n1_mm, 2.0, epsilon = 1e-3);
     }
 
     /// Fluid at rest for 2 s that then drifts: a model that never moves is exact

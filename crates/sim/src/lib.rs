@@ -16,6 +16,7 @@
 //! - [`metrics`]: distances, centre of mass, kinetic energy.
 //! - [`plausibility`]: energy, height, compression, escapes of a frame.
 //! - [`generate`]: ground-truth data sets.
+//! - [`onpolicy`]: a student's own states labelled by a teacher (DAgger).
 //! - [`labels`]: the depth labels and micelle sizes of a data set.
 //! - [`scales`]: a Micelle net's predicted scales against the exact labels.
 //! - [`training`]: a training run's files (checkpoint, log, recipe).
@@ -36,6 +37,7 @@ pub mod labels;
 pub mod learned;
 pub mod metrics;
 pub mod model;
+pub mod onpolicy;
 pub mod output;
 pub mod plausibility;
 pub mod projection;

@@ -21,6 +21,10 @@ use std::time::Instant;
 pub struct TrainRun {
     /// Ground-truth records (its train/ subfolder if there is one).
     pub data: PathBuf,
+    /// More record folders trained on beside `data` (on-policy data).
+    pub extra_data: Vec<PathBuf>,
+    /// How many times each of their files is listed among the training files.
+    pub extra_repeat: usize,
     /// The model file to write.
     pub out: PathBuf,
     /// Iterations, batch, learning rate, seed, stride.
@@ -42,6 +46,11 @@ pub struct Recipe {
     pub data: PathBuf,
     /// Its scenes' seeds.
     pub data_seeds: Vec<u64>,
+    /// More record folders trained on beside it.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub extra_data: Vec<PathBuf>,
+    /// How many times their files are listed (their windows' weight).
+    pub extra_repeat: usize,
     /// Record files trained on.
     pub train_files: usize,
     /// Sample windows in them.
@@ -218,6 +227,21 @@ pub fn train<M: Trainable>(
         serde_json::to_string(&cfg).expect("a config serialises"),
     );
     meta.insert("data".to_owned(), run.data.display().to_string());
+    if !run.extra_data.is_empty() {
+        let extra: Vec<String> = run
+            .extra_data
+            .iter()
+            .map(|d| d.display().to_string())
+            .collect();
+        meta.insert(
+            "extra_data".to_owned(),
+            format!(
+                "{} (each file listed {} times)",
+                extra.join(", "),
+                run.extra_repeat
+            ),
+        );
+    }
     meta.insert("init".to_owned(), run.init.clone());
     let (mut st, mut log) = if ckpt.is_file() {
         if !run.resume {
@@ -281,6 +305,8 @@ pub fn train<M: Trainable>(
     let recipe = Recipe {
         data: run.data.clone(),
         data_seeds: data_seeds(&split_dir(&run.data, "train")),
+        extra_data: run.extra_data.clone(),
+        extra_repeat: run.extra_repeat,
         train_files: files.len(),
         windows,
         stride: cfg.stride,

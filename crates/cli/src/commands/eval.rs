@@ -87,7 +87,8 @@ pub fn run(a: Args) -> Result<()> {
     if a.json {
         print_json(&json!({
             "model": a.model, "data": a.data, "scenes": scenes.len(), "frames": r.frames,
-            "err_n1_mm": r.err_n1_mm, "err_n2_mm": r.err_n2_mm, "whole_seq_mm": r.whole_seq_mm,
+            "err_n1_mm": r.err_n1_mm, "err_n2_mm": r.err_n2_mm,
+            "err_n1_near_walls_mm": r.err_n1_near_walls_mm, "err_n1_interior_mm": r.err_n1_interior_mm, "whole_seq_mm": r.whole_seq_mm,
             "whole_seq_dlf_mm": r.whole_seq_dlf_mm, "whole_seq_first_2s_mm": r.whole_seq_first_2s_mm,
             "whole_seq_after_2s_mm": r.whole_seq_after_2s_mm, "plausibility": report.plausibility, "scales": scales, "ms_per_frame": r.ms_per_frame, "left_box_frac": r.left_box_frac,
             "frame_skip": a.frame_skip, "per_scene": report.per_scene, "exploded": r.exploded,
@@ -100,9 +101,11 @@ pub fn run(a: Args) -> Result<()> {
         }));
     } else {
         println!(
-            "{:<12} {:>10} {:>10} {:>14} {:>12} {:>12} {:>14} {:>10}",
+            "{:<12} {:>10} {:>12} {:>12} {:>10} {:>14} {:>12} {:>12} {:>14} {:>10}",
             "scene",
             "n+1 mm",
+            "walls mm",
+            "inner mm",
             "n+2 mm",
             "whole-seq mm",
             "<= 2 s mm",
@@ -112,9 +115,11 @@ pub fn run(a: Args) -> Result<()> {
         );
         for p in report.per_scene.iter().chain([r]) {
             println!(
-                "{:<12} {:>10.3} {:>10.3} {:>14.2} {:>12.2} {:>12.2} {:>14.2} {:>10.4}",
+                "{:<12} {:>10.3} {:>12.3} {:>12.3} {:>10.3} {:>14.2} {:>12.2} {:>12.2} {:>14.2} {:>10.4}",
                 p.scene,
                 p.err_n1_mm,
+                p.err_n1_near_walls_mm,
+                p.err_n1_interior_mm,
                 p.err_n2_mm,
                 p.whole_seq_mm,
                 p.whole_seq_first_2s_mm,

@@ -8,6 +8,7 @@ pub mod eval;
 pub mod export;
 pub mod generate;
 pub mod grid_stats;
+pub mod onpolicy;
 pub mod plot_loss;
 pub mod render;
 pub mod scene;

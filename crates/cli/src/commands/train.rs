@@ -7,7 +7,7 @@ use super::print_json;
 use crate::progress::{self, Bar};
 use anyhow::{Result, bail};
 use micelle_core::gridding::Criterion;
-use micelle_learn::micelle_net::TrainMicelles;
+use micelle_learn::micelle_net::{FluidConv0, TrainMicelles};
 use micelle_learn::train::{TrainConfig, Trainable};
 use micelle_learn::{CConvNet, MicelleNet};
 use micelle_sim::Model;
@@ -38,6 +38,14 @@ pub enum TrainMicellesArg {
     Exact,
 }
 
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum FluidConv0Arg {
+    /// At the micelles' gravity centres (docs/method.md §4, the paper)
+    Micelle,
+    /// At every particle over its fluid neighbours, as CConv's conv0_fluid
+    Particle,
+}
+
 #[derive(clap::Args)]
 pub struct Args {
     /// Architecture
@@ -46,6 +54,14 @@ pub struct Args {
     /// Ground-truth records (its train/ subfolder if there is one)
     #[arg(long)]
     data: PathBuf,
+    /// More training records, drawn from beside --data's (each window equally
+    /// likely): e.g. on-policy data from `micelle onpolicy`; repeatable
+    #[arg(long)]
+    extra_data: Vec<PathBuf>,
+    /// Each window of --extra-data is drawn this many times as often as a
+    /// window of --data (its files are listed this many times)
+    #[arg(long, default_value_t = 1)]
+    extra_repeat: usize,
     /// Output model (.safetensors); W.ckpt.safetensors, W.loss.csv and W.loss.png beside it
     #[arg(long)]
     out: PathBuf,
@@ -83,6 +99,11 @@ pub struct Args {
     /// given by --init keeps its own unless this is given)
     #[arg(long, value_enum)]
     train_micelles: Option<TrainMicellesArg>,
+    /// Micelle net: where layer 0's fluid conv runs: at the micelles (the
+    /// paper) or at every particle over its neighbours, as CConv's (a model
+    /// given by --init keeps its own unless this is given)
+    #[arg(long, value_enum)]
+    fluid_conv0: Option<FluidConv0Arg>,
     /// Standard deviation (m) of the random-walk noise on each sample's input
     /// frame (x += δ, v += δ/dt; 0: none)
     #[arg(long, default_value_t = 0.0)]
@@ -116,6 +137,7 @@ pub fn run(a: Args) -> Result<()> {
                 ("--split", a.split.is_some()),
                 ("--root", a.root.is_some()),
                 ("--train-micelles", a.train_micelles.is_some()),
+                ("--fluid-conv0", a.fluid_conv0.is_some()),
             ];
             let given: Vec<&str> = micelle_only.iter().filter(|f| f.1).map(|f| f.0).collect();
             if !given.is_empty() {
@@ -145,6 +167,12 @@ pub fn run(a: Args) -> Result<()> {
             if let Some(r) = a.root {
                 init.root = r.into();
             }
+            if let Some(f) = a.fluid_conv0 {
+                init.fluid_conv0 = match f {
+                    FluidConv0Arg::Micelle => FluidConv0::Micelle,
+                    FluidConv0Arg::Particle => FluidConv0::Particle,
+                };
+            }
             if let Some(t) = a.train_micelles {
                 init.train_micelles = match t {
                     TrainMicellesArg::Predicted => TrainMicelles::Predicted,
@@ -157,7 +185,16 @@ pub fn run(a: Args) -> Result<()> {
 }
 
 fn run_training<M: Trainable>(a: Args, init: M) -> Result<()> {
-    let files = load_train_files(&a.data, a.stride)?;
+    let mut files = load_train_files(&a.data, a.stride)?;
+    if a.extra_repeat == 0 {
+        bail!("--extra-repeat must be positive");
+    }
+    for d in &a.extra_data {
+        let extra = load_train_files(d, a.stride)?;
+        for _ in 0..a.extra_repeat {
+            files.extend(extra.iter().cloned());
+        }
+    }
     let run = TrainRun {
         config: TrainConfig {
             iterations: a.iterations,
@@ -175,6 +212,8 @@ fn run_training<M: Trainable>(a: Args, init: M) -> Result<()> {
             .map(|p| format!("fine-tuned from {}", p.display()))
             .unwrap_or_else(|| format!("random initialisation, seed {}", a.seed)),
         data: a.data,
+        extra_data: a.extra_data,
+        extra_repeat: a.extra_repeat,
         out: a.out,
         checkpoint_every: a.checkpoint_every,
         resume: a.resume,

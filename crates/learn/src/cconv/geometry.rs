@@ -76,7 +76,7 @@ impl ConvConfig {
 pub const DLF_EXTENT: f32 = 0.225;
 
 /// Search radius of an extent: `0.5 · extent` in f32 (Open3D's `extent / 2`).
-pub fn radius_of_extent(extent: f32) -> f32 {
+pub const fn radius_of_extent(extent: f32) -> f32 {
     0.5 * extent
 }
 

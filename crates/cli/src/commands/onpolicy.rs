@@ -1,0 +1,78 @@
+//! `micelle onpolicy --student M --data GT --out DIR`: a student model's own
+//! states on the training scenes, each continued by a teacher
+//! (`micelle_sim::onpolicy`), as records that `micelle train --extra-data DIR`
+//! trains on beside the ground truth; resumable.
+
+use super::print_json;
+use crate::progress::{self, Bar};
+use anyhow::Result;
+use micelle_sim::Model;
+use micelle_sim::onpolicy::{OnPolicySpec, generate_onpolicy};
+use std::path::PathBuf;
+
+#[derive(clap::Args)]
+pub struct Args {
+    /// The model whose rollouts give the states (.safetensors)
+    #[arg(long)]
+    student: PathBuf,
+    /// The model that labels them (default: the published CConv)
+    #[arg(long, default_value = "models/cconv-dlf.safetensors")]
+    teacher: PathBuf,
+    /// Ground-truth data whose training scenes the student rolls out (its train/ if it has one)
+    #[arg(long)]
+    data: PathBuf,
+    /// Output folder (train/ is made inside)
+    #[arg(long)]
+    out: PathBuf,
+    /// Frames the student rolls out from each scene's frame 0
+    #[arg(long, default_value_t = 200)]
+    frames: usize,
+    /// Frames between two start states
+    #[arg(long, default_value_t = 4)]
+    every: usize,
+    /// Teacher frames after each start (windows per start: this minus 1)
+    #[arg(long, default_value_t = 4)]
+    label_frames: usize,
+    /// A Micelle student rolls out with one network step per frame instead of NN-RK2
+    #[arg(long)]
+    no_rk2: bool,
+    /// Stop a scene's rollout once more than this fraction of its particles is outside the box
+    #[arg(long, default_value_t = 0.05)]
+    max_outside: f64,
+    /// Print one JSON object instead of the summary
+    #[arg(long)]
+    json: bool,
+}
+
+pub fn run(a: Args) -> Result<()> {
+    let student = Model::load(&a.student)?;
+    let teacher = Model::load(&a.teacher)?;
+    let spec = OnPolicySpec {
+        data: a.data,
+        student_rk2: matches!(student, Model::Micelle(_)) && !a.no_rk2,
+        student: a.student,
+        teacher: a.teacher,
+        frames: a.frames,
+        every: a.every,
+        label_frames: a.label_frames,
+        max_outside: a.max_outside,
+    };
+    let bar = Bar(progress::bar(0, "onpolicy", a.json));
+    let summary = generate_onpolicy(&spec, &student, &teacher, &a.out, &bar)?;
+    bar.0.finish_and_clear();
+    if a.json {
+        print_json(&summary);
+    } else {
+        println!(
+            "onpolicy: {} scenes in {} ({} made, {} already finished): {} starts, {} training windows in {:.1} s",
+            summary.scenes,
+            a.out.display(),
+            summary.made,
+            summary.skipped,
+            summary.starts,
+            summary.windows,
+            summary.seconds
+        );
+    }
+    Ok(())
+}

@@ -1,0 +1,383 @@
+//! On-policy training data (DAgger, Ross et al. 2011; docs/training/onpolicy.md):
+//! the states a *student* model visits when it rolls out the training scenes,
+//! each continued for a few frames by a *teacher* (the published CConv, or
+//! DFSPH) as the targets.
+//!
+//! Ground-truth windows only ever show the fluid where the fluid really is; a
+//! model that has drifted a few millimetres into a wall has never seen that
+//! state, so nothing taught it to push back. Training on the student's own
+//! states labelled by a solver that does push back is the remedy the issue
+//! names. Each start becomes one record `OUT/train/<scene>-op<frame>_00.msgpack.zst`
+//! with the student's state as frame 0 and the teacher's frames after it, so that
+//! `micelle train --data GT --extra-data OUT` draws its windows beside the ground
+//! truth's.
+//!
+//! A scene is finished when `<scene>.onpolicy.json` lists its files; re-running
+//! skips finished scenes. `OUT/onpolicy.json` holds the settings, and a folder
+//! made with other settings is refused rather than mixed.
+
+use crate::SimError;
+use crate::model::{LearnedOptions, Model};
+use crate::plausibility::Plausibility;
+use crate::rollout::Progress;
+use crate::simulator::{Simulator, State, blowup};
+use micelle_core::Walls;
+use micelle_io::record::{Frame, write_atomic, write_record};
+use micelle_io::rollout::{load_scene, scene_names, split_dir};
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// zstd level of the on-policy records (written once, read once per run).
+const ZSTD_LEVEL: i32 = 3;
+
+/// What an on-policy data set is made from; kept as `OUT/onpolicy.json`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct OnPolicySpec {
+    /// Ground-truth data folder whose training scenes the student rolls out.
+    pub data: PathBuf,
+    /// The student's model file.
+    pub student: PathBuf,
+    /// The student rolls out with NN-RK2 (a Micelle net; as it will be used).
+    pub student_rk2: bool,
+    /// The teacher's model file.
+    pub teacher: PathBuf,
+    /// Frames the student rolls out from each scene's frame 0.
+    pub frames: usize,
+    /// Frames between two starts (the first start is frame `every`).
+    pub every: usize,
+    /// Teacher frames after each start (≥ 2: one window per frame after the second).
+    pub label_frames: usize,
+    /// The student's rollout of a scene stops once more than this fraction of its
+    /// particles is outside the walls' box: later states teach falling outside.
+    pub max_outside: f64,
+}
+
+/// What one scene gave.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct OnPolicyScene {
+    /// Scene name.
+    pub scene: String,
+    /// Record files written (names in `OUT/train`).
+    pub files: Vec<String>,
+    /// The frame the student's rollout stopped at, and why, if before `frames`.
+    pub stopped: Option<(usize, String)>,
+    /// Fraction of particles outside the box in each start state, in order.
+    pub outside: Vec<f64>,
+    /// The 99th percentile of the compression away from the walls in each
+    /// start state (%).
+    pub compression_p99_pct: Vec<f64>,
+    /// Starts the teacher could not continue (it blew up from the student's
+    /// state), with why; they give no record.
+    pub teacher_failed: Vec<(usize, String)>,
+}
+
+/// What [`generate_onpolicy`] did.
+#[derive(Clone, Debug, Serialize)]
+pub struct OnPolicySummary {
+    /// Output folder.
+    pub out: PathBuf,
+    /// Scenes in the data set.
+    pub scenes: usize,
+    /// Made by this run.
+    pub made: usize,
+    /// Already finished.
+    pub skipped: usize,
+    /// Record files (starts) over all scenes.
+    pub starts: usize,
+    /// Training windows they hold.
+    pub windows: usize,
+    /// Wall-clock seconds.
+    pub seconds: f64,
+}
+
+impl OnPolicySpec {
+    fn check(&self) -> Result<(), SimError> {
+        if self.frames == 0 || self.every == 0 || self.label_frames < 2 {
+            return Err(SimError::Input(
+                "--frames and --every must be positive and --label-frames at least 2".into(),
+            ));
+        }
+        if !(0.0..=1.0).contains(&self.max_outside) {
+            return Err(SimError::Input(format!(
+                "--max-outside {} is not a fraction in [0, 1]",
+                self.max_outside
+            )));
+        }
+        Ok(())
+    }
+}
+
+/// Rolls `student` out on every training scene of `spec.data` and writes each
+/// start state with `teacher`'s continuation under `out/train` (resumable).
+pub fn generate_onpolicy(
+    spec: &OnPolicySpec,
+    student: &Model,
+    teacher: &Model,
+    out: &Path,
+    progress: &dyn Progress,
+) -> Result<OnPolicySummary, SimError> {
+    spec.check()?;
+    let dir = out.join("train");
+    let spec_path = out.join("onpolicy.json");
+    if spec_path.is_file() {
+        let text =
+            std::fs::read_to_string(&spec_path).map_err(|e| SimError::file(&spec_path, e))?;
+        let old: OnPolicySpec = serde_json::from_str(&text)
+            .map_err(|e| SimError::Input(format!("{}: {e}", spec_path.display())))?;
+        if &old != spec {
+            return Err(SimError::Input(format!(
+                "{}: made with other settings; use another --out or remove it",
+                spec_path.display()
+            )));
+        }
+    } else if out.is_dir()
+        && std::fs::read_dir(out)
+            .map_err(|e| SimError::file(out, e))?
+            .next()
+            .is_some()
+    {
+        return Err(SimError::Input(format!(
+            "{}: not empty and not an on-policy data set; use another --out",
+            out.display()
+        )));
+    }
+    std::fs::create_dir_all(&dir).map_err(|e| SimError::file(&dir, e))?;
+    let text = serde_json::to_string_pretty(spec).expect("a spec serialises") + "\n";
+    write_atomic(&spec_path, text.as_bytes())?;
+
+    let gt_dir = split_dir(&spec.data, "train");
+    let files = micelle_io::record::record_files(&gt_dir)?;
+    let names = scene_names(&files);
+    if names.is_empty() {
+        return Err(SimError::Input(format!(
+            "{}: no record files",
+            gt_dir.display()
+        )));
+    }
+    let student_opts = LearnedOptions {
+        rk2: spec.student_rk2,
+        ..LearnedOptions::default()
+    };
+    let teacher_opts = LearnedOptions::default();
+    progress.length((names.len() * spec.frames) as u64);
+    let t0 = Instant::now();
+    let (mut made, mut skipped, mut starts, mut windows) = (0, 0, 0, 0);
+    for name in &names {
+        let done = dir.join(format!("{name}.onpolicy.json"));
+        let scene = match read_done(&done, &dir)? {
+            Some(s) => {
+                skipped += 1;
+                progress.advance(spec.frames as u64);
+                s
+            }
+            None => {
+                progress.message(name);
+                let gt = load_scene(&gt_dir, name)?;
+                let s = onpolicy_scene(
+                    spec,
+                    name,
+                    &gt.walls,
+                    &gt.pos[0],
+                    &gt.vel[0],
+                    student,
+                    teacher,
+                    (&student_opts, &teacher_opts),
+                    &dir,
+                    progress,
+                )?;
+                let text = serde_json::to_string_pretty(&s).expect("a scene serialises") + "\n";
+                write_atomic(&done, text.as_bytes())?;
+                made += 1;
+                s
+            }
+        };
+        starts += scene.files.len();
+        windows += scene.files.len() * (spec.label_frames - 1);
+    }
+    Ok(OnPolicySummary {
+        out: out.to_owned(),
+        scenes: names.len(),
+        made,
+        skipped,
+        starts,
+        windows,
+        seconds: t0.elapsed().as_secs_f64(),
+    })
+}
+
+/// A finished scene's record, if its marker and every file it lists exist.
+fn read_done(done: &Path, dir: &Path) -> Result<Option<OnPolicyScene>, SimError> {
+    if !done.is_file() {
+        return Ok(None);
+    }
+    let text = std::fs::read_to_string(done).map_err(|e| SimError::file(done, e))?;
+    let s: OnPolicyScene = serde_json::from_str(&text)
+        .map_err(|e| SimError::Input(format!("{}: {e}", done.display())))?;
+    Ok(s.files.iter().all(|f| dir.join(f).is_file()).then_some(s))
+}
+
+/// One scene: the student's rollout from (pos, vel) and the teacher's labels
+/// of every `every`-th state.
+#[allow(clippy::too_many_arguments)]
+fn onpolicy_scene(
+    spec: &OnPolicySpec,
+    name: &str,
+    walls: &Walls,
+    pos: &[[f32; 3]],
+    vel: &[[f32; 3]],
+    student: &Model,
+    teacher: &Model,
+    (student_opts, teacher_opts): (&LearnedOptions, &LearnedOptions),
+    dir: &Path,
+    progress: &dyn Progress,
+) -> Result<OnPolicyScene, SimError> {
+    let mut sim = student_opts.simulator(student, walls);
+    let mut label = teacher_opts.simulator(teacher, walls);
+    let mut measure = Plausibility::new(walls);
+    let mut st = State::new(pos.to_vec(), vel.to_vec());
+    let mut scene = OnPolicyScene {
+        scene: name.to_owned(),
+        files: Vec::new(),
+        stopped: None,
+        outside: Vec::new(),
+        compression_p99_pct: Vec::new(),
+        teacher_failed: Vec::new(),
+    };
+    for k in 1..=spec.frames {
+        sim.step(&mut st)?;
+        progress.advance(1);
+        if let Some(why) = blowup(&st) {
+            scene.stopped = Some((k, why));
+            break;
+        }
+        let m = measure.frame(k as i64, &st.pos, &st.vel);
+        let outside = m.outside as f64 / st.len().max(1) as f64;
+        if outside > spec.max_outside {
+            scene.stopped = Some((
+                k,
+                format!("{:.1} % of the particles outside the box", 100.0 * outside),
+            ));
+            break;
+        }
+        if k % spec.every != 0 {
+            continue;
+        }
+        let file = format!("{name}-op{k:04}_00.msgpack.zst");
+        let id = format!("{name}-op{k:04}");
+        match teacher_frames(&mut *label, &st, walls, &id, spec.label_frames)? {
+            Ok(frames) => {
+                write_record(&dir.join(&file), &frames, ZSTD_LEVEL)?;
+                scene.files.push(file);
+                scene.outside.push(outside);
+                scene.compression_p99_pct.push(m.compression_p99_pct);
+            }
+            Err(why) => {
+                progress.warn(&format!("{id}: {why}; start skipped"));
+                scene.teacher_failed.push((k, why));
+            }
+        }
+    }
+    Ok(scene)
+}
+
+/// `start` and `n` frames of `teacher` after it, as a record whose first frame
+/// carries the walls; or why the teacher blew up from it.
+fn teacher_frames(
+    teacher: &mut dyn Simulator,
+    start: &State,
+    walls: &Walls,
+    scene_id: &str,
+    n: usize,
+) -> Result<Result<Vec<Frame>, String>, SimError> {
+    teacher.restart();
+    let frame = |k: usize, s: &State| Frame {
+        boundary: (k == 0).then(|| walls.clone()),
+        frame_id: k as i64,
+        scene_id: scene_id.to_owned(),
+        pos: s.pos.clone(),
+        vel: s.vel.clone(),
+        ..Frame::default()
+    };
+    let mut st = start.clone();
+    let mut frames = vec![frame(0, &st)];
+    for k in 1..=n {
+        teacher.step(&mut st)?;
+        if let Some(why) = blowup(&st) {
+            return Ok(Err(format!("the teacher's frame {k}: {why}")));
+        }
+        frames.push(frame(k, &st));
+    }
+    Ok(Ok(frames))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use micelle_learn::cconv_net::CConvNet;
+
+    fn spec(data: PathBuf) -> OnPolicySpec {
+        OnPolicySpec {
+            data,
+            student: "s".into(),
+            student_rk2: false,
+            teacher: "t".into(),
+            frames: 6,
+            every: 3,
+            label_frames: 2,
+            max_outside: 0.5,
+        }
+    }
+
+    /// A scene of fluid at rest in a box: two starts (frames 3 and 6), each the
+    /// student's state and two teacher frames; a second run skips the scene; a
+    /// run with other settings in the same folder is refused.
+    #[test]
+    fn writes_one_record_per_start_resumes_and_refuses_other_settings() {
+        let tmp = tempfile::tempdir().unwrap();
+        let data = tmp.path().join("data");
+        std::fs::create_dir_all(&data).unwrap();
+        // The built-in scene's box and a corner of its fluid.
+        let start = crate::Start::default_box().unwrap();
+        let walls = start.walls.clone();
+        let pos: Vec<[f32; 3]> = start.state.pos[..300].to_vec();
+        let frame = Frame {
+            boundary: Some(walls.clone()),
+            frame_id: 0,
+            scene_id: "sim_0001".into(),
+            pos: pos.clone(),
+            vel: vec![[0.0; 3]; pos.len()],
+            ..Frame::default()
+        };
+        write_record(
+            &data.join("sim_0001_00.msgpack.zst"),
+            &[
+                frame.clone(),
+                Frame {
+                    frame_id: 1,
+                    boundary: None,
+                    ..frame
+                },
+            ],
+            1,
+        )
+        .unwrap();
+        let student = Model::Cconv(CConvNet::init(1));
+        let teacher = Model::Cconv(CConvNet::init(2));
+        let out = tmp.path().join("op");
+        let s = spec(data.clone());
+        let r = generate_onpolicy(&s, &student, &teacher, &out, &crate::rollout::Quiet).unwrap();
+        let marker = std::fs::read_to_string(out.join("train/sim_0001.onpolicy.json")).unwrap();
+        assert_eq!((r.made, r.starts, r.windows), (1, 2, 2), "{marker}");
+        let gt = load_scene(&out.join("train"), "sim_0001-op0003").unwrap();
+        assert_eq!(gt.pos.len(), 3);
+        assert_eq!(gt.walls, walls);
+        let again =
+            generate_onpolicy(&s, &student, &teacher, &out, &crate::rollout::Quiet).unwrap();
+        assert_eq!((again.made, again.skipped), (0, 1));
+        let other = OnPolicySpec { every: 2, ..s };
+        let e = generate_onpolicy(&other, &student, &teacher, &out, &crate::rollout::Quiet)
+            .unwrap_err();
+        assert!(e.to_string().contains("other settings"), "{e}");
+    }
+}
