@@ -67,6 +67,10 @@ pub struct MicelleNet {
     pub train_micelles: TrainMicelles,
     /// Where layer 0's fluid conv runs (docs/method.md §4).
     pub fluid_conv0: FluidConv0,
+    /// Divide each micelle's conv sum by its members' total window weight
+    /// (docs/method.md §3, **(choice)**; off: the paper's and CConv's plain sum,
+    /// which grows with the member count).
+    pub normalize_micelles: bool,
     /// Arithmetic of the conv GEMMs (not stored in the file; default f32).
     pub precision: Precision,
 }
@@ -141,6 +145,10 @@ pub struct MicelleSettings {
     /// micelles).
     #[serde(default)]
     pub fluid_conv0: FluidConv0,
+    /// Micelle sums normalised by their window weight (files from before the
+    /// setting: plain sums).
+    #[serde(default)]
+    pub normalize_micelles: bool,
     /// The octree's root.
     #[serde(default = "fluid_root")]
     pub root: RootKind,
@@ -252,6 +260,7 @@ impl MicelleNet {
             root: RootKind::default(),
             train_micelles: TrainMicelles::default(),
             fluid_conv0: FluidConv0::default(),
+            normalize_micelles: false,
             precision: Precision::F32,
         }
     }
@@ -286,6 +295,7 @@ impl MicelleNet {
             dt: self.dt,
             root: self.root,
             fluid_conv0: self.fluid_conv0,
+            normalize_micelles: self.normalize_micelles,
         }
     }
 
@@ -319,6 +329,7 @@ impl MicelleNet {
         net.root = settings.root;
         net.train_micelles = settings.train_micelles;
         net.fluid_conv0 = settings.fluid_conv0;
+        net.normalize_micelles = settings.normalize_micelles;
         Ok(net)
     }
 
@@ -342,7 +353,14 @@ impl MicelleNet {
         let r = self.radius();
         let (mg, wall_geom, fluid_geom) = profile::timed(Stage::SearchGeometry, || {
             (
-                MCConvGeometry::build(&xs, &micelles, &cfg),
+                MCConvGeometry::build(
+                    &xs,
+                    &micelles,
+                    &ConvConfig {
+                        normalize: self.normalize_micelles,
+                        ..cfg
+                    },
+                ),
                 ConvGeometry::from_grid(walls, box_pos, &xs, Radius::Fixed(r), &cfg),
                 (self.fluid_conv0 == FluidConv0::Particle)
                     .then(|| ConvGeometry::build(&xs, &xs, Radius::Fixed(r), &cfg)),
@@ -997,13 +1015,17 @@ mod tests {
     }
 
     #[test]
-    fn backward_with_the_particle_level_fluid_conv_matches_finite_differences() {
+    fn backward_with_the_particle_level_fluid_conv_and_normalised_sums_matches_finite_differences()
+    {
         backward_matches_finite_differences(FluidConv0::Particle);
     }
 
+    /// The options `fluid_conv0` and, with the particle-level conv, normalised
+    /// micelle sums.
     fn backward_matches_finite_differences(fluid_conv0: FluidConv0) {
         let mut net = MicelleNet::init(3);
         net.fluid_conv0 = fluid_conv0;
+        net.normalize_micelles = fluid_conv0 == FluidConv0::Particle;
         net.gridding.max_pts = 40;
         // Positive biases keep most pre-activations away from the ReLU kink, so
         // central differences see the same linear pieces as the gradient.
@@ -1146,6 +1168,7 @@ mod tests {
         net.gridding.criterion = micelle_core::gridding::Criterion::DensityOnly;
         net.scale_gridding.epsilon = 0.6;
         net.fluid_conv0 = FluidConv0::Particle;
+        net.normalize_micelles = true;
         let tensors = net.named_params();
         let dir = std::env::temp_dir().join(format!("micelle_rt_{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();

@@ -81,7 +81,7 @@ impl Model {
 }
 
 /// Options of a learned rollout (the Micelle ones are ignored for CConv).
-#[derive(Clone, Copy, Debug, Default, PartialEq)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct LearnedOptions {
     /// Project particles back inside the container box after every frame.
     pub project: bool,

@@ -12,7 +12,7 @@
 //! `micelle train --data GT --extra-data OUT` draws its windows beside the ground
 //! truth's.
 //!
-//! A scene is finished when `<scene>.onpolicy.json` lists its files; re-running
+//! A scene is finished when `<scene>.onpolicy.json` lists its starts; re-running
 //! skips finished scenes. `OUT/onpolicy.json` holds the settings, and a folder
 //! made with other settings is refused rather than mixed.
 
@@ -38,8 +38,8 @@ pub struct OnPolicySpec {
     pub data: PathBuf,
     /// The student's model file.
     pub student: PathBuf,
-    /// The student rolls out with NN-RK2 (a Micelle net; as it will be used).
-    pub student_rk2: bool,
+    /// How the student rolls out (NN-RK2, gridding, ...; as it will be used).
+    pub student_options: LearnedOptions,
     /// The teacher's model file.
     pub teacher: PathBuf,
     /// Frames the student rolls out from each scene's frame 0.
@@ -58,18 +58,32 @@ pub struct OnPolicySpec {
 pub struct OnPolicyScene {
     /// Scene name.
     pub scene: String,
-    /// Record files written (names in `OUT/train`).
-    pub files: Vec<String>,
     /// The frame the student's rollout stopped at, and why, if before `frames`.
     pub stopped: Option<(usize, String)>,
-    /// Fraction of particles outside the box in each start state, in order.
-    pub outside: Vec<f64>,
-    /// The 99th percentile of the compression away from the walls in each
-    /// start state (%).
-    pub compression_p99_pct: Vec<f64>,
-    /// Starts the teacher could not continue (it blew up from the student's
-    /// state), with why; they give no record.
-    pub teacher_failed: Vec<(usize, String)>,
+    /// Every start state, in order.
+    pub starts: Vec<OnPolicyStart>,
+}
+
+/// One start state of the student's rollout.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct OnPolicyStart {
+    /// Its frame in the student's rollout.
+    pub frame: usize,
+    /// Fraction of its particles outside the walls' box.
+    pub outside: f64,
+    /// The 99th percentile of its compression away from the walls (%,
+    /// docs/method.md §8.2): 0 for incompressible ground truth.
+    pub compression_p99_pct: f64,
+    /// Its record (a name in `OUT/train`), or why the teacher could not
+    /// continue it (it blew up from the student's state).
+    pub record: Result<String, String>,
+}
+
+impl OnPolicyScene {
+    /// The record files written.
+    pub fn files(&self) -> impl Iterator<Item = &String> {
+        self.starts.iter().filter_map(|s| s.record.as_ref().ok())
+    }
 }
 
 /// What [`generate_onpolicy`] did.
@@ -155,10 +169,7 @@ pub fn generate_onpolicy(
             gt_dir.display()
         )));
     }
-    let student_opts = LearnedOptions {
-        rk2: spec.student_rk2,
-        ..LearnedOptions::default()
-    };
+    let student_opts = spec.student_options;
     let teacher_opts = LearnedOptions::default();
     progress.length((names.len() * spec.frames) as u64);
     let t0 = Instant::now();
@@ -192,8 +203,9 @@ pub fn generate_onpolicy(
                 s
             }
         };
-        starts += scene.files.len();
-        windows += scene.files.len() * (spec.label_frames - 1);
+        let written = scene.files().count();
+        starts += written;
+        windows += written * (spec.label_frames - 1);
     }
     Ok(OnPolicySummary {
         out: out.to_owned(),
@@ -214,7 +226,8 @@ fn read_done(done: &Path, dir: &Path) -> Result<Option<OnPolicyScene>, SimError>
     let text = std::fs::read_to_string(done).map_err(|e| SimError::file(done, e))?;
     let s: OnPolicyScene = serde_json::from_str(&text)
         .map_err(|e| SimError::Input(format!("{}: {e}", done.display())))?;
-    Ok(s.files.iter().all(|f| dir.join(f).is_file()).then_some(s))
+    let complete = s.files().all(|f| dir.join(f).is_file());
+    Ok(complete.then_some(s))
 }
 
 /// One scene: the student's rollout from (pos, vel) and the teacher's labels
@@ -238,11 +251,8 @@ fn onpolicy_scene(
     let mut st = State::new(pos.to_vec(), vel.to_vec());
     let mut scene = OnPolicyScene {
         scene: name.to_owned(),
-        files: Vec::new(),
         stopped: None,
-        outside: Vec::new(),
-        compression_p99_pct: Vec::new(),
-        teacher_failed: Vec::new(),
+        starts: Vec::new(),
     };
     for k in 1..=spec.frames {
         sim.step(&mut st)?;
@@ -265,18 +275,22 @@ fn onpolicy_scene(
         }
         let file = format!("{name}-op{k:04}_00.msgpack.zst");
         let id = format!("{name}-op{k:04}");
-        match teacher_frames(&mut *label, &st, walls, &id, spec.label_frames)? {
+        let record = match teacher_frames(&mut *label, &st, walls, &id, spec.label_frames)? {
             Ok(frames) => {
                 write_record(&dir.join(&file), &frames, ZSTD_LEVEL)?;
-                scene.files.push(file);
-                scene.outside.push(outside);
-                scene.compression_p99_pct.push(m.compression_p99_pct);
+                Ok(file)
             }
             Err(why) => {
                 progress.warn(&format!("{id}: {why}; start skipped"));
-                scene.teacher_failed.push((k, why));
+                Err(why)
             }
-        }
+        };
+        scene.starts.push(OnPolicyStart {
+            frame: k,
+            outside,
+            compression_p99_pct: m.compression_p99_pct,
+            record,
+        });
     }
     Ok(scene)
 }
@@ -320,7 +334,7 @@ mod tests {
         OnPolicySpec {
             data,
             student: "s".into(),
-            student_rk2: false,
+            student_options: LearnedOptions::default(),
             teacher: "t".into(),
             frames: 6,
             every: 3,

@@ -5,7 +5,7 @@
 
 use super::print_json;
 use crate::progress::{self, Bar};
-use anyhow::Result;
+use anyhow::{Result, bail};
 use micelle_sim::Model;
 use micelle_sim::onpolicy::{OnPolicySpec, generate_onpolicy};
 use std::path::PathBuf;
@@ -33,9 +33,9 @@ pub struct Args {
     /// Teacher frames after each start (windows per start: this minus 1)
     #[arg(long, default_value_t = 4)]
     label_frames: usize,
-    /// A Micelle student rolls out with one network step per frame instead of NN-RK2
-    #[arg(long)]
-    no_rk2: bool,
+    /// How the student rolls out (e.g. --rk2 for a Micelle net, as it is used)
+    #[command(flatten)]
+    student_flags: super::RolloutFlags,
     /// Stop a scene's rollout once more than this fraction of its particles is outside the box
     #[arg(long, default_value_t = 0.05)]
     max_outside: f64,
@@ -46,10 +46,18 @@ pub struct Args {
 
 pub fn run(a: Args) -> Result<()> {
     let student = Model::load(&a.student)?;
+    let micelle_only = a.student_flags.micelle_only();
+    if matches!(student, Model::Cconv(_)) && !micelle_only.is_empty() {
+        bail!(
+            "{}: a CConv student; {} only act on a Micelle model",
+            a.student.display(),
+            micelle_only.join(", ")
+        );
+    }
     let teacher = Model::load(&a.teacher)?;
     let spec = OnPolicySpec {
         data: a.data,
-        student_rk2: matches!(student, Model::Micelle(_)) && !a.no_rk2,
+        student_options: a.student_flags.options(),
         student: a.student,
         teacher: a.teacher,
         frames: a.frames,

@@ -104,6 +104,10 @@ pub struct Args {
     /// given by --init keeps its own unless this is given)
     #[arg(long, value_enum)]
     fluid_conv0: Option<FluidConv0Arg>,
+    /// Micelle net: divide each micelle's conv sum by its members' window
+    /// weight (a model given by --init keeps its own setting unless this is given)
+    #[arg(long)]
+    normalize_micelles: Option<bool>,
     /// Standard deviation (m) of the random-walk noise on each sample's input
     /// frame (x += δ, v += δ/dt; 0: none)
     #[arg(long, default_value_t = 0.0)]
@@ -138,6 +142,7 @@ pub fn run(a: Args) -> Result<()> {
                 ("--root", a.root.is_some()),
                 ("--train-micelles", a.train_micelles.is_some()),
                 ("--fluid-conv0", a.fluid_conv0.is_some()),
+                ("--normalize-micelles", a.normalize_micelles.is_some()),
             ];
             let given: Vec<&str> = micelle_only.iter().filter(|f| f.1).map(|f| f.0).collect();
             if !given.is_empty() {
@@ -172,6 +177,9 @@ pub fn run(a: Args) -> Result<()> {
                     FluidConv0Arg::Micelle => FluidConv0::Micelle,
                     FluidConv0Arg::Particle => FluidConv0::Particle,
                 };
+            }
+            if let Some(n) = a.normalize_micelles {
+                init.normalize_micelles = n;
             }
             if let Some(t) = a.train_micelles {
                 init.train_micelles = match t {
