@@ -101,8 +101,45 @@ pub struct OnPolicySummary {
     pub starts: usize,
     /// Training windows they hold.
     pub windows: usize,
+    /// Starts the teacher could not continue.
+    pub teacher_failed: usize,
+    /// The frame each scene's student rollout stopped at (None: it ran all
+    /// `frames`), in scene order.
+    pub stopped: Vec<Option<usize>>,
+    /// By start frame: the median over the scenes of the start states' 99th
+    /// percentile compression (%), and how many scenes reached that frame.
+    pub compression_by_frame: Vec<FrameCompression>,
     /// Wall-clock seconds.
     pub seconds: f64,
+}
+
+/// The compression of the student's states at one start frame, over the scenes.
+#[derive(Clone, Debug, Serialize)]
+pub struct FrameCompression {
+    /// Start frame.
+    pub frame: usize,
+    /// Median over the scenes of the 99th-percentile compression (%).
+    pub median_p99_pct: f64,
+    /// Scenes whose rollout reached the frame.
+    pub scenes: usize,
+}
+
+/// [`FrameCompression`] rows of the starts of `scenes`, in frame order.
+fn compression_by_frame(scenes: &[OnPolicyScene]) -> Vec<FrameCompression> {
+    let mut by: std::collections::BTreeMap<usize, Vec<f64>> = Default::default();
+    for s in scenes.iter().flat_map(|s| &s.starts) {
+        by.entry(s.frame).or_default().push(s.compression_p99_pct);
+    }
+    by.into_iter()
+        .map(|(frame, mut v)| {
+            v.sort_by(f64::total_cmp);
+            FrameCompression {
+                frame,
+                median_p99_pct: v[v.len() / 2],
+                scenes: v.len(),
+            }
+        })
+        .collect()
 }
 
 impl OnPolicySpec {
@@ -173,7 +210,8 @@ pub fn generate_onpolicy(
     let teacher_opts = LearnedOptions::default();
     progress.length((names.len() * spec.frames) as u64);
     let t0 = Instant::now();
-    let (mut made, mut skipped, mut starts, mut windows) = (0, 0, 0, 0);
+    let (mut made, mut skipped) = (0, 0);
+    let mut scenes = Vec::new();
     for name in &names {
         let done = dir.join(format!("{name}.onpolicy.json"));
         let scene = match read_done(&done, &dir)? {
@@ -203,17 +241,23 @@ pub fn generate_onpolicy(
                 s
             }
         };
-        let written = scene.files().count();
-        starts += written;
-        windows += written * (spec.label_frames - 1);
+        scenes.push(scene);
     }
+    let starts: usize = scenes.iter().map(|s| s.files().count()).sum();
+    let all: usize = scenes.iter().map(|s| s.starts.len()).sum();
     Ok(OnPolicySummary {
         out: out.to_owned(),
         scenes: names.len(),
         made,
         skipped,
         starts,
-        windows,
+        windows: starts * (spec.label_frames - 1),
+        teacher_failed: all - starts,
+        stopped: scenes
+            .iter()
+            .map(|s| s.stopped.as_ref().map(|x| x.0))
+            .collect(),
+        compression_by_frame: compression_by_frame(&scenes),
         seconds: t0.elapsed().as_secs_f64(),
     })
 }
@@ -383,6 +427,13 @@ mod tests {
         let r = generate_onpolicy(&s, &student, &teacher, &out, &crate::rollout::Quiet).unwrap();
         let marker = std::fs::read_to_string(out.join("train/sim_0001.onpolicy.json")).unwrap();
         assert_eq!((r.made, r.starts, r.windows), (1, 2, 2), "{marker}");
+        assert_eq!(
+            r.compression_by_frame
+                .iter()
+                .map(|c| (c.frame, c.scenes))
+                .collect::<Vec<_>>(),
+            [(3, 1), (6, 1)]
+        );
         let gt = load_scene(&out.join("train"), "sim_0001-op0003").unwrap();
         assert_eq!(gt.pos.len(), 3);
         assert_eq!(gt.walls, walls);

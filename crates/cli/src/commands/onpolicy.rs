@@ -81,6 +81,19 @@ pub fn run(a: Args) -> Result<()> {
             summary.windows,
             summary.seconds
         );
+        if summary.teacher_failed > 0 {
+            println!(
+                "  the teacher blew up from {} start states (skipped)",
+                summary.teacher_failed
+            );
+        }
+        println!("  start frame   median p99 compression %   scenes");
+        for c in &summary.compression_by_frame {
+            println!(
+                "  {:>11}   {:>24.1}   {:>6}",
+                c.frame, c.median_p99_pct, c.scenes
+            );
+        }
     }
     Ok(())
 }
