@@ -823,7 +823,7 @@ fn simulate_and_compare_a_record() {
 
 #[test]
 fn check_reference_eval_and_cconv_rollout() {
-    let dir = tempfile::tempdir().unwrap();
+    let (dir, data, model) = three_frame_data();
     // The golden files pass; a folder without them is an error.
     let fixtures = fixture("");
     let golden = dir.path().join("golden");
@@ -844,14 +844,6 @@ fn check_reference_eval_and_cconv_rollout() {
         &["none"],
     );
     // Evaluate the published model on the three-frame reference excerpt.
-    let data = dir.path().join("data");
-    std::fs::create_dir(&data).unwrap();
-    std::fs::copy(
-        fixture("sim_0001_00_first3.msgpack.zst"),
-        data.join("sim_0001_00.msgpack.zst"),
-    )
-    .unwrap();
-    let model = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/cconv-dlf.safetensors");
     let eval = |extra: &[&str]| {
         let args = [
             "eval",
@@ -1040,12 +1032,9 @@ fn train_micelle_resumes_exactly_and_rolls_out_with_rk2() {
     );
 }
 
-/// A student's states labelled by a teacher (one record per start, resumable),
-/// then a Micelle net with the particle-level fluid conv trained on them beside
-/// the ground truth: the recipe names the extra data and its weight, the model
-/// file its layer-0 setting.
-#[test]
-fn onpolicy_data_trains_beside_the_ground_truth() {
+/// A temporary folder with `data/`, three ground-truth frames of a 6K scene,
+/// and the published model's path.
+fn three_frame_data() -> (tempfile::TempDir, PathBuf, PathBuf) {
     let dir = tempfile::tempdir().unwrap();
     let data = dir.path().join("data");
     std::fs::create_dir(&data).unwrap();
@@ -1055,6 +1044,16 @@ fn onpolicy_data_trains_beside_the_ground_truth() {
     )
     .unwrap();
     let model = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/cconv-dlf.safetensors");
+    (dir, data, model)
+}
+
+/// A student's states labelled by a teacher (one record per start, resumable),
+/// then a Micelle net with the particle-level fluid conv trained on them beside
+/// the ground truth: the recipe names the extra data and its weight, the model
+/// file its layer-0 setting.
+#[test]
+fn onpolicy_data_trains_beside_the_ground_truth() {
+    let (dir, data, model) = three_frame_data();
     let (m, d) = (model.to_str().unwrap(), data.to_str().unwrap());
     let op = dir.path().join("op");
     let o = op.to_str().unwrap();
@@ -1121,15 +1120,7 @@ fn onpolicy_data_trains_beside_the_ground_truth() {
 /// with a resume; both must agree to the bit. Returns the folder and the
 /// finished model.
 fn train_resumes_exactly(arch: &str) -> (tempfile::TempDir, PathBuf) {
-    let dir = tempfile::tempdir().unwrap();
-    let data = dir.path().join("data");
-    std::fs::create_dir(&data).unwrap();
-    std::fs::copy(
-        fixture("sim_0001_00_first3.msgpack.zst"),
-        data.join("sim_0001_00.msgpack.zst"),
-    )
-    .unwrap();
-    let model = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/cconv-dlf.safetensors");
+    let (dir, data, model) = three_frame_data();
     let run = |out: &Path, extra: &[&str]| {
         let mut args = vec![
             "train",

@@ -304,15 +304,18 @@ mod tests {
     use super::*;
     use crate::simulator::LearnedReport;
 
-    /// Exact ballistic motion along x at the particles' velocity.
-    struct Drift;
+    /// Exact ballistic motion along x at the particles' velocity, except that
+    /// particles with x below the field do not move.
+    struct Drift(f32);
     impl Simulator for Drift {
         fn label(&self) -> String {
             "drift".into()
         }
         fn step(&mut self, st: &mut State) -> Result<(), SimError> {
             for (p, v) in st.pos.iter_mut().zip(&st.vel) {
-                p[0] += 0.02 * v[0];
+                if p[0] >= self.0 {
+                    p[0] += 0.02 * v[0];
+                }
             }
             Ok(())
         }
@@ -343,7 +346,7 @@ mod tests {
                 normals: vec![[0.0, 1.0, 0.0]; 2],
             },
         };
-        let r = evaluate(&mut |_| Box::new(Drift), &[scene], 5).unwrap();
+        let r = evaluate(&mut |_| Box::new(Drift(f32::NEG_INFINITY)), &[scene], 5).unwrap();
         assert!(r.all.err_n1_mm < 1e-3 && r.all.err_n2_mm < 1e-3 && r.all.whole_seq_mm < 1e-2);
         // One frame ahead: 0.02 m = 20 mm.
         approx::assert_abs_diff_eq!(r.all.whole_seq_dlf_mm, 20.0, epsilon = 1e-2);
@@ -353,25 +356,6 @@ mod tests {
         // A 21-frame scene is all splash.
         assert_eq!(r.all.whole_seq_first_2s_mm, r.all.whole_seq_mm);
         assert!(r.all.whole_seq_after_2s_mm.is_nan());
-    }
-
-    /// The drift, except that particles with x < 0.5 do not move.
-    struct StopsBelowHalf;
-    impl Simulator for StopsBelowHalf {
-        fn label(&self) -> String {
-            "stops".into()
-        }
-        fn step(&mut self, st: &mut State) -> Result<(), SimError> {
-            for (p, v) in st.pos.iter_mut().zip(&st.vel) {
-                if p[0] >= 0.5 {
-                    p[0] += 0.02 * v[0];
-                }
-            }
-            Ok(())
-        }
-        fn report(&self) -> SolverReport {
-            SolverReport::Learned(LearnedReport::default())
-        }
     }
 
     /// One particle next to a wall particle, the rest far from it: the error of
@@ -394,7 +378,7 @@ mod tests {
                 normals: vec![[1.0, 0.0, 0.0]; 2],
             },
         };
-        let r = evaluate(&mut |_| Box::new(StopsBelowHalf), &[scene], 5).unwrap();
+        let r = evaluate(&mut |_| Box::new(Drift(0.5)), &[scene], 5).unwrap();
         // Particle 0 stays behind by one frame of motion, 20 mm; f0 = 0 only.
         approx::assert_abs_diff_eq!(r.all.err_n1_near_walls_mm, 20.0, epsilon = 1e-3);
         assert!(r.all.err_n1_interior_mm < 1e-3);
@@ -419,7 +403,7 @@ mod tests {
                 normals: vec![[0.0, 1.0, 0.0]; 2],
             },
         };
-        let r = evaluate(&mut |_| Box::new(Drift), &[scene], 5).unwrap();
+        let r = evaluate(&mut |_| Box::new(Drift(f32::NEG_INFINITY)), &[scene], 5).unwrap();
         assert!(r.all.whole_seq_first_2s_mm < 1e-6);
         // Frames 105..150 drift 5..50 mm: mean 27.5 mm.
         approx::assert_abs_diff_eq!(r.all.whole_seq_after_2s_mm, 27.5, epsilon = 1e-2);
