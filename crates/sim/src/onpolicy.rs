@@ -1,7 +1,7 @@
-//! On-policy training data (DAgger, Ross et al. 2011; docs/training/onpolicy.md):
-//! the states a *student* model visits when it rolls out the training scenes,
-//! each continued for a few frames by a *teacher* (the published CConv, or
-//! DFSPH) as the targets.
+//! On-policy training data (DAgger, Ross et al. 2011;
+//! docs/training/compression/README.md §4): the states a *student* model visits
+//! when it rolls out the training scenes, each continued for a few frames by a
+//! *teacher* model (the published CConv by default) as the targets.
 //!
 //! Ground-truth windows only ever show the fluid where the fluid really is; a
 //! model that has drifted a few millimetres into a wall has never seen that
@@ -21,7 +21,7 @@ use crate::model::{LearnedOptions, Model};
 use crate::plausibility::Plausibility;
 use crate::rollout::Progress;
 use crate::simulator::{Simulator, State, blowup};
-use micelle_core::Walls;
+use micelle_core::{GroundTruth, Walls};
 use micelle_io::record::{Frame, write_atomic, write_record};
 use micelle_io::rollout::{load_scene, scene_names, split_dir};
 use serde::{Deserialize, Serialize};
@@ -193,10 +193,6 @@ pub fn generate_onpolicy(
             out.display()
         )));
     }
-    std::fs::create_dir_all(&dir).map_err(|e| SimError::file(&dir, e))?;
-    let text = serde_json::to_string_pretty(spec).expect("a spec serialises") + "\n";
-    write_atomic(&spec_path, text.as_bytes())?;
-
     let gt_dir = split_dir(&spec.data, "train");
     let files = micelle_io::record::record_files(&gt_dir)?;
     let names = scene_names(&files);
@@ -206,8 +202,9 @@ pub fn generate_onpolicy(
             gt_dir.display()
         )));
     }
-    let student_opts = spec.student_options;
-    let teacher_opts = LearnedOptions::default();
+    std::fs::create_dir_all(&dir).map_err(|e| SimError::file(&dir, e))?;
+    let text = serde_json::to_string_pretty(spec).expect("a spec serialises") + "\n";
+    write_atomic(&spec_path, text.as_bytes())?;
     progress.length((names.len() * spec.frames) as u64);
     let t0 = Instant::now();
     let (mut made, mut skipped) = (0, 0);
@@ -223,18 +220,7 @@ pub fn generate_onpolicy(
             None => {
                 progress.message(name);
                 let gt = load_scene(&gt_dir, name)?;
-                let s = onpolicy_scene(
-                    spec,
-                    name,
-                    &gt.walls,
-                    &gt.pos[0],
-                    &gt.vel[0],
-                    student,
-                    teacher,
-                    (&student_opts, &teacher_opts),
-                    &dir,
-                    progress,
-                )?;
+                let s = onpolicy_scene(spec, &gt, student, teacher, &dir, progress)?;
                 let text = serde_json::to_string_pretty(&s).expect("a scene serialises") + "\n";
                 write_atomic(&done, text.as_bytes())?;
                 made += 1;
@@ -274,27 +260,23 @@ fn read_done(done: &Path, dir: &Path) -> Result<Option<OnPolicyScene>, SimError>
     Ok(complete.then_some(s))
 }
 
-/// One scene: the student's rollout from (pos, vel) and the teacher's labels
-/// of every `every`-th state.
-#[allow(clippy::too_many_arguments)]
+/// One scene: the student's rollout from the ground truth's frame 0 and the
+/// teacher's (unprojected) labels of every `every`-th state.
 fn onpolicy_scene(
     spec: &OnPolicySpec,
-    name: &str,
-    walls: &Walls,
-    pos: &[[f32; 3]],
-    vel: &[[f32; 3]],
+    gt: &GroundTruth,
     student: &Model,
     teacher: &Model,
-    (student_opts, teacher_opts): (&LearnedOptions, &LearnedOptions),
     dir: &Path,
     progress: &dyn Progress,
 ) -> Result<OnPolicyScene, SimError> {
-    let mut sim = student_opts.simulator(student, walls);
-    let mut label = teacher_opts.simulator(teacher, walls);
+    let (name, walls) = (&gt.scene_id, &gt.walls);
+    let mut sim = spec.student_options.simulator(student, walls);
+    let mut label = LearnedOptions::default().simulator(teacher, walls);
     let mut measure = Plausibility::new(walls);
-    let mut st = State::new(pos.to_vec(), vel.to_vec());
+    let mut st = State::new(gt.pos[0].clone(), gt.vel[0].clone());
     let mut scene = OnPolicyScene {
-        scene: name.to_owned(),
+        scene: name.clone(),
         stopped: None,
         starts: Vec::new(),
     };
@@ -305,8 +287,8 @@ fn onpolicy_scene(
             scene.stopped = Some((k, why));
             break;
         }
-        let m = measure.frame(k as i64, &st.pos, &st.vel);
-        let outside = m.outside as f64 / st.len().max(1) as f64;
+        // Only the count every frame; the whole measure at the starts.
+        let outside = measure.outside(&st.pos) as f64 / st.len().max(1) as f64;
         if outside > spec.max_outside {
             scene.stopped = Some((
                 k,
@@ -317,8 +299,9 @@ fn onpolicy_scene(
         if k % spec.every != 0 {
             continue;
         }
-        let file = format!("{name}-op{k:04}_00.msgpack.zst");
         let id = format!("{name}-op{k:04}");
+        let file = format!("{id}_00.msgpack.zst");
+        let m = measure.frame(k as i64, &st.pos, &st.vel);
         let record = match teacher_frames(&mut *label, &st, walls, &id, spec.label_frames)? {
             Ok(frames) => {
                 write_record(&dir.join(&file), &frames, ZSTD_LEVEL)?;

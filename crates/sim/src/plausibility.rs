@@ -93,6 +93,18 @@ impl Plausibility {
         }
     }
 
+    /// Whether `p` lies inside the container's box.
+    fn is_inside(&self, p: &[f32; 3]) -> bool {
+        let (lo, hi) = self.bounds;
+        (0..3).all(|a| p[a] >= lo[a] && p[a] <= hi[a])
+    }
+
+    /// The particles of `pos` outside the container's box: the one number of
+    /// [`Plausibility::frame`] that needs no neighbour search.
+    pub fn outside(&self, pos: &[[f32; 3]]) -> usize {
+        pos.iter().filter(|p| !self.is_inside(p)).count()
+    }
+
     /// The numbers of frame `frame` with positions `pos` and velocities `vel`.
     /// Non-finite positions give NaN height and compression (they are reported,
     /// not averaged away).
@@ -105,9 +117,7 @@ impl Plausibility {
             (f64::NAN, f64::NAN)
         };
         let compression_particles = self.compression.len();
-        let (lo, hi) = self.bounds;
-        let is_inside = |p: &[f32; 3]| (0..3).all(|a| p[a] >= lo[a] && p[a] <= hi[a]);
-        let inside = pos.iter().filter(|p| is_inside(p)).count();
+        let is_inside = |p: &[f32; 3]| self.is_inside(p);
         let mut heights: Vec<f32> = pos.iter().map(|p| p[1] - self.floor).collect();
         FramePlausibility {
             frame,
@@ -126,7 +136,7 @@ impl Plausibility {
             compression_mean_pct,
             compression_p99_pct,
             compression_particles,
-            outside: pos.len() - inside,
+            outside: self.outside(pos),
             centre_of_mass: centre_of_mass(pos),
         }
     }

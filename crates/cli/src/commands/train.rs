@@ -193,10 +193,10 @@ pub fn run(a: Args) -> Result<()> {
 }
 
 fn run_training<M: Trainable>(a: Args, init: M) -> Result<()> {
-    let mut files = load_train_files(&a.data, a.stride)?;
     if a.extra_repeat == 0 {
         bail!("--extra-repeat must be positive");
     }
+    let mut files = load_train_files(&a.data, a.stride)?;
     for d in &a.extra_data {
         let extra = load_train_files(d, a.stride)?;
         for _ in 0..a.extra_repeat {
