@@ -56,6 +56,8 @@ enum Command {
     Export(commands::export::Args),
     /// Render a rollout (records or .ply frames) to PNG frames or an animated GIF
     Render(commands::render::Args),
+    /// Mesh a rollout's fluid surface per frame (splashsurf): OBJ or PLY files and a ParaView .series
+    Surface(commands::surface::Args),
     /// Check the CConv op and network against golden vectors (Open3D + published weights)
     CheckReference(commands::check_reference::Args),
     /// Time the pipeline's stages on this machine: neighbour search, DFSPH, CConv, Micelle net, training
@@ -87,6 +89,7 @@ fn main() -> ExitCode {
         Command::Compare(a) => commands::compare::run(a),
         Command::Export(a) => commands::export::run(a),
         Command::Render(a) => commands::render::run(a),
+        Command::Surface(a) => commands::surface::run(a),
         Command::PlotLoss(a) => commands::plot_loss::run(a),
         Command::CheckReference(a) => commands::check_reference::run(a),
         Command::Bench(a) => commands::bench::run(a),

@@ -59,6 +59,7 @@ fn help_lists_exactly_the_commands_that_exist() {
             "compare",
             "export",
             "render",
+            "surface",
             "check-reference",
             "bench",
             "grid-stats",
@@ -83,11 +84,14 @@ fn demo_simulates_and_writes_records_ply_pngs_and_a_gif() {
         "2",
         "--picture-every",
         "1",
+        "--mesh-every",
+        "2",
     ]));
     assert!(
         text.contains("8000 fluid particles, DFSPH ground truth"),
         "{text}"
     );
+    assert!(text.contains("2 surface meshes"), "{text}");
     let r = micelle_io::Rollout::load(&out.join("default_box")).unwrap();
     assert_eq!(r.frame_ids, vec![0, 1, 2]);
     assert_eq!(r.pos[2].len(), 8000);
@@ -95,9 +99,133 @@ fn demo_simulates_and_writes_records_ply_pngs_and_a_gif() {
     // The fluid fell under gravity: frame 2 is 0.02 s of free fall below frame 0.
     let mean_y = |p: &[[f32; 3]]| p.iter().map(|q| q[1] as f64).sum::<f64>() / p.len() as f64;
     assert!((mean_y(&r.pos[0]) - mean_y(&r.pos[2]) - 0.5 * 9.81 * 0.04 * 0.04).abs() < 1e-3);
-    for f in ["frame_000002.ply", "png/frame_000002.png", "demo.gif"] {
+    for f in [
+        "frame_000002.ply",
+        "frame.ply.series",
+        "surface/default_box_000002.obj",
+        "surface/default_box.obj.series",
+        "png/frame_000002.png",
+        "demo.gif",
+    ] {
         assert!(out.join(f).is_file(), "{f}");
     }
+}
+
+/// The series file's (name, time) entries.
+fn series(path: &Path) -> Vec<(String, f64)> {
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
+    assert_eq!(v["file-series-version"], "1.0");
+    v["files"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| {
+            (
+                e["name"].as_str().unwrap().to_owned(),
+                e["time"].as_f64().unwrap(),
+            )
+        })
+        .collect()
+}
+
+/// One closed mesh per frame named `<scene>_<frame>.obj`, a series listing
+/// each with its time; a rerun keeps them, other settings are refused, a frame
+/// range and PLY work, bad parameters write nothing; `render --surface` draws one.
+#[test]
+fn surface_meshes_every_frame_resumably_with_a_series() {
+    let (dir, data, _) = three_frame_data();
+    let rec = data.join("sim_0001_00.msgpack.zst");
+    let r = rec.to_str().unwrap();
+    let out = dir.path().join("surf");
+    let o = out.to_str().unwrap();
+    let run = |extra: &[&str]| {
+        let mut args = vec!["surface", r, "--out", o, "--json"];
+        args.extend_from_slice(extra);
+        micelle(&args)
+    };
+    let v: serde_json::Value = serde_json::from_str(&ok(&run(&["--normals"]))).unwrap();
+    let frames = v["frames"].as_array().unwrap();
+    assert_eq!(frames.len(), 3);
+    for (k, f) in frames.iter().enumerate() {
+        assert_eq!(f["frame"], k as i64);
+        assert_eq!(f["reused"], false);
+        assert!(f["triangles"].as_u64().unwrap() > 1000);
+        assert_eq!(
+            (
+                f["boundary_edges"].as_u64(),
+                f["non_manifold_edges"].as_u64()
+            ),
+            (Some(0), Some(0))
+        );
+        let ratio = f["volume_m3"].as_f64().unwrap() / f["particle_volume_m3"].as_f64().unwrap();
+        assert!((ratio - 1.0).abs() < 0.1, "volume {ratio} N (2r)³");
+        let obj = std::fs::read_to_string(out.join(format!("sim_0001_{k:06}.obj"))).unwrap();
+        assert!(obj.contains("\nvn ") && obj.contains("//"));
+    }
+    assert_eq!(
+        series(&out.join("sim_0001.obj.series")),
+        (0..3)
+            .map(|k| (format!("sim_0001_{k:06}.obj"), k as f64 / 50.0))
+            .collect::<Vec<_>>()
+    );
+    let again: serde_json::Value = serde_json::from_str(&ok(&run(&["--normals"]))).unwrap();
+    assert!(
+        again["frames"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .all(|f| f["reused"] == true)
+    );
+    fails_with(
+        &run(&["--cube-size", "1"]),
+        &["other settings", "--overwrite"],
+    );
+    // --overwrite replaces the old meshes, never mixes them with new ones; a
+    // later run of other frames with the same settings adds to the series.
+    ok(&run(&["--cube-size", "1", "--overwrite", "--frames", "0"]));
+    assert!(!out.join("sim_0001_000002.obj").exists());
+    assert_eq!(series(&out.join("sim_0001.obj.series")).len(), 1);
+    ok(&run(&["--cube-size", "1", "--frames", "1.."]));
+    assert_eq!(series(&out.join("sim_0001.obj.series")).len(), 3);
+    let ply = dir.path().join("ply");
+    ok(&micelle(&[
+        "surface",
+        r,
+        "--out",
+        ply.to_str().unwrap(),
+        "--frames",
+        "1..2",
+        "--format",
+        "ply",
+    ]));
+    let files: Vec<String> = std::fs::read_dir(&ply)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().into_string().unwrap())
+        .filter(|n| !n.ends_with(".json"))
+        .collect::<std::collections::BTreeSet<_>>()
+        .into_iter()
+        .collect();
+    assert_eq!(files, ["sim_0001.ply.series", "sim_0001_000001.ply"]);
+    let none = dir.path().join("none");
+    for (flag, value, why) in [
+        ("--radius", "0", "particle radius must be positive"),
+        ("--iso", "nan", "iso value must be positive"),
+        ("--frames", "7", "no frame in --frames 7"),
+    ] {
+        let out = micelle(&["surface", r, "--out", none.to_str().unwrap(), flag, value]);
+        fails_with(&out, &[why]);
+    }
+    assert!(!none.exists());
+    let png = dir.path().join("s.png");
+    ok(&micelle(&[
+        "render",
+        r,
+        "--out",
+        png.to_str().unwrap(),
+        "--surface",
+    ]));
+    assert!(png.is_file());
 }
 
 #[test]
@@ -112,10 +240,12 @@ fn demo_rolls_out_the_shipped_micelle_net_with_rk2() {
         "6",
         "--compare-frames",
         "1",
+        "--rk2",
         "--json",
     ])))
     .unwrap();
     assert_eq!(v["solver"], "micelle+rk2");
+    assert_eq!(v["project"], false);
     assert!(v["ms_per_frame"].as_f64().unwrap() > 0.0);
     assert!(v["speedup_vs_cconv"].as_f64().unwrap() > 0.0);
     let r = micelle_io::Rollout::load(&out.join("default_box")).unwrap();
@@ -143,16 +273,22 @@ fn random_scene_in_every_format() {
     let v: serde_json::Value = serde_json::from_str(&json).unwrap();
     assert_eq!(v["fluid_particles"], 6000);
     assert_eq!(v["wall_particles"], 38706);
-    assert_eq!(v["files"].as_array().unwrap().len(), 4);
+    // A record, three frames and each frame format's ParaView series.
+    assert_eq!(v["files"].as_array().unwrap().len(), 7);
     for f in [
         "sim_0004_00.msgpack.zst",
         "frame_000000.ply",
         "frame_000000.vtk",
         "frame_000000.bgeo",
+        "frame.bgeo.series",
         "sim_0004.info.json",
     ] {
         assert!(dir.path().join(f).is_file(), "{f}");
     }
+    assert_eq!(
+        series(&dir.path().join("frame.vtk.series")),
+        [("frame_000000.vtk".to_owned(), 0.0)]
+    );
     let info: serde_json::Value = serde_json::from_str(
         &std::fs::read_to_string(dir.path().join("sim_0004.info.json")).unwrap(),
     )
@@ -473,6 +609,7 @@ fn a_record_with_a_nan_position_is_bad_input_naming_file_and_frame() {
     for args in [
         vec!["compare", rec.to_str().unwrap(), bad.to_str().unwrap()],
         vec!["grid-stats", d],
+        vec!["surface", d, "--out", w.to_str().unwrap()],
         // eval blamed the model ("the rollout exploded at frame 1") and exited 0.
         vec!["eval", "--model", model.to_str().unwrap(), "--data", d],
         vec![
@@ -613,6 +750,7 @@ fn flags_that_would_be_ignored_are_refused() {
             "demo",
             "--solver",
             "cconv",
+            "--rk2",
             "--rk2-paper",
             "--out",
             out.to_str().unwrap(),

@@ -31,3 +31,7 @@ pub use scene::{Scene, SceneError};
 
 /// Particle radius r of every DeepLagrangianFluids setting (m), docs/cconv_spec.md §1.1.
 pub const PARTICLE_RADIUS: f32 = 0.025;
+
+/// Frames per second of DeepLagrangianFluids rollouts and of the learned solvers
+/// (a frame is 0.02 s).
+pub const FRAME_RATE: f64 = 50.0;

@@ -161,6 +161,20 @@ impl Camera {
     }
 }
 
+/// The light's direction, from the upper left on the viewer's side (camera space).
+fn light() -> [f32; 3] {
+    normalize([-0.4, 0.6, 0.7])
+}
+
+/// `base` lit from `l` at a surface of unit normal `n` (camera space): ambient,
+/// diffuse and a specular highlight.
+fn shade(base: [f32; 3], n: [f32; 3], l: [f32; 3]) -> [f32; 3] {
+    let diffuse = dot(n, l).max(0.0);
+    let half = normalize([l[0], l[1], l[2] + 1.0]);
+    let spec = dot(n, half).max(0.0).powi(24);
+    base.map(|c| c * (0.35 + 0.65 * diffuse) + 0.35 * spec)
+}
+
 /// Water-like colour scale: deep blue at rest, cyan, then white for the fastest.
 pub fn speed_colour(t: f32) -> [f32; 3] {
     const STOPS: [(f32, [f32; 3]); 4] = [
@@ -208,8 +222,9 @@ impl Renderer {
         self.max_speed
     }
 
-    /// Renders one frame; `label` is written in the top-left corner.
-    pub fn render(&self, pos: &[[f32; 3]], vel: &[[f32; 3]], label: &str) -> Image {
+    /// The background, the floor and the container's far edges, with an empty
+    /// depth buffer: what every picture is drawn on.
+    fn canvas(&self) -> (Vec<f32>, Vec<f32>) {
         let (w, h) = (self.opts.width as usize, self.opts.height as usize);
         let mut rgb = vec![0f32; w * h * 3];
         for y in 0..h {
@@ -222,8 +237,47 @@ impl Renderer {
         }
         let mut depth = vec![f32::INFINITY; w * h];
         self.draw_box(&mut rgb, &mut depth, true);
-        // Light from the upper left, on the viewer's side (camera space).
-        let l = normalize([-0.4, 0.6, 0.7]);
+        (rgb, depth)
+    }
+
+    /// The container's near edges over what was drawn, then the picture as
+    /// RGB8 with `label` in the top-left corner (and the speed scale if
+    /// `colour_bar`).
+    fn finish(
+        &self,
+        mut rgb: Vec<f32>,
+        mut depth: Vec<f32>,
+        label: &str,
+        colour_bar: bool,
+    ) -> Image {
+        self.draw_box(&mut rgb, &mut depth, false);
+        let mut out: Vec<u8> = rgb
+            .iter()
+            .map(|&c| (c.clamp(0.0, 1.0) * 255.0 + 0.5) as u8)
+            .collect();
+        if colour_bar {
+            self.draw_colour_bar(&mut out);
+        }
+        font::draw_text(
+            &mut out,
+            self.opts.width as usize,
+            8,
+            8,
+            label,
+            [235, 235, 235],
+        );
+        Image {
+            width: self.opts.width,
+            height: self.opts.height,
+            rgb: out,
+        }
+    }
+
+    /// Renders one frame; `label` is written in the top-left corner.
+    pub fn render(&self, pos: &[[f32; 3]], vel: &[[f32; 3]], label: &str) -> Image {
+        let (w, h) = (self.opts.width as usize, self.opts.height as usize);
+        let (mut rgb, mut depth) = self.canvas();
+        let l = light();
         let r = self.opts.particle_radius;
         for (p, v) in pos.iter().zip(vel) {
             if !p.iter().all(|c| c.is_finite()) {
@@ -262,28 +316,77 @@ impl Renderer {
                     }
                     depth[i] = zd;
                     // Sphere normal in camera space (x right, y up, z toward viewer).
-                    let n = [dx, -dy, nz];
-                    let diffuse = dot(n, l).max(0.0);
-                    let half = normalize([l[0], l[1], l[2] + 1.0]);
-                    let spec = dot(n, half).max(0.0).powi(24);
-                    for a in 0..3 {
-                        rgb[3 * i + a] = base[a] * (0.35 + 0.65 * diffuse) + 0.35 * spec;
-                    }
+                    let shaded = shade(base, [dx, -dy, nz], l);
+                    rgb[3 * i..3 * i + 3].copy_from_slice(&shaded);
                 }
             }
         }
-        self.draw_box(&mut rgb, &mut depth, false);
-        let mut out: Vec<u8> = rgb
+        self.finish(rgb, depth, label, true)
+    }
+
+    /// Renders a fluid surface mesh, water-blue, shaded by its vertex normals
+    /// (area-weighted ones when the mesh has none), with a depth buffer.
+    pub fn render_surface(&self, mesh: &crate::export::surface::SurfaceMesh, label: &str) -> Image {
+        let (w, h) = (self.opts.width as usize, self.opts.height as usize);
+        let (mut rgb, mut depth) = self.canvas();
+        let normals = if mesh.normals.len() == mesh.vertices.len() {
+            mesh.normals.clone()
+        } else {
+            mesh.area_weighted_normals()
+        };
+        // Normals into camera space (x right, y up, z toward the viewer).
+        let cam = |n: [f32; 3]| {
+            let c = &self.camera;
+            [dot(n, c.right), dot(n, c.up), -dot(n, c.forward)]
+        };
+        let screen: Vec<Option<(f32, f32, f32)>> = mesh
+            .vertices
             .iter()
-            .map(|&c| (c.clamp(0.0, 1.0) * 255.0 + 0.5) as u8)
+            .map(|&v| self.camera.project(v))
             .collect();
-        self.draw_colour_bar(&mut out);
-        font::draw_text(&mut out, w, 8, 8, label, [235, 235, 235]);
-        Image {
-            width: self.opts.width,
-            height: self.opts.height,
-            rgb: out,
+        let base = speed_colour(0.3);
+        let l = light();
+        for t in &mesh.triangles {
+            let [a, b, c] = t.map(|i| i as usize);
+            let (Some(pa), Some(pb), Some(pc)) = (screen[a], screen[b], screen[c]) else {
+                continue;
+            };
+            let area = (pb.0 - pa.0) * (pc.1 - pa.1) - (pb.1 - pa.1) * (pc.0 - pa.0);
+            if area.abs() < 1e-12 {
+                continue;
+            }
+            let x0 = pa.0.min(pb.0).min(pc.0).floor().max(0.0) as usize;
+            let x1 = (pa.0.max(pb.0).max(pc.0).ceil() as isize).min(w as isize - 1);
+            let y0 = pa.1.min(pb.1).min(pc.1).floor().max(0.0) as usize;
+            let y1 = (pa.1.max(pb.1).max(pc.1).ceil() as isize).min(h as isize - 1);
+            if x1 < 0 || y1 < 0 {
+                continue;
+            }
+            let (na, nb, nc) = (cam(normals[a]), cam(normals[b]), cam(normals[c]));
+            for py in y0..=y1 as usize {
+                for px in x0..=x1 as usize {
+                    let (x, y) = (px as f32 + 0.5, py as f32 + 0.5);
+                    // Barycentric weights of the pixel centre.
+                    let wa = ((pb.0 - x) * (pc.1 - y) - (pb.1 - y) * (pc.0 - x)) / area;
+                    let wb = ((pc.0 - x) * (pa.1 - y) - (pc.1 - y) * (pa.0 - x)) / area;
+                    let wc = 1.0 - wa - wb;
+                    if wa < 0.0 || wb < 0.0 || wc < 0.0 {
+                        continue;
+                    }
+                    let z = wa * pa.2 + wb * pb.2 + wc * pc.2;
+                    let i = py * w + px;
+                    if z >= depth[i] {
+                        continue;
+                    }
+                    depth[i] = z;
+                    let n = normalize([0, 1, 2].map(|k| wa * na[k] + wb * nb[k] + wc * nc[k]));
+                    // Seen from behind (a back face or a normal turned away): flip.
+                    let n = if n[2] < 0.0 { n.map(|v| -v) } else { n };
+                    rgb[3 * i..3 * i + 3].copy_from_slice(&shade(base, n, l));
+                }
+            }
         }
+        self.finish(rgb, depth, label, false)
     }
 
     /// Draws `points` over an image as discs of `radius_px` pixels in `colour` with a

@@ -144,6 +144,27 @@ impl Rollout {
     }
 }
 
+/// The scene a rollout input names (as [`Rollout::load`] reads it): the scene of
+/// a record file or of a folder of one scene's records, the `DIR/<scene>` of a
+/// scene's files, else the file or folder name without its extensions.
+pub fn scene_name(path: &Path) -> String {
+    let name = path.file_name().and_then(|n| n.to_str()).unwrap_or("");
+    let records = if path.is_dir() {
+        record::record_files(path).unwrap_or_default()
+    } else if name.ends_with(".msgpack.zst") || name.ends_with(".msgpack") {
+        vec![path.to_owned()]
+    } else {
+        Vec::new()
+    };
+    match scene_names(&records).as_slice() {
+        [one] => one.clone(),
+        _ => match name.split('.').next() {
+            Some(stem) if !stem.is_empty() => stem.to_owned(),
+            _ => "scene".to_owned(),
+        },
+    }
+}
+
 /// Scene names of record files `<scene>_NN.msgpack(.zst)`, sorted and unique.
 pub fn scene_names(files: &[PathBuf]) -> Vec<String> {
     let mut names: Vec<String> = files
@@ -288,20 +309,28 @@ impl Rollout {
         w.finish()
     }
 
-    /// Writes one file per frame in `format`, named by frame index.
+    /// Writes one file per frame in `format`, named by frame index, and their
+    /// ParaView series `frame.<ext>.series` (times `frame / frame_rate` s).
     pub fn write_frames(
         &self,
         dir: &Path,
         format: crate::ExportFormat,
+        frame_rate: f64,
     ) -> Result<Vec<PathBuf>, IoError> {
-        let mut files = Vec::with_capacity(self.len());
+        let mut files = Vec::with_capacity(self.len() + 1);
+        let mut listed = Vec::with_capacity(self.len());
         for i in 0..self.len() {
-            let path = format.frame_path(dir, self.frame_ids[i].max(0) as usize);
+            let frame = self.frame_ids[i].max(0) as usize;
+            let path = format.frame_path(dir, frame);
             format
                 .write(&path, &self.pos[i], &self.vel[i])
                 .map_err(|e| IoError::file(&path, e))?;
+            listed.push((path.clone(), frame as f64 / frame_rate));
             files.push(path);
         }
+        let series = crate::export::series::series_path(dir, "frame", format.extension());
+        crate::export::series::write(&series, &listed)?;
+        files.push(series);
         Ok(files)
     }
 }
@@ -371,4 +400,27 @@ pub fn load_scene(dir: &Path, name: &str) -> Result<GroundTruth, IoError> {
 pub fn split_dir(data: &Path, split: &str) -> PathBuf {
     let dir = data.join(split);
     if dir.is_dir() { dir } else { data.to_owned() }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::scene_name;
+
+    #[test]
+    fn a_rollout_input_names_its_scene() {
+        let dir = tempfile::tempdir().unwrap();
+        let d = dir.path();
+        std::fs::write(d.join("sim_0003_00.msgpack.zst"), b"").unwrap();
+        std::fs::write(d.join("sim_0003_01.msgpack.zst"), b"").unwrap();
+        assert_eq!(scene_name(&d.join("sim_0003_01.msgpack.zst")), "sim_0003");
+        assert_eq!(scene_name(d), "sim_0003");
+        assert_eq!(scene_name(&d.join("sim_0003")), "sim_0003");
+        assert_eq!(scene_name(&d.join("frame_000004.ply")), "frame_000004");
+        // A folder of two scenes names neither: the folder's name.
+        let two = d.join("two.scenes");
+        std::fs::create_dir(&two).unwrap();
+        std::fs::write(two.join("a_00.msgpack.zst"), b"").unwrap();
+        std::fs::write(two.join("b_00.msgpack.zst"), b"").unwrap();
+        assert_eq!(scene_name(&two), "two");
+    }
 }

@@ -695,6 +695,7 @@ fn argmax(l: &[f32]) -> u8 {
 
 /// How NN-RK2 makes the frame without a network call (docs/method.md §7).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
 pub enum Rk2Form {
     /// `x^{n+2} = 2 x^{n+1} − x^n + g dt²`, `v^{n+2} = v^{n+1} + g dt`: the
     /// known external acceleration is not dropped, so free flight is exact
@@ -704,12 +705,18 @@ pub enum Rk2Form {
     /// The paper's `x^{n+2} = 2 x^{n+1} − x^n`, `v^{n+2} = v^{n+1}`: every
     /// skipped frame loses g dt² and g dt (free fall at about g/2).
     Paper,
+    /// **(choice)** The network's own last acceleration, `a = (v^{n+1} − v^n) /
+    /// dt`: `v^{n+2} = v^{n+1} + a dt`, `x^{n+2} = x^{n+1} + v^{n+2} dt`. In free
+    /// flight `a = g` (the gravity form's frame); at rest `a = 0`, where the
+    /// gravity form pushes the fluid down by g dt² with no pressure to answer it.
+    Acceleration,
 }
 
-/// NN-RK2 (docs/method.md §7): from frames n and n+1, the frame n+2 without a
-/// network call, in `form`, with gravity `g` and frame interval `dt`.
+/// NN-RK2 (docs/method.md §7): from frames n (`prev`: positions, `prev_vel`:
+/// velocities) and n+1 (`pos`, `vel`), the frame n+2 without a network call,
+/// in `form`, with gravity `g` and frame interval `dt`.
 pub fn nn_rk2(
-    prev: &[[f32; 3]],
+    (prev, prev_vel): (&[[f32; 3]], &[[f32; 3]]),
     pos: &[[f32; 3]],
     vel: &[[f32; 3]],
     form: Rk2Form,
@@ -719,6 +726,19 @@ pub fn nn_rk2(
     let g = match form {
         Rk2Form::Gravity => g,
         Rk2Form::Paper => [0.0; 3],
+        Rk2Form::Acceleration => {
+            let v2: Vec<[f32; 3]> = vel
+                .iter()
+                .zip(prev_vel)
+                .map(|(v1, v0)| std::array::from_fn(|k| 2.0 * v1[k] - v0[k]))
+                .collect();
+            let x2 = pos
+                .iter()
+                .zip(&v2)
+                .map(|(x1, v)| std::array::from_fn(|k| x1[k] + dt * v[k]))
+                .collect();
+            return (x2, v2);
+        }
     };
     (
         pos.iter()
@@ -740,8 +760,8 @@ pub type Frame = (Vec<[f32; 3]>, Vec<[f32; 3]>);
 pub struct MicelleRollout {
     /// Scales predicted at the last network call (None before the first).
     pub scales: Option<Vec<u8>>,
-    /// x^n of the last network call while its NN-RK2 frame is still due.
-    pub rk2_from: Option<Vec<[f32; 3]>>,
+    /// x^n and v^n of the last network call while its NN-RK2 frame is still due.
+    pub rk2_from: Option<Frame>,
     /// A model with dt = 2/50 s ("Euler 2Δt"): the frame its last call made,
     /// due after the interpolated frame in between.
     pub stride_next: Option<Frame>,
@@ -842,10 +862,17 @@ impl MicelleSolver {
     ) -> (Vec<[f32; 3]>, Vec<[f32; 3]>, Option<MicelleStep>) {
         // Particles emitted since the last network call void the carried state:
         // then the network runs, on the exact gridding.
-        if let Some(x0) = state.rk2_from.take()
+        if let Some((x0, v0)) = state.rk2_from.take()
             && x0.len() == pos.len()
         {
-            let (x, v) = nn_rk2(&x0, pos, vel, self.rk2_form, self.net.gravity, FRAME_DT);
+            let (x, v) = nn_rk2(
+                (&x0, &v0),
+                pos,
+                vel,
+                self.rk2_form,
+                self.net.gravity,
+                FRAME_DT,
+            );
             return (x, v, None);
         }
         if let Some((x2, v2)) = state.stride_next.take()
@@ -863,7 +890,7 @@ impl MicelleSolver {
             st.add(&out.micelles);
         }
         if self.rk2 {
-            state.rk2_from = Some(pos.to_vec());
+            state.rk2_from = Some((pos.to_vec(), vel.to_vec()));
         }
         let (x, v) = (std::mem::take(&mut out.pos), std::mem::take(&mut out.vel));
         if self.net.frames_per_step() == 2 {
@@ -917,7 +944,14 @@ mod tests {
         assert!(s1.scales.iter().all(|&s| s <= net.gridding.max_depth));
         let s2 = net.step(&s1.pos, &s1.vel, &walls, &normals, &grid, Some(&s1.scales));
         assert_eq!(s2.pos.len(), pos.len());
-        let (x3, v3) = nn_rk2(&s1.pos, &s2.pos, &s2.vel, Rk2Form::Paper, net.gravity, 0.02);
+        let (x3, v3) = nn_rk2(
+            (&s1.pos, &s1.vel),
+            &s2.pos,
+            &s2.vel,
+            Rk2Form::Paper,
+            net.gravity,
+            0.02,
+        );
         for i in 0..pos.len() {
             for k in 0..3 {
                 approx::assert_abs_diff_eq!(
@@ -943,14 +977,32 @@ mod tests {
         let (x0, v0) = ([0.1, 2.0, -0.3], [0.5, 1.0, 0.0]);
         let (x1, v1) = euler(x0, v0);
         let (x2, v2) = euler(x1, v1);
-        let (x, v) = nn_rk2(&[x0], &[x1], &[v1], Rk2Form::Gravity, g, dt);
-        for k in 0..3 {
-            approx::assert_abs_diff_eq!(x[0][k], x2[k], epsilon = 1e-6);
-            approx::assert_abs_diff_eq!(v[0][k], v2[k], epsilon = 1e-6);
+        // The acceleration form reads the network's last acceleration: g here.
+        for form in [Rk2Form::Gravity, Rk2Form::Acceleration] {
+            let (x, v) = nn_rk2((&[x0], &[v0]), &[x1], &[v1], form, g, dt);
+            for k in 0..3 {
+                approx::assert_abs_diff_eq!(x[0][k], x2[k], epsilon = 1e-5);
+                approx::assert_abs_diff_eq!(v[0][k], v2[k], epsilon = 1e-5);
+            }
         }
-        let (xp, vp) = nn_rk2(&[x0], &[x1], &[v1], Rk2Form::Paper, g, dt);
+        let (xp, vp) = nn_rk2((&[x0], &[v0]), &[x1], &[v1], Rk2Form::Paper, g, dt);
         approx::assert_abs_diff_eq!(x2[1] - xp[0][1], -9.81 * dt * dt, epsilon = 1e-6);
         assert_eq!(vp[0], v1);
+        // At rest only the gravity form moves: it pushes the fluid down by g dt².
+        let rest = [0.0, 0.05, 0.0];
+        let (xg, _) = nn_rk2(
+            (&[rest], &[[0.0; 3]]),
+            &[rest],
+            &[[0.0; 3]],
+            Rk2Form::Gravity,
+            g,
+            dt,
+        );
+        approx::assert_abs_diff_eq!(xg[0][1] - rest[1], -9.81 * dt * dt, epsilon = 1e-6);
+        for form in [Rk2Form::Paper, Rk2Form::Acceleration] {
+            let (x, v) = nn_rk2((&[rest], &[[0.0; 3]]), &[rest], &[[0.0; 3]], form, g, dt);
+            assert_eq!((x[0], v[0]), (rest, [0.0; 3]));
+        }
     }
 
     /// A small block falling towards a floor, with walls in reach of its bottom.

@@ -41,6 +41,45 @@ pub struct BenchReport {
     /// Training iterations of each architecture with their stage breakdown
     /// (when asked for).
     pub training: Vec<TrainingRow>,
+    /// Surface reconstruction per fluid size.
+    pub surface: Vec<SurfaceRow>,
+}
+
+/// One surface-reconstruction row: a frame meshed with the defaults of
+/// `micelle surface`, on all threads.
+#[derive(Clone, Debug, Serialize)]
+pub struct SurfaceRow {
+    /// Fluid particles.
+    pub particles: usize,
+    /// What the fluid is.
+    pub fluid: &'static str,
+    /// Median milliseconds per frame.
+    pub ms_per_frame: f64,
+    /// Triangles of the mesh.
+    pub triangles: usize,
+    /// Every edge shared by two triangles.
+    pub closed: bool,
+    /// Enclosed volume over the particles' N·(2r)³.
+    pub volume_ratio: f64,
+}
+
+/// Times the surface reconstruction of `fluid` (multithreaded inside, as for a
+/// single frame).
+pub fn bench_surface(fluid: &Fluid, seconds: f64) -> Result<SurfaceRow, SimError> {
+    let p = crate::surface::SurfaceParams::default();
+    let mesh = crate::surface::reconstruct(&fluid.pos, &p, true)?;
+    let ms = time_ms(seconds, || {
+        let _ = crate::surface::reconstruct(&fluid.pos, &p, true);
+    });
+    let lattice = fluid.pos.len() as f64 * (2.0 * p.particle_radius as f64).powi(3);
+    Ok(SurfaceRow {
+        particles: fluid.pos.len(),
+        fluid: fluid.kind,
+        ms_per_frame: ms,
+        triangles: mesh.triangles.len(),
+        closed: mesh.edge_report().closed(),
+        volume_ratio: mesh.volume() / lattice,
+    })
 }
 
 /// One neighbour-search row (median milliseconds).

@@ -26,7 +26,7 @@ impl Default for DfsphRun {
     fn default() -> Self {
         DfsphRun {
             params: DfsphParams::default(),
-            fps: 50.0,
+            fps: micelle_core::FRAME_RATE,
             seed: 0,
         }
     }

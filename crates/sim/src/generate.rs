@@ -207,7 +207,14 @@ pub fn make_scene(
         ..DfsphRun::default()
     };
     let mut sim = DfsphSim::new(&start, run, progress);
-    let mut sink = FileSink::new(dir, &start.scene_id, &start.walls, true, &[]);
+    let mut sink = FileSink::new(
+        dir,
+        &start.scene_id,
+        &start.walls,
+        true,
+        &[],
+        micelle_core::FRAME_RATE,
+    );
     let mut summary = rollout(&mut sim, &start, spec.frames, &mut sink, progress)?;
     let failed = summary.error.is_some();
     if failed {

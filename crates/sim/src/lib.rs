@@ -21,6 +21,7 @@
 //! - [`scales`]: a Micelle net's predicted scales against the exact labels.
 //! - [`training`]: a training run's files (checkpoint, log, recipe).
 //! - [`output`]: output folders written as a whole.
+//! - [`surface`]: fluid surface meshes per frame (splashsurf_lib), resumable.
 //! - [`bench`]: stage timings of every solver and of training, side by side.
 //!
 //! No cargo features.
@@ -45,6 +46,7 @@ pub mod rollout;
 pub mod scales;
 pub mod simulator;
 pub mod start;
+pub mod surface;
 pub mod training;
 
 pub use error::SimError;

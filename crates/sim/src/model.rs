@@ -7,7 +7,7 @@ use crate::{SimError, Simulator};
 use micelle_core::Walls;
 use micelle_core::gridding::ScaleGriddingForm;
 use micelle_learn::bf16::Precision;
-use micelle_learn::micelle_net::MicelleSolver;
+use micelle_learn::micelle_net::{MicelleSolver, Rk2Form};
 use micelle_learn::tensors::TensorFile;
 use micelle_learn::{CConvNet, MicelleNet};
 use std::path::{Path, PathBuf};
@@ -87,9 +87,9 @@ pub struct LearnedOptions {
     pub project: bool,
     /// Micelle net: NN-RK2, two frames per network call.
     pub rk2: bool,
-    /// Micelle net: NN-RK2 as printed in the paper (without gravity on the
-    /// skipped frame).
-    pub rk2_paper: bool,
+    /// Micelle net: how NN-RK2 makes the frame without a network call.
+    #[serde(default)]
+    pub rk2_form: Rk2Form,
     /// Micelle net: grid every frame by velocity entropy, not by the predicted
     /// scales.
     pub exact_gridding: bool,
@@ -137,9 +137,7 @@ impl LearnedOptions {
         net.precision = self.precision;
         let mut s = MicelleSolver::new(net, self.rk2);
         s.exact_gridding = self.exact_gridding;
-        if self.rk2_paper {
-            s.rk2_form = micelle_learn::micelle_net::Rk2Form::Paper;
-        }
+        s.rk2_form = self.rk2_form;
         s
     }
 

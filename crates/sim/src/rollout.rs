@@ -7,6 +7,7 @@ use crate::plausibility::{Plausibility, PlausibilityReport};
 use crate::simulator::{SolverReport, State, blowup};
 use crate::start::Start;
 use crate::{SimError, Simulator};
+use micelle_io::export::series;
 use micelle_io::record::DLF_ZSTD_LEVEL;
 use micelle_io::rollout::FRAMES_PER_FILE;
 use micelle_io::{ExportFormat, RecordWriter, Walls};
@@ -92,22 +93,27 @@ impl FrameSink for Keep<'_> {
 }
 
 /// Frames written into a folder: DLF records (file by file, as each fills) and
-/// one export file per frame for each of `exports`.
+/// one export file per frame for each of `exports`, with ParaView's
+/// `frame.<ext>.series` of them at the end.
 pub struct FileSink {
     records: Option<RecordWriter>,
     exports: Vec<ExportFormat>,
     out: PathBuf,
+    frame_rate: f64,
+    exported: Vec<usize>,
 }
 
 impl FileSink {
     /// A sink writing into `out`: records of `scene_id` with `walls` if
-    /// `records`, and per-frame `exports`.
+    /// `records`, and per-frame `exports` (their series timed at `frame_rate`
+    /// frames per second).
     pub fn new(
         out: &Path,
         scene_id: &str,
         walls: &Walls,
         records: bool,
         exports: &[ExportFormat],
+        frame_rate: f64,
     ) -> FileSink {
         FileSink {
             records: records.then(|| {
@@ -121,6 +127,8 @@ impl FileSink {
             }),
             exports: exports.to_vec(),
             out: out.to_owned(),
+            frame_rate,
+            exported: Vec::new(),
         }
     }
 }
@@ -135,14 +143,26 @@ impl FrameSink for FileSink {
             f.write(&p, &state.pos, &state.vel)
                 .map_err(|e| SimError::file(&p, e))?;
         }
+        if !self.exports.is_empty() {
+            self.exported.push(k);
+        }
         Ok(())
     }
 
     fn finish(&mut self) -> Result<Vec<PathBuf>, SimError> {
-        match self.records.take() {
-            Some(w) => Ok(w.finish()?),
-            None => Ok(Vec::new()),
+        let mut files = match self.records.take() {
+            Some(w) => w.finish()?,
+            None => Vec::new(),
+        };
+        for f in &self.exports {
+            let listed: Vec<(PathBuf, f64)> = (self.exported.iter())
+                .map(|&k| (f.frame_path(&self.out, k), k as f64 / self.frame_rate))
+                .collect();
+            let path = series::series_path(&self.out, "frame", f.extension());
+            series::write(&path, &listed)?;
+            files.push(path);
         }
+        Ok(files)
     }
 }
 

@@ -20,7 +20,14 @@ fn a_learned_rollout_writes_every_frame_and_reports_them() {
     let dir = tempfile::tempdir().unwrap();
     let model = Model::Cconv(CConvNet::init(1));
     let mut sim = LearnedOptions::default().simulator(&model, &s.walls);
-    let mut sink = FileSink::new(dir.path(), &s.scene_id, &s.walls, true, &[]);
+    let mut sink = FileSink::new(
+        dir.path(),
+        &s.scene_id,
+        &s.walls,
+        true,
+        &[],
+        micelle_core::FRAME_RATE,
+    );
     let summary = rollout(&mut sim, &s, 3, &mut sink, &Quiet).unwrap();
     assert_eq!((summary.solver.as_str(), summary.frames), ("cconv", 3));
     assert_eq!(summary.error, None);

@@ -17,6 +17,9 @@ pub struct Args {
     /// Fluid particle counts for the DFSPH rows (comma-separated; empty for none)
     #[arg(long, default_value = "6000")]
     dfsph_sizes: String,
+    /// Fluid particle counts for the surface-reconstruction rows (comma-separated; empty for none)
+    #[arg(long, default_value = "6000,100000")]
+    surface_sizes: String,
     /// DFSPH steps timed per size (1 ms each; 20 make a frame)
     #[arg(long, default_value_t = 100)]
     dfsph_steps: usize,
@@ -91,6 +94,7 @@ pub fn run(a: Args) -> Result<()> {
     let sizes = parse_sizes(&a.sizes, "--sizes")?;
     let dfsph_sizes = parse_sizes(&a.dfsph_sizes, "--dfsph-sizes")?;
     let cconv_sizes = parse_sizes(&a.cconv_sizes, "--cconv-sizes")?;
+    let surface_sizes = parse_sizes(&a.surface_sizes, "--surface-sizes")?;
     let precisions = parse_precisions(&a.precisions)?;
     let walls = bench::box_walls();
     let mut fluids = bench::Fluids::default();
@@ -102,8 +106,9 @@ pub fn run(a: Args) -> Result<()> {
         neighbor_search: Vec::new(),
         gemm_peak_gflops: None,
         training: Vec::new(),
+        surface: Vec::new(),
     };
-    if table {
+    if table && !sizes.is_empty() {
         println!(
             "neighbour search, R = {CCONV_RADIUS} m, Box.obj walls = {} particles, {threads} threads (median ms)",
             walls.len()
@@ -133,6 +138,26 @@ pub fn run(a: Args) -> Result<()> {
             );
         }
         report.neighbor_search.push(r);
+    }
+    if table && !surface_sizes.is_empty() {
+        println!();
+        println!(
+            "surface reconstruction (splashsurf_lib, `micelle surface` defaults, {threads} threads; median ms per frame)"
+        );
+    }
+    for &n in &surface_sizes {
+        let r = bench::bench_surface(fluids.get(n), a.seconds)?;
+        if table {
+            println!(
+                "{n:>8}  {:>8.1} ms  {:>8} triangles, {}, volume {:.3} N (2r)³  ({})",
+                r.ms_per_frame,
+                r.triangles,
+                if r.closed { "closed" } else { "not closed" },
+                r.volume_ratio,
+                r.fluid
+            );
+        }
+        report.surface.push(r);
     }
     if table && !dfsph_sizes.is_empty() {
         println!();

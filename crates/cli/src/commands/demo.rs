@@ -1,20 +1,23 @@
 //! `micelle demo`: the main job. The default box scene (DeepLagrangianFluids'
-//! example scene) rolled out with the shipped Micelle net and NN-RK2 for 10 s of
-//! simulated time, written as records, PLY frames, PNG frames and an animated GIF,
-//! with its speed beside CConv's on the same scene. Learned rollouts are projected
-//! back into the box after every frame unless `--no-project`. `--solver dfsph`
-//! runs the ground-truth solver instead, `--solver cconv` the CConv network.
+//! example scene) rolled out with the shipped Micelle net for 10 s of simulated
+//! time, written as records, PLY frames, surface meshes (OBJ, once a second by
+//! default), PNG frames and an animated GIF, with its speed beside CConv's on the
+//! same scene. The Micelle net makes one frame per network call (`--rk2`:
+//! NN-RK2's two) and is not projected back into the box (`--project` does).
+//! `--solver dfsph` runs the ground-truth solver instead, `--solver cconv` the
+//! CConv network.
 
 use super::print_json;
-use super::render::{render_frames, save_pngs};
+use super::render::{Picture, render_frames, save_pngs};
 use super::simulate::{SolverKind, default_model};
 use crate::progress::{self, Bar};
 use anyhow::{Result, bail};
-use micelle_io::{ExportFormat, RenderOptions};
+use micelle_io::{ExportFormat, RenderOptions, Rollout};
 use micelle_sim::dfsph::{DfsphRun, DfsphSim};
 use micelle_sim::learned::CConvSim;
 use micelle_sim::output::OutputDir;
 use micelle_sim::rollout::{Discard, FileSink, Keep, Quiet};
+use micelle_sim::surface::{MeshFormat, SurfaceParams, surface_frames};
 use micelle_sim::{LearnedOptions, Model, Start, rollout};
 use serde_json::json;
 use std::path::PathBuf;
@@ -39,14 +42,21 @@ pub struct Args {
     /// Model file (default: the shipped model of the solver)
     #[arg(long)]
     model: Option<PathBuf>,
-    /// Micelle net: one network call per frame instead of NN-RK2's two frames per call
+    /// Micelle net: NN-RK2, two frames per network call (twice as fast; with the
+    /// shipped micelle-6k the fluid then leaks out of the box, see the README)
     #[arg(long)]
-    no_rk2: bool,
+    rk2: bool,
     /// Micelle net: NN-RK2 as the paper prints it (no gravity on the skipped frame)
-    #[arg(long, conflicts_with = "no_rk2")]
+    #[arg(long, requires = "rk2")]
     rk2_paper: bool,
-    /// Let the learned rollout run without the projection back into the box (the
-    /// shipped micelle-6k then explodes within a few seconds; see the README)
+    /// Micelle net: NN-RK2 extrapolating with the network's last acceleration
+    /// (gravity in free flight, none at rest)
+    #[arg(long, requires = "rk2", conflicts_with = "rk2_paper")]
+    rk2_accel: bool,
+    /// Project the learned rollout back into the box after every frame
+    #[arg(long, conflicts_with = "no_project")]
+    project: bool,
+    /// No projection back into the box (the default)
     #[arg(long)]
     no_project: bool,
     /// Arithmetic of the conv layers: f32 (exact) or bf16 (AMX tiles) [default:
@@ -59,6 +69,13 @@ pub struct Args {
     /// Every k-th frame goes into the GIF and the PNGs
     #[arg(long, default_value_t = 4)]
     picture_every: usize,
+    /// Every k-th frame's fluid surface as an OBJ mesh in OUT/surface/ (with a
+    /// ParaView .series; 1: every frame, 0: none)
+    #[arg(long, default_value_t = 50)]
+    mesh_every: usize,
+    /// Show the fluid's surface in the GIF and the PNGs instead of particle splats
+    #[arg(long)]
+    surface: bool,
     /// Print one JSON object instead of the summary
     #[arg(long)]
     json: bool,
@@ -66,12 +83,13 @@ pub struct Args {
 
 pub fn run(a: Args) -> Result<()> {
     // The default scene emits everything at step 0, so no later emissions are due.
-    if a.solver != SolverKind::Micelle && (a.no_rk2 || a.rk2_paper) {
-        bail!("--no-rk2 and --rk2-paper only act on --solver micelle");
+    if a.solver != SolverKind::Micelle && a.rk2 {
+        bail!("--rk2, --rk2-paper and --rk2-accel only act on --solver micelle");
     }
-    if a.solver == SolverKind::Dfsph && (a.no_project || a.precision.is_some() || a.model.is_some())
+    if a.solver == SolverKind::Dfsph
+        && (a.project || a.no_project || a.precision.is_some() || a.model.is_some())
     {
-        bail!("--no-project, --precision and --model have no effect on --solver dfsph");
+        bail!("--project, --no-project, --precision and --model have no effect on --solver dfsph");
     }
     let start = Start::default_box()?;
     // The demo replaces its own earlier output in the default folder; another
@@ -84,13 +102,14 @@ pub fn run(a: Args) -> Result<()> {
         &start.walls,
         true,
         &[ExportFormat::Ply],
+        micelle_core::FRAME_RATE,
     );
     let mut sink = Keep::new(&mut files, a.picture_every, &start.walls);
-    let rk2 = a.solver == SolverKind::Micelle && !a.no_rk2;
+    let rk2 = a.rk2;
     let opts = LearnedOptions {
         rk2,
-        rk2_paper: a.rk2_paper,
-        project: !a.no_project,
+        rk2_form: super::rk2_form(a.rk2_paper, a.rk2_accel),
+        project: a.project,
         precision: a
             .precision
             .unwrap_or_else(micelle_learn::bf16::Precision::fastest),
@@ -141,8 +160,65 @@ pub fn run(a: Args) -> Result<()> {
     } else {
         None
     };
+    let surface = SurfaceParams {
+        normals: true,
+        ..SurfaceParams::default()
+    };
+    let meshes = if a.mesh_every > 0 {
+        // Every frame, read back from the records just written (the folder is
+        // not finished yet, so not through Rollout::load, which refuses it).
+        let mut all = Rollout {
+            source: out.final_path(&out.path().join(&start.scene_id)),
+            boundary: Some(start.walls.clone()),
+            ..Rollout::default()
+        };
+        for f in summary
+            .files
+            .iter()
+            .filter(|f| f.to_string_lossy().ends_with(".msgpack.zst"))
+        {
+            all.push_record_frames(micelle_io::read_record(f)?);
+        }
+        let keep: Vec<usize> = (0..all.len())
+            .filter(|&k| (all.frame_ids[k] as usize).is_multiple_of(a.mesh_every))
+            .collect();
+        let every = Rollout {
+            frame_ids: keep.iter().map(|&k| all.frame_ids[k]).collect(),
+            pos: keep.iter().map(|&k| all.pos[k].clone()).collect(),
+            vel: keep.iter().map(|&k| all.vel[k].clone()).collect(),
+            ..all
+        };
+        let bar = Bar(progress::bar(every.len() as u64, "surface", a.json));
+        let dir = out.path().join("surface");
+        let s = surface_frames(
+            &every,
+            &start.scene_id,
+            &dir,
+            MeshFormat::Obj,
+            &surface,
+            micelle_core::FRAME_RATE,
+            false,
+            &bar,
+        )?;
+        bar.0.finish_and_clear();
+        s.frames.len()
+    } else {
+        0
+    };
     let frames: Vec<usize> = (0..shown.len()).collect();
-    let (_, images) = render_frames(&shown, &frames, RenderOptions::default(), 50.0, a.json);
+    let picture = if a.surface {
+        Picture::Surface(surface)
+    } else {
+        Picture::Splats
+    };
+    let (_, images) = render_frames(
+        &shown,
+        &frames,
+        RenderOptions::default(),
+        micelle_core::FRAME_RATE as f32,
+        a.json,
+        picture,
+    )?;
     let pngs = save_pngs(&out.path().join("png"), &shown.frame_ids, &images)?;
     let delay_cs = (2 * a.picture_every.max(1)).min(u16::MAX as usize) as u16;
     micelle_io::render::write_gif(&out.path().join("demo.gif"), &images, delay_cs)?;
@@ -154,8 +230,8 @@ pub fn run(a: Args) -> Result<()> {
             "scene_id": start.scene_id, "solver": label, "model": (a.solver != SolverKind::Dfsph).then_some(&model_path),
             "fluid_particles": start.state.len(), "wall_particles": start.walls.len(), "frames": a.frames,
             "precision": opts.precision.name(), "ms_per_frame": ms, "cconv_ms_per_frame": cconv_ms, "speedup_vs_cconv": cconv_ms.map(|c| c / ms),
-            "project": a.solver != SolverKind::Dfsph && !a.no_project, "outside_box_last_frame": plausibility.outside_final, "outside_box_max": plausibility.outside_max, "plausibility": plausibility,
-            "gif": gif, "pngs": pngs.len(), "records": summary.files,
+            "project": a.project, "outside_box_last_frame": plausibility.outside_final, "outside_box_max": plausibility.outside_max, "plausibility": plausibility,
+            "gif": gif, "pngs": pngs.len(), "meshes": meshes, "records": summary.files,
         }));
         return Ok(());
     }
@@ -177,10 +253,10 @@ pub fn run(a: Args) -> Result<()> {
             opts.precision.name(),
             a.frames,
             a.frames as f64 / 50.0,
-            if a.no_project {
-                ""
-            } else {
+            if a.project {
                 ", projected into the box"
+            } else {
+                ""
             }
         ),
     }
@@ -194,8 +270,10 @@ pub fn run(a: Args) -> Result<()> {
     }
     super::print_plausibility(plausibility);
     println!(
-        "  wrote records and PLY frames to {}, {} PNG frames to {}, animation {}",
+        "  wrote records and PLY frames to {}, {} surface meshes to {}, {} PNG frames to {}, animation {}",
         a.out.display(),
+        meshes,
+        a.out.join("surface").display(),
         pngs.len(),
         a.out.join("png").display(),
         gif.display()

@@ -97,7 +97,7 @@ pub fn run(a: Args) -> Result<()> {
                 "network_calls": s.calls, "mean_micelles": s.mean_micelles(),
                 "mean_particles_per_micelle": s.mean_size(), "depth_histogram": s.depth_histogram,
             })),
-            "rk2": a.micelle.rk2, "rk2_paper": a.micelle.rk2_paper, "exact_gridding": a.micelle.exact_gridding, "project": a.micelle.project, "epsilon": a.micelle.epsilon, "max_depth": a.micelle.max_depth, "max_pts": a.micelle.max_pts, "min_pts": a.micelle.min_pts, "insertion_order": a.micelle.insertion_order, "precision": a.micelle.precision.name(),
+            "rk2": a.micelle.rk2, "rk2_paper": a.micelle.rk2_paper, "rk2_form": a.micelle.options().rk2_form, "exact_gridding": a.micelle.exact_gridding, "project": a.micelle.project, "epsilon": a.micelle.epsilon, "max_depth": a.micelle.max_depth, "max_pts": a.micelle.max_pts, "min_pts": a.micelle.min_pts, "insertion_order": a.micelle.insertion_order, "precision": a.micelle.precision.name(),
         }));
     } else {
         println!(

@@ -23,6 +23,9 @@ pub struct Args {
     /// Scene name for record files (default: the input's file stem)
     #[arg(long)]
     scene_id: Option<String>,
+    /// Frames per second of the rollout (the times in the per-frame files' .series)
+    #[arg(long, default_value_t = micelle_core::FRAME_RATE)]
+    fps: f64,
     /// Print one JSON object instead of the summary
     #[arg(long)]
     json: bool,
@@ -30,6 +33,9 @@ pub struct Args {
 
 pub fn run(a: Args) -> Result<()> {
     let formats = parse_formats(&a.format)?;
+    if !(a.fps.is_finite() && a.fps > 0.0) {
+        anyhow::bail!("--fps must be positive and finite");
+    }
     let rollout = Rollout::load(&a.input)?;
     let stem = a
         .input
@@ -41,7 +47,7 @@ pub fn run(a: Args) -> Result<()> {
         .clone()
         .unwrap_or_else(|| stem.split('.').next().unwrap_or("scene").to_owned());
     let out = OutputDir::new(&a.out, a.overwrite, &[&a.input])?;
-    let files = write_all(&rollout, &scene_id, &out, &formats)?;
+    let files = write_all(&rollout, &scene_id, &out, &formats, a.fps)?;
     out.finish()?;
     if a.json {
         print_json(&json!({ "frames": rollout.len(), "files": files.len(), "out": a.out }));

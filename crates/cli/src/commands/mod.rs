@@ -13,6 +13,7 @@ pub mod plot_loss;
 pub mod render;
 pub mod scene;
 pub mod simulate;
+pub mod surface;
 pub mod sweep;
 pub mod train;
 
@@ -130,6 +131,10 @@ pub struct RolloutFlags {
     /// without the gravity of the skipped frame (the default adds g dt², g dt)
     #[arg(long, requires = "rk2")]
     pub rk2_paper: bool,
+    /// Micelle net: NN-RK2 extrapolating with the network's last acceleration,
+    /// v2 = 2 v1 - v0, x2 = x1 + v2 dt (gravity in free flight, none at rest)
+    #[arg(long, requires = "rk2", conflicts_with = "rk2_paper")]
+    pub rk2_accel: bool,
     /// Micelle net: grid every frame by velocity entropy, not by the predicted scales
     #[arg(long)]
     pub exact_gridding: bool,
@@ -156,12 +161,24 @@ pub struct RolloutFlags {
     pub precision: micelle_learn::bf16::Precision,
 }
 
+/// The NN-RK2 form of the `--rk2-paper` / `--rk2-accel` flags (the gravity
+/// form without either).
+pub fn rk2_form(paper: bool, accel: bool) -> micelle_learn::micelle_net::Rk2Form {
+    use micelle_learn::micelle_net::Rk2Form;
+    match (paper, accel) {
+        (true, _) => Rk2Form::Paper,
+        (false, true) => Rk2Form::Acceleration,
+        (false, false) => Rk2Form::Gravity,
+    }
+}
+
 impl RolloutFlags {
     /// The flags given that only the Micelle net uses.
     pub fn micelle_only(&self) -> Vec<&'static str> {
         [
             ("--rk2", self.rk2),
             ("--rk2-paper", self.rk2_paper),
+            ("--rk2-accel", self.rk2_accel),
             ("--exact-gridding", self.exact_gridding),
             ("--epsilon", self.epsilon.is_some()),
             ("--max-depth", self.max_depth.is_some()),
@@ -180,7 +197,7 @@ impl RolloutFlags {
         micelle_sim::LearnedOptions {
             project: self.project,
             rk2: self.rk2,
-            rk2_paper: self.rk2_paper,
+            rk2_form: rk2_form(self.rk2_paper, self.rk2_accel),
             exact_gridding: self.exact_gridding,
             epsilon: self.epsilon,
             max_depth: self.max_depth,

@@ -2,9 +2,10 @@
 
 use super::{create_dir, print_json};
 use crate::progress;
-use anyhow::{Result, bail};
+use anyhow::{Context, Result, bail};
 use micelle_io::Rollout;
 use micelle_io::render::{self, Image, RenderOptions, Renderer};
+use micelle_sim::surface::{SurfaceParams, reconstruct};
 use rayon::prelude::*;
 use serde_json::json;
 use std::path::{Path, PathBuf};
@@ -40,14 +41,29 @@ pub struct Args {
     max_speed: Option<f32>,
     /// Draw the micelles' gravity centres over the fluid (velocity-entropy gridding of
     /// each frame's positions and velocities; paper Figure 4)
-    #[arg(long)]
+    #[arg(long, conflicts_with = "surface")]
     micelles: bool,
+    /// Draw the fluid's surface (each frame meshed as `micelle surface` does, with
+    /// its defaults) instead of particle splats
+    #[arg(long)]
+    surface: bool,
     /// Frames per second of the rollout (sets the GIF's timing and the time label)
     #[arg(long, default_value_t = 50.0)]
     fps: f32,
     /// Print one JSON object instead of the summary
     #[arg(long)]
     json: bool,
+}
+
+/// What a picture of a frame shows.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Picture {
+    /// The particles as splats coloured by speed.
+    Splats,
+    /// The splats with the micelles' gravity centres on top (paper Figure 4).
+    Micelles,
+    /// The fluid's surface mesh, made with these parameters.
+    Surface(SurfaceParams),
 }
 
 /// Renders the selected frames of `rollout` (in parallel, with a progress bar).
@@ -57,19 +73,8 @@ pub fn render_frames(
     opts: RenderOptions,
     fps: f32,
     quiet: bool,
-) -> (Renderer, Vec<Image>) {
-    render_frames_marked(rollout, frames, opts, fps, quiet, false)
-}
-
-/// [`render_frames`], optionally with the micelle gravity centres drawn on top.
-pub fn render_frames_marked(
-    rollout: &Rollout,
-    frames: &[usize],
-    opts: RenderOptions,
-    fps: f32,
-    quiet: bool,
-    micelles: bool,
-) -> (Renderer, Vec<Image>) {
+    picture: Picture,
+) -> Result<(Renderer, Vec<Image>)> {
     let (lo, hi) = rollout.bounds();
     let vel: Vec<&[[f32; 3]]> = frames.iter().map(|&i| rollout.vel[i].as_slice()).collect();
     let max_speed = opts
@@ -84,31 +89,35 @@ pub fn render_frames_marked(
         .par_iter()
         .map(|&i| {
             let id = rollout.frame_ids[i];
-            let label = format!(
-                "frame {id}  t {:.2} s  n {}",
-                id as f32 / fps,
-                rollout.pos[i].len()
-            );
-            let img = if micelles {
-                let m = micelle_core::gridding::grid_by_velocity_entropy(
-                    &rollout.pos[i],
-                    &rollout.vel[i],
-                    &Default::default(),
-                    root,
-                );
-                let label = format!("{label}  micelles {} ({:.1} per)", m.len(), m.mean_size());
-                let mut img = renderer.render(&rollout.pos[i], &rollout.vel[i], &label);
-                renderer.draw_markers(&mut img, &m.gravity_center, [255, 70, 40], 1.3);
-                img
-            } else {
-                renderer.render(&rollout.pos[i], &rollout.vel[i], &label)
+            let (pos, vel) = (&rollout.pos[i], &rollout.vel[i]);
+            let label = format!("frame {id}  t {:.2} s  n {}", id as f32 / fps, pos.len());
+            let img = match picture {
+                Picture::Splats => renderer.render(pos, vel, &label),
+                Picture::Micelles => {
+                    let m = micelle_core::gridding::grid_by_velocity_entropy(
+                        pos,
+                        vel,
+                        &Default::default(),
+                        root,
+                    );
+                    let label = format!("{label}  micelles {} ({:.1} per)", m.len(), m.mean_size());
+                    let mut img = renderer.render(pos, vel, &label);
+                    renderer.draw_markers(&mut img, &m.gravity_center, [255, 70, 40], 1.3);
+                    img
+                }
+                Picture::Surface(p) => {
+                    let mesh = reconstruct(pos, &p, false)
+                        .with_context(|| format!("{}: frame {id}", rollout.source.display()))?;
+                    let label = format!("{label}  surface {} triangles", mesh.triangles.len());
+                    renderer.render_surface(&mesh, &label)
+                }
             };
             bar.inc(1);
-            img
+            Ok(img)
         })
-        .collect();
+        .collect::<Result<Vec<Image>>>()?;
     bar.finish_and_clear();
-    (renderer, images)
+    Ok((renderer, images))
 }
 
 /// Writes images as `dir/frame_NNNNNN.png`, named by frame index.
@@ -167,8 +176,14 @@ pub fn run(a: Args) -> Result<()> {
         max_speed: a.max_speed,
         ..RenderOptions::default()
     };
-    let (renderer, images) =
-        render_frames_marked(&rollout, &frames, opts, a.fps, a.json, a.micelles);
+    let picture = if a.surface {
+        Picture::Surface(SurfaceParams::default())
+    } else if a.micelles {
+        Picture::Micelles
+    } else {
+        Picture::Splats
+    };
+    let (renderer, images) = render_frames(&rollout, &frames, opts, a.fps, a.json, picture)?;
     let ids: Vec<i64> = frames.iter().map(|&i| rollout.frame_ids[i]).collect();
     if matches!(ext.as_deref(), Some("gif" | "png"))
         && let Some(dir) = a.out.parent().filter(|d| !d.as_os_str().is_empty())

@@ -51,13 +51,15 @@ fn frame0(start: &Start) -> Rollout {
     }
 }
 
-/// Writes a rollout in every requested format into `out`; returns the files
+/// Writes a rollout in every requested format into `out` (per-frame files with
+/// their series, timed at `frame_rate` frames per second); returns the files
 /// written (where they will be once `out` is finished).
 pub fn write_all(
     rollout: &Rollout,
     scene_id: &str,
     out: &OutputDir,
     formats: &[OutFormat],
+    frame_rate: f64,
 ) -> Result<Vec<PathBuf>> {
     let mut files = Vec::new();
     for f in formats {
@@ -65,7 +67,7 @@ pub fn write_all(
             OutFormat::Records => {
                 rollout.write_records(out.path(), scene_id, FRAMES_PER_FILE, DLF_ZSTD_LEVEL)
             }
-            OutFormat::Frame(e) => rollout.write_frames(out.path(), *e),
+            OutFormat::Frame(e) => rollout.write_frames(out.path(), *e, frame_rate),
         };
         files.extend(written?.iter().map(|p| out.final_path(p)));
     }
@@ -91,7 +93,13 @@ pub fn run(a: Args) -> Result<()> {
     let rollout = frame0(&start);
     let inputs: Vec<&Path> = a.scene.as_deref().into_iter().collect();
     let out = OutputDir::new(&a.out, a.overwrite, &inputs)?;
-    let files = write_all(&rollout, &start.scene_id, &out, &formats)?;
+    let files = write_all(
+        &rollout,
+        &start.scene_id,
+        &out,
+        &formats,
+        micelle_core::FRAME_RATE,
+    )?;
     let info = out.path().join(format!("{}.info.json", start.scene_id));
     micelle_io::record::write_atomic(
         &info,

@@ -228,7 +228,20 @@ pub fn run(a: Args) -> Result<()> {
         .flatten()
         .collect();
     let out = OutputDir::new(&a.out, a.overwrite, &inputs)?;
-    let mut sink = FileSink::new(out.path(), &start.scene_id, &start.walls, records, &exports);
+    // The learned solvers step one 0.02 s frame; DFSPH writes --fps frames a second.
+    let frame_rate = if model.is_some() {
+        micelle_core::FRAME_RATE
+    } else {
+        a.fps
+    };
+    let mut sink = FileSink::new(
+        out.path(),
+        &start.scene_id,
+        &start.walls,
+        records,
+        &exports,
+        frame_rate,
+    );
     if let Some(model) = model {
         let mut sim = a.micelle.options().simulator(&model, &start.walls);
         let label = sim.label();

@@ -1,10 +1,14 @@
-//! Per-frame particle exports for other tools: `.ply` (Blender, Open3D, ParaView),
+//! Per-frame exports for other tools: particles as `.ply` (Blender, Open3D, ParaView),
 //! legacy `.vtk` (ParaView, VisIt) and `.bgeo` (Houdini; partio's classic format,
-//! which SPlisHSPlasH also writes). Every file holds positions and velocities; the
-//! VTK file also the speed. Files are written atomically.
+//! which SPlisHSPlasH also writes), every file with positions and velocities (the
+//! VTK file also the speed); fluid surfaces as OBJ or PLY triangle meshes
+//! ([`surface`]); and ParaView's `.series` of a frame sequence ([`series`]).
+//! Files are written atomically.
 
 pub mod bgeo;
 pub mod ply;
+pub mod series;
+pub mod surface;
 pub mod vtk;
 
 use std::path::{Path, PathBuf};
