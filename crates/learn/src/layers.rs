@@ -6,7 +6,7 @@
 
 use crate::bf16::Precision;
 use crate::cconv::geometry::ConvGeometry;
-use crate::cconv::op::{conv_backward, conv_forward};
+use crate::cconv::op::{conv_backward, conv_forward, give_back};
 use crate::gemm::sgemm;
 use crate::profile::{self, Stage};
 use rayon::prelude::*;
@@ -109,6 +109,7 @@ impl ConvLayer {
             );
             accumulate(&mut grad.kernel, &g.kernel);
             accumulate(&mut grad.bias, &g.bias);
+            give_back([g.kernel]);
             g.feats
         })
     }

@@ -427,13 +427,23 @@ const BACKWARD_TILE: usize = 128;
 /// zeroing, a fifth of a training iteration.
 static BACKWARD_BUFFERS: std::sync::Mutex<Vec<Vec<f32>>> = std::sync::Mutex::new(Vec::new());
 
-/// Buffers kept for reuse at most (a conv backward takes three per chunk).
-const KEPT_BUFFERS: usize = 16;
+/// Buffers kept for reuse at most: a conv backward holds four per chunk and
+/// one more, and the trainer runs two samples side by side.
+const KEPT_BUFFERS: usize = 32;
 
 /// A buffer of `len` elements from the pool (or new), its contents zero when
-/// `zeroed`, unspecified otherwise.
+/// `zeroed`, unspecified otherwise. The pool's smallest buffer that holds `len`
+/// is taken (else its largest, grown): the buffers of one backward differ by
+/// 20× in size, and a small one handed to a large request would allocate the
+/// fresh pages the pool is there to avoid.
 fn take_buffer(len: usize, zeroed: bool) -> Vec<f32> {
-    let reused = BACKWARD_BUFFERS.lock().ok().and_then(|mut p| p.pop());
+    let reused = BACKWARD_BUFFERS.lock().ok().and_then(|mut p| {
+        let best = (0..p.len())
+            .filter(|&i| p[i].capacity() >= len)
+            .min_by_key(|&i| p[i].capacity())
+            .or_else(|| (0..p.len()).max_by_key(|&i| p[i].capacity()))?;
+        Some(p.swap_remove(best))
+    });
     let mut v = reused.unwrap_or_default();
     if zeroed {
         v.clear();
@@ -442,8 +452,9 @@ fn take_buffer(len: usize, zeroed: bool) -> Vec<f32> {
     v
 }
 
-/// Returns buffers to the pool.
-fn give_back(bufs: impl IntoIterator<Item = Vec<f32>>) {
+/// Returns buffers to the pool (e.g. a [`ConvGrads`]' kernel gradient once it
+/// is added up).
+pub(crate) fn give_back(bufs: impl IntoIterator<Item = Vec<f32>>) {
     if let Ok(mut p) = BACKWARD_BUFFERS.lock() {
         for b in bufs {
             if p.len() < KEPT_BUFFERS && b.capacity() > 0 {
