@@ -52,24 +52,27 @@ train cconv-6k --arch cconv --iterations 200 --batch 16 --lr 1e-4 --seed 21 \
   --input-noise 0.001 --init models/cconv-dlf.safetensors
 evals cconv-6k "$out/models/cconv-6k.safetensors" "$all"
 
-# The 10 s demo (issue 17's t = 8-10 s figures: the last second of 500 frames),
-# without projection unless named.
-demo10() { # NAME FLAGS...
-  local name=$1; shift
-  [[ -s $out/demo10_$name.json ]] || {
-    echo "$(date +%T) demo10 $name" >&2
-    "$bin" demo --frames 500 --compare-frames 0 --mesh-every 0 --overwrite --out "$out/demo10_$name" --json "$@" \
-      > "$out/demo10_$name.json.tmp" 2> "$out/demo10_$name.err" || true
-    mv "$out/demo10_$name.json.tmp" "$out/demo10_$name.json"
+# The demo scene: OUT/PREFIX_NAME.json is `micelle demo --frames FRAMES ...`'s
+# summary (a rollout that explodes ends the demo with an error; its frames and
+# summary stay, the error line in .err). Not projected unless named. 500
+# frames: issue 17's t = 8-10 s figures (the last second); 1000: the long rollouts.
+demo() { # PREFIX FRAMES NAME FLAGS...
+  local prefix=$1 frames=$2 name=$3; shift 3
+  local o=$out/${prefix}_$name
+  [[ -s $o.json ]] || {
+    echo "$(date +%T) $prefix $name" >&2
+    "$bin" demo --frames "$frames" --compare-frames 0 --mesh-every 0 --overwrite --out "$o" --json "$@" \
+      > "$o.json.tmp" 2> "$o.err" || true
+    mv "$o.json.tmp" "$o.json"
   }
 }
-demo10 micelle-6k
-demo10 micelle-6k-rk2 --rk2
-demo10 micelle-6k-rk2-paper --rk2 --rk2-paper
-demo10 micelle-6k-rk2-accel --rk2 --rk2-accel
-demo10 micelle-6k-rk2_projected --rk2 --project
-demo10 cconv-dlf --solver cconv --model models/cconv-dlf.safetensors
-demo10 cconv-6k --solver cconv --model "$out/models/cconv-6k.safetensors"
+demo demo10 500 micelle-6k
+demo demo10 500 micelle-6k-rk2 --rk2
+demo demo10 500 micelle-6k-rk2-paper --rk2 --rk2-paper
+demo demo10 500 micelle-6k-rk2-accel --rk2 --rk2-accel
+demo demo10 500 micelle-6k-rk2_projected --rk2 --project
+demo demo10 500 cconv-dlf --solver cconv --model models/cconv-dlf.safetensors
+demo demo10 500 cconv-6k --solver cconv --model "$out/models/cconv-6k.safetensors"
 
 # Equal budget from scratch and the ablations: one recipe, the shipped Micelle
 # net's architecture (layer-0 fluid conv per particle).
@@ -80,23 +83,11 @@ evals cconv-scratch "$out/models/cconv-scratch.safetensors" "valid reference"
 evals micelle-scratch "$out/models/micelle-scratch.safetensors" "valid reference"
 evals micelle-scratch-rk2 "$out/models/micelle-scratch.safetensors" "valid reference" --rk2
 
-demo() { # NAME FLAGS...: the 1000-frame demo without projection
-  local name=$1; shift
-  local d=$out/demo_$name
-  # A rollout that explodes ends the demo with an error; its frames and summary stay.
-  [[ -s $out/demo_$name.json ]] || {
-    echo "$(date +%T) demo $name" >&2
-    "$bin" demo --frames 1000 --compare-frames 0 --mesh-every 0 --overwrite --out "$d" --json "$@" \
-      > "$out/demo_$name.json.tmp" 2> "$out/demo_$name.err" || true
-    mv "$out/demo_$name.json.tmp" "$out/demo_$name.json"
-  }
-}
-demo micelle-6k
-demo micelle-6k-rk2 --rk2
-demo cconv-dlf --solver cconv --model models/cconv-dlf.safetensors
-demo cconv-6k --solver cconv --model "$out/models/cconv-6k.safetensors"
-[[ -s $out/demo_dfsph.json ]] ||
-  "$bin" demo --solver dfsph --frames 500 --compare-frames 0 --mesh-every 0 --overwrite --out "$out/demo_dfsph" --json > "$out/demo_dfsph.json"
+demo demo 1000 micelle-6k
+demo demo 1000 micelle-6k-rk2 --rk2
+demo demo 1000 cconv-dlf --solver cconv --model models/cconv-dlf.safetensors
+demo demo 1000 cconv-6k --solver cconv --model "$out/models/cconv-6k.safetensors"
+demo demo 500 dfsph --solver dfsph
 
 # The ablations (Table 2: octree by density only; Table 3: Euler 2Δt).
 train micelle-density --arch micelle --fluid-conv0 particle --split density-only "${recipe[@]}"

@@ -42,11 +42,13 @@ def eval_table(rows, sets):
 print("## Table 1 (valid = 4 held-out 16 s scenes of data/long6k; reference = 2 s SPlisHSPlasH; long = 10 s SPlisHSPlasH)\n")
 rows = [("cconv-dlf (published)", "cconv-dlf"), ("cconv-6k", "cconv-6k"),
         ("micelle-6k", "micelle-6k"), ("micelle-6k + NN-RK2", "micelle-6k-rk2"),
-        ("micelle-6k + NN-RK2 as printed (no gravity on the skipped frame)", "micelle-6k-rk2-paper")]
+        ("micelle-6k + NN-RK2 as printed (no gravity on the skipped frame)", "micelle-6k-rk2-paper"),
+        ("micelle-6k + NN-RK2 with the last acceleration", "micelle-6k-rk2-accel")]
 eval_table(rows, ["valid", "reference", "long"])
 
 print("## n+1 at the walls / inside, per set\n")
-for label, name in rows:
+# (n+1 does not depend on the NN-RK2 form: one row per model.)
+for label, name in rows[:3]:
     cells = []
     for s in ["valid", "reference", "long"]:
         e = load(f"eval_{name}_{s}.json")
@@ -74,10 +76,13 @@ print("## Demo scene, no projection unless named (KE and height: last second)\n"
 print("| rollout | frames | KE last s (J/kg) | height end (m) | compression last s | p99 max | outside max / end | error |")
 print("|---|---:|---:|---:|---:|---:|---:|---|")
 for label, name in [("DFSPH", "demo_dfsph"), ("cconv-dlf, 10 s", "demo10_cconv-dlf"),
-                    ("cconv-6k, 10 s", "demo10_cconv-6k"), ("micelle-6k + NN-RK2, 10 s", "demo10_micelle-6k-rk2"),
+                    ("cconv-6k, 10 s", "demo10_cconv-6k"), ("micelle-6k, 10 s", "demo10_micelle-6k"),
+                    ("micelle-6k + NN-RK2, 10 s", "demo10_micelle-6k-rk2"),
+                    ("micelle-6k + NN-RK2 as printed, 10 s", "demo10_micelle-6k-rk2-paper"),
+                    ("micelle-6k + NN-RK2 with the last acceleration, 10 s", "demo10_micelle-6k-rk2-accel"),
                     ("micelle-6k + NN-RK2, 10 s, projected", "demo10_micelle-6k-rk2_projected"),
                     ("cconv-dlf, 20 s", "demo_cconv-dlf"), ("cconv-6k, 20 s", "demo_cconv-6k"),
-                    ("micelle-6k + NN-RK2, 20 s", "demo_micelle-6k-rk2")]:
+                    ("micelle-6k, 20 s", "demo_micelle-6k"), ("micelle-6k + NN-RK2, 20 s", "demo_micelle-6k-rk2")]:
     d = load(f"{name}.json")
     if d is None:
         continue

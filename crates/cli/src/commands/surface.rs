@@ -39,7 +39,7 @@ pub struct Args {
     /// Frames per second of the rollout (the series' times)
     #[arg(long, default_value_t = micelle_core::FRAME_RATE)]
     fps: f64,
-    /// Scene name of the mesh files (default: the input's file stem)
+    /// Scene name of the mesh files (default: the scene the input names, e.g. sim_0003)
     #[arg(long)]
     scene_id: Option<String>,
     /// Make every mesh again, also in a folder made with other settings
