@@ -329,10 +329,12 @@ impl Renderer {
     pub fn render_surface(&self, mesh: &crate::export::surface::SurfaceMesh, label: &str) -> Image {
         let (w, h) = (self.opts.width as usize, self.opts.height as usize);
         let (mut rgb, mut depth) = self.canvas();
+        let computed;
         let normals = if mesh.normals.len() == mesh.vertices.len() {
-            mesh.normals.clone()
+            &mesh.normals
         } else {
-            mesh.area_weighted_normals()
+            computed = mesh.area_weighted_normals();
+            &computed
         };
         // Normals into camera space (x right, y up, z toward the viewer).
         let cam = |n: [f32; 3]| {

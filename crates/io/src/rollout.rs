@@ -125,6 +125,18 @@ impl Rollout {
         Ok(r)
     }
 
+    /// The frames at the indices `keep`, in that order, with this rollout's
+    /// source and walls.
+    pub fn select(&self, keep: &[usize]) -> Rollout {
+        Rollout {
+            source: self.source.clone(),
+            boundary: self.boundary.clone(),
+            frame_ids: keep.iter().map(|&k| self.frame_ids[k]).collect(),
+            pos: keep.iter().map(|&k| self.pos[k].clone()).collect(),
+            vel: keep.iter().map(|&k| self.vel[k].clone()).collect(),
+        }
+    }
+
     fn push_ply(&mut self, path: &Path, id: i64) -> Result<(), IoError> {
         let (pos, vel) = crate::export::ply::read(path)?;
         self.frame_ids.push(id);

@@ -104,7 +104,10 @@ pub fn run(a: Args) -> Result<()> {
         &[ExportFormat::Ply],
         micelle_core::FRAME_RATE,
     );
-    let mut sink = Keep::new(&mut files, a.picture_every, &start.walls);
+    // The frames to mesh and the frames to picture are kept as they pass (no
+    // reading back of the records just written).
+    let mut meshed = Keep::new(&mut files, a.mesh_every.max(1), &start.walls);
+    let mut sink = Keep::new(&mut meshed, a.picture_every, &start.walls);
     let rk2 = a.rk2;
     let opts = LearnedOptions {
         rk2,
@@ -165,28 +168,9 @@ pub fn run(a: Args) -> Result<()> {
         ..SurfaceParams::default()
     };
     let meshes = if a.mesh_every > 0 {
-        // Every frame, read back from the records just written (the folder is
-        // not finished yet, so not through Rollout::load, which refuses it).
-        let mut all = Rollout {
-            source: out.final_path(&out.path().join(&start.scene_id)),
-            boundary: Some(start.walls.clone()),
-            ..Rollout::default()
-        };
-        for f in summary
-            .files
-            .iter()
-            .filter(|f| f.to_string_lossy().ends_with(".msgpack.zst"))
-        {
-            all.push_record_frames(micelle_io::read_record(f)?);
-        }
-        let keep: Vec<usize> = (0..all.len())
-            .filter(|&k| (all.frame_ids[k] as usize).is_multiple_of(a.mesh_every))
-            .collect();
         let every = Rollout {
-            frame_ids: keep.iter().map(|&k| all.frame_ids[k]).collect(),
-            pos: keep.iter().map(|&k| all.pos[k].clone()).collect(),
-            vel: keep.iter().map(|&k| all.vel[k].clone()).collect(),
-            ..all
+            source: out.final_path(&out.path().join(&start.scene_id)),
+            ..std::mem::take(&mut meshed.kept)
         };
         let bar = Bar(progress::bar(every.len() as u64, "surface", a.json));
         let dir = out.path().join("surface");

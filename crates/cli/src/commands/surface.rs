@@ -95,13 +95,7 @@ pub fn run(a: Args) -> Result<()> {
                 rollout.frame_ids.last().copied().unwrap_or(0)
             );
         }
-        rollout = Rollout {
-            source: rollout.source.clone(),
-            boundary: rollout.boundary.clone(),
-            frame_ids: keep.iter().map(|&k| rollout.frame_ids[k]).collect(),
-            pos: keep.iter().map(|&k| rollout.pos[k].clone()).collect(),
-            vel: keep.iter().map(|&k| rollout.vel[k].clone()).collect(),
-        };
+        rollout = rollout.select(&keep);
     }
     let scene = a
         .scene_id
