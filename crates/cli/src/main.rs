@@ -58,6 +58,8 @@ enum Command {
     Render(commands::render::Args),
     /// Mesh a rollout's fluid surface per frame (splashsurf): OBJ or PLY files and a ParaView .series
     Surface(commands::surface::Args),
+    /// The simulators live in a browser: a page on 127.0.0.1 with the fluid to tilt, shake, fill and stir
+    Serve(commands::serve::Args),
     /// Check the CConv op and network against golden vectors (Open3D + published weights)
     CheckReference(commands::check_reference::Args),
     /// Time the pipeline's stages on this machine: neighbour search, DFSPH, CConv, Micelle net, training
@@ -90,6 +92,7 @@ fn main() -> ExitCode {
         Command::Export(a) => commands::export::run(a),
         Command::Render(a) => commands::render::run(a),
         Command::Surface(a) => commands::surface::run(a),
+        Command::Serve(a) => commands::serve::run(a),
         Command::PlotLoss(a) => commands::plot_loss::run(a),
         Command::CheckReference(a) => commands::check_reference::run(a),
         Command::Bench(a) => commands::bench::run(a),

@@ -60,6 +60,7 @@ fn help_lists_exactly_the_commands_that_exist() {
             "export",
             "render",
             "surface",
+            "serve",
             "check-reference",
             "bench",
             "grid-stats",

@@ -241,6 +241,11 @@ impl PointGrid {
         g
     }
 
+    /// The search radius the grid was built for.
+    pub fn radius(&self) -> f32 {
+        self.radius
+    }
+
     /// Number of points in the grid.
     pub fn len(&self) -> usize {
         self.sorted_index.len()

@@ -61,6 +61,20 @@ impl AkinciBoundary {
         AkinciBoundary { pos, volume, grid }
     }
 
+    /// These particles up to `first`, then `other`'s (a moving obstacle after the
+    /// static walls, with the volumes `other` computed alone: a rigid body's
+    /// own volumes do not change as it moves). The grid is rebuilt.
+    pub fn with_tail(&self, first: usize, other: Option<&AkinciBoundary>) -> AkinciBoundary {
+        let mut pos = self.pos[..first].to_vec();
+        let mut volume = self.volume[..first].to_vec();
+        if let Some(o) = other {
+            pos.extend_from_slice(&o.pos);
+            volume.extend_from_slice(&o.volume);
+        }
+        let grid = PointGrid::new(&pos, self.grid.radius());
+        AkinciBoundary { pos, volume, grid }
+    }
+
     /// Number of wall particles.
     pub fn len(&self) -> usize {
         self.pos.len()

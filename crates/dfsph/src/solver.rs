@@ -67,6 +67,11 @@ pub struct DfsphParams {
     pub warm_start: bool,
     /// Warm-start the divergence solve from the previous step's pressures.
     pub warm_start_v: bool,
+    /// Take particles that leave the container out of the simulation (counted
+    /// in [`DfsphSolver::escaped`]) instead of failing the step. Default false:
+    /// ground truth must not lose fluid; a live simulation (`micelle serve`)
+    /// started from a network's state may.
+    pub remove_escaped: bool,
 }
 
 impl Default for DfsphParams {
@@ -91,6 +96,7 @@ impl Default for DfsphParams {
             strict: false,
             warm_start: true,
             warm_start_v: true,
+            remove_escaped: false,
         }
     }
 }
@@ -239,6 +245,9 @@ pub struct DfsphSolver {
     pub params: DfsphParams,
     kernel: CubicSpline,
     boundary: AkinciBoundary,
+    /// Boundary particles of the static walls (those after them belong to a
+    /// moving obstacle).
+    static_boundary: usize,
     bounds: ([f32; 3], [f32; 3]),
     x: Vec<[f32; 3]>,
     v: Vec<[f32; 3]>,
@@ -254,6 +263,7 @@ pub struct DfsphSolver {
     visco: ViscosityScratch,
     steps: u64,
     time: f64,
+    escaped: usize,
     /// Accumulated stage timings.
     pub times: StageTimes,
 }
@@ -291,6 +301,7 @@ impl DfsphSolver {
         let tol = params.particle_radius as f64;
         DfsphSolver {
             kernel: CubicSpline::new(params.support()),
+            static_boundary: boundary.len(),
             boundary,
             bounds: (
                 bounds.0.map(|c| (c - tol) as f32),
@@ -309,6 +320,7 @@ impl DfsphSolver {
             visco: ViscosityScratch::default(),
             steps: 0,
             time: 0.0,
+            escaped: 0,
             times: StageTimes::default(),
             params,
         }
@@ -337,6 +349,19 @@ impl DfsphSolver {
     /// Wall (boundary) particles.
     pub fn boundary(&self) -> &AkinciBoundary {
         &self.boundary
+    }
+
+    /// Boundary particles of a moving obstacle after the static walls (from
+    /// [`AkinciBoundary::from_points`] with this solver's kernel), replacing
+    /// the last; `None` takes it out. The walls do not move, so the obstacle
+    /// pushes the fluid by the density it adds, not by a wall velocity.
+    pub fn set_obstacle(&mut self, obstacle: Option<&AkinciBoundary>) {
+        self.boundary = self.boundary.with_tail(self.static_boundary, obstacle);
+    }
+
+    /// The kernel (its support is 4r).
+    pub fn kernel(&self) -> &CubicSpline {
+        &self.kernel
     }
 
     /// Positions and velocities in input order.
@@ -532,6 +557,9 @@ impl DfsphSolver {
                     x[c] += dt * v[c];
                 }
             });
+        if p.remove_escaped {
+            self.remove_outside();
+        }
         self.check_state()?;
         self.steps += 1;
         self.time += dt as f64;
@@ -564,6 +592,56 @@ impl DfsphSolver {
             bound,
             unit,
         })
+    }
+
+    /// Particles taken out so far for leaving the container
+    /// ([`DfsphParams::remove_escaped`]).
+    pub fn escaped(&self) -> usize {
+        self.escaped
+    }
+
+    /// Takes out the particles outside the container's box; the others keep
+    /// their order and are renumbered without gaps (input order stays).
+    fn remove_outside(&mut self) {
+        let (lo, hi) = self.bounds;
+        let keep: Vec<bool> = self
+            .x
+            .iter()
+            .map(|x| (0..3).all(|a| x[a] >= lo[a] && x[a] <= hi[a]))
+            .collect();
+        if keep.iter().all(|&k| k) {
+            return;
+        }
+        // New input index of each old one: the kept ones before it.
+        let mut kept_before = vec![0u32; self.len()];
+        let mut gone = vec![false; self.len()];
+        for (slot, &id) in self.id.iter().enumerate() {
+            gone[id as usize] = !keep[slot];
+        }
+        let mut k = 0;
+        for (id, g) in gone.iter().enumerate() {
+            kept_before[id] = k;
+            k += !g as u32;
+        }
+        fn retain<T: Copy>(a: &mut Vec<T>, keep: &[bool]) {
+            let mut i = 0;
+            a.retain(|_| {
+                i += 1;
+                keep[i - 1]
+            });
+        }
+        retain(&mut self.x, &keep);
+        retain(&mut self.v, &keep);
+        retain(&mut self.accel, &keep);
+        retain(&mut self.density, &keep);
+        retain(&mut self.factor, &keep);
+        retain(&mut self.p_rho2, &keep);
+        retain(&mut self.pv_rho2, &keep);
+        retain(&mut self.id, &keep);
+        for id in &mut self.id {
+            *id = kept_before[*id as usize];
+        }
+        self.escaped += keep.iter().filter(|&&k| !k).count();
     }
 
     fn check_state(&self) -> Result<(), DfsphError> {

@@ -2,10 +2,12 @@
 //! each output frame is `round(frame_dt / dt)` fixed steps, or adaptive (CFL)
 //! steps up to the frame's time, with iteration and density-error statistics.
 
+use crate::obstacle::Obstacle;
 use crate::rollout::Progress;
 use crate::simulator::{SolverReport, State};
 use crate::start::Start;
 use crate::{SimError, Simulator};
+use micelle_dfsph::boundary::AkinciBoundary;
 use micelle_dfsph::{DfsphParams, DfsphSolver, StepStats};
 use serde::Serialize;
 use std::collections::BTreeMap;
@@ -103,6 +105,8 @@ pub struct DfsphSim<'p> {
     totals: Totals,
     report: DfsphReport,
     progress: &'p dyn Progress,
+    /// A moving obstacle's radius and boundary particles (with their volumes).
+    obstacle: Option<(f32, AkinciBoundary)>,
 }
 
 impl<'p> DfsphSim<'p> {
@@ -132,6 +136,7 @@ impl<'p> DfsphSim<'p> {
             totals: Totals::default(),
             report,
             progress,
+            obstacle: None,
         }
     }
 
@@ -220,6 +225,31 @@ impl Simulator for DfsphSim<'_> {
             self.solver.add_particles(pos, vel);
         }
         state.extend(pos, vel);
+    }
+
+    fn set_gravity(&mut self, gravity: [f32; 3]) {
+        self.solver.params.gravity = gravity;
+    }
+
+    fn set_obstacle(&mut self, obstacle: Option<&Obstacle>) {
+        let boundary = obstacle.map(|o| {
+            // The sphere's own Akinci volumes depend on its radius only: computed
+            // once per sphere, then moved with it.
+            let fresh = match &self.obstacle {
+                Some((r, b)) if *r == o.radius && b.len() == o.walls.len() => None,
+                _ => Some(AkinciBoundary::from_points(
+                    o.walls.pos.clone(),
+                    self.solver.kernel(),
+                )),
+            };
+            if let Some(b) = fresh {
+                self.obstacle = Some((o.radius, b));
+            }
+            let (_, b) = self.obstacle.as_mut().expect("set above");
+            b.pos.clone_from(&o.walls.pos);
+            b.clone()
+        });
+        self.solver.set_obstacle(boundary.as_ref());
     }
 
     fn report(&self) -> SolverReport {

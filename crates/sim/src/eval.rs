@@ -319,6 +319,9 @@ mod tests {
             }
             Ok(())
         }
+        // Drift feels no gravity and no obstacle.
+        fn set_gravity(&mut self, _: [f32; 3]) {}
+        fn set_obstacle(&mut self, _: Option<&crate::obstacle::Obstacle>) {}
         fn report(&self) -> SolverReport {
             SolverReport::Learned(LearnedReport::default())
         }

@@ -2,6 +2,7 @@
 //! frame) and the Micelle net (with NN-RK2 two frames per network call), each
 //! holding its container's wall particles and their search grid.
 
+use crate::obstacle::Obstacle;
 use crate::simulator::{LearnedReport, SolverReport, State};
 use crate::{SimError, Simulator};
 use micelle_core::{PointGrid, Walls};
@@ -11,18 +12,41 @@ use micelle_learn::micelle_net::{MicelleRollout, MicelleSolver};
 /// The CConv network stepping a scene.
 pub struct CConvSim {
     net: CConvNet,
-    walls: Walls,
-    grid: PointGrid,
+    walls: ObstacleWalls,
 }
 
 impl CConvSim {
     /// `net` in the container of `walls`.
     pub fn new(net: CConvNet, walls: &Walls) -> CConvSim {
         CConvSim {
-            grid: net.wall_grid(&walls.pos),
+            walls: ObstacleWalls::new(walls, net.radius()),
             net,
-            walls: walls.clone(),
         }
+    }
+}
+
+/// The walls a network sees: the container's, with a moving obstacle's
+/// particles after them, and their search grid (rebuilt when the obstacle moves).
+struct ObstacleWalls {
+    container: Walls,
+    walls: Walls,
+    grid: PointGrid,
+    radius: f32,
+}
+
+impl ObstacleWalls {
+    fn new(container: &Walls, radius: f32) -> ObstacleWalls {
+        ObstacleWalls {
+            container: container.clone(),
+            walls: container.clone(),
+            grid: container.grid(radius),
+            radius,
+        }
+    }
+
+    fn set_obstacle(&mut self, obstacle: Option<&Obstacle>) {
+        self.walls = Obstacle::with_container(obstacle, &self.container);
+        self.grid = self.walls.grid(self.radius);
     }
 }
 
@@ -32,16 +56,25 @@ impl Simulator for CConvSim {
     }
 
     fn step(&mut self, state: &mut State) -> Result<(), SimError> {
+        let w = &self.walls;
         let o = self.net.step(
             &state.pos,
             &state.vel,
-            &self.walls.pos,
-            &self.walls.normals,
-            &self.grid,
+            &w.walls.pos,
+            &w.walls.normals,
+            &w.grid,
         );
         state.pos = o.pos;
         state.vel = o.vel;
         Ok(())
+    }
+
+    fn set_gravity(&mut self, gravity: [f32; 3]) {
+        self.net.gravity = gravity;
+    }
+
+    fn set_obstacle(&mut self, obstacle: Option<&Obstacle>) {
+        self.walls.set_obstacle(obstacle);
     }
 
     fn report(&self) -> SolverReport {
@@ -53,8 +86,7 @@ impl Simulator for CConvSim {
 /// NN-RK2 frame) from frame to frame.
 pub struct MicelleSim {
     solver: MicelleSolver,
-    walls: Walls,
-    grid: PointGrid,
+    walls: ObstacleWalls,
     rollout: MicelleRollout,
 }
 
@@ -62,9 +94,8 @@ impl MicelleSim {
     /// `solver` in the container of `walls`.
     pub fn new(solver: MicelleSolver, walls: &Walls) -> MicelleSim {
         MicelleSim {
-            grid: walls.grid(solver.net.radius()),
+            walls: ObstacleWalls::new(walls, solver.net.radius()),
             solver,
-            walls: walls.clone(),
             rollout: MicelleRollout::default(),
         }
     }
@@ -80,17 +111,26 @@ impl Simulator for MicelleSim {
     }
 
     fn step(&mut self, state: &mut State) -> Result<(), SimError> {
+        let w = &self.walls;
         let (x, v, _) = self.solver.advance(
-            &self.grid,
+            &w.grid,
             &mut self.rollout,
             &state.pos,
             &state.vel,
-            &self.walls.pos,
-            &self.walls.normals,
+            &w.walls.pos,
+            &w.walls.normals,
         );
         state.pos = x;
         state.vel = v;
         Ok(())
+    }
+
+    fn set_gravity(&mut self, gravity: [f32; 3]) {
+        self.solver.net.gravity = gravity;
+    }
+
+    fn set_obstacle(&mut self, obstacle: Option<&Obstacle>) {
+        self.walls.set_obstacle(obstacle);
     }
 
     fn restart(&mut self) {

@@ -8,6 +8,8 @@
 //! - [`simulator`]: the trait, the state, blow-up detection.
 //! - [`dfsph`], [`learned`]: the solvers as simulators.
 //! - [`projection`]: projection back into the container, as a wrapper.
+//! - [`interactive`]: a simulation driven live by commands (`micelle serve`).
+//! - [`obstacle`]: a moving sphere in the fluid, as more wall particles.
 //! - [`start`]: scene files, records, the default and random scenes.
 //! - [`rollout`]: the rollout loop, frame sinks, progress reports.
 //! - [`model`]: loading either architecture; rollout options.
@@ -34,10 +36,12 @@ pub mod dfsph;
 pub mod error;
 pub mod eval;
 pub mod generate;
+pub mod interactive;
 pub mod labels;
 pub mod learned;
 pub mod metrics;
 pub mod model;
+pub mod obstacle;
 pub mod onpolicy;
 pub mod output;
 pub mod plausibility;

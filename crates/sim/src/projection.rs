@@ -5,6 +5,7 @@
 //! It assumes an axis-aligned box container (Box.obj: the default and 6K-box
 //! scenes); for other shapes it only bounds the fluid by the walls' box.
 
+use crate::obstacle::Obstacle;
 use crate::simulator::{SolverReport, State};
 use crate::{SimError, Simulator};
 use micelle_core::Walls;
@@ -78,6 +79,14 @@ impl<S: Simulator> Simulator for Projected<S> {
 
     fn emit(&mut self, state: &mut State, pos: &[[f32; 3]], vel: &[[f32; 3]]) {
         self.inner.emit(state, pos, vel)
+    }
+
+    fn set_gravity(&mut self, gravity: [f32; 3]) {
+        self.inner.set_gravity(gravity)
+    }
+
+    fn set_obstacle(&mut self, obstacle: Option<&Obstacle>) {
+        self.inner.set_obstacle(obstacle)
     }
 
     fn restart(&mut self) {

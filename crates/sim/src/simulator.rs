@@ -2,6 +2,7 @@
 //! [`State`] in place, one output frame (1/50 s) at a time.
 
 use crate::SimError;
+use crate::obstacle::Obstacle;
 use serde::Serialize;
 
 /// Positions and velocities of the fluid particles of one frame.
@@ -76,6 +77,15 @@ pub trait Simulator {
         state.extend(pos, vel);
     }
 
+    /// Sets gravity (m/s²) for the following steps: the container tilted or
+    /// shaken (`micelle serve`). The networks apply it in their explicit step
+    /// (docs/cconv_spec.md §1.2), DFSPH as its body force.
+    fn set_gravity(&mut self, gravity: [f32; 3]);
+
+    /// Puts a moving obstacle into the container for the following steps, or
+    /// takes it out (`None`): its particles join the container's walls.
+    fn set_obstacle(&mut self, obstacle: Option<&Obstacle>);
+
     /// Forgets what it carries between frames (predicted scales, a due NN-RK2
     /// frame), so that the next step starts afresh from any state.
     fn restart(&mut self) {}
@@ -93,6 +103,12 @@ impl<S: Simulator + ?Sized> Simulator for Box<S> {
     }
     fn emit(&mut self, state: &mut State, pos: &[[f32; 3]], vel: &[[f32; 3]]) {
         (**self).emit(state, pos, vel)
+    }
+    fn set_gravity(&mut self, gravity: [f32; 3]) {
+        (**self).set_gravity(gravity)
+    }
+    fn set_obstacle(&mut self, obstacle: Option<&Obstacle>) {
+        (**self).set_obstacle(obstacle)
     }
     fn restart(&mut self) {
         (**self).restart()

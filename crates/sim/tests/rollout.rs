@@ -57,6 +57,9 @@ impl Simulator for Breaks {
         }
         Ok(())
     }
+    // It only breaks: no gravity, no obstacle.
+    fn set_gravity(&mut self, _: [f32; 3]) {}
+    fn set_obstacle(&mut self, _: Option<&micelle_sim::obstacle::Obstacle>) {}
     fn report(&self) -> SolverReport {
         SolverReport::Learned(Default::default())
     }

@@ -12,6 +12,7 @@ pub mod onpolicy;
 pub mod plot_loss;
 pub mod render;
 pub mod scene;
+pub mod serve;
 pub mod simulate;
 pub mod surface;
 pub mod sweep;
@@ -67,6 +68,27 @@ pub fn parse_formats(list: &str) -> Result<Vec<OutFormat>> {
         bail!("no output format given (expected records, ply, vtk, bgeo)");
     }
     Ok(out)
+}
+
+/// The start of a scene: the random 6K-box scene of `random` with `particles`
+/// particles, a scene file, or the built-in default box scene.
+pub fn scene_start(
+    random: Option<u64>,
+    particles: usize,
+    scene: Option<&Path>,
+) -> Result<micelle_sim::Start> {
+    use micelle_sim::Start;
+    Ok(match (random, scene) {
+        (Some(seed), _) => Start::random(
+            seed,
+            &micelle_core::random_scene::RandomSceneParams {
+                particles,
+                ..Default::default()
+            },
+        )?,
+        (None, Some(path)) => Start::from_scene_file(path, None)?,
+        (None, None) => Start::default_box()?,
+    })
 }
 
 /// Creates `dir` (and parents), naming it in the error.

@@ -3,7 +3,6 @@
 
 use super::{OutFormat, parse_formats, print_json};
 use anyhow::Result;
-use micelle_core::random_scene::RandomSceneParams;
 use micelle_io::{Rollout, record::DLF_ZSTD_LEVEL, rollout::FRAMES_PER_FILE};
 use micelle_sim::Start;
 use micelle_sim::output::OutputDir;
@@ -79,17 +78,7 @@ pub fn run(a: Args) -> Result<()> {
     if a.particles == 0 {
         anyhow::bail!("--particles must be positive");
     }
-    let start = match (a.random, &a.scene) {
-        (Some(seed), _) => Start::random(
-            seed,
-            &RandomSceneParams {
-                particles: a.particles,
-                ..RandomSceneParams::default()
-            },
-        )?,
-        (None, Some(path)) => Start::from_scene_file(path, None)?,
-        (None, None) => Start::default_box()?,
-    };
+    let start = super::scene_start(a.random, a.particles, a.scene.as_deref())?;
     let rollout = frame0(&start);
     let inputs: Vec<&Path> = a.scene.as_deref().into_iter().collect();
     let out = OutputDir::new(&a.out, a.overwrite, &inputs)?;

@@ -1,0 +1,176 @@
+//! `micelle serve`: the simulators live in a browser. Serves one page on
+//! 127.0.0.1 and streams frames over a WebSocket while the chosen solver steps;
+//! the page tilts, shakes, fills and stirs the fluid (docs/serve.md).
+
+use super::print_json;
+use super::simulate::SolverKind;
+use anyhow::{Context, Result, bail};
+use micelle_learn::micelle_net::Rk2Form;
+use micelle_serve::{ServeConfig, Server};
+use micelle_sim::interactive::{LiveConfig, SolverChoice};
+use micelle_sim::model::{DEFAULT_CCONV, DEFAULT_MICELLE};
+use micelle_sim::{LearnedOptions, Model};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+/// How NN-RK2 makes the frame between two network calls.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum Rk2Arg {
+    /// As the paper prints it: x2 = 2 x1 - x0, v2 = v1 (keeps a pool still)
+    Paper,
+    /// With the skipped frame's gravity (free flight exact; the shipped model leaks)
+    Gravity,
+    /// With the network's last acceleration
+    Accel,
+}
+
+#[derive(clap::Args)]
+pub struct Args {
+    /// Model files (a Micelle net and/or a CConv network; default
+    /// models/micelle-6k.safetensors and models/cconv-dlf.safetensors)
+    #[arg(long)]
+    model: Vec<PathBuf>,
+    /// A DeepLagrangianFluids scene file (default: the built-in default box scene,
+    /// 8,000 particles)
+    #[arg(long, conflicts_with = "random")]
+    scene: Option<PathBuf>,
+    /// The random 6K-box scene of this seed instead
+    #[arg(long)]
+    random: Option<u64>,
+    /// Fluid particles of a random scene
+    #[arg(long, default_value_t = 6000, requires = "random")]
+    particles: usize,
+    /// The solver at the start (the page switches)
+    #[arg(long, value_enum, default_value = "micelle")]
+    solver: SolverKind,
+    /// Port on 127.0.0.1 (0: any free port, printed)
+    #[arg(long, default_value_t = 8080)]
+    port: u16,
+    /// Frames per second the simulation is held to (50: real time; 0: as fast as it steps)
+    #[arg(long, default_value_t = 50.0)]
+    fps: f64,
+    /// The Micelle net without NN-RK2 (one network call per frame)
+    #[arg(long)]
+    no_rk2: bool,
+    /// NN-RK2's frame between network calls
+    #[arg(long, value_enum, default_value = "paper", conflicts_with = "no_rk2")]
+    rk2_form: Rk2Arg,
+    /// Project the learned solvers' particles back into the box after every frame
+    #[arg(long)]
+    project: bool,
+    /// Arithmetic of the conv layers [default: bf16 where the CPU has AMX, else f32]
+    #[arg(long)]
+    precision: Option<micelle_learn::bf16::Precision>,
+    /// Most fluid particles that dropping fluid may bring the scene to
+    #[arg(long, default_value_t = 30_000)]
+    max_particles: usize,
+    /// Print the start and the end as JSON lines
+    #[arg(long)]
+    json: bool,
+}
+
+pub fn run(a: Args) -> Result<()> {
+    if !(a.fps.is_finite() && a.fps >= 0.0) {
+        bail!("--fps must be 0 or positive");
+    }
+    let start = super::scene_start(a.random, a.particles, a.scene.as_deref())?;
+    let (mut micelle, mut cconv) = (None, None);
+    for path in &a.model {
+        match Model::load(path)? {
+            m @ Model::Micelle(_) if micelle.is_none() => micelle = Some(m),
+            m @ Model::Cconv(_) if cconv.is_none() => cconv = Some(m),
+            _ => bail!(
+                "{}: a second model of the same architecture",
+                path.display()
+            ),
+        }
+    }
+    // The shipped models fill what --model left open; a missing one only takes
+    // its solver off the page.
+    let shipped = |path: &str| -> Result<Option<Model>> {
+        let p = micelle_sim::model::resolve(Path::new(path));
+        if !p.is_file() {
+            return Ok(None);
+        }
+        Ok(Some(Model::load(&p).with_context(|| {
+            format!("{}: the shipped model", p.display())
+        })?))
+    };
+    if micelle.is_none() {
+        micelle = shipped(DEFAULT_MICELLE)?;
+    }
+    if cconv.is_none() {
+        cconv = shipped(DEFAULT_CCONV)?;
+    }
+    let solver = match a.solver {
+        SolverKind::Micelle => SolverChoice::Micelle,
+        SolverKind::Cconv => SolverChoice::Cconv,
+        SolverKind::Dfsph => SolverChoice::Dfsph,
+    };
+    let options = LearnedOptions {
+        rk2: !a.no_rk2,
+        rk2_form: match a.rk2_form {
+            Rk2Arg::Paper => Rk2Form::Paper,
+            Rk2Arg::Gravity => Rk2Form::Gravity,
+            Rk2Arg::Accel => Rk2Form::Acceleration,
+        },
+        project: a.project,
+        precision: a
+            .precision
+            .unwrap_or_else(micelle_learn::bf16::Precision::fastest),
+        ..LearnedOptions::default()
+    };
+    let particles = start.state.len();
+    let scene = start.scene_id.clone();
+    let live = LiveConfig {
+        start,
+        micelle,
+        cconv,
+        options,
+        max_particles: a.max_particles,
+    };
+    let server = Server::bind(a.port)?;
+    let addr = server.local_addr()?;
+    let stop = Arc::new(AtomicBool::new(false));
+    let on_signal = Arc::clone(&stop);
+    ctrlc::set_handler(move || on_signal.store(true, Ordering::SeqCst))
+        .context("cannot catch Ctrl-C")?;
+    let url = format!("http://{addr}/");
+    if a.json {
+        print_json(
+            &serde_json::json!({"url": url, "port": addr.port(), "scene": scene, "particles": particles, "solver": solver.name(), "precision": options.precision.name()}),
+        );
+    } else {
+        println!(
+            "micelle serve: {url} ({scene}, {particles} particles, {}{}, {} convs; Ctrl-C stops)",
+            solver.name(),
+            if solver == SolverChoice::Micelle && options.rk2 {
+                "+rk2"
+            } else {
+                ""
+            },
+            options.precision.name()
+        );
+    }
+    std::io::stdout().flush()?;
+    let summary = server.run(
+        ServeConfig {
+            live,
+            solver,
+            fps: a.fps,
+        },
+        stop,
+        &|line| eprintln!("micelle serve: {line}"),
+    )?;
+    if a.json {
+        print_json(&summary);
+    } else {
+        println!(
+            "micelle serve: stopped after {} frames, {} commands, {} viewers",
+            summary.frames, summary.commands, summary.viewers
+        );
+    }
+    Ok(())
+}

@@ -1,0 +1,510 @@
+//! A simulation a user drives while it runs (`micelle serve`): one solver
+//! stepping one scene frame by frame, and the [`Command`]s that change it between
+//! steps — gravity (the container tilted or shaken), a body of fluid dropped in,
+//! a sphere pushed through the fluid ([`Obstacle`]), pause, single steps, reset
+//! and a switch of solver that carries the fluid over.
+//!
+//! Nothing here knows about sockets: [`Live::apply`] takes a command and
+//! answers in one line, [`Live::advance`] steps, [`Live::stats`] measures.
+
+use crate::dfsph::{DfsphRun, DfsphSim};
+use crate::obstacle::Obstacle;
+use crate::plausibility::Plausibility;
+use crate::rollout::Quiet;
+use crate::simulator::{State, blowup};
+use crate::{LearnedOptions, Model, SimError, Simulator, Start};
+use micelle_core::PARTICLE_RADIUS;
+use serde::{Deserialize, Serialize};
+use std::collections::VecDeque;
+use std::time::Instant;
+
+/// Gravity of the scenes (m/s²), what a reset restores.
+pub const GRAVITY: [f32; 3] = [0.0, -9.81, 0.0];
+
+/// Largest gravity a user may set (m/s²): a hard shake, not a centrifuge.
+pub const MAX_GRAVITY: f32 = 50.0;
+
+/// Farthest a pushing sphere moves in one frame (m): it follows the mouse at
+/// up to 2.5 m/s, so that a jump of the pointer does not bury it in the fluid.
+pub const MAX_PUSH_STEP: f32 = 2.0 * PARTICLE_RADIUS;
+
+/// Frames the step time is averaged over.
+const TIMED_FRAMES: usize = 50;
+
+/// A solver to run.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SolverChoice {
+    /// The Micelle net (NN-RK2 unless the options say otherwise).
+    Micelle,
+    /// The CConv network.
+    Cconv,
+    /// DFSPH, the ground truth.
+    Dfsph,
+}
+
+impl SolverChoice {
+    /// `micelle`, `cconv` or `dfsph`.
+    pub fn name(self) -> &'static str {
+        match self {
+            SolverChoice::Micelle => "micelle",
+            SolverChoice::Cconv => "cconv",
+            SolverChoice::Dfsph => "dfsph",
+        }
+    }
+}
+
+/// What a user can do to a running simulation, as the page sends it: JSON
+/// with a `type` (`{"type": "gravity", "value": [0, -9.81, 0]}`).
+#[derive(Clone, Debug, PartialEq, Deserialize)]
+// The variants without data are empty structs: serde checks a unit variant's
+// other fields against nothing, and `{"type": "step", "count": 2}` must fail.
+#[serde(tag = "type", rename_all = "lowercase", deny_unknown_fields)]
+pub enum Command {
+    /// Gravity (m/s²) from the next step on.
+    Gravity {
+        /// The vector.
+        value: [f32; 3],
+    },
+    /// Stop stepping.
+    Pause {},
+    /// Step again.
+    Resume {},
+    /// One frame while paused.
+    Step {},
+    /// Back to frame 0: the scene's fluid, its gravity, no sphere.
+    Reset {},
+    /// Another solver from the current frame on.
+    Solver {
+        /// Which.
+        value: SolverChoice,
+    },
+    /// A cube of fluid dropped in (the scene format's fluid lattice, spacing 2r).
+    Emit {
+        /// Its centre (m); default: the middle of the box, near the top.
+        #[serde(default)]
+        position: Option<[f32; 3]>,
+        /// Its side (m); default 0.3.
+        #[serde(default)]
+        size: Option<f32>,
+        /// Its velocity (m/s); default at rest.
+        #[serde(default)]
+        velocity: Option<[f32; 3]>,
+    },
+    /// The pushing sphere follows to `position` (made if there is none, or if
+    /// its radius changes).
+    Push {
+        /// Where the pointer is (m).
+        position: [f32; 3],
+        /// The sphere's radius (m), within [`crate::obstacle::RADIUS_RANGE`].
+        radius: f32,
+    },
+    /// The pushing sphere is taken out.
+    Release {},
+}
+
+impl Command {
+    /// Parses a message; the error says what was wrong with it.
+    pub fn parse(text: &str) -> Result<Command, SimError> {
+        serde_json::from_str(text).map_err(|e| SimError::Input(format!("bad message: {e}")))
+    }
+}
+
+/// What a live simulation is started with.
+#[derive(Clone, Debug)]
+pub struct LiveConfig {
+    /// The scene (its frame 0 is what a reset goes back to).
+    pub start: Start,
+    /// The Micelle net, if one is loaded.
+    pub micelle: Option<Model>,
+    /// The CConv network, if one is loaded.
+    pub cconv: Option<Model>,
+    /// Options of both networks (NN-RK2 and projection among them).
+    pub options: LearnedOptions,
+    /// Most particles a drop of fluid may bring the scene to.
+    pub max_particles: usize,
+}
+
+/// The numbers a viewer shows: what runs, how fast, and how plausible the
+/// current frame is (docs/method.md §8.2).
+#[derive(Clone, Debug, Serialize, PartialEq)]
+pub struct LiveStats {
+    /// Frames stepped since the last reset.
+    pub frame: usize,
+    /// Simulated time (s).
+    pub time_s: f64,
+    /// The solver's label (`micelle+rk2`, `cconv`, `dfsph`).
+    pub solver: String,
+    /// Fluid particles.
+    pub particles: usize,
+    /// Paused.
+    pub paused: bool,
+    /// Solver time per frame over the last 50 frames (ms).
+    pub ms_per_frame: f64,
+    /// Kinetic energy per unit mass inside the box (J/kg).
+    pub kinetic_energy: f64,
+    /// 95th-percentile height above the floor (m).
+    pub height_m: f64,
+    /// Particles outside the box.
+    pub outside: usize,
+    /// Gravity (m/s²).
+    pub gravity: [f32; 3],
+    /// The pushing sphere's centre and radius (m), if there is one.
+    pub sphere: Option<([f32; 3], f32)>,
+    /// Why the simulation stopped, if it did (the frame and the cause).
+    pub error: Option<String>,
+}
+
+/// A simulation driven live.
+pub struct Live {
+    config: LiveConfig,
+    kind: SolverChoice,
+    sim: Box<dyn Simulator>,
+    state: State,
+    frame: usize,
+    gravity: [f32; 3],
+    sphere: Option<Obstacle>,
+    /// Where the pointer wants the sphere.
+    target: Option<[f32; 3]>,
+    paused: bool,
+    steps_due: usize,
+    plausibility: Plausibility,
+    step_s: VecDeque<f64>,
+    error: Option<String>,
+    box_lo: [f32; 3],
+    box_hi: [f32; 3],
+}
+
+impl Live {
+    /// `config`'s scene at frame 0 with the solver `kind`.
+    pub fn new(config: LiveConfig, kind: SolverChoice) -> Result<Live, SimError> {
+        let state = config.start.state.clone();
+        let (box_lo, box_hi) = config.start.walls.inner_bounds(PARTICLE_RADIUS);
+        let sim = make(&config, kind, &state)?;
+        Ok(Live {
+            plausibility: Plausibility::new(&config.start.walls),
+            config,
+            kind,
+            sim,
+            state,
+            frame: 0,
+            gravity: GRAVITY,
+            sphere: None,
+            target: None,
+            paused: false,
+            steps_due: 0,
+            step_s: VecDeque::new(),
+            error: None,
+            box_lo,
+            box_hi,
+        })
+    }
+
+    /// The current frame.
+    pub fn state(&self) -> &State {
+        &self.state
+    }
+
+    /// The frame index since the last reset.
+    pub fn frame(&self) -> usize {
+        self.frame
+    }
+
+    /// Whether [`Live::advance`] would step now.
+    pub fn wants_step(&self) -> bool {
+        (!self.paused || self.steps_due > 0) && self.error.is_none()
+    }
+
+    /// Applies `cmd` between two steps and says in one line what it did; an
+    /// error changes nothing.
+    pub fn apply(&mut self, cmd: Command) -> Result<String, SimError> {
+        match cmd {
+            Command::Gravity { value } => {
+                let g = value.iter().map(|c| c * c).sum::<f32>().sqrt();
+                if !g.is_finite() || g > MAX_GRAVITY {
+                    return Err(SimError::Input(format!(
+                        "gravity {value:?} is not finite or stronger than {MAX_GRAVITY} m/s²"
+                    )));
+                }
+                self.gravity = value;
+                self.sim.set_gravity(value);
+                Ok(format!("gravity {value:?} m/s²"))
+            }
+            Command::Pause {} => {
+                self.paused = true;
+                Ok(format!("paused at frame {}", self.frame))
+            }
+            Command::Resume {} => {
+                if self.error.is_some() {
+                    return Err(SimError::Input(
+                        "the simulation stopped on an error: reset or switch solver".into(),
+                    ));
+                }
+                self.paused = false;
+                Ok("running".into())
+            }
+            Command::Step {} => {
+                if !self.paused {
+                    return Err(SimError::Input("step acts only while paused".into()));
+                }
+                if self.error.is_some() {
+                    return Err(SimError::Input(
+                        "the simulation stopped on an error: reset or switch solver".into(),
+                    ));
+                }
+                self.steps_due += 1;
+                Ok(format!("one step from frame {}", self.frame))
+            }
+            Command::Reset {} => {
+                let state = self.config.start.state.clone();
+                self.sim = make(&self.config, self.kind, &state)?;
+                self.state = state;
+                self.frame = 0;
+                self.gravity = GRAVITY;
+                self.sphere = None;
+                self.target = None;
+                self.steps_due = 0;
+                self.error = None;
+                self.step_s.clear();
+                Ok("reset to frame 0".into())
+            }
+            Command::Solver { value } => {
+                // DFSPH refuses particles outside its container (a network may
+                // have let some out). They are taken out: put back on the walls
+                // they would meet there, two at one corner, and be blown away.
+                let mut state = self.state.clone();
+                let moved = if value == SolverChoice::Dfsph {
+                    let (lo, hi) = (self.box_lo, self.box_hi);
+                    let inside = |p: &[f32; 3]| (0..3).all(|a| p[a] >= lo[a] && p[a] <= hi[a]);
+                    let keep: Vec<bool> = state.pos.iter().map(inside).collect();
+                    let mut k = keep.iter();
+                    state.vel.retain(|_| *k.next().unwrap_or(&true));
+                    let mut k = keep.iter();
+                    state.pos.retain(|_| *k.next().unwrap_or(&true));
+                    keep.iter().filter(|&&k| !k).count()
+                } else {
+                    0
+                };
+                let mut sim = make(&self.config, value, &state)?;
+                sim.set_gravity(self.gravity);
+                sim.set_obstacle(self.sphere.as_ref());
+                self.sim = sim;
+                self.state = state;
+                self.kind = value;
+                self.error = None;
+                self.step_s.clear();
+                Ok(match moved {
+                    0 => format!("solver {}", self.sim.label()),
+                    k => format!(
+                        "solver {} ({k} particles outside the box were taken out)",
+                        self.sim.label()
+                    ),
+                })
+            }
+            Command::Emit {
+                position,
+                size,
+                velocity,
+            } => {
+                let body = self.body(position, size.unwrap_or(0.3))?;
+                let vel = velocity.unwrap_or([0.0; 3]);
+                if !vel.iter().all(|c| c.is_finite()) {
+                    return Err(SimError::Input(format!(
+                        "emit: velocity {vel:?} is not finite"
+                    )));
+                }
+                let v = vec![vel; body.len()];
+                self.sim.emit(&mut self.state, &body, &v);
+                Ok(format!("dropped {} particles", body.len()))
+            }
+            Command::Push { position, radius } => {
+                let centre = self.clamp_to_box(position)?;
+                match &mut self.sphere {
+                    Some(o) if o.radius == radius => {}
+                    _ => {
+                        let o = Obstacle::sphere(centre, radius, PARTICLE_RADIUS)?;
+                        self.sim.set_obstacle(Some(&o));
+                        self.sphere = Some(o);
+                    }
+                }
+                self.target = Some(centre);
+                Ok(format!("sphere of radius {radius} m to {centre:?}"))
+            }
+            Command::Release {} => {
+                self.sphere = None;
+                self.target = None;
+                self.sim.set_obstacle(None);
+                Ok("sphere taken out".into())
+            }
+        }
+    }
+
+    /// Steps one frame if running (or a step is due): the scene's emitters, the
+    /// sphere's move toward the pointer, the solver. A failed or exploded step
+    /// keeps the frame before it, stops the simulation and names the frame.
+    pub fn advance(&mut self) -> Result<bool, SimError> {
+        if !self.wants_step() {
+            return Ok(false);
+        }
+        self.steps_due = self.steps_due.saturating_sub(1);
+        let k = self.frame + 1;
+        if let Some(e) = self.config.start.emitted_at(k) {
+            self.sim.emit(&mut self.state, &e.pos, &e.vel);
+        }
+        self.move_sphere();
+        let before = self.state.clone();
+        let t = Instant::now();
+        let stepped = self.sim.step(&mut self.state);
+        let dt = t.elapsed().as_secs_f64();
+        let why = match stepped {
+            Err(e) => Some(e.to_string()),
+            Ok(()) => blowup(&self.state),
+        };
+        if let Some(why) = why {
+            self.state = before;
+            self.sim.restart();
+            let msg = format!("frame {k}: {why} (stopped at frame {})", self.frame);
+            self.error = Some(msg.clone());
+            return Err(SimError::Input(msg));
+        }
+        if self.step_s.len() == TIMED_FRAMES {
+            self.step_s.pop_front();
+        }
+        self.step_s.push_back(dt);
+        self.frame = k;
+        Ok(true)
+    }
+
+    /// The numbers of the current frame.
+    pub fn stats(&mut self) -> LiveStats {
+        let p = self
+            .plausibility
+            .frame(self.frame as i64, &self.state.pos, &self.state.vel);
+        let timed = self.step_s.len().max(1) as f64;
+        LiveStats {
+            frame: self.frame,
+            time_s: self.frame as f64 / micelle_core::FRAME_RATE,
+            solver: self.sim.label(),
+            particles: self.state.len(),
+            paused: self.paused,
+            ms_per_frame: 1e3 * self.step_s.iter().sum::<f64>() / timed,
+            kinetic_energy: p.kinetic_energy,
+            height_m: p.height_m,
+            outside: p.outside,
+            gravity: self.gravity,
+            sphere: self.sphere.as_ref().map(|o| (o.centre, o.radius)),
+            error: self.error.clone(),
+        }
+    }
+
+    /// The box the fluid may be in (centres one particle radius inside the walls).
+    pub fn bounds(&self) -> ([f32; 3], [f32; 3]) {
+        (self.box_lo, self.box_hi)
+    }
+
+    fn clamp_to_box(&self, p: [f32; 3]) -> Result<[f32; 3], SimError> {
+        if !p.iter().all(|c| c.is_finite()) {
+            return Err(SimError::Input(format!("position {p:?} is not finite")));
+        }
+        Ok(std::array::from_fn(|a| {
+            p[a].clamp(self.box_lo[a], self.box_hi[a])
+        }))
+    }
+
+    /// A cube of side `size` on the 2r lattice around `centre` (default: the
+    /// middle of the box, its top a particle below the lid), less the lattice
+    /// points within 1.8 r of the fluid already there.
+    fn body(&self, centre: Option<[f32; 3]>, size: f32) -> Result<Vec<[f32; 3]>, SimError> {
+        let (lo, hi) = (self.box_lo, self.box_hi);
+        let d = 2.0 * PARTICLE_RADIUS;
+        if !(size >= d && size <= (0..3).map(|a| hi[a] - lo[a]).fold(f32::MAX, f32::min)) {
+            return Err(SimError::Input(format!(
+                "emit: size {size} m must be between one particle spacing ({d} m) and the box"
+            )));
+        }
+        let centre = match centre {
+            Some(c) => self.clamp_to_box(c)?,
+            None => [
+                0.5 * (lo[0] + hi[0]),
+                hi[1] - 0.5 * size - d,
+                0.5 * (lo[2] + hi[2]),
+            ],
+        };
+        let n = (size / d).floor().max(1.0) as usize;
+        let origin = centre.map(|c| c - 0.5 * (n - 1) as f32 * d);
+        let lattice: Vec<[f32; 3]> = (0..n * n * n)
+            .map(|i| {
+                let ijk = [i / (n * n), i / n % n, i % n];
+                std::array::from_fn(|a| origin[a] + ijk[a] as f32 * d)
+            })
+            .filter(|p| (0..3).all(|a| p[a] >= lo[a] && p[a] <= hi[a]))
+            .collect();
+        let near = 0.9 * d;
+        let crowded = micelle_core::PointGrid::new(&self.state.pos, near).count_into(
+            &lattice,
+            micelle_core::neighbors::SearchParams::new(near).ignore_query_point(false),
+        );
+        let body: Vec<[f32; 3]> = lattice
+            .into_iter()
+            .zip(crowded)
+            .filter(|&(_, c)| c == 0)
+            .map(|(p, _)| p)
+            .collect();
+        if body.is_empty() {
+            return Err(SimError::Input(format!(
+                "emit: no room for fluid at {centre:?} (the place is full or outside the box)"
+            )));
+        }
+        let total = self.state.len() + body.len();
+        if total > self.config.max_particles {
+            return Err(SimError::Input(format!(
+                "emit: {total} particles would exceed the limit of {} (--max-particles)",
+                self.config.max_particles
+            )));
+        }
+        Ok(body)
+    }
+
+    /// Moves the sphere toward the pointer by at most [`MAX_PUSH_STEP`].
+    fn move_sphere(&mut self) {
+        let (Some(o), Some(t)) = (&mut self.sphere, self.target) else {
+            return;
+        };
+        let d: [f32; 3] = std::array::from_fn(|a| t[a] - o.centre[a]);
+        let len = d.iter().map(|c| c * c).sum::<f32>().sqrt();
+        if len == 0.0 {
+            return;
+        }
+        let s = (MAX_PUSH_STEP / len).min(1.0);
+        o.moved_to(std::array::from_fn(|a| o.centre[a] + s * d[a]));
+        self.sim.set_obstacle(Some(o));
+    }
+}
+
+/// The solver `kind` for `config`'s container, starting from `state`.
+fn make(
+    config: &LiveConfig,
+    kind: SolverChoice,
+    state: &State,
+) -> Result<Box<dyn Simulator>, SimError> {
+    let missing = |name: &str| SimError::Input(format!("no {name} model loaded"));
+    Ok(match kind {
+        SolverChoice::Micelle => config.options.simulator(
+            config.micelle.as_ref().ok_or_else(|| missing("Micelle"))?,
+            &config.start.walls,
+        ),
+        SolverChoice::Cconv => config.options.simulator(
+            config.cconv.as_ref().ok_or_else(|| missing("CConv"))?,
+            &config.start.walls,
+        ),
+        SolverChoice::Dfsph => {
+            let start = Start {
+                state: state.clone(),
+                ..config.start.clone()
+            };
+            let mut run = DfsphRun::default();
+            run.params.remove_escaped = true;
+            Box::new(DfsphSim::new(&start, run, &Quiet))
+        }
+    })
+}
