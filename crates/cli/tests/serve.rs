@@ -250,6 +250,17 @@ fn serve_streams_frames_applies_every_command_and_stops_on_ctrl_c() {
         "delivered: micelle+rk2 {micelle_fps:.1} frames/s at 6,000 particles (solver {:.1} ms per frame)",
         s["ms_per_frame"].as_f64().unwrap()
     );
+    // CConv on the same fluid, for the rate beside it.
+    v.ok(r#"{"type": "solver", "value": "cconv"}"#);
+    let (frames, cconv_fps) = v.frames(40);
+    assert!(frames.iter().all(|f| f.pos.len() == 6000));
+    let s = v.stats();
+    assert_eq!(s["solver"], "cconv");
+    println!(
+        "delivered: cconv {cconv_fps:.1} frames/s at 6,000 particles (solver {:.1} ms per frame)",
+        s["ms_per_frame"].as_f64().unwrap()
+    );
+    v.ok(r#"{"type": "solver", "value": "micelle"}"#);
 
     // Tilting: gravity toward +x moves the centre of mass toward +x.
     let before = centre(&v.frame());
@@ -347,15 +358,9 @@ fn serve_streams_frames_applies_every_command_and_stops_on_ctrl_c() {
 
     // Switch to CConv: the fluid carries over, and the frames go on.
     v.ok(r#"{"type": "solver", "value": "cconv"}"#);
-    let (frames, cconv_fps) = v.frames(40);
+    let (frames, _) = v.frames(10);
     assert!(frames.iter().all(|f| f.pos.len() == 6000 + added));
-    let s = v.stats();
-    assert_eq!(s["solver"], "cconv");
-    println!(
-        "delivered: cconv {cconv_fps:.1} frames/s at {} particles (solver {:.1} ms per frame)",
-        6000 + added,
-        s["ms_per_frame"].as_f64().unwrap()
-    );
+    assert_eq!(v.stats()["solver"], "cconv");
 
     // And to DFSPH.
     v.ok(r#"{"type": "solver", "value": "dfsph"}"#);
@@ -387,6 +392,19 @@ fn serve_streams_frames_applies_every_command_and_stops_on_ctrl_c() {
     let mut again = Viewer::connect(server.port);
     assert_eq!(again.text("scene")["scene"], "sim_0001");
     assert_eq!(again.frame().pos.len(), 6000);
+    again.ok(r#"{"type": "resume"}"#);
+
+    // A page that says what it drew has at most two frames on the way: without
+    // a "drawn", frames stop; each "drawn" lets one more go.
+    let _ = again.frames(3);
+    again.send(r#"{"type": "drawn"}"#);
+    let in_flight = again.frames_within(Duration::from_millis(1500)).len();
+    assert!(in_flight <= 6, "{in_flight} frames after one \"drawn\"");
+    for _ in 0..5 {
+        again.send(r#"{"type": "drawn"}"#);
+    }
+    let more = again.frames_within(Duration::from_millis(1000)).len();
+    assert!((3..=7).contains(&more), "{more} frames after five more");
     let said = server.interrupt();
     assert!(said.contains("stopped after"), "{said}");
 }

@@ -107,6 +107,38 @@ fn a_particle_outside_the_container_is_reported_with_its_step() {
 }
 
 #[test]
+fn with_remove_escaped_a_particle_outside_is_taken_out_and_the_others_keep_their_order() {
+    let walls = mesh::builtin("Box.obj").unwrap();
+    let (mut x, v) = block([-0.2, 1.0, -0.2], [4, 4, 4], [0.0; 3]);
+    x[5] = [0.0, -0.5, 0.0];
+    x[40] = [3.0, 1.0, 0.0];
+    let params = DfsphParams {
+        remove_escaped: true,
+        zsort_interval: 1,
+        ..DfsphParams::default()
+    };
+    let mut s = DfsphSolver::new(&walls, x.clone(), v, params, 0);
+    s.step().unwrap();
+    assert_eq!(s.escaped(), 2);
+    let (y, _) = s.state();
+    assert_eq!(y.len(), x.len() - 2);
+    // Input order without 5 and 40: each kept particle is where one step of
+    // free fall takes it (nothing else near enough to push it much).
+    let kept: Vec<[f32; 3]> = (0..x.len())
+        .filter(|&i| i != 5 && i != 40)
+        .map(|i| x[i])
+        .collect();
+    for (a, b) in y.iter().zip(&kept) {
+        assert!(
+            (a[0] - b[0]).abs() < 1e-3 && (a[2] - b[2]).abs() < 1e-3,
+            "{a:?} vs {b:?}"
+        );
+    }
+    s.step().unwrap();
+    assert_eq!(s.escaped(), 2);
+}
+
+#[test]
 fn particles_stacked_at_one_point_are_an_unsolvable_state_not_a_slow_success() {
     let walls = mesh::builtin("Box.obj").unwrap();
     // 2,000 particles within a millimetre: every one has ~2,000 neighbours.

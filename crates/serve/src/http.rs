@@ -106,6 +106,9 @@ pub fn route(stream: &TcpStream) -> Result<Route, ServeError> {
             "only GET\n",
         );
     }
+    if path == "/favicon.ico" {
+        return answer(stream, len, "204 No Content", "image/x-icon", "");
+    }
     match asset(&path) {
         Some((kind, body)) if method == "HEAD" => {
             answer_head(stream, len, "200 OK", kind, body.len())

@@ -41,6 +41,9 @@ pub enum ServeError {
     /// A frame message that does not decode.
     #[error("bad frame message: {0}")]
     Frame(String),
+    /// The viewer closed its page (not an error to report).
+    #[error("the viewer left")]
+    Left,
     /// A thread of the server ended early.
     #[error("{0}")]
     Stopped(String),

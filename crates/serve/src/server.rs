@@ -19,6 +19,11 @@ use std::thread;
 use std::time::{Duration, Instant};
 use tungstenite::{Bytes, Message, WebSocket};
 
+/// Frames a page that acknowledges what it drew (`{"type": "drawn"}`) may have
+/// on the way: without this the sockets' and the browser's buffers hold dozens
+/// of frames of a page that draws slowly, and every reply waits behind them.
+const MAX_IN_FLIGHT: u64 = 2;
+
 /// How often a viewer gets the numbers (s).
 const STATS_INTERVAL: Duration = Duration::from_millis(250);
 
@@ -332,7 +337,10 @@ fn connection(
             let r = viewer(ws, shared, tx);
             shared.viewers.fetch_sub(1, Ordering::SeqCst);
             log(&format!("viewer {peer} left"));
-            r
+            match r {
+                Err(ServeError::Left) => Ok(()),
+                r => r,
+            }
         }
         http::Route::Answered => Ok(()),
     }
@@ -354,8 +362,38 @@ fn flush(ws: &mut WebSocket<TcpStream>) -> Result<bool, ServeError> {
     }
 }
 
+/// A viewer that went away (a close frame, or a closed tab's reset) ends its
+/// thread quietly; anything else is an error to log.
 fn ws_error(e: tungstenite::Error) -> ServeError {
-    ServeError::WebSocket(e.to_string())
+    use tungstenite::Error as E;
+    match &e {
+        E::ConnectionClosed
+        | E::AlreadyClosed
+        | E::Protocol(tungstenite::error::ProtocolError::ResetWithoutClosingHandshake) => {
+            ServeError::Left
+        }
+        E::Io(io)
+            if matches!(
+                io.kind(),
+                ErrorKind::ConnectionReset
+                    | ErrorKind::ConnectionAborted
+                    | ErrorKind::BrokenPipe
+                    | ErrorKind::UnexpectedEof
+            ) =>
+        {
+            ServeError::Left
+        }
+        _ => ServeError::WebSocket(e.to_string()),
+    }
+}
+
+/// Whether a page's message is `{"type": "drawn"}`: flow control between this
+/// thread and the page, not a command to the simulation.
+fn is_drawn(text: &str) -> bool {
+    serde_json::from_str::<serde_json::Value>(text).is_ok_and(|v| {
+        v.get("type").and_then(|t| t.as_str()) == Some("drawn")
+            && v.as_object().is_some_and(|o| o.len() == 1)
+    })
 }
 
 /// A viewer's socket: its commands in, the newest frame and the numbers out.
@@ -368,6 +406,8 @@ fn viewer(
     let (reply_tx, reply_rx) = mpsc::channel::<String>();
     let mut flushed = send(&mut ws, Message::text(shared.hello.clone()))?;
     let (mut sent_seq, mut sent_stats) = (0u64, 0u64);
+    // Frames sent, and those the page said it drew (None: it does not say).
+    let (mut sent_frames, mut drawn) = (0u64, None::<u64>);
     let mut stats_at = Instant::now();
     let mut delivered: std::collections::VecDeque<Instant> = Default::default();
     loop {
@@ -378,6 +418,10 @@ fn viewer(
         }
         let mut busy = false;
         match ws.read() {
+            Ok(Message::Text(t)) if is_drawn(t.as_str()) => {
+                busy = true;
+                drawn = Some(drawn.unwrap_or(0) + 1);
+            }
             Ok(Message::Text(t)) => {
                 busy = true;
                 match Command::parse(t.as_str()) {
@@ -398,21 +442,6 @@ fn viewer(
             }
             Ok(_) => busy = true,
             Err(tungstenite::Error::Io(e)) if e.kind() == ErrorKind::WouldBlock => {}
-            Err(tungstenite::Error::ConnectionClosed | tungstenite::Error::AlreadyClosed) => {
-                return Ok(());
-            }
-            // The page went away without a close frame (a closed tab).
-            Err(tungstenite::Error::Io(e))
-                if matches!(
-                    e.kind(),
-                    ErrorKind::ConnectionReset | ErrorKind::BrokenPipe | ErrorKind::UnexpectedEof
-                ) =>
-            {
-                return Ok(());
-            }
-            Err(tungstenite::Error::Protocol(
-                tungstenite::error::ProtocolError::ResetWithoutClosingHandshake,
-            )) => return Ok(()),
             Err(e) => return Err(ws_error(e)),
         }
         while let Ok(r) = reply_rx.try_recv() {
@@ -432,9 +461,14 @@ fn viewer(
         };
         // A new frame goes out only once the last one has left: a slow
         // browser skips frames instead of queueing them.
-        if flushed && let Some((seq, bytes)) = frame {
+        let room = drawn.is_none_or(|d| sent_frames < d + MAX_IN_FLIGHT);
+        if flushed
+            && room
+            && let Some((seq, bytes)) = frame
+        {
             flushed = send(&mut ws, Message::Binary(bytes))?;
             sent_seq = seq;
+            sent_frames += 1;
             let now = Instant::now();
             delivered.push_back(now);
             while delivered

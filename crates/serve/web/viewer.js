@@ -84,6 +84,7 @@ function showFrame(buf) {
   particles.count = n;
   particles.instanceMatrix.needsUpdate = true;
   particles.instanceColor.needsUpdate = true;
+  fresh = true;
   const now = performance.now();
   framesSeen.push(now);
   while (framesSeen.length && now - framesSeen[0] > 1000) framesSeen.shift();
@@ -202,24 +203,26 @@ el('shake').onclick = () => {
   }, 40);
 };
 
-// Pushing: with the box ticked, dragging moves a sphere on the plane through
-// the box's centre that faces the camera.
+// Pushing: with the box ticked, dragging moves a sphere through the pool, on
+// the level plane halfway up the fluid (the sphere's radius above the floor at
+// least).
 const ray = new Raycaster();
 const pointer = new Vector2();
 let pushing = false, lastPush = 0;
 function pushAt(ev) {
   if (!box) return;
-  const r = renderer.domElement.getBoundingClientRect();
-  pointer.set(((ev.clientX - r.left) / r.width) * 2 - 1, -((ev.clientY - r.top) / r.height) * 2 + 1);
+  const rect = renderer.domElement.getBoundingClientRect();
+  pointer.set(((ev.clientX - rect.left) / rect.width) * 2 - 1, -((ev.clientY - rect.top) / rect.height) * 2 + 1);
   ray.setFromCamera(pointer, camera);
-  const normal = camera.getWorldDirection(new Vector3()).negate();
-  const plane = new Plane().setFromNormalAndCoplanarPoint(normal, controls.target);
+  const r = Number(el('radius').value);
+  const depth = lastStats ? 0.5 * lastStats.height_m : 0;
+  const plane = new Plane(new Vector3(0, 1, 0), -(box[0][1] + Math.max(depth, r)));
   const hit = ray.ray.intersectPlane(plane, new Vector3());
   if (!hit) return;
   const now = performance.now();
   if (now - lastPush < 30) return;
   lastPush = now;
-  send({ type: 'push', position: [hit.x, hit.y, hit.z], radius: Number(el('radius').value) });
+  send({ type: 'push', position: [hit.x, hit.y, hit.z], radius: r });
 }
 renderer.domElement.addEventListener('pointerdown', (ev) => {
   if (!el('push').checked) return;
@@ -235,10 +238,14 @@ window.addEventListener('pointerup', () => {
   send({ type: 'release' });
 });
 
+// Each frame drawn is acknowledged, so that the server sends the next one only
+// then: a page that draws slowly gets fewer frames, not late ones.
+let fresh = false;
 function animate() {
   requestAnimationFrame(animate);
   controls.update();
   renderer.render(scene, camera);
+  if (fresh) { fresh = false; send({ type: 'drawn' }); }
 }
 animate();
 setInterval(() => { if (lastStats) showStats(lastStats); }, 500);

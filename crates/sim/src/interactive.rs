@@ -508,3 +508,165 @@ fn make(
         }
     })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use micelle_core::random_scene::RandomSceneParams;
+
+    /// A small random 6K-box scene under DFSPH (no model needed).
+    fn live() -> Live {
+        let start = Start::random(
+            3,
+            &RandomSceneParams {
+                particles: 600,
+                ..RandomSceneParams::default()
+            },
+        )
+        .unwrap();
+        let config = LiveConfig {
+            start,
+            micelle: None,
+            cconv: None,
+            options: LearnedOptions::default(),
+            max_particles: 2000,
+        };
+        Live::new(config, SolverChoice::Dfsph).unwrap()
+    }
+
+    #[test]
+    fn messages_parse_or_say_what_is_wrong() {
+        assert_eq!(
+            Command::parse(r#"{"type": "gravity", "value": [1, -9, 0]}"#).unwrap(),
+            Command::Gravity {
+                value: [1.0, -9.0, 0.0]
+            }
+        );
+        assert_eq!(
+            Command::parse(r#"{"type": "pause"}"#).unwrap(),
+            Command::Pause {}
+        );
+        assert_eq!(
+            Command::parse(r#"{"type": "solver", "value": "cconv"}"#).unwrap(),
+            Command::Solver {
+                value: SolverChoice::Cconv
+            }
+        );
+        for bad in [
+            "",
+            "[]",
+            r#"{"value": [0, 0, 0]}"#,
+            r#"{"type": "pause", "now": true}"#,
+            r#"{"type": "push", "position": [0, 0]}"#,
+            r#"{"type": "solver", "value": "sph"}"#,
+        ] {
+            let e = Command::parse(bad).unwrap_err().to_string();
+            assert!(e.starts_with("bad message: "), "{bad}: {e}");
+        }
+    }
+
+    #[test]
+    fn commands_act_between_steps_and_refusals_change_nothing() {
+        let mut l = live();
+        assert!(l.advance().unwrap());
+        assert_eq!(l.frame(), 1);
+        // Refused: stepping while running, gravity too strong, a sphere too big.
+        assert!(l.apply(Command::Step {}).is_err());
+        assert!(
+            l.apply(Command::Gravity {
+                value: [0.0, -80.0, 0.0]
+            })
+            .is_err()
+        );
+        assert!(
+            l.apply(Command::Gravity {
+                value: [f32::NAN, 0.0, 0.0]
+            })
+            .is_err()
+        );
+        let p = [0.0, 0.5, 0.0];
+        assert!(
+            l.apply(Command::Push {
+                position: p,
+                radius: 3.0
+            })
+            .is_err()
+        );
+        let s = l.stats();
+        assert_eq!((s.gravity, s.sphere, s.particles), (GRAVITY, None, 600));
+
+        // Pause and step: one frame per step, none otherwise.
+        l.apply(Command::Pause {}).unwrap();
+        assert!(!l.advance().unwrap());
+        l.apply(Command::Step {}).unwrap();
+        assert!(l.advance().unwrap());
+        assert!(!l.advance().unwrap());
+        assert_eq!(l.frame(), 2);
+
+        // A body of fluid on the 2r lattice, clear of the fluid there.
+        let msg = l
+            .apply(Command::Emit {
+                position: None,
+                size: Some(0.2),
+                velocity: None,
+            })
+            .unwrap();
+        assert_eq!(l.state().len(), 600 + 64, "{msg}");
+        let body = &l.state().pos[600..];
+        for p in body {
+            let nearest = l.state().pos[..600]
+                .iter()
+                .map(|q| (0..3).map(|a| (p[a] - q[a]).powi(2)).sum::<f32>().sqrt())
+                .fold(f32::INFINITY, f32::min);
+            assert!(nearest > 1.8 * PARTICLE_RADIUS - 1e-6);
+        }
+        // Over the particle limit: refused, nothing added.
+        let big = l.apply(Command::Emit {
+            position: Some([0.0, 2.0, 0.0]),
+            size: Some(1.2),
+            velocity: None,
+        });
+        assert!(big.unwrap_err().to_string().contains("--max-particles"));
+        assert_eq!(l.state().len(), 664);
+
+        // The sphere follows the pointer at MAX_PUSH_STEP per frame.
+        l.apply(Command::Push {
+            position: [0.0, 1.0, 0.0],
+            radius: 0.15,
+        })
+        .unwrap();
+        l.apply(Command::Push {
+            position: [0.5, 1.0, 0.0],
+            radius: 0.15,
+        })
+        .unwrap();
+        l.apply(Command::Step {}).unwrap();
+        l.advance().unwrap();
+        let (c, r) = l.stats().sphere.unwrap();
+        assert_eq!(r, 0.15);
+        assert!((c[0] - MAX_PUSH_STEP).abs() < 1e-6, "{c:?}");
+        l.apply(Command::Release {}).unwrap();
+        assert_eq!(l.stats().sphere, None);
+
+        // Reset: frame 0, the scene's particles and gravity.
+        l.apply(Command::Gravity {
+            value: [3.0, -9.0, 0.0],
+        })
+        .unwrap();
+        l.apply(Command::Reset {}).unwrap();
+        let s = l.stats();
+        assert_eq!(
+            (s.frame, s.particles, s.gravity, s.paused),
+            (0, 600, GRAVITY, true)
+        );
+        assert_eq!(l.state(), &l.config.start.state);
+        // A solver without a model is refused and the running one stays.
+        assert!(
+            l.apply(Command::Solver {
+                value: SolverChoice::Cconv
+            })
+            .is_err()
+        );
+        assert_eq!(l.stats().solver, "dfsph");
+    }
+}
