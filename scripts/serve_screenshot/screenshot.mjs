@@ -47,11 +47,11 @@ await page.locator('#level').click();
 await waitFrames(100);
 // Push: tick the box, drag across the middle of the view.
 await page.locator('#push').check();
-await page.mouse.move(540, 600);
+await page.mouse.move(520, 640);
 await page.mouse.down();
-for (let k = 0; k <= 40; k++) {
-  await page.mouse.move(540 + 6 * k, 600 + 1.5 * k);
-  await page.waitForTimeout(100);
+for (let k = 0; k <= 20; k++) {
+  await page.mouse.move(520 + 9 * k, 640 - 2 * k);
+  await page.waitForTimeout(150);
 }
 await page.screenshot({ path: `${out}/serve_push.png` });
 console.log(`pushing:\n${await panel()}`);

@@ -70,25 +70,41 @@ pub fn parse_formats(list: &str) -> Result<Vec<OutFormat>> {
     Ok(out)
 }
 
-/// The start of a scene: the random 6K-box scene of `random` with `particles`
-/// particles, a scene file, or the built-in default box scene.
-pub fn scene_start(
-    random: Option<u64>,
-    particles: usize,
-    scene: Option<&Path>,
-) -> Result<micelle_sim::Start> {
-    use micelle_sim::Start;
-    Ok(match (random, scene) {
-        (Some(seed), _) => Start::random(
-            seed,
-            &micelle_core::random_scene::RandomSceneParams {
-                particles,
-                ..Default::default()
-            },
-        )?,
-        (None, Some(path)) => Start::from_scene_file(path, None)?,
-        (None, None) => Start::default_box()?,
-    })
+/// Where a command's scene comes from: a scene file, a random 6K-box seed, or
+/// the built-in default box scene.
+#[derive(clap::Args)]
+pub struct SceneArgs {
+    /// A DeepLagrangianFluids scene file (walls, fluids, emitters); default: the
+    /// built-in default box scene (8,000 particles)
+    #[arg(long, conflicts_with = "random")]
+    pub scene: Option<std::path::PathBuf>,
+    /// The random 6K-box scene of this seed instead (docs/cconv_spec.md §4.4)
+    #[arg(long)]
+    pub random: Option<u64>,
+    /// Fluid particles of a random scene (exact count)
+    #[arg(long, default_value_t = 6000, requires = "random")]
+    pub particles: usize,
+}
+
+impl SceneArgs {
+    /// The scene's start.
+    pub fn start(&self) -> Result<micelle_sim::Start> {
+        use micelle_sim::Start;
+        if self.particles == 0 {
+            bail!("--particles must be positive");
+        }
+        Ok(match (self.random, &self.scene) {
+            (Some(seed), _) => Start::random(
+                seed,
+                &micelle_core::random_scene::RandomSceneParams {
+                    particles: self.particles,
+                    ..Default::default()
+                },
+            )?,
+            (None, Some(path)) => Start::from_scene_file(path, None)?,
+            (None, None) => Start::default_box()?,
+        })
+    }
 }
 
 /// Creates `dir` (and parents), naming it in the error.

@@ -11,15 +11,8 @@ use std::path::{Path, PathBuf};
 
 #[derive(clap::Args)]
 pub struct Args {
-    /// A DeepLagrangianFluids scene file (walls, fluids); default: the built-in box scene
-    #[arg(long, conflicts_with = "random")]
-    scene: Option<PathBuf>,
-    /// Make the random 6K-box scene of this seed instead (docs/cconv_spec.md §4.4)
-    #[arg(long)]
-    random: Option<u64>,
-    /// Fluid particles of a random scene (exact count)
-    #[arg(long, default_value_t = 6000, requires = "random")]
-    particles: usize,
+    #[command(flatten)]
+    source: super::SceneArgs,
     /// Output folder
     #[arg(long)]
     out: PathBuf,
@@ -75,12 +68,9 @@ pub fn write_all(
 
 pub fn run(a: Args) -> Result<()> {
     let formats = parse_formats(&a.format)?;
-    if a.particles == 0 {
-        anyhow::bail!("--particles must be positive");
-    }
-    let start = super::scene_start(a.random, a.particles, a.scene.as_deref())?;
+    let start = a.source.start()?;
     let rollout = frame0(&start);
-    let inputs: Vec<&Path> = a.scene.as_deref().into_iter().collect();
+    let inputs: Vec<&Path> = a.source.scene.as_deref().into_iter().collect();
     let out = OutputDir::new(&a.out, a.overwrite, &inputs)?;
     let files = write_all(
         &rollout,

@@ -32,16 +32,8 @@ pub struct Args {
     /// models/micelle-6k.safetensors and models/cconv-dlf.safetensors)
     #[arg(long)]
     model: Vec<PathBuf>,
-    /// A DeepLagrangianFluids scene file (default: the built-in default box scene,
-    /// 8,000 particles)
-    #[arg(long, conflicts_with = "random")]
-    scene: Option<PathBuf>,
-    /// The random 6K-box scene of this seed instead
-    #[arg(long)]
-    random: Option<u64>,
-    /// Fluid particles of a random scene
-    #[arg(long, default_value_t = 6000, requires = "random")]
-    particles: usize,
+    #[command(flatten)]
+    source: super::SceneArgs,
     /// The solver at the start (the page switches)
     #[arg(long, value_enum, default_value = "micelle")]
     solver: SolverKind,
@@ -75,7 +67,7 @@ pub fn run(a: Args) -> Result<()> {
     if !(a.fps.is_finite() && a.fps >= 0.0) {
         bail!("--fps must be 0 or positive");
     }
-    let start = super::scene_start(a.random, a.particles, a.scene.as_deref())?;
+    let start = a.source.start()?;
     let (mut micelle, mut cconv) = (None, None);
     for path in &a.model {
         match Model::load(path)? {
