@@ -152,7 +152,7 @@ function showStats(s) {
     ['frame', `${s.frame} (${s.time_s.toFixed(2)} s)`],
     ['particles', s.particles.toLocaleString()],
     ['solver ms / frame', s.ms_per_frame.toFixed(1)],
-    ['frames / s shown', framesSeen.length],
+    ['frames / s sent, received', `${s.delivered_fps}, ${framesSeen.length}`],
     ['kinetic energy', `${s.kinetic_energy.toFixed(4)} J/kg`],
     ['height', `${s.height_m.toFixed(3)} m`],
     ['out of the box', s.outside],
