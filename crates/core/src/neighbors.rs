@@ -194,7 +194,7 @@ pub fn search_within(points: &[[f32; 3]], params: SearchParams) -> NeighborList 
 /// The number of neighbours of each point among `points` within the radius:
 /// the row lengths of [`search_within`], without building the lists.
 pub fn count_within(points: &[[f32; 3]], params: SearchParams) -> Vec<u32> {
-    PointGrid::new(points, params.radius).count_into(points, params)
+    PointGrid::new(points, params.radius).count_own(params)
 }
 
 fn assert_radius(radius: f32) {
@@ -426,6 +426,33 @@ impl PointGrid {
 }
 
 impl PointGrid {
+    /// [`PointGrid::count_into`] with the grid's own points as the queries,
+    /// asked in cell order: one query's cells are the next one's, still in
+    /// cache (in input order each query fetches 27 cells afresh). Counts do not
+    /// depend on the order, so they are [`PointGrid::count_into`]'s.
+    fn count_own(&self, params: SearchParams) -> Vec<u32> {
+        let r2 = self.checked_r2(params);
+        let count = |q: &[f32; 3]| {
+            let mut n = 0u32;
+            self.visit(q, r2, params.ignore_query_point, |_, _| n += 1);
+            n
+        };
+        let by_cell: Vec<u32> = if params.parallel {
+            self.sorted_pos
+                .par_iter()
+                .with_min_len(QUERY_CHUNK)
+                .map(count)
+                .collect()
+        } else {
+            self.sorted_pos.iter().map(count).collect()
+        };
+        let mut out = vec![0u32; by_cell.len()];
+        for (&i, c) in self.sorted_index.iter().zip(by_cell) {
+            out[i as usize] = c;
+        }
+        out
+    }
+
     /// Finds the neighbours of every query among the grid's points and writes them
     /// to `out` (previous contents replaced, allocations reused). `params.radius`
     /// must not exceed the radius the grid was built for.

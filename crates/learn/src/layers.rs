@@ -298,11 +298,14 @@ pub(crate) fn relu(x: &[f32]) -> Vec<f32> {
 
 /// Backward of [`relu`]: zeroes the gradient `d` where the pre-activation `h` ≤ 0.
 pub(crate) fn relu_backward(d: &mut [f32], h: &[f32]) {
-    d.iter_mut().zip(h).for_each(|(g, h)| {
-        if *h <= 0.0 {
-            *g = 0.0
-        }
-    })
+    d.par_iter_mut()
+        .zip(h)
+        .with_min_len(16384)
+        .for_each(|(g, h)| {
+            if *h <= 0.0 {
+                *g = 0.0
+            }
+        })
 }
 
 /// The explicit gravity step (docs/cconv_spec.md §1.2): `v* = v + dt g`,

@@ -262,10 +262,33 @@ fn kernel_by_input_channel(kernel: &[f32], cells: usize, cin: usize, cout: usize
 /// axes (inner = cout).
 fn swap_axes(src: &[f32], a: usize, b: usize, inner: usize, dst: &mut [f32]) {
     assert!(src.len() >= a * b * inner && dst.len() >= a * b * inner);
+    if inner == 1 {
+        return transpose(&src[..a * b], a, b, &mut dst[..a * b]);
+    }
     for i in 0..a {
         for j in 0..b {
             dst[(j * a + i) * inner..][..inner]
                 .copy_from_slice(&src[(i * b + j) * inner..][..inner]);
+        }
+    }
+}
+
+/// `dst (b × a) = srcᵀ` for `src` a × b, in square blocks: element by element
+/// the writes stride a whole row apart and every one misses the cache (a
+/// kernel's transpose was 6 % of a Micelle net training iteration); within a
+/// block the rows read and written stay cached.
+fn transpose(src: &[f32], a: usize, b: usize, dst: &mut [f32]) {
+    const BLOCK: usize = 16;
+    for i0 in (0..a).step_by(BLOCK) {
+        let i1 = (i0 + BLOCK).min(a);
+        for j0 in (0..b).step_by(BLOCK) {
+            let j1 = (j0 + BLOCK).min(b);
+            for i in i0..i1 {
+                let row = &src[i * b + j0..i * b + j1];
+                for (j, &v) in (j0..j1).zip(row) {
+                    dst[j * a + i] = v;
+                }
+            }
         }
     }
 }
@@ -444,7 +467,10 @@ fn take_buffer(len: usize, zeroed: bool) -> Vec<f32> {
             .or_else(|| (0..p.len()).max_by_key(|&i| p[i].capacity()))?;
         Some(p.swap_remove(best))
     });
-    let mut v = reused.unwrap_or_default();
+    let Some(mut v) = reused else {
+        // Fresh pages come zeroed from the allocator: no second pass over them.
+        return vec![0.0; len];
+    };
     if zeroed {
         v.clear();
     }
@@ -765,6 +791,19 @@ pub(crate) mod tests {
             .collect()
     }
 
+    #[test]
+    fn the_blocked_transpose_is_the_transpose() {
+        for (a, b) in [(1, 1), (3, 5), (16, 16), (17, 33), (64, 4096 / 64 + 7)] {
+            let src: Vec<f32> = (0..a * b).map(|k| k as f32).collect();
+            let mut dst = vec![f32::NAN; a * b];
+            swap_axes(&src, a, b, 1, &mut dst);
+            for i in 0..a {
+                for j in 0..b {
+                    assert_eq!(dst[j * a + i], src[i * b + j], "{a} × {b} at {i}, {j}");
+                }
+            }
+        }
+    }
     #[test]
     fn tiled_forward_equals_the_naive_sum() {
         // Both paths: columns (5 → 7, and 16 → 3 onto fewer outputs than inputs,
