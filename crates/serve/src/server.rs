@@ -120,20 +120,8 @@ impl Server {
         stop: Arc<AtomicBool>,
         log: &(dyn Fn(&str) + Sync),
     ) -> Result<ServeSummary, ServeError> {
-        let (lo, hi) = config
-            .live
-            .start
-            .walls
-            .inner_bounds(micelle_core::PARTICLE_RADIUS);
-        let solvers: Vec<&str> = [
-            (config.live.micelle.is_some(), "micelle"),
-            (config.live.cconv.is_some(), "cconv"),
-            (true, "dfsph"),
-        ]
-        .iter()
-        .filter(|s| s.0)
-        .map(|s| s.1)
-        .collect();
+        let (lo, hi) = config.live.bounds();
+        let solvers: Vec<&str> = config.live.solvers().iter().map(|s| s.name()).collect();
         let hello = serde_json::json!({
             "type": "scene",
             "scene": config.live.start.scene_id,

@@ -125,6 +125,26 @@ pub struct LiveConfig {
     pub max_particles: usize,
 }
 
+impl LiveConfig {
+    /// The solvers it can run: DFSPH always, a network where its model is loaded.
+    pub fn solvers(&self) -> Vec<SolverChoice> {
+        [
+            (self.micelle.is_some(), SolverChoice::Micelle),
+            (self.cconv.is_some(), SolverChoice::Cconv),
+            (true, SolverChoice::Dfsph),
+        ]
+        .into_iter()
+        .filter_map(|(loaded, s)| loaded.then_some(s))
+        .collect()
+    }
+
+    /// The box the particle centres may be in: one particle radius inside the
+    /// walls' bounding box.
+    pub fn bounds(&self) -> ([f32; 3], [f32; 3]) {
+        self.start.walls.inner_bounds(PARTICLE_RADIUS)
+    }
+}
+
 /// The numbers a viewer shows: what runs, how fast, and how plausible the
 /// current frame is (docs/method.md §8.2).
 #[derive(Clone, Debug, Serialize, PartialEq)]
@@ -179,7 +199,7 @@ impl Live {
     /// `config`'s scene at frame 0 with the solver `kind`.
     pub fn new(config: LiveConfig, kind: SolverChoice) -> Result<Live, SimError> {
         let state = config.start.state.clone();
-        let (box_lo, box_hi) = config.start.walls.inner_bounds(PARTICLE_RADIUS);
+        let (box_lo, box_hi) = config.bounds();
         let sim = make(&config, kind, &state)?;
         Ok(Live {
             plausibility: Plausibility::new(&config.start.walls),
@@ -395,11 +415,6 @@ impl Live {
             sphere: self.sphere.as_ref().map(|o| (o.centre, o.radius)),
             error: self.error.clone(),
         }
-    }
-
-    /// The box the fluid may be in (centres one particle radius inside the walls).
-    pub fn bounds(&self) -> ([f32; 3], [f32; 3]) {
-        (self.box_lo, self.box_hi)
     }
 
     fn clamp_to_box(&self, p: [f32; 3]) -> Result<[f32; 3], SimError> {
