@@ -157,9 +157,28 @@ fn gather_rows<C: Columns>(
 }
 
 /// Scatters `df_i += Σ_j c_j H[q][cell_j]` for the rows q0..q1 of a tile, H being
-/// `G · Kᵀ` (rows × cells·cin).
+/// `G · Kᵀ` (rows × cells·cin). The common channel counts get loops of fixed
+/// length, as in the gather (a tenth of a CConv iteration went to this loop
+/// with its length unknown).
 #[inline(always)]
 fn scatter_rows_body(
+    geom: &ConvGeometry,
+    h: &[f32],
+    cin: usize,
+    q0: usize,
+    q1: usize,
+    df: &mut [f32],
+) {
+    match cin {
+        32 => scatter_rows_of(geom, h, 32, q0, q1, df),
+        64 => scatter_rows_of(geom, h, 64, q0, q1, df),
+        96 => scatter_rows_of(geom, h, 96, q0, q1, df),
+        _ => scatter_rows_of(geom, h, cin, q0, q1, df),
+    }
+}
+
+#[inline(always)]
+fn scatter_rows_of(
     geom: &ConvGeometry,
     h: &[f32],
     cin: usize,
