@@ -135,7 +135,7 @@ impl Server {
             latest: Mutex::new(Published {
                 seq: 0,
                 frame: Bytes::new(),
-                stats: Arc::new(placeholder_stats()),
+                stats: Arc::new(LiveStats::default()),
                 stats_seq: 0,
             }),
             changed: Condvar::new(),
@@ -187,23 +187,6 @@ impl Server {
     }
 }
 
-fn placeholder_stats() -> LiveStats {
-    LiveStats {
-        frame: 0,
-        time_s: 0.0,
-        solver: String::new(),
-        particles: 0,
-        paused: false,
-        ms_per_frame: 0.0,
-        kinetic_energy: 0.0,
-        height_m: 0.0,
-        outside: 0,
-        gravity: [0.0; 3],
-        sphere: None,
-        error: None,
-    }
-}
-
 /// The simulation thread: commands between steps, steps paced to `fps` while
 /// anyone watches, every frame published. Returns frames stepped, commands
 /// applied and viewers seen.
@@ -252,10 +235,10 @@ fn simulate(
             let answer = match live.apply(cmd.clone()) {
                 Ok(message) => {
                     commands += 1;
-                    serde_json::json!({"type": "ok", "command": name(&cmd), "message": message})
+                    serde_json::json!({"type": "ok", "command": cmd.kind(), "message": message})
                 }
                 Err(e) => {
-                    serde_json::json!({"type": "error", "command": name(&cmd), "message": e.to_string()})
+                    serde_json::json!({"type": "error", "command": cmd.kind(), "message": e.to_string()})
                 }
             };
             let _ = reply.send(answer.to_string());
@@ -284,26 +267,15 @@ fn simulate(
             }
         }
         if let Some(p) = period {
-            // Late frames are not made up for: the clock restarts from now.
-            next = (next + p).max(Instant::now() - p);
+            // A late frame is made up for by at most one period: after a slow
+            // one the clock does not rush through the frames it missed.
+            next += p;
+            if let Some(floor) = Instant::now().checked_sub(p) {
+                next = next.max(floor);
+            }
         }
     }
     Ok((frames, commands, viewers_seen))
-}
-
-/// A command's `type`, for replies.
-fn name(cmd: &Command) -> &'static str {
-    match cmd {
-        Command::Gravity { .. } => "gravity",
-        Command::Pause {} => "pause",
-        Command::Resume {} => "resume",
-        Command::Step {} => "step",
-        Command::Reset {} => "reset",
-        Command::Solver { .. } => "solver",
-        Command::Emit { .. } => "emit",
-        Command::Push { .. } => "push",
-        Command::Release {} => "release",
-    }
 }
 
 /// One connection: a page or asset request, or the WebSocket.

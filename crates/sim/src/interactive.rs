@@ -108,6 +108,21 @@ impl Command {
     pub fn parse(text: &str) -> Result<Command, SimError> {
         serde_json::from_str(text).map_err(|e| SimError::Input(format!("bad message: {e}")))
     }
+
+    /// Its `type` in messages.
+    pub fn kind(&self) -> &'static str {
+        match self {
+            Command::Gravity { .. } => "gravity",
+            Command::Pause {} => "pause",
+            Command::Resume {} => "resume",
+            Command::Step {} => "step",
+            Command::Reset {} => "reset",
+            Command::Solver { .. } => "solver",
+            Command::Emit { .. } => "emit",
+            Command::Push { .. } => "push",
+            Command::Release {} => "release",
+        }
+    }
 }
 
 /// What a live simulation is started with.
@@ -147,7 +162,7 @@ impl LiveConfig {
 
 /// The numbers a viewer shows: what runs, how fast, and how plausible the
 /// current frame is (docs/method.md §8.2).
-#[derive(Clone, Debug, Serialize, PartialEq)]
+#[derive(Clone, Debug, Default, Serialize, PartialEq)]
 pub struct LiveStats {
     /// Frames stepped since the last reset.
     pub frame: usize,
