@@ -6,8 +6,9 @@
 
 use crate::bf16::Precision;
 use crate::cconv::geometry::ConvGeometry;
-use crate::cconv::op::{conv_backward, conv_forward, give_back};
+use crate::cconv::op::{conv_backward, conv_forward};
 use crate::gemm::sgemm;
+use crate::pool::F32;
 use crate::profile::{self, Stage};
 use rayon::prelude::*;
 
@@ -109,7 +110,7 @@ impl ConvLayer {
             );
             accumulate(&mut grad.kernel, &g.kernel);
             accumulate(&mut grad.bias, &g.bias);
-            give_back([g.kernel]);
+            F32.give_back([g.kernel]);
             g.feats
         })
     }

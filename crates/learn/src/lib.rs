@@ -31,6 +31,7 @@ pub mod gemm;
 pub mod layers;
 pub mod mcconv;
 pub mod micelle_net;
+mod pool;
 pub mod profile;
 pub mod reference;
 pub mod tensors;

@@ -4,6 +4,7 @@
 //! depends only on positions, so a network step builds it once per point-set pair
 //! and every layer, forward and backward, reuses it (docs/cconv.md, "Speed").
 
+use crate::pool::{F32, U32};
 use micelle_core::neighbors::{NeighborList, PointGrid, SearchParams};
 use rayon::prelude::*;
 
@@ -337,14 +338,15 @@ impl ConvGeometry {
             8 * n_pairs < u32::MAX as usize,
             "too many neighbour pairs for one convolution"
         );
-        let mut entry_input = vec![[0u32; 8]; n_pairs];
-        let mut entry_coef = vec![[0f32; 8]; n_pairs];
-        let mut cell_splits = vec![0u32; n_out * cells + 1];
+        // Every entry and offset is written below: reused buffers need no zeroing.
+        let mut entry_input = U32.take(8 * n_pairs, false);
+        let mut entry_coef = F32.take(8 * n_pairs, false);
+        let mut cell_splits = U32.take(n_out * cells + 1, false);
         const ROWS: usize = 128;
         let blocks = neighbors
-            .row_blocks_mut(&mut entry_input, ROWS)
+            .row_blocks_mut(entry_input.as_chunks_mut::<8>().0, ROWS)
             .into_iter()
-            .zip(neighbors.row_blocks_mut(&mut entry_coef, ROWS))
+            .zip(neighbors.row_blocks_mut(entry_coef.as_chunks_mut::<8>().0, ROWS))
             .zip(cell_splits[..n_out * cells].chunks_mut(ROWS * cells));
         blocks.collect::<Vec<_>>().into_par_iter().for_each_init(
             BlockScratch::default,
@@ -364,9 +366,21 @@ impl ConvGeometry {
             n_in: inp.len(),
             neighbors,
             cell_splits,
-            entry_input: entry_input.into_flattened(),
-            entry_coef: entry_coef.into_flattened(),
+            entry_input,
+            entry_coef,
         }
+    }
+}
+
+/// A geometry's entries go back to the pools for the next step's (the largest
+/// buffers a step makes: 8 entries per neighbour pair).
+impl Drop for ConvGeometry {
+    fn drop(&mut self) {
+        U32.give_back([
+            std::mem::take(&mut self.entry_input),
+            std::mem::take(&mut self.cell_splits),
+        ]);
+        F32.give_back([std::mem::take(&mut self.entry_coef)]);
     }
 }
 

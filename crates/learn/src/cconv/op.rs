@@ -17,6 +17,7 @@
 use super::geometry::ConvGeometry;
 use crate::bf16::{PackedB, Precision, Scratch, matmul_bf16, matmul_bf16_rounded, padded, to_bf16};
 use crate::gemm::{matmul, sgemm};
+use crate::pool::F32;
 use rayon::prelude::*;
 
 /// Output points per tile: large enough for an efficient GEMM, small enough that
@@ -463,52 +464,6 @@ const CHUNKS: usize = 2;
 /// tile, in cache for its single product) spend a third of H's time on it.
 const BACKWARD_TILE: usize = 128;
 
-/// Buffers of finished backward passes, handed to the next (a chunk's dK and
-/// df are made on one thread and added up on another, so a thread-local
-/// buffer would not come back): fresh ones cost page faults and the kernel's
-/// zeroing, a fifth of a training iteration.
-static BACKWARD_BUFFERS: std::sync::Mutex<Vec<Vec<f32>>> = std::sync::Mutex::new(Vec::new());
-
-/// Buffers kept for reuse at most: a conv backward holds four per chunk and
-/// one more, and the trainer runs two samples side by side.
-const KEPT_BUFFERS: usize = 32;
-
-/// A buffer of `len` elements from the pool (or new), its contents zero when
-/// `zeroed`, unspecified otherwise. The pool's smallest buffer that holds `len`
-/// is taken (else its largest, grown): the buffers of one backward differ by
-/// 20× in size, and a small one handed to a large request would allocate the
-/// fresh pages the pool is there to avoid.
-fn take_buffer(len: usize, zeroed: bool) -> Vec<f32> {
-    let reused = BACKWARD_BUFFERS.lock().ok().and_then(|mut p| {
-        let best = (0..p.len())
-            .filter(|&i| p[i].capacity() >= len)
-            .min_by_key(|&i| p[i].capacity())
-            .or_else(|| (0..p.len()).max_by_key(|&i| p[i].capacity()))?;
-        Some(p.swap_remove(best))
-    });
-    let Some(mut v) = reused else {
-        // Fresh pages come zeroed from the allocator: no second pass over them.
-        return vec![0.0; len];
-    };
-    if zeroed {
-        v.clear();
-    }
-    v.resize(len, 0.0);
-    v
-}
-
-/// Returns buffers to the pool (e.g. a [`ConvGrads`]' kernel gradient once it
-/// is added up).
-pub(crate) fn give_back(bufs: impl IntoIterator<Item = Vec<f32>>) {
-    if let Ok(mut p) = BACKWARD_BUFFERS.lock() {
-        for b in bufs {
-            if p.len() < KEPT_BUFFERS && b.capacity() > 0 {
-                p.push(b);
-            }
-        }
-    }
-}
-
 /// Backward pass for upstream gradient `grad_out` (n_out × cout), its GEMMs in
 /// `precision` (bf16: the columns, the upstream gradient and the kernel rounded,
 /// f32 sums). Positions and the window get no gradient (Open3D's op,
@@ -545,7 +500,7 @@ pub fn conv_backward(
     // Kᵀ (cout × width): H = G · Kᵀ is computed as Hᵀ = (Kᵀ)ᵀ · Gᵀ, both operands
     // and the result contiguous along the long dimension, which the GEMM
     // streams without packing.
-    let mut kt = take_buffer(if want_feats { cout * width } else { 0 }, false);
+    let mut kt = F32.take(if want_feats { cout * width } else { 0 }, false);
     if want_feats {
         swap_axes(kernel, width, cout, 1, &mut kt);
     }
@@ -559,13 +514,13 @@ pub fn conv_backward(
     let partials: Vec<(Vec<f32>, Vec<f32>)> = (0..n_tiles.div_ceil(per_chunk))
         .into_par_iter()
         .map(|c| {
-            let mut buf = take_buffer(BACKWARD_TILE * width, false);
+            let mut buf = F32.take(BACKWARD_TILE * width, false);
             // (bf16 writes all of dK from dKᵀ at the end, so it needs no zeroing.)
-            let mut dk = take_buffer(width * cout, !bf16);
-            let mut df = take_buffer(if want_feats { n_in * cin } else { 0 }, true);
+            let mut dk = F32.take(width * cout, !bf16);
+            let mut df = F32.take(if want_feats { n_in * cin } else { 0 }, true);
             // bf16: dKᵀ (cout × width) = Gᵀ · cols, the columns as the packed
             // right-hand side (the tile unit's layout), transposed into dK once.
-            let mut dkt = take_buffer(if bf16 { cout * width } else { 0 }, true);
+            let mut dkt = F32.take(if bf16 { cout * width } else { 0 }, true);
             let mut gt = Vec::new();
             let mut packed = PackedB::default();
             let mut scratch = Scratch::default();
@@ -604,11 +559,11 @@ pub fn conv_backward(
             if bf16 {
                 swap_axes(&dkt, cout, width, 1, &mut dk);
             }
-            give_back([buf, dkt]);
+            F32.give_back([buf, dkt]);
             (dk, df)
         })
         .collect();
-    give_back([kt]);
+    F32.give_back([kt]);
     let (dks, dfs): (Vec<_>, Vec<_>) = partials.into_iter().unzip();
     ConvGrads {
         feats: sum_in_order(dfs, if want_feats { n_in * cin } else { 0 }),
@@ -628,7 +583,7 @@ fn sum_in_order(parts: Vec<Vec<f32>>, len: usize) -> Vec<f32> {
         for (x, y) in total.iter_mut().zip(&p) {
             *x += y;
         }
-        give_back([p]);
+        F32.give_back([p]);
     }
     total
 }
@@ -667,7 +622,7 @@ fn conv_backward_transform_first(
     let partials: Vec<Vec<f32>> = (0..n_out.div_ceil(per_chunk))
         .into_par_iter()
         .map(|c| {
-            let mut z = take_buffer(n_in * wide, true);
+            let mut z = F32.take(n_in * wide, true);
             let (q0, q1) = (c * per_chunk, ((c + 1) * per_chunk).min(n_out));
             scatter_transformed(geom, grad_out, cout, q0, q1, &mut z);
             z
@@ -693,7 +648,7 @@ fn conv_backward_transform_first(
                 sgemm(rows, cin, wide, zc, wide, 1, &kt, 1, wide, d, cin, 1, false);
             });
     }
-    give_back([z]);
+    F32.give_back([z]);
     ConvGrads {
         feats: df,
         kernel: dk,
