@@ -90,6 +90,8 @@ struct Viewer {
     ws: WebSocket<TcpStream>,
     /// Text messages not yet looked at.
     texts: Vec<Value>,
+    /// Frames received so far.
+    received: u64,
     last_stats: Option<Value>,
 }
 
@@ -101,6 +103,7 @@ impl Viewer {
         Viewer {
             ws,
             texts: Vec::new(),
+            received: 0,
             last_stats: None,
         }
     }
@@ -112,7 +115,10 @@ impl Viewer {
     /// The next message: a frame, or a text (kept).
     fn next(&mut self) -> Option<Frame> {
         match self.ws.read().expect("a message within the wait") {
-            Message::Binary(b) => Some(frame::decode(&b).unwrap()),
+            Message::Binary(b) => {
+                self.received += 1;
+                Some(frame::decode(&b).unwrap())
+            }
             Message::Text(t) => {
                 let v: Value = serde_json::from_str(t.as_str()).unwrap();
                 if v["type"] == "stats" {
@@ -394,17 +400,18 @@ fn serve_streams_frames_applies_every_command_and_stops_on_ctrl_c() {
     assert_eq!(again.frame().pos.len(), 6000);
     again.ok(r#"{"type": "resume"}"#);
 
-    // A page that says what it drew has at most two frames on the way: without
-    // a "drawn", frames stop; each "drawn" lets one more go.
+    // A page that says how many frames it has drawn has at most two more on the
+    // way; frames stop until it says so again, and resume when it does.
     let _ = again.frames(3);
-    again.send(r#"{"type": "drawn"}"#);
+    let drawn = |n: u64| format!(r#"{{"type": "drawn", "frames": {n}}}"#);
+    again.send(&drawn(again.received));
     let in_flight = again.frames_within(Duration::from_millis(1500)).len();
-    assert!(in_flight <= 6, "{in_flight} frames after one \"drawn\"");
-    for _ in 0..5 {
-        again.send(r#"{"type": "drawn"}"#);
+    assert!(in_flight <= 4, "{in_flight} frames after \"drawn\"");
+    for _ in 0..3 {
+        again.send(&drawn(again.received));
+        let more = again.frames_within(Duration::from_millis(800)).len();
+        assert!((1..=2).contains(&more), "{more} frames after \"drawn\"");
     }
-    let more = again.frames_within(Duration::from_millis(1000)).len();
-    assert!((3..=7).contains(&more), "{more} frames after five more");
     let said = server.interrupt();
     assert!(said.contains("stopped after"), "{said}");
 }

@@ -19,9 +19,10 @@ use std::thread;
 use std::time::{Duration, Instant};
 use tungstenite::{Bytes, Message, WebSocket};
 
-/// Frames a page that acknowledges what it drew (`{"type": "drawn"}`) may have
-/// on the way: without this the sockets' and the browser's buffers hold dozens
-/// of frames of a page that draws slowly, and every reply waits behind them.
+/// Frames a page that says how many it has drawn (`{"type": "drawn", "frames":
+/// N}`) may have on the way: without this the sockets' and the browser's
+/// buffers hold dozens of frames of a page that draws slowly, and every reply
+/// waits behind them.
 const MAX_IN_FLIGHT: u64 = 2;
 
 /// How often a viewer gets the numbers (s).
@@ -329,9 +330,10 @@ fn ws_error(e: tungstenite::Error) -> ServeError {
     match &e {
         E::ConnectionClosed
         | E::AlreadyClosed
-        | E::Protocol(tungstenite::error::ProtocolError::ResetWithoutClosingHandshake) => {
-            ServeError::Left
-        }
+        | E::Protocol(
+            tungstenite::error::ProtocolError::ResetWithoutClosingHandshake
+            | tungstenite::error::ProtocolError::SendAfterClosing,
+        ) => ServeError::Left,
         E::Io(io)
             if matches!(
                 io.kind(),
@@ -347,13 +349,14 @@ fn ws_error(e: tungstenite::Error) -> ServeError {
     }
 }
 
-/// Whether a page's message is `{"type": "drawn"}`: flow control between this
-/// thread and the page, not a command to the simulation.
-fn is_drawn(text: &str) -> bool {
-    serde_json::from_str::<serde_json::Value>(text).is_ok_and(|v| {
-        v.get("type").and_then(|t| t.as_str()) == Some("drawn")
-            && v.as_object().is_some_and(|o| o.len() == 1)
-    })
+/// The N of a page's `{"type": "drawn", "frames": N}` (the frames it has
+/// received and drawn so far): flow control between this thread and the page,
+/// not a command to the simulation.
+fn drawn_count(text: &str) -> Option<u64> {
+    let v: serde_json::Value = serde_json::from_str(text).ok()?;
+    let o = v.as_object().filter(|o| o.len() == 2)?;
+    (o.get("type")?.as_str()? == "drawn").then_some(())?;
+    o.get("frames")?.as_u64()
 }
 
 /// A viewer's socket: its commands in, the newest frame and the numbers out.
@@ -366,7 +369,9 @@ fn viewer(
     let (reply_tx, reply_rx) = mpsc::channel::<String>();
     let mut flushed = send(&mut ws, Message::text(shared.hello.clone()))?;
     let (mut sent_seq, mut sent_stats) = (0u64, 0u64);
-    // Frames sent, and those the page said it drew (None: it does not say).
+    // Frames sent, and how many of them the page said it has (None: it does
+    // not say). A count, not one message per frame: a page that got two
+    // frames between two drawings acknowledges both at once.
     let (mut sent_frames, mut drawn) = (0u64, None::<u64>);
     let mut stats_at = Instant::now();
     let mut delivered: std::collections::VecDeque<Instant> = Default::default();
@@ -378,9 +383,9 @@ fn viewer(
         }
         let mut busy = false;
         match ws.read() {
-            Ok(Message::Text(t)) if is_drawn(t.as_str()) => {
+            Ok(Message::Text(t)) if let Some(n) = drawn_count(t.as_str()) => {
                 busy = true;
-                drawn = Some(drawn.unwrap_or(0) + 1);
+                drawn = Some(n.max(drawn.unwrap_or(0)));
             }
             Ok(Message::Text(t)) => {
                 busy = true;
@@ -399,6 +404,12 @@ fn viewer(
             Ok(Message::Binary(_)) => {
                 let m = serde_json::json!({"type": "error", "message": "bad message: commands are JSON text"});
                 flushed = send(&mut ws, Message::text(m.to_string()))?;
+            }
+            // The page closes: the reply to its close frame is queued; nothing
+            // may be sent after it.
+            Ok(Message::Close(_)) => {
+                let _ = ws.flush();
+                return Ok(());
             }
             Ok(_) => busy = true,
             Err(tungstenite::Error::Io(e)) if e.kind() == ErrorKind::WouldBlock => {}
@@ -451,6 +462,25 @@ fn viewer(
         }
         if !busy && let Ok(p) = shared.latest.lock() {
             let _ = shared.changed.wait_timeout(p, IDLE);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn only_a_drawn_count_is_flow_control() {
+        assert_eq!(drawn_count(r#"{"type": "drawn", "frames": 12}"#), Some(12));
+        for other in [
+            r#"{"type": "drawn"}"#,
+            r#"{"type": "drawn", "frames": -1}"#,
+            r#"{"type": "drawn", "frames": 3, "x": 1}"#,
+            r#"{"type": "step", "frames": 3}"#,
+            "drawn",
+        ] {
+            assert_eq!(drawn_count(other), None, "{other}");
         }
     }
 }

@@ -85,6 +85,7 @@ function showFrame(buf) {
   particles.instanceMatrix.needsUpdate = true;
   particles.instanceColor.needsUpdate = true;
   fresh = true;
+  received += 1;
   const now = performance.now();
   framesSeen.push(now);
   while (framesSeen.length && now - framesSeen[0] > 1000) framesSeen.shift();
@@ -238,14 +239,16 @@ window.addEventListener('pointerup', () => {
   send({ type: 'release' });
 });
 
-// Each frame drawn is acknowledged, so that the server sends the next one only
-// then: a page that draws slowly gets fewer frames, not late ones.
-let fresh = false;
+// After drawing, the page says how many frames it has: the server keeps at most
+// two more on the way, so a page that draws slowly gets fewer frames, not late
+// ones. A count, not one message per frame: two frames that came between two
+// drawings are acknowledged together.
+let fresh = false, received = 0;
 function animate() {
   requestAnimationFrame(animate);
   controls.update();
   renderer.render(scene, camera);
-  if (fresh) { fresh = false; send({ type: 'drawn' }); }
+  if (fresh) { fresh = false; send({ type: 'drawn', frames: received }); }
 }
 animate();
 setInterval(() => { if (lastStats) showStats(lastStats); }, 500);
