@@ -336,11 +336,18 @@ fn serve_streams_frames_applies_every_command_and_stops_on_ctrl_c() {
         "dropped below the pool's centre"
     );
 
-    // Push: a sphere put into the pool clears its inside.
+    // Push: a sphere put into the pool clears its inside. It goes where the
+    // fluid is densest (the centre of mass of a sloshing pool may be in the air).
     v.ok(r#"{"type": "resume"}"#);
     let f0 = v.frame();
-    let at = centre(&f0).map(|c| c as f32);
     let r = 0.2;
+    let at = f0
+        .pos
+        .iter()
+        .step_by(10)
+        .copied()
+        .max_by_key(|&p| within(&f0, p, 0.8 * r))
+        .unwrap();
     let inside0 = within(&f0, at, 0.8 * r);
     v.ok(&format!(
         r#"{{"type": "push", "position": [{}, {}, {}], "radius": {r}}}"#,

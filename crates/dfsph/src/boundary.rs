@@ -61,18 +61,19 @@ impl AkinciBoundary {
         AkinciBoundary { pos, volume, grid }
     }
 
-    /// These particles up to `first`, then `other`'s (a moving obstacle after the
-    /// static walls, with the volumes `other` computed alone: a rigid body's
-    /// own volumes do not change as it moves). The grid is rebuilt.
-    pub fn with_tail(&self, first: usize, other: Option<&AkinciBoundary>) -> AkinciBoundary {
-        let mut pos = self.pos[..first].to_vec();
-        let mut volume = self.volume[..first].to_vec();
+    /// Keeps the particles up to `first` and puts `other`'s after them (a moving
+    /// obstacle after the static walls, with the volumes `other` computed alone:
+    /// a rigid body's own volumes do not change as it moves). The grid is
+    /// rebuilt in its own buffers.
+    pub fn set_tail(&mut self, first: usize, other: Option<&AkinciBoundary>) {
+        self.pos.truncate(first);
+        self.volume.truncate(first);
         if let Some(o) = other {
-            pos.extend_from_slice(&o.pos);
-            volume.extend_from_slice(&o.volume);
+            self.pos.extend_from_slice(&o.pos);
+            self.volume.extend_from_slice(&o.volume);
         }
-        let grid = PointGrid::new(&pos, self.grid.radius());
-        AkinciBoundary { pos, volume, grid }
+        let radius = self.grid.radius();
+        self.grid.build(&self.pos, radius);
     }
 
     /// Number of wall particles.

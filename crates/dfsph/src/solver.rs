@@ -356,7 +356,7 @@ impl DfsphSolver {
     /// the last; `None` takes it out. The walls do not move, so the obstacle
     /// pushes the fluid by the density it adds, not by a wall velocity.
     pub fn set_obstacle(&mut self, obstacle: Option<&AkinciBoundary>) {
-        self.boundary = self.boundary.with_tail(self.static_boundary, obstacle);
+        self.boundary.set_tail(self.static_boundary, obstacle);
     }
 
     /// The kernel (its support is 4r).

@@ -74,7 +74,9 @@ struct Published {
 struct Shared {
     latest: Mutex<Published>,
     changed: Condvar,
+    /// Viewers connected now, and since the start.
     viewers: AtomicUsize,
+    viewers_seen: AtomicUsize,
     stop: Arc<AtomicBool>,
     /// The scene message every viewer gets first.
     hello: String,
@@ -141,6 +143,7 @@ impl Server {
             }),
             changed: Condvar::new(),
             viewers: AtomicUsize::new(0),
+            viewers_seen: AtomicUsize::new(0),
             stop,
             hello,
         });
@@ -174,11 +177,11 @@ impl Server {
             }
             shared.changed.notify_all();
             drop(tx);
-            let (frames, commands, viewers) = sim
+            let (frames, commands) = sim
                 .join()
                 .map_err(|_| ServeError::Stopped("the simulation thread panicked".into()))??;
             summary = ServeSummary {
-                viewers,
+                viewers: shared.viewers_seen.load(Ordering::SeqCst),
                 frames,
                 commands,
             };
@@ -189,34 +192,31 @@ impl Server {
 }
 
 /// The simulation thread: commands between steps, steps paced to `fps` while
-/// anyone watches, every frame published. Returns frames stepped, commands
-/// applied and viewers seen.
+/// anyone watches, every frame published. Returns frames stepped and commands
+/// applied.
 fn simulate(
     config: ServeConfig,
     shared: &Shared,
     rx: Receiver<Envelope>,
     ready: Sender<Result<(), ServeError>>,
     log: &(dyn Fn(&str) + Sync),
-) -> Result<(usize, usize, usize), ServeError> {
+) -> Result<(usize, usize), ServeError> {
     let mut live = match Live::new(config.live, config.solver) {
         Ok(l) => l,
         Err(e) => {
             let _ = ready.send(Err(e.into()));
-            return Ok((0, 0, 0));
+            return Ok((0, 0));
         }
     };
     let _ = ready.send(Ok(()));
     let period = (config.fps > 0.0).then(|| Duration::from_secs_f64(1.0 / config.fps));
     let encode = |live: &Live| Bytes::from(frame::encode(&live.state().pos, &live.state().vel));
     shared.publish(Some(encode(&live)), Some(live.stats()));
-    let (mut frames, mut commands, mut viewers_seen) = (0usize, 0usize, 0usize);
-    let mut last_viewers = 0;
+    let (mut frames, mut commands) = (0usize, 0usize);
     let mut next = Instant::now();
     let mut measured = Instant::now();
     while !shared.stop.load(Ordering::SeqCst) {
         let viewers = shared.viewers.load(Ordering::SeqCst);
-        viewers_seen += viewers.saturating_sub(last_viewers);
-        last_viewers = viewers;
         // Nobody watching, paused, or early for the next frame: wait for a command.
         let idle = viewers == 0 || !live.wants_step();
         let wait = if idle {
@@ -233,18 +233,19 @@ fn simulate(
             _ => rx.try_recv().ok(),
         };
         if let Some((cmd, reply)) = cmd {
-            let answer = match live.apply(cmd.clone()) {
+            let kind = cmd.kind();
+            let answer = match live.apply(cmd) {
                 Ok(message) => {
                     commands += 1;
-                    serde_json::json!({"type": "ok", "command": cmd.kind(), "message": message})
+                    serde_json::json!({"type": "ok", "command": kind, "message": message})
+                        .to_string()
                 }
-                Err(e) => {
-                    serde_json::json!({"type": "error", "command": cmd.kind(), "message": e.to_string()})
-                }
+                Err(e) => refusal(Some(kind), &e.to_string()),
             };
-            let _ = reply.send(answer.to_string());
-            // Commands change what a paused viewer sees at once.
+            // Commands change what a paused viewer sees at once; published
+            // before the reply, so that numbers sent after it show the change.
             shared.publish(Some(encode(&live)), Some(live.stats()));
+            let _ = reply.send(answer);
             measured = Instant::now();
             continue;
         }
@@ -276,7 +277,7 @@ fn simulate(
             }
         }
     }
-    Ok((frames, commands, viewers_seen))
+    Ok((frames, commands))
 }
 
 /// One connection: a page or asset request, or the WebSocket.
@@ -294,6 +295,7 @@ fn connection(
             let ws = tungstenite::accept(stream)
                 .map_err(|e| ServeError::WebSocket(format!("handshake: {e}")))?;
             shared.viewers.fetch_add(1, Ordering::SeqCst);
+            shared.viewers_seen.fetch_add(1, Ordering::SeqCst);
             log(&format!("viewer {peer} connected"));
             let r = viewer(ws, shared, tx);
             shared.viewers.fetch_sub(1, Ordering::SeqCst);
@@ -349,6 +351,16 @@ fn ws_error(e: tungstenite::Error) -> ServeError {
     }
 }
 
+/// The `error` reply to a message that changed nothing: its command's type
+/// where it parsed, and why.
+fn refusal(command: Option<&str>, message: &str) -> String {
+    let mut v = serde_json::json!({"type": "error", "message": message});
+    if let Some(c) = command {
+        v["command"] = c.into();
+    }
+    v.to_string()
+}
+
 /// The N of a page's `{"type": "drawn", "frames": N}` (the frames it has
 /// received and drawn so far): flow control between this thread and the page,
 /// not a command to the simulation.
@@ -396,14 +408,13 @@ fn viewer(
                         }
                     }
                     Err(e) => {
-                        let m = serde_json::json!({"type": "error", "message": e.to_string()});
-                        flushed = send(&mut ws, Message::text(m.to_string()))?;
+                        flushed = send(&mut ws, Message::text(refusal(None, &e.to_string())))?;
                     }
                 }
             }
             Ok(Message::Binary(_)) => {
-                let m = serde_json::json!({"type": "error", "message": "bad message: commands are JSON text"});
-                flushed = send(&mut ws, Message::text(m.to_string()))?;
+                let m = refusal(None, "bad message: commands are JSON text");
+                flushed = send(&mut ws, Message::text(m))?;
             }
             // The page closes: the reply to its close frame is queued; nothing
             // may be sent after it.

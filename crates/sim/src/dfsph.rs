@@ -232,24 +232,22 @@ impl Simulator for DfsphSim<'_> {
     }
 
     fn set_obstacle(&mut self, obstacle: Option<&Obstacle>) {
-        let boundary = obstacle.map(|o| {
-            // The sphere's own Akinci volumes depend on its radius only: computed
-            // once per sphere, then moved with it.
-            let fresh = match &self.obstacle {
-                Some((r, b)) if *r == o.radius && b.len() == o.walls.len() => None,
-                _ => Some(AkinciBoundary::from_points(
-                    o.walls.pos.clone(),
-                    self.solver.kernel(),
-                )),
-            };
-            if let Some(b) = fresh {
-                self.obstacle = Some((o.radius, b));
+        let Some(o) = obstacle else {
+            return self.solver.set_obstacle(None);
+        };
+        // The sphere's own Akinci volumes depend on its radius only: computed
+        // once per sphere, then moved with it.
+        match &mut self.obstacle {
+            Some((r, b)) if *r == o.radius && b.len() == o.walls.len() => {
+                b.pos.clone_from(&o.walls.pos)
             }
-            let (_, b) = self.obstacle.as_mut().expect("set above");
-            b.pos.clone_from(&o.walls.pos);
-            b.clone()
-        });
-        self.solver.set_obstacle(boundary.as_ref());
+            slot => {
+                let b = AkinciBoundary::from_points(o.walls.pos.clone(), self.solver.kernel());
+                *slot = Some((o.radius, b));
+            }
+        }
+        self.solver
+            .set_obstacle(self.obstacle.as_ref().map(|(_, b)| b));
     }
 
     fn report(&self) -> SolverReport {

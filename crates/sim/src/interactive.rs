@@ -206,15 +206,15 @@ pub struct Live {
     plausibility: Plausibility,
     step_s: VecDeque<f64>,
     error: Option<String>,
-    box_lo: [f32; 3],
-    box_hi: [f32; 3],
+    /// [`LiveConfig::bounds`], kept: every push message is clamped into it.
+    bounds: ([f32; 3], [f32; 3]),
 }
 
 impl Live {
     /// `config`'s scene at frame 0 with the solver `kind`.
     pub fn new(config: LiveConfig, kind: SolverChoice) -> Result<Live, SimError> {
         let state = config.start.state.clone();
-        let (box_lo, box_hi) = config.bounds();
+        let bounds = config.bounds();
         let sim = make(&config, kind, &state)?;
         Ok(Live {
             plausibility: Plausibility::new(&config.start.walls),
@@ -230,8 +230,7 @@ impl Live {
             steps_due: 0,
             step_s: VecDeque::new(),
             error: None,
-            box_lo,
-            box_hi,
+            bounds,
         })
     }
 
@@ -270,11 +269,7 @@ impl Live {
                 Ok(format!("paused at frame {}", self.frame))
             }
             Command::Resume {} => {
-                if self.error.is_some() {
-                    return Err(SimError::Input(
-                        "the simulation stopped on an error: reset or switch solver".into(),
-                    ));
-                }
+                self.not_stopped()?;
                 self.paused = false;
                 Ok("running".into())
             }
@@ -282,11 +277,7 @@ impl Live {
                 if !self.paused {
                     return Err(SimError::Input("step acts only while paused".into()));
                 }
-                if self.error.is_some() {
-                    return Err(SimError::Input(
-                        "the simulation stopped on an error: reset or switch solver".into(),
-                    ));
-                }
+                self.not_stopped()?;
                 self.steps_due += 1;
                 Ok(format!("one step from frame {}", self.frame))
             }
@@ -309,14 +300,8 @@ impl Live {
                 // they would meet there, two at one corner, and be blown away.
                 let mut state = self.state.clone();
                 let moved = if value == SolverChoice::Dfsph {
-                    let (lo, hi) = (self.box_lo, self.box_hi);
-                    let inside = |p: &[f32; 3]| (0..3).all(|a| p[a] >= lo[a] && p[a] <= hi[a]);
-                    let keep: Vec<bool> = state.pos.iter().map(inside).collect();
-                    let mut k = keep.iter();
-                    state.vel.retain(|_| *k.next().unwrap_or(&true));
-                    let mut k = keep.iter();
-                    state.pos.retain(|_| *k.next().unwrap_or(&true));
-                    keep.iter().filter(|&&k| !k).count()
+                    let (lo, hi) = self.bounds;
+                    state.retain(|p| (0..3).all(|a| p[a] >= lo[a] && p[a] <= hi[a]))
                 } else {
                     0
                 };
@@ -432,20 +417,29 @@ impl Live {
         }
     }
 
+    /// Refuses to go on after a failed step (only a reset or another solver do).
+    fn not_stopped(&self) -> Result<(), SimError> {
+        match self.error {
+            Some(_) => Err(SimError::Input(
+                "the simulation stopped on an error: reset or switch solver".into(),
+            )),
+            None => Ok(()),
+        }
+    }
+
     fn clamp_to_box(&self, p: [f32; 3]) -> Result<[f32; 3], SimError> {
         if !p.iter().all(|c| c.is_finite()) {
             return Err(SimError::Input(format!("position {p:?} is not finite")));
         }
-        Ok(std::array::from_fn(|a| {
-            p[a].clamp(self.box_lo[a], self.box_hi[a])
-        }))
+        let (lo, hi) = self.bounds;
+        Ok(std::array::from_fn(|a| p[a].clamp(lo[a], hi[a])))
     }
 
     /// A cube of side `size` on the 2r lattice around `centre` (default: the
     /// middle of the box, its top a particle below the lid), less the lattice
     /// points within 1.8 r of the fluid already there.
     fn body(&self, centre: Option<[f32; 3]>, size: f32) -> Result<Vec<[f32; 3]>, SimError> {
-        let (lo, hi) = (self.box_lo, self.box_hi);
+        let (lo, hi) = self.bounds;
         let d = 2.0 * PARTICLE_RADIUS;
         if !(size >= d && size <= (0..3).map(|a| hi[a] - lo[a]).fold(f32::MAX, f32::min)) {
             return Err(SimError::Input(format!(

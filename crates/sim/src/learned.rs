@@ -28,8 +28,9 @@ impl CConvSim {
 /// The walls a network sees: the container's, with a moving obstacle's
 /// particles after them, and their search grid (rebuilt when the obstacle moves).
 struct ObstacleWalls {
-    container: Walls,
     walls: Walls,
+    /// Wall particles of the container (the first ones).
+    container: usize,
     grid: PointGrid,
     radius: f32,
 }
@@ -37,16 +38,22 @@ struct ObstacleWalls {
 impl ObstacleWalls {
     fn new(container: &Walls, radius: f32) -> ObstacleWalls {
         ObstacleWalls {
-            container: container.clone(),
             walls: container.clone(),
+            container: container.len(),
             grid: container.grid(radius),
             radius,
         }
     }
 
     fn set_obstacle(&mut self, obstacle: Option<&Obstacle>) {
-        self.walls = Obstacle::with_container(obstacle, &self.container);
-        self.grid = self.walls.grid(self.radius);
+        let w = &mut self.walls;
+        w.pos.truncate(self.container);
+        w.normals.truncate(self.container);
+        if let Some(o) = obstacle {
+            w.pos.extend_from_slice(&o.walls.pos);
+            w.normals.extend_from_slice(&o.walls.normals);
+        }
+        self.grid.build(&w.pos, self.radius);
     }
 }
 

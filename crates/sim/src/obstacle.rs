@@ -80,16 +80,6 @@ impl Obstacle {
         }
         self.centre = centre;
     }
-
-    /// `container`'s walls with this sphere's particles after them.
-    pub fn with_container(obstacle: Option<&Obstacle>, container: &Walls) -> Walls {
-        let mut walls = container.clone();
-        if let Some(o) = obstacle {
-            walls.pos.extend_from_slice(&o.walls.pos);
-            walls.normals.extend_from_slice(&o.walls.normals);
-        }
-        walls
-    }
 }
 
 #[cfg(test)]

@@ -35,6 +35,17 @@ impl State {
         self.pos.extend_from_slice(pos);
         self.vel.extend_from_slice(vel);
     }
+
+    /// Keeps the particles whose position passes `keep` (in order); returns how
+    /// many were taken out.
+    pub fn retain(&mut self, keep: impl Fn(&[f32; 3]) -> bool) -> usize {
+        let kept: Vec<bool> = self.pos.iter().map(keep).collect();
+        let mut k = kept.iter();
+        self.vel.retain(|_| *k.next().unwrap_or(&true));
+        let mut k = kept.iter();
+        self.pos.retain(|_| *k.next().unwrap_or(&true));
+        kept.iter().filter(|&&k| !k).count()
+    }
 }
 
 /// A rollout with a particle faster than this (m/s) has exploded.
