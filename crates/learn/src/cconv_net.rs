@@ -22,6 +22,7 @@ use crate::layers::{
     ConvLayer, DenseLayer, Layer, accumulate, concat_layer0, corrected_step, correction_backward,
     explicit_step, position_correction, relu, relu_backward, split_layer0,
 };
+use crate::pool::F32;
 use crate::profile::{self, Stage};
 use crate::tensors::TensorFile;
 use micelle_core::neighbors::PointGrid;
@@ -369,6 +370,7 @@ impl CConvNet {
             );
             let mut da = self.denses[k].backward(&a, &dh, &mut grad.denses[k]);
             accumulate(&mut da, &dc);
+            F32.give_back([dc]);
             relu_backward(&mut da, &t.h[k]);
             if c.cout == c.cin {
                 accumulate(&mut da, &dh);
@@ -401,6 +403,7 @@ impl CConvNet {
             return Vec::new();
         }
         accumulate(&mut df, &dc);
+        F32.give_back([dc]);
         df.chunks_exact(4).map(|r| [r[1], r[2], r[3]]).collect()
     }
 }

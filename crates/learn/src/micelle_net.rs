@@ -26,6 +26,7 @@ use crate::layers::{
 use crate::mcconv::{
     K_NEAREST, MCConv, MCConvGeometry, micelle_features, micelle_features_backward,
 };
+use crate::pool::F32;
 use crate::profile::{self, Stage};
 use crate::tensors::TensorFile;
 use crate::train::{TrainStep, Trainable, cross_entropy};
@@ -523,7 +524,9 @@ impl MicelleNet {
             grad,
             want_dv,
         );
-        df.chunks_exact(4).map(|r| [r[1], r[2], r[3]]).collect()
+        let dv = df.chunks_exact(4).map(|r| [r[1], r[2], r[3]]).collect();
+        F32.give_back([df]);
+        dv
     }
 
     /// The loss weights of docs/cconv_spec.md §3.3: fluid neighbours of each particle at x*

@@ -385,6 +385,11 @@ fn viewer(
     // not say). A count, not one message per frame: a page that got two
     // frames between two drawings acknowledges both at once.
     let (mut sent_frames, mut drawn) = (0u64, None::<u64>);
+    // Commands passed on and not yet answered: the simulation publishes what a
+    // command changed and then answers, so a frame or numbers sent in between
+    // would reach the page before the answer (and a page that waits for the
+    // answer would take them for older ones). They wait for it.
+    let mut unanswered = 0usize;
     let mut stats_at = Instant::now();
     let mut delivered: std::collections::VecDeque<Instant> = Default::default();
     loop {
@@ -406,6 +411,7 @@ fn viewer(
                         if tx.send((cmd, reply_tx.clone())).is_err() {
                             return Ok(());
                         }
+                        unanswered += 1;
                     }
                     Err(e) => {
                         flushed = send(&mut ws, Message::text(refusal(None, &e.to_string())))?;
@@ -428,10 +434,15 @@ fn viewer(
         }
         while let Ok(r) = reply_rx.try_recv() {
             flushed = send(&mut ws, Message::text(r))?;
+            unanswered = unanswered.saturating_sub(1);
             busy = true;
         }
         if !flushed {
             flushed = flush(&mut ws)?;
+        }
+        if unanswered > 0 {
+            thread::sleep(IDLE);
+            continue;
         }
         let (frame, stats) = match shared.latest.lock() {
             Ok(p) => (

@@ -4,9 +4,11 @@
 //! depends only on positions, so a network step builds it once per point-set pair
 //! and every layer, forward and backward, reuses it (docs/cconv.md, "Speed").
 
+use super::cellwise::CellPlan;
 use crate::pool::{F32, U32};
 use micelle_core::neighbors::{NeighborList, PointGrid, SearchParams};
 use rayon::prelude::*;
+use std::sync::OnceLock;
 
 /// How a relative position in the ball of radius R maps to the filter cube
 /// (docs/cconv_spec.md §2.3).
@@ -241,6 +243,9 @@ pub struct ConvGeometry {
     pub entry_input: Vec<u32>,
     /// Coefficient `a · w_j / ψ` of each entry.
     pub entry_coef: Vec<f32>,
+    /// The cell-major plan, built on first use (none when the geometry is too
+    /// full for it).
+    pub(crate) cell_plan: OnceLock<Option<CellPlan>>,
 }
 
 impl ConvGeometry {
@@ -254,6 +259,12 @@ impl ConvGeometry {
     /// (e.g. the walls → fluid conv, where most particles are away from the walls).
     pub fn has_pairs(&self, q0: usize, q1: usize) -> bool {
         self.neighbors.row_splits[q1] > self.neighbors.row_splits[q0]
+    }
+
+    /// The cell-major plan of this geometry, `None` when it is too full for it
+    /// (built on the first call).
+    pub(crate) fn cell_plan(&self) -> Option<&CellPlan> {
+        self.cell_plan.get_or_init(|| CellPlan::new(self)).as_ref()
     }
 
     /// The entries of output point q's cell c.
@@ -368,6 +379,7 @@ impl ConvGeometry {
             cell_splits,
             entry_input,
             entry_coef,
+            cell_plan: OnceLock::new(),
         }
     }
 }

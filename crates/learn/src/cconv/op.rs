@@ -14,6 +14,7 @@
 //! Shapes: features (n_in × Cin), kernel (cells·Cin × Cout) = Open3D's
 //! [D][H][W][Cin][Cout] flattened, output (n_out × Cout).
 
+use super::cellwise;
 use super::geometry::ConvGeometry;
 use crate::bf16::{PackedB, Precision, Scratch, matmul_bf16, matmul_bf16_rounded, padded, to_bf16};
 use crate::gemm::{matmul, sgemm};
@@ -226,6 +227,12 @@ pub fn conv_forward(
     if transform_first(geom, cin, cout) {
         return conv_forward_transform_first(geom, feats, cin, kernel, bias, cout, out, precision);
     }
+    if let Some(plan) = cellwise::plan(geom, cin, precision) {
+        for row in out.chunks_exact_mut(cout) {
+            row.copy_from_slice(bias);
+        }
+        return cellwise::conv_forward_cellwise(geom, plan, feats, cin, kernel, cout, out);
+    }
     let width = geom.cells * cin;
     let packed = (precision == Precision::Bf16).then(|| PackedB::new(kernel, width, cout));
     out.par_chunks_mut(TILE * cout)
@@ -417,14 +424,14 @@ fn gather_transformed_rows(geom: &ConvGeometry, p: &[f32], cout: usize, q0: usiz
 /// f32 accumulators for one row of sums: on the stack for the channel counts of
 /// the networks, on the heap beyond. (A plain buffer, not a closure: a closure
 /// body would not inherit the instruction set of the dispatched kernel.)
-struct Accumulator {
+pub(super) struct Accumulator {
     stack: [f32; 128],
     heap: Vec<f32>,
 }
 
 impl Accumulator {
     #[inline(always)]
-    fn new() -> Accumulator {
+    pub(super) fn new() -> Accumulator {
         Accumulator {
             stack: [0.0; 128],
             heap: Vec::new(),
@@ -432,7 +439,7 @@ impl Accumulator {
     }
 
     #[inline(always)]
-    fn slice(&mut self, len: usize) -> &mut [f32] {
+    pub(super) fn slice(&mut self, len: usize) -> &mut [f32] {
         if len <= self.stack.len() {
             &mut self.stack[..len]
         } else {
@@ -495,6 +502,16 @@ pub fn conv_backward(
     );
     if transform_first(geom, cin, cout) {
         return conv_backward_transform_first(geom, feats, cin, kernel, cout, grad_out, want_feats);
+    }
+    if let Some(plan) = cellwise::plan(geom, cin, precision) {
+        let (kernel, feats) = cellwise::conv_backward_cellwise(
+            geom, plan, feats, cin, kernel, cout, grad_out, want_feats,
+        );
+        return ConvGrads {
+            feats,
+            kernel,
+            bias: bias_gradient(grad_out, cout),
+        };
     }
     let width = geom.cells * cin;
     // Kᵀ (cout × width): H = G · Kᵀ is computed as Hᵀ = (Kᵀ)ᵀ · Gᵀ, both operands
@@ -574,7 +591,7 @@ pub fn conv_backward(
 
 /// The chunks' partial sums added in chunk order (none: `len` zeros); the
 /// added buffers go back to the pool.
-fn sum_in_order(parts: Vec<Vec<f32>>, len: usize) -> Vec<f32> {
+pub(super) fn sum_in_order(parts: Vec<Vec<f32>>, len: usize) -> Vec<f32> {
     let mut parts = parts.into_iter();
     let Some(mut total) = parts.next() else {
         return vec![0f32; len];

@@ -1,0 +1,496 @@
+//! The convolution of [`super::op`] in cell-major form, for geometries where many
+//! (output point, cell) pairs are empty — M-CConv, where a micelle of a few
+//! particles touches a few of the 64 filter cells (fill 0.26–0.38 on sim_2000's
+//! splash frames 25 and 49): the columns GEMM would multiply zeros. Per filter cell c, over the output points whose cell c has
+//! entries (docs/cconv_spec.md §2.1 with the sum over cells outermost):
+//!
+//! ```text
+//! A_c[p]  = Σ_{e ∈ (q_p, c)} coef_e · f_input(e)              (P_c × cin)
+//! y_q    += (A_c · K_c)[p]          for the q = q_p            K_c: cin × cout
+//! dK_c    = A_cᵀ · G_c,  G_c[p] = G_{q_p}                      (cin × cout)
+//! df_i   += coef_e · (G_c · K_cᵀ)[p]   for the entries e of (q_p, c), input i
+//! ```
+//!
+//! The same sums as the columns form, added in another order (cell by cell
+//! instead of the GEMM's blocking): equal to rounding, not bit for bit.
+
+use super::geometry::ConvGeometry;
+use super::op::Accumulator;
+use crate::bf16::Precision;
+use crate::gemm::sgemm;
+use crate::pool::F32;
+use rayon::prelude::*;
+
+/// Below this share of occupied (output point, cell) pairs the cell-major form
+/// is the faster (docs/training/speed.md, "Cell-major micelle convolutions"):
+/// the Micelle net's M-CConvs (fill 0.30–0.78 on the splash frames it trains
+/// on) took 11 % off its training iteration, CConv's particle convs (fill 0.87)
+/// were 19 % slower in it — each cell's product is written and added apart,
+/// where the columns' GEMM sums all cells in registers.
+const MAX_FILL: f64 = 0.8;
+
+/// Inputs narrower than this stay in columns (the wall normals, [1, v*]): a
+/// product per cell with k = cin = 3 or 4 does next to nothing per call.
+const MIN_CHANNELS: usize = 16;
+
+/// The plan to run a conv of `cin` input channels over `geom` in cell-major
+/// form, or `None` where the columns form is the faster: a full geometry,
+/// narrow inputs, or bf16 (whose tile products want the dense columns).
+pub(super) fn plan(geom: &ConvGeometry, cin: usize, precision: Precision) -> Option<&CellPlan> {
+    if cin < MIN_CHANNELS || precision != Precision::F32 {
+        return None;
+    }
+    geom.cell_plan()
+}
+
+/// Output rows per block: each block's cell-major pairs (A: pairs × cin) stay in
+/// cache while its 64 products read them; one plan over all rows made A tens of
+/// megabytes for CConv's particle convs and the products twice as slow as the
+/// columns.
+const BLOCK_ROWS: usize = 128;
+
+/// Chunks of blocks the backward folds into their own dK and df, one task
+/// each, added in chunk order (deterministic), as the columns form's.
+const CHUNKS: usize = 2;
+
+/// The cell-major plan of a geometry: its output rows in blocks, each with its
+/// occupied (output point, cell) pairs grouped by cell. Built once per geometry
+/// (every layer, forward and backward, uses it); `None` from [`CellPlan::new`]
+/// for a geometry too full for the cell-major form.
+#[derive(Clone, Debug)]
+pub(crate) struct CellPlan {
+    blocks: Vec<BlockPairs>,
+    /// The backward's chunks, as ranges of blocks.
+    chunks: Vec<std::ops::Range<usize>>,
+}
+
+/// Block rows q0..q1: cell c's points are `rows[starts[c]..starts[c + 1]]`, ascending.
+#[derive(Clone, Debug)]
+struct BlockPairs {
+    q0: usize,
+    q1: usize,
+    starts: Vec<usize>,
+    rows: Vec<u32>,
+}
+
+impl CellPlan {
+    /// The plan of `geom`, or `None` when it is not sparse enough.
+    pub(crate) fn new(geom: &ConvGeometry) -> Option<CellPlan> {
+        let (cells, n_out) = (geom.cells, geom.n_out());
+        let slots = n_out * cells;
+        if slots == 0 {
+            return None;
+        }
+        let splits = &geom.cell_splits[..=slots];
+        let occupied = splits.windows(2).filter(|w| w[1] > w[0]).count();
+        if occupied as f64 >= MAX_FILL * slots as f64 {
+            return None;
+        }
+        let occupied = |q: usize, c: usize| splits[q * cells + c + 1] > splits[q * cells + c];
+        let blocks: Vec<BlockPairs> = (0..n_out.div_ceil(BLOCK_ROWS))
+            .map(|t| {
+                let (q0, q1) = (t * BLOCK_ROWS, ((t + 1) * BLOCK_ROWS).min(n_out));
+                let mut starts = vec![0usize; cells + 1];
+                for q in q0..q1 {
+                    for c in 0..cells {
+                        starts[c + 1] += occupied(q, c) as usize;
+                    }
+                }
+                for c in 0..cells {
+                    starts[c + 1] += starts[c];
+                }
+                let mut cursor = starts.clone();
+                let mut rows = vec![0u32; starts[cells]];
+                for q in q0..q1 {
+                    for c in 0..cells {
+                        if occupied(q, c) {
+                            rows[cursor[c]] = q as u32;
+                            cursor[c] += 1;
+                        }
+                    }
+                }
+                BlockPairs {
+                    q0,
+                    q1,
+                    starts,
+                    rows,
+                }
+            })
+            .collect();
+        let per_chunk = blocks.len().div_ceil(CHUNKS);
+        let chunks = (0..blocks.len().div_ceil(per_chunk))
+            .map(|c| c * per_chunk..((c + 1) * per_chunk).min(blocks.len()))
+            .collect();
+        Some(CellPlan { blocks, chunks })
+    }
+}
+
+impl BlockPairs {
+    fn pairs(&self) -> usize {
+        self.rows.len()
+    }
+
+    fn cell(&self, c: usize) -> (usize, &[u32]) {
+        let (s, e) = (self.starts[c], self.starts[c + 1]);
+        (s, &self.rows[s..e])
+    }
+}
+
+dispatch!(gather_pairs(geom: &ConvGeometry, feats: &[f32], cin: usize, chunk: &BlockPairs, a: &mut [f32]) => gather_pairs_body);
+
+/// `A[p] = Σ coef · f_input` over the entries of every pair p of a chunk
+/// (P × cin), read in the geometry's (point, cell) order and written to the
+/// cell-major slots.
+#[inline(always)]
+fn gather_pairs_body(
+    geom: &ConvGeometry,
+    feats: &[f32],
+    cin: usize,
+    chunk: &BlockPairs,
+    a: &mut [f32],
+) {
+    // Fixed channel counts, unrolled into vectors (as the columns' gather).
+    match cin {
+        3 => gather_pairs_of(geom, feats, 3, chunk, a),
+        4 => gather_pairs_of(geom, feats, 4, chunk, a),
+        32 => gather_pairs_of(geom, feats, 32, chunk, a),
+        64 => gather_pairs_of(geom, feats, 64, chunk, a),
+        96 => gather_pairs_of(geom, feats, 96, chunk, a),
+        _ => gather_pairs_of(geom, feats, cin, chunk, a),
+    }
+}
+
+#[inline(always)]
+fn gather_pairs_of(
+    geom: &ConvGeometry,
+    feats: &[f32],
+    cin: usize,
+    chunk: &BlockPairs,
+    a: &mut [f32],
+) {
+    let (input, coef) = (&geom.entry_input, &geom.entry_coef);
+    let mut buf = Accumulator::new();
+    let acc = buf.slice(cin);
+    let mut slot = chunk.starts.clone();
+    for q in chunk.q0..chunk.q1 {
+        for (c, next) in slot.iter_mut().take(geom.cells).enumerate() {
+            let entries = geom.cell_entries(q, c);
+            if entries.is_empty() {
+                continue;
+            }
+            acc.fill(0.0);
+            for e in entries {
+                let w = coef[e];
+                let f = &feats[input[e] as usize * cin..][..cin];
+                for (x, y) in acc.iter_mut().zip(f) {
+                    *x = w.mul_add(*y, *x);
+                }
+            }
+            a[*next * cin..][..cin].copy_from_slice(acc);
+            *next += 1;
+        }
+    }
+}
+
+dispatch!(scatter_pairs(geom: &ConvGeometry, h: &[f32], cin: usize, chunk: &BlockPairs, df: &mut [f32]) => scatter_pairs_body);
+
+/// `df_i += coef · H[p]` over the entries of every pair of a chunk (H: P × cin,
+/// cell-major like A), in the geometry's order.
+#[inline(always)]
+fn scatter_pairs_body(
+    geom: &ConvGeometry,
+    h: &[f32],
+    cin: usize,
+    chunk: &BlockPairs,
+    df: &mut [f32],
+) {
+    match cin {
+        3 => scatter_pairs_of(geom, h, 3, chunk, df),
+        4 => scatter_pairs_of(geom, h, 4, chunk, df),
+        32 => scatter_pairs_of(geom, h, 32, chunk, df),
+        64 => scatter_pairs_of(geom, h, 64, chunk, df),
+        96 => scatter_pairs_of(geom, h, 96, chunk, df),
+        _ => scatter_pairs_of(geom, h, cin, chunk, df),
+    }
+}
+
+#[inline(always)]
+fn scatter_pairs_of(
+    geom: &ConvGeometry,
+    h: &[f32],
+    cin: usize,
+    chunk: &BlockPairs,
+    df: &mut [f32],
+) {
+    let mut slot = chunk.starts.clone();
+    for q in chunk.q0..chunk.q1 {
+        for (c, next) in slot.iter_mut().take(geom.cells).enumerate() {
+            let entries = geom.cell_entries(q, c);
+            if entries.is_empty() {
+                continue;
+            }
+            let src = &h[*next * cin..][..cin];
+            *next += 1;
+            for e in entries {
+                let w = geom.entry_coef[e];
+                let dst = &mut df[geom.entry_input[e] as usize * cin..][..cin];
+                for (d, x) in dst.iter_mut().zip(src) {
+                    *d += w * x;
+                }
+            }
+        }
+    }
+}
+
+/// Forward over `plan` (of `geom`), `out` already holding the bias:
+/// `out_q += Σ_c (A_c · K_c)[q]`.
+pub(super) fn conv_forward_cellwise(
+    geom: &ConvGeometry,
+    plan: &CellPlan,
+    feats: &[f32],
+    cin: usize,
+    kernel: &[f32],
+    cout: usize,
+    out: &mut [f32],
+) {
+    let mut rows_out: Vec<&mut [f32]> = Vec::with_capacity(plan.blocks.len());
+    let mut rest = out;
+    for block in &plan.blocks {
+        let (y, tail) = rest.split_at_mut((block.q1 - block.q0) * cout);
+        rows_out.push(y);
+        rest = tail;
+    }
+    plan.blocks.par_iter().zip(rows_out).for_each(|(block, y)| {
+        let p = block.pairs();
+        let mut a = F32.take(p * cin, false);
+        gather_pairs(geom, feats, cin, block, &mut a);
+        let mut prod = F32.take(p * cout, false);
+        for c in 0..geom.cells {
+            let (s, rows) = block.cell(c);
+            let n = rows.len();
+            if n == 0 {
+                continue;
+            }
+            let t = &mut prod[s * cout..(s + n) * cout];
+            let k_c = &kernel[c * cin * cout..(c + 1) * cin * cout];
+            sgemm(
+                n,
+                cout,
+                cin,
+                &a[s * cin..],
+                cin,
+                1,
+                k_c,
+                cout,
+                1,
+                t,
+                cout,
+                1,
+                false,
+            );
+        }
+        // Each point's cells added in cell order.
+        let mut slot = block.starts.clone();
+        for (q, yq) in (block.q0..block.q1).zip(y.chunks_exact_mut(cout)) {
+            for (c, next) in slot.iter_mut().take(geom.cells).enumerate() {
+                if geom.cell_entries(q, c).is_empty() {
+                    continue;
+                }
+                for (o, v) in yq.iter_mut().zip(&prod[*next * cout..][..cout]) {
+                    *o += v;
+                }
+                *next += 1;
+            }
+        }
+        F32.give_back([a, prod]);
+    });
+}
+
+/// Backward over `plan` (of `geom`) for upstream `grad_out` (n_out × cout):
+/// (dK, df), df empty unless `want_feats`.
+#[allow(clippy::too_many_arguments)]
+pub(super) fn conv_backward_cellwise(
+    geom: &ConvGeometry,
+    plan: &CellPlan,
+    feats: &[f32],
+    cin: usize,
+    kernel: &[f32],
+    cout: usize,
+    grad_out: &[f32],
+    want_feats: bool,
+) -> (Vec<f32>, Vec<f32>) {
+    let (cells, n_in) = (geom.cells, geom.n_in);
+    let partials: Vec<(Vec<f32>, Vec<f32>)> = plan
+        .chunks
+        .par_iter()
+        .map(|range| {
+            let blocks = &plan.blocks[range.clone()];
+            let most = blocks.iter().map(BlockPairs::pairs).max().unwrap_or(0);
+            let mut a = F32.take(most * cin, false);
+            let mut g = F32.take(most * cout, false);
+            let mut h = F32.take(if want_feats { most * cin } else { 0 }, false);
+            let mut dk = F32.take(cells * cin * cout, true);
+            let mut df = F32.take(if want_feats { n_in * cin } else { 0 }, true);
+            for block in blocks {
+                gather_pairs(geom, feats, cin, block, &mut a);
+                for (&q, gp) in block.rows.iter().zip(g.chunks_exact_mut(cout)) {
+                    gp.copy_from_slice(&grad_out[q as usize * cout..][..cout]);
+                }
+                for c in 0..cells {
+                    let (s, rows) = block.cell(c);
+                    let n = rows.len();
+                    if n == 0 {
+                        continue;
+                    }
+                    let (a_c, g_c) = (&a[s * cin..(s + n) * cin], &g[s * cout..(s + n) * cout]);
+                    // dK_c (cin × cout) += A_cᵀ · G_c
+                    let dk_c = &mut dk[c * cin * cout..(c + 1) * cin * cout];
+                    sgemm(cin, cout, n, a_c, 1, cin, g_c, cout, 1, dk_c, cout, 1, true);
+                    if want_feats {
+                        // H_c (n × cin) = G_c · K_cᵀ, K_c stored cin × cout.
+                        let k_c = &kernel[c * cin * cout..(c + 1) * cin * cout];
+                        let h_c = &mut h[s * cin..(s + n) * cin];
+                        sgemm(n, cin, cout, g_c, cout, 1, k_c, 1, cout, h_c, cin, 1, false);
+                    }
+                }
+                if want_feats {
+                    scatter_pairs(geom, &h, cin, block, &mut df);
+                }
+            }
+            F32.give_back([a, g, h]);
+            (dk, df)
+        })
+        .collect();
+    let (dks, dfs): (Vec<_>, Vec<_>) = partials.into_iter().unzip();
+    (
+        super::op::sum_in_order(dks, cells * cin * cout),
+        super::op::sum_in_order(dfs, if want_feats { n_in * cin } else { 0 }),
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::cconv::geometry::{ConvConfig, Radius};
+    use crate::cconv::op::tests::data;
+    use crate::cconv::op::{conv_backward, conv_forward, conv_forward_naive};
+
+    /// 300 points in a 0.5 m box and 40 output points among them, at a radius
+    /// that gives each output a few neighbours: most of its 64 cells empty.
+    fn sparse() -> ConvGeometry {
+        let pts = |n: usize, salt: f32| -> Vec<[f32; 3]> {
+            (0..n)
+                .map(|i| {
+                    let t = i as f32 * 0.618_034 + salt;
+                    [
+                        0.5 * (t * 1.7).sin(),
+                        0.5 * (t * 0.9).cos(),
+                        0.5 * (t * 2.3).sin(),
+                    ]
+                })
+                .collect()
+        };
+        ConvGeometry::build(
+            &pts(300, 0.0),
+            &pts(40, 0.3),
+            Radius::Fixed(0.12),
+            &ConvConfig::default(),
+        )
+    }
+
+    /// dK and df of the double sum of docs/cconv_spec.md §2.1 written out.
+    fn naive_backward(
+        geom: &ConvGeometry,
+        feats: &[f32],
+        cin: usize,
+        kernel: &[f32],
+        cout: usize,
+        g: &[f32],
+    ) -> (Vec<f64>, Vec<f64>) {
+        let mut dk = vec![0f64; kernel.len()];
+        let mut df = vec![0f64; feats.len()];
+        for q in 0..geom.n_out() {
+            for cell in 0..geom.cells {
+                for e in geom.cell_entries(q, cell) {
+                    let (i, w) = (geom.entry_input[e] as usize, geom.entry_coef[e] as f64);
+                    for ci in 0..cin {
+                        for co in 0..cout {
+                            let k = (cell * cin + ci) * cout + co;
+                            let gq = g[q * cout + co] as f64;
+                            dk[k] += w * feats[i * cin + ci] as f64 * gq;
+                            df[i * cin + ci] += w * kernel[k] as f64 * gq;
+                        }
+                    }
+                }
+            }
+        }
+        (dk, df)
+    }
+
+    fn assert_close(got: &[f32], want: impl Iterator<Item = f64>) {
+        let want: Vec<f64> = want.collect();
+        let scale = want.iter().fold(0f64, |m, x| m.max(x.abs()));
+        assert!(scale > 0.0);
+        for (k, (g, w)) in got.iter().zip(&want).enumerate() {
+            assert!((*g as f64 - w).abs() <= 1e-5 * scale, "{k}: {g} vs {w}");
+        }
+    }
+
+    #[test]
+    fn the_cell_major_form_computes_the_convolution_and_its_gradients() {
+        let geom = sparse();
+        let (cin, cout) = (32, 8);
+        let plan = plan(&geom, cin, Precision::F32).expect("a sparse geometry gets a plan");
+        assert!(plan.blocks.iter().map(BlockPairs::pairs).sum::<usize>() > 0);
+        let feats = data(geom.n_in * cin, 1);
+        let kernel = data(geom.cells * cin * cout, 2);
+        let bias = data(cout, 3);
+        let mut out = vec![0f32; geom.n_out() * cout];
+        conv_forward(
+            &geom,
+            &feats,
+            cin,
+            &kernel,
+            &bias,
+            cout,
+            &mut out,
+            Precision::F32,
+        );
+        let want = conv_forward_naive(&geom, &feats, cin, &kernel, &bias, cout);
+        assert_close(&out, want.iter().map(|&x| x as f64));
+        let g = data(geom.n_out() * cout, 4);
+        let grads = conv_backward(&geom, &feats, cin, &kernel, cout, &g, true, Precision::F32);
+        let (dk, df) = naive_backward(&geom, &feats, cin, &kernel, cout, &g);
+        assert_close(&grads.kernel, dk.into_iter());
+        assert_close(&grads.feats, df.into_iter());
+        // Without the input gradient the kernel's is the same, bit for bit.
+        let no_df = conv_backward(&geom, &feats, cin, &kernel, cout, &g, false, Precision::F32);
+        assert_eq!(no_df.kernel, grads.kernel);
+        assert!(no_df.feats.is_empty());
+    }
+
+    #[test]
+    fn full_geometries_narrow_inputs_and_bf16_keep_the_columns() {
+        let geom = sparse();
+        assert!(plan(&geom, 3, Precision::F32).is_none());
+        assert!(plan(&geom, 32, Precision::Bf16).is_none());
+        // Every output point at the centre of a dense ball: all 64 cells occupied.
+        let ball: Vec<[f32; 3]> = (0..4000)
+            .map(|i| {
+                let t = i as f32 * 0.618_034;
+                [
+                    0.1 * (t * 1.7).sin(),
+                    0.1 * (t * 0.9).cos(),
+                    0.1 * (t * 2.3).sin(),
+                ]
+            })
+            .collect();
+        let dense = ConvGeometry::build(
+            &ball,
+            &[[0.0; 3]; 4],
+            Radius::Fixed(0.2),
+            &ConvConfig::default(),
+        );
+        assert!(plan(&dense, 32, Precision::F32).is_none());
+    }
+}
