@@ -43,6 +43,8 @@ pub struct BenchReport {
     pub training: Vec<TrainingRow>,
     /// Surface reconstruction per fluid size.
     pub surface: Vec<SurfaceRow>,
+    /// The conv op's two forms side by side (when asked for).
+    pub conv_forms: Vec<ConvFormRow>,
 }
 
 /// One surface-reconstruction row: a frame meshed with the defaults of
@@ -612,6 +614,107 @@ pub fn bench_training<M: Trainable>(
         thread_seconds_per_iteration: thread_seconds,
         stages,
     }
+}
+
+/// One conv timed in both forms (`micelle bench --conv-forms`).
+#[derive(Clone, Debug, Serialize)]
+pub struct ConvFormRow {
+    /// `mcconv` (micelles of a velocity-entropy gridding) or `particle`.
+    pub kind: &'static str,
+    /// Output points (micelles, or particles).
+    pub outputs: usize,
+    /// Share of (output point, cell) pairs with entries.
+    pub fill: f64,
+    /// Input and output channels.
+    pub channels: (usize, usize),
+    /// Best milliseconds of a forward + backward, columns form.
+    pub columns_ms: f64,
+    /// The same in cell-major form.
+    pub cell_major_ms: f64,
+    /// The form the op picks for it.
+    pub picked: &'static str,
+}
+
+/// Both forms of the conv op (docs/training/speed.md, "Cell-major micelle
+/// convolutions") on a jittered 18³ lattice of fluid: its M-CConvs for six
+/// griddings from fine (two particles a micelle) to coarse, and its particle
+/// conv at four spacings from a pool (0.05 m) to a splash (0.08 m), each at 96 → 64
+/// and 64 → 64 channels, the best of `reps`.
+pub fn bench_conv_forms(reps: usize) -> Vec<ConvFormRow> {
+    use micelle_core::gridding::{GriddingParams, Root, grid_by_velocity_entropy};
+    use micelle_learn::cconv::{ConvConfig, ConvGeometry, Radius, cellwise};
+    use micelle_learn::mcconv::MCConvGeometry;
+    let lattice = |h: f32| -> Vec<[f32; 3]> {
+        (0..18 * 18 * 18)
+            .map(|i| {
+                let t = i as f32;
+                let (a, b, c) = ((i % 18) as f32, (i / 18 % 18) as f32, (i / 324) as f32);
+                let j = 0.003;
+                [
+                    a * h + j * t.sin(),
+                    b * h + j * (1.3 * t).cos(),
+                    c * h + j * (0.7 * t).sin(),
+                ]
+            })
+            .collect()
+    };
+    let cfg = ConvConfig::default();
+    let mut geoms: Vec<(&'static str, ConvGeometry)> = Vec::new();
+    let pos = lattice(0.05);
+    let vel: Vec<[f32; 3]> = pos
+        .iter()
+        .map(|p| {
+            [
+                2.0 * (9.0 * p[1]).sin(),
+                2.0 * (7.0 * p[0]).cos(),
+                (11.0 * p[2]).sin(),
+            ]
+        })
+        .collect();
+    for (min_pts, max_pts, delta) in [
+        (2, 8, 0.05),
+        (4, 16, 0.1),
+        (8, 32, 0.2),
+        (16, 100, 0.5),
+        (16, 100, 5.0),
+        (32, 200, 50.0),
+    ] {
+        let params = GriddingParams {
+            min_pts,
+            max_pts,
+            delta,
+            ..GriddingParams::default()
+        };
+        let m = grid_by_velocity_entropy(&pos, &vel, &params, Root::Fluid);
+        geoms.push(("mcconv", MCConvGeometry::build(&pos, &m, &cfg).conv));
+    }
+    for h in [0.05, 0.06, 0.07, 0.08] {
+        let p = lattice(h);
+        geoms.push((
+            "particle",
+            ConvGeometry::build(&p, &p, Radius::Fixed(CCONV_RADIUS), &cfg),
+        ));
+    }
+    let mut rows = Vec::new();
+    for (kind, g) in &geoms {
+        for (cin, cout) in [(96, 64), (64, 64)] {
+            let (columns_ms, cell_major_ms) = cellwise::form_milliseconds(g, cin, cout, reps);
+            rows.push(ConvFormRow {
+                kind,
+                outputs: g.n_out(),
+                fill: g.fill(),
+                channels: (cin, cout),
+                columns_ms,
+                cell_major_ms,
+                picked: if cellwise::picks_cell_major(g, cin) {
+                    "cell-major"
+                } else {
+                    "columns"
+                },
+            });
+        }
+    }
+    rows
 }
 
 /// Each (size, precision) pair the learned solvers are timed at.

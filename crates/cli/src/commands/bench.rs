@@ -46,6 +46,10 @@ pub struct Args {
     /// is one); default: three frames of a falling 6K block
     #[arg(long)]
     train_data: Option<std::path::PathBuf>,
+    /// Also time the conv op's two forms (columns, cell-major) on M-CConv and
+    /// particle geometries of several fills
+    #[arg(long)]
+    conv_forms: bool,
     /// Print one JSON object instead of the table
     #[arg(long)]
     json: bool,
@@ -107,6 +111,7 @@ pub fn run(a: Args) -> Result<()> {
         gemm_peak_gflops: None,
         training: Vec::new(),
         surface: Vec::new(),
+        conv_forms: Vec::new(),
     };
     if table && !sizes.is_empty() {
         println!(
@@ -332,6 +337,27 @@ pub fn run(a: Args) -> Result<()> {
                 );
             }
             report.training.push(r);
+        }
+    }
+    if a.conv_forms {
+        report.conv_forms = bench::bench_conv_forms(7);
+        if table {
+            println!();
+            println!("conv op forms, forward + backward, best of 7 (ms)");
+            for r in &report.conv_forms {
+                println!(
+                    "  {:>8} {:>5} outputs  fill {:.3}  {:>2} -> {}: columns {:>7.2}, cell-major {:>7.2} ({:.2}x)  picked: {}",
+                    r.kind,
+                    r.outputs,
+                    r.fill,
+                    r.channels.0,
+                    r.channels.1,
+                    r.columns_ms,
+                    r.cell_major_ms,
+                    r.columns_ms / r.cell_major_ms,
+                    r.picked
+                );
+            }
         }
     }
     if a.json {

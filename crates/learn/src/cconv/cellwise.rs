@@ -21,13 +21,15 @@ use crate::gemm::sgemm;
 use crate::pool::F32;
 use rayon::prelude::*;
 
-/// Below this share of occupied (output point, cell) pairs the cell-major form
-/// is the faster (docs/training/speed.md, "Cell-major micelle convolutions"):
-/// the Micelle net's M-CConvs (fill 0.30–0.78 on the splash frames it trains
-/// on) took 11 % off its training iteration, CConv's particle convs (fill 0.87)
-/// were 19 % slower in it — each cell's product is written and added apart,
-/// where the columns' GEMM sums all cells in registers.
-const MAX_FILL: f64 = 0.8;
+/// Where the cell-major form is the faster, measured conv by conv
+/// (forward + backward, 96 → 64 and 64 → 64 channels, 2 cores; the table in
+/// docs/training/speed.md, "Cell-major micelle convolutions"): every M-CConv
+/// (more inputs than outputs: 1.2–5.5× faster at fills 0.13–1.0, whose column
+/// rows are few and mostly zeros), and particle convs below this share of
+/// occupied (output point, cell) pairs (a splash: 1.0–1.3× faster at 0.61,
+/// 0.9–1.0× at 0.81, 0.8× at 0.92 — each cell's product is written and added
+/// apart, where the columns' GEMM sums all cells in registers).
+const MAX_FILL: f64 = 0.7;
 
 /// Inputs narrower than this stay in columns (the wall normals, [1, v*]): a
 /// product per cell with k = cin = 3 or 4 does next to nothing per call.
@@ -41,6 +43,11 @@ pub(super) fn plan(geom: &ConvGeometry, cin: usize, precision: Precision) -> Opt
         return None;
     }
     geom.cell_plan()
+}
+
+/// Whether an f32 conv of `cin` channels over `geom` runs cell-major.
+pub fn picks_cell_major(geom: &ConvGeometry, cin: usize) -> bool {
+    plan(geom, cin, Precision::F32).is_some()
 }
 
 /// Output rows per block: each block's cell-major pairs (A: pairs × cin) stay in
@@ -74,18 +81,24 @@ struct BlockPairs {
 }
 
 impl CellPlan {
-    /// The plan of `geom`, or `None` when it is not sparse enough.
+    /// The plan of `geom`, or `None` where the columns are the faster
+    /// ([`MAX_FILL`]).
     pub(crate) fn new(geom: &ConvGeometry) -> Option<CellPlan> {
         let (cells, n_out) = (geom.cells, geom.n_out());
-        let slots = n_out * cells;
-        if slots == 0 {
+        if n_out * cells == 0 {
             return None;
         }
-        let splits = &geom.cell_splits[..=slots];
-        let occupied = splits.windows(2).filter(|w| w[1] > w[0]).count();
-        if occupied as f64 >= MAX_FILL * slots as f64 {
+        let pooling = geom.n_in > n_out;
+        if !pooling && geom.fill() >= MAX_FILL {
             return None;
         }
+        Some(Self::build(geom))
+    }
+
+    /// The plan of `geom` whatever its fill.
+    fn build(geom: &ConvGeometry) -> CellPlan {
+        let (cells, n_out) = (geom.cells, geom.n_out());
+        let splits = &geom.cell_splits[..=n_out * cells];
         let occupied = |q: usize, c: usize| splits[q * cells + c + 1] > splits[q * cells + c];
         let blocks: Vec<BlockPairs> = (0..n_out.div_ceil(BLOCK_ROWS))
             .map(|t| {
@@ -121,7 +134,7 @@ impl CellPlan {
         let chunks = (0..blocks.len().div_ceil(per_chunk))
             .map(|c| c * per_chunk..((c + 1) * per_chunk).min(blocks.len()))
             .collect();
-        Some(CellPlan { blocks, chunks })
+        CellPlan { blocks, chunks }
     }
 }
 
@@ -240,6 +253,56 @@ fn scatter_pairs_of(
             }
         }
     }
+}
+
+/// Milliseconds of one forward and backward (with the input gradient) of a
+/// `cin → cout` f32 conv over `geom`, in columns and in cell-major form, the
+/// best of `reps` each (`micelle bench --conv-forms`): how [`MAX_FILL`] was
+/// chosen.
+pub fn form_milliseconds(geom: &ConvGeometry, cin: usize, cout: usize, reps: usize) -> (f64, f64) {
+    let feats: Vec<f32> = (0..geom.n_in * cin)
+        .map(|i| ((i * 7919) % 211) as f32 / 105.0 - 1.0)
+        .collect();
+    let kernel: Vec<f32> = (0..geom.cells * cin * cout)
+        .map(|i| ((i * 104_729) % 197) as f32 / 980.0 - 0.1)
+        .collect();
+    let up: Vec<f32> = (0..geom.n_out() * cout)
+        .map(|i| ((i * 31) % 101) as f32 / 50.0 - 1.0)
+        .collect();
+    let bias = vec![0.1f32; cout];
+    let time = |cell_major: bool| {
+        let mut g = geom.clone();
+        g.cell_plan = std::sync::OnceLock::from(cell_major.then(|| CellPlan::build(geom)));
+        let mut out = vec![0f32; g.n_out() * cout];
+        (0..reps.max(1))
+            .map(|_| {
+                let t = std::time::Instant::now();
+                super::op::conv_forward(
+                    &g,
+                    &feats,
+                    cin,
+                    &kernel,
+                    &bias,
+                    cout,
+                    &mut out,
+                    Precision::F32,
+                );
+                let grads = super::op::conv_backward(
+                    &g,
+                    &feats,
+                    cin,
+                    &kernel,
+                    cout,
+                    &up,
+                    true,
+                    Precision::F32,
+                );
+                std::hint::black_box(grads);
+                t.elapsed().as_secs_f64() * 1e3
+            })
+            .fold(f64::MAX, f64::min)
+    };
+    (time(false), time(true))
 }
 
 /// Forward over `plan` (of `geom`), `out` already holding the bias:
@@ -470,27 +533,34 @@ mod tests {
     }
 
     #[test]
-    fn full_geometries_narrow_inputs_and_bf16_keep_the_columns() {
+    fn full_particle_convs_narrow_inputs_and_bf16_keep_the_columns() {
         let geom = sparse();
         assert!(plan(&geom, 3, Precision::F32).is_none());
         assert!(plan(&geom, 32, Precision::Bf16).is_none());
-        // Every output point at the centre of a dense ball: all 64 cells occupied.
-        let ball: Vec<[f32; 3]> = (0..4000)
+        // A particle conv in a dense block of fluid: nearly every cell occupied.
+        let block: Vec<[f32; 3]> = (0..12 * 12 * 12)
             .map(|i| {
-                let t = i as f32 * 0.618_034;
                 [
-                    0.1 * (t * 1.7).sin(),
-                    0.1 * (t * 0.9).cos(),
-                    0.1 * (t * 2.3).sin(),
+                    (i % 12) as f32 * 0.05,
+                    (i / 12 % 12) as f32 * 0.05,
+                    (i / 144) as f32 * 0.05,
                 ]
             })
             .collect();
         let dense = ConvGeometry::build(
-            &ball,
-            &[[0.0; 3]; 4],
-            Radius::Fixed(0.2),
+            &block,
+            &block,
+            Radius::Fixed(0.1125),
             &ConvConfig::default(),
         );
         assert!(plan(&dense, 32, Precision::F32).is_none());
+        // The same points pooled into fewer outputs (M-CConv's shape) go cell-major.
+        let pooled = ConvGeometry::build(
+            &block,
+            &block[..100],
+            Radius::Fixed(0.1125),
+            &ConvConfig::default(),
+        );
+        assert!(plan(&pooled, 32, Precision::F32).is_some());
     }
 }

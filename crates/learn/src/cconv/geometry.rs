@@ -261,6 +261,19 @@ impl ConvGeometry {
         self.neighbors.row_splits[q1] > self.neighbors.row_splits[q0]
     }
 
+    /// The share of (output point, cell) pairs with entries.
+    pub fn fill(&self) -> f64 {
+        let slots = self.n_out() * self.cells;
+        if slots == 0 {
+            return 0.0;
+        }
+        let occupied = self.cell_splits[..=slots]
+            .windows(2)
+            .filter(|w| w[1] > w[0])
+            .count();
+        occupied as f64 / slots as f64
+    }
+
     /// The cell-major plan of this geometry, `None` when it is too full for it
     /// (built on the first call).
     pub(crate) fn cell_plan(&self) -> Option<&CellPlan> {

@@ -2,7 +2,7 @@
 //! [`geometry`] builds the per-pair filter cells and coefficients once per point
 //! configuration, [`op`] runs the forward and backward kernels over it.
 
-mod cellwise;
+pub mod cellwise;
 pub mod geometry;
 pub mod op;
 
