@@ -11,6 +11,7 @@ use micelle_core::neighbors::{NeighborList, NeighborSearch, PointGrid, SearchPar
 use micelle_core::random_scene::{self, RandomSceneParams};
 use micelle_core::{GroundTruth, Walls};
 use micelle_learn::bf16::Precision;
+use micelle_learn::cconv::cellwise;
 use micelle_learn::cconv_net::{CConvNet, StageSeconds};
 use micelle_learn::micelle_net::{MicelleNet, MicelleRollout, MicelleSolver, MicelleStageSeconds};
 use micelle_learn::profile;
@@ -627,11 +628,9 @@ pub struct ConvFormRow {
     pub fill: f64,
     /// Input and output channels.
     pub channels: (usize, usize),
-    /// Best milliseconds of a forward + backward, columns form.
-    pub columns_ms: f64,
-    /// The same in cell-major form.
-    pub cell_major_ms: f64,
-    /// The form the op picks for it.
+    /// Best milliseconds of a forward and of a backward, each [columns, cell-major].
+    pub ms: cellwise::FormMilliseconds,
+    /// The form the op picks for it (`backward cell-major`: the forward in columns).
     pub picked: &'static str,
 }
 
@@ -642,7 +641,7 @@ pub struct ConvFormRow {
 /// and 64 → 64 channels, the best of `reps`.
 pub fn bench_conv_forms(reps: usize) -> Vec<ConvFormRow> {
     use micelle_core::gridding::{GriddingParams, Root, grid_by_velocity_entropy};
-    use micelle_learn::cconv::{ConvConfig, ConvGeometry, Radius, cellwise};
+    use micelle_learn::cconv::{ConvConfig, ConvGeometry, Radius};
     use micelle_learn::mcconv::MCConvGeometry;
     let lattice = |h: f32| -> Vec<[f32; 3]> {
         (0..18 * 18 * 18)
@@ -698,18 +697,17 @@ pub fn bench_conv_forms(reps: usize) -> Vec<ConvFormRow> {
     let mut rows = Vec::new();
     for (kind, g) in &geoms {
         for (cin, cout) in [(96, 64), (64, 64)] {
-            let (columns_ms, cell_major_ms) = cellwise::form_milliseconds(g, cin, cout, reps);
+            let ms = cellwise::form_milliseconds(g, cin, cout, reps);
             rows.push(ConvFormRow {
                 kind,
                 outputs: g.n_out(),
                 fill: g.fill(),
                 channels: (cin, cout),
-                columns_ms,
-                cell_major_ms,
-                picked: if cellwise::picks_cell_major(g, cin) {
-                    "cell-major"
-                } else {
-                    "columns"
+                ms,
+                picked: match cellwise::picks_cell_major(g, cin) {
+                    (true, _) => "cell-major",
+                    (false, true) => "backward cell-major",
+                    (false, false) => "columns",
                 },
             });
         }

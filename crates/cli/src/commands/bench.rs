@@ -343,18 +343,24 @@ pub fn run(a: Args) -> Result<()> {
         report.conv_forms = bench::bench_conv_forms(7);
         if table {
             println!();
-            println!("conv op forms, forward + backward, best of 7 (ms)");
+            println!(
+                "conv op forms, best of 7 (ms): forward columns / cell-major, backward columns / cell-major"
+            );
             for r in &report.conv_forms {
+                let (f, b) = (r.ms.forward, r.ms.backward);
                 println!(
-                    "  {:>8} {:>5} outputs  fill {:.3}  {:>2} -> {}: columns {:>7.2}, cell-major {:>7.2} ({:.2}x)  picked: {}",
+                    "  {:>8} {:>5} outputs  fill {:.3}  {:>2} -> {}: forward {:>6.2} / {:>6.2} ({:.2}x), backward {:>6.2} / {:>6.2} ({:.2}x)  picked: {}",
                     r.kind,
                     r.outputs,
                     r.fill,
                     r.channels.0,
                     r.channels.1,
-                    r.columns_ms,
-                    r.cell_major_ms,
-                    r.columns_ms / r.cell_major_ms,
+                    f[0],
+                    f[1],
+                    f[0] / f[1],
+                    b[0],
+                    b[1],
+                    b[0] / b[1],
                     r.picked
                 );
             }

@@ -21,40 +21,61 @@ use crate::gemm::sgemm;
 use crate::pool::F32;
 use rayon::prelude::*;
 
-/// Where the cell-major form is the faster, measured conv by conv
-/// (forward + backward, 96 → 64 and 64 → 64 channels, 2 cores; the table in
-/// docs/training/speed.md, "Cell-major micelle convolutions"): every M-CConv
-/// (more inputs than outputs: 1.2–5.5× faster at fills 0.13–1.0, whose column
-/// rows are few and mostly zeros), and particle convs below this share of
-/// occupied (output point, cell) pairs (a splash: 1.0–1.3× faster at 0.61,
-/// 0.9–1.0× at 0.81, 0.8× at 0.92 — each cell's product is written and added
-/// apart, where the columns' GEMM sums all cells in registers).
+/// Where the cell-major form is the faster, measured conv by conv (96 → 64 and
+/// 64 → 64 channels, 2 cores, `micelle bench --conv-forms`;
+/// docs/training/conv_forms.txt): below this share of occupied (output point,
+/// cell) pairs, forward and backward (M-CConvs on splash frames 1.3–6.5×,
+/// particle convs of a splash 1.05–1.2× at fill 0.61; 0.7–0.95× at 0.81–0.92,
+/// where each cell's product is written and added apart while the columns'
+/// GEMM sums all cells in registers); and the backward of every M-CConv (more
+/// inputs than outputs: 1.3–1.7× at fill 1.0, whose forward is 0.6× there).
 const MAX_FILL: f64 = 0.7;
 
 /// Inputs narrower than this stay in columns (the wall normals, [1, v*]): a
 /// product per cell with k = cin = 3 or 4 does next to nothing per call.
 const MIN_CHANNELS: usize = 16;
 
-/// The plan to run a conv of `cin` input channels over `geom` in cell-major
-/// form, or `None` where the columns form is the faster: a full geometry,
-/// narrow inputs, or bf16 (whose tile products want the dense columns).
-pub(super) fn plan(geom: &ConvGeometry, cin: usize, precision: Precision) -> Option<&CellPlan> {
+/// The plan to run the forward of a conv of `cin` input channels over `geom`
+/// in cell-major form, or `None` where the columns are the faster: a full
+/// geometry, narrow inputs, or bf16 (whose tile products want dense columns).
+pub(super) fn forward_plan(
+    geom: &ConvGeometry,
+    cin: usize,
+    precision: Precision,
+) -> Option<&CellPlan> {
+    backward_plan(geom, cin, precision).filter(|p| p.forward)
+}
+
+/// As [`forward_plan`], for the backward (which M-CConv runs cell-major at
+/// every fill).
+pub(super) fn backward_plan(
+    geom: &ConvGeometry,
+    cin: usize,
+    precision: Precision,
+) -> Option<&CellPlan> {
     if cin < MIN_CHANNELS || precision != Precision::F32 {
         return None;
     }
     geom.cell_plan()
 }
 
-/// Whether an f32 conv of `cin` channels over `geom` runs cell-major.
-pub fn picks_cell_major(geom: &ConvGeometry, cin: usize) -> bool {
-    plan(geom, cin, Precision::F32).is_some()
+/// Which passes of an f32 conv of `cin` channels over `geom` run cell-major:
+/// (forward, backward).
+pub fn picks_cell_major(geom: &ConvGeometry, cin: usize) -> (bool, bool) {
+    let f32 = Precision::F32;
+    (
+        forward_plan(geom, cin, f32).is_some(),
+        backward_plan(geom, cin, f32).is_some(),
+    )
 }
 
 /// Output rows per block: each block's cell-major pairs (A: pairs × cin) stay in
-/// cache while its 64 products read them; one plan over all rows made A tens of
+/// cache while its 64 products read them (one plan over all rows made A tens of
 /// megabytes for CConv's particle convs and the products twice as slow as the
-/// columns.
-const BLOCK_ROWS: usize = 128;
+/// columns), and a conv of a hundred micelles still has a block for each core.
+fn block_rows(n_out: usize) -> usize {
+    n_out.div_ceil(8).clamp(16, 128)
+}
 
 /// Chunks of blocks the backward folds into their own dK and df, one task
 /// each, added in chunk order (deterministic), as the columns form's.
@@ -63,9 +84,11 @@ const CHUNKS: usize = 2;
 /// The cell-major plan of a geometry: its output rows in blocks, each with its
 /// occupied (output point, cell) pairs grouped by cell. Built once per geometry
 /// (every layer, forward and backward, uses it); `None` from [`CellPlan::new`]
-/// for a geometry too full for the cell-major form.
+/// where the columns are the faster.
 #[derive(Clone, Debug)]
 pub(crate) struct CellPlan {
+    /// Whether the forward runs cell-major too (fill below [`MAX_FILL`]).
+    forward: bool,
     blocks: Vec<BlockPairs>,
     /// The backward's chunks, as ranges of blocks.
     chunks: Vec<std::ops::Range<usize>>,
@@ -88,21 +111,23 @@ impl CellPlan {
         if n_out * cells == 0 {
             return None;
         }
+        let sparse = geom.fill() < MAX_FILL;
         let pooling = geom.n_in > n_out;
-        if !pooling && geom.fill() >= MAX_FILL {
-            return None;
-        }
-        Some(Self::build(geom))
+        (sparse || pooling).then(|| CellPlan {
+            forward: sparse,
+            ..Self::build(geom)
+        })
     }
 
     /// The plan of `geom` whatever its fill.
     fn build(geom: &ConvGeometry) -> CellPlan {
         let (cells, n_out) = (geom.cells, geom.n_out());
+        let rows = block_rows(n_out);
         let splits = &geom.cell_splits[..=n_out * cells];
         let occupied = |q: usize, c: usize| splits[q * cells + c + 1] > splits[q * cells + c];
-        let blocks: Vec<BlockPairs> = (0..n_out.div_ceil(BLOCK_ROWS))
+        let blocks: Vec<BlockPairs> = (0..n_out.div_ceil(rows))
             .map(|t| {
-                let (q0, q1) = (t * BLOCK_ROWS, ((t + 1) * BLOCK_ROWS).min(n_out));
+                let (q0, q1) = (t * rows, ((t + 1) * rows).min(n_out));
                 let mut starts = vec![0usize; cells + 1];
                 for q in q0..q1 {
                     for c in 0..cells {
@@ -134,7 +159,11 @@ impl CellPlan {
         let chunks = (0..blocks.len().div_ceil(per_chunk))
             .map(|c| c * per_chunk..((c + 1) * per_chunk).min(blocks.len()))
             .collect();
-        CellPlan { blocks, chunks }
+        CellPlan {
+            forward: true,
+            blocks,
+            chunks,
+        }
     }
 }
 
@@ -255,11 +284,16 @@ fn scatter_pairs_of(
     }
 }
 
-/// Milliseconds of one forward and backward (with the input gradient) of a
+/// Milliseconds of a forward and of a backward (with the input gradient) of a
 /// `cin → cout` f32 conv over `geom`, in columns and in cell-major form, the
-/// best of `reps` each (`micelle bench --conv-forms`): how [`MAX_FILL`] was
-/// chosen.
-pub fn form_milliseconds(geom: &ConvGeometry, cin: usize, cout: usize, reps: usize) -> (f64, f64) {
+/// best of `reps` each (`micelle bench --conv-forms`): how [`MAX_FILL`] and
+/// the forward's rule were chosen.
+pub fn form_milliseconds(
+    geom: &ConvGeometry,
+    cin: usize,
+    cout: usize,
+    reps: usize,
+) -> FormMilliseconds {
     let feats: Vec<f32> = (0..geom.n_in * cin)
         .map(|i| ((i * 7919) % 211) as f32 / 105.0 - 1.0)
         .collect();
@@ -270,39 +304,52 @@ pub fn form_milliseconds(geom: &ConvGeometry, cin: usize, cout: usize, reps: usi
         .map(|i| ((i * 31) % 101) as f32 / 50.0 - 1.0)
         .collect();
     let bias = vec![0.1f32; cout];
-    let time = |cell_major: bool| {
-        let mut g = geom.clone();
-        g.cell_plan = std::sync::OnceLock::from(cell_major.then(|| CellPlan::build(geom)));
-        let mut out = vec![0f32; g.n_out() * cout];
+    let best = |f: &mut dyn FnMut()| {
         (0..reps.max(1))
             .map(|_| {
                 let t = std::time::Instant::now();
-                super::op::conv_forward(
-                    &g,
-                    &feats,
-                    cin,
-                    &kernel,
-                    &bias,
-                    cout,
-                    &mut out,
-                    Precision::F32,
-                );
-                let grads = super::op::conv_backward(
-                    &g,
-                    &feats,
-                    cin,
-                    &kernel,
-                    cout,
-                    &up,
-                    true,
-                    Precision::F32,
-                );
-                std::hint::black_box(grads);
+                f();
                 t.elapsed().as_secs_f64() * 1e3
             })
             .fold(f64::MAX, f64::min)
     };
-    (time(false), time(true))
+    let time = |cell_major: bool| {
+        let mut g = geom.clone();
+        g.cell_plan = std::sync::OnceLock::from(cell_major.then(|| CellPlan::build(geom)));
+        let mut out = vec![0f32; g.n_out() * cout];
+        let forward = best(&mut || {
+            super::op::conv_forward(
+                &g,
+                &feats,
+                cin,
+                &kernel,
+                &bias,
+                cout,
+                &mut out,
+                Precision::F32,
+            )
+        });
+        let backward = best(&mut || {
+            let grads =
+                super::op::conv_backward(&g, &feats, cin, &kernel, cout, &up, true, Precision::F32);
+            std::hint::black_box(grads);
+        });
+        (forward, backward)
+    };
+    let (columns, cell_major) = (time(false), time(true));
+    FormMilliseconds {
+        forward: [columns.0, cell_major.0],
+        backward: [columns.1, cell_major.1],
+    }
+}
+
+/// [`form_milliseconds`]' result: [columns, cell-major] each.
+#[derive(Clone, Copy, Debug, serde::Serialize)]
+pub struct FormMilliseconds {
+    /// Forward.
+    pub forward: [f64; 2],
+    /// Backward with the input gradient.
+    pub backward: [f64; 2],
 }
 
 /// Forward over `plan` (of `geom`), `out` already holding the bias:
@@ -503,7 +550,7 @@ mod tests {
     fn the_cell_major_form_computes_the_convolution_and_its_gradients() {
         let geom = sparse();
         let (cin, cout) = (32, 8);
-        let plan = plan(&geom, cin, Precision::F32).expect("a sparse geometry gets a plan");
+        let plan = forward_plan(&geom, cin, Precision::F32).expect("a sparse geometry gets a plan");
         assert!(plan.blocks.iter().map(BlockPairs::pairs).sum::<usize>() > 0);
         let feats = data(geom.n_in * cin, 1);
         let kernel = data(geom.cells * cin * cout, 2);
@@ -535,8 +582,8 @@ mod tests {
     #[test]
     fn full_particle_convs_narrow_inputs_and_bf16_keep_the_columns() {
         let geom = sparse();
-        assert!(plan(&geom, 3, Precision::F32).is_none());
-        assert!(plan(&geom, 32, Precision::Bf16).is_none());
+        assert!(backward_plan(&geom, 3, Precision::F32).is_none());
+        assert!(backward_plan(&geom, 32, Precision::Bf16).is_none());
         // A particle conv in a dense block of fluid: nearly every cell occupied.
         let block: Vec<[f32; 3]> = (0..12 * 12 * 12)
             .map(|i| {
@@ -553,7 +600,7 @@ mod tests {
             Radius::Fixed(0.1125),
             &ConvConfig::default(),
         );
-        assert!(plan(&dense, 32, Precision::F32).is_none());
+        assert_eq!(picks_cell_major(&dense, 32), (false, false));
         // The same points pooled into fewer outputs (M-CConv's shape) go cell-major.
         let pooled = ConvGeometry::build(
             &block,
@@ -561,6 +608,6 @@ mod tests {
             Radius::Fixed(0.1125),
             &ConvConfig::default(),
         );
-        assert!(plan(&pooled, 32, Precision::F32).is_some());
+        assert!(picks_cell_major(&pooled, 32).1);
     }
 }

@@ -227,7 +227,7 @@ pub fn conv_forward(
     if transform_first(geom, cin, cout) {
         return conv_forward_transform_first(geom, feats, cin, kernel, bias, cout, out, precision);
     }
-    if let Some(plan) = cellwise::plan(geom, cin, precision) {
+    if let Some(plan) = cellwise::forward_plan(geom, cin, precision) {
         for row in out.chunks_exact_mut(cout) {
             row.copy_from_slice(bias);
         }
@@ -503,7 +503,7 @@ pub fn conv_backward(
     if transform_first(geom, cin, cout) {
         return conv_backward_transform_first(geom, feats, cin, kernel, cout, grad_out, want_feats);
     }
-    if let Some(plan) = cellwise::plan(geom, cin, precision) {
+    if let Some(plan) = cellwise::backward_plan(geom, cin, precision) {
         let (kernel, feats) = cellwise::conv_backward_cellwise(
             geom, plan, feats, cin, kernel, cout, grad_out, want_feats,
         );
