@@ -1,8 +1,9 @@
 //! The convolution of [`super::op`] in cell-major form, for geometries where many
 //! (output point, cell) pairs are empty — M-CConv, where a micelle of a few
 //! particles touches a few of the 64 filter cells (fill 0.26–0.38 on sim_2000's
-//! splash frames 25 and 49): the columns GEMM would multiply zeros. Per filter cell c, over the output points whose cell c has
-//! entries (docs/cconv_spec.md §2.1 with the sum over cells outermost):
+//! splash frames 25 and 49): the columns GEMM would multiply zeros. Per filter
+//! cell c, over the output points whose cell c has entries (docs/cconv_spec.md
+//! §2.1 with the sum over cells outermost; docs/cconv.md, "Cell-major form"):
 //!
 //! ```text
 //! A_c[p]  = Σ_{e ∈ (q_p, c)} coef_e · f_input(e)              (P_c × cin)
@@ -62,10 +63,9 @@ pub(super) fn backward_plan(
 /// Which passes of an f32 conv of `cin` channels over `geom` run cell-major:
 /// (forward, backward).
 pub fn picks_cell_major(geom: &ConvGeometry, cin: usize) -> (bool, bool) {
-    let f32 = Precision::F32;
     (
-        forward_plan(geom, cin, f32).is_some(),
-        backward_plan(geom, cin, f32).is_some(),
+        forward_plan(geom, cin, Precision::F32).is_some(),
+        backward_plan(geom, cin, Precision::F32).is_some(),
     )
 }
 
@@ -482,7 +482,7 @@ pub(super) fn conv_backward_cellwise(
 mod tests {
     use super::*;
     use crate::cconv::geometry::{ConvConfig, Radius};
-    use crate::cconv::op::tests::data;
+    use crate::cconv::op::tests::{data, naive_backward};
     use crate::cconv::op::{conv_backward, conv_forward, conv_forward_naive};
 
     /// 300 points in a 0.5 m box and 40 output points among them, at a radius
@@ -506,35 +506,6 @@ mod tests {
             Radius::Fixed(0.12),
             &ConvConfig::default(),
         )
-    }
-
-    /// dK and df of the double sum of docs/cconv_spec.md §2.1 written out.
-    fn naive_backward(
-        geom: &ConvGeometry,
-        feats: &[f32],
-        cin: usize,
-        kernel: &[f32],
-        cout: usize,
-        g: &[f32],
-    ) -> (Vec<f64>, Vec<f64>) {
-        let mut dk = vec![0f64; kernel.len()];
-        let mut df = vec![0f64; feats.len()];
-        for q in 0..geom.n_out() {
-            for cell in 0..geom.cells {
-                for e in geom.cell_entries(q, cell) {
-                    let (i, w) = (geom.entry_input[e] as usize, geom.entry_coef[e] as f64);
-                    for ci in 0..cin {
-                        for co in 0..cout {
-                            let k = (cell * cin + ci) * cout + co;
-                            let gq = g[q * cout + co] as f64;
-                            dk[k] += w * feats[i * cin + ci] as f64 * gq;
-                            df[i * cin + ci] += w * kernel[k] as f64 * gq;
-                        }
-                    }
-                }
-            }
-        }
-        (dk, df)
     }
 
     fn assert_close(got: &[f32], want: impl Iterator<Item = f64>) {

@@ -13,6 +13,10 @@
 //!
 //! Shapes: features (n_in × Cin), kernel (cells·Cin × Cout) = Open3D's
 //! [D][H][W][Cin][Cout] flattened, output (n_out × Cout).
+//!
+//! Sparse geometries (M-CConv, a splash) run the same sums per filter cell
+//! instead ([`super::cellwise`]); narrow outputs multiply first
+//! ([`transform_first`]).
 
 use super::cellwise;
 use super::geometry::ConvGeometry;
@@ -871,6 +875,36 @@ pub(crate) mod tests {
         }
     }
 
+    /// (dK, df) of the double sum of docs/cconv_spec.md §2.1 written out, in f64,
+    /// for upstream `g` (n_out × cout).
+    pub(crate) fn naive_backward(
+        geom: &ConvGeometry,
+        feats: &[f32],
+        cin: usize,
+        kernel: &[f32],
+        cout: usize,
+        g: &[f32],
+    ) -> (Vec<f64>, Vec<f64>) {
+        let mut dk = vec![0f64; kernel.len()];
+        let mut df = vec![0f64; feats.len()];
+        for q in 0..geom.n_out() {
+            for cell in 0..geom.cells {
+                for e in geom.cell_entries(q, cell) {
+                    let (i, w) = (geom.entry_input[e] as usize, geom.entry_coef[e] as f64);
+                    for ci in 0..cin {
+                        for co in 0..cout {
+                            let k = (cell * cin + ci) * cout + co;
+                            let gq = g[q * cout + co] as f64;
+                            dk[k] += w * feats[i * cin + ci] as f64 * gq;
+                            df[i * cin + ci] += w * kernel[k] as f64 * gq;
+                        }
+                    }
+                }
+            }
+        }
+        (dk, df)
+    }
+
     /// The conv backward of `n_in → n_out` points against the adjoint of the
     /// naive sum, in f64; the first 140 outputs moved away, so that a tile has
     /// no pairs.
@@ -882,22 +916,7 @@ pub(crate) mod tests {
         let k = data(64 * cin * cout, 6);
         let up = data(out.len() * cout, 7);
         let grads = conv_backward(&g, &feats, cin, &k, cout, &up, true, Precision::F32);
-        let (mut df, mut dk) = (vec![0f64; feats.len()], vec![0f64; k.len()]);
-        for q in 0..g.n_out() {
-            for cell in 0..g.cells {
-                for e in g.cell_entries(q, cell) {
-                    let (i, c) = (g.entry_input[e] as usize, g.entry_coef[e] as f64);
-                    for ci in 0..cin {
-                        for co in 0..cout {
-                            let w = (cell * cin + ci) * cout + co;
-                            let gq = up[q * cout + co] as f64;
-                            df[i * cin + ci] += c * k[w] as f64 * gq;
-                            dk[w] += c * feats[i * cin + ci] as f64 * gq;
-                        }
-                    }
-                }
-            }
-        }
+        let (dk, df) = naive_backward(&g, &feats, cin, &k, cout, &up);
         assert_eq!(
             (grads.feats.len(), grads.kernel.len()),
             (df.len(), dk.len())
