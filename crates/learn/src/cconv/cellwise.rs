@@ -178,9 +178,9 @@ impl BlockPairs {
     }
 }
 
-dispatch!(gather_pairs(geom: &ConvGeometry, feats: &[f32], cin: usize, chunk: &BlockPairs, a: &mut [f32]) => gather_pairs_body);
+dispatch!(gather_pairs(geom: &ConvGeometry, feats: &[f32], cin: usize, block: &BlockPairs, a: &mut [f32]) => gather_pairs_body);
 
-/// `A[p] = Σ coef · f_input` over the entries of every pair p of a chunk
+/// `A[p] = Σ coef · f_input` over the entries of every pair p of a block
 /// (P × cin), read in the geometry's (point, cell) order and written to the
 /// cell-major slots.
 #[inline(always)]
@@ -188,17 +188,15 @@ fn gather_pairs_body(
     geom: &ConvGeometry,
     feats: &[f32],
     cin: usize,
-    chunk: &BlockPairs,
+    block: &BlockPairs,
     a: &mut [f32],
 ) {
     // Fixed channel counts, unrolled into vectors (as the columns' gather).
     match cin {
-        3 => gather_pairs_of(geom, feats, 3, chunk, a),
-        4 => gather_pairs_of(geom, feats, 4, chunk, a),
-        32 => gather_pairs_of(geom, feats, 32, chunk, a),
-        64 => gather_pairs_of(geom, feats, 64, chunk, a),
-        96 => gather_pairs_of(geom, feats, 96, chunk, a),
-        _ => gather_pairs_of(geom, feats, cin, chunk, a),
+        32 => gather_pairs_of(geom, feats, 32, block, a),
+        64 => gather_pairs_of(geom, feats, 64, block, a),
+        96 => gather_pairs_of(geom, feats, 96, block, a),
+        _ => gather_pairs_of(geom, feats, cin, block, a),
     }
 }
 
@@ -207,14 +205,14 @@ fn gather_pairs_of(
     geom: &ConvGeometry,
     feats: &[f32],
     cin: usize,
-    chunk: &BlockPairs,
+    block: &BlockPairs,
     a: &mut [f32],
 ) {
     let (input, coef) = (&geom.entry_input, &geom.entry_coef);
     let mut buf = Accumulator::new();
     let acc = buf.slice(cin);
-    let mut slot = chunk.starts.clone();
-    for q in chunk.q0..chunk.q1 {
+    let mut slot = block.starts.clone();
+    for q in block.q0..block.q1 {
         for (c, next) in slot.iter_mut().take(geom.cells).enumerate() {
             let entries = geom.cell_entries(q, c);
             if entries.is_empty() {
@@ -234,25 +232,23 @@ fn gather_pairs_of(
     }
 }
 
-dispatch!(scatter_pairs(geom: &ConvGeometry, h: &[f32], cin: usize, chunk: &BlockPairs, df: &mut [f32]) => scatter_pairs_body);
+dispatch!(scatter_pairs(geom: &ConvGeometry, h: &[f32], cin: usize, block: &BlockPairs, df: &mut [f32]) => scatter_pairs_body);
 
-/// `df_i += coef · H[p]` over the entries of every pair of a chunk (H: P × cin,
+/// `df_i += coef · H[p]` over the entries of every pair of a block (H: P × cin,
 /// cell-major like A), in the geometry's order.
 #[inline(always)]
 fn scatter_pairs_body(
     geom: &ConvGeometry,
     h: &[f32],
     cin: usize,
-    chunk: &BlockPairs,
+    block: &BlockPairs,
     df: &mut [f32],
 ) {
     match cin {
-        3 => scatter_pairs_of(geom, h, 3, chunk, df),
-        4 => scatter_pairs_of(geom, h, 4, chunk, df),
-        32 => scatter_pairs_of(geom, h, 32, chunk, df),
-        64 => scatter_pairs_of(geom, h, 64, chunk, df),
-        96 => scatter_pairs_of(geom, h, 96, chunk, df),
-        _ => scatter_pairs_of(geom, h, cin, chunk, df),
+        32 => scatter_pairs_of(geom, h, 32, block, df),
+        64 => scatter_pairs_of(geom, h, 64, block, df),
+        96 => scatter_pairs_of(geom, h, 96, block, df),
+        _ => scatter_pairs_of(geom, h, cin, block, df),
     }
 }
 
@@ -261,11 +257,11 @@ fn scatter_pairs_of(
     geom: &ConvGeometry,
     h: &[f32],
     cin: usize,
-    chunk: &BlockPairs,
+    block: &BlockPairs,
     df: &mut [f32],
 ) {
-    let mut slot = chunk.starts.clone();
-    for q in chunk.q0..chunk.q1 {
+    let mut slot = block.starts.clone();
+    for q in block.q0..block.q1 {
         for (c, next) in slot.iter_mut().take(geom.cells).enumerate() {
             let entries = geom.cell_entries(q, c);
             if entries.is_empty() {
