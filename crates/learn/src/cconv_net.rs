@@ -19,10 +19,9 @@ use crate::bf16::Precision;
 use crate::cconv::geometry::{ConvConfig, ConvGeometry, DLF_EXTENT, Radius, radius_of_extent};
 use crate::error::LearnError;
 use crate::layers::{
-    ConvLayer, DenseLayer, Layer, accumulate, concat_layer0, corrected_step, correction_backward,
-    explicit_step, position_correction, relu, relu_backward, split_layer0,
+    ConvLayer, DenseLayer, Layer, accumulate, accumulate_pooled, concat_layer0, corrected_step,
+    correction_backward, explicit_step, position_correction, relu, relu_backward, split_layer0,
 };
-use crate::pool::F32;
 use crate::profile::{self, Stage};
 use crate::tensors::TensorFile;
 use micelle_core::neighbors::PointGrid;
@@ -369,8 +368,7 @@ impl CConvNet {
                 self.precision,
             );
             let mut da = self.denses[k].backward(&a, &dh, &mut grad.denses[k]);
-            accumulate(&mut da, &dc);
-            F32.give_back([dc]);
+            accumulate_pooled(&mut da, dc);
             relu_backward(&mut da, &t.h[k]);
             if c.cout == c.cin {
                 accumulate(&mut da, &dh);
@@ -402,8 +400,7 @@ impl CConvNet {
         if !want_dv {
             return Vec::new();
         }
-        accumulate(&mut df, &dc);
-        F32.give_back([dc]);
+        accumulate_pooled(&mut df, dc);
         df.chunks_exact(4).map(|r| [r[1], r[2], r[3]]).collect()
     }
 }

@@ -289,6 +289,13 @@ pub(crate) fn accumulate(a: &mut [f32], b: &[f32]) {
         .for_each(|(x, y)| *x += y);
 }
 
+/// `a += b`, then `b` goes back to the buffer pool: for the input gradients a
+/// conv backward hands out, one buffer of several megabytes a call.
+pub(crate) fn accumulate_pooled(a: &mut [f32], b: Vec<f32>) {
+    accumulate(a, &b);
+    F32.give_back([b]);
+}
+
 /// `max(x, 0)`, elementwise.
 pub(crate) fn relu(x: &[f32]) -> Vec<f32> {
     x.par_iter()

@@ -15,8 +15,7 @@
 use crate::bf16::Precision;
 use crate::cconv::geometry::{ConvConfig, ConvGeometry, Radius};
 use crate::cconv::op::conv_forward;
-use crate::layers::{ConvLayer, DenseLayer, accumulate};
-use crate::pool::F32;
+use crate::layers::{ConvLayer, DenseLayer, accumulate_pooled};
 use crate::profile::{self, Stage};
 use micelle_core::gridding::Micelles;
 use micelle_core::neighbors::{NO_POINT, NeighborList, k_nearest};
@@ -179,8 +178,7 @@ impl MCConv {
     ) -> Vec<f32> {
         let mut feats = self.dense.backward(f, dout, &mut grad.dense);
         let df = micelle_features_backward(&self.conv, g, f, dout, &mut grad.conv, true, precision);
-        accumulate(&mut feats, &df);
-        F32.give_back([df]);
+        accumulate_pooled(&mut feats, df);
         feats
     }
 }

@@ -628,8 +628,10 @@ pub struct ConvFormRow {
     pub fill: f64,
     /// Input and output channels.
     pub channels: (usize, usize),
-    /// Best milliseconds of a forward and of a backward, each [columns, cell-major].
-    pub ms: cellwise::FormMilliseconds,
+    /// Median milliseconds of a forward, [columns, cell-major].
+    pub forward_ms: [f64; 2],
+    /// The same of a backward with the input gradient.
+    pub backward_ms: [f64; 2],
     /// The form the op picks for it (`backward cell-major`: the forward in columns).
     pub picked: &'static str,
 }
@@ -638,11 +640,12 @@ pub struct ConvFormRow {
 /// convolutions") on a jittered 18³ lattice of fluid: its M-CConvs for six
 /// griddings from fine (two particles a micelle) to coarse, and its particle
 /// conv at four spacings from a pool (0.05 m) to a splash (0.08 m), each at 96 → 64
-/// and 64 → 64 channels, the best of `reps`.
-pub fn bench_conv_forms(reps: usize) -> Vec<ConvFormRow> {
+/// and 64 → 64 channels, each pass timed over `seconds`.
+pub fn bench_conv_forms(seconds: f64) -> Vec<ConvFormRow> {
     use micelle_core::gridding::{GriddingParams, Root, grid_by_velocity_entropy};
-    use micelle_learn::cconv::{ConvConfig, ConvGeometry, Radius};
+    use micelle_learn::cconv::{ConvConfig, ConvGeometry, Radius, conv_backward, conv_forward};
     use micelle_learn::mcconv::MCConvGeometry;
+    use rand::Rng;
     let lattice = |h: f32| -> Vec<[f32; 3]> {
         (0..18 * 18 * 18)
             .map(|i| {
@@ -694,16 +697,47 @@ pub fn bench_conv_forms(reps: usize) -> Vec<ConvFormRow> {
             ConvGeometry::build(&p, &p, Radius::Fixed(CCONV_RADIUS), &cfg),
         ));
     }
+    let mut rng = rand_pcg::Pcg64::seed_from_u64(0);
+    let mut values =
+        |len: usize| -> Vec<f32> { (0..len).map(|_| rng.random_range(-1.0..1.0)).collect() };
     let mut rows = Vec::new();
     for (kind, g) in &geoms {
         for (cin, cout) in [(96, 64), (64, 64)] {
-            let ms = cellwise::form_milliseconds(g, cin, cout, reps);
+            let feats = values(g.n_in * cin);
+            let kernel: Vec<f32> = values(g.cells * cin * cout)
+                .iter()
+                .map(|k| 0.1 * k)
+                .collect();
+            let (bias, up) = (values(cout), values(g.n_out() * cout));
+            let mut out = vec![0f32; g.n_out() * cout];
+            let (mut forward_ms, mut backward_ms) = ([0.0; 2], [0.0; 2]);
+            for (k, cell_major) in [false, true].into_iter().enumerate() {
+                let f = cellwise::in_form(g, cell_major);
+                forward_ms[k] = time_ms(seconds, || {
+                    conv_forward(
+                        &f,
+                        &feats,
+                        cin,
+                        &kernel,
+                        &bias,
+                        cout,
+                        &mut out,
+                        Precision::F32,
+                    )
+                });
+                backward_ms[k] = time_ms(seconds, || {
+                    let grads =
+                        conv_backward(&f, &feats, cin, &kernel, cout, &up, true, Precision::F32);
+                    std::hint::black_box(grads);
+                });
+            }
             rows.push(ConvFormRow {
                 kind,
                 outputs: g.n_out(),
                 fill: g.fill(),
                 channels: (cin, cout),
-                ms,
+                forward_ms,
+                backward_ms,
                 picked: match cellwise::picks_cell_major(g, cin) {
                     (true, _) => "cell-major",
                     (false, true) => "backward cell-major",

@@ -47,7 +47,7 @@ pub struct Args {
     #[arg(long)]
     train_data: Option<std::path::PathBuf>,
     /// Also time the conv op's two forms (columns, cell-major) on M-CConv and
-    /// particle geometries of several fills
+    /// particle geometries of several fills, each pass over a fifth of --seconds
     #[arg(long)]
     conv_forms: bool,
     /// Print one JSON object instead of the table
@@ -340,14 +340,14 @@ pub fn run(a: Args) -> Result<()> {
         }
     }
     if a.conv_forms {
-        report.conv_forms = bench::bench_conv_forms(7);
+        report.conv_forms = bench::bench_conv_forms(a.seconds / 5.0);
         if table {
             println!();
             println!(
-                "conv op forms, best of 7 (ms): forward columns / cell-major, backward columns / cell-major"
+                "conv op forms, median ms: forward columns / cell-major, backward columns / cell-major"
             );
             for r in &report.conv_forms {
-                let (f, b) = (r.ms.forward, r.ms.backward);
+                let (f, b) = (r.forward_ms, r.backward_ms);
                 println!(
                     "  {:>8} {:>5} outputs  fill {:.3}  {:>2} -> {}: forward {:>6.2} / {:>6.2} ({:.2}x), backward {:>6.2} / {:>6.2} ({:.2}x)  picked: {}",
                     r.kind,

@@ -89,9 +89,8 @@ const CHUNKS: usize = 2;
 pub(crate) struct CellPlan {
     /// Whether the forward runs cell-major too (fill below [`MAX_FILL`]).
     forward: bool,
+    /// Blocks of [`block_rows`] output rows each (the last one shorter).
     blocks: Vec<BlockPairs>,
-    /// The backward's chunks, as ranges of blocks.
-    chunks: Vec<std::ops::Range<usize>>,
 }
 
 /// Block rows q0..q1: cell c's points are `rows[starts[c]..starts[c + 1]]`, ascending.
@@ -155,14 +154,9 @@ impl CellPlan {
                 }
             })
             .collect();
-        let per_chunk = blocks.len().div_ceil(CHUNKS);
-        let chunks = (0..blocks.len().div_ceil(per_chunk))
-            .map(|c| c * per_chunk..((c + 1) * per_chunk).min(blocks.len()))
-            .collect();
         CellPlan {
             forward: true,
             blocks,
-            chunks,
         }
     }
 }
@@ -280,72 +274,13 @@ fn scatter_pairs_of(
     }
 }
 
-/// Milliseconds of a forward and of a backward (with the input gradient) of a
-/// `cin → cout` f32 conv over `geom`, in columns and in cell-major form, the
-/// best of `reps` each (`micelle bench --conv-forms`): how [`MAX_FILL`] and
-/// the forward's rule were chosen.
-pub fn form_milliseconds(
-    geom: &ConvGeometry,
-    cin: usize,
-    cout: usize,
-    reps: usize,
-) -> FormMilliseconds {
-    let feats: Vec<f32> = (0..geom.n_in * cin)
-        .map(|i| ((i * 7919) % 211) as f32 / 105.0 - 1.0)
-        .collect();
-    let kernel: Vec<f32> = (0..geom.cells * cin * cout)
-        .map(|i| ((i * 104_729) % 197) as f32 / 980.0 - 0.1)
-        .collect();
-    let up: Vec<f32> = (0..geom.n_out() * cout)
-        .map(|i| ((i * 31) % 101) as f32 / 50.0 - 1.0)
-        .collect();
-    let bias = vec![0.1f32; cout];
-    let best = |f: &mut dyn FnMut()| {
-        (0..reps.max(1))
-            .map(|_| {
-                let t = std::time::Instant::now();
-                f();
-                t.elapsed().as_secs_f64() * 1e3
-            })
-            .fold(f64::MAX, f64::min)
-    };
-    let time = |cell_major: bool| {
-        let mut g = geom.clone();
-        g.cell_plan = std::sync::OnceLock::from(cell_major.then(|| CellPlan::build(geom)));
-        let mut out = vec![0f32; g.n_out() * cout];
-        let forward = best(&mut || {
-            super::op::conv_forward(
-                &g,
-                &feats,
-                cin,
-                &kernel,
-                &bias,
-                cout,
-                &mut out,
-                Precision::F32,
-            )
-        });
-        let backward = best(&mut || {
-            let grads =
-                super::op::conv_backward(&g, &feats, cin, &kernel, cout, &up, true, Precision::F32);
-            std::hint::black_box(grads);
-        });
-        (forward, backward)
-    };
-    let (columns, cell_major) = (time(false), time(true));
-    FormMilliseconds {
-        forward: [columns.0, cell_major.0],
-        backward: [columns.1, cell_major.1],
-    }
-}
-
-/// [`form_milliseconds`]' result: [columns, cell-major] each.
-#[derive(Clone, Copy, Debug, serde::Serialize)]
-pub struct FormMilliseconds {
-    /// Forward.
-    pub forward: [f64; 2],
-    /// Backward with the input gradient.
-    pub backward: [f64; 2],
+/// A copy of `geom` whose convs run cell-major (its plan built whatever its
+/// fill) or in columns, for timing the two forms side by side (`micelle bench
+/// --conv-forms`, how [`MAX_FILL`] and the forward's rule were chosen).
+pub fn in_form(geom: &ConvGeometry, cell_major: bool) -> ConvGeometry {
+    let mut g = geom.clone();
+    g.cell_plan = std::sync::OnceLock::from(cell_major.then(|| CellPlan::build(geom)));
+    g
 }
 
 /// Forward over `plan` (of `geom`), `out` already holding the bias:
@@ -359,57 +294,54 @@ pub(super) fn conv_forward_cellwise(
     cout: usize,
     out: &mut [f32],
 ) {
-    let mut rows_out: Vec<&mut [f32]> = Vec::with_capacity(plan.blocks.len());
-    let mut rest = out;
-    for block in &plan.blocks {
-        let (y, tail) = rest.split_at_mut((block.q1 - block.q0) * cout);
-        rows_out.push(y);
-        rest = tail;
-    }
-    plan.blocks.par_iter().zip(rows_out).for_each(|(block, y)| {
-        let p = block.pairs();
-        let mut a = F32.take(p * cin, false);
-        gather_pairs(geom, feats, cin, block, &mut a);
-        let mut prod = F32.take(p * cout, false);
-        for c in 0..geom.cells {
-            let (s, rows) = block.cell(c);
-            let n = rows.len();
-            if n == 0 {
-                continue;
-            }
-            let t = &mut prod[s * cout..(s + n) * cout];
-            let k_c = &kernel[c * cin * cout..(c + 1) * cin * cout];
-            sgemm(
-                n,
-                cout,
-                cin,
-                &a[s * cin..],
-                cin,
-                1,
-                k_c,
-                cout,
-                1,
-                t,
-                cout,
-                1,
-                false,
-            );
-        }
-        // Each point's cells added in cell order.
-        let mut slot = block.starts.clone();
-        for (q, yq) in (block.q0..block.q1).zip(y.chunks_exact_mut(cout)) {
-            for (c, next) in slot.iter_mut().take(geom.cells).enumerate() {
-                if geom.cell_entries(q, c).is_empty() {
+    let rows = block_rows(geom.n_out());
+    plan.blocks
+        .par_iter()
+        .zip(out.par_chunks_mut(rows * cout))
+        .for_each(|(block, y)| {
+            let p = block.pairs();
+            let mut a = F32.take(p * cin, false);
+            gather_pairs(geom, feats, cin, block, &mut a);
+            let mut prod = F32.take(p * cout, false);
+            for c in 0..geom.cells {
+                let (s, rows) = block.cell(c);
+                let n = rows.len();
+                if n == 0 {
                     continue;
                 }
-                for (o, v) in yq.iter_mut().zip(&prod[*next * cout..][..cout]) {
-                    *o += v;
-                }
-                *next += 1;
+                let t = &mut prod[s * cout..(s + n) * cout];
+                let k_c = &kernel[c * cin * cout..(c + 1) * cin * cout];
+                sgemm(
+                    n,
+                    cout,
+                    cin,
+                    &a[s * cin..],
+                    cin,
+                    1,
+                    k_c,
+                    cout,
+                    1,
+                    t,
+                    cout,
+                    1,
+                    false,
+                );
             }
-        }
-        F32.give_back([a, prod]);
-    });
+            // Each point's cells added in cell order.
+            let mut slot = block.starts.clone();
+            for (q, yq) in (block.q0..block.q1).zip(y.chunks_exact_mut(cout)) {
+                for (c, next) in slot.iter_mut().take(geom.cells).enumerate() {
+                    if geom.cell_entries(q, c).is_empty() {
+                        continue;
+                    }
+                    for (o, v) in yq.iter_mut().zip(&prod[*next * cout..][..cout]) {
+                        *o += v;
+                    }
+                    *next += 1;
+                }
+            }
+            F32.give_back([a, prod]);
+        });
 }
 
 /// Backward over `plan` (of `geom`) for upstream `grad_out` (n_out × cout):
@@ -426,11 +358,11 @@ pub(super) fn conv_backward_cellwise(
     want_feats: bool,
 ) -> (Vec<f32>, Vec<f32>) {
     let (cells, n_in) = (geom.cells, geom.n_in);
+    let per_chunk = plan.blocks.len().div_ceil(CHUNKS).max(1);
     let partials: Vec<(Vec<f32>, Vec<f32>)> = plan
-        .chunks
-        .par_iter()
-        .map(|range| {
-            let blocks = &plan.blocks[range.clone()];
+        .blocks
+        .par_chunks(per_chunk)
+        .map(|blocks| {
             let most = blocks.iter().map(BlockPairs::pairs).max().unwrap_or(0);
             let mut a = F32.take(most * cin, false);
             let mut g = F32.take(most * cout, false);

@@ -243,8 +243,8 @@ pub struct ConvGeometry {
     pub entry_input: Vec<u32>,
     /// Coefficient `a · w_j / ψ` of each entry.
     pub entry_coef: Vec<f32>,
-    /// The cell-major plan, built on first use (none when the geometry is too
-    /// full for it).
+    /// The cell-major plan, built on first use (none where the columns are the
+    /// faster).
     pub(crate) cell_plan: OnceLock<Option<CellPlan>>,
 }
 
