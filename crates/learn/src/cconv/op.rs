@@ -536,12 +536,14 @@ pub fn conv_backward(
         .into_par_iter()
         .map(|c| {
             let mut buf = F32.take(BACKWARD_TILE * width, false);
-            // (bf16 writes all of dK from dKᵀ at the end, so it needs no zeroing.)
-            let mut dk = F32.take(width * cout, !bf16);
             let mut df = F32.take(if want_feats { n_in * cin } else { 0 }, true);
-            // bf16: dKᵀ (cout × width) = Gᵀ · cols, the columns as the packed
-            // right-hand side (the tile unit's layout), transposed into dK once.
-            let mut dkt = F32.take(if bf16 { cout * width } else { 0 }, true);
+            // dK is summed as dKᵀ (cout × width) and transposed once at the end:
+            // the GEMM's microkernel writes its output tiles down columns, and
+            // a row-major dK (width × cout) made it store element by element
+            // (dK's product 1.36× slower on an AVX2-only EPYC at 128 rows).
+            // bf16: dKᵀ = Gᵀ · cols, the columns as the packed right-hand side
+            // (the tile unit's layout).
+            let mut dkt = F32.take(cout * width, true);
             let mut gt = Vec::new();
             let mut packed = PackedB::default();
             let mut scratch = Scratch::default();
@@ -563,7 +565,7 @@ pub fn conv_backward(
                     matmul_bf16(cout, &gt, &packed, &mut dkt, true, &mut scratch);
                 } else {
                     sgemm(
-                        width, cout, rows, cols, 1, width, g, cout, 1, &mut dk, cout, 1, true,
+                        width, cout, rows, cols, 1, width, g, cout, 1, &mut dkt, 1, width, true,
                     );
                 }
                 if want_feats {
@@ -577,9 +579,8 @@ pub fn conv_backward(
                     scatter_rows(geom, cols, cin, q0, q1, &mut df);
                 }
             }
-            if bf16 {
-                swap_axes(&dkt, cout, width, 1, &mut dk);
-            }
+            let mut dk = F32.take(width * cout, false);
+            swap_axes(&dkt, cout, width, 1, &mut dk);
             F32.give_back([buf, dkt]);
             (dk, df)
         })
