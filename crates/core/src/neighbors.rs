@@ -204,6 +204,70 @@ fn assert_radius(radius: f32) {
     );
 }
 
+/// Points one group of distance tests covers ([`hits`]): one SSE vector, part
+/// of every x86-64 CPU (no run-time dispatch).
+const LANES: usize = 4;
+
+/// Which of `LANES` points (coordinates by axis) are neighbours of `q`, bit k
+/// for point k: the test of [`PointGrid::visit`] on four points at once, with
+/// [`dist_sq`]'s arithmetic in the same order (no fused multiply-add), so the
+/// same decisions; a NaN distance compares false as in the scalar test.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+fn hits(q: &[f32; 3], r2: f32, ignore_query_point: bool, p: [&[f32; LANES]; 3]) -> u32 {
+    use std::arch::x86_64::*;
+    // SAFETY: SSE and SSE2 are part of x86-64 itself (every such CPU has them,
+    // and the compiler assumes them for the whole crate); the intrinsics take
+    // their operands by value and touch no memory.
+    unsafe {
+        let x = _mm_set_ps(p[0][3], p[0][2], p[0][1], p[0][0]);
+        let y = _mm_set_ps(p[1][3], p[1][2], p[1][1], p[1][0]);
+        let z = _mm_set_ps(p[2][3], p[2][2], p[2][1], p[2][0]);
+        let dx = _mm_sub_ps(x, _mm_set1_ps(q[0]));
+        let dy = _mm_sub_ps(y, _mm_set1_ps(q[1]));
+        let dz = _mm_sub_ps(z, _mm_set1_ps(q[2]));
+        let d2 = _mm_add_ps(
+            _mm_add_ps(_mm_mul_ps(dx, dx), _mm_mul_ps(dy, dy)),
+            _mm_mul_ps(dz, dz),
+        );
+        let inside = _mm_movemask_ps(_mm_cmple_ps(d2, _mm_set1_ps(r2))) as u32;
+        if !ignore_query_point {
+            return inside;
+        }
+        let bits = q.map(|v| v.to_bits() as i32);
+        let own = _mm_and_si128(
+            _mm_and_si128(
+                _mm_cmpeq_epi32(_mm_castps_si128(x), _mm_set1_epi32(bits[0])),
+                _mm_cmpeq_epi32(_mm_castps_si128(y), _mm_set1_epi32(bits[1])),
+            ),
+            _mm_cmpeq_epi32(_mm_castps_si128(z), _mm_set1_epi32(bits[2])),
+        );
+        inside & !(_mm_movemask_ps(_mm_castsi128_ps(own)) as u32)
+    }
+}
+
+/// [`hits`] where SSE is not there: the scalar test point by point.
+#[cfg(not(target_arch = "x86_64"))]
+#[inline(always)]
+fn hits(q: &[f32; 3], r2: f32, ignore_query_point: bool, p: [&[f32; LANES]; 3]) -> u32 {
+    (0..LANES).fold(0, |mask, k| {
+        let hit = is_neighbour(q, r2, ignore_query_point, &[p[0][k], p[1][k], p[2][k]]);
+        mask | (hit as u32) << k
+    })
+}
+
+/// The neighbour test of one point (the module doc's).
+#[inline(always)]
+fn is_neighbour(q: &[f32; 3], r2: f32, ignore_query_point: bool, p: &[f32; 3]) -> bool {
+    dist_sq(q, p) <= r2 && !(ignore_query_point && bit_equal(p, q))
+}
+
+/// The `LANES` values of `axis` from `base` on.
+#[inline(always)]
+fn lanes(axis: &[f32], base: usize) -> &[f32; LANES] {
+    axis[base..base + LANES].try_into().expect("a group of LANES points")
+}
+
 /// Queries handled by one rayon task. Large enough to amortise the per-task
 /// buffers, small enough to balance load across cores.
 const QUERY_CHUNK: usize = 512;
@@ -225,8 +289,9 @@ pub struct PointGrid {
     cell_start: Vec<u32>,
     /// Original index of each sorted point.
     sorted_index: Vec<u32>,
-    /// Sorted copy of the positions, so the inner loop reads memory linearly.
-    sorted_pos: Vec<[f32; 3]>,
+    /// Sorted copy of the positions by axis (x, y, z): the inner loop reads
+    /// memory linearly and tests [`LANES`] points with vector instructions.
+    sorted: [Vec<f32>; 3],
     /// Scratch: cell of each input point.
     cell_of: Vec<u32>,
     /// The radius the grid was built for.
@@ -324,15 +389,19 @@ impl PointGrid {
         }
         self.sorted_index.clear();
         self.sorted_index.resize(n, 0);
-        self.sorted_pos.clear();
-        self.sorted_pos.resize(n, [0.0; 3]);
+        for axis in &mut self.sorted {
+            axis.clear();
+            axis.resize(n, 0.0);
+        }
         // Stable counting sort: points keep their input order within a cell.
         let mut next: Vec<u32> = self.cell_start[..num_cells].to_vec();
         for (i, &c) in self.cell_of.iter().enumerate() {
             let slot = next[c as usize] as usize;
             next[c as usize] += 1;
             self.sorted_index[slot] = i as u32;
-            self.sorted_pos[slot] = points[i];
+            for (axis, &v) in self.sorted.iter_mut().zip(&points[i]) {
+                axis[slot] = v;
+            }
         }
     }
 
@@ -369,6 +438,30 @@ impl PointGrid {
     /// Calls `f(index, squared distance)` for every neighbour of `q`, in the
     /// order of [`PointGrid::query_into`].
     fn visit(&self, q: &[f32; 3], r2: f32, ignore_query_point: bool, mut f: impl FnMut(u32, f32)) {
+        self.for_each_run(q, |run| {
+            self.for_each_group(q, r2, ignore_query_point, run, |s0, mut mask| {
+                while mask != 0 {
+                    let s = s0 + mask.trailing_zeros() as usize;
+                    f(self.sorted_index[s], dist_sq(q, &self.sorted_point(s)));
+                    mask &= mask - 1;
+                }
+            })
+        });
+    }
+
+    /// The number of neighbours of `q` ([`PointGrid::visit`]'s calls).
+    fn count(&self, q: &[f32; 3], r2: f32, ignore_query_point: bool) -> u32 {
+        let mut n = 0;
+        self.for_each_run(q, |run| {
+            self.for_each_group(q, r2, ignore_query_point, run, |_, mask| n += mask.count_ones())
+        });
+        n
+    }
+
+    /// The runs of sorted points in the 3×3×3 cells around `q`: one per row
+    /// of three cells along x.
+    #[inline(always)]
+    fn for_each_run(&self, q: &[f32; 3], mut run: impl FnMut(std::ops::Range<usize>)) {
         let [nx, ny, nz] = self.dims.map(|d| d as isize);
         let c = [0, 1, 2].map(|a| self.axis_cell(q[a], a));
         let x0 = (c[0] - 1).max(0);
@@ -381,14 +474,41 @@ impl PointGrid {
                 let row = (nx * (y + ny * z)) as usize;
                 let start = self.cell_start[row + x0 as usize] as usize;
                 let end = self.cell_start[row + x1 as usize + 1] as usize;
-                for s in start..end {
-                    let p = &self.sorted_pos[s];
-                    let d2 = dist_sq(q, p);
-                    if d2 <= r2 && !(ignore_query_point && bit_equal(p, q)) {
-                        f(self.sorted_index[s], d2);
-                    }
-                }
+                run(start..end);
             }
+        }
+    }
+
+    /// The sorted point `s`.
+    #[inline(always)]
+    fn sorted_point(&self, s: usize) -> [f32; 3] {
+        [0, 1, 2].map(|a| self.sorted[a][s])
+    }
+
+    /// The neighbour test over the sorted points of `run`, [`LANES`] at a
+    /// time without branches ([`hits`]): `group(s0, mask)` with bit k of
+    /// `mask` set when point s0 + k is a neighbour, in ascending order.
+    #[inline(always)]
+    fn for_each_group(
+        &self,
+        q: &[f32; 3],
+        r2: f32,
+        ignore_query_point: bool,
+        run: std::ops::Range<usize>,
+        mut group: impl FnMut(usize, u32),
+    ) {
+        let [xs, ys, zs] = self.sorted.each_ref().map(|axis| &axis[run.clone()]);
+        let full = xs.len() / LANES * LANES;
+        for base in (0..full).step_by(LANES) {
+            let points = [xs, ys, zs].map(|axis| lanes(axis, base));
+            group(run.start + base, hits(q, r2, ignore_query_point, points));
+        }
+        let tail = (full..xs.len()).fold(0, |mask, s| {
+            let hit = is_neighbour(q, r2, ignore_query_point, &[xs[s], ys[s], zs[s]]);
+            mask | (hit as u32) << (s - full)
+        });
+        if tail != 0 {
+            group(run.start + full, tail);
         }
     }
 
@@ -408,11 +528,7 @@ impl PointGrid {
     /// lengths of [`PointGrid::query_into`], without building the lists).
     pub fn count_into(&self, queries: &[[f32; 3]], params: SearchParams) -> Vec<u32> {
         let r2 = self.checked_r2(params);
-        let count = |q: &[f32; 3]| {
-            let mut n = 0u32;
-            self.visit(q, r2, params.ignore_query_point, |_, _| n += 1);
-            n
-        };
+        let count = |q: &[f32; 3]| self.count(q, r2, params.ignore_query_point);
         if params.parallel {
             queries
                 .par_iter()
@@ -432,19 +548,15 @@ impl PointGrid {
     /// depend on the order, so they are [`PointGrid::count_into`]'s.
     fn count_own(&self, params: SearchParams) -> Vec<u32> {
         let r2 = self.checked_r2(params);
-        let count = |q: &[f32; 3]| {
-            let mut n = 0u32;
-            self.visit(q, r2, params.ignore_query_point, |_, _| n += 1);
-            n
-        };
+        let count = |q: &[f32; 3]| self.count(q, r2, params.ignore_query_point);
         let by_cell: Vec<u32> = if params.parallel {
-            self.sorted_pos
-                .par_iter()
+            (0..self.len())
+                .into_par_iter()
                 .with_min_len(QUERY_CHUNK)
-                .map(count)
+                .map(|s| count(&self.sorted_point(s)))
                 .collect()
         } else {
-            self.sorted_pos.iter().map(count).collect()
+            (0..self.len()).map(|s| count(&self.sorted_point(s))).collect()
         };
         let mut out = vec![0u32; by_cell.len()];
         for (&i, c) in self.sorted_index.iter().zip(by_cell) {
@@ -627,7 +739,7 @@ impl PointGrid {
             for s in start..end {
                 insert_nearest(
                     best,
-                    (self.sorted_index[s], dist_sq(q, &self.sorted_pos[s])),
+                    (self.sorted_index[s], dist_sq(q, &self.sorted_point(s))),
                 );
             }
         };
