@@ -22,6 +22,7 @@ use crate::layers::{
     ConvLayer, DenseLayer, Layer, accumulate, accumulate_pooled, concat_layer0, corrected_step,
     correction_backward, explicit_step, position_correction, relu, relu_backward, split_layer0,
 };
+use crate::pool::F32;
 use crate::profile::{self, Stage};
 use crate::tensors::TensorFile;
 use micelle_core::neighbors::PointGrid;
@@ -303,6 +304,7 @@ impl CConvNet {
             let x = relu(&h[k]);
             let mut y = conv(&fluid_geom, &self.convs[k], &x);
             accumulate(&mut y, &dense(&self.denses[k], &x));
+            F32.give_back([x]);
             // The residual adds the pre-activation input where the widths match.
             if self.convs[k].cout == self.convs[k].cin {
                 accumulate(&mut y, &h[k]);
@@ -368,6 +370,7 @@ impl CConvNet {
                 self.precision,
             );
             let mut da = self.denses[k].backward(&a, &dh, &mut grad.denses[k]);
+            F32.give_back([a]);
             accumulate_pooled(&mut da, dc);
             relu_backward(&mut da, &t.h[k]);
             if c.cout == c.cin {

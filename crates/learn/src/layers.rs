@@ -296,12 +296,16 @@ pub(crate) fn accumulate_pooled(a: &mut [f32], b: Vec<f32>) {
     F32.give_back([b]);
 }
 
-/// `max(x, 0)`, elementwise.
+/// `max(x, 0)`, elementwise, in a buffer of the pool (give it back): a fresh
+/// activation of a few megabytes a layer cost more in page faults than the
+/// maximum itself.
 pub(crate) fn relu(x: &[f32]) -> Vec<f32> {
-    x.par_iter()
-        .with_min_len(4096)
-        .map(|v| v.max(0.0))
-        .collect()
+    let mut out = F32.take(x.len(), false);
+    out.par_iter_mut()
+        .zip(x)
+        .with_min_len(16384)
+        .for_each(|(o, v)| *o = v.max(0.0));
+    out
 }
 
 /// Backward of [`relu`]: zeroes the gradient `d` where the pre-activation `h` ≤ 0.

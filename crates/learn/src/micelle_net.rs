@@ -426,14 +426,17 @@ impl MicelleNet {
         self.dense0.forward(f, &mut d_fl);
         let h0 = concat_layer0(&c_obs, &c_fl, &d_fl);
         let t3 = Instant::now();
-        let h1 = self.layers[0].forward(mg, &relu(&h0), self.precision);
-        let mut h2 = self.layers[1].forward(mg, &relu(&h1), self.precision);
+        let a0 = relu(&h0);
+        let h1 = self.layers[0].forward(mg, &a0, self.precision);
+        let a1 = relu(&h1);
+        let mut h2 = self.layers[1].forward(mg, &a1, self.precision);
         accumulate(&mut h2, &h1);
         let a2 = relu(&h2);
         let h3 = self.layers[2].forward(mg, &a2, self.precision);
         let t4 = Instant::now();
         let mut logits = vec![0f32; n * self.scale_head.cout];
         self.scale_head.forward(&a2, &mut logits);
+        F32.give_back([a0, a1, a2]);
         MicelleForward {
             h: [h0, h1, h2],
             h3,
@@ -470,11 +473,14 @@ impl MicelleNet {
         accumulate(&mut dh2, &dl);
         relu_backward(&mut dh2, &h[2]);
         // h2 = MCConv2(relu h1) + h1
-        let mut dh1 = self.layers[1].backward(mg, &relu(&h[1]), &dh2, &mut grad.layers[1], p);
+        let a1 = relu(&h[1]);
+        let mut dh1 = self.layers[1].backward(mg, &a1, &dh2, &mut grad.layers[1], p);
         relu_backward(&mut dh1, &h[1]);
         accumulate(&mut dh1, &dh2);
         // h1 = MCConv1(relu h0)
-        let mut dh0 = self.layers[0].backward(mg, &relu(&h[0]), &dh1, &mut grad.layers[0], p);
+        let a0 = relu(&h[0]);
+        let mut dh0 = self.layers[0].backward(mg, &a0, &dh1, &mut grad.layers[0], p);
+        F32.give_back([a0, a1, a2]);
         relu_backward(&mut dh0, &h[0]);
         let [d_obs, d_cfl, d_dfl] = split_layer0(&dh0);
         self.conv0_obstacle.backward(

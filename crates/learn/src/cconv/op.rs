@@ -291,7 +291,7 @@ fn kernel_by_input_channel(kernel: &[f32], cells: usize, cin: usize, cout: usize
 /// `dst[j][i][..] = src[i][j][..]` for `src` laid out as a × b blocks of `inner`
 /// values: a transpose (inner = 1), or the swap of a kernel's cell and channel
 /// axes (inner = cout).
-fn swap_axes(src: &[f32], a: usize, b: usize, inner: usize, dst: &mut [f32]) {
+pub(super) fn swap_axes(src: &[f32], a: usize, b: usize, inner: usize, dst: &mut [f32]) {
     assert!(src.len() >= a * b * inner && dst.len() >= a * b * inner);
     if inner == 1 {
         return transpose(&src[..a * b], a, b, &mut dst[..a * b]);
