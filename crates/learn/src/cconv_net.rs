@@ -376,7 +376,7 @@ impl CConvNet {
             if c.cout == c.cin {
                 accumulate(&mut da, &dh);
             }
-            dh = da;
+            F32.give_back([std::mem::replace(&mut dh, da)]);
         }
         // dh is now dL/dh0 (n × 96) = [d c_obs | d c_fl | d d_fl]
         let [d_obs, d_cfl, d_dfl] = split_layer0(&dh);
@@ -400,11 +400,15 @@ impl CConvNet {
         let mut df = self
             .dense0_fluid
             .backward(&t.fluid_feats, &d_dfl, &mut grad.dense0_fluid);
+        F32.give_back([dh]);
         if !want_dv {
+            F32.give_back([df]);
             return Vec::new();
         }
         accumulate_pooled(&mut df, dc);
-        df.chunks_exact(4).map(|r| [r[1], r[2], r[3]]).collect()
+        let dv = df.chunks_exact(4).map(|r| [r[1], r[2], r[3]]).collect();
+        F32.give_back([df]);
+        dv
     }
 }
 

@@ -173,7 +173,8 @@ impl DenseLayer {
     }
 
     /// Backward of [`DenseLayer::forward`] for upstream `dy` (n × cout):
-    /// accumulates dW, db into `grad` and returns dx (n × cin).
+    /// accumulates dW, db into `grad` and returns dx (n × cin), a buffer of
+    /// the pool (give it back).
     pub fn backward(&self, x: &[f32], dy: &[f32], grad: &mut DenseLayer) -> Vec<f32> {
         profile::timed(Stage::BackwardDense, || {
             let n = x.len() / self.cin;
@@ -199,7 +200,8 @@ impl DenseLayer {
                 }
             }
             // dx (n × cin) = dy · W
-            let mut dx = vec![0f32; n * self.cin];
+            // (Every element is written: the products do not read dx.)
+            let mut dx = F32.take(n * self.cin, false);
             dx.par_chunks_mut(ROWS * self.cin)
                 .zip(dy.par_chunks(ROWS * self.cout))
                 .for_each(|(o, d)| {
@@ -313,11 +315,9 @@ pub(crate) fn relu_backward(d: &mut [f32], h: &[f32]) {
     d.par_iter_mut()
         .zip(h)
         .with_min_len(16384)
-        .for_each(|(g, h)| {
-            if *h <= 0.0 {
-                *g = 0.0
-            }
-        })
+        // A select, not a branch: the sign of h is a coin toss the branch
+        // predictor lost half the time.
+        .for_each(|(g, h)| *g = if *h <= 0.0 { 0.0 } else { *g })
 }
 
 /// The explicit gravity step (docs/cconv_spec.md §1.2): `v* = v + dt g`,

@@ -20,7 +20,8 @@ use crate::cconv::geometry::{ConvConfig, ConvGeometry, DLF_EXTENT, Radius, radiu
 use crate::cconv_net::CConvNet;
 use crate::error::LearnError;
 use crate::layers::{
-    ConvLayer, DenseLayer, Layer, accumulate, concat_layer0, corrected_step, correction_backward,
+    ConvLayer, DenseLayer, Layer, accumulate, accumulate_pooled, concat_layer0, corrected_step,
+    correction_backward,
     explicit_step, relu, relu_backward, split_layer0,
 };
 use crate::mcconv::{
@@ -470,7 +471,7 @@ impl MicelleNet {
         let dl = self
             .scale_head
             .backward(&a2, g_logits, &mut grad.scale_head);
-        accumulate(&mut dh2, &dl);
+        accumulate_pooled(&mut dh2, dl);
         relu_backward(&mut dh2, &h[2]);
         // h2 = MCConv2(relu h1) + h1
         let a1 = relu(&h[1]);
@@ -480,9 +481,9 @@ impl MicelleNet {
         // h1 = MCConv1(relu h0)
         let a0 = relu(&h[0]);
         let mut dh0 = self.layers[0].backward(mg, &a0, &dh1, &mut grad.layers[0], p);
-        F32.give_back([a0, a1, a2]);
         relu_backward(&mut dh0, &h[0]);
         let [d_obs, d_cfl, d_dfl] = split_layer0(&dh0);
+        F32.give_back([a0, a1, a2, dh0, dh1, dh2]);
         self.conv0_obstacle.backward(
             wall_geom,
             normals,
@@ -500,6 +501,7 @@ impl MicelleNet {
         if want_df {
             accumulate(&mut df, &d_dense);
         }
+        F32.give_back([d_dense]);
         df
     }
 
