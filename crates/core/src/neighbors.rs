@@ -265,7 +265,9 @@ fn is_neighbour(q: &[f32; 3], r2: f32, ignore_query_point: bool, p: &[f32; 3]) -
 /// The `LANES` values of `axis` from `base` on.
 #[inline(always)]
 fn lanes(axis: &[f32], base: usize) -> &[f32; LANES] {
-    axis[base..base + LANES].try_into().expect("a group of LANES points")
+    axis[base..base + LANES]
+        .try_into()
+        .expect("a group of LANES points")
 }
 
 /// Queries handled by one rayon task. Large enough to amortise the per-task
@@ -453,7 +455,9 @@ impl PointGrid {
     fn count(&self, q: &[f32; 3], r2: f32, ignore_query_point: bool) -> u32 {
         let mut n = 0;
         self.for_each_run(q, |run| {
-            self.for_each_group(q, r2, ignore_query_point, run, |_, mask| n += mask.count_ones())
+            self.for_each_group(q, r2, ignore_query_point, run, |_, mask| {
+                n += mask.count_ones()
+            })
         });
         n
     }
@@ -556,7 +560,9 @@ impl PointGrid {
                 .map(|s| count(&self.sorted_point(s)))
                 .collect()
         } else {
-            (0..self.len()).map(|s| count(&self.sorted_point(s))).collect()
+            (0..self.len())
+                .map(|s| count(&self.sorted_point(s)))
+                .collect()
         };
         let mut out = vec![0u32; by_cell.len()];
         for (&i, c) in self.sorted_index.iter().zip(by_cell) {

@@ -21,8 +21,7 @@ use crate::cconv_net::CConvNet;
 use crate::error::LearnError;
 use crate::layers::{
     ConvLayer, DenseLayer, Layer, accumulate, accumulate_pooled, concat_layer0, corrected_step,
-    correction_backward,
-    explicit_step, relu, relu_backward, split_layer0,
+    correction_backward, explicit_step, relu, relu_backward, split_layer0,
 };
 use crate::mcconv::{
     K_NEAREST, MCConv, MCConvGeometry, micelle_features, micelle_features_backward,
