@@ -7,7 +7,8 @@
 //! fluid→fluid convolution, and any exact duplicate of it).
 //!
 //! The fast path is a uniform grid of cell size ≥ R: points are counting-sorted by cell
-//! so that the 3×3×3 block around a query is nine contiguous runs of the sorted array.
+//! so that the 3×3×3 block around a query is nine contiguous runs of the sorted array,
+//! each tested four points at a time (SSE, same arithmetic as the scalar test).
 //! The result is CSR storage ([`NeighborList`]). [`search_naive`] is the O(N·M)
 //! reference the tests compare against.
 
@@ -914,6 +915,46 @@ mod tests {
             canonical(&list),
             canonical(&search_naive(&points, &[q], SearchParams::new(r)))
         );
+    }
+
+    #[test]
+    fn four_at_a_time_decides_as_one_at_a_time() {
+        // Points at, just inside and just outside the radius, the query itself,
+        // a duplicate differing only in the sign of a zero, NaN and infinity, in
+        // every lane position.
+        let r = 0.1125f32;
+        let q = [0.25f32, -0.5, 0.0];
+        let at = |d: [f32; 3]| [q[0] + d[0], q[1] + d[1], q[2] + d[2]];
+        let cases = [
+            at([r, 0.0, 0.0]),
+            at([0.0, r * 1.0001, 0.0]),
+            at([0.0, 0.0, r * 0.9999]),
+            q,
+            [q[0], q[1], -0.0],
+            [f32::NAN, q[1], q[2]],
+            [f32::INFINITY, q[1], q[2]],
+            at([0.05, -0.05, 0.05]),
+            at([0.07, 0.07, 0.07]),
+        ];
+        // Exactly on the boundary: the radius² is the first case's distance².
+        let r2 = dist_sq(&q, &cases[0]);
+        for start in 0..cases.len() {
+            let group: Vec<[f32; 3]> = (0..LANES)
+                .map(|k| cases[(start + k) % cases.len()])
+                .collect();
+            let axes: [Vec<f32>; 3] = [0, 1, 2].map(|a| group.iter().map(|p| p[a]).collect());
+            let lanes_of = axes.each_ref().map(|v| lanes(v, 0));
+            for ignore in [false, true] {
+                let want = (0..LANES).fold(0, |m, k| {
+                    m | (is_neighbour(&q, r2, ignore, &group[k]) as u32) << k
+                });
+                assert_eq!(
+                    hits(&q, r2, ignore, lanes_of),
+                    want,
+                    "group from case {start}, ignore {ignore}"
+                );
+            }
+        }
     }
 
     #[test]
