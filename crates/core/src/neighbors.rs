@@ -192,6 +192,13 @@ pub fn search_within(points: &[[f32; 3]], params: SearchParams) -> NeighborList 
     search(points, points, params)
 }
 
+/// The indices of `points` in the order of a grid of `cell`-sized cells (z, y,
+/// x; input order within a cell): points near each other near each other in
+/// the list, so that the neighbours of one are mostly the next one's.
+pub fn cell_order(points: &[[f32; 3]], cell: f32) -> Vec<u32> {
+    PointGrid::new(points, cell).sorted_index
+}
+
 /// The number of neighbours of each point among `points` within the radius:
 /// the row lengths of [`search_within`], without building the lists.
 pub fn count_within(points: &[[f32; 3]], params: SearchParams) -> Vec<u32> {

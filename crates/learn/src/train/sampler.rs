@@ -2,10 +2,13 @@
 //! random ground-truth file, rotated about y (docs/cconv_spec.md §3).
 
 use crate::bf16::Precision;
+use crate::cconv::geometry::{DLF_EXTENT, radius_of_extent};
 use micelle_core::frames::rotate_y;
+use micelle_core::neighbors::cell_order;
 use micelle_core::{GroundTruth, Walls};
 
-/// One training sample: three ground-truth frames and the walls.
+/// One training sample: three ground-truth frames and the walls, the particles
+/// in grid-cell order of frame t (the same permutation in every frame).
 #[derive(Clone, Debug, Default)]
 pub struct Sample {
     /// Frame t positions.
@@ -121,7 +124,15 @@ pub fn draw_sample(files: &[GroundTruth], cfg: &TrainConfig, it: u64, k: usize) 
     } else {
         (1.0, 0.0)
     };
-    let (mut pos0, mut vel0) = (rotate_y(&f.pos[w], c, s), rotate_y(&f.vel[w], c, s));
+    // The particles in grid-cell order of frame t (the model is equivariant to
+    // their order): a conv's neighbouring output rows then read mostly the same
+    // input rows, in cache, where the data's own order scatters them.
+    let order = cell_order(&f.pos[w], radius_of_extent(DLF_EXTENT));
+    let frame = |x: &[[f32; 3]]| -> Vec<[f32; 3]> {
+        let r = rotate_y(x, c, s);
+        order.iter().map(|&i| r[i as usize]).collect()
+    };
+    let (mut pos0, mut vel0) = (frame(&f.pos[w]), frame(&f.vel[w]));
     if cfg.input_noise > 0.0 {
         let dt = crate::micelle_net::FRAME_DT * st as f32;
         for (x, v) in pos0.iter_mut().zip(vel0.iter_mut()) {
@@ -135,10 +146,10 @@ pub fn draw_sample(files: &[GroundTruth], cfg: &TrainConfig, it: u64, k: usize) 
     Sample {
         pos0,
         vel0,
-        pos1: rotate_y(&f.pos[w + st], c, s),
-        vel1: rotate_y(&f.vel[w + st], c, s),
-        pos2: rotate_y(&f.pos[w + 2 * st], c, s),
-        vel2: rotate_y(&f.vel[w + 2 * st], c, s),
+        pos1: frame(&f.pos[w + st]),
+        vel1: frame(&f.vel[w + st]),
+        pos2: frame(&f.pos[w + 2 * st]),
+        vel2: frame(&f.vel[w + 2 * st]),
         walls: Walls {
             pos: rotate_y(&f.walls.pos, c, s),
             normals: rotate_y(&f.walls.normals, c, s),
@@ -162,6 +173,36 @@ mod tests {
             vel: vec![vec![[0.0, 0.5, 0.0]; 500]; 4],
             walls: Walls::default(),
         }
+    }
+
+    #[test]
+    fn particles_come_in_cell_order_the_same_in_every_frame() {
+        // Input order scrambled along x; each particle keeps its x in every frame.
+        let mut f = scene();
+        for frame in &mut f.pos {
+            for (i, p) in frame.iter_mut().enumerate() {
+                p[0] = ((i * 7919) % 500) as f32 * 0.01;
+            }
+        }
+        let cfg = TrainConfig {
+            random_rotation: false,
+            ..TrainConfig::default()
+        };
+        let s = draw_sample(&[f], &cfg, 3, 1);
+        let x = |frame: &[[f32; 3]]| frame.iter().map(|p| p[0]).collect::<Vec<f32>>();
+        assert_eq!(x(&s.pos0), x(&s.pos1));
+        assert_eq!(x(&s.pos0), x(&s.pos2));
+        let mut sorted = x(&s.pos0);
+        sorted.sort_by(f32::total_cmp);
+        let mut want = x(&scene().pos[0]);
+        want.iter_mut()
+            .enumerate()
+            .for_each(|(i, v)| *v = ((i * 7919) % 500) as f32 * 0.01);
+        want.sort_by(f32::total_cmp);
+        assert_eq!(sorted, want, "a permutation of the particles");
+        // Along x the cells come in order: no step back by more than a cell.
+        let cell = radius_of_extent(DLF_EXTENT);
+        assert!(x(&s.pos0).windows(2).all(|w| w[1] > w[0] - cell));
     }
 
     #[test]
