@@ -559,19 +559,8 @@ impl PointGrid {
     /// cache (in input order each query fetches 27 cells afresh). Counts do not
     /// depend on the order, so they are [`PointGrid::count_into`]'s.
     fn count_own(&self, params: SearchParams) -> Vec<u32> {
-        let r2 = self.checked_r2(params);
-        let count = |q: &[f32; 3]| self.count(q, r2, params.ignore_query_point);
-        let by_cell: Vec<u32> = if params.parallel {
-            (0..self.len())
-                .into_par_iter()
-                .with_min_len(QUERY_CHUNK)
-                .map(|s| count(&self.sorted_point(s)))
-                .collect()
-        } else {
-            (0..self.len())
-                .map(|s| count(&self.sorted_point(s)))
-                .collect()
-        };
+        let own: Vec<[f32; 3]> = (0..self.len()).map(|s| self.sorted_point(s)).collect();
+        let by_cell = self.count_into(&own, params);
         let mut out = vec![0u32; by_cell.len()];
         for (&i, c) in self.sorted_index.iter().zip(by_cell) {
             out[i as usize] = c;

@@ -188,17 +188,14 @@ mod tests {
             random_rotation: false,
             ..TrainConfig::default()
         };
-        let s = draw_sample(&[f], &cfg, 3, 1);
         let x = |frame: &[[f32; 3]]| frame.iter().map(|p| p[0]).collect::<Vec<f32>>();
+        let mut want = x(&f.pos[0]);
+        want.sort_by(f32::total_cmp);
+        let s = draw_sample(&[f], &cfg, 3, 1);
         assert_eq!(x(&s.pos0), x(&s.pos1));
         assert_eq!(x(&s.pos0), x(&s.pos2));
         let mut sorted = x(&s.pos0);
         sorted.sort_by(f32::total_cmp);
-        let mut want = x(&scene().pos[0]);
-        want.iter_mut()
-            .enumerate()
-            .for_each(|(i, v)| *v = ((i * 7919) % 500) as f32 * 0.01);
-        want.sort_by(f32::total_cmp);
         assert_eq!(sorted, want, "a permutation of the particles");
         // Along x the cells come in order: no step back by more than a cell.
         let cell = radius_of_extent(DLF_EXTENT);
