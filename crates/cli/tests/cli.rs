@@ -1048,6 +1048,41 @@ fn train_cconv_checkpoints_and_resumes_exactly() {
 }
 
 #[test]
+fn bf16_training_without_amx_says_it_is_the_slower_choice() {
+    let (dir, data, model) = three_frame_data();
+    let train = |precision: &str| {
+        let out = dir.path().join(format!("{precision}.safetensors"));
+        let run = micelle(&[
+            "train",
+            "--arch",
+            "cconv",
+            "--data",
+            data.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--iterations",
+            "1",
+            "--batch",
+            "1",
+            "--init",
+            model.to_str().unwrap(),
+            "--precision",
+            precision,
+            "--json",
+        ]);
+        ok(&run);
+        String::from_utf8(run.stderr).unwrap()
+    };
+    let warned = |stderr: &str| stderr.contains("warning: --precision bf16 without AMX");
+    assert!(!warned(&train("f32")));
+    assert_eq!(
+        warned(&train("bf16")),
+        !micelle_learn::bf16::uses_amx(),
+        "the warning appears exactly where bf16 has no tile unit"
+    );
+}
+
+#[test]
 fn train_micelle_resumes_exactly_and_rolls_out_with_rk2() {
     let (dir, model) = train_resumes_exactly("micelle");
     let f = micelle_learn::tensors::TensorFile::read(&model).unwrap();

@@ -10,6 +10,7 @@ use crate::rollout::Progress;
 use micelle_core::GroundTruth;
 use micelle_io::plot::{PALETTE, Plot, Series};
 use micelle_io::rollout::{Grouping, load_ground_truth, split_dir};
+use micelle_learn::bf16::{Precision, uses_amx};
 use micelle_learn::train::{LossLog, LossRow, TrainConfig, TrainState, Trainable, lr_factor};
 use serde::Serialize;
 use std::collections::BTreeMap;
@@ -68,7 +69,7 @@ pub struct Recipe {
     /// Random-walk input noise σ (m).
     pub input_noise: f32,
     /// Arithmetic of the conv GEMMs.
-    pub precision: micelle_learn::bf16::Precision,
+    pub precision: Precision,
     /// Where the weights started.
     pub init: String,
     /// Mean loss of the last 10 iterations.
@@ -209,6 +210,14 @@ pub fn train<M: Trainable>(
         return Err(SimError::Input(
             "--iterations and --batch must be positive".into(),
         ));
+    }
+    if cfg.precision == Precision::Bf16 && !uses_amx() {
+        // Without the tile unit bf16 rounds the inputs in software for the same
+        // f32 products (docs/training/speed.md: on AVX2-only EPYCs 1.2–1.3×
+        // fcb4d2d's speed where f32 is 1.4–1.9×).
+        progress.warn(
+            "--precision bf16 without AMX: the inputs are rounded in software for f32 products, so this trains slower than f32 on this CPU",
+        );
     }
     let windows: usize = files.iter().map(|f| f.windows(cfg.stride)).sum();
     let (ckpt, csv, png) = (
