@@ -17,6 +17,21 @@ fn fixture(name: &str) -> PathBuf {
         .join(name)
 }
 
+/// `micelle train --arch ARCH --data DATA --out OUT` and then `extra`.
+fn train(arch: &str, data: &Path, out: &Path, extra: &[&str]) -> Output {
+    let mut args = vec![
+        "train",
+        "--arch",
+        arch,
+        "--data",
+        data.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ];
+    args.extend_from_slice(extra);
+    micelle(&args)
+}
+
 fn ok(out: &Output) -> String {
     assert!(
         out.status.success(),
@@ -766,17 +781,10 @@ fn flags_that_would_be_ignored_are_refused() {
         &["--split", "density-only"][..],
         &["--root", "fluid", "--train-micelles", "exact"],
     ] {
-        let mut args = vec![
-            "train",
-            "--arch",
-            "cconv",
-            "--data",
-            data.to_str().unwrap(),
-            "--out",
-            model.to_str().unwrap(),
-        ];
-        args.extend_from_slice(flags);
-        fails_with(&micelle(&args), &[flags[0], "--arch micelle"]);
+        fails_with(
+            &train("cconv", data, &model, flags),
+            &[flags[0], "--arch micelle"],
+        );
     }
     assert!(!model.exists());
     let micelle_model =
@@ -1050,33 +1058,32 @@ fn train_cconv_checkpoints_and_resumes_exactly() {
 #[test]
 fn bf16_training_without_amx_says_it_is_the_slower_choice() {
     let (dir, data, model) = three_frame_data();
-    let train = |precision: &str| {
+    let stderr = |precision: &str| {
         let out = dir.path().join(format!("{precision}.safetensors"));
-        let run = micelle(&[
-            "train",
-            "--arch",
+        let model = model.to_str().unwrap();
+        let run = train(
             "cconv",
-            "--data",
-            data.to_str().unwrap(),
-            "--out",
-            out.to_str().unwrap(),
-            "--iterations",
-            "1",
-            "--batch",
-            "1",
-            "--init",
-            model.to_str().unwrap(),
-            "--precision",
-            precision,
-            "--json",
-        ]);
+            &data,
+            &out,
+            &[
+                "--iterations",
+                "1",
+                "--batch",
+                "1",
+                "--init",
+                model,
+                "--precision",
+                precision,
+                "--json",
+            ],
+        );
         ok(&run);
         String::from_utf8(run.stderr).unwrap()
     };
     let warned = |stderr: &str| stderr.contains("warning: --precision bf16 without AMX");
-    assert!(!warned(&train("f32")));
+    assert!(!warned(&stderr("f32")));
     assert_eq!(
-        warned(&train("bf16")),
+        warned(&stderr("bf16")),
         !micelle_learn::bf16::uses_amx(),
         "the warning appears exactly where bf16 has no tile unit"
     );
@@ -1295,15 +1302,9 @@ fn onpolicy_data_trains_beside_the_ground_truth() {
 /// finished model.
 fn train_resumes_exactly(arch: &str) -> (tempfile::TempDir, PathBuf) {
     let (dir, data, model) = three_frame_data();
+    let model_arg = model.to_str().unwrap();
     let run = |out: &Path, extra: &[&str]| {
         let mut args = vec![
-            "train",
-            "--arch",
-            arch,
-            "--data",
-            data.to_str().unwrap(),
-            "--out",
-            out.to_str().unwrap(),
             "--iterations",
             "4",
             "--batch",
@@ -1311,11 +1312,11 @@ fn train_resumes_exactly(arch: &str) -> (tempfile::TempDir, PathBuf) {
             "--checkpoint-every",
             "2",
             "--init",
-            model.to_str().unwrap(),
+            model_arg,
             "--json",
         ];
         args.extend_from_slice(extra);
-        ok(&micelle(&args))
+        ok(&train(arch, &data, out, &args))
     };
     let a = dir.path().join("a.safetensors");
     let b = dir.path().join("b.safetensors");
@@ -1324,21 +1325,22 @@ fn train_resumes_exactly(arch: &str) -> (tempfile::TempDir, PathBuf) {
         serde_json::from_str(&run(&b, &["--stop-after", "2"])).unwrap();
     assert_eq!(stopped["iteration"], 2);
     // Without --resume an existing checkpoint is refused, not overwritten.
-    let mut args = vec![
-        "train",
-        "--arch",
-        arch,
-        "--data",
-        data.to_str().unwrap(),
-        "--out",
-        b.to_str().unwrap(),
-        "--iterations",
-        "4",
-        "--batch",
-        "2",
-    ];
-    args.extend_from_slice(&["--checkpoint-every", "2"]);
-    fails_with(&micelle(&args), &["b.ckpt.safetensors", "--resume"]);
+    fails_with(
+        &train(
+            arch,
+            &data,
+            &b,
+            &[
+                "--iterations",
+                "4",
+                "--batch",
+                "2",
+                "--checkpoint-every",
+                "2",
+            ],
+        ),
+        &["b.ckpt.safetensors", "--resume"],
+    );
     run(&b, &["--resume"]);
     let weights = |p: &Path| {
         let f = micelle_learn::tensors::TensorFile::read(p).unwrap();
