@@ -1302,19 +1302,17 @@ fn onpolicy_data_trains_beside_the_ground_truth() {
 /// finished model.
 fn train_resumes_exactly(arch: &str) -> (tempfile::TempDir, PathBuf) {
     let (dir, data, model) = three_frame_data();
-    let model_arg = model.to_str().unwrap();
+    let schedule = [
+        "--iterations",
+        "4",
+        "--batch",
+        "2",
+        "--checkpoint-every",
+        "2",
+    ];
     let run = |out: &Path, extra: &[&str]| {
-        let mut args = vec![
-            "--iterations",
-            "4",
-            "--batch",
-            "2",
-            "--checkpoint-every",
-            "2",
-            "--init",
-            model_arg,
-            "--json",
-        ];
+        let mut args = schedule.to_vec();
+        args.extend_from_slice(&["--init", model.to_str().unwrap(), "--json"]);
         args.extend_from_slice(extra);
         ok(&train(arch, &data, out, &args))
     };
@@ -1326,19 +1324,7 @@ fn train_resumes_exactly(arch: &str) -> (tempfile::TempDir, PathBuf) {
     assert_eq!(stopped["iteration"], 2);
     // Without --resume an existing checkpoint is refused, not overwritten.
     fails_with(
-        &train(
-            arch,
-            &data,
-            &b,
-            &[
-                "--iterations",
-                "4",
-                "--batch",
-                "2",
-                "--checkpoint-every",
-                "2",
-            ],
-        ),
+        &train(arch, &data, &b, &schedule),
         &["b.ckpt.safetensors", "--resume"],
     );
     run(&b, &["--resume"]);
