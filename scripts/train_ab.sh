@@ -10,17 +10,23 @@
 # warm-up, are left out). On the shared 2-core machines the speed drifts by
 # ±10 % within minutes, which `train_speed.sh`'s separate processes see as
 # noise between rounds; adjacent iterations see the same phase, so the ratio
-# resolves about 1 % (the same commit against itself: 1.002 and 1.010 over 14
-# Micelle-net iterations). Both builds must share `micelle-core` (the old
+# resolves about 1 % (the same commit against itself: 1.002 over 10 Micelle-net
+# iterations each). Both builds must share `micelle-core` (the old
 # crate is compiled against the working tree's), so OLD_COMMIT must not
 # change `crates/core` in a way the old learning crate cannot build against.
 set -euo pipefail
 OLD=$1; DATA=$(realpath "$2"); ARCH=${3:-micelle}; ITERS=${4:-16}; BATCH=${5:-8}
+if [ "$ITERS" -le 2 ]; then echo "train_ab.sh: ITERATIONS must be more than the 2 warm-up ones" >&2; exit 1; fi
 ROOT=$(git rev-parse --show-toplevel)
 T=$(mktemp -d)
 cleanup() { git -C "$ROOT" worktree remove --force "$T/old" 2>/dev/null || true; rm -rf "$T"; }
 trap cleanup EXIT
 git -C "$ROOT" worktree add --detach "$T/old" "$OLD" > /dev/null
+# The two lines the renaming rewrites must read as expected: otherwise stop
+# here rather than build the wrong crates.
+need() { grep -q "$1" "$2" || { echo "train_ab.sh: no line $1 in $2 ($OLD)" >&2; exit 1; }; }
+need '^name = "micelle-learn"$' "$T/old/crates/learn/Cargo.toml"
+need '^micelle-core = { path = "crates/core"' "$T/old/Cargo.toml"
 sed -i 's/^name = "micelle-learn"$/name = "micelle-learn-old"/' "$T/old/crates/learn/Cargo.toml"
 sed -i "s#^micelle-core = { path = \"crates/core\"#micelle-core = { path = \"$ROOT/crates/core\"#" "$T/old/Cargo.toml"
 mkdir -p "$T/ab/src"

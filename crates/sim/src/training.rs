@@ -10,7 +10,7 @@ use crate::rollout::Progress;
 use micelle_core::GroundTruth;
 use micelle_io::plot::{PALETTE, Plot, Series};
 use micelle_io::rollout::{Grouping, load_ground_truth, split_dir};
-use micelle_learn::bf16::{Precision, uses_amx};
+use micelle_learn::bf16::Precision;
 use micelle_learn::train::{LossLog, LossRow, TrainConfig, TrainState, Trainable, lr_factor};
 use serde::Serialize;
 use std::collections::BTreeMap;
@@ -211,7 +211,7 @@ pub fn train<M: Trainable>(
             "--iterations and --batch must be positive".into(),
         ));
     }
-    if cfg.precision == Precision::Bf16 && !uses_amx() {
+    if cfg.precision == Precision::Bf16 && Precision::fastest() != Precision::Bf16 {
         // Without the tile unit bf16 rounds the inputs in software for the same
         // f32 products (docs/training/speed.md: on AVX2-only EPYCs 1.2–1.3×
         // fcb4d2d's speed where f32 is 1.4–1.9×).
