@@ -16,6 +16,7 @@ use crate::bf16::Precision;
 use crate::cconv::geometry::{ConvConfig, ConvGeometry, Radius};
 use crate::cconv::op::conv_forward;
 use crate::layers::{ConvLayer, DenseLayer, accumulate_pooled};
+use crate::pool::F32;
 use crate::profile::{self, Stage};
 use micelle_core::gridding::Micelles;
 use micelle_core::neighbors::{NO_POINT, NeighborList, k_nearest};
@@ -132,7 +133,8 @@ fn add_micelle_features(
 ) {
     profile::timed(Stage::ForwardConvs, || {
         let cout = conv.cout;
-        let mut big = vec![0f32; g.conv.n_out() * cout];
+        // conv_forward writes every row (bias first): no zeroing.
+        let mut big = F32.take(g.conv.n_out() * cout, false);
         conv_forward(
             &g.conv,
             f,
@@ -153,13 +155,15 @@ fn add_micelle_features(
                     }
                 }
             });
+        F32.give_back([big]);
     })
 }
 
 impl MCConv {
     /// Forward: `out (n × cout)` for particle features `f (n × cin)`.
     pub fn forward(&self, g: &MCConvGeometry, f: &[f32], precision: Precision) -> Vec<f32> {
-        let mut out = vec![0f32; g.n_particles() * self.conv.cout];
+        // The dense layer writes every row (bias first): no zeroing.
+        let mut out = F32.take(g.n_particles() * self.conv.cout, false);
         self.dense.forward(f, &mut out);
         add_micelle_features(&self.conv, g, f, precision, &mut out);
         out

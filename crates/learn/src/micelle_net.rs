@@ -422,9 +422,10 @@ impl MicelleNet {
             None => micelle_features(&self.conv0_fluid, mg, f, self.precision),
         };
         let t2 = Instant::now();
-        let mut d_fl = vec![0f32; n * 32];
+        let mut d_fl = F32.take(n * 32, false);
         self.dense0.forward(f, &mut d_fl);
         let h0 = concat_layer0(&c_obs, &c_fl, &d_fl);
+        F32.give_back([c_obs, c_fl, d_fl]);
         let t3 = Instant::now();
         let a0 = relu(&h0);
         let h1 = self.layers[0].forward(mg, &a0, self.precision);
@@ -434,7 +435,7 @@ impl MicelleNet {
         let a2 = relu(&h2);
         let h3 = self.layers[2].forward(mg, &a2, self.precision);
         let t4 = Instant::now();
-        let mut logits = vec![0f32; n * self.scale_head.cout];
+        let mut logits = F32.take(n * self.scale_head.cout, false);
         self.scale_head.forward(&a2, &mut logits);
         F32.give_back([a0, a1, a2]);
         MicelleForward {

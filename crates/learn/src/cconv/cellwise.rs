@@ -79,7 +79,7 @@ fn block_rows(n_out: usize) -> usize {
 
 /// Chunks of blocks the backward folds into their own dK and df, one task
 /// each, added in chunk order (deterministic), as the columns form's.
-const CHUNKS: usize = 2;
+const CHUNKS: usize = 1;
 
 /// The cell-major plan of a geometry: its output rows in blocks, each with its
 /// occupied (output point, cell) pairs grouped by cell. Built once per geometry
