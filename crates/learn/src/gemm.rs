@@ -80,6 +80,213 @@ pub fn matmul(m: usize, n: usize, k: usize, a: &[f32], b: &[f32], c: &mut [f32],
     sgemm(m, n, k, a, k, 1, b, n, 1, c, n, 1, accumulate);
 }
 
+/// Columns of B per panel: two AVX2 vectors, the width of the microkernel.
+const NR: usize = 16;
+/// Rows of C per microkernel call: 6 × 2 accumulators leave 4 of the 16 vector
+/// registers for B and the broadcast.
+const MR: usize = 6;
+/// Depth of one pass over a panel: 512 × 16 floats of B (32 KB) stay in L1/L2
+/// across the row groups of a conv tile.
+const KC: usize = 512;
+
+/// B (k × n) for [`matmul_panels`], in panels of [`NR`] columns, each k × NR
+/// and contiguous: packed once per conv call (a kernel is the same for every
+/// tile). The `gemm` crate packs its right-hand side again in every call: at a
+/// conv tile's 32 rows against a 6144 × 64 kernel, 69 against 86 GFLOP/s on a
+/// Zen 3 EPYC (one core, docs/training/speed.md).
+pub struct PackedPanels {
+    k: usize,
+    n: usize,
+    data: Vec<f32>,
+}
+
+/// Whether this CPU runs the panel microkernel: AVX2 and FMA, and no AVX-512
+/// (whose wider kernels in the `gemm` crate it was not measured against).
+fn panel_kernel() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx2")
+            && std::arch::is_x86_feature_detected!("fma")
+            && !std::arch::is_x86_feature_detected!("avx512f")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+impl PackedPanels {
+    /// Whether a B of n columns is packed here ([`PackedPanels::new`] is Some).
+    pub fn runs_here(n: usize) -> bool {
+        panel_kernel() && n.is_multiple_of(NR)
+    }
+
+    /// B given row-major (k × n, `b[kk * n + j]`), or transposed (n × k,
+    /// `b[j * k + kk]`) when `transposed`; None where the microkernel does not
+    /// run (then the callers' `sgemm` forms are the fast ones) or n is not a
+    /// multiple of [`NR`].
+    pub fn new(b: &[f32], k: usize, n: usize, transposed: bool) -> Option<PackedPanels> {
+        if !Self::runs_here(n) {
+            return None;
+        }
+        assert!(b.len() >= k * n, "B is too small for {k}×{n}");
+        let mut data = crate::pool::F32.take(k * n, false);
+        for (p, panel) in data.chunks_exact_mut(k * NR).enumerate() {
+            for (kk, row) in panel.chunks_exact_mut(NR).enumerate() {
+                for (jj, x) in row.iter_mut().enumerate() {
+                    let j = p * NR + jj;
+                    *x = if transposed {
+                        b[j * k + kk]
+                    } else {
+                        b[kk * n + j]
+                    };
+                }
+            }
+        }
+        Some(PackedPanels { k, n, data })
+    }
+}
+
+impl Drop for PackedPanels {
+    fn drop(&mut self) {
+        crate::pool::F32.give_back([std::mem::take(&mut self.data)]);
+    }
+}
+
+/// `C (m × n) [+]= A (m × k) · B` for A at (row stride, column stride) and C
+/// row-major with row stride `ldc`: a conv's three products (Y = cols · K,
+/// dK = colsᵀ · G, H = G · Kᵀ) against a B packed once. Runs on the calling
+/// thread. Each element is one FMA chain per pass of [`KC`] added to C: the
+/// same sums on every CPU that runs it, not bit for bit [`sgemm`]'s.
+#[allow(clippy::too_many_arguments)]
+pub fn matmul_panels(
+    m: usize,
+    a: &[f32],
+    a_rs: usize,
+    a_cs: usize,
+    b: &PackedPanels,
+    c: &mut [f32],
+    ldc: usize,
+    accumulate: bool,
+) {
+    let (k, n) = (b.k, b.n);
+    if m == 0 {
+        return;
+    }
+    assert!(c.len() >= (m - 1) * ldc + n, "C is too small for {m}×{n}");
+    if k == 0 {
+        if !accumulate {
+            for row in c.chunks_mut(ldc).take(m) {
+                row[..n].fill(0.0);
+            }
+        }
+        return;
+    }
+    assert!(
+        a.len() > (m - 1) * a_rs + (k - 1) * a_cs,
+        "A is too small for {m}×{k}"
+    );
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: a PackedPanels exists only where `panel_kernel` found AVX2 and
+    // FMA, the features `panels_avx2` is compiled for.
+    unsafe {
+        panels_avx2(m, a, a_rs, a_cs, b, c, ldc, accumulate)
+    }
+}
+
+/// The passes of [`matmul_panels`]: the larger operand streams through once
+/// per pass, the smaller stays cached. Panels outer (one panel of B against
+/// every row group of A) for the forward's and H's products, whose B is the
+/// larger; row groups outer for dK's, whose A (the columns tile, transposed)
+/// is.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[allow(clippy::too_many_arguments)]
+fn panels_avx2(
+    m: usize,
+    a: &[f32],
+    a_rs: usize,
+    a_cs: usize,
+    b: &PackedPanels,
+    c: &mut [f32],
+    ldc: usize,
+    accumulate: bool,
+) {
+    let (k, n) = (b.k, b.n);
+    let groups = m.div_ceil(MR);
+    let panels = n / NR;
+    for k0 in (0..k).step_by(KC) {
+        let kc = KC.min(k - k0);
+        // The first pass stores its sums over C unless C is added to.
+        let add = accumulate || k0 > 0;
+        for t in 0..groups * panels {
+            let (g, p) = if m > n {
+                (t / panels, t % panels)
+            } else {
+                (t % groups, t / groups)
+            };
+            let r0 = g * MR;
+            let bp = &b.data[p * k * NR + k0 * NR..][..kc * NR];
+            let (a, c) = (&a[r0 * a_rs + k0 * a_cs..], &mut c[r0 * ldc + p * NR..]);
+            match MR.min(m - r0) {
+                6 => micro::<6>(a, a_rs, a_cs, kc, bp, c, ldc, add),
+                5 => micro::<5>(a, a_rs, a_cs, kc, bp, c, ldc, add),
+                4 => micro::<4>(a, a_rs, a_cs, kc, bp, c, ldc, add),
+                3 => micro::<3>(a, a_rs, a_cs, kc, bp, c, ldc, add),
+                2 => micro::<2>(a, a_rs, a_cs, kc, bp, c, ldc, add),
+                _ => micro::<1>(a, a_rs, a_cs, kc, bp, c, ldc, add),
+            }
+        }
+    }
+}
+
+/// `C[R × NR] (+)= A[R × kc] · B_panel[kc × NR]` (added to C when `add`):
+/// R × 2 accumulators, per depth step two loads of B and R broadcasts of A.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+fn micro<const R: usize>(
+    a: &[f32],
+    a_rs: usize,
+    a_cs: usize,
+    kc: usize,
+    bp: &[f32],
+    c: &mut [f32],
+    ldc: usize,
+    add: bool,
+) {
+    use std::arch::x86_64::*;
+    assert!(kc > 0 && a.len() > (R - 1) * a_rs + (kc - 1) * a_cs);
+    assert!(bp.len() >= kc * NR && c.len() >= (R - 1) * ldc + NR);
+    // SAFETY: the asserts bound every address read (A's R rows over kc steps,
+    // kc × NR of B) and written (R rows of NR in C); AVX2 and FMA are enabled
+    // on this function and its callers only run where the CPU has them.
+    unsafe {
+        let mut acc = [[_mm256_setzero_ps(); 2]; R];
+        let (ap, b) = (a.as_ptr(), bp.as_ptr());
+        for kk in 0..kc {
+            let b0 = _mm256_loadu_ps(b.add(kk * NR));
+            let b1 = _mm256_loadu_ps(b.add(kk * NR + 8));
+            for (r, acc) in acc.iter_mut().enumerate() {
+                let x = _mm256_broadcast_ss(&*ap.add(r * a_rs + kk * a_cs));
+                acc[0] = _mm256_fmadd_ps(x, b0, acc[0]);
+                acc[1] = _mm256_fmadd_ps(x, b1, acc[1]);
+            }
+        }
+        let cp = c.as_mut_ptr();
+        for (r, acc) in acc.iter().enumerate() {
+            let o = cp.add(r * ldc);
+            if add {
+                _mm256_storeu_ps(o, _mm256_add_ps(_mm256_loadu_ps(o), acc[0]));
+                _mm256_storeu_ps(o.add(8), _mm256_add_ps(_mm256_loadu_ps(o.add(8)), acc[1]));
+            } else {
+                _mm256_storeu_ps(o, acc[0]);
+                _mm256_storeu_ps(o.add(8), acc[1]);
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -115,6 +322,50 @@ mod tests {
         sgemm(m, n, k, &at, 1, m, &b, n, 1, &mut c2, n, 1, true);
         for (x, y) in c2.iter().zip(&want) {
             approx::assert_abs_diff_eq!(*x, y + 1.0, epsilon = 1e-4);
+        }
+    }
+
+    #[test]
+    fn panel_products_match_the_naive_loop() {
+        // Rows that leave a partial group of 6, a depth of three passes, two
+        // panels; A row-major and transposed, B row-major and transposed,
+        // overwriting and accumulating.
+        let (m, n, k) = (37, 32, 1100);
+        let a: Vec<f32> = (0..m * k)
+            .map(|i| ((i * 7919) % 101) as f32 / 50.0 - 1.0)
+            .collect();
+        let b: Vec<f32> = (0..k * n)
+            .map(|i| ((i * 104729) % 97) as f32 / 48.0 - 1.0)
+            .collect();
+        let want = naive(m, n, k, &a, &b);
+        let (Some(bp), Some(bt)) = (
+            PackedPanels::new(&b, k, n, false),
+            PackedPanels::new(
+                &(0..k * n)
+                    .map(|i| b[(i % k) * n + i / k])
+                    .collect::<Vec<_>>(),
+                k,
+                n,
+                true,
+            ),
+        ) else {
+            // Only CPUs with AVX2 and without AVX-512 run the microkernel.
+            assert!(!PackedPanels::runs_here(n));
+            return;
+        };
+        assert!(PackedPanels::new(&b, k, n - 1, false).is_none());
+        let at: Vec<f32> = (0..k * m).map(|i| a[(i % m) * k + i / m]).collect();
+        for (bp, (a, rs, cs), accumulate) in [
+            (&bp, (&a, k, 1), false),
+            (&bt, (&a, k, 1), true),
+            (&bp, (&at, 1, m), true),
+        ] {
+            let mut c = vec![1.0; m * n];
+            matmul_panels(m, a, rs, cs, bp, &mut c, n, accumulate);
+            let base = if accumulate { 1.0 } else { 0.0 };
+            for (x, y) in c.iter().zip(&want) {
+                approx::assert_abs_diff_eq!(*x, y + base, epsilon = 1e-3);
+            }
         }
     }
 }

@@ -21,7 +21,7 @@
 use super::cellwise;
 use super::geometry::ConvGeometry;
 use crate::bf16::{PackedB, Precision, Scratch, matmul_bf16, matmul_bf16_rounded, padded, to_bf16};
-use crate::gemm::{matmul, sgemm};
+use crate::gemm::{PackedPanels, matmul, matmul_panels, sgemm};
 use crate::pool::F32;
 use rayon::prelude::*;
 
@@ -102,7 +102,7 @@ impl Columns for NativeBf16Columns {
         }
     }
 }
-dispatch!(scatter_rows(geom: &ConvGeometry, h: &[f32], cin: usize, q0: usize, q1: usize, df: &mut [f32]) => scatter_rows_body);
+dispatch!(scatter_rows(geom: &ConvGeometry, h: &[f32], cin: usize, q0: usize, q1: usize, df: &mut [f32], stride: usize) => scatter_rows_body);
 
 /// Gathers `cols[q - q0][cell·cin + c] = Σ_entries coef · f_input[c]` for the
 /// rows q0..q1 of a tile, rows `stride` apart (anything past cells·cin in a row
@@ -174,12 +174,13 @@ fn scatter_rows_body(
     q0: usize,
     q1: usize,
     df: &mut [f32],
+    stride: usize,
 ) {
     match cin {
-        32 => scatter_rows_of(geom, h, 32, q0, q1, df),
-        64 => scatter_rows_of(geom, h, 64, q0, q1, df),
-        96 => scatter_rows_of(geom, h, 96, q0, q1, df),
-        _ => scatter_rows_of(geom, h, cin, q0, q1, df),
+        32 => scatter_rows_of(geom, h, 32, q0, q1, df, stride),
+        64 => scatter_rows_of(geom, h, 64, q0, q1, df, stride),
+        96 => scatter_rows_of(geom, h, 96, q0, q1, df, stride),
+        _ => scatter_rows_of(geom, h, cin, q0, q1, df, stride),
     }
 }
 
@@ -191,10 +192,11 @@ fn scatter_rows_of(
     q0: usize,
     q1: usize,
     df: &mut [f32],
+    stride: usize,
 ) {
     let width = geom.cells * cin;
     for q in q0..q1 {
-        let hq = &h[(q - q0) * width..(q - q0 + 1) * width];
+        let hq = &h[(q - q0) * stride..][..width];
         for (cell, src) in hq.chunks_exact(cin).enumerate() {
             for e in geom.cell_entries(q, cell) {
                 let c = geom.entry_coef[e];
@@ -239,6 +241,10 @@ pub fn conv_forward(
     }
     let width = geom.cells * cin;
     let packed = (precision == Precision::Bf16).then(|| PackedB::new(kernel, width, cout));
+    let panels = match precision {
+        Precision::F32 => PackedPanels::new(kernel, width, cout, false),
+        Precision::Bf16 => None,
+    };
     out.par_chunks_mut(TILE * cout)
         .enumerate()
         .for_each(|(t, out_tile)| {
@@ -256,7 +262,12 @@ pub fn conv_forward(
                     None => {
                         let cols = grown(&mut bufs.cols, rows * width, 0.0);
                         gather_columns(geom, feats, cin, q0, q1, cols, width);
-                        matmul(rows, cout, width, cols, kernel, out_tile, true);
+                        match &panels {
+                            Some(kp) => {
+                                matmul_panels(rows, cols, width, 1, kp, out_tile, cout, true)
+                            }
+                            None => matmul(rows, cout, width, cols, kernel, out_tile, true),
+                        }
                     }
                     Some(kb) => {
                         let (m_pad, k_pad) = padded(rows, width);
@@ -475,6 +486,10 @@ const CHUNKS: usize = 2;
 /// tile, in cache for its single product) spend a third of H's time on it.
 const BACKWARD_TILE: usize = 128;
 
+/// Floats a columns tile's rows are padded by for the panel products: one
+/// cache line.
+const ROW_PAD: usize = 16;
+
 /// Backward pass for upstream gradient `grad_out` (n_out × cout), its GEMMs in
 /// `precision` (bf16: the columns, the upstream gradient and the kernel rounded,
 /// f32 sums). Positions and the window get no gradient (Open3D's op,
@@ -521,11 +536,29 @@ pub fn conv_backward(
     // Kᵀ (cout × width): H = G · Kᵀ is computed as Hᵀ = (Kᵀ)ᵀ · Gᵀ, both operands
     // and the result contiguous along the long dimension, which the GEMM
     // streams without packing.
-    let mut kt = F32.take(if want_feats { cout * width } else { 0 }, false);
-    if want_feats {
+    let bf16 = precision == Precision::Bf16;
+    // f32 where the panel microkernel runs: H against Kᵀ in panels, and dK
+    // (width × cout) summed directly as colsᵀ · G, G packed per tile.
+    let kt_panels = (!bf16 && want_feats)
+        .then(|| PackedPanels::new(kernel, cout, width, true))
+        .flatten();
+    let dk_direct = !bf16 && PackedPanels::runs_here(cout);
+    // The panel products read the columns tile down its columns (dK) and write
+    // it row by row (H): rows of cells·cin floats, multiples of 4 KB, would put
+    // a column's elements in one L1 set; a cache line more per row does not
+    // (dK's product 68 → 81 GFLOP/s at 128 rows, Zen 3).
+    let stride = if dk_direct { width + ROW_PAD } else { width };
+    let mut kt = F32.take(
+        if want_feats && kt_panels.is_none() {
+            cout * width
+        } else {
+            0
+        },
+        false,
+    );
+    if !kt.is_empty() {
         swap_axes(kernel, width, cout, 1, &mut kt);
     }
-    let bf16 = precision == Precision::Bf16;
     let kt_packed = (bf16 && want_feats).then(|| PackedB::new(&kt, cout, width));
     let n_tiles = n_out.div_ceil(BACKWARD_TILE);
     // Chunks of consecutive tiles, each folded into its own dK and df, then added
@@ -535,15 +568,15 @@ pub fn conv_backward(
     let partials: Vec<(Vec<f32>, Vec<f32>)> = (0..n_tiles.div_ceil(per_chunk))
         .into_par_iter()
         .map(|c| {
-            let mut buf = F32.take(BACKWARD_TILE * width, false);
+            let mut buf = F32.take(BACKWARD_TILE * stride, false);
             let mut df = F32.take(if want_feats { n_in * cin } else { 0 }, true);
-            // dK is summed as dKᵀ (cout × width) and transposed once at the end:
-            // the GEMM's microkernel writes its output tiles down columns, and
-            // a row-major dK (width × cout) made it store element by element
-            // (dK's product 1.36× slower on an AVX2-only EPYC at 128 rows).
-            // bf16: dKᵀ = Gᵀ · cols, the columns as the packed right-hand side
-            // (the tile unit's layout).
-            let mut dkt = F32.take(cout * width, true);
+            // dK (width × cout) when `dk_direct` (the panel product), else
+            // summed as dKᵀ (cout × width) and transposed once at the end: the
+            // `gemm` crate's microkernel writes its output tiles down columns,
+            // and a row-major dK made it store element by element (1.36× slower
+            // on an AVX2-only EPYC at 128 rows). bf16: dKᵀ = Gᵀ · cols, the
+            // columns as the packed right-hand side (the tile unit's layout).
+            let mut dk_sum = F32.take(cout * width, true);
             let mut gt = Vec::new();
             let mut packed = PackedB::default();
             let mut scratch = Scratch::default();
@@ -556,32 +589,54 @@ pub fn conv_backward(
                 let rows = q1 - q0;
                 let g = &grad_out[q0 * cout..q1 * cout];
                 // dK += colsᵀ · G   (the forward line was Y = cols · K)
-                let cols = &mut buf[..rows * width];
-                gather_columns(geom, feats, cin, q0, q1, cols, width);
+                let cols = &mut buf[..rows * stride];
+                gather_columns(geom, feats, cin, q0, q1, cols, stride);
                 if bf16 {
                     gt.resize(cout * rows, 0.0);
                     swap_axes(g, rows, cout, 1, &mut gt);
                     packed.pack(cols, rows, width);
-                    matmul_bf16(cout, &gt, &packed, &mut dkt, true, &mut scratch);
+                    matmul_bf16(cout, &gt, &packed, &mut dk_sum, true, &mut scratch);
+                } else if let Some(gp) = dk_direct
+                    .then(|| PackedPanels::new(g, rows, cout, false))
+                    .flatten()
+                {
+                    matmul_panels(width, cols, 1, stride, &gp, &mut dk_sum, cout, true);
                 } else {
                     sgemm(
-                        width, cout, rows, cols, 1, width, g, cout, 1, &mut dkt, 1, width, true,
+                        width,
+                        cout,
+                        rows,
+                        cols,
+                        1,
+                        stride,
+                        g,
+                        cout,
+                        1,
+                        &mut dk_sum,
+                        1,
+                        width,
+                        true,
                     );
                 }
                 if want_feats {
                     // H = G · Kᵀ (rows × cells·cin), then df_i += Σ_j c_j H[q][cell_j]
-                    match &kt_packed {
-                        Some(kb) => matmul_bf16(rows, g, kb, cols, false, &mut scratch),
-                        None => sgemm(
-                            width, rows, cout, &kt, 1, width, g, 1, cout, cols, 1, width, false,
+                    match (&kt_panels, &kt_packed) {
+                        (Some(kp), _) => matmul_panels(rows, g, cout, 1, kp, cols, stride, false),
+                        (None, Some(kb)) => matmul_bf16(rows, g, kb, cols, false, &mut scratch),
+                        (None, None) => sgemm(
+                            width, rows, cout, &kt, 1, width, g, 1, cout, cols, 1, stride, false,
                         ),
                     }
-                    scatter_rows(geom, cols, cin, q0, q1, &mut df);
+                    scatter_rows(geom, cols, cin, q0, q1, &mut df, stride);
                 }
             }
+            if dk_direct {
+                F32.give_back([buf]);
+                return (dk_sum, df);
+            }
             let mut dk = F32.take(width * cout, false);
-            swap_axes(&dkt, cout, width, 1, &mut dk);
-            F32.give_back([buf, dkt]);
+            swap_axes(&dk_sum, cout, width, 1, &mut dk);
+            F32.give_back([buf, dk_sum]);
             (dk, df)
         })
         .collect();
@@ -812,6 +867,10 @@ pub(crate) mod tests {
             (&a, &b, 16, 3),
             (&b, &a, 16, 3),
             (&a, &far, 5, 7),
+            // Output widths of whole 16-column panels (the panel product on
+            // AVX2-only CPUs).
+            (&a, &b, 5, 16),
+            (&a, &far, 4, 32),
         ];
         for (cfg, (inp, out, cin, cout)) in [
             ConvConfig::default(),
@@ -940,9 +999,11 @@ pub(crate) mod tests {
     #[test]
     fn backward_equals_the_adjoint_in_both_forms() {
         // Columns: three backward tiles in two chunks, widths without a
-        // special case; transform-first: 16 → 3 onto more outputs than inputs.
+        // special case and in panels; transform-first: 16 → 3 onto more outputs than inputs.
         backward_is_the_adjoint(260, 300, 5, 7);
         backward_is_the_adjoint(200, 300, 16, 3);
+        // Whole 16-column panels: dK and H by the panel product where it runs.
+        backward_is_the_adjoint(260, 300, 5, 16);
     }
 
     #[test]
