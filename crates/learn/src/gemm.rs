@@ -153,9 +153,88 @@ impl Drop for PackedPanels {
     }
 }
 
+impl PackedPanels {
+    /// The packed B as [`matmul_panels`] reads it.
+    pub fn view(&self) -> Panels<'_> {
+        Panels {
+            data: &self.data,
+            k: self.k,
+            n: self.n,
+            panel_stride: self.k * NR,
+            row_stride: NR,
+        }
+    }
+}
+
+/// B (k × n) as [`matmul_panels`] reads it: element (kk, j) at
+/// `data[(j / NR) · panel_stride + kk · row_stride + j % NR]` — packed
+/// ([`PackedPanels::view`]) or a row-major matrix in place
+/// ([`Panels::in_place`]), and their blocks of rows and of whole panels.
+#[derive(Clone, Copy)]
+pub struct Panels<'a> {
+    data: &'a [f32],
+    k: usize,
+    n: usize,
+    panel_stride: usize,
+    row_stride: usize,
+}
+
+impl<'a> Panels<'a> {
+    /// Row-major B (k × n, rows `ldb` apart) read where it is: the small
+    /// right-hand sides used once (a cell's upstream gradients), not worth a
+    /// copy. None where [`PackedPanels::new`] would be.
+    pub fn in_place(b: &'a [f32], k: usize, n: usize, ldb: usize) -> Option<Panels<'a>> {
+        if !PackedPanels::runs_here(n) {
+            return None;
+        }
+        assert!(
+            k == 0 || b.len() >= (k - 1) * ldb + n,
+            "B is too small for {k}×{n}"
+        );
+        Some(Panels {
+            data: b,
+            k,
+            n,
+            panel_stride: NR,
+            row_stride: ldb,
+        })
+    }
+
+    /// Rows `r` of B.
+    pub fn rows(self, r: std::ops::Range<usize>) -> Panels<'a> {
+        assert!(
+            r.start <= r.end && r.end <= self.k,
+            "rows {r:?} of {}",
+            self.k
+        );
+        Panels {
+            data: &self.data[r.start * self.row_stride..],
+            k: r.len(),
+            ..self
+        }
+    }
+
+    /// Columns `r` of B, whole panels.
+    pub fn columns(self, r: std::ops::Range<usize>) -> Panels<'a> {
+        assert!(
+            r.start <= r.end
+                && r.end <= self.n
+                && r.start.is_multiple_of(NR)
+                && r.end.is_multiple_of(NR),
+            "columns {r:?} of {} are not whole panels",
+            self.n
+        );
+        Panels {
+            data: &self.data[r.start / NR * self.panel_stride..],
+            n: r.len(),
+            ..self
+        }
+    }
+}
+
 /// `C (m × n) [+]= A (m × k) · B` for A at (row stride, column stride) and C
 /// row-major with row stride `ldc`: a conv's three products (Y = cols · K,
-/// dK = colsᵀ · G, H = G · Kᵀ) against a B packed once. Runs on the calling
+/// dK = colsᵀ · G, H = G · Kᵀ), whole or cell by cell. Runs on the calling
 /// thread. Each element is one FMA chain per pass of [`KC`] added to C: the
 /// same sums on every CPU that runs it, not bit for bit [`sgemm`]'s.
 #[allow(clippy::too_many_arguments)]
@@ -164,7 +243,7 @@ pub fn matmul_panels(
     a: &[f32],
     a_rs: usize,
     a_cs: usize,
-    b: &PackedPanels,
+    b: Panels<'_>,
     c: &mut [f32],
     ldc: usize,
     accumulate: bool,
@@ -187,8 +266,8 @@ pub fn matmul_panels(
         "A is too small for {m}×{k}"
     );
     #[cfg(target_arch = "x86_64")]
-    // SAFETY: a PackedPanels exists only where `panel_kernel` found AVX2 and
-    // FMA, the features `panels_avx2` is compiled for.
+    // SAFETY: Panels exist only where `panel_kernel` found AVX2 and FMA, the
+    // features `panels_avx2` is compiled for.
     unsafe {
         panels_avx2(m, a, a_rs, a_cs, b, c, ldc, accumulate)
     }
@@ -207,7 +286,7 @@ fn panels_avx2(
     a: &[f32],
     a_rs: usize,
     a_cs: usize,
-    b: &PackedPanels,
+    b: Panels<'_>,
     c: &mut [f32],
     ldc: usize,
     accumulate: bool,
@@ -226,22 +305,23 @@ fn panels_avx2(
                 (t % groups, t / groups)
             };
             let r0 = g * MR;
-            let bp = &b.data[p * k * NR + k0 * NR..][..kc * NR];
+            let bp = &b.data[p * b.panel_stride + k0 * b.row_stride..];
             let (a, c) = (&a[r0 * a_rs + k0 * a_cs..], &mut c[r0 * ldc + p * NR..]);
             match MR.min(m - r0) {
-                6 => micro::<6>(a, a_rs, a_cs, kc, bp, c, ldc, add),
-                5 => micro::<5>(a, a_rs, a_cs, kc, bp, c, ldc, add),
-                4 => micro::<4>(a, a_rs, a_cs, kc, bp, c, ldc, add),
-                3 => micro::<3>(a, a_rs, a_cs, kc, bp, c, ldc, add),
-                2 => micro::<2>(a, a_rs, a_cs, kc, bp, c, ldc, add),
-                _ => micro::<1>(a, a_rs, a_cs, kc, bp, c, ldc, add),
+                6 => micro::<6>(a, a_rs, a_cs, kc, bp, b.row_stride, c, ldc, add),
+                5 => micro::<5>(a, a_rs, a_cs, kc, bp, b.row_stride, c, ldc, add),
+                4 => micro::<4>(a, a_rs, a_cs, kc, bp, b.row_stride, c, ldc, add),
+                3 => micro::<3>(a, a_rs, a_cs, kc, bp, b.row_stride, c, ldc, add),
+                2 => micro::<2>(a, a_rs, a_cs, kc, bp, b.row_stride, c, ldc, add),
+                _ => micro::<1>(a, a_rs, a_cs, kc, bp, b.row_stride, c, ldc, add),
             }
         }
     }
 }
 
-/// `C[R × NR] (+)= A[R × kc] · B_panel[kc × NR]` (added to C when `add`):
-/// R × 2 accumulators, per depth step two loads of B and R broadcasts of A.
+/// `C[R × NR] (+)= A[R × kc] · B_panel[kc × NR]` (B's rows `b_rs` apart; added
+/// to C when `add`): R × 2 accumulators, per depth step two loads of B and R
+/// broadcasts of A.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 #[inline]
@@ -251,22 +331,23 @@ fn micro<const R: usize>(
     a_cs: usize,
     kc: usize,
     bp: &[f32],
+    b_rs: usize,
     c: &mut [f32],
     ldc: usize,
     add: bool,
 ) {
     use std::arch::x86_64::*;
     assert!(kc > 0 && a.len() > (R - 1) * a_rs + (kc - 1) * a_cs);
-    assert!(bp.len() >= kc * NR && c.len() >= (R - 1) * ldc + NR);
+    assert!(bp.len() >= (kc - 1) * b_rs + NR && c.len() >= (R - 1) * ldc + NR);
     // SAFETY: the asserts bound every address read (A's R rows over kc steps,
-    // kc × NR of B) and written (R rows of NR in C); AVX2 and FMA are enabled
+    // kc rows of NR in B) and written (R rows of NR in C); AVX2 and FMA are enabled
     // on this function and its callers only run where the CPU has them.
     unsafe {
         let mut acc = [[_mm256_setzero_ps(); 2]; R];
         let (ap, b) = (a.as_ptr(), bp.as_ptr());
         for kk in 0..kc {
-            let b0 = _mm256_loadu_ps(b.add(kk * NR));
-            let b1 = _mm256_loadu_ps(b.add(kk * NR + 8));
+            let b0 = _mm256_loadu_ps(b.add(kk * b_rs));
+            let b1 = _mm256_loadu_ps(b.add(kk * b_rs + 8));
             for (r, acc) in acc.iter_mut().enumerate() {
                 let x = _mm256_broadcast_ss(&*ap.add(r * a_rs + kk * a_cs));
                 acc[0] = _mm256_fmadd_ps(x, b0, acc[0]);
@@ -361,7 +442,7 @@ mod tests {
             (&bp, (&at, 1, m), true),
         ] {
             let mut c = vec![1.0; m * n];
-            matmul_panels(m, a, rs, cs, bp, &mut c, n, accumulate);
+            matmul_panels(m, a, rs, cs, bp.view(), &mut c, n, accumulate);
             let base = if accumulate { 1.0 } else { 0.0 };
             for (x, y) in c.iter().zip(&want) {
                 approx::assert_abs_diff_eq!(*x, y + base, epsilon = 1e-3);

@@ -18,7 +18,7 @@
 use super::geometry::ConvGeometry;
 use super::op::Accumulator;
 use crate::bf16::Precision;
-use crate::gemm::sgemm;
+use crate::gemm::{PackedPanels, Panels, matmul_panels, sgemm};
 use crate::pool::F32;
 use rayon::prelude::*;
 
@@ -295,6 +295,8 @@ pub(super) fn conv_forward_cellwise(
     out: &mut [f32],
 ) {
     let rows = block_rows(geom.n_out());
+    // K_c is rows c·cin.. of the kernel packed once (whole panels of cout).
+    let panels = PackedPanels::new(kernel, geom.cells * cin, cout, false);
     plan.blocks
         .par_iter()
         .zip(out.par_chunks_mut(rows * cout))
@@ -310,22 +312,17 @@ pub(super) fn conv_forward_cellwise(
                     continue;
                 }
                 let t = &mut prod[s * cout..(s + n) * cout];
-                let k_c = &kernel[c * cin * cout..(c + 1) * cin * cout];
-                sgemm(
-                    n,
-                    cout,
-                    cin,
-                    &a[s * cin..],
-                    cin,
-                    1,
-                    k_c,
-                    cout,
-                    1,
-                    t,
-                    cout,
-                    1,
-                    false,
-                );
+                let a_c = &a[s * cin..];
+                match &panels {
+                    Some(kp) => {
+                        let k_c = kp.view().rows(c * cin..(c + 1) * cin);
+                        matmul_panels(n, a_c, cin, 1, k_c, t, cout, false);
+                    }
+                    None => {
+                        let k_c = &kernel[c * cin * cout..(c + 1) * cin * cout];
+                        sgemm(n, cout, cin, a_c, cin, 1, k_c, cout, 1, t, cout, 1, false);
+                    }
+                }
             }
             // Each point's cells added in cell order.
             let mut slot = block.starts.clone();
@@ -358,11 +355,24 @@ pub(super) fn conv_backward_cellwise(
     want_feats: bool,
 ) -> (Vec<f32>, Vec<f32>) {
     let (cells, n_in) = (geom.cells, geom.n_in);
-    // K_cᵀ (cout × cin) of every cell: H_c is computed as its transpose
+    // The panel products where they run: dK_c against G_c in place, H_c
+    // against Kᵀ packed once (cell c: columns c·cin.. of it, whole panels).
+    let panels = PackedPanels::runs_here(cout) && PackedPanels::runs_here(cin);
+    let kt_panels = (panels && want_feats)
+        .then(|| PackedPanels::new(kernel, cout, cells * cin, true))
+        .flatten();
+    // Else K_cᵀ (cout × cin) of every cell: H_c is computed as its transpose
     // K_c · G_cᵀ with both operands and the result contiguous along the
     // GEMM's rows, which it reads and writes without packing (1.36× faster
     // at 38 pairs × 96 → 64 on an AVX2-only EPYC).
-    let mut kt = F32.take(if want_feats { kernel.len() } else { 0 }, false);
+    let mut kt = F32.take(
+        if want_feats && kt_panels.is_none() {
+            kernel.len()
+        } else {
+            0
+        },
+        false,
+    );
     for (k_c, kt_c) in kernel
         .chunks_exact(cin * cout)
         .zip(kt.chunks_exact_mut(cin * cout))
@@ -394,12 +404,27 @@ pub(super) fn conv_backward_cellwise(
                     let (a_c, g_c) = (&a[s * cin..(s + n) * cin], &g[s * cout..(s + n) * cout]);
                     // dK_c (cin × cout) += A_cᵀ · G_c
                     let dk_c = &mut dk[c * cin * cout..(c + 1) * cin * cout];
-                    sgemm(cin, cout, n, a_c, 1, cin, g_c, cout, 1, dk_c, cout, 1, true);
+                    match panels
+                        .then(|| Panels::in_place(g_c, n, cout, cout))
+                        .flatten()
+                    {
+                        Some(gp) => matmul_panels(cin, a_c, 1, cin, gp, dk_c, cout, true),
+                        None => sgemm(cin, cout, n, a_c, 1, cin, g_c, cout, 1, dk_c, cout, 1, true),
+                    }
                     if want_feats {
-                        // H_c (n × cin) = G_c · K_cᵀ, as H_cᵀ = (K_cᵀ)ᵀ · G_cᵀ.
-                        let kt_c = &kt[c * cin * cout..(c + 1) * cin * cout];
+                        // H_c (n × cin) = G_c · K_cᵀ
                         let h_c = &mut h[s * cin..(s + n) * cin];
-                        sgemm(cin, n, cout, kt_c, 1, cin, g_c, 1, cout, h_c, 1, cin, false);
+                        match &kt_panels {
+                            Some(kp) => {
+                                let kt_c = kp.view().columns(c * cin..(c + 1) * cin);
+                                matmul_panels(n, g_c, cout, 1, kt_c, h_c, cin, false);
+                            }
+                            // As H_cᵀ = (K_cᵀ)ᵀ · G_cᵀ.
+                            None => {
+                                let kt_c = &kt[c * cin * cout..(c + 1) * cin * cout];
+                                sgemm(cin, n, cout, kt_c, 1, cin, g_c, 1, cout, h_c, 1, cin, false);
+                            }
+                        }
                     }
                 }
                 if want_feats {
@@ -460,34 +485,38 @@ mod tests {
     #[test]
     fn the_cell_major_form_computes_the_convolution_and_its_gradients() {
         let geom = sparse();
-        let (cin, cout) = (32, 8);
-        let plan = forward_plan(&geom, cin, Precision::F32).expect("a sparse geometry gets a plan");
-        assert!(plan.blocks.iter().map(BlockPairs::pairs).sum::<usize>() > 0);
-        let feats = data(geom.n_in * cin, 1);
-        let kernel = data(geom.cells * cin * cout, 2);
-        let bias = data(cout, 3);
-        let mut out = vec![0f32; geom.n_out() * cout];
-        conv_forward(
-            &geom,
-            &feats,
-            cin,
-            &kernel,
-            &bias,
-            cout,
-            &mut out,
-            Precision::F32,
-        );
-        let want = conv_forward_naive(&geom, &feats, cin, &kernel, &bias, cout);
-        assert_close(&out, want.iter().map(|&x| x as f64));
-        let g = data(geom.n_out() * cout, 4);
-        let grads = conv_backward(&geom, &feats, cin, &kernel, cout, &g, true, Precision::F32);
-        let (dk, df) = naive_backward(&geom, &feats, cin, &kernel, cout, &g);
-        assert_close(&grads.kernel, dk.into_iter());
-        assert_close(&grads.feats, df.into_iter());
-        // Without the input gradient the kernel's is the same, bit for bit.
-        let no_df = conv_backward(&geom, &feats, cin, &kernel, cout, &g, false, Precision::F32);
-        assert_eq!(no_df.kernel, grads.kernel);
-        assert!(no_df.feats.is_empty());
+        // 8 outputs by the `gemm` crate, 16 (whole panels) by the panel
+        // products where they run.
+        for (cin, cout) in [(32, 8), (32, 16)] {
+            let plan =
+                forward_plan(&geom, cin, Precision::F32).expect("a sparse geometry gets a plan");
+            assert!(plan.blocks.iter().map(BlockPairs::pairs).sum::<usize>() > 0);
+            let feats = data(geom.n_in * cin, 1);
+            let kernel = data(geom.cells * cin * cout, 2);
+            let bias = data(cout, 3);
+            let mut out = vec![0f32; geom.n_out() * cout];
+            conv_forward(
+                &geom,
+                &feats,
+                cin,
+                &kernel,
+                &bias,
+                cout,
+                &mut out,
+                Precision::F32,
+            );
+            let want = conv_forward_naive(&geom, &feats, cin, &kernel, &bias, cout);
+            assert_close(&out, want.iter().map(|&x| x as f64));
+            let g = data(geom.n_out() * cout, 4);
+            let grads = conv_backward(&geom, &feats, cin, &kernel, cout, &g, true, Precision::F32);
+            let (dk, df) = naive_backward(&geom, &feats, cin, &kernel, cout, &g);
+            assert_close(&grads.kernel, dk.into_iter());
+            assert_close(&grads.feats, df.into_iter());
+            // Without the input gradient the kernel's is the same, bit for bit.
+            let no_df = conv_backward(&geom, &feats, cin, &kernel, cout, &g, false, Precision::F32);
+            assert_eq!(no_df.kernel, grads.kernel);
+            assert!(no_df.feats.is_empty());
+        }
     }
 
     #[test]

@@ -21,7 +21,7 @@
 use super::cellwise;
 use super::geometry::ConvGeometry;
 use crate::bf16::{PackedB, Precision, Scratch, matmul_bf16, matmul_bf16_rounded, padded, to_bf16};
-use crate::gemm::{PackedPanels, matmul, matmul_panels, sgemm};
+use crate::gemm::{PackedPanels, Panels, matmul, matmul_panels, sgemm};
 use crate::pool::F32;
 use rayon::prelude::*;
 
@@ -264,7 +264,7 @@ pub fn conv_forward(
                         gather_columns(geom, feats, cin, q0, q1, cols, width);
                         match &panels {
                             Some(kp) => {
-                                matmul_panels(rows, cols, width, 1, kp, out_tile, cout, true)
+                                matmul_panels(rows, cols, width, 1, kp.view(), out_tile, cout, true)
                             }
                             None => matmul(rows, cout, width, cols, kernel, out_tile, true),
                         }
@@ -538,7 +538,7 @@ pub fn conv_backward(
     // streams without packing.
     let bf16 = precision == Precision::Bf16;
     // f32 where the panel microkernel runs: H against Kᵀ in panels, and dK
-    // (width × cout) summed directly as colsᵀ · G, G packed per tile.
+    // (width × cout) summed directly as colsᵀ · G.
     let kt_panels = (!bf16 && want_feats)
         .then(|| PackedPanels::new(kernel, cout, width, true))
         .flatten();
@@ -597,10 +597,10 @@ pub fn conv_backward(
                     packed.pack(cols, rows, width);
                     matmul_bf16(cout, &gt, &packed, &mut dk_sum, true, &mut scratch);
                 } else if let Some(gp) = dk_direct
-                    .then(|| PackedPanels::new(g, rows, cout, false))
+                    .then(|| Panels::in_place(g, rows, cout, cout))
                     .flatten()
                 {
-                    matmul_panels(width, cols, 1, stride, &gp, &mut dk_sum, cout, true);
+                    matmul_panels(width, cols, 1, stride, gp, &mut dk_sum, cout, true);
                 } else {
                     sgemm(
                         width,
@@ -621,7 +621,9 @@ pub fn conv_backward(
                 if want_feats {
                     // H = G · Kᵀ (rows × cells·cin), then df_i += Σ_j c_j H[q][cell_j]
                     match (&kt_panels, &kt_packed) {
-                        (Some(kp), _) => matmul_panels(rows, g, cout, 1, kp, cols, stride, false),
+                        (Some(kp), _) => {
+                            matmul_panels(rows, g, cout, 1, kp.view(), cols, stride, false)
+                        }
                         (None, Some(kb)) => matmul_bf16(rows, g, kb, cols, false, &mut scratch),
                         (None, None) => sgemm(
                             width, rows, cout, &kt, 1, width, g, 1, cout, cols, 1, stride, false,
