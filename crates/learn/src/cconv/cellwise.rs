@@ -77,10 +77,6 @@ fn block_rows(n_out: usize) -> usize {
     n_out.div_ceil(8).clamp(16, 128)
 }
 
-/// Chunks of blocks the backward folds into their own dK and df, one task
-/// each, added in chunk order (deterministic), as the columns form's.
-const CHUNKS: usize = 1;
-
 /// The cell-major plan of a geometry: its output rows in blocks, each with its
 /// occupied (output point, cell) pairs grouped by cell. Built once per geometry
 /// (every layer, forward and backward, uses it); `None` from [`CellPlan::new`]
@@ -379,68 +375,59 @@ pub(super) fn conv_backward_cellwise(
     {
         super::op::swap_axes(k_c, cin, cout, 1, kt_c);
     }
-    let per_chunk = plan.blocks.len().div_ceil(CHUNKS).max(1);
-    let partials: Vec<(Vec<f32>, Vec<f32>)> = plan
-        .blocks
-        .par_chunks(per_chunk)
-        .map(|blocks| {
-            let most = blocks.iter().map(BlockPairs::pairs).max().unwrap_or(0);
-            let mut a = F32.take(most * cin, false);
-            let mut g = F32.take(most * cout, false);
-            let mut h = F32.take(if want_feats { most * cin } else { 0 }, false);
-            let mut dk = F32.take(cells * cin * cout, true);
-            let mut df = F32.take(if want_feats { n_in * cin } else { 0 }, true);
-            for block in blocks {
-                gather_pairs(geom, feats, cin, block, &mut a);
-                for (&q, gp) in block.rows.iter().zip(g.chunks_exact_mut(cout)) {
-                    gp.copy_from_slice(&grad_out[q as usize * cout..][..cout]);
-                }
-                for c in 0..cells {
-                    let (s, rows) = block.cell(c);
-                    let n = rows.len();
-                    if n == 0 {
-                        continue;
+    // The blocks in one pass into one dK and df: the trainer runs the samples
+    // of a batch side by side, which keeps the cores busy; chunks of blocks
+    // with their own dK and df had those to zero and add (with the unzeroed
+    // forward buffers, 1.2 % of a Micelle-net iteration on a Zen 3 EPYC).
+    let most = plan.blocks.iter().map(BlockPairs::pairs).max().unwrap_or(0);
+    let mut a = F32.take(most * cin, false);
+    let mut g = F32.take(most * cout, false);
+    let mut h = F32.take(if want_feats { most * cin } else { 0 }, false);
+    let mut dk = F32.take(cells * cin * cout, true);
+    let mut df = F32.take(if want_feats { n_in * cin } else { 0 }, true);
+    for block in &plan.blocks {
+        gather_pairs(geom, feats, cin, block, &mut a);
+        for (&q, gp) in block.rows.iter().zip(g.chunks_exact_mut(cout)) {
+            gp.copy_from_slice(&grad_out[q as usize * cout..][..cout]);
+        }
+        for c in 0..cells {
+            let (s, rows) = block.cell(c);
+            let n = rows.len();
+            if n == 0 {
+                continue;
+            }
+            let (a_c, g_c) = (&a[s * cin..(s + n) * cin], &g[s * cout..(s + n) * cout]);
+            // dK_c (cin × cout) += A_cᵀ · G_c
+            let dk_c = &mut dk[c * cin * cout..(c + 1) * cin * cout];
+            match panels
+                .then(|| Panels::in_place(g_c, n, cout, cout))
+                .flatten()
+            {
+                Some(gp) => matmul_panels(cin, a_c, 1, cin, gp, dk_c, cout, true),
+                None => sgemm(cin, cout, n, a_c, 1, cin, g_c, cout, 1, dk_c, cout, 1, true),
+            }
+            if want_feats {
+                // H_c (n × cin) = G_c · K_cᵀ
+                let h_c = &mut h[s * cin..(s + n) * cin];
+                match &kt_panels {
+                    Some(kp) => {
+                        let kt_c = kp.view().columns(c * cin..(c + 1) * cin);
+                        matmul_panels(n, g_c, cout, 1, kt_c, h_c, cin, false);
                     }
-                    let (a_c, g_c) = (&a[s * cin..(s + n) * cin], &g[s * cout..(s + n) * cout]);
-                    // dK_c (cin × cout) += A_cᵀ · G_c
-                    let dk_c = &mut dk[c * cin * cout..(c + 1) * cin * cout];
-                    match panels
-                        .then(|| Panels::in_place(g_c, n, cout, cout))
-                        .flatten()
-                    {
-                        Some(gp) => matmul_panels(cin, a_c, 1, cin, gp, dk_c, cout, true),
-                        None => sgemm(cin, cout, n, a_c, 1, cin, g_c, cout, 1, dk_c, cout, 1, true),
+                    // As H_cᵀ = (K_cᵀ)ᵀ · G_cᵀ.
+                    None => {
+                        let kt_c = &kt[c * cin * cout..(c + 1) * cin * cout];
+                        sgemm(cin, n, cout, kt_c, 1, cin, g_c, 1, cout, h_c, 1, cin, false);
                     }
-                    if want_feats {
-                        // H_c (n × cin) = G_c · K_cᵀ
-                        let h_c = &mut h[s * cin..(s + n) * cin];
-                        match &kt_panels {
-                            Some(kp) => {
-                                let kt_c = kp.view().columns(c * cin..(c + 1) * cin);
-                                matmul_panels(n, g_c, cout, 1, kt_c, h_c, cin, false);
-                            }
-                            // As H_cᵀ = (K_cᵀ)ᵀ · G_cᵀ.
-                            None => {
-                                let kt_c = &kt[c * cin * cout..(c + 1) * cin * cout];
-                                sgemm(cin, n, cout, kt_c, 1, cin, g_c, 1, cout, h_c, 1, cin, false);
-                            }
-                        }
-                    }
-                }
-                if want_feats {
-                    scatter_pairs(geom, &h, cin, block, &mut df);
                 }
             }
-            F32.give_back([a, g, h]);
-            (dk, df)
-        })
-        .collect();
-    F32.give_back([kt]);
-    let (dks, dfs): (Vec<_>, Vec<_>) = partials.into_iter().unzip();
-    (
-        super::op::sum_in_order(dks, cells * cin * cout),
-        super::op::sum_in_order(dfs, if want_feats { n_in * cin } else { 0 }),
-    )
+        }
+        if want_feats {
+            scatter_pairs(geom, &h, cin, block, &mut df);
+        }
+    }
+    F32.give_back([a, g, h, kt]);
+    (dk, df)
 }
 
 #[cfg(test)]
