@@ -382,15 +382,21 @@ mod tests {
         c
     }
 
+    /// A (m × k) and B (k × n), entries in [-1, 1].
+    fn operands(m: usize, n: usize, k: usize) -> (Vec<f32>, Vec<f32>) {
+        let a = (0..m * k)
+            .map(|i| ((i * 7919) % 101) as f32 / 50.0 - 1.0)
+            .collect();
+        let b = (0..k * n)
+            .map(|i| ((i * 104729) % 97) as f32 / 48.0 - 1.0)
+            .collect();
+        (a, b)
+    }
+
     #[test]
     fn products_and_transposes_match_the_naive_loop() {
         let (m, n, k) = (37, 21, 64);
-        let a: Vec<f32> = (0..m * k)
-            .map(|i| ((i * 7919) % 101) as f32 / 50.0 - 1.0)
-            .collect();
-        let b: Vec<f32> = (0..k * n)
-            .map(|i| ((i * 104729) % 97) as f32 / 48.0 - 1.0)
-            .collect();
+        let (a, b) = operands(m, n, k);
         let want = naive(m, n, k, &a, &b);
         let mut c = vec![0.0; m * n];
         matmul(m, n, k, &a, &b, &mut c, false);
@@ -412,12 +418,7 @@ mod tests {
         // panels; A row-major and transposed, B row-major and transposed,
         // overwriting and accumulating.
         let (m, n, k) = (37, 32, 1100);
-        let a: Vec<f32> = (0..m * k)
-            .map(|i| ((i * 7919) % 101) as f32 / 50.0 - 1.0)
-            .collect();
-        let b: Vec<f32> = (0..k * n)
-            .map(|i| ((i * 104729) % 97) as f32 / 48.0 - 1.0)
-            .collect();
+        let (a, b) = operands(m, n, k);
         let want = naive(m, n, k, &a, &b);
         let (Some(bp), Some(bt)) = (
             PackedPanels::new(&b, k, n, false),
