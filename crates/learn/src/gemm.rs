@@ -145,15 +145,7 @@ impl PackedPanels {
         }
         Some(PackedPanels { k, n, data })
     }
-}
 
-impl Drop for PackedPanels {
-    fn drop(&mut self) {
-        crate::pool::F32.give_back([std::mem::take(&mut self.data)]);
-    }
-}
-
-impl PackedPanels {
     /// The packed B as [`matmul_panels`] reads it.
     pub fn view(&self) -> Panels<'_> {
         Panels {
@@ -163,6 +155,12 @@ impl PackedPanels {
             panel_stride: self.k * NR,
             row_stride: NR,
         }
+    }
+}
+
+impl Drop for PackedPanels {
+    fn drop(&mut self) {
+        crate::pool::F32.give_back([std::mem::take(&mut self.data)]);
     }
 }
 

@@ -352,9 +352,9 @@ pub(super) fn conv_backward_cellwise(
 ) -> (Vec<f32>, Vec<f32>) {
     let (cells, n_in) = (geom.cells, geom.n_in);
     // The panel products where they run: dK_c against G_c in place, H_c
-    // against Kᵀ packed once (cell c: columns c·cin.. of it, whole panels).
-    let panels = PackedPanels::runs_here(cout) && PackedPanels::runs_here(cin);
-    let kt_panels = (panels && want_feats)
+    // against Kᵀ packed once (cell c: columns c·cin.. of it, whole panels
+    // when cin is).
+    let kt_panels = (want_feats && PackedPanels::runs_here(cin))
         .then(|| PackedPanels::new(kernel, cout, cells * cin, true))
         .flatten();
     // Else K_cᵀ (cout × cin) of every cell: H_c is computed as its transpose
@@ -399,10 +399,7 @@ pub(super) fn conv_backward_cellwise(
             let (a_c, g_c) = (&a[s * cin..(s + n) * cin], &g[s * cout..(s + n) * cout]);
             // dK_c (cin × cout) += A_cᵀ · G_c
             let dk_c = &mut dk[c * cin * cout..(c + 1) * cin * cout];
-            match panels
-                .then(|| Panels::in_place(g_c, n, cout, cout))
-                .flatten()
-            {
+            match Panels::in_place(g_c, n, cout, cout) {
                 Some(gp) => matmul_panels(cin, a_c, 1, cin, gp, dk_c, cout, true),
                 None => sgemm(cin, cout, n, a_c, 1, cin, g_c, cout, 1, dk_c, cout, 1, true),
             }

@@ -596,10 +596,9 @@ pub fn conv_backward(
                     swap_axes(g, rows, cout, 1, &mut gt);
                     packed.pack(cols, rows, width);
                     matmul_bf16(cout, &gt, &packed, &mut dk_sum, true, &mut scratch);
-                } else if let Some(gp) = dk_direct
-                    .then(|| Panels::in_place(g, rows, cout, cout))
-                    .flatten()
-                {
+                } else if dk_direct {
+                    let gp = Panels::in_place(g, rows, cout, cout)
+                        .expect("dk_direct: cout is whole panels on a CPU that runs them");
                     matmul_panels(width, cols, 1, stride, gp, &mut dk_sum, cout, true);
                 } else {
                     sgemm(
