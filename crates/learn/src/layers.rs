@@ -7,7 +7,7 @@
 use crate::bf16::Precision;
 use crate::cconv::geometry::ConvGeometry;
 use crate::cconv::op::{conv_backward, conv_forward};
-use crate::gemm::sgemm;
+use crate::gemm::{PackedPanels, Panels, matmul_panels, sgemm};
 use crate::pool::F32;
 use crate::profile::{self, Stage};
 use rayon::prelude::*;
@@ -146,6 +146,9 @@ impl DenseLayer {
         profile::timed(Stage::ForwardDense, || {
             let n = x.len() / self.cin;
             assert_eq!(out.len(), n * self.cout, "dense output must be n × cout");
+            // Wᵀ in panels where the microkernel runs (the `gemm` crate packs
+            // it again for every chunk of rows).
+            let wt = PackedPanels::new(&self.weight, self.cin, self.cout, true);
             out.par_chunks_mut(ROWS * self.cout)
                 .zip(x.par_chunks(ROWS * self.cin))
                 .for_each(|(o, xi)| {
@@ -153,21 +156,26 @@ impl DenseLayer {
                     for r in o.chunks_exact_mut(self.cout) {
                         r.copy_from_slice(&self.bias);
                     }
-                    sgemm(
-                        rows,
-                        self.cout,
-                        self.cin,
-                        xi,
-                        self.cin,
-                        1,
-                        &self.weight,
-                        1,
-                        self.cin,
-                        o,
-                        self.cout,
-                        1,
-                        true,
-                    );
+                    match &wt {
+                        Some(wt) => {
+                            matmul_panels(rows, xi, self.cin, 1, wt.view(), o, self.cout, true)
+                        }
+                        None => sgemm(
+                            rows,
+                            self.cout,
+                            self.cin,
+                            xi,
+                            self.cin,
+                            1,
+                            &self.weight,
+                            1,
+                            self.cin,
+                            o,
+                            self.cout,
+                            1,
+                            true,
+                        ),
+                    }
                 });
         })
     }
@@ -202,24 +210,29 @@ impl DenseLayer {
             // dx (n × cin) = dy · W
             // (Every element is written: the products do not read dx.)
             let mut dx = F32.take(n * self.cin, false);
+            let w = Panels::in_place(&self.weight, self.cout, self.cin, self.cin);
             dx.par_chunks_mut(ROWS * self.cin)
                 .zip(dy.par_chunks(ROWS * self.cout))
                 .for_each(|(o, d)| {
-                    sgemm(
-                        d.len() / self.cout,
-                        self.cin,
-                        self.cout,
-                        d,
-                        self.cout,
-                        1,
-                        &self.weight,
-                        self.cin,
-                        1,
-                        o,
-                        self.cin,
-                        1,
-                        false,
-                    );
+                    let rows = d.len() / self.cout;
+                    match w {
+                        Some(w) => matmul_panels(rows, d, self.cout, 1, w, o, self.cin, false),
+                        None => sgemm(
+                            rows,
+                            self.cin,
+                            self.cout,
+                            d,
+                            self.cout,
+                            1,
+                            &self.weight,
+                            self.cin,
+                            1,
+                            o,
+                            self.cin,
+                            1,
+                            false,
+                        ),
+                    }
                 });
             dx
         })
@@ -380,4 +393,60 @@ pub(crate) fn correction_backward(g_out: &[[f32; 3]]) -> Vec<f32> {
         .iter()
         .flat_map(|g| g.map(|c| c / POSITION_SCALE))
         .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::cconv::op::tests::data;
+
+    /// The dense layer's three products against the plain sums, at shapes of
+    /// both kinds: whole 16-column panels (the microkernel, where it runs) and
+    /// not (the `gemm` crate), over more rows than one chunk.
+    #[test]
+    fn dense_forward_and_backward_match_the_plain_sums() {
+        let n = ROWS + 37;
+        for (cin, cout) in [(64, 32), (96, 64), (4, 32), (64, 3)] {
+            let layer = DenseLayer {
+                weight: data(cout * cin, 1),
+                bias: data(cout, 2),
+                cin,
+                cout,
+            };
+            let (x, dy) = (data(n * cin, 3), data(n * cout, 4));
+            let mut y = vec![f32::NAN; n * cout];
+            layer.forward(&x, &mut y);
+            let mut grad = DenseLayer {
+                weight: vec![0.5; cout * cin],
+                bias: vec![0.0; cout],
+                cin,
+                cout,
+            };
+            let dx = layer.backward(&x, &dy, &mut grad);
+            for i in 0..n {
+                for o in 0..cout {
+                    let want: f32 = layer.bias[o]
+                        + (0..cin)
+                            .map(|c| x[i * cin + c] * layer.weight[o * cin + c])
+                            .sum::<f32>();
+                    approx::assert_abs_diff_eq!(y[i * cout + o], want, epsilon = 1e-4);
+                }
+                for c in 0..cin {
+                    let want: f32 = (0..cout)
+                        .map(|o| dy[i * cout + o] * layer.weight[o * cin + c])
+                        .sum();
+                    approx::assert_abs_diff_eq!(dx[i * cin + c], want, epsilon = 1e-4);
+                }
+            }
+            for o in 0..cout {
+                for c in 0..cin {
+                    let want: f32 = 0.5
+                        + (0..n)
+                            .map(|i| dy[i * cout + o] * x[i * cin + c])
+                            .sum::<f32>();
+                    approx::assert_abs_diff_eq!(grad.weight[o * cin + c], want, epsilon = 1e-2);
+                }
+            }
+        }
+    }
 }

@@ -254,11 +254,17 @@ impl ConvGeometry {
         self.neighbors.num_queries()
     }
 
-    /// Whether any of the output points q0..q1 has a neighbour. A tile without
-    /// any is its bias in the forward pass and adds nothing in the backward one
-    /// (e.g. the walls → fluid conv, where most particles are away from the walls).
-    pub fn has_pairs(&self, q0: usize, q1: usize) -> bool {
-        self.neighbors.row_splits[q1] > self.neighbors.row_splits[q0]
+    /// The output points with a neighbour, ascending: a buffer of the pool
+    /// (give it back). The others are their bias in a conv's forward pass and
+    /// add nothing in the backward one (the walls → fluid conv: about half the
+    /// particles are away from the walls).
+    pub(crate) fn rows_with_pairs(&self) -> Vec<u32> {
+        let mut rows = U32.take(0, false);
+        let splits = &self.neighbors.row_splits;
+        rows.extend(
+            (0..self.n_out() as u32).filter(|&q| splits[q as usize + 1] > splits[q as usize]),
+        );
+        rows
     }
 
     /// The share of (output point, cell) pairs with entries.

@@ -22,19 +22,19 @@ use super::cellwise;
 use super::geometry::ConvGeometry;
 use crate::bf16::{PackedB, Precision, Scratch, matmul_bf16, matmul_bf16_rounded, padded, to_bf16};
 use crate::gemm::{PackedPanels, Panels, matmul, matmul_panels, sgemm};
-use crate::pool::F32;
+use crate::pool::{F32, U32};
 use rayon::prelude::*;
 
 /// Output points per tile: large enough for an efficient GEMM, small enough that
 /// the columns buffer (T × cells·Cin) stays in cache.
 pub const TILE: usize = 32;
 
-dispatch!(gather_columns(geom: &ConvGeometry, feats: &[f32], cin: usize, q0: usize, q1: usize, cols: &mut [f32], stride: usize) => gather_columns_body::<F32Columns>);
+dispatch!(gather_columns(geom: &ConvGeometry, feats: &[f32], cin: usize, rows: &[u32], cols: &mut [f32], stride: usize) => gather_columns_body::<F32Columns>);
 // bf16 columns: rounded by VCVTNEPS2BF16 where the CPU has AVX512-BF16 (one
 // instruction per 16 sums instead of the bit arithmetic of `to_bf16`; the same
 // round-to-nearest-even, except that the instruction flushes subnormals, below
 // 1.2e-38, to zero).
-dispatch!(gather_columns_bf16(geom: &ConvGeometry, feats: &[f32], cin: usize, q0: usize, q1: usize, cols: &mut [u16], stride: usize)
+dispatch!(gather_columns_bf16(geom: &ConvGeometry, feats: &[f32], cin: usize, rows: &[u32], cols: &mut [u16], stride: usize)
     => avx512bf16: gather_columns_body::<NativeBf16Columns>, else gather_columns_bf16_portable: gather_columns_body::<Bf16Columns>);
 
 /// What a columns buffer holds and how a row of f32 sums is stored into it.
@@ -102,31 +102,31 @@ impl Columns for NativeBf16Columns {
         }
     }
 }
-dispatch!(scatter_rows(geom: &ConvGeometry, h: &[f32], cin: usize, q0: usize, q1: usize, df: &mut [f32], stride: usize) => scatter_rows_body);
+dispatch!(scatter_rows(geom: &ConvGeometry, h: &[f32], cin: usize, rows: &[u32], df: &mut [f32], stride: usize) => scatter_rows_body);
 
-/// Gathers `cols[q - q0][cell·cin + c] = Σ_entries coef · f_input[c]` for the
-/// rows q0..q1 of a tile, rows `stride` apart (anything past cells·cin in a row
-/// is set to zero). Each (point, cell) is summed in registers and stored once;
-/// the common channel counts get loops of fixed length, unrolled into vectors.
+/// Gathers `cols[k][cell·cin + c] = Σ_entries coef · f_input[c]` for the
+/// output points `rows[k]` of a tile, rows `stride` apart (anything past
+/// cells·cin in a row is set to zero). Each (point, cell) is summed in
+/// registers and stored once; the common channel counts get loops of fixed
+/// length, unrolled into vectors.
 #[inline(always)]
 fn gather_columns_body<C: Columns>(
     geom: &ConvGeometry,
     feats: &[f32],
     cin: usize,
-    q0: usize,
-    q1: usize,
+    rows: &[u32],
     cols: &mut [C::Elem],
     stride: usize,
 ) {
     // Each arm passes its channel count as a constant into the inlined loop, so
     // the compiler unrolls the channel loop into vectors for these widths.
     match cin {
-        3 => gather_rows::<C>(geom, feats, 3, q0, q1, cols, stride),
-        4 => gather_rows::<C>(geom, feats, 4, q0, q1, cols, stride),
-        32 => gather_rows::<C>(geom, feats, 32, q0, q1, cols, stride),
-        64 => gather_rows::<C>(geom, feats, 64, q0, q1, cols, stride),
-        96 => gather_rows::<C>(geom, feats, 96, q0, q1, cols, stride),
-        _ => gather_rows::<C>(geom, feats, cin, q0, q1, cols, stride),
+        3 => gather_rows::<C>(geom, feats, 3, rows, cols, stride),
+        4 => gather_rows::<C>(geom, feats, 4, rows, cols, stride),
+        32 => gather_rows::<C>(geom, feats, 32, rows, cols, stride),
+        64 => gather_rows::<C>(geom, feats, 64, rows, cols, stride),
+        96 => gather_rows::<C>(geom, feats, 96, rows, cols, stride),
+        _ => gather_rows::<C>(geom, feats, cin, rows, cols, stride),
     }
 }
 
@@ -135,8 +135,7 @@ fn gather_rows<C: Columns>(
     geom: &ConvGeometry,
     feats: &[f32],
     cin: usize,
-    q0: usize,
-    q1: usize,
+    rows: &[u32],
     cols: &mut [C::Elem],
     stride: usize,
 ) {
@@ -144,8 +143,12 @@ fn gather_rows<C: Columns>(
     let (input, coef) = (&geom.entry_input, &geom.entry_coef);
     let mut buf = Accumulator::new();
     let acc = buf.slice(cin);
-    for q in q0..q1 {
-        let row = &mut cols[(q - q0) * stride..(q - q0 + 1) * stride];
+    assert!(
+        cols.len() >= rows.len() * stride,
+        "columns too short for the tile"
+    );
+    for (row, &q) in cols.chunks_exact_mut(stride).zip(rows) {
+        let q = q as usize;
         let (row, pad) = row.split_at_mut(width);
         pad.fill(C::ZERO);
         for (cell, dst) in row.chunks_exact_mut(cin).enumerate() {
@@ -162,25 +165,24 @@ fn gather_rows<C: Columns>(
     }
 }
 
-/// Scatters `df_i += Σ_j c_j H[q][cell_j]` for the rows q0..q1 of a tile, H being
-/// `G · Kᵀ` (rows × cells·cin). The common channel counts get loops of fixed
-/// length, as in the gather (a tenth of a CConv iteration went to this loop
-/// with its length unknown).
+/// Scatters `df_i += Σ_j c_j H[k][cell_j]` for the output points q = `rows[k]`
+/// of a tile, H being `G · Kᵀ` (rows × cells·cin). The common channel counts
+/// get loops of fixed length, as in the gather (a tenth of a CConv iteration
+/// went to this loop with its length unknown).
 #[inline(always)]
 fn scatter_rows_body(
     geom: &ConvGeometry,
     h: &[f32],
     cin: usize,
-    q0: usize,
-    q1: usize,
+    rows: &[u32],
     df: &mut [f32],
     stride: usize,
 ) {
     match cin {
-        32 => scatter_rows_of(geom, h, 32, q0, q1, df, stride),
-        64 => scatter_rows_of(geom, h, 64, q0, q1, df, stride),
-        96 => scatter_rows_of(geom, h, 96, q0, q1, df, stride),
-        _ => scatter_rows_of(geom, h, cin, q0, q1, df, stride),
+        32 => scatter_rows_of(geom, h, 32, rows, df, stride),
+        64 => scatter_rows_of(geom, h, 64, rows, df, stride),
+        96 => scatter_rows_of(geom, h, 96, rows, df, stride),
+        _ => scatter_rows_of(geom, h, cin, rows, df, stride),
     }
 }
 
@@ -189,14 +191,13 @@ fn scatter_rows_of(
     geom: &ConvGeometry,
     h: &[f32],
     cin: usize,
-    q0: usize,
-    q1: usize,
+    rows: &[u32],
     df: &mut [f32],
     stride: usize,
 ) {
     let width = geom.cells * cin;
-    for q in q0..q1 {
-        let hq = &h[(q - q0) * stride..][..width];
+    for (k, &q) in rows.iter().enumerate() {
+        let (hq, q) = (&h[k * stride..][..width], q as usize);
         for (cell, src) in hq.chunks_exact(cin).enumerate() {
             for e in geom.cell_entries(q, cell) {
                 let c = geom.entry_coef[e];
@@ -245,23 +246,25 @@ pub fn conv_forward(
         Precision::F32 => PackedPanels::new(kernel, width, cout, false),
         Precision::Bf16 => None,
     };
-    out.par_chunks_mut(TILE * cout)
-        .enumerate()
-        .for_each(|(t, out_tile)| {
+    // Tiles of the points with neighbours only; the others are their bias. Where
+    // some are left out (the walls conv: half the particles are away from the
+    // walls) the tiles' rows are summed apart and then put in their places.
+    let active = geom.rows_with_pairs();
+    let all = active.len() == n_out;
+    let mut apart = F32.take(if all { 0 } else { active.len() * cout }, false);
+    let y = if all { &mut *out } else { &mut apart[..] };
+    y.par_chunks_mut(TILE * cout)
+        .zip(active.par_chunks(TILE))
+        .for_each(|(out_tile, tile)| {
             TILE_BUFFERS.with_borrow_mut(|bufs| {
-                let q0 = t * TILE;
-                let q1 = (q0 + TILE).min(n_out);
-                let rows = q1 - q0;
+                let rows = tile.len();
                 for row in out_tile.chunks_exact_mut(cout) {
                     row.copy_from_slice(bias);
-                }
-                if !geom.has_pairs(q0, q1) {
-                    return;
                 }
                 match &packed {
                     None => {
                         let cols = grown(&mut bufs.cols, rows * width, 0.0);
-                        gather_columns(geom, feats, cin, q0, q1, cols, width);
+                        gather_columns(geom, feats, cin, tile, cols, width);
                         match &panels {
                             Some(kp) => {
                                 matmul_panels(rows, cols, width, 1, kp.view(), out_tile, cout, true)
@@ -272,13 +275,23 @@ pub fn conv_forward(
                     Some(kb) => {
                         let (m_pad, k_pad) = padded(rows, width);
                         let cols = grown(&mut bufs.cols_bf16, m_pad * k_pad, 0);
-                        gather_columns_bf16(geom, feats, cin, q0, q1, cols, k_pad);
+                        gather_columns_bf16(geom, feats, cin, tile, cols, k_pad);
                         cols[rows * k_pad..].fill(0);
                         matmul_bf16_rounded(rows, cols, kb, out_tile, true, &mut bufs.scratch);
                     }
                 }
             })
         });
+    if !all {
+        for row in out.chunks_exact_mut(cout) {
+            row.copy_from_slice(bias);
+        }
+        for (&q, y) in active.iter().zip(apart.chunks_exact(cout)) {
+            out[q as usize * cout..][..cout].copy_from_slice(y);
+        }
+    }
+    F32.give_back([apart]);
+    U32.give_back([active]);
 }
 
 /// Whether a conv multiplies by the kernel before gathering (forward) and
@@ -560,7 +573,10 @@ pub fn conv_backward(
         swap_axes(kernel, width, cout, 1, &mut kt);
     }
     let kt_packed = (bf16 && want_feats).then(|| PackedB::new(&kt, cout, width));
-    let n_tiles = n_out.div_ceil(BACKWARD_TILE);
+    // Tiles of the points with neighbours only (the others add nothing), their
+    // upstream rows copied together.
+    let active = geom.rows_with_pairs();
+    let n_tiles = active.len().div_ceil(BACKWARD_TILE);
     // Chunks of consecutive tiles, each folded into its own dK and df, then added
     // in chunk order: no two tasks write the same place, and the sums do not
     // depend on thread scheduling (bit-identical runs, exact training resumes).
@@ -569,6 +585,7 @@ pub fn conv_backward(
         .into_par_iter()
         .map(|c| {
             let mut buf = F32.take(BACKWARD_TILE * stride, false);
+            let mut g = F32.take(BACKWARD_TILE * cout, false);
             let mut df = F32.take(if want_feats { n_in * cin } else { 0 }, true);
             // dK (width × cout) when `dk_direct` (the panel product), else
             // summed as dKᵀ (cout × width) and transposed once at the end: the
@@ -581,16 +598,15 @@ pub fn conv_backward(
             let mut packed = PackedB::default();
             let mut scratch = Scratch::default();
             for t in c * per_chunk..((c + 1) * per_chunk).min(n_tiles) {
-                let q0 = t * BACKWARD_TILE;
-                let q1 = (q0 + BACKWARD_TILE).min(n_out);
-                if !geom.has_pairs(q0, q1) {
-                    continue;
+                let tile = &active[t * BACKWARD_TILE..((t + 1) * BACKWARD_TILE).min(active.len())];
+                let rows = tile.len();
+                for (gq, &q) in g.chunks_exact_mut(cout).zip(tile) {
+                    gq.copy_from_slice(&grad_out[q as usize * cout..][..cout]);
                 }
-                let rows = q1 - q0;
-                let g = &grad_out[q0 * cout..q1 * cout];
+                let g = &g[..rows * cout];
                 // dK += colsᵀ · G   (the forward line was Y = cols · K)
                 let cols = &mut buf[..rows * stride];
-                gather_columns(geom, feats, cin, q0, q1, cols, stride);
+                gather_columns(geom, feats, cin, tile, cols, stride);
                 if bf16 {
                     gt.resize(cout * rows, 0.0);
                     swap_axes(g, rows, cout, 1, &mut gt);
@@ -628,20 +644,21 @@ pub fn conv_backward(
                             width, rows, cout, &kt, 1, width, g, 1, cout, cols, 1, stride, false,
                         ),
                     }
-                    scatter_rows(geom, cols, cin, q0, q1, &mut df, stride);
+                    scatter_rows(geom, cols, cin, tile, &mut df, stride);
                 }
             }
             if dk_direct {
-                F32.give_back([buf]);
+                F32.give_back([buf, g]);
                 return (dk_sum, df);
             }
             let mut dk = F32.take(width * cout, false);
             swap_axes(&dk_sum, cout, width, 1, &mut dk);
-            F32.give_back([buf, dk_sum]);
+            F32.give_back([buf, g, dk_sum]);
             (dk, df)
         })
         .collect();
     F32.give_back([kt]);
+    U32.give_back([active]);
     let (dks, dfs): (Vec<_>, Vec<_>) = partials.into_iter().unzip();
     ConvGrads {
         feats: sum_in_order(dfs, if want_feats { n_in * cin } else { 0 }),
@@ -832,6 +849,15 @@ pub(crate) mod tests {
         points
     }
 
+    /// `points` with every third moved 10 m away: outputs without neighbours
+    /// between those with, in every tile.
+    fn every_third_away(mut points: Vec<[f32; 3]>) -> Vec<[f32; 3]> {
+        for p in points.iter_mut().step_by(3) {
+            p[0] += 10.0;
+        }
+        points
+    }
+
     /// Deterministic test values in [-1, 1].
     pub(crate) fn data(len: usize, salt: u32) -> Vec<f32> {
         (0..len)
@@ -863,6 +889,7 @@ pub(crate) mod tests {
         // outputs whose first tiles have no neighbours (moved 10 m away).
         let (a, b) = (scene(300, 1), scene(140, 2));
         let far = moved_away(b.clone(), 70);
+        let gaps = every_third_away(b.clone());
         let cases = [
             (&a, &b, 5, 7),
             (&a, &b, 16, 3),
@@ -872,6 +899,8 @@ pub(crate) mod tests {
             // AVX2-only CPUs).
             (&a, &b, 5, 16),
             (&a, &far, 4, 32),
+            (&a, &gaps, 3, 32),
+            (&a, &gaps, 5, 7),
         ];
         for (cfg, (inp, out, cin, cout)) in [
             ConvConfig::default(),
@@ -927,11 +956,11 @@ pub(crate) mod tests {
             feats[1] = 3.0e30;
             let width = 64 * cin;
             let (mut native, mut portable) = (vec![7u16; TILE * width], vec![9u16; TILE * width]);
-            for q0 in (0..g.n_out()).step_by(TILE) {
-                let q1 = (q0 + TILE).min(g.n_out());
-                gather_columns_bf16(&g, &feats, cin, q0, q1, &mut native, width);
-                gather_columns_bf16_portable(&g, &feats, cin, q0, q1, &mut portable, width);
-                assert_eq!(native, portable, "cin {cin}, rows {q0}..{q1}");
+            let all: Vec<u32> = (0..g.n_out() as u32).collect();
+            for tile in all.chunks(TILE) {
+                gather_columns_bf16(&g, &feats, cin, tile, &mut native, width);
+                gather_columns_bf16_portable(&g, &feats, cin, tile, &mut portable, width);
+                assert_eq!(native, portable, "cin {cin}, rows from {}", tile[0]);
             }
         }
     }
@@ -967,11 +996,12 @@ pub(crate) mod tests {
     }
 
     /// The conv backward of `n_in → n_out` points against the adjoint of the
-    /// naive sum, in f64; the first 140 outputs moved away, so that a tile has
-    /// no pairs.
-    fn backward_is_the_adjoint(n_in: usize, n_out: usize, cin: usize, cout: usize) {
+    /// naive sum, in f64; the first 140 outputs moved away (no neighbours), and
+    /// with `gaps` every third too.
+    fn backward_is_the_adjoint(n_in: usize, n_out: usize, cin: usize, cout: usize, gaps: bool) {
         let inp = scene(n_in, 3);
         let out = moved_away(scene(n_out, 4), 140);
+        let out = if gaps { every_third_away(out) } else { out };
         let g = ConvGeometry::build(&inp, &out, Radius::Fixed(0.15), &ConvConfig::default());
         let feats = data(inp.len() * cin, 5);
         let k = data(64 * cin * cout, 6);
@@ -1001,10 +1031,12 @@ pub(crate) mod tests {
     fn backward_equals_the_adjoint_in_both_forms() {
         // Columns: three backward tiles in two chunks, widths without a
         // special case and in panels; transform-first: 16 → 3 onto more outputs than inputs.
-        backward_is_the_adjoint(260, 300, 5, 7);
-        backward_is_the_adjoint(200, 300, 16, 3);
+        backward_is_the_adjoint(260, 300, 5, 7, false);
+        backward_is_the_adjoint(200, 300, 16, 3, false);
         // Whole 16-column panels: dK and H by the panel product where it runs.
-        backward_is_the_adjoint(260, 300, 5, 16);
+        backward_is_the_adjoint(260, 300, 5, 16, false);
+        // The walls conv's shape, with outputs without neighbours in every tile.
+        backward_is_the_adjoint(260, 300, 3, 32, true);
     }
 
     #[test]
