@@ -84,6 +84,25 @@ pub struct StepTrace {
     pub wall_geometry: ConvGeometry,
 }
 
+/// A step's activations go back to the pool for the next step's (megabytes
+/// each: fresh ones cost page faults and the kernel's zeroing).
+impl Drop for StepTrace {
+    fn drop(&mut self) {
+        use std::mem::take;
+        let [h0, h1, h2, h3] = take(&mut self.h);
+        F32.give_back([
+            take(&mut self.fluid_feats),
+            take(&mut self.conv0_obstacle),
+            take(&mut self.conv0_fluid),
+            take(&mut self.dense0_fluid),
+            h0,
+            h1,
+            h2,
+            h3,
+        ]);
+    }
+}
+
 /// Where a step's time goes.
 #[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
 pub struct StageSeconds {
@@ -286,7 +305,8 @@ impl CConvNet {
         };
         let dense = |l: &DenseLayer, x: &[f32]| {
             let t = std::time::Instant::now();
-            let mut y = vec![0f32; n * l.cout];
+            // The dense layer writes every row (bias first): no zeroing.
+            let mut y = F32.take(n * l.cout, false);
             l.forward(x, &mut y);
             dense_time.set(dense_time.get() + t.elapsed().as_secs_f64());
             y

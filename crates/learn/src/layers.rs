@@ -69,7 +69,8 @@ impl ConvLayer {
     /// Forward: `y (n_out × cout) = conv(x (n_in × cin))` on `geom`.
     pub fn forward(&self, geom: &ConvGeometry, x: &[f32], precision: Precision) -> Vec<f32> {
         profile::timed(Stage::ForwardConvs, || {
-            let mut y = vec![0f32; geom.n_out() * self.cout];
+            // conv_forward writes every row (bias first): no zeroing.
+            let mut y = F32.take(geom.n_out() * self.cout, false);
             conv_forward(
                 geom,
                 x,
@@ -272,7 +273,8 @@ impl<'a> Layer<'a> {
 
 /// Layer 0's output `[obstacle | fluid | dense]` (n × 96) from three n × 32 blocks.
 pub(crate) fn concat_layer0(c_obs: &[f32], c_fl: &[f32], d_fl: &[f32]) -> Vec<f32> {
-    let mut h0 = vec![0f32; 3 * c_obs.len()];
+    // Every row is written whole: a pooled buffer needs no zeroing.
+    let mut h0 = F32.take(3 * c_obs.len(), false);
     h0.par_chunks_mut(96)
         .zip(c_obs.par_chunks(32))
         .zip(c_fl.par_chunks(32))
@@ -290,9 +292,12 @@ pub(crate) fn concat_layer0(c_obs: &[f32], c_fl: &[f32], d_fl: &[f32]) -> Vec<f3
 /// blocks [obstacle, fluid conv, dense].
 pub(crate) fn split_layer0(dh0: &[f32]) -> [Vec<f32>; 3] {
     [0, 32, 64].map(|lo| {
-        dh0.chunks_exact(96)
-            .flat_map(|r| r[lo..lo + 32].iter().copied())
-            .collect()
+        let mut part = F32.take(dh0.len() / 3, false);
+        part.par_chunks_mut(32)
+            .zip(dh0.par_chunks(96))
+            .with_min_len(256)
+            .for_each(|(p, r)| p.copy_from_slice(&r[lo..lo + 32]));
+        part
     })
 }
 

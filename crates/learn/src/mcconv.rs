@@ -118,7 +118,7 @@ pub fn micelle_features(
     f: &[f32],
     precision: Precision,
 ) -> Vec<f32> {
-    let mut out = vec![0f32; g.n_particles() * conv.cout];
+    let mut out = F32.take(g.n_particles() * conv.cout, true);
     add_micelle_features(conv, g, f, precision, &mut out);
     out
 }
@@ -202,7 +202,7 @@ pub fn micelle_features_backward(
 ) -> Vec<f32> {
     profile::timed(Stage::BackwardConvs, || {
         let cout = conv.cout;
-        let mut dbig = vec![0f32; g.conv.n_out() * cout];
+        let mut dbig = F32.take(g.conv.n_out() * cout, true);
         for (i, nb) in g.interp.chunks_exact(K_NEAREST).enumerate() {
             let d = &dout[i * cout..(i + 1) * cout];
             for &(h, w) in nb {
@@ -214,7 +214,9 @@ pub fn micelle_features_backward(
                 }
             }
         }
-        conv.backward(&g.conv, f, &dbig, grad, want_feats, precision)
+        let df = conv.backward(&g.conv, f, &dbig, grad, want_feats, precision);
+        F32.give_back([dbig]);
+        df
     })
 }
 

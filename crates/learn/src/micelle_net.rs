@@ -201,6 +201,22 @@ pub struct MicelleTrace {
     pub wall_geometry: ConvGeometry,
 }
 
+/// A step's activations go back to the pool for the next step's (megabytes
+/// each: fresh ones cost page faults and the kernel's zeroing).
+impl Drop for MicelleTrace {
+    fn drop(&mut self) {
+        use std::mem::take;
+        let [h0, h1, h2] = take(&mut self.h);
+        F32.give_back([
+            take(&mut self.fluid_feats),
+            take(&mut self.logits),
+            h0,
+            h1,
+            h2,
+        ]);
+    }
+}
+
 /// What [`MicelleNet::forward`] computes: h0, h1, h2, h3 (= 128 Δx), logits.
 #[derive(Clone, Debug, Default)]
 pub struct MicelleForward {

@@ -386,7 +386,8 @@ fn conv_forward_transform_first(
     let (cells, n_in) = (geom.cells, geom.n_in);
     let wide = cells * cout;
     let kt = kernel_by_input_channel(kernel, cells, cin, cout);
-    let mut p = vec![0f32; n_in * wide];
+    // Every element is written by the products.
+    let mut p = F32.take(n_in * wide, false);
     const ROWS: usize = 256;
     let packed = (precision == Precision::Bf16).then(|| PackedB::new(&kt, cin, wide));
     p.par_chunks_mut(ROWS * wide)
@@ -407,6 +408,7 @@ fn conv_forward_transform_first(
             }
             gather_transformed(geom, &p, cout, t * ROWS_PER_TASK, y);
         });
+    F32.give_back([p]);
 }
 
 dispatch!(gather_transformed(geom: &ConvGeometry, p: &[f32], cout: usize, q0: usize, y: &mut [f32]) => gather_transformed_body);
@@ -734,7 +736,7 @@ fn conv_backward_transform_first(
     let mut df = Vec::new();
     if want_feats {
         let kt = kernel_by_input_channel(kernel, cells, cin, cout);
-        df = vec![0f32; n_in * cin];
+        df = F32.take(n_in * cin, false);
         const ROWS: usize = 256;
         df.par_chunks_mut(ROWS * cin)
             .zip(z.par_chunks(ROWS * wide))
