@@ -17,6 +17,7 @@
 
 use crate::bf16::Precision;
 use crate::cconv::geometry::{ConvConfig, ConvGeometry, DLF_EXTENT, Radius, radius_of_extent};
+use crate::cconv::op::KeptColumns;
 use crate::error::LearnError;
 use crate::layers::{
     ConvLayer, DenseLayer, Layer, accumulate, accumulate_pooled, concat_layer0, corrected_step,
@@ -82,6 +83,8 @@ pub struct StepTrace {
     pub fluid_geometry: ConvGeometry,
     /// Geometry of the walls → fluid conv at x*.
     pub wall_geometry: ConvGeometry,
+    /// The walls conv's columns, for its kernel gradient.
+    pub wall_columns: KeptColumns,
 }
 
 /// A step's activations go back to the pool for the next step's (megabytes
@@ -311,7 +314,11 @@ impl CConvNet {
             dense_time.set(dense_time.get() + t.elapsed().as_secs_f64());
             y
         };
-        let c_obs = conv(&wall_geom, &self.conv0_obstacle, normals);
+        let t_obs = std::time::Instant::now();
+        let (c_obs, wall_columns) =
+            self.conv0_obstacle
+                .forward_keeping(&wall_geom, normals, self.precision);
+        conv_time.set(conv_time.get() + t_obs.elapsed().as_secs_f64());
         let c_fl = conv(&fluid_geom, &self.conv0_fluid, &fluid_feats);
         let d_fl = dense(&self.dense0_fluid, &fluid_feats);
         let mut h = [
@@ -354,6 +361,7 @@ impl CConvNet {
                 seconds: sec,
                 fluid_geometry: fluid_geom,
                 wall_geometry: wall_geom,
+                wall_columns,
             },
         }
     }
@@ -388,6 +396,7 @@ impl CConvNet {
                 &mut grad.convs[k],
                 true,
                 self.precision,
+                None,
             );
             let mut da = self.denses[k].backward(&a, &dh, &mut grad.denses[k]);
             F32.give_back([a]);
@@ -408,6 +417,7 @@ impl CConvNet {
             &mut grad.conv0_obstacle,
             false,
             self.precision,
+            Some(&t.wall_columns),
         );
         let dc = self.conv0_fluid.backward(
             &t.fluid_geometry,
@@ -416,6 +426,7 @@ impl CConvNet {
             &mut grad.conv0_fluid,
             want_dv,
             self.precision,
+            None,
         );
         let mut df = self
             .dense0_fluid

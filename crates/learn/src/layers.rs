@@ -6,7 +6,9 @@
 
 use crate::bf16::Precision;
 use crate::cconv::geometry::ConvGeometry;
-use crate::cconv::op::{conv_backward, conv_forward};
+use crate::cconv::op::{
+    KeptColumns, conv_backward, conv_backward_kept, conv_forward, conv_forward_keeping,
+};
 use crate::gemm::{PackedPanels, Panels, matmul_panels, sgemm};
 use crate::pool::F32;
 use crate::profile::{self, Stage};
@@ -85,10 +87,36 @@ impl ConvLayer {
         })
     }
 
+    /// [`ConvLayer::forward`], its columns kept for [`ConvLayer::backward`]
+    /// (for a conv whose input gradient is not wanted: the walls conv).
+    pub fn forward_keeping(
+        &self,
+        geom: &ConvGeometry,
+        x: &[f32],
+        precision: Precision,
+    ) -> (Vec<f32>, KeptColumns) {
+        profile::timed(Stage::ForwardConvs, || {
+            let mut y = F32.take(geom.n_out() * self.cout, false);
+            let kept = conv_forward_keeping(
+                geom,
+                x,
+                self.cin,
+                &self.kernel,
+                &self.bias,
+                self.cout,
+                &mut y,
+                precision,
+            );
+            (y, kept)
+        })
+    }
+
     /// Backward of [`ConvLayer::forward`] for upstream `dy` (n_out × cout), its
     /// GEMMs in `precision`: accumulates dkernel, dbias into `grad` and returns
-    /// dx (n_in × cin), empty unless `want_feats`. Positions get no gradient
-    /// (docs/cconv_spec.md §2.7).
+    /// dx (n_in × cin), empty unless `want_feats`; with the columns its forward
+    /// kept ([`ConvLayer::forward_keeping`]) where there are any. Positions
+    /// get no gradient (docs/cconv_spec.md §2.7).
+    #[allow(clippy::too_many_arguments)]
     pub fn backward(
         &self,
         geom: &ConvGeometry,
@@ -97,18 +125,16 @@ impl ConvLayer {
         grad: &mut ConvLayer,
         want_feats: bool,
         precision: Precision,
+        kept: Option<&KeptColumns>,
     ) -> Vec<f32> {
         profile::timed(Stage::BackwardConvs, || {
-            let g = conv_backward(
-                geom,
-                x,
-                self.cin,
-                &self.kernel,
-                self.cout,
-                dy,
-                want_feats,
-                precision,
-            );
+            let (k, c) = (&self.kernel, self.cin);
+            let g = match kept {
+                Some(kept) => {
+                    conv_backward_kept(geom, x, c, k, self.cout, dy, want_feats, precision, kept)
+                }
+                None => conv_backward(geom, x, c, k, self.cout, dy, want_feats, precision),
+            };
             accumulate(&mut grad.kernel, &g.kernel);
             accumulate(&mut grad.bias, &g.bias);
             F32.give_back([g.kernel]);

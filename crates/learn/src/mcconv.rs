@@ -214,7 +214,7 @@ pub fn micelle_features_backward(
                 }
             }
         }
-        let df = conv.backward(&g.conv, f, &dbig, grad, want_feats, precision);
+        let df = conv.backward(&g.conv, f, &dbig, grad, want_feats, precision, None);
         F32.give_back([dbig]);
         df
     })

@@ -17,6 +17,7 @@
 
 use crate::bf16::Precision;
 use crate::cconv::geometry::{ConvConfig, ConvGeometry, DLF_EXTENT, Radius, radius_of_extent};
+use crate::cconv::op::KeptColumns;
 use crate::cconv_net::CConvNet;
 use crate::error::LearnError;
 use crate::layers::{
@@ -199,6 +200,8 @@ pub struct MicelleTrace {
     pub fluid_geometry: Option<ConvGeometry>,
     /// Walls → fluid conv geometry.
     pub wall_geometry: ConvGeometry,
+    /// The walls conv's columns, for its kernel gradient.
+    pub wall_columns: KeptColumns,
 }
 
 /// A step's activations go back to the pool for the next step's (megabytes
@@ -226,6 +229,8 @@ pub struct MicelleForward {
     pub h3: Vec<f32>,
     /// Scale logits (n × classes).
     pub logits: Vec<f32>,
+    /// The walls conv's columns, for its kernel gradient.
+    pub wall_columns: KeptColumns,
     /// Seconds in the obstacle conv and in the M-CConv layers.
     pub seconds: (f64, f64),
 }
@@ -411,6 +416,7 @@ impl MicelleNet {
                 micelle_geometry: mg,
                 wall_geometry: wall_geom,
                 fluid_geometry: fluid_geom,
+                wall_columns: fw.wall_columns,
             },
         }
     }
@@ -429,9 +435,9 @@ impl MicelleNet {
     ) -> MicelleForward {
         let n = mg.n_particles();
         let t0 = Instant::now();
-        let c_obs = self
-            .conv0_obstacle
-            .forward(wall_geom, normals, self.precision);
+        let (c_obs, wall_columns) =
+            self.conv0_obstacle
+                .forward_keeping(wall_geom, normals, self.precision);
         let t1 = Instant::now();
         let c_fl = match fluid_geom {
             Some(g) => self.conv0_fluid.forward(g, f, self.precision),
@@ -458,19 +464,21 @@ impl MicelleNet {
             h: [h0, h1, h2],
             h3,
             logits,
+            wall_columns,
             seconds: ((t1 - t0).as_secs_f64(), (t2 - t1 + (t4 - t3)).as_secs_f64()),
         }
     }
 
     /// Backward of [`MicelleNet::forward`] for upstream dL/dh3 (n × 3) and
     /// dL/dlogits (n × classes): accumulates the parameter gradients into `grad`
-    /// and returns dL/df (n × 4), or nothing unless `want_df`. Positions inside the convolutions and the
-    /// micelles get no gradient, as in CConv (docs/cconv_spec.md §2.7).
+    /// and returns dL/df (n × 4), or nothing unless `want_df`; the walls conv
+    /// from the columns its forward kept. Positions inside the convolutions
+    /// and the micelles get no gradient, as in CConv (docs/cconv_spec.md §2.7).
     #[allow(clippy::too_many_arguments)]
     pub fn backward(
         &self,
         mg: &MCConvGeometry,
-        wall_geom: &ConvGeometry,
+        (wall_geom, wall_columns): (&ConvGeometry, &KeptColumns),
         fluid_geom: Option<&ConvGeometry>,
         normals: &[f32],
         f: &[f32],
@@ -507,10 +515,13 @@ impl MicelleNet {
             &mut grad.conv0_obstacle,
             false,
             p,
+            Some(wall_columns),
         );
         let cfl = &mut grad.conv0_fluid;
         let mut df = match fluid_geom {
-            Some(g) => self.conv0_fluid.backward(g, f, &d_cfl, cfl, want_df, p),
+            Some(g) => self
+                .conv0_fluid
+                .backward(g, f, &d_cfl, cfl, want_df, p, None),
             None => micelle_features_backward(&self.conv0_fluid, mg, f, &d_cfl, cfl, want_df, p),
         };
         let d_dense = self.dense0.backward(f, &d_dfl, &mut grad.dense0);
@@ -538,7 +549,7 @@ impl MicelleNet {
         let normals = box_normals.as_flattened();
         let df = self.backward(
             &t.micelle_geometry,
-            &t.wall_geometry,
+            (&t.wall_geometry, &t.wall_columns),
             t.fluid_geometry.as_ref(),
             normals,
             &t.fluid_feats,
@@ -1161,7 +1172,7 @@ mod tests {
         let mut grad = net.zeros_like();
         let df = net.backward(
             &t.micelle_geometry,
-            &t.wall_geometry,
+            (&t.wall_geometry, &t.wall_columns),
             t.fluid_geometry.as_ref(),
             normals,
             &t.fluid_feats,

@@ -210,8 +210,25 @@ fn scatter_rows_of(
     }
 }
 
+/// The f32 columns of a forward pass in the columns form, one row of cells·cin
+/// per output point with neighbours, kept for the backward's dK
+/// ([`conv_backward_kept`]): the walls conv, whose normals are data, had half
+/// its time in gathering the same columns twice. Empty where the forward took
+/// another form (the backward then gathers).
+#[derive(Clone, Debug, Default)]
+pub struct KeptColumns {
+    cols: Vec<f32>,
+}
+
+impl Drop for KeptColumns {
+    fn drop(&mut self) {
+        F32.give_back([std::mem::take(&mut self.cols)]);
+    }
+}
+
 /// Forward pass: `out (n_out × cout) = conv(feats (n_in × cin))` with `kernel`
 /// (cells·cin × cout) and `bias` (cout), its GEMMs in `precision`.
+#[allow(clippy::too_many_arguments)]
 pub fn conv_forward(
     geom: &ConvGeometry,
     feats: &[f32],
@@ -221,6 +238,48 @@ pub fn conv_forward(
     cout: usize,
     out: &mut [f32],
     precision: Precision,
+) {
+    forward(geom, feats, cin, kernel, bias, cout, out, precision, None);
+}
+
+/// [`conv_forward`], its f32 columns kept for [`conv_backward_kept`].
+#[allow(clippy::too_many_arguments)]
+pub fn conv_forward_keeping(
+    geom: &ConvGeometry,
+    feats: &[f32],
+    cin: usize,
+    kernel: &[f32],
+    bias: &[f32],
+    cout: usize,
+    out: &mut [f32],
+    precision: Precision,
+) -> KeptColumns {
+    let mut kept = KeptColumns::default();
+    forward(
+        geom,
+        feats,
+        cin,
+        kernel,
+        bias,
+        cout,
+        out,
+        precision,
+        Some(&mut kept),
+    );
+    kept
+}
+
+#[allow(clippy::too_many_arguments)]
+fn forward(
+    geom: &ConvGeometry,
+    feats: &[f32],
+    cin: usize,
+    kernel: &[f32],
+    bias: &[f32],
+    cout: usize,
+    out: &mut [f32],
+    precision: Precision,
+    keep: Option<&mut KeptColumns>,
 ) {
     let n_out = geom.n_out();
     assert_eq!(feats.len(), geom.n_in * cin, "features must be n_in × cin");
@@ -253,35 +312,49 @@ pub fn conv_forward(
     let all = active.len() == n_out;
     let mut apart = F32.take(if all { 0 } else { active.len() * cout }, false);
     let y = if all { &mut *out } else { &mut apart[..] };
-    y.par_chunks_mut(TILE * cout)
-        .zip(active.par_chunks(TILE))
-        .for_each(|(out_tile, tile)| {
-            TILE_BUFFERS.with_borrow_mut(|bufs| {
-                let rows = tile.len();
-                for row in out_tile.chunks_exact_mut(cout) {
-                    row.copy_from_slice(bias);
-                }
-                match &packed {
-                    None => {
-                        let cols = grown(&mut bufs.cols, rows * width, 0.0);
-                        gather_columns(geom, feats, cin, tile, cols, width);
-                        match &panels {
-                            Some(kp) => {
-                                matmul_panels(rows, cols, width, 1, kp.view(), out_tile, cout, true)
-                            }
-                            None => matmul(rows, cout, width, cols, kernel, out_tile, true),
+    // Kept columns (f32 only): each tile gathers into its rows of them instead
+    // of the worker's buffer.
+    let keep = keep.filter(|_| packed.is_none());
+    let tile_body = |out_tile: &mut [f32], tile: &[u32], kept: Option<&mut [f32]>| {
+        TILE_BUFFERS.with_borrow_mut(|bufs| {
+            let rows = tile.len();
+            for row in out_tile.chunks_exact_mut(cout) {
+                row.copy_from_slice(bias);
+            }
+            match &packed {
+                None => {
+                    let cols = match kept {
+                        Some(k) => k,
+                        None => grown(&mut bufs.cols, rows * width, 0.0),
+                    };
+                    gather_columns(geom, feats, cin, tile, cols, width);
+                    match &panels {
+                        Some(kp) => {
+                            matmul_panels(rows, cols, width, 1, kp.view(), out_tile, cout, true)
                         }
-                    }
-                    Some(kb) => {
-                        let (m_pad, k_pad) = padded(rows, width);
-                        let cols = grown(&mut bufs.cols_bf16, m_pad * k_pad, 0);
-                        gather_columns_bf16(geom, feats, cin, tile, cols, k_pad);
-                        cols[rows * k_pad..].fill(0);
-                        matmul_bf16_rounded(rows, cols, kb, out_tile, true, &mut bufs.scratch);
+                        None => matmul(rows, cout, width, cols, kernel, out_tile, true),
                     }
                 }
-            })
-        });
+                Some(kb) => {
+                    let (m_pad, k_pad) = padded(rows, width);
+                    let cols = grown(&mut bufs.cols_bf16, m_pad * k_pad, 0);
+                    gather_columns_bf16(geom, feats, cin, tile, cols, k_pad);
+                    cols[rows * k_pad..].fill(0);
+                    matmul_bf16_rounded(rows, cols, kb, out_tile, true, &mut bufs.scratch);
+                }
+            }
+        })
+    };
+    let tiles = y.par_chunks_mut(TILE * cout).zip(active.par_chunks(TILE));
+    match keep {
+        Some(kept) => {
+            kept.cols = F32.take(active.len() * width, false);
+            tiles
+                .zip(kept.cols.par_chunks_mut(TILE * width))
+                .for_each(|((o, t), k)| tile_body(o, t, Some(k)));
+        }
+        None => tiles.for_each(|(o, t)| tile_body(o, t, None)),
+    }
     if !all {
         for row in out.chunks_exact_mut(cout) {
             row.copy_from_slice(bias);
@@ -521,6 +594,44 @@ pub fn conv_backward(
     want_feats: bool,
     precision: Precision,
 ) -> ConvGrads {
+    backward(
+        geom, feats, cin, kernel, cout, grad_out, want_feats, precision, None,
+    )
+}
+
+/// [`conv_backward`] reading the columns its forward kept
+/// ([`conv_forward_keeping`] on the same geometry, features and `cin`) instead
+/// of gathering them again, where it kept them.
+#[allow(clippy::too_many_arguments)]
+pub fn conv_backward_kept(
+    geom: &ConvGeometry,
+    feats: &[f32],
+    cin: usize,
+    kernel: &[f32],
+    cout: usize,
+    grad_out: &[f32],
+    want_feats: bool,
+    precision: Precision,
+    kept: &KeptColumns,
+) -> ConvGrads {
+    let kept = Some(kept).filter(|k| !k.cols.is_empty());
+    backward(
+        geom, feats, cin, kernel, cout, grad_out, want_feats, precision, kept,
+    )
+}
+
+#[allow(clippy::too_many_arguments)]
+fn backward(
+    geom: &ConvGeometry,
+    feats: &[f32],
+    cin: usize,
+    kernel: &[f32],
+    cout: usize,
+    grad_out: &[f32],
+    want_feats: bool,
+    precision: Precision,
+    kept: Option<&KeptColumns>,
+) -> ConvGrads {
     let n_out = geom.n_out();
     let n_in = geom.n_in;
     assert_eq!(
@@ -561,8 +672,14 @@ pub fn conv_backward(
     // The panel products read the columns tile down its columns (dK) and write
     // it row by row (H): rows of cells·cin floats, multiples of 4 KB, would put
     // a column's elements in one L1 set; a cache line more per row does not
-    // (dK's product 68 → 81 GFLOP/s at 128 rows, Zen 3).
-    let stride = if dk_direct { width + ROW_PAD } else { width };
+    // (dK's product 68 → 81 GFLOP/s at 128 rows, Zen 3). Kept columns are
+    // unpadded: rows of the walls conv's 192 floats do not meet that.
+    let kept = kept.filter(|_| !bf16);
+    let stride = if dk_direct && kept.is_none() {
+        width + ROW_PAD
+    } else {
+        width
+    };
     let mut kt = F32.take(
         if want_feats && kt_panels.is_none() {
             cout * width
@@ -578,6 +695,13 @@ pub fn conv_backward(
     // Tiles of the points with neighbours only (the others add nothing), their
     // upstream rows copied together.
     let active = geom.rows_with_pairs();
+    if let Some(k) = kept {
+        assert_eq!(
+            k.cols.len(),
+            active.len() * width,
+            "kept columns of another geometry or channel count"
+        );
+    }
     let n_tiles = active.len().div_ceil(BACKWARD_TILE);
     // Chunks of consecutive tiles, each folded into its own dK and df, then added
     // in chunk order: no two tasks write the same place, and the sums do not
@@ -607,8 +731,13 @@ pub fn conv_backward(
                 }
                 let g = &g[..rows * cout];
                 // dK += colsᵀ · G   (the forward line was Y = cols · K)
-                let cols = &mut buf[..rows * stride];
-                gather_columns(geom, feats, cin, tile, cols, stride);
+                let cols: &[f32] = match kept {
+                    Some(k) => &k.cols[t * BACKWARD_TILE * width..][..rows * width],
+                    None => {
+                        gather_columns(geom, feats, cin, tile, &mut buf, stride);
+                        &buf[..rows * stride]
+                    }
+                };
                 if bf16 {
                     gt.resize(cout * rows, 0.0);
                     swap_axes(g, rows, cout, 1, &mut gt);
@@ -636,17 +765,19 @@ pub fn conv_backward(
                     );
                 }
                 if want_feats {
-                    // H = G · Kᵀ (rows × cells·cin), then df_i += Σ_j c_j H[q][cell_j]
+                    // H = G · Kᵀ (rows × cells·cin) over the gathered columns,
+                    // then df_i += Σ_j c_j H[q][cell_j]
+                    let h = &mut buf[..rows * stride];
                     match (&kt_panels, &kt_packed) {
                         (Some(kp), _) => {
-                            matmul_panels(rows, g, cout, 1, kp.view(), cols, stride, false)
+                            matmul_panels(rows, g, cout, 1, kp.view(), h, stride, false)
                         }
-                        (None, Some(kb)) => matmul_bf16(rows, g, kb, cols, false, &mut scratch),
+                        (None, Some(kb)) => matmul_bf16(rows, g, kb, h, false, &mut scratch),
                         (None, None) => sgemm(
-                            width, rows, cout, &kt, 1, width, g, 1, cout, cols, 1, stride, false,
+                            width, rows, cout, &kt, 1, width, g, 1, cout, h, 1, stride, false,
                         ),
                     }
-                    scatter_rows(geom, cols, cin, tile, &mut df, stride);
+                    scatter_rows(geom, h, cin, tile, &mut df, stride);
                 }
             }
             if dk_direct {
@@ -1027,6 +1158,41 @@ pub(crate) mod tests {
             conv_backward(&g, &feats, cin, &k, cout, &up, true, Precision::F32),
             grads
         );
+        // From the columns the forward kept: the same sums, with and without
+        // the input gradient.
+        let bias = data(cout, 8);
+        let (mut y, mut y_kept) = (vec![0f32; out.len() * cout], vec![1f32; out.len() * cout]);
+        conv_forward(&g, &feats, cin, &k, &bias, cout, &mut y, Precision::F32);
+        let kept = conv_forward_keeping(
+            &g,
+            &feats,
+            cin,
+            &k,
+            &bias,
+            cout,
+            &mut y_kept,
+            Precision::F32,
+        );
+        assert_eq!(y, y_kept);
+        let columns_form = !transform_first(&g, cin, cout)
+            && cellwise::forward_plan(&g, cin, Precision::F32).is_none();
+        assert_eq!(!kept.cols.is_empty(), columns_form);
+        for want_feats in [true, false] {
+            let from_kept = conv_backward_kept(
+                &g,
+                &feats,
+                cin,
+                &k,
+                cout,
+                &up,
+                want_feats,
+                Precision::F32,
+                &kept,
+            );
+            let gathered =
+                conv_backward(&g, &feats, cin, &k, cout, &up, want_feats, Precision::F32);
+            assert_eq!(from_kept, gathered, "want_feats {want_feats}");
+        }
     }
 
     #[test]
@@ -1037,8 +1203,9 @@ pub(crate) mod tests {
         backward_is_the_adjoint(200, 300, 16, 3, false);
         // Whole 16-column panels: dK and H by the panel product where it runs.
         backward_is_the_adjoint(260, 300, 5, 16, false);
-        // The walls conv's shape, with outputs without neighbours in every tile.
-        backward_is_the_adjoint(260, 300, 3, 32, true);
+        // The walls conv's shape, with outputs without neighbours in every tile
+        // (three tiles of the others).
+        backward_is_the_adjoint(260, 600, 3, 32, true);
     }
 
     #[test]
