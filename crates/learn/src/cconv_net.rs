@@ -85,6 +85,9 @@ pub struct StepTrace {
     pub wall_geometry: ConvGeometry,
     /// The walls conv's columns, for its kernel gradient.
     pub wall_columns: KeptColumns,
+    /// Layer 0's fluid conv's columns (4 channels: gathering them cost about
+    /// as much as their products), for its backward.
+    pub fluid_columns: KeptColumns,
 }
 
 /// A step's activations go back to the pool for the next step's (megabytes
@@ -319,7 +322,11 @@ impl CConvNet {
             self.conv0_obstacle
                 .forward_keeping(&wall_geom, normals, self.precision);
         conv_time.set(conv_time.get() + t_obs.elapsed().as_secs_f64());
-        let c_fl = conv(&fluid_geom, &self.conv0_fluid, &fluid_feats);
+        let t_fl = std::time::Instant::now();
+        let (c_fl, fluid_columns) =
+            self.conv0_fluid
+                .forward_keeping(&fluid_geom, &fluid_feats, self.precision);
+        conv_time.set(conv_time.get() + t_fl.elapsed().as_secs_f64());
         let d_fl = dense(&self.dense0_fluid, &fluid_feats);
         let mut h = [
             concat_layer0(&c_obs, &c_fl, &d_fl),
@@ -362,6 +369,7 @@ impl CConvNet {
                 fluid_geometry: fluid_geom,
                 wall_geometry: wall_geom,
                 wall_columns,
+                fluid_columns,
             },
         }
     }
@@ -426,7 +434,7 @@ impl CConvNet {
             &mut grad.conv0_fluid,
             want_dv,
             self.precision,
-            None,
+            Some(&t.fluid_columns),
         );
         let mut df = self
             .dense0_fluid

@@ -202,6 +202,8 @@ pub struct MicelleTrace {
     pub wall_geometry: ConvGeometry,
     /// The walls conv's columns, for its kernel gradient.
     pub wall_columns: KeptColumns,
+    /// Layer 0's fluid conv's columns ([`FluidConv0::Particle`]; else empty).
+    pub fluid_columns: KeptColumns,
 }
 
 /// A step's activations go back to the pool for the next step's (megabytes
@@ -231,6 +233,8 @@ pub struct MicelleForward {
     pub logits: Vec<f32>,
     /// The walls conv's columns, for its kernel gradient.
     pub wall_columns: KeptColumns,
+    /// Layer 0's fluid conv's columns ([`FluidConv0::Particle`]; else empty).
+    pub fluid_columns: KeptColumns,
     /// Seconds in the obstacle conv and in the M-CConv layers.
     pub seconds: (f64, f64),
 }
@@ -417,6 +421,7 @@ impl MicelleNet {
                 wall_geometry: wall_geom,
                 fluid_geometry: fluid_geom,
                 wall_columns: fw.wall_columns,
+                fluid_columns: fw.fluid_columns,
             },
         }
     }
@@ -439,9 +444,12 @@ impl MicelleNet {
             self.conv0_obstacle
                 .forward_keeping(wall_geom, normals, self.precision);
         let t1 = Instant::now();
-        let c_fl = match fluid_geom {
-            Some(g) => self.conv0_fluid.forward(g, f, self.precision),
-            None => micelle_features(&self.conv0_fluid, mg, f, self.precision),
+        let (c_fl, fluid_columns) = match fluid_geom {
+            Some(g) => self.conv0_fluid.forward_keeping(g, f, self.precision),
+            None => (
+                micelle_features(&self.conv0_fluid, mg, f, self.precision),
+                KeptColumns::default(),
+            ),
         };
         let t2 = Instant::now();
         let mut d_fl = F32.take(n * 32, false);
@@ -465,21 +473,22 @@ impl MicelleNet {
             h3,
             logits,
             wall_columns,
+            fluid_columns,
             seconds: ((t1 - t0).as_secs_f64(), (t2 - t1 + (t4 - t3)).as_secs_f64()),
         }
     }
 
     /// Backward of [`MicelleNet::forward`] for upstream dL/dh3 (n × 3) and
     /// dL/dlogits (n × classes): accumulates the parameter gradients into `grad`
-    /// and returns dL/df (n × 4), or nothing unless `want_df`; the walls conv
-    /// from the columns its forward kept. Positions inside the convolutions
+    /// and returns dL/df (n × 4), or nothing unless `want_df`; the particle
+    /// convs of layer 0 from the columns their forward kept. Positions inside the convolutions
     /// and the micelles get no gradient, as in CConv (docs/cconv_spec.md §2.7).
     #[allow(clippy::too_many_arguments)]
     pub fn backward(
         &self,
         mg: &MCConvGeometry,
         (wall_geom, wall_columns): (&ConvGeometry, &KeptColumns),
-        fluid_geom: Option<&ConvGeometry>,
+        fluid: Option<(&ConvGeometry, &KeptColumns)>,
         normals: &[f32],
         f: &[f32],
         h: &[Vec<f32>; 3],
@@ -518,10 +527,10 @@ impl MicelleNet {
             Some(wall_columns),
         );
         let cfl = &mut grad.conv0_fluid;
-        let mut df = match fluid_geom {
-            Some(g) => self
+        let mut df = match fluid {
+            Some((g, kept)) => self
                 .conv0_fluid
-                .backward(g, f, &d_cfl, cfl, want_df, p, None),
+                .backward(g, f, &d_cfl, cfl, want_df, p, Some(kept)),
             None => micelle_features_backward(&self.conv0_fluid, mg, f, &d_cfl, cfl, want_df, p),
         };
         let d_dense = self.dense0.backward(f, &d_dfl, &mut grad.dense0);
@@ -550,7 +559,7 @@ impl MicelleNet {
         let df = self.backward(
             &t.micelle_geometry,
             (&t.wall_geometry, &t.wall_columns),
-            t.fluid_geometry.as_ref(),
+            t.fluid_geometry.as_ref().map(|g| (g, &t.fluid_columns)),
             normals,
             &t.fluid_feats,
             &t.h,
@@ -1173,7 +1182,7 @@ mod tests {
         let df = net.backward(
             &t.micelle_geometry,
             (&t.wall_geometry, &t.wall_columns),
-            t.fluid_geometry.as_ref(),
+            t.fluid_geometry.as_ref().map(|g| (g, &t.fluid_columns)),
             normals,
             &t.fluid_feats,
             &t.h,
