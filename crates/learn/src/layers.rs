@@ -7,7 +7,8 @@
 use crate::bf16::Precision;
 use crate::cconv::geometry::ConvGeometry;
 use crate::cconv::op::{
-    KeptColumns, conv_backward, conv_backward_kept, conv_forward, conv_forward_keeping,
+    ConvGrads, KeptColumns, conv_backward, conv_backward_adding, conv_backward_kept, conv_forward,
+    conv_forward_keeping,
 };
 use crate::gemm::{PackedPanels, Panels, matmul_panels, sgemm};
 use crate::pool::F32;
@@ -135,11 +136,34 @@ impl ConvLayer {
                 }
                 None => conv_backward(geom, x, c, k, self.cout, dy, want_feats, precision),
             };
-            accumulate(&mut grad.kernel, &g.kernel);
-            accumulate(&mut grad.bias, &g.bias);
-            F32.give_back([g.kernel]);
-            g.feats
+            Self::add_parameter_gradients(g, grad)
         })
+    }
+
+    /// [`ConvLayer::backward`] with dx added into `dx` (n_in × cin), which it
+    /// returns.
+    pub fn backward_adding(
+        &self,
+        geom: &ConvGeometry,
+        x: &[f32],
+        dy: &[f32],
+        grad: &mut ConvLayer,
+        precision: Precision,
+        dx: Vec<f32>,
+    ) -> Vec<f32> {
+        profile::timed(Stage::BackwardConvs, || {
+            let (k, c) = (&self.kernel, self.cin);
+            let g = conv_backward_adding(geom, x, c, k, self.cout, dy, precision, dx);
+            Self::add_parameter_gradients(g, grad)
+        })
+    }
+
+    /// Adds a backward's dkernel and dbias into `grad`; returns its dx.
+    fn add_parameter_gradients(g: ConvGrads, grad: &mut ConvLayer) -> Vec<f32> {
+        accumulate(&mut grad.kernel, &g.kernel);
+        accumulate(&mut grad.bias, &g.bias);
+        F32.give_back([g.kernel]);
+        g.feats
     }
 }
 

@@ -15,7 +15,7 @@
 use crate::bf16::Precision;
 use crate::cconv::geometry::{ConvConfig, ConvGeometry, Radius};
 use crate::cconv::op::conv_forward;
-use crate::layers::{ConvLayer, DenseLayer, accumulate_pooled};
+use crate::layers::{ConvLayer, DenseLayer};
 use crate::pool::F32;
 use crate::profile::{self, Stage};
 use micelle_core::gridding::Micelles;
@@ -180,10 +180,16 @@ impl MCConv {
         grad: &mut MCConv,
         precision: Precision,
     ) -> Vec<f32> {
-        let mut feats = self.dense.backward(f, dout, &mut grad.dense);
-        let df = micelle_features_backward(&self.conv, g, f, dout, &mut grad.conv, true, precision);
-        accumulate_pooled(&mut feats, df);
-        feats
+        let feats = self.dense.backward(f, dout, &mut grad.dense);
+        // The micelle part's input gradient is scattered into the dense stream's.
+        profile::timed(Stage::BackwardConvs, || {
+            let dbig = micelle_gradients(g, dout, self.conv.cout);
+            let df = self
+                .conv
+                .backward_adding(&g.conv, f, &dbig, &mut grad.conv, precision, feats);
+            F32.give_back([dbig]);
+            df
+        })
     }
 }
 
@@ -201,23 +207,29 @@ pub fn micelle_features_backward(
     precision: Precision,
 ) -> Vec<f32> {
     profile::timed(Stage::BackwardConvs, || {
-        let cout = conv.cout;
-        let mut dbig = F32.take(g.conv.n_out() * cout, true);
-        for (i, nb) in g.interp.chunks_exact(K_NEAREST).enumerate() {
-            let d = &dout[i * cout..(i + 1) * cout];
-            for &(h, w) in nb {
-                for (x, y) in dbig[h as usize * cout..(h as usize + 1) * cout]
-                    .iter_mut()
-                    .zip(d)
-                {
-                    *x += w * y;
-                }
-            }
-        }
+        let dbig = micelle_gradients(g, dout, conv.cout);
         let df = conv.backward(&g.conv, f, &dbig, grad, want_feats, precision, None);
         F32.give_back([dbig]);
         df
     })
+}
+
+/// The interpolation transposed: `dF_h = Σ_i w_ih dout_i` (micelles × cout), a
+/// buffer of the pool.
+fn micelle_gradients(g: &MCConvGeometry, dout: &[f32], cout: usize) -> Vec<f32> {
+    let mut dbig = F32.take(g.conv.n_out() * cout, true);
+    for (i, nb) in g.interp.chunks_exact(K_NEAREST).enumerate() {
+        let d = &dout[i * cout..(i + 1) * cout];
+        for &(h, w) in nb {
+            for (x, y) in dbig[h as usize * cout..(h as usize + 1) * cout]
+                .iter_mut()
+                .zip(d)
+            {
+                *x += w * y;
+            }
+        }
+    }
+    dbig
 }
 
 #[cfg(test)]

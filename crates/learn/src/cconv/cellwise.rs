@@ -338,7 +338,7 @@ pub(super) fn conv_forward_cellwise(
 }
 
 /// Backward over `plan` (of `geom`) for upstream `grad_out` (n_out × cout):
-/// (dK, df), df empty unless `want_feats`.
+/// (dK, df), dL/dfeatures added into `df` (n_in × cin) when given, else empty.
 #[allow(clippy::too_many_arguments)]
 pub(super) fn conv_backward_cellwise(
     geom: &ConvGeometry,
@@ -348,9 +348,10 @@ pub(super) fn conv_backward_cellwise(
     kernel: &[f32],
     cout: usize,
     grad_out: &[f32],
-    want_feats: bool,
+    df: Option<Vec<f32>>,
 ) -> (Vec<f32>, Vec<f32>) {
-    let (cells, n_in) = (geom.cells, geom.n_in);
+    let cells = geom.cells;
+    let want_feats = df.is_some();
     // The panel products where they run: dK_c against G_c in place, H_c
     // against Kᵀ packed once (cell c: columns c·cin.. of it, whole panels
     // when cin is).
@@ -384,7 +385,11 @@ pub(super) fn conv_backward_cellwise(
     let mut g = F32.take(most * cout, false);
     let mut h = F32.take(if want_feats { most * cin } else { 0 }, false);
     let mut dk = F32.take(cells * cin * cout, true);
-    let mut df = F32.take(if want_feats { n_in * cin } else { 0 }, true);
+    let mut df = df.unwrap_or_default();
+    assert!(
+        !want_feats || df.len() == geom.n_in * cin,
+        "df must be n_in × cin"
+    );
     for block in &plan.blocks {
         gather_pairs(geom, feats, cin, block, &mut a);
         for (&q, gp) in block.rows.iter().zip(g.chunks_exact_mut(cout)) {
@@ -432,7 +437,7 @@ mod tests {
     use super::*;
     use crate::cconv::geometry::{ConvConfig, Radius};
     use crate::cconv::op::tests::{data, naive_backward};
-    use crate::cconv::op::{conv_backward, conv_forward, conv_forward_naive};
+    use crate::cconv::op::{conv_backward, conv_backward_adding, conv_forward, conv_forward_naive};
 
     /// 300 points in a 0.5 m box and 40 output points among them, at a radius
     /// that gives each output a few neighbours: most of its 64 cells empty.
@@ -500,6 +505,24 @@ mod tests {
             let no_df = conv_backward(&geom, &feats, cin, &kernel, cout, &g, false, Precision::F32);
             assert_eq!(no_df.kernel, grads.kernel);
             assert!(no_df.feats.is_empty());
+            // Scattered into a given df: that df plus the input gradient.
+            let base = data(geom.n_in * cin, 5);
+            let added = conv_backward_adding(
+                &geom,
+                &feats,
+                cin,
+                &kernel,
+                cout,
+                &g,
+                Precision::F32,
+                base.clone(),
+            );
+            assert_eq!(added.kernel, grads.kernel);
+            let (_, df) = naive_backward(&geom, &feats, cin, &kernel, cout, &g);
+            assert_close(
+                &added.feats,
+                df.iter().zip(&base).map(|(d, b)| d + *b as f64),
+            );
         }
     }
 

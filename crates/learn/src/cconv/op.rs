@@ -595,7 +595,36 @@ pub fn conv_backward(
     precision: Precision,
 ) -> ConvGrads {
     backward(
-        geom, feats, cin, kernel, cout, grad_out, want_feats, precision, None,
+        geom, feats, cin, kernel, cout, grad_out, want_feats, precision, None, None,
+    )
+}
+
+/// [`conv_backward`] with dL/dfeatures added into `df` (n_in × cin), returned
+/// as the grads' `feats`: the cell-major form scatters into it directly (an
+/// M-CConv's input gradient is added to its dense stream's, which was a zeroed
+/// buffer and a pass more).
+#[allow(clippy::too_many_arguments)]
+pub fn conv_backward_adding(
+    geom: &ConvGeometry,
+    feats: &[f32],
+    cin: usize,
+    kernel: &[f32],
+    cout: usize,
+    grad_out: &[f32],
+    precision: Precision,
+    df: Vec<f32>,
+) -> ConvGrads {
+    backward(
+        geom,
+        feats,
+        cin,
+        kernel,
+        cout,
+        grad_out,
+        true,
+        precision,
+        None,
+        Some(df),
     )
 }
 
@@ -616,10 +645,11 @@ pub fn conv_backward_kept(
 ) -> ConvGrads {
     let kept = Some(kept).filter(|k| !k.cols.is_empty());
     backward(
-        geom, feats, cin, kernel, cout, grad_out, want_feats, precision, kept,
+        geom, feats, cin, kernel, cout, grad_out, want_feats, precision, kept, None,
     )
 }
 
+/// The forms' backward; dL/dfeatures added into `df_base` when given.
 #[allow(clippy::too_many_arguments)]
 fn backward(
     geom: &ConvGeometry,
@@ -631,32 +661,59 @@ fn backward(
     want_feats: bool,
     precision: Precision,
     kept: Option<&KeptColumns>,
+    df_base: Option<Vec<f32>>,
 ) -> ConvGrads {
-    let n_out = geom.n_out();
-    let n_in = geom.n_in;
     assert_eq!(
         grad_out.len(),
-        n_out * cout,
+        geom.n_out() * cout,
         "upstream gradient must be n_out × cout"
     );
-    assert_eq!(feats.len(), n_in * cin, "features must be n_in × cin");
+    assert_eq!(feats.len(), geom.n_in * cin, "features must be n_in × cin");
     assert_eq!(
         kernel.len(),
         geom.cells * cin * cout,
         "kernel must be cells·cin × cout"
     );
-    if transform_first(geom, cin, cout) {
-        return conv_backward_transform_first(geom, feats, cin, kernel, cout, grad_out, want_feats);
-    }
-    if let Some(plan) = cellwise::backward_plan(geom, cin, precision) {
-        let (kernel, feats) = cellwise::conv_backward_cellwise(
-            geom, plan, feats, cin, kernel, cout, grad_out, want_feats,
-        );
+    if let Some(plan) =
+        cellwise::backward_plan(geom, cin, precision).filter(|_| !transform_first(geom, cin, cout))
+    {
+        let df = want_feats.then(|| df_base.unwrap_or_else(|| F32.take(geom.n_in * cin, true)));
+        let (kernel, feats) =
+            cellwise::conv_backward_cellwise(geom, plan, feats, cin, kernel, cout, grad_out, df);
         return ConvGrads {
             feats,
             kernel,
             bias: bias_gradient(grad_out, cout),
         };
+    }
+    let mut grads = columns_backward(
+        geom, feats, cin, kernel, cout, grad_out, want_feats, precision, kept,
+    );
+    if let Some(mut base) = df_base {
+        for (b, g) in base.iter_mut().zip(&grads.feats) {
+            *b += g;
+        }
+        F32.give_back([std::mem::replace(&mut grads.feats, base)]);
+    }
+    grads
+}
+
+/// The columns (and transform-first) backward.
+#[allow(clippy::too_many_arguments)]
+fn columns_backward(
+    geom: &ConvGeometry,
+    feats: &[f32],
+    cin: usize,
+    kernel: &[f32],
+    cout: usize,
+    grad_out: &[f32],
+    want_feats: bool,
+    precision: Precision,
+    kept: Option<&KeptColumns>,
+) -> ConvGrads {
+    let n_in = geom.n_in;
+    if transform_first(geom, cin, cout) {
+        return conv_backward_transform_first(geom, feats, cin, kernel, cout, grad_out, want_feats);
     }
     let width = geom.cells * cin;
     // Kᵀ (cout × width): H = G · Kᵀ is computed as Hᵀ = (Kᵀ)ᵀ · Gᵀ, both operands
@@ -1177,6 +1234,15 @@ pub(crate) mod tests {
         let columns_form = !transform_first(&g, cin, cout)
             && cellwise::forward_plan(&g, cin, Precision::F32).is_none();
         assert_eq!(!kept.cols.is_empty(), columns_form);
+        // Added into a given df (the columns and transform-first forms add
+        // their result to it).
+        let base = data(inp.len() * cin, 9);
+        let added =
+            conv_backward_adding(&g, &feats, cin, &k, cout, &up, Precision::F32, base.clone());
+        assert_eq!(added.kernel, grads.kernel);
+        for ((a, b), d) in added.feats.iter().zip(&base).zip(&grads.feats) {
+            assert_eq!(*a, b + d);
+        }
         for want_feats in [true, false] {
             let from_kept = conv_backward_kept(
                 &g,
