@@ -649,7 +649,8 @@ pub fn conv_backward_kept(
     )
 }
 
-/// The forms' backward; dL/dfeatures added into `df_base` when given.
+/// The three forms' backward; dL/dfeatures added into `df_base` when given
+/// (the columns form's first chunk starts from it).
 #[allow(clippy::too_many_arguments)]
 fn backward(
     geom: &ConvGeometry,
@@ -674,10 +675,14 @@ fn backward(
         geom.cells * cin * cout,
         "kernel must be cells·cin × cout"
     );
-    if let Some(plan) =
-        cellwise::backward_plan(geom, cin, precision).filter(|_| !transform_first(geom, cin, cout))
-    {
-        let df = want_feats.then(|| df_base.unwrap_or_else(|| F32.take(geom.n_in * cin, true)));
+    let n_in = geom.n_in;
+    if transform_first(geom, cin, cout) {
+        return conv_backward_transform_first(
+            geom, feats, cin, kernel, cout, grad_out, want_feats, df_base,
+        );
+    }
+    if let Some(plan) = cellwise::backward_plan(geom, cin, precision) {
+        let df = want_feats.then(|| df_base.unwrap_or_else(|| F32.take(n_in * cin, true)));
         let (kernel, feats) =
             cellwise::conv_backward_cellwise(geom, plan, feats, cin, kernel, cout, grad_out, df);
         return ConvGrads {
@@ -685,35 +690,6 @@ fn backward(
             kernel,
             bias: bias_gradient(grad_out, cout),
         };
-    }
-    let mut grads = columns_backward(
-        geom, feats, cin, kernel, cout, grad_out, want_feats, precision, kept,
-    );
-    if let Some(mut base) = df_base {
-        for (b, g) in base.iter_mut().zip(&grads.feats) {
-            *b += g;
-        }
-        F32.give_back([std::mem::replace(&mut grads.feats, base)]);
-    }
-    grads
-}
-
-/// The columns (and transform-first) backward.
-#[allow(clippy::too_many_arguments)]
-fn columns_backward(
-    geom: &ConvGeometry,
-    feats: &[f32],
-    cin: usize,
-    kernel: &[f32],
-    cout: usize,
-    grad_out: &[f32],
-    want_feats: bool,
-    precision: Precision,
-    kept: Option<&KeptColumns>,
-) -> ConvGrads {
-    let n_in = geom.n_in;
-    if transform_first(geom, cin, cout) {
-        return conv_backward_transform_first(geom, feats, cin, kernel, cout, grad_out, want_feats);
     }
     let width = geom.cells * cin;
     // Kᵀ (cout × width): H = G · Kᵀ is computed as Hᵀ = (Kᵀ)ᵀ · Gᵀ, both operands
@@ -763,13 +739,18 @@ fn columns_backward(
     // Chunks of consecutive tiles, each folded into its own dK and df, then added
     // in chunk order: no two tasks write the same place, and the sums do not
     // depend on thread scheduling (bit-identical runs, exact training resumes).
+    // The first chunk's df starts from `df_base` where one is given.
     let per_chunk = n_tiles.div_ceil(CHUNKS).max(1);
-    let partials: Vec<(Vec<f32>, Vec<f32>)> = (0..n_tiles.div_ceil(per_chunk))
+    let mut bases: Vec<Option<Vec<f32>>> = vec![None; n_tiles.div_ceil(per_chunk).max(1)];
+    bases[0] = df_base.filter(|_| want_feats);
+    let partials: Vec<(Vec<f32>, Vec<f32>)> = bases
         .into_par_iter()
-        .map(|c| {
+        .enumerate()
+        .map(|(c, base)| {
             let mut buf = F32.take(BACKWARD_TILE * stride, false);
             let mut g = F32.take(BACKWARD_TILE * cout, false);
-            let mut df = F32.take(if want_feats { n_in * cin } else { 0 }, true);
+            let mut df =
+                base.unwrap_or_else(|| F32.take(if want_feats { n_in * cin } else { 0 }, true));
             // dK (width × cout) when `dk_direct` (the panel product), else
             // summed as dKᵀ (cout × width) and transposed once at the end: the
             // `gemm` crate's microkernel writes its output tiles down columns,
@@ -887,9 +868,10 @@ fn bias_gradient(grad_out: &[f32], cout: usize) -> Vec<f32> {
 /// Backward of [`conv_forward_transform_first`], its adjoint: the upstream
 /// gradient scattered to the inputs per cell, `Z_i[cell·cout + co] = Σ c ·
 /// G_q[co]` over the entries (q, cell) of input i (n_in × cells·cout), then
-/// `dK' = Fᵀ · Z` and `df = Z · K'ᵀ` (K' as the forward's). Cout values move per
-/// neighbour where the column form moves cin. The products are small (f32 in
-/// either precision).
+/// `dK' = Fᵀ · Z` and `df = Z · K'ᵀ` (K' as the forward's; added into
+/// `df_base` when given). Cout values move per neighbour where the column form
+/// moves cin. The products are small (f32 in either precision).
+#[allow(clippy::too_many_arguments)]
 fn conv_backward_transform_first(
     geom: &ConvGeometry,
     feats: &[f32],
@@ -898,6 +880,7 @@ fn conv_backward_transform_first(
     cout: usize,
     grad_out: &[f32],
     want_feats: bool,
+    df_base: Option<Vec<f32>>,
 ) -> ConvGrads {
     let (cells, n_in, n_out) = (geom.cells, geom.n_in, geom.n_out());
     let wide = cells * cout;
@@ -921,21 +904,26 @@ fn conv_backward_transform_first(
     );
     let mut dk = vec![0f32; cells * cin * cout];
     swap_axes(&dkt, cin, cells, cout, &mut dk);
-    let mut df = Vec::new();
+    // df = [df_base +] Z · K'ᵀ: added into the given base, else overwriting a
+    // buffer.
+    let mut dx = Vec::new();
     if want_feats {
         let kt = kernel_by_input_channel(kernel, cells, cin, cout);
-        df = F32.take(n_in * cin, false);
+        let adding = df_base.is_some();
+        dx = df_base.unwrap_or_else(|| F32.take(n_in * cin, false));
         const ROWS: usize = 256;
-        df.par_chunks_mut(ROWS * cin)
+        dx.par_chunks_mut(ROWS * cin)
             .zip(z.par_chunks(ROWS * wide))
             .for_each(|(d, zc)| {
                 let rows = zc.len() / wide;
-                sgemm(rows, cin, wide, zc, wide, 1, &kt, 1, wide, d, cin, 1, false);
+                sgemm(
+                    rows, cin, wide, zc, wide, 1, &kt, 1, wide, d, cin, 1, adding,
+                );
             });
     }
     F32.give_back([z]);
     ConvGrads {
-        feats: df,
+        feats: dx,
         kernel: dk,
         bias: bias_gradient(grad_out, cout),
     }
@@ -1234,14 +1222,14 @@ pub(crate) mod tests {
         let columns_form = !transform_first(&g, cin, cout)
             && cellwise::forward_plan(&g, cin, Precision::F32).is_none();
         assert_eq!(!kept.cols.is_empty(), columns_form);
-        // Added into a given df (the columns and transform-first forms add
-        // their result to it).
+        // Added into a given df: that df plus the input gradient.
         let base = data(inp.len() * cin, 9);
         let added =
             conv_backward_adding(&g, &feats, cin, &k, cout, &up, Precision::F32, base.clone());
         assert_eq!(added.kernel, grads.kernel);
-        for ((a, b), d) in added.feats.iter().zip(&base).zip(&grads.feats) {
-            assert_eq!(*a, b + d);
+        for ((a, b), want) in added.feats.iter().zip(&base).zip(&df) {
+            let want = *b as f64 + want;
+            approx::assert_abs_diff_eq!(*a as f64, want, epsilon = 1e-4 * (1.0 + want.abs()));
         }
         for want_feats in [true, false] {
             let from_kept = conv_backward_kept(
