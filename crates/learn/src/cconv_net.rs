@@ -303,9 +303,9 @@ impl CConvNet {
             .collect();
         let normals = box_normals.as_flattened();
 
-        let conv = |geom: &ConvGeometry, l: &ConvLayer, x: &[f32]| {
+        let conv = |geom: &ConvGeometry, l: &ConvLayer, x: &[f32], keep| {
             let t = std::time::Instant::now();
-            let y = l.forward(geom, x, self.precision);
+            let y = l.forward_with(geom, x, self.precision, keep);
             conv_time.set(conv_time.get() + t.elapsed().as_secs_f64());
             y
         };
@@ -317,16 +317,20 @@ impl CConvNet {
             dense_time.set(dense_time.get() + t.elapsed().as_secs_f64());
             y
         };
-        let t_obs = std::time::Instant::now();
-        let (c_obs, wall_columns) =
-            self.conv0_obstacle
-                .forward_keeping(&wall_geom, normals, self.precision);
-        conv_time.set(conv_time.get() + t_obs.elapsed().as_secs_f64());
-        let t_fl = std::time::Instant::now();
-        let (c_fl, fluid_columns) =
-            self.conv0_fluid
-                .forward_keeping(&fluid_geom, &fluid_feats, self.precision);
-        conv_time.set(conv_time.get() + t_fl.elapsed().as_secs_f64());
+        // Layer 0's particle convs keep their columns for the backward.
+        let (mut wall_columns, mut fluid_columns) = Default::default();
+        let c_obs = conv(
+            &wall_geom,
+            &self.conv0_obstacle,
+            normals,
+            Some(&mut wall_columns),
+        );
+        let c_fl = conv(
+            &fluid_geom,
+            &self.conv0_fluid,
+            &fluid_feats,
+            Some(&mut fluid_columns),
+        );
         let d_fl = dense(&self.dense0_fluid, &fluid_feats);
         let mut h = [
             concat_layer0(&c_obs, &c_fl, &d_fl),
@@ -336,7 +340,7 @@ impl CConvNet {
         ];
         for k in 0..3 {
             let x = relu(&h[k]);
-            let mut y = conv(&fluid_geom, &self.convs[k], &x);
+            let mut y = conv(&fluid_geom, &self.convs[k], &x, None);
             accumulate(&mut y, &dense(&self.denses[k], &x));
             F32.give_back([x]);
             // The residual adds the pre-activation input where the widths match.

@@ -6,10 +6,7 @@
 
 use crate::bf16::Precision;
 use crate::cconv::geometry::ConvGeometry;
-use crate::cconv::op::{
-    ConvGrads, KeptColumns, conv_backward, conv_backward_adding, conv_backward_kept, conv_forward,
-    conv_forward_keeping,
-};
+use crate::cconv::op::{ConvGrads, KeptColumns, conv_backward_with, conv_forward_with};
 use crate::gemm::{PackedPanels, Panels, matmul_panels, sgemm};
 use crate::pool::F32;
 use crate::profile::{self, Stage};
@@ -71,51 +68,32 @@ impl ConvLayer {
 
     /// Forward: `y (n_out × cout) = conv(x (n_in × cin))` on `geom`.
     pub fn forward(&self, geom: &ConvGeometry, x: &[f32], precision: Precision) -> Vec<f32> {
-        profile::timed(Stage::ForwardConvs, || {
-            // conv_forward writes every row (bias first): no zeroing.
-            let mut y = F32.take(geom.n_out() * self.cout, false);
-            conv_forward(
-                geom,
-                x,
-                self.cin,
-                &self.kernel,
-                &self.bias,
-                self.cout,
-                &mut y,
-                precision,
-            );
-            y
-        })
+        self.forward_with(geom, x, precision, None)
     }
 
-    /// [`ConvLayer::forward`], its columns kept for [`ConvLayer::backward`]
-    /// (for a conv whose input gradient is not wanted: the walls conv).
-    pub fn forward_keeping(
+    /// [`ConvLayer::forward`], its columns kept in `keep` when given, for
+    /// [`ConvLayer::backward`] (layer 0's particle convs: gathering their few
+    /// channels again cost as much as their products).
+    pub fn forward_with(
         &self,
         geom: &ConvGeometry,
         x: &[f32],
         precision: Precision,
-    ) -> (Vec<f32>, KeptColumns) {
+        keep: Option<&mut KeptColumns>,
+    ) -> Vec<f32> {
         profile::timed(Stage::ForwardConvs, || {
+            // conv_forward writes every row (bias first): no zeroing.
             let mut y = F32.take(geom.n_out() * self.cout, false);
-            let kept = conv_forward_keeping(
-                geom,
-                x,
-                self.cin,
-                &self.kernel,
-                &self.bias,
-                self.cout,
-                &mut y,
-                precision,
-            );
-            (y, kept)
+            let (k, b) = (&self.kernel, &self.bias);
+            conv_forward_with(geom, x, self.cin, k, b, self.cout, &mut y, precision, keep);
+            y
         })
     }
 
     /// Backward of [`ConvLayer::forward`] for upstream `dy` (n_out × cout), its
     /// GEMMs in `precision`: accumulates dkernel, dbias into `grad` and returns
     /// dx (n_in × cin), empty unless `want_feats`; with the columns its forward
-    /// kept ([`ConvLayer::forward_keeping`]) where there are any. Positions
+    /// kept ([`ConvLayer::forward_with`]) where there are any. Positions
     /// get no gradient (docs/cconv_spec.md §2.7).
     #[allow(clippy::too_many_arguments)]
     pub fn backward(
@@ -130,12 +108,9 @@ impl ConvLayer {
     ) -> Vec<f32> {
         profile::timed(Stage::BackwardConvs, || {
             let (k, c) = (&self.kernel, self.cin);
-            let g = match kept {
-                Some(kept) => {
-                    conv_backward_kept(geom, x, c, k, self.cout, dy, want_feats, precision, kept)
-                }
-                None => conv_backward(geom, x, c, k, self.cout, dy, want_feats, precision),
-            };
+            let g = conv_backward_with(
+                geom, x, c, k, self.cout, dy, want_feats, precision, kept, None,
+            );
             Self::add_parameter_gradients(g, grad)
         })
     }
@@ -153,7 +128,18 @@ impl ConvLayer {
     ) -> Vec<f32> {
         profile::timed(Stage::BackwardConvs, || {
             let (k, c) = (&self.kernel, self.cin);
-            let g = conv_backward_adding(geom, x, c, k, self.cout, dy, precision, dx);
+            let g = conv_backward_with(
+                geom,
+                x,
+                c,
+                k,
+                self.cout,
+                dy,
+                true,
+                precision,
+                None,
+                Some(dx),
+            );
             Self::add_parameter_gradients(g, grad)
         })
     }

@@ -440,16 +440,21 @@ impl MicelleNet {
     ) -> MicelleForward {
         let n = mg.n_particles();
         let t0 = Instant::now();
-        let (c_obs, wall_columns) =
-            self.conv0_obstacle
-                .forward_keeping(wall_geom, normals, self.precision);
+        let mut wall_columns = KeptColumns::default();
+        let c_obs = self.conv0_obstacle.forward_with(
+            wall_geom,
+            normals,
+            self.precision,
+            Some(&mut wall_columns),
+        );
         let t1 = Instant::now();
-        let (c_fl, fluid_columns) = match fluid_geom {
-            Some(g) => self.conv0_fluid.forward_keeping(g, f, self.precision),
-            None => (
-                micelle_features(&self.conv0_fluid, mg, f, self.precision),
-                KeptColumns::default(),
-            ),
+        let mut fluid_columns = KeptColumns::default();
+        let c_fl = match fluid_geom {
+            Some(g) => {
+                let keep = Some(&mut fluid_columns);
+                self.conv0_fluid.forward_with(g, f, self.precision, keep)
+            }
+            None => micelle_features(&self.conv0_fluid, mg, f, self.precision),
         };
         let t2 = Instant::now();
         let mut d_fl = F32.take(n * 32, false);

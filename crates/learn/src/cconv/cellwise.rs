@@ -437,7 +437,7 @@ mod tests {
     use super::*;
     use crate::cconv::geometry::{ConvConfig, Radius};
     use crate::cconv::op::tests::{data, naive_backward};
-    use crate::cconv::op::{conv_backward, conv_backward_adding, conv_forward, conv_forward_naive};
+    use crate::cconv::op::{conv_backward, conv_backward_with, conv_forward, conv_forward_naive};
 
     /// 300 points in a 0.5 m box and 40 output points among them, at a radius
     /// that gives each output a few neighbours: most of its 64 cells empty.
@@ -507,15 +507,17 @@ mod tests {
             assert!(no_df.feats.is_empty());
             // Scattered into a given df: that df plus the input gradient.
             let base = data(geom.n_in * cin, 5);
-            let added = conv_backward_adding(
+            let added = conv_backward_with(
                 &geom,
                 &feats,
                 cin,
                 &kernel,
                 cout,
                 &g,
+                true,
                 Precision::F32,
-                base.clone(),
+                None,
+                Some(base.clone()),
             );
             assert_eq!(added.kernel, grads.kernel);
             let (_, df) = naive_backward(&geom, &feats, cin, &kernel, cout, &g);

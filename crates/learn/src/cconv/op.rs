@@ -212,7 +212,7 @@ fn scatter_rows_of(
 
 /// The f32 columns of a forward pass in the columns form, one row of cells·cin
 /// per output point with neighbours, kept for the backward's dK
-/// ([`conv_backward_kept`]): the walls conv, whose normals are data, had half
+/// ([`conv_backward_with`]): the walls conv, whose normals are data, had half
 /// its time in gathering the same columns twice. Empty where the forward took
 /// another form (the backward then gathers).
 #[derive(Clone, Debug, Default)]
@@ -239,38 +239,13 @@ pub fn conv_forward(
     out: &mut [f32],
     precision: Precision,
 ) {
-    forward(geom, feats, cin, kernel, bias, cout, out, precision, None);
+    conv_forward_with(geom, feats, cin, kernel, bias, cout, out, precision, None);
 }
 
-/// [`conv_forward`], its f32 columns kept for [`conv_backward_kept`].
+/// [`conv_forward`], its f32 columns kept in `keep` when given, for
+/// [`conv_backward_with`].
 #[allow(clippy::too_many_arguments)]
-pub fn conv_forward_keeping(
-    geom: &ConvGeometry,
-    feats: &[f32],
-    cin: usize,
-    kernel: &[f32],
-    bias: &[f32],
-    cout: usize,
-    out: &mut [f32],
-    precision: Precision,
-) -> KeptColumns {
-    let mut kept = KeptColumns::default();
-    forward(
-        geom,
-        feats,
-        cin,
-        kernel,
-        bias,
-        cout,
-        out,
-        precision,
-        Some(&mut kept),
-    );
-    kept
-}
-
-#[allow(clippy::too_many_arguments)]
-fn forward(
+pub(crate) fn conv_forward_with(
     geom: &ConvGeometry,
     feats: &[f32],
     cin: usize,
@@ -594,65 +569,20 @@ pub fn conv_backward(
     want_feats: bool,
     precision: Precision,
 ) -> ConvGrads {
-    backward(
+    conv_backward_with(
         geom, feats, cin, kernel, cout, grad_out, want_feats, precision, None, None,
     )
 }
 
-/// [`conv_backward`] with dL/dfeatures added into `df` (n_in × cin), returned
-/// as the grads' `feats`: the cell-major form scatters into it directly (an
-/// M-CConv's input gradient is added to its dense stream's, which was a zeroed
-/// buffer and a pass more).
+/// [`conv_backward`], reading the columns its forward kept (`kept`, of
+/// [`conv_forward_with`] on the same geometry, features and `cin`) where it
+/// kept any instead of gathering them again, and adding dL/dfeatures into
+/// `df_base` (n_in × cin) when given, returned as the grads' `feats`: the
+/// cell-major form scatters into it directly, the columns form's first chunk
+/// starts from it (an M-CConv's input gradient is added to its dense stream's,
+/// which was a zeroed buffer and a pass more).
 #[allow(clippy::too_many_arguments)]
-pub fn conv_backward_adding(
-    geom: &ConvGeometry,
-    feats: &[f32],
-    cin: usize,
-    kernel: &[f32],
-    cout: usize,
-    grad_out: &[f32],
-    precision: Precision,
-    df: Vec<f32>,
-) -> ConvGrads {
-    backward(
-        geom,
-        feats,
-        cin,
-        kernel,
-        cout,
-        grad_out,
-        true,
-        precision,
-        None,
-        Some(df),
-    )
-}
-
-/// [`conv_backward`] reading the columns its forward kept
-/// ([`conv_forward_keeping`] on the same geometry, features and `cin`) instead
-/// of gathering them again, where it kept them.
-#[allow(clippy::too_many_arguments)]
-pub fn conv_backward_kept(
-    geom: &ConvGeometry,
-    feats: &[f32],
-    cin: usize,
-    kernel: &[f32],
-    cout: usize,
-    grad_out: &[f32],
-    want_feats: bool,
-    precision: Precision,
-    kept: &KeptColumns,
-) -> ConvGrads {
-    let kept = Some(kept).filter(|k| !k.cols.is_empty());
-    backward(
-        geom, feats, cin, kernel, cout, grad_out, want_feats, precision, kept, None,
-    )
-}
-
-/// The three forms' backward; dL/dfeatures added into `df_base` when given
-/// (the columns form's first chunk starts from it).
-#[allow(clippy::too_many_arguments)]
-fn backward(
+pub(crate) fn conv_backward_with(
     geom: &ConvGeometry,
     feats: &[f32],
     cin: usize,
@@ -707,7 +637,7 @@ fn backward(
     // a column's elements in one L1 set; a cache line more per row does not
     // (dK's product 68 → 81 GFLOP/s at 128 rows, Zen 3). Kept columns are
     // unpadded: rows of the walls conv's 192 floats do not meet that.
-    let kept = kept.filter(|_| !bf16);
+    let kept = kept.filter(|k| !bf16 && !k.cols.is_empty());
     let stride = if dk_direct && kept.is_none() {
         width + ROW_PAD
     } else {
@@ -1208,7 +1138,8 @@ pub(crate) mod tests {
         let bias = data(cout, 8);
         let (mut y, mut y_kept) = (vec![0f32; out.len() * cout], vec![1f32; out.len() * cout]);
         conv_forward(&g, &feats, cin, &k, &bias, cout, &mut y, Precision::F32);
-        let kept = conv_forward_keeping(
+        let mut kept = KeptColumns::default();
+        conv_forward_with(
             &g,
             &feats,
             cin,
@@ -1217,6 +1148,7 @@ pub(crate) mod tests {
             cout,
             &mut y_kept,
             Precision::F32,
+            Some(&mut kept),
         );
         assert_eq!(y, y_kept);
         let columns_form = !transform_first(&g, cin, cout)
@@ -1224,15 +1156,26 @@ pub(crate) mod tests {
         assert_eq!(!kept.cols.is_empty(), columns_form);
         // Added into a given df: that df plus the input gradient.
         let base = data(inp.len() * cin, 9);
-        let added =
-            conv_backward_adding(&g, &feats, cin, &k, cout, &up, Precision::F32, base.clone());
+        let f32 = Precision::F32;
+        let added = conv_backward_with(
+            &g,
+            &feats,
+            cin,
+            &k,
+            cout,
+            &up,
+            true,
+            f32,
+            None,
+            Some(base.clone()),
+        );
         assert_eq!(added.kernel, grads.kernel);
         for ((a, b), want) in added.feats.iter().zip(&base).zip(&df) {
             let want = *b as f64 + want;
             approx::assert_abs_diff_eq!(*a as f64, want, epsilon = 1e-4 * (1.0 + want.abs()));
         }
         for want_feats in [true, false] {
-            let from_kept = conv_backward_kept(
+            let from_kept = conv_backward_with(
                 &g,
                 &feats,
                 cin,
@@ -1240,8 +1183,9 @@ pub(crate) mod tests {
                 cout,
                 &up,
                 want_feats,
-                Precision::F32,
-                &kept,
+                f32,
+                Some(&kept),
+                None,
             );
             let gathered =
                 conv_backward(&g, &feats, cin, &k, cout, &up, want_feats, Precision::F32);
