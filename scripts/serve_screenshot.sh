@@ -17,7 +17,7 @@ log=$(mktemp)
 pid=$!
 trap 'kill -INT $pid 2>/dev/null || true' EXIT
 for _ in $(seq 100); do grep -q 'http://' "$log" && break; sleep 0.1; done
-url=$(grep -o 'http://127.0.0.1:[0-9]*/' "$log")
+url=$(grep -o 'http://127.0.0.1:[0-9]*/[?a-z=0-9]*' "$log")
 echo "serving $url"
 node "$root/scripts/serve_screenshot/screenshot.mjs" "$url" "$out"
 kill -INT $pid

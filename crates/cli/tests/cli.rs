@@ -671,6 +671,8 @@ fn a_reused_output_folder_is_refused_replaced_whole_and_never_holds_the_input() 
         args.extend_from_slice(extra);
         micelle(&args)
     };
+    // An empty folder made beforehand is no other run's: it is used.
+    std::fs::create_dir(&out).unwrap();
     ok(&sim("60", &[]));
     assert_eq!(micelle_io::Rollout::load(&out).unwrap().len(), 61);
     // A second run into the same folder is refused, and the first stays whole.
@@ -923,6 +925,15 @@ fn simulate_and_compare_a_record() {
         assert!(p["summary"][key].is_number(), "{key} in {p}");
     }
     assert!(out.join("frame_000002.ply").is_file());
+    let listing = |d: &Path| {
+        let mut v: Vec<_> = std::fs::read_dir(d)
+            .unwrap()
+            .map(|e| e.unwrap().file_name())
+            .collect();
+        v.sort();
+        v
+    };
+    let before = (listing(&out), listing(dir.path()));
     // Frames 1 and 2 of the reference are ballistic (the body is in the air), so
     // the solver reproduces them to float rounding.
     let c: serde_json::Value = serde_json::from_str(&ok(&micelle(&[
@@ -952,7 +963,17 @@ fn simulate_and_compare_a_record() {
     let h = |p: &serde_json::Value| p[0]["height_m"].as_f64().unwrap();
     assert_eq!(h(pr), h(pc));
     assert_eq!(pr[0]["outside"], 0);
-    assert!(dir.path().join("sim/compare.png").is_file());
+    // Without --plot nothing was written: the inputs may be read-only data.
+    assert_eq!((listing(&out), listing(dir.path())), before);
+    let plot = dir.path().join("plots/c.png");
+    let said = ok(&micelle(&[
+        "compare",
+        rec.to_str().unwrap(),
+        out.to_str().unwrap(),
+        "--plot",
+        plot.to_str().unwrap(),
+    ]));
+    assert!(plot.is_file() && said.contains("c.png"), "{said}");
     // A broken init record is a one-line error naming the file.
     let bad = dir.path().join("bad.msgpack.zst");
     std::fs::write(&bad, b"\x28\xb5\x2f\xfd").unwrap();

@@ -13,7 +13,7 @@ pub mod frame;
 pub mod http;
 pub mod server;
 
-pub use server::{ServeConfig, ServeSummary, Server};
+pub use server::{Access, Limits, ServeConfig, ServeSummary, Server};
 
 use std::net::SocketAddr;
 

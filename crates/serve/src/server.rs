@@ -1,22 +1,32 @@
-//! The server: one acceptor on 127.0.0.1, one thread per connection, and the
-//! simulation thread that owns the [`Live`] simulation.
+//! The server: one acceptor on 127.0.0.1, one thread per connection (at most
+//! [`Limits::max_connections`]), and the simulation thread that owns the
+//! [`Live`] simulation.
 //!
 //! The simulation never waits for a socket: after each step it replaces the
 //! one published frame, and each viewer's thread sends the newest frame when
 //! its socket has taken the last one — a slow browser gets fewer frames, not
-//! late ones. Commands go the other way through a channel and are applied
-//! between two steps; each is answered on the socket it came from.
+//! late ones. Commands go the other way through a small queue per connection
+//! (its [`Mailbox`], dropped with it) and are applied between two frames,
+//! taking turns between the connections, for at most
+//! [`Limits::command_budget`]; what they changed is published once, then each
+//! is answered on the socket it came from. A connection whose queue is full is
+//! told it is busy (docs/serve.md, "Limits").
 
-use crate::{ServeError, frame, http};
+use crate::http::{self, Gate};
+use crate::{ServeError, frame};
 use micelle_sim::interactive::{Command, Live, LiveConfig, LiveStats, SolverChoice};
 use serde::Serialize;
-use std::io::ErrorKind;
-use std::net::{Ipv4Addr, SocketAddr, TcpListener, TcpStream};
+use std::collections::VecDeque;
+use std::io::{ErrorKind, Read, Write};
+use std::net::{Ipv4Addr, Shutdown, SocketAddr, TcpListener, TcpStream};
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
-use std::sync::mpsc::{self, Receiver, RecvTimeoutError, Sender};
-use std::sync::{Arc, Condvar, Mutex};
+use std::sync::mpsc::{self, Sender};
+use std::sync::{Arc, Condvar, Mutex, Weak};
 use std::thread;
 use std::time::{Duration, Instant};
+use tungstenite::protocol::WebSocketConfig;
+use tungstenite::protocol::frame::CloseFrame;
+use tungstenite::protocol::frame::coding::CloseCode;
 use tungstenite::{Bytes, Message, WebSocket};
 
 /// Frames a page that says how many it has drawn (`{"type": "drawn", "frames":
@@ -28,13 +38,67 @@ const MAX_IN_FLIGHT: u64 = 2;
 /// How often a viewer gets the numbers (s).
 const STATS_INTERVAL: Duration = Duration::from_millis(250);
 
-/// How often the plausibility numbers are measured while running (they need a
-/// neighbour search of their own).
+/// How often the numbers are measured while running.
 const MEASURE_INTERVAL: Duration = Duration::from_millis(200);
 
 /// How long a thread sleeps when it has nothing to do, between looks at the
 /// stop flag and its socket.
 const IDLE: Duration = Duration::from_millis(4);
+
+/// Messages a viewer's thread reads before it looks at its replies and frames
+/// again.
+const READ_BATCH: usize = 64;
+
+/// A viewer socket's kernel send buffer (bytes; Linux doubles it): about two
+/// frames of 8,000 particles.
+const SEND_BUFFER: usize = 256 * 1024;
+
+/// How long a connection refused for the limit is drained before it is closed
+/// (closing with its request unread would reset the answer away).
+const LINGER: Duration = Duration::from_secs(2);
+
+/// Refused connections drained at once; beyond, the oldest is closed.
+const MAX_LINGERING: usize = 256;
+
+/// What one client, and all of them together, may hold or send. Each is a
+/// flag of `micelle serve` (README, `serve`).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Limits {
+    /// Connections open at once: pages, scripts and viewers. One more is
+    /// answered 503 at once, without a thread.
+    pub max_connections: usize,
+    /// Largest message a viewer may send, and the most an unfinished one may
+    /// hold (bytes); a longer one closes its connection (1009, too big).
+    pub max_message_bytes: usize,
+    /// Commands of one connection waiting to be applied; one more is answered
+    /// "busy" and dropped.
+    pub max_queued: usize,
+    /// Longest the simulation spends applying commands between two frames
+    /// (at least one command is applied each time).
+    pub command_budget: Duration,
+}
+
+impl Default for Limits {
+    fn default() -> Limits {
+        Limits {
+            max_connections: 32,
+            max_message_bytes: 4096,
+            max_queued: 8,
+            command_budget: Duration::from_millis(10),
+        }
+    }
+}
+
+/// Who may use the server.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Access {
+    /// The page and the WebSocket need the token made at start (in the
+    /// address printed).
+    Token,
+    /// Any program on this machine that names the server may use it; browsers
+    /// still only from its own page (`--no-token`).
+    Open,
+}
 
 /// What `micelle serve` runs.
 pub struct ServeConfig {
@@ -45,11 +109,14 @@ pub struct ServeConfig {
     /// Frames per second the simulation is held to (50: real time); 0 steps as
     /// fast as the solver can.
     pub fps: f64,
+    /// What clients may hold and send.
+    pub limits: Limits,
 }
 
 /// A bound, not yet running server.
 pub struct Server {
     listener: TcpListener,
+    gate: Gate,
 }
 
 /// What a server did, when it stops.
@@ -61,6 +128,10 @@ pub struct ServeSummary {
     pub frames: usize,
     /// Commands applied.
     pub commands: usize,
+    /// Requests the gate refused (foreign Host or Origin, no token).
+    pub refused_requests: usize,
+    /// Connections refused for the limit.
+    pub refused_connections: usize,
 }
 
 /// The one frame on offer, and the latest numbers.
@@ -71,15 +142,32 @@ struct Published {
     stats_seq: u64,
 }
 
+/// One connection's commands on their way to the simulation and the answers
+/// on their way back. The connection holds it; the simulation only a weak
+/// reference, so what waits in it goes with the connection.
+#[derive(Default)]
+struct Mailbox {
+    commands: VecDeque<Command>,
+    replies: VecDeque<String>,
+}
+
 struct Shared {
     latest: Mutex<Published>,
     changed: Condvar,
+    /// The connections' mailboxes; `bell` rings when a command is posted.
+    mailboxes: Mutex<Vec<Weak<Mutex<Mailbox>>>>,
+    bell: Condvar,
     /// Viewers connected now, and since the start.
     viewers: AtomicUsize,
     viewers_seen: AtomicUsize,
+    /// Connections open now (their threads).
+    connections: AtomicUsize,
+    refused_requests: AtomicUsize,
     stop: Arc<AtomicBool>,
     /// The scene message every viewer gets first.
     hello: String,
+    gate: Gate,
+    limits: Limits,
 }
 
 impl Shared {
@@ -97,17 +185,117 @@ impl Shared {
         }
         self.changed.notify_all();
     }
+
+    /// A mailbox for a new connection.
+    fn open_mailbox(&self) -> Arc<Mutex<Mailbox>> {
+        let mailbox = Arc::new(Mutex::new(Mailbox::default()));
+        if let Ok(mut list) = self.mailboxes.lock() {
+            list.retain(|w| w.strong_count() > 0);
+            list.push(Arc::downgrade(&mailbox));
+        }
+        mailbox
+    }
+
+    /// Queues `cmd` for the simulation; false (and `cmd` dropped) when the
+    /// connection already has [`Limits::max_queued`] waiting.
+    fn post(&self, mailbox: &Mutex<Mailbox>, cmd: Command) -> bool {
+        match mailbox.lock() {
+            Ok(mut m) if m.commands.len() < self.limits.max_queued => m.commands.push_back(cmd),
+            _ => return false,
+        }
+        // Rung under the list's lock: the simulation looks for commands and
+        // starts waiting under it, so the ring cannot fall between the two.
+        let _list = self.mailboxes.lock();
+        self.bell.notify_one();
+        true
+    }
+
+    /// Waits up to `wait` for a command to be posted.
+    fn wait_for_commands(&self, wait: Duration) {
+        let Ok(list) = self.mailboxes.lock() else {
+            return;
+        };
+        let pending = list
+            .iter()
+            .filter_map(Weak::upgrade)
+            .any(|m| m.lock().is_ok_and(|m| !m.commands.is_empty()));
+        if !pending && !wait.is_zero() {
+            let _ = self.bell.wait_timeout(list, wait);
+        }
+    }
+
+    /// The connections that are still open, starting with the one after
+    /// `turn`'s, so that a budget cut short does not always favour the first.
+    fn open_mailboxes(&self, turn: usize) -> Vec<Arc<Mutex<Mailbox>>> {
+        let Ok(mut list) = self.mailboxes.lock() else {
+            return Vec::new();
+        };
+        list.retain(|w| w.strong_count() > 0);
+        let mut open: Vec<_> = list.iter().filter_map(Weak::upgrade).collect();
+        if !open.is_empty() {
+            let k = turn % open.len();
+            open.rotate_left(k);
+        }
+        open
+    }
 }
 
-/// A command from a viewer, with the way back to it.
-type Envelope = (Command, Sender<String>);
+/// Holds one of [`Limits::max_connections`] while its connection lasts.
+struct Slot<'a>(&'a AtomicUsize);
+
+impl Drop for Slot<'_> {
+    fn drop(&mut self) {
+        self.0.fetch_sub(1, Ordering::SeqCst);
+    }
+}
+
+/// A connection refused for the limit: answered at once, drained until its
+/// client closes or [`LINGER`] is over.
+struct Refused {
+    stream: TcpStream,
+    since: Instant,
+}
+
+impl Refused {
+    fn new(stream: TcpStream, limit: usize) -> Option<Refused> {
+        stream.set_nonblocking(true).ok()?;
+        // A fresh socket's buffer takes the short answer whole.
+        let _ = (&stream).write_all(http::too_many_connections(limit).as_bytes());
+        let _ = stream.shutdown(Shutdown::Write);
+        Some(Refused {
+            stream,
+            since: Instant::now(),
+        })
+    }
+
+    /// Reads what arrived; false once it can be closed.
+    fn drain(&mut self) -> bool {
+        let mut buf = [0u8; 4096];
+        loop {
+            match self.stream.read(&mut buf) {
+                Ok(0) => return false,
+                Ok(_) => {}
+                Err(e) if e.kind() == ErrorKind::WouldBlock => {
+                    return self.since.elapsed() < LINGER;
+                }
+                Err(_) => return false,
+            }
+        }
+    }
+}
 
 impl Server {
-    /// Binds 127.0.0.1:`port` (0: a free port); loopback only.
-    pub fn bind(port: u16) -> Result<Server, ServeError> {
+    /// Binds 127.0.0.1:`port` (0: a free port); loopback only. With
+    /// [`Access::Token`] a fresh token guards the page and the WebSocket.
+    pub fn bind(port: u16, access: Access) -> Result<Server, ServeError> {
         let addr = SocketAddr::from((Ipv4Addr::LOCALHOST, port));
         let listener = TcpListener::bind(addr).map_err(|e| ServeError::Bind { addr, error: e })?;
-        Ok(Server { listener })
+        let token = match access {
+            Access::Token => Some(Gate::random_token()?),
+            Access::Open => None,
+        };
+        let gate = Gate::new(listener.local_addr()?.port(), token);
+        Ok(Server { listener, gate })
     }
 
     /// The address it listens on.
@@ -115,8 +303,19 @@ impl Server {
         Ok(self.listener.local_addr()?)
     }
 
+    /// The address a user opens (with the token, if there is one).
+    pub fn url(&self) -> String {
+        self.gate.url()
+    }
+
+    /// The run's token, if it has one.
+    pub fn token(&self) -> Option<&str> {
+        self.gate.token()
+    }
+
     /// Serves until `stop` is set: the page at `/`, the frames and commands at
-    /// `/ws`. `log` gets one line per viewer and per simulation error.
+    /// `/ws`. `log` gets one line per viewer, per refused request and per
+    /// simulation error.
     pub fn run(
         self,
         config: ServeConfig,
@@ -134,6 +333,7 @@ impl Server {
             "fps": config.fps,
         })
         .to_string();
+        let limits = config.limits;
         let shared = Arc::new(Shared {
             latest: Mutex::new(Published {
                 seq: 0,
@@ -142,17 +342,22 @@ impl Server {
                 stats_seq: 0,
             }),
             changed: Condvar::new(),
+            mailboxes: Mutex::new(Vec::new()),
+            bell: Condvar::new(),
             viewers: AtomicUsize::new(0),
             viewers_seen: AtomicUsize::new(0),
+            connections: AtomicUsize::new(0),
+            refused_requests: AtomicUsize::new(0),
             stop,
             hello,
+            gate: self.gate.clone(),
+            limits,
         });
-        let (tx, rx) = mpsc::channel::<Envelope>();
         let (ready_tx, ready_rx) = mpsc::channel();
         let mut summary = ServeSummary::default();
         thread::scope(|scope| {
             let sim_shared = Arc::clone(&shared);
-            let sim = scope.spawn(move || simulate(config, &sim_shared, rx, ready_tx, log));
+            let sim = scope.spawn(move || simulate(config, &sim_shared, ready_tx, log));
             // The simulation is made in its own thread (a solver is not Send);
             // serving starts once it stands.
             match ready_rx.recv() {
@@ -161,12 +366,34 @@ impl Server {
                 Err(_) => return Err(ServeError::Stopped("the simulation thread ended".into())),
             }
             self.listener.set_nonblocking(true)?;
+            let mut refused: VecDeque<Refused> = VecDeque::new();
+            let (mut over_limit, mut unlogged, mut logged_at) = (0usize, 0usize, None::<Instant>);
             while !shared.stop.load(Ordering::SeqCst) {
+                refused.retain_mut(Refused::drain);
                 match self.listener.accept() {
                     Ok((stream, peer)) => {
-                        let (shared, tx) = (Arc::clone(&shared), tx.clone());
+                        if shared.connections.load(Ordering::SeqCst) >= limits.max_connections {
+                            over_limit += 1;
+                            unlogged += 1;
+                            if refused.len() == MAX_LINGERING {
+                                refused.pop_front();
+                            }
+                            refused.extend(Refused::new(stream, limits.max_connections));
+                            // One line a second at most, however many come.
+                            if logged_at.is_none_or(|t| t.elapsed() >= Duration::from_secs(1)) {
+                                log(&format!(
+                                    "refused {unlogged} connection(s) beyond --max-connections {}",
+                                    limits.max_connections
+                                ));
+                                (unlogged, logged_at) = (0, Some(Instant::now()));
+                            }
+                            continue;
+                        }
+                        shared.connections.fetch_add(1, Ordering::SeqCst);
+                        let shared = Arc::clone(&shared);
                         scope.spawn(move || {
-                            if let Err(e) = connection(stream, &shared, tx, log) {
+                            let _slot = Slot(&shared.connections);
+                            if let Err(e) = connection(stream, &shared, log) {
                                 log(&format!("{peer}: {e}"));
                             }
                         });
@@ -176,7 +403,6 @@ impl Server {
                 }
             }
             shared.changed.notify_all();
-            drop(tx);
             let (frames, commands) = sim
                 .join()
                 .map_err(|_| ServeError::Stopped("the simulation thread panicked".into()))??;
@@ -184,6 +410,8 @@ impl Server {
                 viewers: shared.viewers_seen.load(Ordering::SeqCst),
                 frames,
                 commands,
+                refused_requests: shared.refused_requests.load(Ordering::SeqCst),
+                refused_connections: over_limit,
             };
             Ok(())
         })?;
@@ -191,13 +419,12 @@ impl Server {
     }
 }
 
-/// The simulation thread: commands between steps, steps paced to `fps` while
-/// anyone watches, every frame published. Returns frames stepped and commands
-/// applied.
+/// The simulation thread: commands between frames (within the budget), steps
+/// paced to `fps` while anyone watches, every frame published. Returns frames
+/// stepped and commands applied.
 fn simulate(
     config: ServeConfig,
     shared: &Shared,
-    rx: Receiver<Envelope>,
     ready: Sender<Result<(), ServeError>>,
     log: &(dyn Fn(&str) + Sync),
 ) -> Result<(usize, usize), ServeError> {
@@ -212,44 +439,39 @@ fn simulate(
     let period = (config.fps > 0.0).then(|| Duration::from_secs_f64(1.0 / config.fps));
     let encode = |live: &Live| Bytes::from(frame::encode(&live.state().pos, &live.state().vel));
     shared.publish(Some(encode(&live)), Some(live.stats()));
-    let (mut frames, mut commands) = (0usize, 0usize);
+    let mut published = live.version();
+    let (mut frames, mut commands, mut turn) = (0usize, 0usize, 0usize);
     let mut next = Instant::now();
     let mut measured = Instant::now();
+    let stepping = |live: &Live| shared.viewers.load(Ordering::SeqCst) > 0 && live.wants_step();
     while !shared.stop.load(Ordering::SeqCst) {
-        let viewers = shared.viewers.load(Ordering::SeqCst);
         // Nobody watching, paused, or early for the next frame: wait for a command.
-        let idle = viewers == 0 || !live.wants_step();
-        let wait = if idle {
-            Some(IDLE * 10)
+        let wait = if stepping(&live) {
+            period.map_or(Duration::ZERO, |_| {
+                next.saturating_duration_since(Instant::now())
+            })
         } else {
-            period.map(|_| next.saturating_duration_since(Instant::now()))
+            IDLE * 10
         };
-        let cmd = match wait {
-            Some(w) if !w.is_zero() => match rx.recv_timeout(w) {
-                Ok(c) => Some(c),
-                Err(RecvTimeoutError::Timeout) => None,
-                Err(RecvTimeoutError::Disconnected) => break,
-            },
-            _ => rx.try_recv().ok(),
-        };
-        if let Some((cmd, reply)) = cmd {
-            let kind = cmd.kind();
-            let answer = match live.apply(cmd) {
-                Ok(message) => {
-                    commands += 1;
-                    serde_json::json!({"type": "ok", "command": kind, "message": message})
-                        .to_string()
-                }
-                Err(e) => refusal(Some(kind), &e.to_string()),
-            };
-            // Commands change what a paused viewer sees at once; published
-            // before the reply, so that numbers sent after it show the change.
-            shared.publish(Some(encode(&live)), Some(live.stats()));
-            let _ = reply.send(answer);
+        shared.wait_for_commands(wait);
+        let replies = apply_commands(&mut live, shared, &mut turn);
+        if !replies.is_empty() {
+            commands += replies.iter().filter(|(_, _, ok)| *ok).count();
+            // What the commands changed, once for all of them, before their
+            // replies: numbers sent after a reply show its change. A frame
+            // only if the fluid changed (most commands change the numbers).
+            let fresh = (live.version() != published).then(|| encode(&live));
+            published = live.version();
+            shared.publish(fresh, Some(live.stats()));
             measured = Instant::now();
-            continue;
+            for (mailbox, reply, _) in replies {
+                if let Ok(mut m) = mailbox.lock() {
+                    m.replies.push_back(reply);
+                }
+            }
+            shared.changed.notify_all();
         }
-        if idle || period.is_some_and(|_| Instant::now() < next) {
+        if !stepping(&live) || period.is_some_and(|_| Instant::now() < next) {
             continue;
         }
         match live.advance() {
@@ -260,6 +482,7 @@ fn simulate(
                         measured = Instant::now();
                         live.stats()
                     });
+                published = live.version();
                 shared.publish(Some(encode(&live)), stats);
             }
             Ok(false) => {}
@@ -280,24 +503,71 @@ fn simulate(
     Ok((frames, commands))
 }
 
+/// Applies the waiting commands, one per connection in turn, until none wait
+/// or [`Limits::command_budget`] is spent; returns each one's mailbox, answer,
+/// and whether it was applied.
+fn apply_commands(
+    live: &mut Live,
+    shared: &Shared,
+    turn: &mut usize,
+) -> Vec<(Arc<Mutex<Mailbox>>, String, bool)> {
+    let start = Instant::now();
+    let mut out = Vec::new();
+    let open = shared.open_mailboxes(*turn);
+    *turn = turn.wrapping_add(1);
+    loop {
+        let mut any = false;
+        for mailbox in &open {
+            let Some(cmd) = mailbox.lock().ok().and_then(|mut m| m.commands.pop_front()) else {
+                continue;
+            };
+            any = true;
+            let kind = cmd.kind();
+            let (answer, ok) = match live.apply(cmd) {
+                Ok(message) => (
+                    serde_json::json!({"type": "ok", "command": kind, "message": message})
+                        .to_string(),
+                    true,
+                ),
+                Err(e) => (refusal(Some(kind), &e.to_string()), false),
+            };
+            out.push((Arc::clone(mailbox), answer, ok));
+            if start.elapsed() >= shared.limits.command_budget {
+                return out;
+            }
+        }
+        if !any {
+            return out;
+        }
+    }
+}
+
 /// One connection: a page or asset request, or the WebSocket.
 fn connection(
     stream: TcpStream,
     shared: &Shared,
-    tx: Sender<Envelope>,
     log: &(dyn Fn(&str) + Sync),
 ) -> Result<(), ServeError> {
     stream.set_nonblocking(false)?;
     stream.set_read_timeout(Some(Duration::from_secs(5)))?;
-    match http::route(&stream)? {
+    let peer = stream.peer_addr()?;
+    match http::route(&stream, &shared.gate)? {
         http::Route::WebSocket => {
-            let peer = stream.peer_addr()?;
-            let ws = tungstenite::accept(stream)
+            let max = shared.limits.max_message_bytes;
+            let config = WebSocketConfig::default()
+                .read_buffer_size(16 * 1024)
+                .max_message_size(Some(max))
+                .max_frame_size(Some(max));
+            let ws = tungstenite::accept_with_config(stream, Some(config))
                 .map_err(|e| ServeError::WebSocket(format!("handshake: {e}")))?;
+            // The kernel's own buffer would hold seconds of frames for a slow
+            // viewer (it grows to megabytes): a few frames, and the newest is
+            // never far behind.
+            socket2::SockRef::from(ws.get_ref()).set_send_buffer_size(SEND_BUFFER)?;
             shared.viewers.fetch_add(1, Ordering::SeqCst);
             shared.viewers_seen.fetch_add(1, Ordering::SeqCst);
             log(&format!("viewer {peer} connected"));
-            let r = viewer(ws, shared, tx);
+            let r = viewer(ws, shared);
             shared.viewers.fetch_sub(1, Ordering::SeqCst);
             log(&format!("viewer {peer} left"));
             match r {
@@ -305,15 +575,24 @@ fn connection(
                 r => r,
             }
         }
+        http::Route::Refused(why) => {
+            shared.refused_requests.fetch_add(1, Ordering::SeqCst);
+            log(&format!("refused {peer}: {why}"));
+            Ok(())
+        }
         http::Route::Answered => Ok(()),
     }
 }
 
 /// Sends one message; false when the socket cannot take it now (it is kept and
-/// goes out with the next flush).
+/// goes out with the next flush: tungstenite queues a message before it
+/// writes, so a full socket is no error).
 fn send(ws: &mut WebSocket<TcpStream>, msg: Message) -> Result<bool, ServeError> {
-    ws.write(msg).map_err(ws_error)?;
-    flush(ws)
+    match ws.write(msg) {
+        Ok(()) => flush(ws),
+        Err(tungstenite::Error::Io(e)) if e.kind() == ErrorKind::WouldBlock => Ok(false),
+        Err(e) => Err(ws_error(e)),
+    }
 }
 
 /// Flushes; false while the socket is still full.
@@ -351,6 +630,21 @@ fn ws_error(e: tungstenite::Error) -> ServeError {
     }
 }
 
+/// A read that failed: a message over the limit is answered with a close
+/// (1009, too big) before the connection ends.
+fn read_failed(ws: &mut WebSocket<TcpStream>, e: tungstenite::Error, max: usize) -> ServeError {
+    if let tungstenite::Error::Capacity(c) = &e {
+        let why = format!("message over {max} bytes (--max-message-bytes)");
+        let _ = ws.close(Some(CloseFrame {
+            code: CloseCode::Size,
+            reason: why.clone().into(),
+        }));
+        let _ = ws.flush();
+        return ServeError::WebSocket(format!("{why}: {c}; closed"));
+    }
+    ws_error(e)
+}
+
 /// The `error` reply to a message that changed nothing: its command's type
 /// where it parsed, and why.
 fn refusal(command: Option<&str>, message: &str) -> String {
@@ -372,13 +666,9 @@ fn drawn_count(text: &str) -> Option<u64> {
 }
 
 /// A viewer's socket: its commands in, the newest frame and the numbers out.
-fn viewer(
-    mut ws: WebSocket<TcpStream>,
-    shared: &Shared,
-    tx: Sender<Envelope>,
-) -> Result<(), ServeError> {
+fn viewer(mut ws: WebSocket<TcpStream>, shared: &Shared) -> Result<(), ServeError> {
     ws.get_mut().set_nonblocking(true)?;
-    let (reply_tx, reply_rx) = mpsc::channel::<String>();
+    let mailbox = shared.open_mailbox();
     let mut flushed = send(&mut ws, Message::text(shared.hello.clone()))?;
     let (mut sent_seq, mut sent_stats) = (0u64, 0u64);
     // Frames sent, and how many of them the page said it has (None: it does
@@ -391,7 +681,7 @@ fn viewer(
     // answer would take them for older ones). They wait for it.
     let mut unanswered = 0usize;
     let mut stats_at = Instant::now();
-    let mut delivered: std::collections::VecDeque<Instant> = Default::default();
+    let mut delivered: VecDeque<Instant> = Default::default();
     loop {
         if shared.stop.load(Ordering::SeqCst) {
             let _ = ws.close(None);
@@ -399,40 +689,66 @@ fn viewer(
             return Ok(());
         }
         let mut busy = false;
-        match ws.read() {
-            Ok(Message::Text(t)) if let Some(n) = drawn_count(t.as_str()) => {
-                busy = true;
-                drawn = Some(n.max(drawn.unwrap_or(0)));
+        // Its messages, while its socket takes the answers: a client that does
+        // not read is not read either, and its sends wait in its own kernel.
+        for _ in 0..READ_BATCH {
+            if !flushed {
+                break;
             }
-            Ok(Message::Text(t)) => {
-                busy = true;
-                match Command::parse(t.as_str()) {
-                    Ok(cmd) => {
-                        if tx.send((cmd, reply_tx.clone())).is_err() {
-                            return Ok(());
+            let msg = match ws.read() {
+                Ok(m) => m,
+                Err(tungstenite::Error::Io(e)) if e.kind() == ErrorKind::WouldBlock => break,
+                Err(e) => return Err(read_failed(&mut ws, e, shared.limits.max_message_bytes)),
+            };
+            busy = true;
+            let answer = match msg {
+                Message::Text(t) => match drawn_count(t.as_str()) {
+                    // No page has drawn more frames than it was sent.
+                    Some(n) if n > sent_frames => Some(refusal(
+                        Some("drawn"),
+                        &format!("drawn: {n} frames, but {sent_frames} were sent"),
+                    )),
+                    Some(n) => {
+                        drawn = Some(n.max(drawn.unwrap_or(0)));
+                        None
+                    }
+                    None => match Command::parse(t.as_str()) {
+                        Ok(cmd) => {
+                            let kind = cmd.kind();
+                            if shared.post(&mailbox, cmd) {
+                                unanswered += 1;
+                                None
+                            } else {
+                                Some(refusal(
+                                    Some(kind),
+                                    &format!(
+                                        "busy: {} commands of this connection wait to be applied; this one was dropped",
+                                        shared.limits.max_queued
+                                    ),
+                                ))
+                            }
                         }
-                        unanswered += 1;
-                    }
-                    Err(e) => {
-                        flushed = send(&mut ws, Message::text(refusal(None, &e.to_string())))?;
-                    }
+                        Err(e) => Some(refusal(None, &e.to_string())),
+                    },
+                },
+                Message::Binary(_) => Some(refusal(None, "bad message: commands are JSON text")),
+                // The page closes: the reply to its close frame is queued;
+                // nothing may be sent after it.
+                Message::Close(_) => {
+                    let _ = ws.flush();
+                    return Ok(());
                 }
+                _ => None,
+            };
+            if let Some(a) = answer {
+                flushed = send(&mut ws, Message::text(a))?;
             }
-            Ok(Message::Binary(_)) => {
-                let m = refusal(None, "bad message: commands are JSON text");
-                flushed = send(&mut ws, Message::text(m))?;
-            }
-            // The page closes: the reply to its close frame is queued; nothing
-            // may be sent after it.
-            Ok(Message::Close(_)) => {
-                let _ = ws.flush();
-                return Ok(());
-            }
-            Ok(_) => busy = true,
-            Err(tungstenite::Error::Io(e)) if e.kind() == ErrorKind::WouldBlock => {}
-            Err(e) => return Err(ws_error(e)),
         }
-        while let Ok(r) = reply_rx.try_recv() {
+        let replies: Vec<String> = match mailbox.lock() {
+            Ok(mut m) => m.replies.drain(..).collect(),
+            Err(_) => return Err(ServeError::Stopped("a mailbox was poisoned".into())),
+        };
+        for r in replies {
             flushed = send(&mut ws, Message::text(r))?;
             unanswered = unanswered.saturating_sub(1);
             busy = true;
@@ -440,8 +756,10 @@ fn viewer(
         if !flushed {
             flushed = flush(&mut ws)?;
         }
-        if unanswered > 0 {
-            thread::sleep(IDLE);
+        if unanswered > 0 || !flushed {
+            if !busy {
+                thread::sleep(IDLE);
+            }
             continue;
         }
         let (frame, stats) = match shared.latest.lock() {
@@ -454,11 +772,8 @@ fn viewer(
         };
         // A new frame goes out only once the last one has left: a slow
         // browser skips frames instead of queueing them.
-        let room = drawn.is_none_or(|d| sent_frames < d + MAX_IN_FLIGHT);
-        if flushed
-            && room
-            && let Some((seq, bytes)) = frame
-        {
+        let room = drawn.is_none_or(|d| sent_frames < d.saturating_add(MAX_IN_FLIGHT));
+        if room && let Some((seq, bytes)) = frame {
             flushed = send(&mut ws, Message::Binary(bytes))?;
             sent_seq = seq;
             sent_frames += 1;

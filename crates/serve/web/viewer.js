@@ -108,7 +108,10 @@ function showBox(lo, hi) {
 
 // ---- the socket -------------------------------------------------------------
 
-const ws = new WebSocket(`ws://${location.host}/ws`);
+// The run's token came in the address the server printed (the page's cookie
+// holds it too, for a reload without it).
+const token = new URLSearchParams(location.search).get('token');
+const ws = new WebSocket(`ws://${location.host}/ws${token ? `?token=${encodeURIComponent(token)}` : ''}`);
 ws.binaryType = 'arraybuffer';
 const send = (msg) => { if (ws.readyState === WebSocket.OPEN) ws.send(JSON.stringify(msg)); };
 let paused = false;

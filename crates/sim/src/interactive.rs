@@ -9,12 +9,13 @@
 
 use crate::dfsph::{DfsphRun, DfsphSim};
 use crate::obstacle::Obstacle;
-use crate::plausibility::Plausibility;
+use crate::plausibility::{Bulk, Plausibility};
 use crate::rollout::Quiet;
 use crate::simulator::{State, blowup};
 use crate::{LearnedOptions, Model, SimError, Simulator, Start};
 use micelle_core::PARTICLE_RADIUS;
 use serde::{Deserialize, Serialize};
+use std::cell::Cell;
 use std::collections::VecDeque;
 use std::time::Instant;
 
@@ -23,6 +24,11 @@ pub const GRAVITY: [f32; 3] = [0.0, -9.81, 0.0];
 
 /// Largest gravity a user may set (m/s²): a hard shake, not a centrifuge.
 pub const MAX_GRAVITY: f32 = 50.0;
+
+/// Fastest a dropped body of fluid may start (m/s): a hard throw, about twice
+/// the speed of fluid falling the height of the default box; the networks never
+/// saw much faster fluid, and a far faster body explodes the next step.
+pub const MAX_EMIT_SPEED: f32 = 10.0;
 
 /// Farthest a pushing sphere moves in one frame (m): it follows the mouse at
 /// up to 2.5 m/s, so that a jump of the pointer does not bury it in the fluid.
@@ -208,6 +214,10 @@ pub struct Live {
     error: Option<String>,
     /// [`LiveConfig::bounds`], kept: every push message is clamped into it.
     bounds: ([f32; 3], [f32; 3]),
+    /// Changes whenever the state may have ([`Live::version`]).
+    version: u64,
+    /// The state's [`Bulk`] numbers and the version they were measured at.
+    measured: Cell<Option<(u64, Bulk)>>,
 }
 
 impl Live {
@@ -231,6 +241,8 @@ impl Live {
             step_s: VecDeque::new(),
             error: None,
             bounds,
+            version: 0,
+            measured: Cell::new(None),
         })
     }
 
@@ -242,6 +254,13 @@ impl Live {
     /// The frame index since the last reset.
     pub fn frame(&self) -> usize {
         self.frame
+    }
+
+    /// A number that changes whenever the state may have changed (a step, a
+    /// reset, a switch of solver, fluid dropped in), so that a caller need not
+    /// compare positions to know whether a frame is new.
+    pub fn version(&self) -> u64 {
+        self.version
     }
 
     /// Whether [`Live::advance`] would step now.
@@ -278,10 +297,11 @@ impl Live {
                     return Err(SimError::Input("step acts only while paused".into()));
                 }
                 self.not_stopped()?;
-                self.steps_due += 1;
+                self.steps_due = self.steps_due.saturating_add(1);
                 Ok(format!("one step from frame {}", self.frame))
             }
             Command::Reset {} => {
+                self.version += 1;
                 let state = self.config.start.state.clone();
                 self.sim = make(&self.config, self.kind, &state)?;
                 self.state = state;
@@ -306,6 +326,7 @@ impl Live {
                     0
                 };
                 let mut sim = make(&self.config, value, &state)?;
+                self.version += 1;
                 sim.set_gravity(self.gravity);
                 sim.set_obstacle(self.sphere.as_ref());
                 self.sim = sim;
@@ -326,14 +347,16 @@ impl Live {
                 size,
                 velocity,
             } => {
-                let body = self.body(position, size.unwrap_or(0.3))?;
                 let vel = velocity.unwrap_or([0.0; 3]);
-                if !vel.iter().all(|c| c.is_finite()) {
+                let speed = vel.iter().map(|c| c * c).sum::<f32>().sqrt();
+                if !speed.is_finite() || speed > MAX_EMIT_SPEED {
                     return Err(SimError::Input(format!(
-                        "emit: velocity {vel:?} is not finite"
+                        "emit: velocity {vel:?} is not finite or faster than {MAX_EMIT_SPEED} m/s"
                     )));
                 }
+                let body = self.body(position, size.unwrap_or(0.3))?;
                 let v = vec![vel; body.len()];
+                self.version += 1;
                 self.sim.emit(&mut self.state, &body, &v);
                 Ok(format!("dropped {} particles", body.len()))
             }
@@ -367,6 +390,7 @@ impl Live {
             return Ok(false);
         }
         self.steps_due = self.steps_due.saturating_sub(1);
+        self.version += 1;
         let k = self.frame + 1;
         if let Some(e) = self.config.start.emitted_at(k) {
             self.sim.emit(&mut self.state, &e.pos, &e.vel);
@@ -395,11 +419,17 @@ impl Live {
         Ok(true)
     }
 
-    /// The numbers of the current frame.
-    pub fn stats(&mut self) -> LiveStats {
-        let p = self
-            .plausibility
-            .frame(self.frame as i64, &self.state.pos, &self.state.vel);
+    /// The numbers of the current frame (no neighbour search, and measured
+    /// once per state: cheap enough after every command).
+    pub fn stats(&self) -> LiveStats {
+        let p = match self.measured.get() {
+            Some((v, bulk)) if v == self.version => bulk,
+            _ => {
+                let bulk = self.plausibility.bulk(&self.state.pos, &self.state.vel);
+                self.measured.set(Some((self.version, bulk)));
+                bulk
+            }
+        };
         let timed = self.step_s.len().max(1) as f64;
         LiveStats {
             frame: self.frame,
@@ -651,6 +681,19 @@ mod tests {
             velocity: None,
         });
         assert!(big.unwrap_err().to_string().contains("--max-particles"));
+        assert_eq!(l.state().len(), 664);
+        // Thrown too fast, or not finite: refused in one line, nothing added.
+        for v in [[1e38, 0.0, 0.0], [0.0, -10.5, 0.0], [f32::NAN, 0.0, 0.0]] {
+            let e = l
+                .apply(Command::Emit {
+                    position: Some([0.0, 0.6, 0.0]),
+                    size: Some(0.1),
+                    velocity: Some(v),
+                })
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains("10 m/s") && !e.contains('\n'), "{e}");
+        }
         assert_eq!(l.state().len(), 664);
 
         // The sphere follows the pointer at MAX_PUSH_STEP per frame.

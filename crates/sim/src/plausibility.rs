@@ -54,6 +54,17 @@ pub struct FramePlausibility {
     pub centre_of_mass: [f64; 3],
 }
 
+/// The numbers of [`FramePlausibility`] that need no neighbour search.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Bulk {
+    /// Kinetic energy per unit mass of the particles inside the container (J/kg).
+    pub kinetic_energy: f64,
+    /// 95th-percentile height above the container floor (m).
+    pub height_m: f64,
+    /// Particles outside the container.
+    pub outside: usize,
+}
+
 /// Measures frames in one container. Holds a grid over the walls and the
 /// fluid's neighbour search, reused frame after frame. The measured particles
 /// have no wall particle within h, so the walls only decide which particles
@@ -99,10 +110,31 @@ impl Plausibility {
         (0..3).all(|a| p[a] >= lo[a] && p[a] <= hi[a])
     }
 
-    /// The particles of `pos` outside the container's box: the one number of
-    /// [`Plausibility::frame`] that needs no neighbour search.
+    /// The particles of `pos` outside the container's box.
     pub fn outside(&self, pos: &[[f32; 3]]) -> usize {
         pos.iter().filter(|p| !self.is_inside(p)).count()
+    }
+
+    /// The numbers of a frame that need no neighbour search (what `micelle
+    /// serve` shows, several times a second): kinetic energy of the particles
+    /// inside, height, particles outside. Non-finite positions give NaN height.
+    pub fn bulk(&self, pos: &[[f32; 3]], vel: &[[f32; 3]]) -> Bulk {
+        let finite = pos.iter().flatten().all(|c| c.is_finite());
+        let mut heights: Vec<f32> = pos.iter().map(|p| p[1] - self.floor).collect();
+        Bulk {
+            kinetic_energy: kinetic_energy(
+                pos.iter()
+                    .zip(vel)
+                    .filter(|(p, _)| self.is_inside(p))
+                    .map(|(_, v)| v),
+            ),
+            height_m: if finite {
+                percentile(&mut heights, 0.95) as f64
+            } else {
+                f64::NAN
+            },
+            outside: self.outside(pos),
+        }
     }
 
     /// The numbers of frame `frame` with positions `pos` and velocities `vel`.
@@ -116,27 +148,16 @@ impl Plausibility {
             self.compression.clear();
             (f64::NAN, f64::NAN)
         };
-        let compression_particles = self.compression.len();
-        let is_inside = |p: &[f32; 3]| self.is_inside(p);
-        let mut heights: Vec<f32> = pos.iter().map(|p| p[1] - self.floor).collect();
+        let bulk = self.bulk(pos, vel);
         FramePlausibility {
             frame,
-            kinetic_energy: kinetic_energy(
-                pos.iter()
-                    .zip(vel)
-                    .filter(|(p, _)| is_inside(p))
-                    .map(|(_, v)| v),
-            ),
+            kinetic_energy: bulk.kinetic_energy,
             kinetic_energy_all: kinetic_energy(vel),
-            height_m: if finite {
-                percentile(&mut heights, 0.95) as f64
-            } else {
-                f64::NAN
-            },
+            height_m: bulk.height_m,
             compression_mean_pct,
             compression_p99_pct,
-            compression_particles,
-            outside: self.outside(pos),
+            compression_particles: self.compression.len(),
+            outside: bulk.outside,
             centre_of_mass: centre_of_mass(pos),
         }
     }

@@ -2,10 +2,11 @@
 //! (`micelle_sim::compare`): the mean distance from each reference particle to
 //! the nearest particle of B (the whole-sequence metric of docs/cconv_spec.md §5,
 //! no correspondence needed), the centre-of-mass offset, and both rollouts'
-//! kinetic energy, height, compression and escapes. Writes a PNG plot.
+//! kinetic energy, height, compression and escapes. Writes a PNG plot only
+//! where `--plot` says: the inputs are often read-only reference data.
 
 use super::print_json;
-use anyhow::{Result, bail};
+use anyhow::{Context, Result, bail};
 use micelle_io::Rollout;
 use micelle_io::plot::{PALETTE, Plot, Series};
 use micelle_io::render::Image;
@@ -19,7 +20,7 @@ pub struct Args {
     reference: PathBuf,
     /// Rollout to compare (same forms)
     candidate: PathBuf,
-    /// PNG plot of the per-frame curves (default: next to the candidate)
+    /// PNG plot of the per-frame curves (none without it)
     #[arg(long)]
     plot: Option<PathBuf>,
     /// Only frames below this index
@@ -51,32 +52,27 @@ pub fn run(a: Args) -> Result<()> {
             a.candidate.display()
         );
     };
-    let plot_path = a.plot.clone().unwrap_or_else(|| {
-        let base = if a.candidate.is_dir() {
-            a.candidate.clone()
-        } else {
-            a.candidate
-                .parent()
-                .map(|p| p.to_owned())
-                .unwrap_or_default()
-        };
-        base.join("compare.png")
-    });
-    plot(
-        &c,
-        &format!("{} vs reference {}", name(&a.candidate), name(&a.reference)),
-    )
-    .save_png(&plot_path)?;
+    if let Some(path) = &a.plot {
+        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::create_dir_all(dir)
+                .with_context(|| format!("{}: cannot make the plot's folder", dir.display()))?;
+        }
+        plot(
+            &c,
+            &format!("{} vs reference {}", name(&a.candidate), name(&a.reference)),
+        )
+        .save_png(path)?;
+    }
     if a.json {
         #[derive(serde::Serialize)]
         struct Out<'a> {
             #[serde(flatten)]
             comparison: &'a Comparison,
-            plot: &'a PathBuf,
+            plot: Option<&'a PathBuf>,
         }
         print_json(&Out {
             comparison: &c,
-            plot: &plot_path,
+            plot: a.plot.as_ref(),
         });
         return Ok(());
     }
@@ -115,12 +111,15 @@ pub fn run(a: Args) -> Result<()> {
         );
     }
     println!(
-        "mean over {} frames: {:.2} mm; centre of mass: max {:.2} mm (frames <= 50: {:.2} mm); plot {}",
+        "mean over {} frames: {:.2} mm; centre of mass: max {:.2} mm (frames <= 50: {:.2} mm){}",
         c.rows.len(),
         c.mean_mm,
         c.com_max_dev_mm,
         c.com_max_dev_first50_mm,
-        plot_path.display()
+        a.plot
+            .as_ref()
+            .map(|p| format!("; plot {}", p.display()))
+            .unwrap_or_default()
     );
     let (ea, eb) = (
         c.kinetic_energy_peak.reference,

@@ -6,7 +6,7 @@ use super::print_json;
 use super::simulate::SolverKind;
 use anyhow::{Context, Result, bail};
 use micelle_learn::micelle_net::Rk2Form;
-use micelle_serve::{ServeConfig, Server};
+use micelle_serve::{Access, Limits, ServeConfig, Server};
 use micelle_sim::interactive::{LiveConfig, SolverChoice};
 use micelle_sim::model::{DEFAULT_CCONV, DEFAULT_MICELLE};
 use micelle_sim::{LearnedOptions, Model};
@@ -58,6 +58,22 @@ pub struct Args {
     /// Most fluid particles that dropping fluid may bring the scene to
     #[arg(long, default_value_t = 30_000)]
     max_particles: usize,
+    /// Let any program on this machine in without the token printed at start
+    /// (browsers still only from the server's own page)
+    #[arg(long)]
+    no_token: bool,
+    /// Connections open at once (pages, scripts, viewers); more are answered 503
+    #[arg(long, default_value_t = Limits::default().max_connections)]
+    max_connections: usize,
+    /// Largest message a viewer may send, finished or not (bytes)
+    #[arg(long, default_value_t = Limits::default().max_message_bytes)]
+    max_message_bytes: usize,
+    /// Commands one connection may have waiting; more are answered "busy"
+    #[arg(long, default_value_t = Limits::default().max_queued)]
+    max_queued_commands: usize,
+    /// Longest the simulation spends on commands between two frames (ms)
+    #[arg(long, default_value_t = Limits::default().command_budget.as_secs_f64() * 1e3)]
+    command_budget_ms: f64,
     /// Print the start and the end as JSON lines
     #[arg(long)]
     json: bool,
@@ -67,6 +83,21 @@ pub fn run(a: Args) -> Result<()> {
     if !(a.fps.is_finite() && a.fps >= 0.0) {
         bail!("--fps must be 0 or positive");
     }
+    if !(a.command_budget_ms.is_finite() && a.command_budget_ms >= 0.0) {
+        bail!("--command-budget-ms must be 0 or positive");
+    }
+    // A command is a few hundred bytes; under 256 not even the page's own fit.
+    if a.max_connections == 0 || a.max_queued_commands == 0 || a.max_message_bytes < 256 {
+        bail!(
+            "--max-connections and --max-queued-commands must be at least 1, --max-message-bytes at least 256"
+        );
+    }
+    let limits = Limits {
+        max_connections: a.max_connections,
+        max_message_bytes: a.max_message_bytes,
+        max_queued: a.max_queued_commands,
+        command_budget: std::time::Duration::from_secs_f64(a.command_budget_ms / 1e3),
+    };
     let start = a.source.start()?;
     let (mut micelle, mut cconv) = (None, None);
     for path in &a.model {
@@ -123,16 +154,21 @@ pub fn run(a: Args) -> Result<()> {
         options,
         max_particles: a.max_particles,
     };
-    let server = Server::bind(a.port)?;
+    let access = if a.no_token {
+        Access::Open
+    } else {
+        Access::Token
+    };
+    let server = Server::bind(a.port, access)?;
     let addr = server.local_addr()?;
     let stop = Arc::new(AtomicBool::new(false));
     let on_signal = Arc::clone(&stop);
     ctrlc::set_handler(move || on_signal.store(true, Ordering::SeqCst))
         .context("cannot catch Ctrl-C")?;
-    let url = format!("http://{addr}/");
+    let url = server.url();
     if a.json {
         print_json(
-            &serde_json::json!({"url": url, "port": addr.port(), "scene": scene, "particles": particles, "solver": solver.name(), "precision": options.precision.name()}),
+            &serde_json::json!({"url": url, "port": addr.port(), "token": server.token(), "scene": scene, "particles": particles, "solver": solver.name(), "precision": options.precision.name()}),
         );
     } else {
         println!(
@@ -152,6 +188,7 @@ pub fn run(a: Args) -> Result<()> {
             live,
             solver,
             fps: a.fps,
+            limits,
         },
         stop,
         &|line| eprintln!("micelle serve: {line}"),
@@ -160,8 +197,12 @@ pub fn run(a: Args) -> Result<()> {
         print_json(&summary);
     } else {
         println!(
-            "micelle serve: stopped after {} frames, {} commands, {} viewers",
-            summary.frames, summary.commands, summary.viewers
+            "micelle serve: stopped after {} frames, {} commands, {} viewers ({} requests and {} connections refused)",
+            summary.frames,
+            summary.commands,
+            summary.viewers,
+            summary.refused_requests,
+            summary.refused_connections
         );
     }
     Ok(())
