@@ -1234,6 +1234,81 @@ fn train_micelle_resumes_exactly_and_rolls_out_with_rk2() {
     );
 }
 
+/// A bundled Micelle net (its second output correcting NN-RK2's skipped frame)
+/// trains in the two-frames-per-call loop on five-frame windows, resumes to the
+/// bit, records its form, rolls out with --rk2 and refuses another form.
+#[test]
+fn a_bundled_micelle_net_trains_resumes_exactly_and_keeps_its_form() {
+    let (dir, three, model) = three_frame_data();
+    // Five frames of ground truth: DFSPH continues the fixture's first frame.
+    let data = dir.path().join("five");
+    ok(&micelle(&[
+        "simulate",
+        "--init",
+        three.join("sim_0001_00.msgpack.zst").to_str().unwrap(),
+        "--frames",
+        "4",
+        "--out",
+        data.to_str().unwrap(),
+    ]));
+    // Three frames are too few for two calls of two frames.
+    fails_with(
+        &train(
+            "micelle",
+            &three,
+            &dir.path().join("x.safetensors"),
+            &["--bundle", "gravity"],
+        ),
+        &["t+4"],
+    );
+    // A small rate: four steps of Adam at 1e-3 on one window wreck any model
+    // (the plain one lets particles out too), and move the fresh head's every
+    // weight by the rate at once.
+    let flags = ["--bundle", "gravity", "--lr", "1e-5"];
+    let (dir, m) = train_resumes_exactly_on("micelle", (dir, data.clone(), model), &flags);
+    let f = micelle_learn::tensors::TensorFile::read(&m).unwrap();
+    let settings: serde_json::Value = serde_json::from_str(&f.metadata["micelle"]).unwrap();
+    assert_eq!(settings["bundle"], "gravity");
+    assert!(f.tensors.contains_key("bundle_conv.kernel"));
+    let head = &f.tensors["bundle_dense.bias"].data;
+    assert!(
+        head.iter().any(|b| *b != 0.0),
+        "the second output did not train: {head:?}"
+    );
+    let out = dir.path().join("roll");
+    let init = data.join("sim_0001_00.msgpack.zst");
+    let mut args = vec![
+        "simulate",
+        "--solver",
+        "micelle",
+        "--model",
+        m.to_str().unwrap(),
+        "--init",
+        init.to_str().unwrap(),
+        "--frames",
+        "4",
+        "--rk2",
+        "--out",
+        out.to_str().unwrap(),
+    ];
+    ok(&micelle(&args));
+    // Its skipped frames are no longer the plain extrapolation.
+    let r = micelle_io::Rollout::load(&out).unwrap();
+    let plain = |i: usize, k: usize| {
+        2.0 * r.pos[1][i][k] - r.pos[0][i][k] + if k == 1 { -9.81 * 4e-4 } else { 0.0 }
+    };
+    assert!((0..r.pos[2].len()).any(|i| (0..3).any(|k| r.pos[2][i][k] != plain(i, k))));
+    args.extend_from_slice(&["--rk2-paper", "--overwrite"]);
+    fails_with(
+        &micelle(&args),
+        &[
+            m.file_name().unwrap().to_str().unwrap(),
+            "Gravity",
+            "--rk2-paper",
+        ],
+    );
+}
+
 /// A temporary folder with `data/`, three ground-truth frames of a 6K scene,
 /// and the published model's path.
 fn three_frame_data() -> (tempfile::TempDir, PathBuf, PathBuf) {
@@ -1322,8 +1397,16 @@ fn onpolicy_data_trains_beside_the_ground_truth() {
 /// with a resume; both must agree to the bit. Returns the folder and the
 /// finished model.
 fn train_resumes_exactly(arch: &str) -> (tempfile::TempDir, PathBuf) {
-    let (dir, data, model) = three_frame_data();
-    let schedule = [
+    train_resumes_exactly_on(arch, three_frame_data(), &[])
+}
+
+/// [`train_resumes_exactly`] on `(folder, data, init model)` with `flags`.
+fn train_resumes_exactly_on(
+    arch: &str,
+    (dir, data, model): (tempfile::TempDir, PathBuf, PathBuf),
+    flags: &[&str],
+) -> (tempfile::TempDir, PathBuf) {
+    let mut schedule = vec![
         "--iterations",
         "4",
         "--batch",
@@ -1331,8 +1414,9 @@ fn train_resumes_exactly(arch: &str) -> (tempfile::TempDir, PathBuf) {
         "--checkpoint-every",
         "2",
     ];
+    schedule.extend_from_slice(flags);
     let run = |out: &Path, extra: &[&str]| {
-        let mut args = schedule.to_vec();
+        let mut args = schedule.clone();
         args.extend_from_slice(&["--init", model.to_str().unwrap(), "--json"]);
         args.extend_from_slice(extra);
         ok(&train(arch, &data, out, &args))

@@ -82,9 +82,10 @@ impl GroundTruth {
         self.pos.is_empty()
     }
 
-    /// Windows (t, t+s, t+2s) inside the sequence for stride s (training samples).
-    pub fn windows(&self, stride: usize) -> usize {
-        self.pos.len().saturating_sub(2 * stride.max(1))
+    /// Windows (t, t+s, …, t+k·s) of `k` frames after t inside the sequence for
+    /// stride s (training samples: k = 2, or 4 for a bundled net).
+    pub fn windows(&self, stride: usize, k: usize) -> usize {
+        self.pos.len().saturating_sub(k * stride.max(1))
     }
 }
 

@@ -142,6 +142,47 @@ pub struct StepOutput {
     pub trace: StepTrace,
 }
 
+/// The conv layer `name` (`name.kernel` [4, 4, 4, cin, cout], `name.bias`) of
+/// a model file.
+pub(crate) fn conv_layer(
+    file: &TensorFile,
+    name: &str,
+    cin: usize,
+    cout: usize,
+) -> Result<ConvLayer, LearnError> {
+    let size = ConvConfig::default().kernel_size;
+    let k = file.get(
+        &format!("{name}.kernel"),
+        &[size[0], size[1], size[2], cin, cout],
+    )?;
+    let b = file.get(&format!("{name}.bias"), &[cout])?;
+    Ok(ConvLayer {
+        kernel: k.data.clone(),
+        bias: b.data.clone(),
+        size,
+        cin,
+        cout,
+    })
+}
+
+/// The dense layer `name` (`name.weight` [cout, cin], `name.bias`) of a model
+/// file.
+pub(crate) fn dense_layer(
+    file: &TensorFile,
+    name: &str,
+    cin: usize,
+    cout: usize,
+) -> Result<DenseLayer, LearnError> {
+    let w = file.get(&format!("{name}.weight"), &[cout, cin])?;
+    let b = file.get(&format!("{name}.bias"), &[cout])?;
+    Ok(DenseLayer {
+        weight: w.data.clone(),
+        bias: b.data.clone(),
+        cin,
+        cout,
+    })
+}
+
 impl CConvNet {
     /// Loads the network from tensors named `<prefix><torch name>` (the published
     /// weights use no prefix; the golden files use `param.`). Shapes are checked
@@ -149,31 +190,9 @@ impl CConvNet {
     /// mismatch names the tensor.
     pub fn from_tensors(file: &TensorFile, prefix: &str) -> Result<CConvNet, LearnError> {
         let config = ConvConfig::default();
-        let size = config.kernel_size;
-        let conv = |name: &str, cin: usize, cout: usize| -> Result<ConvLayer, LearnError> {
-            let k = file.get(
-                &format!("{prefix}{name}.kernel"),
-                &[size[0], size[1], size[2], cin, cout],
-            )?;
-            let b = file.get(&format!("{prefix}{name}.bias"), &[cout])?;
-            Ok(ConvLayer {
-                kernel: k.data.clone(),
-                bias: b.data.clone(),
-                size,
-                cin,
-                cout,
-            })
-        };
-        let dense = |name: &str, cin: usize, cout: usize| -> Result<DenseLayer, LearnError> {
-            let w = file.get(&format!("{prefix}{name}.weight"), &[cout, cin])?;
-            let b = file.get(&format!("{prefix}{name}.bias"), &[cout])?;
-            Ok(DenseLayer {
-                weight: w.data.clone(),
-                bias: b.data.clone(),
-                cin,
-                cout,
-            })
-        };
+        let conv = |name: &str, cin, cout| conv_layer(file, &format!("{prefix}{name}"), cin, cout);
+        let dense =
+            |name: &str, cin, cout| dense_layer(file, &format!("{prefix}{name}"), cin, cout);
         let gravity = match file.tensors.get(&format!("{prefix}gravity")) {
             Some(g) if g.data.len() == 3 => [g.data[0], g.data[1], g.data[2]],
             Some(g) => {

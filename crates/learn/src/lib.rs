@@ -10,6 +10,8 @@
 //! - [`cconv_net`]: the CConv network, forward and backward.
 //! - [`mcconv`]: Micelle-CConv (a conv per micelle, interpolated back).
 //! - [`micelle_net`]: the Micelle network: forward, backward, NN-RK2 rollouts.
+//! - [`bundle`]: a bundled net's skipped frame (NN-RK2 plus its second
+//!   output) and the loss of the two-frames-per-call loop.
 //! - [`train`]: the trainer both networks share (loss, sampler, Adam,
 //!   checkpoints).
 //! - [`tensors`]: safetensors reading and writing.
@@ -24,6 +26,7 @@
 mod simd;
 
 pub mod bf16;
+pub mod bundle;
 pub mod cconv;
 pub mod cconv_net;
 pub mod error;

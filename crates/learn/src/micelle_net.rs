@@ -7,6 +7,7 @@
 //! h1 = MCConv1(relu h0)                                           (64)
 //! h2 = MCConv2(relu h1) + h1                                      (64)
 //! Δx = MCConv3(relu h2) / 128,   scale logits = Dense(relu h2)    (3, C)
+//! Δ₂ = Bundle(relu h2) / 128   (a bundled net only: the skipped frame's correction, 3)
 //! ```
 //!
 //! Micelles come from the velocity-entropy gridding on the first frame and from the
@@ -18,11 +19,11 @@
 use crate::bf16::Precision;
 use crate::cconv::geometry::{ConvConfig, ConvGeometry, DLF_EXTENT, Radius, radius_of_extent};
 use crate::cconv::op::KeptColumns;
-use crate::cconv_net::CConvNet;
+use crate::cconv_net::{CConvNet, conv_layer, dense_layer};
 use crate::error::LearnError;
 use crate::layers::{
     ConvLayer, DenseLayer, Layer, accumulate, accumulate_pooled, concat_layer0, corrected_step,
-    correction_backward, explicit_step, relu, relu_backward, split_layer0,
+    correction_backward, explicit_step, position_correction, relu, relu_backward, split_layer0,
 };
 use crate::mcconv::{
     K_NEAREST, MCConv, MCConvGeometry, micelle_features, micelle_features_backward,
@@ -30,7 +31,7 @@ use crate::mcconv::{
 use crate::pool::F32;
 use crate::profile::{self, Stage};
 use crate::tensors::TensorFile;
-use crate::train::{TrainStep, Trainable, cross_entropy};
+use crate::train::{LossParts, Sample, TrainStep, Trainable, cross_entropy};
 use micelle_core::Walls;
 use micelle_core::gridding::{
     GriddingParams, Micelles, Root, RootKind, ScaleGriddingParams, grid_by_scales,
@@ -75,6 +76,21 @@ pub struct MicelleNet {
     pub normalize_micelles: bool,
     /// Arithmetic of the conv GEMMs (not stored in the file; default f32).
     pub precision: Precision,
+    /// **(choice)** The correction of NN-RK2's skipped frame, a second position
+    /// output (docs/method.md §7, "Bundled"); None: NN-RK2 as it is.
+    pub bundle: Option<Box<Bundle>>,
+}
+
+/// The second position output of a bundled net (docs/method.md §7): Δ₂ =
+/// `head(relu h2) / 128` is added to the frame NN-RK2 extrapolates in `form`,
+/// so that one call answers both frames. A zero head is NN-RK2 exactly.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Bundle {
+    /// M-CConv 64 → 3 on relu h2, beside the position head (tensors
+    /// `bundle_conv`, `bundle_dense`).
+    pub head: MCConv,
+    /// The extrapolation it corrects.
+    pub form: Rk2Form,
 }
 
 /// The frame interval of the data (50 fps).
@@ -154,6 +170,10 @@ pub struct MicelleSettings {
     /// The octree's root.
     #[serde(default = "fluid_root")]
     pub root: RootKind,
+    /// The NN-RK2 form a bundled net's second output corrects (files without
+    /// it: no second output).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub bundle: Option<Rk2Form>,
 }
 
 /// Where a step's time goes (s).
@@ -229,6 +249,8 @@ pub struct MicelleForward {
     pub h: [Vec<f32>; 3],
     /// Position head (n × 3).
     pub h3: Vec<f32>,
+    /// The bundled second output, 128 Δ₂ (n × 3; empty without a bundle).
+    pub h3b: Vec<f32>,
     /// Scale logits (n × classes).
     pub logits: Vec<f32>,
     /// The walls conv's columns, for its kernel gradient.
@@ -246,6 +268,8 @@ pub struct MicelleStep {
     pub pos: Vec<[f32; 3]>,
     /// v^{n+1}.
     pub vel: Vec<[f32; 3]>,
+    /// A bundled net's correction Δ₂ of the skipped frame n+2 (empty without).
+    pub delta2: Vec<[f32; 3]>,
     /// Predicted scale factor of each particle (argmax of the scale logits).
     pub scales: Vec<u8>,
     /// The micelles used.
@@ -288,7 +312,34 @@ impl MicelleNet {
             fluid_conv0: FluidConv0::default(),
             normalize_micelles: false,
             precision: Precision::F32,
+            bundle: None,
         }
+    }
+
+    /// The same net with a zero second output correcting NN-RK2 in `form`: it
+    /// makes NN-RK2's frames bit for bit until training moves it.
+    pub fn with_bundle(mut self, form: Rk2Form) -> MicelleNet {
+        let size = ConvConfig::default().kernel_size;
+        let cells = size.iter().product::<usize>();
+        self.bundle = Some(Box::new(Bundle {
+            head: MCConv {
+                conv: ConvLayer {
+                    kernel: vec![0.0; cells * 64 * 3],
+                    bias: vec![0.0; 3],
+                    size,
+                    cin: 64,
+                    cout: 3,
+                },
+                dense: DenseLayer {
+                    weight: vec![0.0; 3 * 64],
+                    bias: vec![0.0; 3],
+                    cin: 64,
+                    cout: 3,
+                },
+            },
+            form,
+        }));
+        self
     }
 
     /// Radius of the walls → fluid search (m): CConv's, as the obstacle conv is
@@ -322,6 +373,7 @@ impl MicelleNet {
             root: self.root,
             fluid_conv0: self.fluid_conv0,
             normalize_micelles: self.normalize_micelles,
+            bundle: self.bundle.as_ref().map(|b| b.form),
         }
     }
 
@@ -356,6 +408,15 @@ impl MicelleNet {
         net.train_micelles = settings.train_micelles;
         net.fluid_conv0 = settings.fluid_conv0;
         net.normalize_micelles = settings.normalize_micelles;
+        if let Some(form) = settings.bundle {
+            net.bundle = Some(Box::new(Bundle {
+                head: MCConv {
+                    conv: conv_layer(file, "bundle_conv", 64, 3)?,
+                    dense: dense_layer(file, "bundle_dense", 64, 3)?,
+                },
+                form,
+            }));
+        }
         Ok(net)
     }
 
@@ -399,10 +460,13 @@ impl MicelleNet {
         let classes = self.scale_head.cout;
         let scales: Vec<u8> = fw.logits.chunks_exact(classes).map(argmax).collect();
         let (new_pos, new_vel) = corrected_step(pos, &xs, &fw.h3, dt);
+        let delta2 = position_correction(&fw.h3b);
+        F32.give_back([fw.h3b]);
         let t3 = Instant::now();
         MicelleStep {
             pos: new_pos,
             vel: new_vel,
+            delta2,
             scales,
             micelles,
             seconds: MicelleStageSeconds {
@@ -469,6 +533,10 @@ impl MicelleNet {
         accumulate(&mut h2, &h1);
         let a2 = relu(&h2);
         let h3 = self.layers[2].forward(mg, &a2, self.precision);
+        let h3b = match &self.bundle {
+            Some(b) => b.head.forward(mg, &a2, self.precision),
+            None => Vec::new(),
+        };
         let t4 = Instant::now();
         let mut logits = F32.take(n * self.scale_head.cout, false);
         self.scale_head.forward(&a2, &mut logits);
@@ -476,6 +544,7 @@ impl MicelleNet {
         MicelleForward {
             h: [h0, h1, h2],
             h3,
+            h3b,
             logits,
             wall_columns,
             fluid_columns,
@@ -483,8 +552,9 @@ impl MicelleNet {
         }
     }
 
-    /// Backward of [`MicelleNet::forward`] for upstream dL/dh3 (n × 3) and
-    /// dL/dlogits (n × classes): accumulates the parameter gradients into `grad`
+    /// Backward of [`MicelleNet::forward`] for upstream dL/dh3 (n × 3), a
+    /// bundled net's dL/dh3b (n × 3; empty: none) and dL/dlogits (n ×
+    /// classes): accumulates the parameter gradients into `grad`
     /// and returns dL/df (n × 4), or nothing unless `want_df`; the particle
     /// convs of layer 0 from the columns their forward kept. Positions inside the convolutions
     /// and the micelles get no gradient, as in CConv (docs/cconv_spec.md §2.7).
@@ -497,15 +567,21 @@ impl MicelleNet {
         normals: &[f32],
         f: &[f32],
         h: &[Vec<f32>; 3],
-        dh3: &[f32],
+        (dh3, dh3b): (&[f32], &[f32]),
         g_logits: &[f32],
         grad: &mut MicelleNet,
         want_df: bool,
     ) -> Vec<f32> {
-        // Heads: h3 = MCConv3(a2), logits = Dense(a2), a2 = relu h2.
+        // Heads: h3 = MCConv3(a2), h3b = Bundle(a2), logits = Dense(a2), a2 = relu h2.
         let a2 = relu(&h[2]);
         let p = self.precision;
         let mut dh2 = self.layers[2].backward(mg, &a2, dh3, &mut grad.layers[2], p);
+        if let (Some(b), Some(gb)) = (&self.bundle, &mut grad.bundle)
+            && !dh3b.is_empty()
+        {
+            let d = b.head.backward(mg, &a2, dh3b, &mut gb.head, p);
+            accumulate_pooled(&mut dh2, d);
+        }
         let dl = self
             .scale_head
             .backward(&a2, g_logits, &mut grad.scale_head);
@@ -546,20 +622,24 @@ impl MicelleNet {
         df
     }
 
-    /// Backward pass of one step: given dL/dx_out (n × 3) and dL/dlogits
-    /// accumulates the parameter gradients into `grad` and returns dL/dv* (n × 3)
-    /// (nothing unless `want_dv`).
+    /// Backward pass of one step: given dL/dx_out (n × 3), a bundled net's
+    /// dL/dΔ₂ (n × 3; empty: none) and dL/dlogits accumulates the parameter
+    /// gradients into `grad` and returns dL/dv* (n × 3) (nothing unless
+    /// `want_dv`).
+    #[allow(clippy::too_many_arguments)]
     pub fn step_backward(
         &self,
         out: &MicelleStep,
         box_normals: &[[f32; 3]],
         g_out: &[[f32; 3]],
+        g_delta2: &[[f32; 3]],
         g_logits: &[f32],
         grad: &mut MicelleNet,
         want_dv: bool,
     ) -> Vec<[f32; 3]> {
         let t = &out.trace;
         let dh3 = correction_backward(g_out);
+        let dh3b = correction_backward(g_delta2);
         let normals = box_normals.as_flattened();
         let df = self.backward(
             &t.micelle_geometry,
@@ -568,7 +648,7 @@ impl MicelleNet {
             normals,
             &t.fluid_feats,
             &t.h,
-            &dh3,
+            (&dh3, &dh3b),
             g_logits,
             grad,
             want_dv,
@@ -649,6 +729,10 @@ impl Trainable for MicelleNet {
             out.push((format!("dense{}", k + 1), Layer::Dense(&mut l.dense)));
         }
         out.push(("scale_head".to_owned(), Layer::Dense(&mut self.scale_head)));
+        if let Some(b) = &mut self.bundle {
+            out.push(("bundle_conv".to_owned(), Layer::Conv(&mut b.head.conv)));
+            out.push(("bundle_dense".to_owned(), Layer::Dense(&mut b.head.dense)));
+        }
         out
     }
 
@@ -692,6 +776,19 @@ impl Trainable for MicelleNet {
         weight * self.lambda as f64 * 0.5
     }
 
+    /// Four frames for a bundled net (two calls of two frames), else two.
+    fn unroll_frames(&self) -> usize {
+        if self.bundle.is_some() { 4 } else { 2 }
+    }
+
+    /// A bundled net trains in the loop it runs in ([`crate::bundle::bundled_loss`]).
+    fn sample_loss(&self, s: &Sample, weight: f64, grad: &mut Self) -> LossParts {
+        match self.bundle {
+            Some(_) => crate::bundle::bundled_loss(self, s, weight, grad),
+            None => crate::train::two_step_loss(self, s, weight, grad),
+        }
+    }
+
     /// The scale cross-entropy against the labels of the predicted frame's
     /// ground truth (docs/method.md §5).
     fn extra_loss(
@@ -719,7 +816,7 @@ impl Trainable for MicelleNet {
         grad: &mut Self,
         want_dv: bool,
     ) -> Vec<[f32; 3]> {
-        self.step_backward(trace, &walls.normals, g_pos, g_extra, grad, want_dv)
+        self.step_backward(trace, &walls.normals, g_pos, &[], g_extra, grad, want_dv)
     }
 
     fn from_tensors(file: &TensorFile) -> Result<Self, LearnError> {
@@ -814,6 +911,9 @@ pub struct MicelleRollout {
     pub scales: Option<Vec<u8>>,
     /// x^n and v^n of the last network call while its NN-RK2 frame is still due.
     pub rk2_from: Option<Frame>,
+    /// A bundled net's correction Δ₂ of that frame (docs/method.md §7; empty
+    /// without a bundle).
+    pub delta2: Vec<[f32; 3]>,
     /// A model with dt = 2/50 s ("Euler 2Δt"): the frame its last call made,
     /// due after the interpolated frame in between.
     pub stride_next: Option<Frame>,
@@ -888,6 +988,12 @@ impl MicelleStats {
 }
 
 impl MicelleSolver {
+    /// The extrapolation of the frame without a call: a bundled net's own form
+    /// (its second output corrects that one), else `rk2_form`.
+    pub fn rk2_form(&self) -> Rk2Form {
+        self.net.bundle.as_ref().map_or(self.rk2_form, |b| b.form)
+    }
+
     /// A solver with empty statistics.
     pub fn new(net: MicelleNet, rk2: bool) -> MicelleSolver {
         MicelleSolver {
@@ -914,14 +1020,15 @@ impl MicelleSolver {
     ) -> (Vec<[f32; 3]>, Vec<[f32; 3]>, Option<MicelleStep>) {
         // Particles emitted since the last network call void the carried state:
         // then the network runs, on the exact gridding.
+        let delta2 = std::mem::take(&mut state.delta2);
         if let Some((x0, v0)) = state.rk2_from.take()
             && x0.len() == pos.len()
         {
-            let (x, v) = nn_rk2(
+            let (x, v) = crate::bundle::skipped_frame(
                 (&x0, &v0),
-                pos,
-                vel,
-                self.rk2_form,
+                (pos, vel),
+                &delta2,
+                self.rk2_form(),
                 self.net.gravity,
                 FRAME_DT,
             );
@@ -943,6 +1050,7 @@ impl MicelleSolver {
         }
         if self.rk2 {
             state.rk2_from = Some((pos.to_vec(), vel.to_vec()));
+            state.delta2 = std::mem::take(&mut out.delta2);
         }
         let (x, v) = (std::mem::take(&mut out.pos), std::mem::take(&mut out.vel));
         if self.net.frames_per_step() == 2 {
@@ -1090,6 +1198,7 @@ mod tests {
             pos2: step(&pos, 0.025),
             vel1: vel.clone(),
             vel2: vel.clone(),
+            later: [0.045, 0.07].map(|dy| (step(&pos, dy), vel.clone())).into(),
             pos0: pos,
             vel0: vel,
             walls: Walls {
@@ -1125,9 +1234,14 @@ mod tests {
     }
 
     /// The options `fluid_conv0` and, with the particle-level conv, normalised
-    /// micelle sums.
+    /// micelle sums and a bundled second output (its head random, not zero).
     fn backward_matches_finite_differences(fluid_conv0: FluidConv0) {
         let mut net = MicelleNet::init(3);
+        if fluid_conv0 == FluidConv0::Particle {
+            net = net.with_bundle(Rk2Form::Gravity);
+            let b = net.bundle.as_mut().unwrap();
+            b.head = net.layers[2].clone();
+        }
         net.fluid_conv0 = fluid_conv0;
         net.normalize_micelles = fluid_conv0 == FluidConv0::Particle;
         net.gridding.max_pts = 40;
@@ -1162,6 +1276,12 @@ mod tests {
         let ul: Vec<f32> = (0..n * 11)
             .map(|i| sparse(i, 11, ((i * 104_729) % 17) as f32 / 8.0 - 1.0))
             .collect();
+        let ub: Vec<f32> = match net.bundle {
+            Some(_) => (0..n * 3)
+                .map(|i| sparse(i, 3, ((i * 6151) % 11) as f32 / 5.0 - 1.0))
+                .collect(),
+            None => Vec::new(),
+        };
         let loss = |m: &MicelleNet, f: &[f32]| -> f64 {
             let o = m.forward(
                 &t.micelle_geometry,
@@ -1181,7 +1301,13 @@ mod tests {
                 .zip(&ul)
                 .map(|(x, y)| *x as f64 * *y as f64)
                 .sum();
-            a + b
+            let c: f64 = o
+                .h3b
+                .iter()
+                .zip(&ub)
+                .map(|(x, y)| *x as f64 * *y as f64)
+                .sum();
+            a + b + c
         };
         let mut grad = net.zeros_like();
         let df = net.backward(
@@ -1191,7 +1317,7 @@ mod tests {
             normals,
             &t.fluid_feats,
             &t.h,
-            &up,
+            (&up, &ub),
             &ul,
             &mut grad,
             true,
@@ -1243,11 +1369,66 @@ mod tests {
         let g_out = vec![[0.1, -0.2, 0.3]; o.pos.len()];
         let g_logits = vec![0.01; o.trace.logits.len()];
         let (mut with, mut without) = (net.zeros_like(), net.zeros_like());
-        let dv = net.step_backward(&o, &s.walls.normals, &g_out, &g_logits, &mut with, true);
-        let none = net.step_backward(&o, &s.walls.normals, &g_out, &g_logits, &mut without, false);
+        let normals = &s.walls.normals;
+        let dv = net.step_backward(&o, normals, &g_out, &[], &g_logits, &mut with, true);
+        let none = net.step_backward(&o, normals, &g_out, &[], &g_logits, &mut without, false);
         assert_eq!((dv.len(), none.len()), (o.pos.len(), 0));
         assert!(dv.iter().flatten().any(|x| *x != 0.0));
         assert_eq!(with.named_params(), without.named_params());
+    }
+
+    #[test]
+    fn a_zero_bundle_rolls_out_nn_rk2_bit_for_bit_and_a_trained_one_moves_the_skipped_frame() {
+        let s = falling_block();
+        let walls = s.walls.grid(MicelleNet::init(4).radius());
+        let rollout = |net: MicelleNet, form: Rk2Form| {
+            let mut sim = MicelleSolver::new(net, true);
+            sim.rk2_form = form;
+            let mut ro = MicelleRollout::default();
+            let (mut x, mut v) = (s.pos0.clone(), s.vel0.clone());
+            let mut frames = Vec::new();
+            for _ in 0..5 {
+                (x, v, _) = sim.advance(&walls, &mut ro, &x, &v, &s.walls.pos, &s.walls.normals);
+                frames.push((x.clone(), v.clone()));
+            }
+            frames
+        };
+        let bits = |f: &[Frame]| -> Vec<u32> {
+            f.iter()
+                .flat_map(|(x, v)| x.iter().chain(v).flatten().map(|c| c.to_bits()))
+                .collect()
+        };
+        for form in [Rk2Form::Gravity, Rk2Form::Paper, Rk2Form::Acceleration] {
+            let plain = rollout(MicelleNet::init(4), form);
+            let zero = rollout(MicelleNet::init(4).with_bundle(form), Rk2Form::default());
+            assert_eq!(bits(&zero), bits(&plain), "{form:?}");
+            // A head that answers: the skipped frames move, the called ones
+            // stay until a call starts from a moved frame.
+            let mut net = MicelleNet::init(4).with_bundle(form);
+            net.bundle.as_mut().unwrap().head.dense.bias = vec![0.0, 1.28, 0.0];
+            let moved = rollout(net, Rk2Form::default());
+            assert_eq!(bits(&moved[..1]), bits(&plain[..1]));
+            let dy = moved[1].0[7][1] - plain[1].0[7][1];
+            approx::assert_abs_diff_eq!(dy, 0.01, epsilon = 1e-5);
+        }
+    }
+
+    #[test]
+    fn bundled_loss_is_finite_and_trains_the_second_output() {
+        let net = MicelleNet::init(3).with_bundle(Rk2Form::Gravity);
+        assert_eq!(net.unroll_frames(), 4);
+        let s = falling_block();
+        let mut grad = net.zeros_like();
+        let l = net.sample_loss(&s, 1.0, &mut grad);
+        assert!(l.position > 0.0 && l.scale > 0.0 && l.total().is_finite());
+        let head = &grad.bundle.as_ref().unwrap().head;
+        let norm = |v: &[f32]| v.iter().map(|g| (*g as f64).powi(2)).sum::<f64>();
+        assert!(norm(&head.conv.kernel) > 0.0 && norm(&head.dense.bias) > 0.0);
+        assert!(
+            grad.named_params()
+                .iter()
+                .all(|p| p.2.iter().all(|g| g.is_finite()))
+        );
     }
 
     #[test]
@@ -1273,6 +1454,8 @@ mod tests {
         net.scale_gridding.epsilon = 0.6;
         net.fluid_conv0 = FluidConv0::Particle;
         net.normalize_micelles = true;
+        let mut net = net.with_bundle(Rk2Form::Acceleration);
+        net.bundle.as_mut().unwrap().head.dense.bias = vec![0.1, -0.2, 0.3];
         let tensors = net.named_params();
         let dir = std::env::temp_dir().join(format!("micelle_rt_{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();

@@ -124,15 +124,20 @@ pub fn sibling(out: &Path, suffix: &str) -> PathBuf {
     out.with_file_name(format!("{stem}{suffix}"))
 }
 
-/// The training files of a data folder, one sequence per record file.
-pub fn load_train_files(data: &Path, stride: usize) -> Result<Vec<GroundTruth>, SimError> {
+/// The training files of a data folder, one sequence per record file; some
+/// must hold `k` frames after a frame t at `stride` (2, or 4 for a bundled net).
+pub fn load_train_files(
+    data: &Path,
+    stride: usize,
+    k: usize,
+) -> Result<Vec<GroundTruth>, SimError> {
     let dir = split_dir(data, "train");
     let files = load_ground_truth(&dir, Grouping::File)?;
-    if files.iter().all(|f| f.windows(stride) == 0) {
+    if files.iter().all(|f| f.windows(stride, k) == 0) {
         return Err(SimError::Input(format!(
-            "{}: no file has frames t, t+{stride}, t+{}",
+            "{}: no file has frames t, t+{stride}, …, t+{}",
             dir.display(),
-            2 * stride
+            k * stride
         )));
     }
     Ok(files)
@@ -219,7 +224,10 @@ pub fn train<M: Trainable>(
             "--precision bf16 without AMX: the inputs are rounded in software for f32 products, so this trains slower than f32 on this CPU",
         );
     }
-    let windows: usize = files.iter().map(|f| f.windows(cfg.stride)).sum();
+    let windows: usize = files
+        .iter()
+        .map(|f| f.windows(cfg.stride, init.unroll_frames()))
+        .sum();
     let (ckpt, csv, png) = (
         sibling(&run.out, ".ckpt.safetensors"),
         sibling(&run.out, ".loss.csv"),

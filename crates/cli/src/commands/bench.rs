@@ -276,7 +276,7 @@ pub fn run(a: Args) -> Result<()> {
     if a.train_batch > 0 {
         let (files, data) = match &a.train_data {
             Some(d) => (
-                micelle_sim::training::load_train_files(d, 1)?,
+                micelle_sim::training::load_train_files(d, 1, 2)?,
                 d.display().to_string(),
             ),
             None => (

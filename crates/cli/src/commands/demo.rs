@@ -133,6 +133,8 @@ pub fn run(a: Args) -> Result<()> {
         }
         _ => {
             let model = Model::load(&model_path)?;
+            let flag = super::form_flag(a.rk2_paper, a.rk2_accel);
+            super::refuse_form_for_bundle(&model, &model_path, flag)?;
             if (a.solver == SolverKind::Micelle) != matches!(model, Model::Micelle(_)) {
                 bail!("{}: not a model for --solver {label}", model_path.display());
             }

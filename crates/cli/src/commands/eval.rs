@@ -58,6 +58,7 @@ pub fn load_scenes(data: &Path) -> Result<Vec<GroundTruth>> {
 
 pub fn run(a: Args) -> Result<()> {
     let model = Model::load(&a.model)?;
+    super::refuse_form_for_bundle(&model, &a.model, a.micelle.form_flag())?;
     let ignored = a.micelle.micelle_only();
     if matches!(model, Model::Cconv(_)) && !ignored.is_empty() {
         anyhow::bail!(

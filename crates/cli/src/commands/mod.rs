@@ -199,18 +199,73 @@ pub struct RolloutFlags {
     pub precision: micelle_learn::bf16::Precision,
 }
 
-/// The NN-RK2 form of the `--rk2-paper` / `--rk2-accel` flags (the gravity
-/// form without either).
-pub fn rk2_form(paper: bool, accel: bool) -> micelle_learn::micelle_net::Rk2Form {
-    use micelle_learn::micelle_net::Rk2Form;
-    match (paper, accel) {
-        (true, _) => Rk2Form::Paper,
-        (false, true) => Rk2Form::Acceleration,
-        (false, false) => Rk2Form::Gravity,
+/// How NN-RK2 makes the frame between two network calls.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum Rk2Arg {
+    /// As the paper prints it: x2 = 2 x1 - x0, v2 = v1 (keeps a pool still)
+    Paper,
+    /// With the skipped frame's gravity (free flight exact; the shipped model leaks)
+    Gravity,
+    /// With the network's last acceleration
+    Accel,
+}
+
+impl From<Rk2Arg> for micelle_learn::micelle_net::Rk2Form {
+    fn from(a: Rk2Arg) -> Self {
+        use micelle_learn::micelle_net::Rk2Form;
+        match a {
+            Rk2Arg::Paper => Rk2Form::Paper,
+            Rk2Arg::Gravity => Rk2Form::Gravity,
+            Rk2Arg::Accel => Rk2Form::Acceleration,
+        }
     }
 }
 
+/// The `--rk2-paper` / `--rk2-accel` flag given, with its form.
+pub fn form_flag(
+    paper: bool,
+    accel: bool,
+) -> Option<(&'static str, micelle_learn::micelle_net::Rk2Form)> {
+    use micelle_learn::micelle_net::Rk2Form;
+    match (paper, accel) {
+        (true, _) => Some(("--rk2-paper", Rk2Form::Paper)),
+        (false, true) => Some(("--rk2-accel", Rk2Form::Acceleration)),
+        (false, false) => None,
+    }
+}
+
+/// The NN-RK2 form of the `--rk2-paper` / `--rk2-accel` flags (the gravity
+/// form without either).
+pub fn rk2_form(paper: bool, accel: bool) -> micelle_learn::micelle_net::Rk2Form {
+    form_flag(paper, accel).map_or(micelle_learn::micelle_net::Rk2Form::Gravity, |f| f.1)
+}
+
+/// Refuses an NN-RK2 form flag (`given`: its name and form) for a bundled
+/// model: its second output corrects the form it was trained in.
+pub fn refuse_form_for_bundle(
+    model: &micelle_sim::Model,
+    path: &Path,
+    given: Option<(&str, micelle_learn::micelle_net::Rk2Form)>,
+) -> Result<()> {
+    if let (micelle_sim::Model::Micelle(net), Some((flag, form))) = (model, given)
+        && let Some(b) = &net.bundle
+        && b.form != form
+    {
+        anyhow::bail!(
+            "{}: a bundled model corrects the {:?} form it was trained in; {flag} does not apply",
+            path.display(),
+            b.form
+        );
+    }
+    Ok(())
+}
+
 impl RolloutFlags {
+    /// The NN-RK2 form flag given, if any, with its name.
+    pub fn form_flag(&self) -> Option<(&'static str, micelle_learn::micelle_net::Rk2Form)> {
+        form_flag(self.rk2_paper, self.rk2_accel)
+    }
+
     /// The flags given that only the Micelle net uses.
     pub fn micelle_only(&self) -> Vec<&'static str> {
         [

@@ -46,6 +46,7 @@ pub struct Args {
 
 pub fn run(a: Args) -> Result<()> {
     let student = Model::load(&a.student)?;
+    super::refuse_form_for_bundle(&student, &a.student, a.student_flags.form_flag())?;
     let micelle_only = a.student_flags.micelle_only();
     if matches!(student, Model::Cconv(_)) && !micelle_only.is_empty() {
         bail!(

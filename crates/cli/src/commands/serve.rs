@@ -2,8 +2,8 @@
 //! 127.0.0.1 and streams frames over a WebSocket while the chosen solver steps;
 //! the page tilts, shakes, fills and stirs the fluid (docs/serve.md).
 
-use super::print_json;
 use super::simulate::SolverKind;
+use super::{Rk2Arg, print_json};
 use anyhow::{Context, Result, bail};
 use micelle_learn::micelle_net::Rk2Form;
 use micelle_serve::{Access, Limits, ServeConfig, Server};
@@ -14,17 +14,6 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
-
-/// How NN-RK2 makes the frame between two network calls.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
-pub enum Rk2Arg {
-    /// As the paper prints it: x2 = 2 x1 - x0, v2 = v1 (keeps a pool still)
-    Paper,
-    /// With the skipped frame's gravity (free flight exact; the shipped model leaks)
-    Gravity,
-    /// With the network's last acceleration
-    Accel,
-}
 
 #[derive(clap::Args)]
 pub struct Args {
@@ -46,9 +35,10 @@ pub struct Args {
     /// The Micelle net without NN-RK2 (one network call per frame)
     #[arg(long)]
     no_rk2: bool,
-    /// NN-RK2's frame between network calls
-    #[arg(long, value_enum, default_value = "paper", conflicts_with = "no_rk2")]
-    rk2_form: Rk2Arg,
+    /// NN-RK2's frame between network calls [default: paper; a bundled model
+    /// corrects its own]
+    #[arg(long, value_enum, conflicts_with = "no_rk2")]
+    rk2_form: Option<Rk2Arg>,
     /// Project the learned solvers' particles back into the box after every frame
     #[arg(long)]
     project: bool,
@@ -132,13 +122,13 @@ pub fn run(a: Args) -> Result<()> {
         SolverKind::Cconv => SolverChoice::Cconv,
         SolverKind::Dfsph => SolverChoice::Dfsph,
     };
+    if let Some(m) = &micelle {
+        let given = a.rk2_form.map(|f| ("--rk2-form", f.into()));
+        super::refuse_form_for_bundle(m, Path::new("the Micelle model"), given)?;
+    }
     let options = LearnedOptions {
         rk2: !a.no_rk2,
-        rk2_form: match a.rk2_form {
-            Rk2Arg::Paper => Rk2Form::Paper,
-            Rk2Arg::Gravity => Rk2Form::Gravity,
-            Rk2Arg::Accel => Rk2Form::Acceleration,
-        },
+        rk2_form: a.rk2_form.map_or(Rk2Form::Paper, Into::into),
         project: a.project,
         precision: a
             .precision

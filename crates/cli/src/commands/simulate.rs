@@ -243,6 +243,7 @@ pub fn run(a: Args) -> Result<()> {
         frame_rate,
     );
     if let Some(model) = model {
+        super::refuse_form_for_bundle(&model, &model_path, a.micelle.form_flag())?;
         let mut sim = a.micelle.options().simulator(&model, &start.walls);
         let label = sim.label();
         let bar = Bar(progress::bar(a.frames as u64, &label, a.json));

@@ -7,12 +7,12 @@ use super::print_json;
 use crate::progress::{self, Bar};
 use anyhow::{Result, bail};
 use micelle_core::gridding::Criterion;
-use micelle_learn::micelle_net::{FluidConv0, TrainMicelles};
+use micelle_learn::micelle_net::{FluidConv0, Rk2Form, TrainMicelles};
 use micelle_learn::train::{TrainConfig, Trainable};
 use micelle_learn::{CConvNet, MicelleNet};
 use micelle_sim::Model;
 use micelle_sim::training::{TrainOutcome, TrainRun, load_train_files, train};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
 pub enum Arch {
@@ -108,6 +108,12 @@ pub struct Args {
     /// weight (a model given by --init keeps its own setting unless this is given)
     #[arg(long)]
     normalize_micelles: Option<bool>,
+    /// Micelle net: a second position output that corrects NN-RK2's skipped
+    /// frame in this form, zero at the start (NN-RK2 exactly), trained in the
+    /// two-frames-per-call loop (docs/method.md §7, "Bundled"); a model given
+    /// by --init keeps its own
+    #[arg(long, value_enum)]
+    bundle: Option<super::Rk2Arg>,
     /// Standard deviation (m) of the random-walk noise on each sample's input
     /// frame (x += δ, v += δ/dt; 0: none)
     #[arg(long, default_value_t = 0.0)]
@@ -143,6 +149,7 @@ pub fn run(a: Args) -> Result<()> {
                 ("--train-micelles", a.train_micelles.is_some()),
                 ("--fluid-conv0", a.fluid_conv0.is_some()),
                 ("--normalize-micelles", a.normalize_micelles.is_some()),
+                ("--bundle", a.bundle.is_some()),
             ];
             let given: Vec<&str> = micelle_only.iter().filter(|f| f.1).map(|f| f.0).collect();
             if !given.is_empty() {
@@ -187,6 +194,17 @@ pub fn run(a: Args) -> Result<()> {
                     TrainMicellesArg::Exact => TrainMicelles::Exact,
                 };
             }
+            if let Some(form) = a.bundle.map(Rk2Form::from) {
+                match &init.bundle {
+                    None => init = init.with_bundle(form),
+                    Some(b) if b.form == form => {}
+                    Some(b) => bail!(
+                        "{}: its second output corrects the {:?} form, not {form:?}",
+                        a.init.as_deref().unwrap_or(Path::new("--init")).display(),
+                        b.form
+                    ),
+                }
+            }
             run_training(a, init)
         }
     }
@@ -196,9 +214,10 @@ fn run_training<M: Trainable>(a: Args, init: M) -> Result<()> {
     if a.extra_repeat == 0 {
         bail!("--extra-repeat must be positive");
     }
-    let mut files = load_train_files(&a.data, a.stride)?;
+    let k = init.unroll_frames();
+    let mut files = load_train_files(&a.data, a.stride, k)?;
     for d in &a.extra_data {
-        let extra = load_train_files(d, a.stride)?;
+        let extra = load_train_files(d, a.stride, k)?;
         for _ in 0..a.extra_repeat {
             files.extend(extra.iter().cloned());
         }

@@ -137,6 +137,17 @@ pub trait Trainable: Clone + Send + Sync {
     fn num_parameters(&self) -> usize {
         self.named_params().iter().map(|p| p.2.len()).sum()
     }
+
+    /// Ground-truth frames after t a sample holds: 2 for the 2-step loss.
+    fn unroll_frames(&self) -> usize {
+        2
+    }
+
+    /// The loss of one sample and its gradient, accumulated into `grad`: the
+    /// 2-step loss ([`two_step_loss`]) unless the network unrolls otherwise.
+    fn sample_loss(&self, s: &Sample, weight: f64, grad: &mut Self) -> LossParts {
+        two_step_loss(self, s, weight, grad)
+    }
 }
 
 /// Forward + backward of the 2-step loss of one sample (both networks): the
@@ -205,9 +216,12 @@ impl<M: Trainable> TrainState<M> {
             .map(|k| {
                 profile::within(session.as_ref(), || {
                     profile::task(|| {
-                        let s = profile::timed(Stage::Sample, || draw_sample(files, cfg, it, k));
+                        let frames = net.unroll_frames();
+                        let s = profile::timed(Stage::Sample, || {
+                            draw_sample(files, cfg, it, k, frames)
+                        });
                         let mut grad = net.zeros_like();
-                        let loss = two_step_loss(net, &s, weight, &mut grad);
+                        let loss = net.sample_loss(&s, weight, &mut grad);
                         (loss, grad)
                     })
                 })

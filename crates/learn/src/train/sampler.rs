@@ -23,6 +23,9 @@ pub struct Sample {
     pub pos2: Vec<[f32; 3]>,
     /// Frame t+2s velocities.
     pub vel2: Vec<[f32; 3]>,
+    /// Frames t+3s and t+4s (positions, velocities) of a bundled net's unroll
+    /// (two calls of two frames each; docs/method.md §7); empty otherwise.
+    pub later: Vec<crate::micelle_net::Frame>,
     /// Wall particles.
     pub walls: Walls,
 }
@@ -97,23 +100,30 @@ fn standard_normal(rng: &mut impl rand::Rng) -> f32 {
     (-2.0 * u1.ln()).sqrt() * (std::f32::consts::TAU * u2).cos()
 }
 
-/// Draws sample `k` of iteration `it`: a uniformly random window of a uniformly
-/// random file (with replacement — DLF shuffles files and windows per pass; a
-/// draw per (seed, iteration, k) makes a resumed run continue the same stream).
-/// `files` must hold at least one window.
-pub fn draw_sample(files: &[GroundTruth], cfg: &TrainConfig, it: u64, k: usize) -> Sample {
+/// Draws sample `k` of iteration `it`: a uniformly random window of `frames`
+/// frames after t (2, or 4 for a bundled net) of a uniformly random file (with
+/// replacement — DLF shuffles files and windows per pass; a draw per (seed,
+/// iteration, k) makes a resumed run continue the same stream). `files` must
+/// hold at least one window.
+pub fn draw_sample(
+    files: &[GroundTruth],
+    cfg: &TrainConfig,
+    it: u64,
+    k: usize,
+    frames: usize,
+) -> Sample {
     use rand::{Rng, SeedableRng};
     let mut rng = rand_pcg::Pcg64::seed_from_u64(
         cfg.seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ (it << 16) ^ k as u64,
     );
     let st = cfg.stride.max(1);
-    let total: usize = files.iter().map(|f| f.windows(st)).sum();
+    let total: usize = files.iter().map(|f| f.windows(st, frames)).sum();
     let mut w = rng.random_range(0..total.max(1));
     let f = files.iter().find(|f| {
-        if w < f.windows(st) {
+        if w < f.windows(st, frames) {
             true
         } else {
-            w -= f.windows(st);
+            w -= f.windows(st, frames);
             false
         }
     });
@@ -150,6 +160,9 @@ pub fn draw_sample(files: &[GroundTruth], cfg: &TrainConfig, it: u64, k: usize) 
         vel1: frame(&f.vel[w + st]),
         pos2: frame(&f.pos[w + 2 * st]),
         vel2: frame(&f.vel[w + 2 * st]),
+        later: (3..=frames)
+            .map(|j| (frame(&f.pos[w + j * st]), frame(&f.vel[w + j * st])))
+            .collect(),
         walls: Walls {
             pos: rotate_y(&f.walls.pos, c, s),
             normals: rotate_y(&f.walls.normals, c, s),
@@ -191,7 +204,7 @@ mod tests {
         let x = |frame: &[[f32; 3]]| frame.iter().map(|p| p[0]).collect::<Vec<f32>>();
         let mut want = x(&f.pos[0]);
         want.sort_by(f32::total_cmp);
-        let s = draw_sample(&[f], &cfg, 3, 1);
+        let s = draw_sample(&[f], &cfg, 3, 1, 2);
         assert_eq!(x(&s.pos0), x(&s.pos1));
         assert_eq!(x(&s.pos0), x(&s.pos2));
         let mut sorted = x(&s.pos0);
@@ -214,8 +227,8 @@ mod tests {
             ..clean
         };
         let (a, b) = (
-            draw_sample(&files, &clean, 3, 1),
-            draw_sample(&files, &noisy, 3, 1),
+            draw_sample(&files, &clean, 3, 1, 2),
+            draw_sample(&files, &noisy, 3, 1, 2),
         );
         assert_eq!(
             (a.pos1.clone(), a.pos2.clone()),
@@ -238,6 +251,6 @@ mod tests {
             max_relative = 1e-3
         );
         // The same draw again: a resumed run continues the same stream.
-        assert_eq!(draw_sample(&files, &noisy, 3, 1).pos0, b.pos0);
+        assert_eq!(draw_sample(&files, &noisy, 3, 1, 2).pos0, b.pos0);
     }
 }
