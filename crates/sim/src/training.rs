@@ -181,7 +181,7 @@ fn loss_series(label: &str, log: &LossLog, y: impl Fn(&LossRow) -> f64, colour: 
 
 fn loss_plot(series: Vec<Series>) -> Plot {
     Plot {
-        title: "training loss (128 x 2-step loss [+ scale cross-entropy])".into(),
+        title: "training loss (128 x unrolled position loss [+ scale cross-entropy])".into(),
         x_label: "iteration".into(),
         y_label: "loss".into(),
         series,

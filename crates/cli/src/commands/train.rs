@@ -1,5 +1,5 @@
 //! `micelle train --arch cconv|micelle --data DIR --out W`: trains the CConv network
-//! with the 2-step loss, or the Micelle net with that loss plus the scale
+//! with the 2-step loss, or the Micelle net with that loss (a bundled one: two calls of two frames) plus the scale
 //! cross-entropy, on ground-truth records (`micelle_sim::training`), checkpointing
 //! atomically and resuming exactly; logs the loss to `W.loss.csv` and a PNG plot.
 
