@@ -631,7 +631,9 @@ fn ws_error(e: tungstenite::Error) -> ServeError {
 }
 
 /// A read that failed: a message over the limit is answered with a close
-/// (1009, too big) before the connection ends.
+/// (1009, too big) before the connection ends. What the client still sends is
+/// read and dropped for up to [`LINGER`], so that closing with it unread does
+/// not reset the close frame away.
 fn read_failed(ws: &mut WebSocket<TcpStream>, e: tungstenite::Error, max: usize) -> ServeError {
     if let tungstenite::Error::Capacity(c) = &e {
         let why = format!("message over {max} bytes (--max-message-bytes)");
@@ -640,6 +642,18 @@ fn read_failed(ws: &mut WebSocket<TcpStream>, e: tungstenite::Error, max: usize)
             reason: why.clone().into(),
         }));
         let _ = ws.flush();
+        let s = ws.get_mut();
+        let _ = s.shutdown(Shutdown::Write);
+        let until = Instant::now() + LINGER;
+        let mut buf = [0u8; 16 * 1024];
+        while Instant::now() < until {
+            match s.read(&mut buf) {
+                Ok(0) => break,
+                Ok(_) => {}
+                Err(e) if e.kind() == ErrorKind::WouldBlock => thread::sleep(IDLE),
+                Err(_) => break,
+            }
+        }
         return ServeError::WebSocket(format!("{why}: {c}; closed"));
     }
     ws_error(e)
