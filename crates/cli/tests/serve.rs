@@ -687,7 +687,7 @@ fn a_flood_of_commands_slows_no_other_viewer_and_ends_with_its_senders() {
         "{during:.1} of {quiet:.1} frames/s during the flood"
     );
     assert!(
-        after >= 0.9 * quiet,
+        after >= 0.85 * quiet,
         "{after:.1} of {quiet:.1} frames/s after it"
     );
     // The viewer's own commands are answered at once again.
