@@ -838,10 +838,25 @@ fn oversized_messages_and_extra_connections_are_refused_at_their_limits() {
     let threads0 = server.status("Threads");
     // One frame that says it is 64 MiB, unfinished (FIN clear): closed at its
     // header with 1009, before it holds anything.
-    let stream = TcpStream::connect(("127.0.0.1", server.port)).unwrap();
-    stream.set_read_timeout(Some(WAIT)).unwrap();
-    let (ws, _) = tungstenite::client(server.ws_url(), stream).unwrap();
-    let mut raw = ws.into_inner();
+    // The handshake by hand, read to the end of its head only: a WebSocket
+    // client would buffer the server's first frames and lose them with its
+    // stream.
+    let mut raw = TcpStream::connect(("127.0.0.1", server.port)).unwrap();
+    raw.set_read_timeout(Some(WAIT)).unwrap();
+    let ws_path = format!("/ws?token={}", server.token);
+    raw.write_all(&request(&server, &ws_path, &UPGRADE))
+        .unwrap();
+    let mut reply = Vec::new();
+    while !reply.ends_with(b"\r\n\r\n") {
+        let mut b = [0u8; 1];
+        raw.read_exact(&mut b).unwrap();
+        reply.push(b[0]);
+    }
+    assert!(
+        reply.starts_with(b"HTTP/1.1 101"),
+        "{}",
+        String::from_utf8_lossy(&reply)
+    );
     let mut head = vec![0x01u8, 0x80 | 127];
     head.extend((64u64 << 20).to_be_bytes());
     head.extend([1, 2, 3, 4]);
