@@ -319,26 +319,17 @@ impl MicelleNet {
     /// The same net with a zero second output correcting NN-RK2 in `form`: it
     /// makes NN-RK2's frames bit for bit until training moves it.
     pub fn with_bundle(mut self, form: Rk2Form) -> MicelleNet {
-        let size = ConvConfig::default().kernel_size;
-        let cells = size.iter().product::<usize>();
-        self.bundle = Some(Box::new(Bundle {
-            head: MCConv {
-                conv: ConvLayer {
-                    kernel: vec![0.0; cells * 64 * 3],
-                    bias: vec![0.0; 3],
-                    size,
-                    cin: 64,
-                    cout: 3,
-                },
-                dense: DenseLayer {
-                    weight: vec![0.0; 3 * 64],
-                    bias: vec![0.0; 3],
-                    cin: 64,
-                    cout: 3,
-                },
-            },
-            form,
-        }));
+        // The position head's shapes (64 → 3), every parameter 0.
+        let mut head = self.layers[2].clone();
+        for p in [
+            &mut head.conv.kernel,
+            &mut head.conv.bias,
+            &mut head.dense.weight,
+            &mut head.dense.bias,
+        ] {
+            p.fill(0.0);
+        }
+        self.bundle = Some(Box::new(Bundle { head, form }));
         self
     }
 
@@ -909,11 +900,10 @@ pub type Frame = (Vec<[f32; 3]>, Vec<[f32; 3]>);
 pub struct MicelleRollout {
     /// Scales predicted at the last network call (None before the first).
     pub scales: Option<Vec<u8>>,
-    /// x^n and v^n of the last network call while its NN-RK2 frame is still due.
-    pub rk2_from: Option<Frame>,
-    /// A bundled net's correction Δ₂ of that frame (docs/method.md §7; empty
-    /// without a bundle).
-    pub delta2: Vec<[f32; 3]>,
+    /// x^n and v^n of the last network call while its NN-RK2 frame is still
+    /// due, with a bundled net's correction Δ₂ of that frame (docs/method.md
+    /// §7; empty without a bundle).
+    pub rk2_from: Option<(Frame, Vec<[f32; 3]>)>,
     /// A model with dt = 2/50 s ("Euler 2Δt"): the frame its last call made,
     /// due after the interpolated frame in between.
     pub stride_next: Option<Frame>,
@@ -1020,8 +1010,7 @@ impl MicelleSolver {
     ) -> (Vec<[f32; 3]>, Vec<[f32; 3]>, Option<MicelleStep>) {
         // Particles emitted since the last network call void the carried state:
         // then the network runs, on the exact gridding.
-        let delta2 = std::mem::take(&mut state.delta2);
-        if let Some((x0, v0)) = state.rk2_from.take()
+        if let Some(((x0, v0), delta2)) = state.rk2_from.take()
             && x0.len() == pos.len()
         {
             let (x, v) = crate::bundle::skipped_frame(
@@ -1049,8 +1038,8 @@ impl MicelleSolver {
             st.add(&out.micelles);
         }
         if self.rk2 {
-            state.rk2_from = Some((pos.to_vec(), vel.to_vec()));
-            state.delta2 = std::mem::take(&mut out.delta2);
+            let delta2 = std::mem::take(&mut out.delta2);
+            state.rk2_from = Some(((pos.to_vec(), vel.to_vec()), delta2));
         }
         let (x, v) = (std::mem::take(&mut out.pos), std::mem::take(&mut out.vel));
         if self.net.frames_per_step() == 2 {
@@ -1290,24 +1279,10 @@ mod tests {
                 normals,
                 f,
             );
-            let a: f64 =
-                o.h3.iter()
-                    .zip(&up)
-                    .map(|(x, y)| *x as f64 * *y as f64)
-                    .sum();
-            let b: f64 = o
-                .logits
-                .iter()
-                .zip(&ul)
-                .map(|(x, y)| *x as f64 * *y as f64)
-                .sum();
-            let c: f64 = o
-                .h3b
-                .iter()
-                .zip(&ub)
-                .map(|(x, y)| *x as f64 * *y as f64)
-                .sum();
-            a + b + c
+            let dot = |x: &[f32], y: &[f32]| -> f64 {
+                x.iter().zip(y).map(|(a, b)| *a as f64 * *b as f64).sum()
+            };
+            dot(&o.h3, &up) + dot(&o.logits, &ul) + dot(&o.h3b, &ub)
         };
         let mut grad = net.zeros_like();
         let df = net.backward(

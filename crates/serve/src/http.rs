@@ -326,15 +326,18 @@ fn reply(
 ) -> Result<Route, ServeError> {
     let mut head = vec![0u8; len];
     (&*stream).read_exact(&mut head)?;
-    let reply = format!(
-        "HTTP/1.1 {status}\r\nContent-Type: {kind}\r\nContent-Length: {}\r\n{SAFE_HEADERS}{extra}Connection: close\r\n\r\n",
-        body.len()
-    );
-    (&*stream).write_all(reply.as_bytes())?;
+    (&*stream).write_all(response_head(status, kind, body.len(), extra).as_bytes())?;
     if !head_only {
         (&*stream).write_all(body.as_bytes())?;
     }
     Ok(Route::Answered)
+}
+
+/// The status line and headers of every answer (`extra`: more header lines).
+fn response_head(status: &str, kind: &str, body_len: usize, extra: &str) -> String {
+    format!(
+        "HTTP/1.1 {status}\r\nContent-Type: {kind}\r\nContent-Length: {body_len}\r\n{SAFE_HEADERS}{extra}Connection: close\r\n\r\n"
+    )
 }
 
 /// The answer to a connection beyond the limit, written by the acceptor
@@ -343,10 +346,13 @@ pub fn too_many_connections(limit: usize) -> String {
     let body = format!(
         "too many connections: {limit} are open (micelle serve --max-connections); try again later\n"
     );
-    format!(
-        "HTTP/1.1 503 Service Unavailable\r\nContent-Type: text/plain; charset=utf-8\r\nContent-Length: {}\r\n{SAFE_HEADERS}Retry-After: 5\r\nConnection: close\r\n\r\n{body}",
-        body.len()
-    )
+    let kind = "text/plain; charset=utf-8";
+    response_head(
+        "503 Service Unavailable",
+        kind,
+        body.len(),
+        "Retry-After: 5\r\n",
+    ) + &body
 }
 
 #[cfg(test)]

@@ -270,16 +270,21 @@ impl Refused {
 
     /// Reads what arrived; false once it can be closed.
     fn drain(&mut self) -> bool {
-        let mut buf = [0u8; 4096];
-        loop {
-            match self.stream.read(&mut buf) {
-                Ok(0) => return false,
-                Ok(_) => {}
-                Err(e) if e.kind() == ErrorKind::WouldBlock => {
-                    return self.since.elapsed() < LINGER;
-                }
-                Err(_) => return false,
-            }
+        drain(&self.stream, self.since)
+    }
+}
+
+/// Reads and drops what a closing client sent (its socket non-blocking);
+/// false once the socket can be closed: the client left, or [`LINGER`] after
+/// `since`. Closing with data unread would reset our last answer away.
+fn drain(mut stream: &TcpStream, since: Instant) -> bool {
+    let mut buf = [0u8; 16 * 1024];
+    loop {
+        match stream.read(&mut buf) {
+            Ok(0) => return false,
+            Ok(_) => {}
+            Err(e) if e.kind() == ErrorKind::WouldBlock => return since.elapsed() < LINGER,
+            Err(_) => return false,
         }
     }
 }
@@ -642,17 +647,10 @@ fn read_failed(ws: &mut WebSocket<TcpStream>, e: tungstenite::Error, max: usize)
             reason: why.clone().into(),
         }));
         let _ = ws.flush();
-        let s = ws.get_mut();
-        let _ = s.shutdown(Shutdown::Write);
-        let until = Instant::now() + LINGER;
-        let mut buf = [0u8; 16 * 1024];
-        while Instant::now() < until {
-            match s.read(&mut buf) {
-                Ok(0) => break,
-                Ok(_) => {}
-                Err(e) if e.kind() == ErrorKind::WouldBlock => thread::sleep(IDLE),
-                Err(_) => break,
-            }
+        let _ = ws.get_ref().shutdown(Shutdown::Write);
+        let since = Instant::now();
+        while drain(ws.get_ref(), since) {
+            thread::sleep(IDLE);
         }
         return ServeError::WebSocket(format!("{why}: {c}; closed"));
     }
@@ -677,6 +675,42 @@ fn drawn_count(text: &str) -> Option<u64> {
     let o = v.as_object().filter(|o| o.len() == 2)?;
     (o.get("type")?.as_str()? == "drawn").then_some(())?;
     o.get("frames")?.as_u64()
+}
+
+/// A viewer's text message: a `drawn` count (flow control, `counts` = frames
+/// sent and drawn so far) or a command, posted to the connection's mailbox
+/// (then counted in `unanswered` and answered later). Returns the answer due
+/// now, if any: a refusal, or "busy".
+fn take_text(
+    text: &str,
+    shared: &Shared,
+    mailbox: &Mutex<Mailbox>,
+    (sent_frames, drawn): (u64, &mut Option<u64>),
+    unanswered: &mut usize,
+) -> Option<String> {
+    if let Some(n) = drawn_count(text) {
+        // No page has drawn more frames than it was sent.
+        if n > sent_frames {
+            let why = format!("drawn: {n} frames, but {sent_frames} were sent");
+            return Some(refusal(Some("drawn"), &why));
+        }
+        *drawn = Some(n.max(drawn.unwrap_or(0)));
+        return None;
+    }
+    let cmd = match Command::parse(text) {
+        Ok(cmd) => cmd,
+        Err(e) => return Some(refusal(None, &e.to_string())),
+    };
+    let kind = cmd.kind();
+    if shared.post(mailbox, cmd) {
+        *unanswered += 1;
+        return None;
+    }
+    let busy = format!(
+        "busy: {} commands of this connection wait to be applied; this one was dropped",
+        shared.limits.max_queued
+    );
+    Some(refusal(Some(kind), &busy))
 }
 
 /// A viewer's socket: its commands in, the newest frame and the numbers out.
@@ -716,35 +750,13 @@ fn viewer(mut ws: WebSocket<TcpStream>, shared: &Shared) -> Result<(), ServeErro
             };
             busy = true;
             let answer = match msg {
-                Message::Text(t) => match drawn_count(t.as_str()) {
-                    // No page has drawn more frames than it was sent.
-                    Some(n) if n > sent_frames => Some(refusal(
-                        Some("drawn"),
-                        &format!("drawn: {n} frames, but {sent_frames} were sent"),
-                    )),
-                    Some(n) => {
-                        drawn = Some(n.max(drawn.unwrap_or(0)));
-                        None
-                    }
-                    None => match Command::parse(t.as_str()) {
-                        Ok(cmd) => {
-                            let kind = cmd.kind();
-                            if shared.post(&mailbox, cmd) {
-                                unanswered += 1;
-                                None
-                            } else {
-                                Some(refusal(
-                                    Some(kind),
-                                    &format!(
-                                        "busy: {} commands of this connection wait to be applied; this one was dropped",
-                                        shared.limits.max_queued
-                                    ),
-                                ))
-                            }
-                        }
-                        Err(e) => Some(refusal(None, &e.to_string())),
-                    },
-                },
+                Message::Text(t) => take_text(
+                    t.as_str(),
+                    shared,
+                    &mailbox,
+                    (sent_frames, &mut drawn),
+                    &mut unanswered,
+                ),
                 Message::Binary(_) => Some(refusal(None, "bad message: commands are JSON text")),
                 // The page closes: the reply to its close frame is queued;
                 // nothing may be sent after it.

@@ -89,10 +89,15 @@ pub fn run(a: Args) -> Result<()> {
         command_budget: std::time::Duration::from_secs_f64(a.command_budget_ms / 1e3),
     };
     let start = a.source.start()?;
+    // A bundled Micelle net makes its skipped frame in its own form.
+    let form_given = a.rk2_form.map(|f| ("--rk2-form", f.into()));
     let (mut micelle, mut cconv) = (None, None);
     for path in &a.model {
         match Model::load(path)? {
-            m @ Model::Micelle(_) if micelle.is_none() => micelle = Some(m),
+            m @ Model::Micelle(_) if micelle.is_none() => {
+                super::refuse_form_for_bundle(&m, path, form_given)?;
+                micelle = Some(m)
+            }
             m @ Model::Cconv(_) if cconv.is_none() => cconv = Some(m),
             _ => bail!(
                 "{}: a second model of the same architecture",
@@ -107,9 +112,9 @@ pub fn run(a: Args) -> Result<()> {
         if !p.is_file() {
             return Ok(None);
         }
-        Ok(Some(Model::load(&p).with_context(|| {
-            format!("{}: the shipped model", p.display())
-        })?))
+        let m = Model::load(&p).with_context(|| format!("{}: the shipped model", p.display()))?;
+        super::refuse_form_for_bundle(&m, &p, form_given)?;
+        Ok(Some(m))
     };
     if micelle.is_none() {
         micelle = shipped(DEFAULT_MICELLE)?;
@@ -122,10 +127,6 @@ pub fn run(a: Args) -> Result<()> {
         SolverKind::Cconv => SolverChoice::Cconv,
         SolverKind::Dfsph => SolverChoice::Dfsph,
     };
-    if let Some(m) = &micelle {
-        let given = a.rk2_form.map(|f| ("--rk2-form", f.into()));
-        super::refuse_form_for_bundle(m, Path::new("the Micelle model"), given)?;
-    }
     let options = LearnedOptions {
         rk2: !a.no_rk2,
         rk2_form: a.rk2_form.map_or(Rk2Form::Paper, Into::into),
