@@ -96,6 +96,11 @@ pub struct ScaleGriddingParams {
     /// Top-down (default) or insertion order.
     #[serde(default)]
     pub form: ScaleGriddingForm,
+    /// A cell asks for a finer level when its members' mean scale exceeds its
+    /// depth by more than this margin. 0 is the paper's rule (docs/method.md §6),
+    /// under which one particle predicted a level deeper splits a cell.
+    #[serde(default)]
+    pub mean_margin: f32,
 }
 
 impl Default for ScaleGriddingParams {
@@ -106,6 +111,7 @@ impl Default for ScaleGriddingParams {
             max_pts: 100,
             max_depth: 10,
             form: ScaleGriddingForm::TopDown,
+            mean_margin: 0.0,
         }
     }
 }
@@ -403,8 +409,8 @@ pub fn grid_by_velocity_entropy(
 }
 
 /// The scale rule of Algorithm 1: split when the members' predicted scales vary
-/// by more than ε or their mean lies deeper than the cell.
-fn scales_want_split(scales: &[u8], members: &[u32], depth: u8, epsilon: f32) -> bool {
+/// by more than ε or their mean lies deeper than the cell by more than `margin`.
+fn scales_want_split(scales: &[u8], members: &[u32], depth: u8, epsilon: f32, margin: f32) -> bool {
     let n = members.len() as f64;
     let mean = members
         .iter()
@@ -416,7 +422,7 @@ fn scales_want_split(scales: &[u8], members: &[u32], depth: u8, epsilon: f32) ->
         .map(|&i| (scales[i as usize] as f64 - mean).powi(2))
         .sum::<f64>()
         / n;
-    var > epsilon as f64 || mean > depth as f64
+    var > epsilon as f64 || mean > depth as f64 + margin as f64
 }
 
 /// Inference gridding from predicted scale factors (docs/method.md §6, the paper's
@@ -431,7 +437,7 @@ pub fn grid_by_scales(
     match p.form {
         ScaleGriddingForm::TopDown => build(pos, root, p.max_depth, |members, depth| {
             count_rule(members.len(), depth, p.min_pts, p.max_pts, p.max_depth)
-                .unwrap_or_else(|| scales_want_split(scales, members, depth, p.epsilon))
+                .unwrap_or_else(|| scales_want_split(scales, members, depth, p.epsilon, p.mean_margin))
         }),
         ScaleGriddingForm::InsertionOrder => grid_by_insertion(pos, scales, p, root),
     }
@@ -502,7 +508,7 @@ fn grid_by_insertion(
             }
             None => {
                 nodes[k].members.push(i);
-                if scales_want_split(scales, &nodes[k].members, depth, p.epsilon) {
+                if scales_want_split(scales, &nodes[k].members, depth, p.epsilon, p.mean_margin) {
                     subdivide(&mut nodes, pos, k);
                 }
             }
@@ -738,6 +744,37 @@ mod tests {
                 assert_eq!(a.len(), if scale < 2 { 8 } else { 64 });
             }
         }
+    }
+
+    #[test]
+    fn the_mean_margin_keeps_a_cell_that_a_few_deeper_scales_would_split() {
+        // 4³ lattice points: the root (depth 0) holds 64, its octants 8 each, so the
+        // count rule alone never splits (16 ≤ 64 ≤ 100) and the scales decide.
+        let pos: Vec<[f32; 3]> = (0..64)
+            .map(|i| {
+                [
+                    (i % 4) as f32 * 0.05,
+                    (i / 4 % 4) as f32 * 0.05,
+                    (i / 16) as f32 * 0.05,
+                ]
+            })
+            .collect();
+        let paper = ScaleGriddingParams::default();
+        let margin = ScaleGriddingParams {
+            mean_margin: 0.5,
+            ..paper
+        };
+        let count = |scales: &[u8], p: &ScaleGriddingParams| {
+            grid_by_scales(&pos, scales, p, Root::Fluid).len()
+        };
+        // Five of 64 particles ask for depth 1: the paper's rule splits the root.
+        let few: Vec<u8> = (0..64).map(|i| u8::from(i < 5)).collect();
+        assert_eq!(count(&few, &paper), 8);
+        assert_eq!(count(&few, &margin), 1);
+        // Most ask for depth 1: both split.
+        let most: Vec<u8> = (0..64).map(|i| u8::from(i >= 5)).collect();
+        assert_eq!(count(&most, &paper), 8);
+        assert_eq!(count(&most, &margin), 8);
     }
 
     #[test]

@@ -103,6 +103,9 @@ pub struct LearnedOptions {
     pub min_pts: Option<usize>,
     /// Micelle net: the paper's Algorithm 1 as printed (insertion order).
     pub insertion_order: bool,
+    /// Micelle net: margin of the inference gridding's mean-scale rule.
+    #[serde(default)]
+    pub mean_margin: Option<f32>,
     /// Arithmetic of the conv layers.
     pub precision: Precision,
 }
@@ -114,8 +117,8 @@ impl LearnedOptions {
         net
     }
 
-    /// The solver for `net` with these options applied to both griddings.
-    pub fn micelle(&self, mut net: MicelleNet) -> MicelleSolver {
+    /// `net` with these options applied to both griddings, and their precision.
+    pub fn micelle_net(&self, mut net: MicelleNet) -> MicelleNet {
         if let Some(e) = self.epsilon {
             net.scale_gridding.epsilon = e;
         }
@@ -131,11 +134,19 @@ impl LearnedOptions {
             net.scale_gridding.min_pts = m;
             net.gridding.min_pts = m;
         }
+        if let Some(m) = self.mean_margin {
+            net.scale_gridding.mean_margin = m;
+        }
         if self.insertion_order {
             net.scale_gridding.form = ScaleGriddingForm::InsertionOrder;
         }
         net.precision = self.precision;
-        let mut s = MicelleSolver::new(net, self.rk2);
+        net
+    }
+
+    /// The solver for `net` with these options applied.
+    pub fn micelle(&self, net: MicelleNet) -> MicelleSolver {
+        let mut s = MicelleSolver::new(self.micelle_net(net), self.rk2);
         s.exact_gridding = self.exact_gridding;
         s.rk2_form = self.rk2_form;
         s

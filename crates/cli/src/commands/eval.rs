@@ -73,7 +73,7 @@ pub fn run(a: Args) -> Result<()> {
     let stats = &report.micelle_stats;
     let scales = match (&model, a.scales) {
         (Model::Micelle(net), true) => Some(micelle_sim::scales::scale_report(
-            net,
+            &a.micelle.options().micelle_net(net.clone()),
             &scenes,
             a.frame_skip,
         )),

@@ -193,10 +193,23 @@ pub struct RolloutFlags {
     /// one) instead of the top-down form of the inference gridding
     #[arg(long)]
     pub insertion_order: bool,
+    /// Micelle net: a cell of the inference gridding splits when its members'
+    /// mean predicted scale exceeds its depth by more than this (model's if unset;
+    /// 0 is the paper's rule)
+    #[arg(long, value_parser = margin)]
+    pub mean_margin: Option<f32>,
     /// Arithmetic of the conv layers: f32 (the same numbers as Open3D) or bf16
     /// (inputs rounded to bfloat16, f32 sums; on AMX tiles where the CPU has them)
     #[arg(long, default_value = "f32")]
     pub precision: micelle_learn::bf16::Precision,
+}
+
+/// A margin of the mean-scale rule: finite and not negative.
+pub fn margin(s: &str) -> std::result::Result<f32, String> {
+    match s.parse::<f32>() {
+        Ok(m) if m.is_finite() && m >= 0.0 => Ok(m),
+        _ => Err(format!("a finite number ≥ 0, not {s:?}")),
+    }
 }
 
 /// How NN-RK2 makes the frame between two network calls.
@@ -278,6 +291,7 @@ impl RolloutFlags {
             ("--max-pts", self.max_pts.is_some()),
             ("--min-pts", self.min_pts.is_some()),
             ("--insertion-order", self.insertion_order),
+            ("--mean-margin", self.mean_margin.is_some()),
         ]
         .into_iter()
         .filter(|f| f.1)
@@ -297,6 +311,7 @@ impl RolloutFlags {
             max_pts: self.max_pts,
             min_pts: self.min_pts,
             insertion_order: self.insertion_order,
+            mean_margin: self.mean_margin,
             precision: self.precision,
         }
     }

@@ -108,6 +108,11 @@ pub struct Args {
     /// weight (a model given by --init keeps its own setting unless this is given)
     #[arg(long)]
     normalize_micelles: Option<bool>,
+    /// Micelle net: margin of the mean-scale rule of the gridding from predicted
+    /// scales, in training's second step and in the model's inference (0: the
+    /// paper's rule; a model given by --init keeps its own unless this is given)
+    #[arg(long, value_parser = super::margin)]
+    mean_margin: Option<f32>,
     /// Micelle net: a second position output that corrects NN-RK2's skipped
     /// frame in this form, zero at the start (NN-RK2 exactly), trained in the
     /// two-frames-per-call loop (docs/method.md §7, "Bundled"); a model given
@@ -149,6 +154,7 @@ pub fn run(a: Args) -> Result<()> {
                 ("--train-micelles", a.train_micelles.is_some()),
                 ("--fluid-conv0", a.fluid_conv0.is_some()),
                 ("--normalize-micelles", a.normalize_micelles.is_some()),
+                ("--mean-margin", a.mean_margin.is_some()),
                 ("--bundle", a.bundle.is_some()),
             ];
             let given: Vec<&str> = micelle_only.iter().filter(|f| f.1).map(|f| f.0).collect();
@@ -187,6 +193,9 @@ pub fn run(a: Args) -> Result<()> {
             }
             if let Some(n) = a.normalize_micelles {
                 init.normalize_micelles = n;
+            }
+            if let Some(m) = a.mean_margin {
+                init.scale_gridding.mean_margin = m;
             }
             if let Some(t) = a.train_micelles {
                 init.train_micelles = match t {
