@@ -436,8 +436,9 @@ pub fn grid_by_scales(
     assert_eq!(pos.len(), scales.len(), "one scale factor per particle");
     match p.form {
         ScaleGriddingForm::TopDown => build(pos, root, p.max_depth, |members, depth| {
-            count_rule(members.len(), depth, p.min_pts, p.max_pts, p.max_depth)
-                .unwrap_or_else(|| scales_want_split(scales, members, depth, p.epsilon, p.mean_margin))
+            count_rule(members.len(), depth, p.min_pts, p.max_pts, p.max_depth).unwrap_or_else(
+                || scales_want_split(scales, members, depth, p.epsilon, p.mean_margin),
+            )
         }),
         ScaleGriddingForm::InsertionOrder => grid_by_insertion(pos, scales, p, root),
     }

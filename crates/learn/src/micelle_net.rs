@@ -70,6 +70,10 @@ pub struct MicelleNet {
     pub train_micelles: TrainMicelles,
     /// Where layer 0's fluid conv runs (docs/method.md §4).
     pub fluid_conv0: FluidConv0,
+    /// **(choice)** Filter radius (m) of layer 0's particle-level fluid conv; None:
+    /// CConv's (docs/method.md §4). Compression is a near-neighbour effect, and the
+    /// pairs, so the search and the geometry, grow with the radius cubed.
+    pub fluid_conv0_radius: Option<f32>,
     /// Divide each micelle's conv sum by its members' total window weight
     /// (docs/method.md §3, **(choice)**; off: the paper's and CConv's plain sum,
     /// which grows with the member count).
@@ -163,6 +167,9 @@ pub struct MicelleSettings {
     /// micelles).
     #[serde(default)]
     pub fluid_conv0: FluidConv0,
+    /// Radius of layer 0's particle-level fluid conv (m; files without it: CConv's).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub fluid_conv0_radius: Option<f32>,
     /// Micelle sums normalised by their window weight (files from before the
     /// setting: plain sums).
     #[serde(default)]
@@ -310,6 +317,7 @@ impl MicelleNet {
             root: RootKind::default(),
             train_micelles: TrainMicelles::default(),
             fluid_conv0: FluidConv0::default(),
+            fluid_conv0_radius: None,
             normalize_micelles: false,
             precision: Precision::F32,
             bundle: None,
@@ -363,6 +371,7 @@ impl MicelleNet {
             dt: self.dt,
             root: self.root,
             fluid_conv0: self.fluid_conv0,
+            fluid_conv0_radius: self.fluid_conv0_radius,
             normalize_micelles: self.normalize_micelles,
             bundle: self.bundle.as_ref().map(|b| b.form),
         }
@@ -398,6 +407,7 @@ impl MicelleNet {
         net.root = settings.root;
         net.train_micelles = settings.train_micelles;
         net.fluid_conv0 = settings.fluid_conv0;
+        net.fluid_conv0_radius = settings.fluid_conv0_radius;
         net.normalize_micelles = settings.normalize_micelles;
         if let Some(form) = settings.bundle {
             net.bundle = Some(Box::new(Bundle {
@@ -440,8 +450,10 @@ impl MicelleNet {
                     },
                 ),
                 ConvGeometry::from_grid(walls, box_pos, &xs, Radius::Fixed(r), &cfg),
-                (self.fluid_conv0 == FluidConv0::Particle)
-                    .then(|| ConvGeometry::build(&xs, &xs, Radius::Fixed(r), &cfg)),
+                (self.fluid_conv0 == FluidConv0::Particle).then(|| {
+                    let r0 = self.fluid_conv0_radius.unwrap_or(r);
+                    ConvGeometry::build(&xs, &xs, Radius::Fixed(r0), &cfg)
+                }),
             )
         });
         let t2 = Instant::now();
@@ -1212,6 +1224,35 @@ mod tests {
     }
 
     #[test]
+    fn layer_0s_radius_bounds_its_neighbours_and_cconvs_radius_is_the_default() {
+        let mut net = MicelleNet::init(4);
+        net.fluid_conv0 = FluidConv0::Particle;
+        let s = falling_block();
+        let (_, default) = first_step(&net, &s);
+        net.fluid_conv0_radius = Some(net.radius());
+        let (_, same) = first_step(&net, &s);
+        assert_eq!((default.pos, default.vel), (same.pos, same.vel));
+        let r0 = 0.06;
+        net.fluid_conv0_radius = Some(r0);
+        let (_, small) = first_step(&net, &s);
+        let xs = &small.trace.pos_pred;
+        let counts = small.trace.fluid_geometry.as_ref().unwrap().counts();
+        for (i, c) in counts.iter().enumerate() {
+            let brute = xs
+                .iter()
+                .filter(|y| {
+                    let d2: f32 = (0..3).map(|a| (y[a] - xs[i][a]).powi(2)).sum();
+                    d2 < r0 * r0
+                })
+                .count();
+            // CConv's layer-0 fluid conv leaves the particle itself out.
+            assert_eq!(*c as usize, brute - 1, "particle {i}");
+        }
+        let full = same.trace.fluid_geometry.as_ref().unwrap().counts();
+        assert!(counts.iter().sum::<f32>() < 0.5 * full.iter().sum::<f32>());
+    }
+
+    #[test]
     fn backward_matches_finite_differences_on_fixed_geometry() {
         backward_matches_finite_differences(FluidConv0::Micelle);
     }
@@ -1427,7 +1468,9 @@ mod tests {
         let mut net = MicelleNet::init(5);
         net.gridding.criterion = micelle_core::gridding::Criterion::DensityOnly;
         net.scale_gridding.epsilon = 0.6;
+        net.scale_gridding.mean_margin = 0.25;
         net.fluid_conv0 = FluidConv0::Particle;
+        net.fluid_conv0_radius = Some(0.075);
         net.normalize_micelles = true;
         let mut net = net.with_bundle(Rk2Form::Acceleration);
         net.bundle.as_mut().unwrap().head.dense.bias = vec![0.1, -0.2, 0.3];

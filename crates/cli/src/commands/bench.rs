@@ -235,10 +235,10 @@ pub fn run(a: Args) -> Result<()> {
                 "micelle net ({weights}; first frame by velocity entropy, then by predicted scales)"
             );
             println!(
-                "{:>8} {:>5} {:>6} {:>10} {:>10} {:>10} {:>10} {:>10} {:>10} {:>10} {:>12}",
+                "{:>8} {:>5} {:>12} {:>10} {:>10} {:>10} {:>10} {:>10} {:>10} {:>10} {:>12}",
                 "fluid",
                 "prec",
-                "rk2",
+                "solver",
                 "ms/frame",
                 "gridding",
                 "geometry",
@@ -256,9 +256,9 @@ pub fn run(a: Args) -> Result<()> {
                 if table {
                     let s = &r.stages;
                     println!(
-                        "{n:>8} {:>5} {:>6} {:>10.1} {:>10.1} {:>10.1} {:>10.1} {:>10.1} {:>10.1} {:>10} {:>12.1}",
+                        "{n:>8} {:>5} {:>12} {:>10.1} {:>10.1} {:>10.1} {:>10.1} {:>10.1} {:>10.1} {:>10} {:>12.1}",
                         r.precision,
-                        r.rk2,
+                        if r.rk2 { "micelle+rk2" } else { "micelle" },
                         r.ms_per_frame,
                         s.gridding,
                         s.search_geometry,

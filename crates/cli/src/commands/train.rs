@@ -104,6 +104,11 @@ pub struct Args {
     /// given by --init keeps its own unless this is given)
     #[arg(long, value_enum)]
     fluid_conv0: Option<FluidConv0Arg>,
+    /// Micelle net: filter radius (m) of layer 0's particle-level fluid conv
+    /// (CConv's 0.1125 if never given; a model given by --init keeps its own
+    /// unless this is given)
+    #[arg(long, value_parser = radius)]
+    fluid_conv0_radius: Option<f32>,
     /// Micelle net: divide each micelle's conv sum by its members' window
     /// weight (a model given by --init keeps its own setting unless this is given)
     #[arg(long)]
@@ -141,6 +146,16 @@ pub struct Args {
     json: bool,
 }
 
+/// A filter radius in metres: finite, positive and at most CConv's.
+fn radius(s: &str) -> std::result::Result<f32, String> {
+    use micelle_learn::cconv::geometry::{DLF_EXTENT, radius_of_extent};
+    let max = radius_of_extent(DLF_EXTENT);
+    match s.parse::<f32>() {
+        Ok(r) if r.is_finite() && r > 0.0 && r <= max => Ok(r),
+        _ => Err(format!("a radius in metres in (0, {max}], not {s:?}")),
+    }
+}
+
 pub fn run(a: Args) -> Result<()> {
     if a.stride == 0 {
         bail!("--stride must be positive");
@@ -153,6 +168,7 @@ pub fn run(a: Args) -> Result<()> {
                 ("--root", a.root.is_some()),
                 ("--train-micelles", a.train_micelles.is_some()),
                 ("--fluid-conv0", a.fluid_conv0.is_some()),
+                ("--fluid-conv0-radius", a.fluid_conv0_radius.is_some()),
                 ("--normalize-micelles", a.normalize_micelles.is_some()),
                 ("--mean-margin", a.mean_margin.is_some()),
                 ("--bundle", a.bundle.is_some()),
@@ -190,6 +206,14 @@ pub fn run(a: Args) -> Result<()> {
                     FluidConv0Arg::Micelle => FluidConv0::Micelle,
                     FluidConv0Arg::Particle => FluidConv0::Particle,
                 };
+            }
+            if let Some(r) = a.fluid_conv0_radius {
+                if init.fluid_conv0 != FluidConv0::Particle {
+                    bail!(
+                        "--fluid-conv0-radius needs layer 0's fluid conv at the particles (--fluid-conv0 particle)"
+                    );
+                }
+                init.fluid_conv0_radius = Some(r);
             }
             if let Some(n) = a.normalize_micelles {
                 init.normalize_micelles = n;
