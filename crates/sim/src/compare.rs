@@ -37,6 +37,10 @@ pub struct Comparison {
     pub mean_mm: f64,
     /// Per frame (mm).
     pub per_frame_mm: Vec<f64>,
+    /// Per frame, the mean distance between particles of the same index (mm;
+    /// `null` where the counts differ): how far the candidate's particles are
+    /// from the reference's own, not from the nearest.
+    pub per_frame_matched_mm: Vec<Option<f64>>,
     /// The frames both rollouts have.
     pub frames: Vec<i64>,
     /// Largest centre-of-mass offset (mm).
@@ -107,6 +111,7 @@ impl Comparison {
         Some(Comparison {
             mean_mm: rows.iter().map(|r| r.mean_mm).sum::<f64>() / rows.len() as f64,
             per_frame_mm: rows.iter().map(|r| r.mean_mm).collect(),
+            per_frame_matched_mm: rows.iter().map(|r| r.matched_mm).collect(),
             frames: rows.iter().map(|r| r.frame).collect(),
             com_max_dev_mm: com_max(&mut rows.iter()),
             com_max_dev_first50_mm: com_max(&mut rows.iter().filter(|r| r.frame <= 50)),

@@ -14,6 +14,25 @@ pub fn mean_nearest_distance(reference: &[[f32; 3]], candidate: &[[f32; 3]]) -> 
     d.iter().map(|&x| x as f64).sum::<f64>() / d.len().max(1) as f64
 }
 
+/// Mean distance between the particles of the same index in `a` and `b` (m): how
+/// far each particle moved, where both hold the same particles in the same order
+/// (two rollouts from one start without emitters, or two frames of one). `None`
+/// when the counts differ.
+pub fn mean_displacement(a: &[[f32; 3]], b: &[[f32; 3]]) -> Option<f64> {
+    if a.len() != b.len() {
+        return None;
+    }
+    let sum: f64 = a
+        .iter()
+        .zip(b)
+        .map(|(p, q)| {
+            let d = [0, 1, 2].map(|k| (p[k] - q[k]) as f64);
+            (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt()
+        })
+        .sum();
+    Some(sum / a.len().max(1) as f64)
+}
+
 /// Mean position of the particles (m).
 pub fn centre_of_mass(p: &[[f32; 3]]) -> [f64; 3] {
     let mut c = [0.0; 3];
@@ -43,6 +62,9 @@ pub struct FrameComparison {
     pub frame: i64,
     /// Mean reference-to-nearest-candidate distance (mm).
     pub mean_mm: f64,
+    /// Mean distance between particles of the same index (mm; `None` when the
+    /// counts differ): [`mean_displacement`].
+    pub matched_mm: Option<f64>,
     /// |COM(reference) - COM(candidate)| (mm).
     pub com_mm: f64,
     /// Kinetic energy per unit mass of reference and candidate (J/kg).
@@ -70,6 +92,7 @@ pub fn compare(a: &Rollout, b: &Rollout, max_frame: Option<i64>) -> Vec<FrameCom
         rows.push(FrameComparison {
             frame: f,
             mean_mm: 1e3 * mean,
+            matched_mm: mean_displacement(&a.pos[ka], &b.pos[kb]).map(|d| 1e3 * d),
             com_mm: 1e3 * com,
             ke: [kinetic_energy(&a.vel[ka]), kinetic_energy(&b.vel[kb])],
         });
@@ -111,6 +134,18 @@ mod tests {
     use super::*;
 
     #[test]
+    fn mean_displacement_pairs_particles_by_index_and_refuses_other_counts() {
+        let a = [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]];
+        // Swapped particles: no nearest distance, but each moved 1 m.
+        let b = [[1.0, 0.0, 0.0], [0.0, 0.0, 0.0]];
+        assert_eq!(mean_displacement(&a, &b), Some(1.0));
+        assert_eq!(mean_nearest_distance(&a, &b), 0.0);
+        let c = [[0.0, 3.0, 4.0], [1.0, 0.0, 0.0]];
+        assert_eq!(mean_displacement(&a, &c), Some(2.5));
+        assert_eq!(mean_displacement(&a, &c[..1]), None);
+    }
+
+    #[test]
     fn energy_summary_finds_the_peaks_and_the_late_means() {
         let rows: Vec<FrameComparison> =
             [(0, 1.0, 2.0), (1, 4.0, 3.0), (2, 2.0, 5.0), (3, 1.0, 1.0)]
@@ -118,6 +153,7 @@ mod tests {
                 .map(|(frame, a, b)| FrameComparison {
                     frame,
                     mean_mm: 0.0,
+                    matched_mm: None,
                     com_mm: 0.0,
                     ke: [a, b],
                 })
