@@ -86,6 +86,35 @@ pub struct DfsphReport {
     pub per_frame: Vec<DfsphFrame>,
 }
 
+impl std::fmt::Display for DfsphReport {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        writeln!(
+            f,
+            "  {} steps; density error after solve: mean {:.5} %, max {:.5} % (bound {} %); pressure iterations mean {:.2}, max {}",
+            self.steps,
+            self.mean_density_error_percent,
+            self.max_density_error_percent,
+            self.params.max_error_percent,
+            self.mean_pressure_iterations,
+            self.max_pressure_iterations
+        )?;
+        let stages: Vec<String> = self
+            .stages_ms_per_step
+            .iter()
+            .map(|(k, v)| format!("{k} {v:.2}"))
+            .collect();
+        writeln!(f, "  ms per step: {}", stages.join(", "))?;
+        if self.unconverged_steps > 0 {
+            writeln!(
+                f,
+                "  {} steps stopped at a solver's iteration cap (listed in the stats file)",
+                self.unconverged_steps
+            )?;
+        }
+        Ok(())
+    }
+}
+
 /// Sums over the steps so far, from which the report's means come.
 #[derive(Clone, Copy, Debug, Default)]
 struct Totals {
@@ -250,7 +279,7 @@ impl Simulator for DfsphSim<'_> {
             .set_obstacle(self.obstacle.as_ref().map(|(_, b)| b));
     }
 
-    fn report(&self) -> SolverReport {
+    fn report(&self) -> Box<dyn SolverReport> {
         let mut r = self.report.clone();
         let steps = r.steps.max(1) as f64;
         r.mean_pressure_iterations = self.totals.pressure_iterations as f64 / steps;
@@ -264,6 +293,6 @@ impl Simulator for DfsphSim<'_> {
             .iter()
             .map(|(n, s)| (n.to_string(), s * 1e3 / steps))
             .collect();
-        SolverReport::Dfsph(Box::new(r))
+        Box::new(r)
     }
 }

@@ -15,9 +15,10 @@
 //!   conv's radius of a wall particle and the rest, so that a model which
 //!   has not learned the walls shows it before its rollouts leak.
 
+use crate::learned::LearnedReport;
 use crate::metrics::mean_nearest_distance;
 use crate::plausibility::{Plausibility, PlausibilitySummary};
-use crate::simulator::{SolverReport, State, blowup};
+use crate::simulator::{State, blowup};
 use crate::{SimError, Simulator};
 use micelle_core::neighbors::{PointGrid, SearchParams};
 use micelle_core::{GroundTruth, Walls};
@@ -261,10 +262,12 @@ pub fn evaluate(
             e.whole_dlf
                 .push(mean_nearest_distance(&s.pos[nf - 1], &st.pos));
         }
-        if let SolverReport::Learned(r) = sim.report()
-            && let Some(m) = r.micelle_stats
+        if let Some(m) = sim
+            .report()
+            .downcast_ref::<LearnedReport>()
+            .and_then(|r| r.micelle_stats.as_ref())
         {
-            stats.get_or_insert_with(MicelleStats::default).merge(&m);
+            stats.get_or_insert_with(MicelleStats::default).merge(m);
         }
         let truth: Vec<_> = (0..nf)
             .map(|k| measure.frame(k as i64, &s.pos[k], &s.vel[k]))
@@ -302,7 +305,7 @@ pub fn evaluate(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::simulator::LearnedReport;
+    use crate::simulator::SolverReport;
 
     /// Exact ballistic motion along x at the particles' velocity, except that
     /// particles with x below the field do not move.
@@ -322,8 +325,8 @@ mod tests {
         // Drift feels no gravity and no obstacle.
         fn set_gravity(&mut self, _: [f32; 3]) {}
         fn set_obstacle(&mut self, _: Option<&crate::obstacle::Obstacle>) {}
-        fn report(&self) -> SolverReport {
-            SolverReport::Learned(LearnedReport::default())
+        fn report(&self) -> Box<dyn SolverReport> {
+            Box::new(LearnedReport::default())
         }
     }
 

@@ -3,11 +3,46 @@
 //! holding its container's wall particles and their search grid.
 
 use crate::obstacle::Obstacle;
-use crate::simulator::{LearnedReport, SolverReport, State};
+use crate::simulator::{SolverReport, State};
 use crate::{SimError, Simulator};
 use micelle_core::{PointGrid, Walls};
 use micelle_learn::CConvNet;
-use micelle_learn::micelle_net::{MicelleRollout, MicelleSolver};
+use micelle_learn::micelle_net::{MicelleRollout, MicelleSolver, MicelleStats};
+use serde::Serialize;
+use std::fmt;
+
+/// What a learned rollout reports besides its timings.
+#[derive(Clone, Debug, Default, Serialize, PartialEq)]
+pub struct LearnedReport {
+    /// Particles were projected back into the container after every frame.
+    pub project: bool,
+    /// Particle-frames that the projection moved.
+    pub projected_particle_frames: usize,
+    /// The Micelle net's micelles over its network calls.
+    pub micelle_stats: Option<MicelleStats>,
+}
+
+impl fmt::Display for LearnedReport {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        if self.project {
+            writeln!(
+                f,
+                "  projection: {} particle-frames moved back into the box",
+                self.projected_particle_frames
+            )?;
+        }
+        if let Some(m) = self.micelle_stats.as_ref().filter(|m| m.calls > 0) {
+            writeln!(
+                f,
+                "  micelles: {:.0} per network call, {:.1} particles each ({} calls)",
+                m.micelles as f64 / m.calls as f64,
+                m.particles as f64 / m.micelles.max(1) as f64,
+                m.calls
+            )?;
+        }
+        Ok(())
+    }
+}
 
 /// The CConv network stepping a scene.
 pub struct CConvSim {
@@ -84,8 +119,8 @@ impl Simulator for CConvSim {
         self.walls.set_obstacle(obstacle);
     }
 
-    fn report(&self) -> SolverReport {
-        SolverReport::Learned(LearnedReport::default())
+    fn report(&self) -> Box<dyn SolverReport> {
+        Box::new(LearnedReport::default())
     }
 }
 
@@ -144,8 +179,8 @@ impl Simulator for MicelleSim {
         self.rollout = MicelleRollout::default();
     }
 
-    fn report(&self) -> SolverReport {
-        SolverReport::Learned(LearnedReport {
+    fn report(&self) -> Box<dyn SolverReport> {
+        Box::new(LearnedReport {
             micelle_stats: self.solver.stats.lock().ok().map(|s| s.clone()),
             ..LearnedReport::default()
         })

@@ -5,6 +5,7 @@
 //! It assumes an axis-aligned box container (Box.obj: the default and 6K-box
 //! scenes); for other shapes it only bounds the fluid by the walls' box.
 
+use crate::learned::LearnedReport;
 use crate::obstacle::Obstacle;
 use crate::simulator::{SolverReport, State};
 use crate::{SimError, Simulator};
@@ -93,15 +94,13 @@ impl<S: Simulator> Simulator for Projected<S> {
         self.inner.restart()
     }
 
-    fn report(&self) -> SolverReport {
-        match self.inner.report() {
-            SolverReport::Learned(mut r) => {
-                r.project = true;
-                r.projected_particle_frames += self.moved;
-                SolverReport::Learned(r)
-            }
-            other => other,
+    fn report(&self) -> Box<dyn SolverReport> {
+        let mut report = self.inner.report();
+        if let Some(r) = report.downcast_mut::<LearnedReport>() {
+            r.project = true;
+            r.projected_particle_frames += self.moved;
         }
+        report
     }
 }
 

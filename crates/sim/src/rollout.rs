@@ -167,7 +167,7 @@ impl FrameSink for FileSink {
 }
 
 /// What a rollout did.
-#[derive(Clone, Debug, Serialize, PartialEq)]
+#[derive(Clone, Debug, Serialize)]
 pub struct RolloutSummary {
     /// The simulator's label.
     pub solver: String,
@@ -200,7 +200,7 @@ pub struct RolloutSummary {
     pub plausibility: PlausibilityReport,
     /// The solver's own report.
     #[serde(flatten)]
-    pub report: SolverReport,
+    pub report: Box<dyn SolverReport>,
 }
 
 /// Rolls `sim` out from `start` for `frames` frames after frame 0, writing every

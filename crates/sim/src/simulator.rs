@@ -4,6 +4,8 @@
 use crate::SimError;
 use crate::obstacle::Obstacle;
 use serde::Serialize;
+use std::any::Any;
+use std::fmt;
 
 /// Positions and velocities of the fluid particles of one frame.
 #[derive(Clone, Debug, Default, PartialEq)]
@@ -102,7 +104,7 @@ pub trait Simulator {
     fn restart(&mut self) {}
 
     /// What the solver did so far, for the rollout's summary.
-    fn report(&self) -> SolverReport;
+    fn report(&self) -> Box<dyn SolverReport>;
 }
 
 impl<S: Simulator + ?Sized> Simulator for Box<S> {
@@ -124,28 +126,57 @@ impl<S: Simulator + ?Sized> Simulator for Box<S> {
     fn restart(&mut self) {
         (**self).restart()
     }
-    fn report(&self) -> SolverReport {
+    fn report(&self) -> Box<dyn SolverReport> {
         (**self).report()
     }
 }
 
-/// Solver-specific facts of a rollout.
-#[derive(Clone, Debug, Serialize, PartialEq)]
-#[serde(untagged)]
-pub enum SolverReport {
-    /// DFSPH's steps, iterations and density errors.
-    Dfsph(Box<crate::dfsph::DfsphReport>),
-    /// A learned solver's projection and micelles.
-    Learned(LearnedReport),
+/// What a solver did over a rollout, beside the rollout's own figures: each
+/// solver's typed report, which serialises into the summary's JSON and prints its
+/// own lines (`Display`), so that this module names no solver. Every
+/// `Serialize + Display` type of the solvers is one; a caller that knows the
+/// solver reads the fields through [`downcast_ref`](dyn SolverReport::downcast_ref).
+pub trait SolverReport: Any + fmt::Debug + fmt::Display + Send + Sync {
+    /// The report's fields, as the summary's JSON holds them.
+    fn to_json(&self) -> serde_json::Value;
+    /// A copy, for summaries that are cloned.
+    fn clone_report(&self) -> Box<dyn SolverReport>;
 }
 
-/// What a learned rollout reports besides its timings.
-#[derive(Clone, Debug, Default, Serialize, PartialEq)]
-pub struct LearnedReport {
-    /// Particles were projected back into the container after every frame.
-    pub project: bool,
-    /// Particle-frames that the projection moved.
-    pub projected_particle_frames: usize,
-    /// The Micelle net's micelles over its network calls.
-    pub micelle_stats: Option<micelle_learn::micelle_net::MicelleStats>,
+impl<T> SolverReport for T
+where
+    T: Serialize + Clone + fmt::Debug + fmt::Display + Send + Sync + 'static,
+{
+    fn to_json(&self) -> serde_json::Value {
+        serde_json::to_value(self).expect("a solver report serialises")
+    }
+    fn clone_report(&self) -> Box<dyn SolverReport> {
+        Box::new(self.clone())
+    }
+}
+
+impl dyn SolverReport {
+    /// The report as the solver's own type, if it is one.
+    pub fn downcast_ref<T: SolverReport>(&self) -> Option<&T> {
+        (self as &dyn Any).downcast_ref()
+    }
+
+    /// The report as the solver's own type, to change, if it is one.
+    pub fn downcast_mut<T: SolverReport>(&mut self) -> Option<&mut T> {
+        (self as &mut dyn Any).downcast_mut()
+    }
+}
+
+impl Clone for Box<dyn SolverReport> {
+    fn clone(&self) -> Self {
+        // On the report inside: the box is itself `Serialize + Clone + Display`,
+        // so `self.clone_report()` would box the box, forever.
+        (**self).clone_report()
+    }
+}
+
+impl Serialize for Box<dyn SolverReport> {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        (**self).to_json().serialize(s)
+    }
 }

@@ -1,6 +1,7 @@
 //! The rollout loop and model loading, through the library (no binary).
 
 use micelle_learn::{CConvNet, MicelleNet};
+use micelle_sim::learned::LearnedReport;
 use micelle_sim::rollout::{Discard, FileSink, Quiet};
 use micelle_sim::simulator::State;
 use micelle_sim::{LearnedOptions, Model, SimError, Simulator, SolverReport, Start, rollout};
@@ -60,8 +61,8 @@ impl Simulator for Breaks {
     // It only breaks: no gravity, no obstacle.
     fn set_gravity(&mut self, _: [f32; 3]) {}
     fn set_obstacle(&mut self, _: Option<&micelle_sim::obstacle::Obstacle>) {}
-    fn report(&self) -> SolverReport {
-        SolverReport::Learned(Default::default())
+    fn report(&self) -> Box<dyn SolverReport> {
+        Box::new(LearnedReport::default())
     }
 }
 
@@ -95,12 +96,13 @@ fn projection_keeps_the_fluid_in_the_box_and_counts_what_it_moved() {
             .iter()
             .all(|p| (0..3).all(|a| p[a] >= lo[a] && p[a] <= hi[a]))
     );
-    let SolverReport::Learned(r) = sim.report() else {
-        panic!("a learned report")
-    };
+    let report = sim.report();
+    let r = report
+        .downcast_ref::<LearnedReport>()
+        .expect("a learned report");
     assert!(r.project);
     // NN-RK2: two network calls for four frames.
-    assert_eq!(r.micelle_stats.unwrap().calls, 2);
+    assert_eq!(r.micelle_stats.as_ref().unwrap().calls, 2);
 }
 
 #[test]

@@ -5,11 +5,11 @@ use super::{RolloutFlags, parse_formats, print_json, split_formats};
 use crate::progress::{self, Bar};
 use anyhow::{Context, Result, bail};
 use micelle_dfsph::DfsphParams;
-use micelle_sim::dfsph::{DfsphRun, DfsphSim};
+use micelle_sim::dfsph::{DfsphReport, DfsphRun, DfsphSim};
 use micelle_sim::model::{DEFAULT_CCONV, DEFAULT_MICELLE};
 use micelle_sim::output::OutputDir;
 use micelle_sim::rollout::FileSink;
-use micelle_sim::{Model, RolloutSummary, SolverReport, Start, rollout};
+use micelle_sim::{Model, RolloutSummary, Start, rollout};
 use std::path::{Path, PathBuf};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
@@ -261,6 +261,7 @@ pub fn run(a: Args) -> Result<()> {
                 summary.ms_per_frame,
                 a.out.display()
             );
+            print!("{}", summary.report);
             super::print_plausibility(&summary.plausibility.summary);
         }
         return Ok(());
@@ -286,45 +287,20 @@ pub fn run(a: Args) -> Result<()> {
     let summary = rollout(&mut sim, &start, a.frames, &mut sink, &bar)?;
     bar.0.finish_and_clear();
     let (summary, info) = finish(out, summary)?;
-    let SolverReport::Dfsph(d) = &summary.report else {
-        unreachable!("a DFSPH rollout reports DFSPH statistics")
-    };
     if a.json {
+        // Every frame's solver statistics are in the stats file, not on stdout.
         let mut s = summary.clone();
-        if let SolverReport::Dfsph(d) = &mut s.report {
+        if let Some(d) = s.report.downcast_mut::<DfsphReport>() {
             d.per_frame.clear();
         }
         print_json(&s);
     } else {
         println!(
-            "dfsph: {} particles, {} frames ({} steps) in {:.1} s = {:.3} s/frame",
-            summary.fluid_particles,
-            summary.frames,
-            d.steps,
-            summary.run_s,
-            summary.seconds_per_frame
+            "dfsph: {} particles, {} frames in {:.1} s = {:.3} s/frame",
+            summary.fluid_particles, summary.frames, summary.run_s, summary.seconds_per_frame
         );
-        println!(
-            "  density error after solve: mean {:.5} %, max {:.5} % (bound {} %); pressure iterations mean {:.2}, max {}",
-            d.mean_density_error_percent,
-            d.max_density_error_percent,
-            params.max_error_percent,
-            d.mean_pressure_iterations,
-            d.max_pressure_iterations
-        );
-        let st: Vec<String> = d
-            .stages_ms_per_step
-            .iter()
-            .map(|(k, v)| format!("{k} {v:.2}"))
-            .collect();
-        println!("  ms per step: {}", st.join(", "));
+        print!("{}", summary.report);
         super::print_plausibility(&summary.plausibility.summary);
-        if d.unconverged_steps > 0 {
-            println!(
-                "  {} steps stopped at a solver's iteration cap (listed in the stats file)",
-                d.unconverged_steps
-            );
-        }
         println!(
             "  wrote {} frames to {}; stats in {}",
             summary.frames + 1,
