@@ -6,17 +6,20 @@
 #   control   the candidate's own settings
 #   r0075     layer 0's particle-level fluid conv at radius 0.075 m (CConv's: 0.1125)
 #   margin05  the inference gridding's mean-scale rule with margin 0.5, in training too
-# Usage: scripts/issue34_ab.sh DATA OUT_DIR [ITERATIONS]
+# Usage: scripts/issue34_ab.sh DATA OUT_DIR [ITERATIONS [TAG...]]  (TAGs: which of the
+# three to run; all when none is given)
 # Resumes: a finished model is not trained again, an unfinished one resumes
 # from its checkpoint.
 set -euo pipefail
-DATA=$1; OUT=$2; ITERS=${3:-400}
+DATA=$1; OUT=$2; ITERS=${3:-400}; shift $(( $# < 3 ? $# : 3 ))
+TAGS=("$@"); [ ${#TAGS[@]} -gt 0 ] || TAGS=(control r0075 margin05)
 BIN=${MICELLE_BIN:-target/release/micelle}
 INIT=docs/training/bundle/micelle-6k-bundle-p.safetensors
 REF=${MICELLE_REFERENCE:-../shared/reference}
 mkdir -p "$OUT"
 run() {
   local tag=$1; shift
+  [[ " ${TAGS[*]} " == *" $tag "* ]] || return 0
   local m="$OUT/$tag.safetensors"
   if [ ! -f "$m" ]; then
     local resume=()

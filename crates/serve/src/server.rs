@@ -14,7 +14,8 @@
 
 use crate::http::{self, Gate};
 use crate::{ServeError, frame};
-use micelle_sim::interactive::{Command, Live, LiveConfig, LiveStats, SolverChoice};
+use micelle_sim::SolverKind;
+use micelle_sim::interactive::{Command, Live, LiveConfig, LiveStats};
 use serde::Serialize;
 use std::collections::VecDeque;
 use std::io::{ErrorKind, Read, Write};
@@ -105,7 +106,7 @@ pub struct ServeConfig {
     /// The scene, the models and their options.
     pub live: LiveConfig,
     /// The solver at the start.
-    pub solver: SolverChoice,
+    pub solver: SolverKind,
     /// Frames per second the simulation is held to (50: real time); 0 steps as
     /// fast as the solver can.
     pub fps: f64,

@@ -7,8 +7,9 @@
 //! other (half-written or failed) one from scratch.
 
 use crate::SimError;
-use crate::dfsph::{DfsphRun, DfsphSim};
+use crate::dfsph::DfsphRun;
 use crate::rollout::{FileSink, Progress, RolloutSummary, rollout};
+use crate::solver::SolverSpec;
 use crate::start::{Origin, Start};
 use micelle_core::random_scene::RandomSceneParams;
 use serde::{Deserialize, Serialize};
@@ -206,7 +207,7 @@ pub fn make_scene(
         seed,
         ..DfsphRun::default()
     };
-    let mut sim = DfsphSim::new(&start, run, progress);
+    let mut sim = SolverSpec::Dfsph(run).build(&start, progress);
     let mut sink = FileSink::new(
         dir,
         &start.scene_id,

@@ -7,13 +7,15 @@
 //! Nothing here knows about sockets: [`Live::apply`] takes a command and
 //! answers in one line, [`Live::advance`] steps, [`Live::stats`] measures.
 
-use crate::dfsph::{DfsphRun, DfsphSim};
+use crate::dfsph::DfsphRun;
 use crate::obstacle::Obstacle;
 use crate::plausibility::{Bulk, Plausibility};
 use crate::rollout::Quiet;
 use crate::simulator::{State, blowup};
+use crate::solver::{SolverKind, SolverSpec};
 use crate::{LearnedOptions, Model, SimError, Simulator, Start};
 use micelle_core::PARTICLE_RADIUS;
+use micelle_dfsph::DfsphParams;
 use serde::{Deserialize, Serialize};
 use std::cell::Cell;
 use std::collections::VecDeque;
@@ -36,29 +38,6 @@ pub const MAX_PUSH_STEP: f32 = 2.0 * PARTICLE_RADIUS;
 
 /// Frames the step time is averaged over.
 const TIMED_FRAMES: usize = 50;
-
-/// A solver to run.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum SolverChoice {
-    /// The Micelle net (NN-RK2 unless the options say otherwise).
-    Micelle,
-    /// The CConv network.
-    Cconv,
-    /// DFSPH, the ground truth.
-    Dfsph,
-}
-
-impl SolverChoice {
-    /// `micelle`, `cconv` or `dfsph`.
-    pub fn name(self) -> &'static str {
-        match self {
-            SolverChoice::Micelle => "micelle",
-            SolverChoice::Cconv => "cconv",
-            SolverChoice::Dfsph => "dfsph",
-        }
-    }
-}
 
 /// What a user can do to a running simulation, as the page sends it: JSON
 /// with a `type` (`{"type": "gravity", "value": [0, -9.81, 0]}`).
@@ -83,7 +62,7 @@ pub enum Command {
     /// Another solver from the current frame on.
     Solver {
         /// Which.
-        value: SolverChoice,
+        value: SolverKind,
     },
     /// A cube of fluid dropped in (the scene format's fluid lattice, spacing 2r).
     Emit {
@@ -148,11 +127,11 @@ pub struct LiveConfig {
 
 impl LiveConfig {
     /// The solvers it can run: DFSPH always, a network where its model is loaded.
-    pub fn solvers(&self) -> Vec<SolverChoice> {
+    pub fn solvers(&self) -> Vec<SolverKind> {
         [
-            (self.micelle.is_some(), SolverChoice::Micelle),
-            (self.cconv.is_some(), SolverChoice::Cconv),
-            (true, SolverChoice::Dfsph),
+            (self.micelle.is_some(), SolverKind::Micelle),
+            (self.cconv.is_some(), SolverKind::Cconv),
+            (true, SolverKind::Dfsph),
         ]
         .into_iter()
         .filter_map(|(loaded, s)| loaded.then_some(s))
@@ -199,7 +178,7 @@ pub struct LiveStats {
 /// A simulation driven live.
 pub struct Live {
     config: LiveConfig,
-    kind: SolverChoice,
+    kind: SolverKind,
     sim: Box<dyn Simulator>,
     state: State,
     frame: usize,
@@ -222,7 +201,7 @@ pub struct Live {
 
 impl Live {
     /// `config`'s scene at frame 0 with the solver `kind`.
-    pub fn new(config: LiveConfig, kind: SolverChoice) -> Result<Live, SimError> {
+    pub fn new(config: LiveConfig, kind: SolverKind) -> Result<Live, SimError> {
         let state = config.start.state.clone();
         let bounds = config.bounds();
         let sim = make(&config, kind, &state)?;
@@ -319,7 +298,7 @@ impl Live {
                 // have let some out). They are taken out: put back on the walls
                 // they would meet there, two at one corner, and be blown away.
                 let mut state = self.state.clone();
-                let moved = if value == SolverChoice::Dfsph {
+                let moved = if value == SolverKind::Dfsph {
                     let (lo, hi) = self.bounds;
                     state.retain(|p| (0..3).all(|a| p[a] >= lo[a] && p[a] <= hi[a]))
                 } else {
@@ -538,29 +517,34 @@ impl Live {
 /// The solver `kind` for `config`'s container, starting from `state`.
 fn make(
     config: &LiveConfig,
-    kind: SolverChoice,
+    kind: SolverKind,
     state: &State,
 ) -> Result<Box<dyn Simulator>, SimError> {
-    let missing = |name: &str| SimError::Input(format!("no {name} model loaded"));
-    Ok(match kind {
-        SolverChoice::Micelle => config.options.simulator(
-            config.micelle.as_ref().ok_or_else(|| missing("Micelle"))?,
-            &config.start.walls,
-        ),
-        SolverChoice::Cconv => config.options.simulator(
-            config.cconv.as_ref().ok_or_else(|| missing("CConv"))?,
-            &config.start.walls,
-        ),
-        SolverChoice::Dfsph => {
-            let start = Start {
-                state: state.clone(),
-                ..config.start.clone()
-            };
-            let mut run = DfsphRun::default();
-            run.params.remove_escaped = true;
-            Box::new(DfsphSim::new(&start, run, &Quiet))
-        }
-    })
+    let learned = |model: &Option<Model>| {
+        let model = model
+            .clone()
+            .ok_or_else(|| SimError::Input(format!("no {kind} model loaded")))?;
+        Ok::<_, SimError>(SolverSpec::Learned {
+            model: Box::new(model),
+            options: config.options,
+        })
+    };
+    let spec = match kind {
+        SolverKind::Micelle => learned(&config.micelle)?,
+        SolverKind::Cconv => learned(&config.cconv)?,
+        SolverKind::Dfsph => SolverSpec::Dfsph(DfsphRun {
+            params: DfsphParams {
+                remove_escaped: true,
+                ..DfsphParams::default()
+            },
+            ..DfsphRun::default()
+        }),
+    };
+    let start = Start {
+        state: state.clone(),
+        ..config.start.clone()
+    };
+    Ok(spec.build(&start, &Quiet))
 }
 
 #[cfg(test)]
@@ -585,7 +569,7 @@ mod tests {
             options: LearnedOptions::default(),
             max_particles: 2000,
         };
-        Live::new(config, SolverChoice::Dfsph).unwrap()
+        Live::new(config, SolverKind::Dfsph).unwrap()
     }
 
     #[test]
@@ -603,7 +587,7 @@ mod tests {
         assert_eq!(
             Command::parse(r#"{"type": "solver", "value": "cconv"}"#).unwrap(),
             Command::Solver {
-                value: SolverChoice::Cconv
+                value: SolverKind::Cconv
             }
         );
         for bad in [
@@ -730,7 +714,7 @@ mod tests {
         // A solver without a model is refused and the running one stays.
         assert!(
             l.apply(Command::Solver {
-                value: SolverChoice::Cconv
+                value: SolverKind::Cconv
             })
             .is_err()
         );

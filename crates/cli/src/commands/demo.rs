@@ -9,16 +9,14 @@
 
 use super::print_json;
 use super::render::{Picture, render_frames, save_pngs};
-use super::simulate::{SolverKind, default_model};
 use crate::progress::{self, Bar};
 use anyhow::{Result, bail};
 use micelle_io::{ExportFormat, RenderOptions, Rollout};
-use micelle_sim::dfsph::{DfsphRun, DfsphSim};
-use micelle_sim::learned::CConvSim;
+use micelle_sim::dfsph::DfsphRun;
 use micelle_sim::output::OutputDir;
 use micelle_sim::rollout::{Discard, FileSink, Keep, Quiet};
 use micelle_sim::surface::{MeshFormat, SurfaceParams, surface_frames};
-use micelle_sim::{LearnedOptions, Model, Start, rollout};
+use micelle_sim::{LearnedOptions, SolverKind, SolverSpec, Start, rollout};
 use serde_json::json;
 use std::path::PathBuf;
 
@@ -37,7 +35,7 @@ pub struct Args {
     #[arg(long, default_value_t = 500)]
     frames: usize,
     /// Solver
-    #[arg(long, value_enum, default_value = "micelle")]
+    #[arg(long, value_parser = super::solver_parser(), default_value = "micelle")]
     solver: SolverKind,
     /// Model file (default: the shipped model of the solver)
     #[arg(long)]
@@ -118,30 +116,23 @@ pub fn run(a: Args) -> Result<()> {
             .unwrap_or_else(micelle_learn::bf16::Precision::fastest),
         ..LearnedOptions::default()
     };
-    let label = match a.solver {
-        SolverKind::Dfsph => "dfsph",
-        SolverKind::Cconv => "cconv",
-        SolverKind::Micelle if rk2 => "micelle+rk2",
-        SolverKind::Micelle => "micelle",
+    let spec = match a.solver {
+        SolverKind::Dfsph => SolverSpec::Dfsph(DfsphRun::default()),
+        kind => SolverSpec::learned(kind, a.model.as_deref(), opts)?,
     };
-    let model_path = a.model.clone().unwrap_or_else(|| default_model(a.solver));
-    let bar = Bar(progress::bar(a.frames as u64, label, a.json));
-    let summary = match a.solver {
-        SolverKind::Dfsph => {
-            let mut sim = DfsphSim::new(&start, DfsphRun::default(), &bar);
-            rollout(&mut sim, &start, a.frames, &mut sink, &bar)?
-        }
-        _ => {
-            let model = Model::load(&model_path)?;
-            let flag = super::form_flag(a.rk2_paper, a.rk2_accel);
-            super::refuse_form_for_bundle(&model, &model_path, flag)?;
-            if (a.solver == SolverKind::Micelle) != matches!(model, Model::Micelle(_)) {
-                bail!("{}: not a model for --solver {label}", model_path.display());
-            }
-            let mut sim = opts.simulator(&model, &start.walls);
-            rollout(&mut sim, &start, a.frames, &mut sink, &bar)?
-        }
-    };
+    let model_path = a
+        .model
+        .clone()
+        .or(a.solver.default_model().map(PathBuf::from));
+    if let (SolverSpec::Learned { model, .. }, Some(path)) = (&spec, &model_path) {
+        super::refuse_form_for_bundle(model, path, super::form_flag(a.rk2_paper, a.rk2_accel))?;
+    }
+    let bar = Bar(progress::bar(a.frames as u64, a.solver.name(), a.json));
+    let mut sim = spec.build(&start, &bar);
+    let label = sim.label();
+    bar.0.set_message(label.clone());
+    let summary = rollout(&mut sim, &start, a.frames, &mut sink, &bar)?;
+    drop(sim);
     bar.0.finish_and_clear();
     let shown = std::mem::take(&mut sink.kept);
     // The frames and the summary (with every frame's plausibility) are kept,
@@ -157,8 +148,13 @@ pub fn run(a: Args) -> Result<()> {
     }
     let ms = 1e3 * summary.seconds_per_frame;
     let cconv_ms = if a.solver != SolverKind::Dfsph && a.compare_frames > 0 {
-        let net = opts.cconv(Model::load_cconv(&default_model(SolverKind::Cconv))?);
-        let mut sim = CConvSim::new(net, &start.walls);
+        // The published CConv as it runs by default, in the demo's arithmetic.
+        let timing = LearnedOptions {
+            precision: opts.precision,
+            ..LearnedOptions::default()
+        };
+        let cconv = SolverSpec::learned(SolverKind::Cconv, None, timing)?;
+        let mut sim = cconv.build(&start, &Quiet);
         // No output: the frames are timed, not written.
         let timed = rollout(&mut sim, &start, a.compare_frames, &mut Discard, &Quiet)?;
         Some(timed.ms_per_frame)
@@ -213,7 +209,7 @@ pub fn run(a: Args) -> Result<()> {
     let plausibility = &summary.plausibility.summary;
     if a.json {
         print_json(&json!({
-            "scene_id": start.scene_id, "solver": label, "model": (a.solver != SolverKind::Dfsph).then_some(&model_path),
+            "scene_id": start.scene_id, "solver": label, "model": model_path,
             "fluid_particles": start.state.len(), "wall_particles": start.walls.len(), "frames": a.frames,
             "precision": opts.precision.name(), "ms_per_frame": ms, "cconv_ms_per_frame": cconv_ms, "speedup_vs_cconv": cconv_ms.map(|c| c / ms),
             "project": a.project, "outside_box_last_frame": plausibility.outside_final, "outside_box_max": plausibility.outside_max, "plausibility": plausibility,
@@ -235,7 +231,10 @@ pub fn run(a: Args) -> Result<()> {
         _ => println!(
             "  {} fluid particles, {label} ({}, {} convs): {} frames ({:.1} s simulated) at {ms:.1} ms per frame{}",
             start.state.len(),
-            model_path.display(),
+            model_path
+                .as_deref()
+                .unwrap_or(std::path::Path::new(""))
+                .display(),
             opts.precision.name(),
             a.frames,
             a.frames as f64 / 50.0,

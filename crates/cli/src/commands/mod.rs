@@ -253,6 +253,15 @@ pub fn rk2_form(paper: bool, accel: bool) -> micelle_learn::micelle_net::Rk2Form
     form_flag(paper, accel).map_or(micelle_learn::micelle_net::Rk2Form::Gravity, |f| f.1)
 }
 
+/// `--solver`'s values: the solver list's names (`micelle_sim::solver`), each
+/// with its line of help.
+pub fn solver_parser() -> impl clap::builder::TypedValueParser<Value = micelle_sim::SolverKind> {
+    use clap::builder::{PossibleValue, PossibleValuesParser, TypedValueParser};
+    use micelle_sim::SolverKind;
+    PossibleValuesParser::new(SolverKind::ALL.map(|k| PossibleValue::new(k.name()).help(k.about())))
+        .map(|name| SolverKind::parse(&name).expect("clap accepts only the listed names"))
+}
+
 /// Refuses an NN-RK2 form flag (`given`: its name and form) for a bundled
 /// model: its second output corrects the form it was trained in.
 pub fn refuse_form_for_bundle(

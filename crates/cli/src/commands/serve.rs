@@ -2,12 +2,12 @@
 //! 127.0.0.1 and streams frames over a WebSocket while the chosen solver steps;
 //! the page tilts, shakes, fills and stirs the fluid (docs/serve.md).
 
-use super::simulate::SolverKind;
 use super::{Rk2Arg, print_json};
 use anyhow::{Context, Result, bail};
 use micelle_learn::micelle_net::Rk2Form;
 use micelle_serve::{Access, Limits, ServeConfig, Server};
-use micelle_sim::interactive::{LiveConfig, SolverChoice};
+use micelle_sim::SolverKind;
+use micelle_sim::interactive::LiveConfig;
 use micelle_sim::model::{DEFAULT_CCONV, DEFAULT_MICELLE};
 use micelle_sim::{LearnedOptions, Model};
 use std::io::Write;
@@ -24,7 +24,7 @@ pub struct Args {
     #[command(flatten)]
     source: super::SceneArgs,
     /// The solver at the start (the page switches)
-    #[arg(long, value_enum, default_value = "micelle")]
+    #[arg(long, value_parser = super::solver_parser(), default_value = "micelle")]
     solver: SolverKind,
     /// Port on 127.0.0.1 (0: any free port, printed)
     #[arg(long, default_value_t = 8080)]
@@ -122,11 +122,7 @@ pub fn run(a: Args) -> Result<()> {
     if cconv.is_none() {
         cconv = shipped(DEFAULT_CCONV)?;
     }
-    let solver = match a.solver {
-        SolverKind::Micelle => SolverChoice::Micelle,
-        SolverKind::Cconv => SolverChoice::Cconv,
-        SolverKind::Dfsph => SolverChoice::Dfsph,
-    };
+    let solver = a.solver;
     let options = LearnedOptions {
         rk2: !a.no_rk2,
         rk2_form: a.rk2_form.map_or(Rk2Form::Paper, Into::into),
@@ -165,7 +161,7 @@ pub fn run(a: Args) -> Result<()> {
         println!(
             "micelle serve: {url} ({scene}, {particles} particles, {}{}, {} convs; Ctrl-C stops)",
             solver.name(),
-            if solver == SolverChoice::Micelle && options.rk2 {
+            if solver == SolverKind::Micelle && options.rk2 {
                 "+rk2"
             } else {
                 ""

@@ -5,27 +5,16 @@ use super::{RolloutFlags, parse_formats, print_json, split_formats};
 use crate::progress::{self, Bar};
 use anyhow::{Context, Result, bail};
 use micelle_dfsph::DfsphParams;
-use micelle_sim::dfsph::{DfsphReport, DfsphRun, DfsphSim};
-use micelle_sim::model::{DEFAULT_CCONV, DEFAULT_MICELLE};
+use micelle_sim::dfsph::{DfsphReport, DfsphRun};
 use micelle_sim::output::OutputDir;
 use micelle_sim::rollout::FileSink;
-use micelle_sim::{Model, RolloutSummary, Start, rollout};
+use micelle_sim::{RolloutSummary, SolverKind, SolverSpec, Start, rollout};
 use std::path::{Path, PathBuf};
-
-#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
-pub enum SolverKind {
-    /// Divergence-free SPH ground truth
-    Dfsph,
-    /// The CConv network (Ummenhofer et al. 2020), one step per frame
-    Cconv,
-    /// The Micelle net (with --rk2: two frames per network call)
-    Micelle,
-}
 
 #[derive(clap::Args)]
 pub struct Args {
     /// Solver
-    #[arg(long, value_enum, default_value = "dfsph")]
+    #[arg(long, value_parser = super::solver_parser(), default_value = "dfsph")]
     solver: SolverKind,
     /// A DeepLagrangianFluids scene file (walls, fluids, emitters)
     #[arg(long, conflicts_with = "init", required_unless_present = "init")]
@@ -140,14 +129,6 @@ fn refuse_unused_flags(a: &Args) -> Result<()> {
     Ok(())
 }
 
-/// The model file a learned solver uses when none is given.
-pub fn default_model(solver: SolverKind) -> PathBuf {
-    PathBuf::from(match solver {
-        SolverKind::Micelle => DEFAULT_MICELLE,
-        _ => DEFAULT_CCONV,
-    })
-}
-
 /// Reads the start state from a scene file or a record.
 pub fn load_start(
     scene: Option<&Path>,
@@ -191,28 +172,31 @@ pub fn run(a: Args) -> Result<()> {
     let formats = parse_formats(&a.format)?;
     let (records, exports) = split_formats(&formats);
     refuse_unused_flags(&a)?;
-    let model_path = a.model.clone().unwrap_or_else(|| default_model(a.solver));
-    let model = match a.solver {
-        SolverKind::Dfsph => None,
-        _ => Some(Model::load(&model_path)?),
+    let spec = match a.solver {
+        SolverKind::Dfsph => {
+            let mut params = DfsphParams {
+                dt: a.dt,
+                cfl: a.cfl,
+                warm_start: !a.no_warm_start,
+                warm_start_v: !a.no_warm_start_v,
+                divergence_solver: !a.no_divergence_solver,
+                strict: a.strict,
+                ..DfsphParams::default()
+            };
+            params.viscosity.viscosity = a.viscosity;
+            params.volume_factor = a.volume_factor;
+            SolverSpec::Dfsph(DfsphRun {
+                params,
+                fps: a.fps,
+                seed: a.seed,
+            })
+        }
+        kind => SolverSpec::learned(kind, a.model.as_deref(), a.micelle.options())?,
     };
-    if let Some(model) = &model
-        && (a.solver == SolverKind::Micelle) != matches!(model, Model::Micelle(_))
+    if let (SolverSpec::Learned { model, .. }, Some(path)) =
+        (&spec, a.model.as_deref().or(a.solver.default_model()))
     {
-        bail!(
-            "{}: a {} model, but --solver {}",
-            model_path.display(),
-            if model.arch() == "cconv" {
-                "CConv"
-            } else {
-                "Micelle"
-            },
-            if a.solver == SolverKind::Micelle {
-                "micelle"
-            } else {
-                "cconv"
-            }
-        );
+        super::refuse_form_for_bundle(model, path, a.micelle.form_flag())?;
     }
     let start = load_start(
         a.scene.as_deref(),
@@ -220,7 +204,7 @@ pub fn run(a: Args) -> Result<()> {
         &a.container,
         a.scene_id.as_deref(),
     )?;
-    if model.is_none() && start.state.is_empty() {
+    if a.solver == SolverKind::Dfsph && start.state.is_empty() {
         bail!("the scene has no fluid at frame 0");
     }
     let inputs: Vec<&Path> = [a.scene.as_deref(), a.init.as_deref()]
@@ -229,10 +213,10 @@ pub fn run(a: Args) -> Result<()> {
         .collect();
     let out = OutputDir::new(&a.out, a.overwrite, &inputs)?;
     // The learned solvers step one 0.02 s frame; DFSPH writes --fps frames a second.
-    let frame_rate = if model.is_some() {
-        micelle_core::FRAME_RATE
-    } else {
+    let frame_rate = if a.solver == SolverKind::Dfsph {
         a.fps
+    } else {
+        micelle_core::FRAME_RATE
     };
     let mut sink = FileSink::new(
         out.path(),
@@ -242,49 +226,12 @@ pub fn run(a: Args) -> Result<()> {
         &exports,
         frame_rate,
     );
-    if let Some(model) = model {
-        super::refuse_form_for_bundle(&model, &model_path, a.micelle.form_flag())?;
-        let mut sim = a.micelle.options().simulator(&model, &start.walls);
-        let label = sim.label();
-        let bar = Bar(progress::bar(a.frames as u64, &label, a.json));
-        let summary = rollout(&mut sim, &start, a.frames, &mut sink, &bar)?;
-        bar.0.finish_and_clear();
-        let (summary, _) = finish(out, summary)?;
-        if a.json {
-            print_json(&summary);
-        } else {
-            println!(
-                "{label}: {} particles, {} frames in {:.1} s = {:.1} ms/frame; wrote {}",
-                summary.fluid_particles,
-                summary.frames,
-                summary.run_s,
-                summary.ms_per_frame,
-                a.out.display()
-            );
-            print!("{}", summary.report);
-            super::print_plausibility(&summary.plausibility.summary);
-        }
-        return Ok(());
-    }
-    let mut params = DfsphParams {
-        dt: a.dt,
-        cfl: a.cfl,
-        warm_start: !a.no_warm_start,
-        warm_start_v: !a.no_warm_start_v,
-        divergence_solver: !a.no_divergence_solver,
-        strict: a.strict,
-        ..DfsphParams::default()
-    };
-    params.viscosity.viscosity = a.viscosity;
-    params.volume_factor = a.volume_factor;
-    let bar = Bar(progress::bar(a.frames as u64, "dfsph", a.json));
-    let run = DfsphRun {
-        params,
-        fps: a.fps,
-        seed: a.seed,
-    };
-    let mut sim = DfsphSim::new(&start, run, &bar);
+    let bar = Bar(progress::bar(a.frames as u64, a.solver.name(), a.json));
+    let mut sim = spec.build(&start, &bar);
+    let label = sim.label();
+    bar.0.set_message(label.clone());
     let summary = rollout(&mut sim, &start, a.frames, &mut sink, &bar)?;
+    drop(sim);
     bar.0.finish_and_clear();
     let (summary, info) = finish(out, summary)?;
     if a.json {
@@ -294,19 +241,26 @@ pub fn run(a: Args) -> Result<()> {
             d.per_frame.clear();
         }
         print_json(&s);
-    } else {
+        return Ok(());
+    }
+    if a.solver == SolverKind::Dfsph {
         println!(
-            "dfsph: {} particles, {} frames in {:.1} s = {:.3} s/frame",
+            "{label}: {} particles, {} frames in {:.1} s = {:.3} s/frame",
             summary.fluid_particles, summary.frames, summary.run_s, summary.seconds_per_frame
         );
-        print!("{}", summary.report);
-        super::print_plausibility(&summary.plausibility.summary);
+    } else {
         println!(
-            "  wrote {} frames to {}; stats in {}",
-            summary.frames + 1,
-            a.out.display(),
-            info.display()
+            "{label}: {} particles, {} frames in {:.1} s = {:.1} ms/frame",
+            summary.fluid_particles, summary.frames, summary.run_s, summary.ms_per_frame
         );
     }
+    print!("{}", summary.report);
+    super::print_plausibility(&summary.plausibility.summary);
+    println!(
+        "  wrote {} frames to {}; summary in {}",
+        summary.frames + 1,
+        a.out.display(),
+        info.display()
+    );
     Ok(())
 }

@@ -1,0 +1,170 @@
+//! The solvers, in one list: a [`SolverKind`] names one (the CLI's `--solver`,
+//! `serve`'s switch), a [`SolverSpec`] is one with its settings, and
+//! [`SolverSpec::build`] makes its [`Simulator`] for a start. Every command builds
+//! its solvers here; a new solver is its own module (a `Simulator` and its report)
+//! plus its line in each match of this file.
+
+use crate::dfsph::{DfsphRun, DfsphSim};
+use crate::model::{DEFAULT_CCONV, DEFAULT_MICELLE, LearnedOptions, Model};
+use crate::rollout::Progress;
+use crate::{SimError, Simulator, Start};
+use serde::{Deserialize, Serialize};
+use std::fmt;
+use std::path::Path;
+
+/// A solver by name.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SolverKind {
+    /// Divergence-free SPH, the ground truth (docs/dfsph.md).
+    Dfsph,
+    /// The CConv network (Ummenhofer et al. 2020).
+    Cconv,
+    /// The Micelle net (docs/method.md).
+    Micelle,
+}
+
+impl SolverKind {
+    /// Every solver, in the order the CLI lists them.
+    pub const ALL: [SolverKind; 3] = [SolverKind::Dfsph, SolverKind::Cconv, SolverKind::Micelle];
+
+    /// Its name: `dfsph`, `cconv`, `micelle`.
+    pub fn name(self) -> &'static str {
+        match self {
+            SolverKind::Dfsph => "dfsph",
+            SolverKind::Cconv => "cconv",
+            SolverKind::Micelle => "micelle",
+        }
+    }
+
+    /// One line on what it is, for help texts.
+    pub fn about(self) -> &'static str {
+        match self {
+            SolverKind::Dfsph => "Divergence-free SPH ground truth",
+            SolverKind::Cconv => "The CConv network (Ummenhofer et al. 2020), one step per frame",
+            SolverKind::Micelle => "The Micelle net (with --rk2: two frames per network call)",
+        }
+    }
+
+    /// The solver named `name`, if there is one.
+    pub fn parse(name: &str) -> Option<SolverKind> {
+        SolverKind::ALL.into_iter().find(|k| k.name() == name)
+    }
+
+    /// The shipped model file of a learned solver; `None` for a solver without
+    /// a network.
+    pub fn default_model(self) -> Option<&'static Path> {
+        match self {
+            SolverKind::Dfsph => None,
+            SolverKind::Cconv => Some(Path::new(DEFAULT_CCONV)),
+            SolverKind::Micelle => Some(Path::new(DEFAULT_MICELLE)),
+        }
+    }
+
+    /// The learned solver that runs `model`.
+    pub fn of_model(model: &Model) -> SolverKind {
+        match model {
+            Model::Cconv(_) => SolverKind::Cconv,
+            Model::Micelle(_) => SolverKind::Micelle,
+        }
+    }
+}
+
+impl fmt::Display for SolverKind {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// A solver with its settings, ready to build for any start.
+#[derive(Clone, Debug)]
+pub enum SolverSpec {
+    /// DFSPH with its parameters.
+    Dfsph(DfsphRun),
+    /// A learned model with its rollout options.
+    Learned {
+        /// The network (boxed: a network is many times DFSPH's settings).
+        model: Box<Model>,
+        /// How it rolls out (NN-RK2, projection, gridding, precision).
+        options: LearnedOptions,
+    },
+}
+
+impl SolverSpec {
+    /// The learned solver `kind` running the model file `path` (the shipped one
+    /// when `None`); refused, naming the file, when it holds another solver's
+    /// network or `kind` has none.
+    pub fn learned(
+        kind: SolverKind,
+        path: Option<&Path>,
+        options: LearnedOptions,
+    ) -> Result<SolverSpec, SimError> {
+        let path = path
+            .or(kind.default_model())
+            .ok_or_else(|| SimError::Input(format!("--solver {kind} has no network to load")))?;
+        let model = Model::load(path)?;
+        let holds = SolverKind::of_model(&model);
+        if holds != kind {
+            return Err(SimError::Input(format!(
+                "{}: a {holds} model, but --solver {kind}",
+                path.display()
+            )));
+        }
+        Ok(SolverSpec::Learned {
+            model: Box::new(model),
+            options,
+        })
+    }
+
+    /// Which solver it is.
+    pub fn kind(&self) -> SolverKind {
+        match self {
+            SolverSpec::Dfsph(_) => SolverKind::Dfsph,
+            SolverSpec::Learned { model, .. } => SolverKind::of_model(model),
+        }
+    }
+
+    /// Its simulator for `start` (DFSPH samples the start's container; the
+    /// networks take its wall particles). DFSPH warns of unconverged steps on
+    /// `progress`, which the simulator borrows.
+    pub fn build<'p>(&self, start: &Start, progress: &'p dyn Progress) -> Box<dyn Simulator + 'p> {
+        match self {
+            SolverSpec::Dfsph(run) => Box::new(DfsphSim::new(start, *run, progress)),
+            SolverSpec::Learned { model, options } => options.simulator(model, &start.walls),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use micelle_learn::{CConvNet, Trainable};
+
+    #[test]
+    fn every_solver_parses_by_its_own_name() {
+        for k in SolverKind::ALL {
+            assert_eq!(SolverKind::parse(k.name()), Some(k));
+            assert_eq!(k.to_string(), k.name());
+        }
+        assert_eq!(SolverKind::parse("pbf"), None);
+    }
+
+    #[test]
+    fn a_learned_solver_refuses_the_other_network_naming_the_file() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("c.safetensors");
+        let net = CConvNet::init(1);
+        micelle_learn::tensors::write_f32(&path, &net.named_params(), net.metadata()).unwrap();
+        let spec = SolverSpec::learned(SolverKind::Cconv, Some(&path), Default::default());
+        assert_eq!(spec.unwrap().kind(), SolverKind::Cconv);
+        let e = SolverSpec::learned(SolverKind::Micelle, Some(&path), Default::default())
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("c.safetensors") && e.contains("a cconv model, but --solver micelle"),
+            "{e}"
+        );
+        let e = SolverSpec::learned(SolverKind::Dfsph, None, Default::default()).unwrap_err();
+        assert!(e.to_string().contains("no network"), "{e}");
+    }
+}
