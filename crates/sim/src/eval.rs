@@ -18,7 +18,7 @@
 use crate::learned::LearnedReport;
 use crate::metrics::mean_nearest_distance;
 use crate::plausibility::{Plausibility, PlausibilitySummary};
-use crate::simulator::{State, blowup};
+use crate::simulator::{State, StepFailure, checked_step};
 use crate::{SimError, Simulator};
 use micelle_core::neighbors::{PointGrid, SearchParams};
 use micelle_core::{GroundTruth, Walls};
@@ -206,12 +206,18 @@ pub fn evaluate(
     let mut plausibility = Vec::new();
     for s in scenes {
         let mut sim = make(&s.walls);
+        // Every step is timed and checked; a broken state is the caller's to
+        // handle, a solver error ends the evaluation.
         let mut timed = |sim: &mut Box<dyn Simulator + '_>, st: &mut State| {
             let t = Instant::now();
-            let r = sim.step(st);
+            let r = checked_step(sim, st);
             secs += t.elapsed().as_secs_f64();
             steps += 1;
-            r
+            match r {
+                Err(StepFailure::Solver(e)) => Err(e),
+                Err(StepFailure::Broken(why)) => Ok(Some(why)),
+                Ok(()) => Ok(None),
+            }
         };
         let nf = s.pos.len();
         let mut e = Entries::default();
@@ -238,8 +244,7 @@ pub fn evaluate(
         let mut rolled = vec![measure.frame(0, &st.pos, &st.vel)];
         let mut blew = None;
         for k in 1..nf {
-            timed(&mut sim, &mut st)?;
-            if blowup(&st).is_some() {
+            if timed(&mut sim, &mut st)?.is_some() {
                 blew = Some(k);
                 break;
             }

@@ -11,7 +11,7 @@ use crate::dfsph::DfsphRun;
 use crate::obstacle::Obstacle;
 use crate::plausibility::{Bulk, Plausibility};
 use crate::rollout::Quiet;
-use crate::simulator::{State, blowup};
+use crate::simulator::{State, checked_step};
 use crate::solver::{SolverKind, SolverSpec};
 use crate::{LearnedOptions, Model, SimError, Simulator, Start};
 use micelle_core::PARTICLE_RADIUS;
@@ -377,13 +377,9 @@ impl Live {
         self.move_sphere();
         let before = self.state.clone();
         let t = Instant::now();
-        let stepped = self.sim.step(&mut self.state);
+        let stepped = checked_step(&mut self.sim, &mut self.state);
         let dt = t.elapsed().as_secs_f64();
-        let why = match stepped {
-            Err(e) => Some(e.to_string()),
-            Ok(()) => blowup(&self.state),
-        };
-        if let Some(why) = why {
+        if let Err(why) = stepped {
             self.state = before;
             self.sim.restart();
             let msg = format!("frame {k}: {why} (stopped at frame {})", self.frame);

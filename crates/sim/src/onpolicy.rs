@@ -20,7 +20,7 @@ use crate::SimError;
 use crate::model::{LearnedOptions, Model};
 use crate::plausibility::Plausibility;
 use crate::rollout::Progress;
-use crate::simulator::{Simulator, State, blowup};
+use crate::simulator::{Simulator, State, StepFailure, checked_step};
 use micelle_core::{GroundTruth, Walls};
 use micelle_io::record::{Frame, write_atomic, write_record};
 use micelle_io::rollout::{load_scene, scene_names, split_dir};
@@ -281,11 +281,15 @@ fn onpolicy_scene(
         starts: Vec::new(),
     };
     for k in 1..=spec.frames {
-        sim.step(&mut st)?;
+        let stepped = checked_step(&mut sim, &mut st);
         progress.advance(1);
-        if let Some(why) = blowup(&st) {
-            scene.stopped = Some((k, why));
-            break;
+        match stepped {
+            Err(StepFailure::Solver(e)) => return Err(e),
+            Err(StepFailure::Broken(why)) => {
+                scene.stopped = Some((k, why));
+                break;
+            }
+            Ok(()) => {}
         }
         // Only the count every frame; the whole measure at the starts.
         let outside = measure.outside(&st.pos) as f64 / st.len().max(1) as f64;
@@ -343,9 +347,12 @@ fn teacher_frames(
     let mut st = start.clone();
     let mut frames = vec![frame(0, &st)];
     for k in 1..=n {
-        teacher.step(&mut st)?;
-        if let Some(why) = blowup(&st) {
-            return Ok(Err(format!("the teacher's frame {k}: {why}")));
+        match checked_step(teacher, &mut st) {
+            Err(StepFailure::Solver(e)) => return Err(e),
+            Err(StepFailure::Broken(why)) => {
+                return Ok(Err(format!("the teacher's frame {k}: {why}")));
+            }
+            Ok(()) => {}
         }
         frames.push(frame(k, &st));
     }

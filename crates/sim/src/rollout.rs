@@ -4,7 +4,7 @@
 //! through [`rollout`].
 
 use crate::plausibility::{Plausibility, PlausibilityReport};
-use crate::simulator::{SolverReport, State, blowup};
+use crate::simulator::{SolverReport, State, checked_step};
 use crate::start::Start;
 use crate::{SimError, Simulator};
 use micelle_io::export::series;
@@ -228,14 +228,10 @@ pub fn rollout<S: Simulator + ?Sized>(
             sim.emit(&mut state, &e.pos, &e.vel);
         }
         let t = Instant::now();
-        let stepped = sim.step(&mut state);
+        let stepped = checked_step(sim, &mut state);
         step_s += t.elapsed().as_secs_f64();
         if let Err(e) = stepped {
             failure = Some(format!("frame {k}: {e}"));
-            break;
-        }
-        if let Some(why) = blowup(&state) {
-            failure = Some(format!("frame {k}: {why}"));
             break;
         }
         let t = Instant::now();

@@ -55,7 +55,7 @@ pub const EXPLODED_SPEED: f32 = 1000.0;
 
 /// Why a rolled-out state is broken, naming the first bad particle: a non-finite
 /// position or velocity, or a speed over [`EXPLODED_SPEED`].
-pub fn blowup(state: &State) -> Option<String> {
+fn blowup(state: &State) -> Option<String> {
     let (x, v) = (&state.pos, &state.vel);
     if let Some(i) = x
         .iter()
@@ -72,6 +72,35 @@ pub fn blowup(state: &State) -> Option<String> {
         .map(|i| {
             format!("the rollout exploded (particle {i} moves faster than {EXPLODED_SPEED} m/s)")
         })
+}
+
+/// Why a frame could not be had: the solver failed, or the state it made is
+/// broken ([`blowup`]).
+#[derive(Debug)]
+pub enum StepFailure {
+    /// The solver's own error.
+    Solver(SimError),
+    /// The state after the step is broken.
+    Broken(String),
+}
+
+impl fmt::Display for StepFailure {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            StepFailure::Solver(e) => e.fmt(f),
+            StepFailure::Broken(why) => f.write_str(why),
+        }
+    }
+}
+
+/// Steps `sim` one frame and checks what it made: the one blow-up check of every
+/// rollout (the rollout loop, evaluation, on-policy data, `serve`).
+pub fn checked_step<S: Simulator + ?Sized>(
+    sim: &mut S,
+    state: &mut State,
+) -> Result<(), StepFailure> {
+    sim.step(state).map_err(StepFailure::Solver)?;
+    blowup(state).map_or(Ok(()), |why| Err(StepFailure::Broken(why)))
 }
 
 /// A solver of the fluid in its container: DFSPH, the CConv network, the Micelle
