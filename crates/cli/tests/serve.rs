@@ -658,8 +658,8 @@ fn flood(server: &Server, n: usize) -> std::thread::JoinHandle<()> {
 fn a_flood_of_commands_slows_no_other_viewer_and_ends_with_its_senders() {
     let _serial = serial();
     // 2,000 particles: the solver's time per frame, which grows as the fluid
-    // settles (14 → 22 ms at 6,000), stays well inside the 40 ms period, so the
-    // rate measures the server, not the fluid's phase.
+    // settles, stays well inside the 40 ms period at that size, so the rate
+    // measures the server, not the fluid's phase.
     let server = Server::start(&["--random", "1", "--particles", "2000", "--fps", "25"]);
     let mut v = Viewer::connect(&server);
     let rate = |v: &mut Viewer, d: Duration| v.frames_for(d).len() as f64 / d.as_secs_f64();

@@ -8,7 +8,7 @@
 //!
 //! On CPUs with Intel AMX (Sapphire Rapids and later, Linux) the product runs on
 //! the tile unit (`TDPBF16PS`: a 16×16 f32 block += 16×32 · 32×16 bf16 per
-//! instruction, ~30× the f32 FMA rate of the same core). Elsewhere it is the f32
+//! instruction, many times the f32 FMA rate of the same core). Elsewhere it is the f32
 //! GEMM on the rounded inputs, the same sum in another order.
 
 use crate::gemm::matmul;

@@ -91,9 +91,9 @@ const KC: usize = 512;
 
 /// B (k × n) for [`matmul_panels`], in panels of [`NR`] columns, each k × NR
 /// and contiguous: packed once per conv call (a kernel is the same for every
-/// tile). The `gemm` crate packs its right-hand side again in every call: at a
-/// conv tile's 32 rows against a 6144 × 64 kernel, 69 against 86 GFLOP/s on a
-/// Zen 3 EPYC (one core, docs/training/speed.md).
+/// tile). The `gemm` crate packs its right-hand side again in every call, which
+/// costs a conv tile of 32 rows against a 6144 × 64 kernel a fifth of its rate
+/// (docs/training/speed.md).
 pub struct PackedPanels {
     k: usize,
     n: usize,

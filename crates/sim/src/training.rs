@@ -218,8 +218,8 @@ pub fn train<M: Trainable>(
     }
     if cfg.precision == Precision::Bf16 && Precision::fastest() != Precision::Bf16 {
         // Without the tile unit bf16 rounds the inputs in software for the same
-        // f32 products (docs/training/speed.md: on AVX2-only EPYCs 1.2–1.3×
-        // fcb4d2d's speed where f32 is 1.4–1.9×).
+        // f32 products, so it is slower than f32 (measured in
+        // docs/training/speed.md).
         progress.warn(
             "--precision bf16 without AMX: the inputs are rounded in software for f32 products, so this trains slower than f32 on this CPU",
         );

@@ -22,14 +22,12 @@ use crate::gemm::{PackedPanels, Panels, matmul_panels, sgemm};
 use crate::pool::F32;
 use rayon::prelude::*;
 
-/// Where the cell-major form is the faster, measured conv by conv (96 → 64 and
-/// 64 → 64 channels, 2 cores, `micelle bench --conv-forms`;
-/// docs/training/conv_forms.txt): below this share of occupied (output point,
-/// cell) pairs, forward and backward (M-CConvs on splash frames 1.3–6.5×,
-/// particle convs of a splash 1.05–1.2× at fill 0.61; 0.7–0.95× at 0.81–0.92,
-/// where each cell's product is written and added apart while the columns'
-/// GEMM sums all cells in registers); and the backward of every M-CConv (more
-/// inputs than outputs: 1.3–1.7× at fill 1.0, whose forward is 0.6× there).
+/// Where the cell-major form is the faster, measured conv by conv (`micelle bench
+/// --conv-forms`, docs/training/conv_forms.txt): below this share of occupied
+/// (output point, cell) pairs, forward and backward — above it each cell's
+/// product is written and added apart while the columns' GEMM sums all cells in
+/// registers; and the backward of every M-CConv (more inputs than outputs, where
+/// its forward is the slower one).
 const MAX_FILL: f64 = 0.7;
 
 /// Inputs narrower than this stay in columns (the wall normals, [1, v*]): a
@@ -360,8 +358,8 @@ pub(super) fn conv_backward_cellwise(
         .flatten();
     // Else K_cᵀ (cout × cin) of every cell: H_c is computed as its transpose
     // K_c · G_cᵀ with both operands and the result contiguous along the
-    // GEMM's rows, which it reads and writes without packing (1.36× faster
-    // at 38 pairs × 96 → 64 on an AVX2-only EPYC).
+    // GEMM's rows, which it reads and writes without packing (faster where the
+    // GEMM would otherwise pack: docs/training/speed.md).
     let mut kt = F32.take(
         if want_feats && kt_panels.is_none() {
             kernel.len()

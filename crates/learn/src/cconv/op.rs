@@ -635,7 +635,7 @@ pub(crate) fn conv_backward_with(
     // The panel products read the columns tile down its columns (dK) and write
     // it row by row (H): rows of cells·cin floats, multiples of 4 KB, would put
     // a column's elements in one L1 set; a cache line more per row does not
-    // (dK's product 68 → 81 GFLOP/s at 128 rows, Zen 3). Kept columns are
+    // (docs/training/speed.md). Kept columns are
     // unpadded: rows of the walls conv's 192 floats do not meet that.
     let kept = kept.filter(|k| !bf16 && !k.cols.is_empty());
     let stride = if dk_direct && kept.is_none() {
@@ -684,8 +684,8 @@ pub(crate) fn conv_backward_with(
             // dK (width × cout) when `dk_direct` (the panel product), else
             // summed as dKᵀ (cout × width) and transposed once at the end: the
             // `gemm` crate's microkernel writes its output tiles down columns,
-            // and a row-major dK made it store element by element (1.36× slower
-            // on an AVX2-only EPYC at 128 rows). bf16: dKᵀ = Gᵀ · cols, the
+            // and a row-major dK made it store element by element
+            // (docs/training/speed.md). bf16: dKᵀ = Gᵀ · cols, the
             // columns as the packed right-hand side (the tile unit's layout).
             let mut dk_sum = F32.take(cout * width, true);
             let mut gt = Vec::new();
