@@ -1460,6 +1460,10 @@ fn train_resumes_exactly_on(
     // The model records its recipe and loads for evaluation.
     let f = micelle_learn::tensors::TensorFile::read(&a).unwrap();
     assert_eq!(f.metadata["arch"], arch);
+    assert_eq!(
+        f.metadata["format"],
+        micelle_sim::model::MODEL_FORMAT.to_string()
+    );
     let recipe: serde_json::Value = serde_json::from_str(&f.metadata["recipe"]).unwrap();
     assert_eq!(
         (recipe["iterations"].as_u64(), recipe["batch"].as_u64()),

@@ -17,6 +17,13 @@ pub const DEFAULT_CCONV: &str = "models/cconv-dlf.safetensors";
 /// The shipped Micelle model.
 pub const DEFAULT_MICELLE: &str = "models/micelle-6k.safetensors";
 
+/// The model file format this micelle writes (metadata `format`) and the newest
+/// it reads. Format 1: the `arch`, `micelle` and recipe metadata as docs/micelle.md
+/// lists them; a setting a file does not hold takes the value it had before the
+/// setting existed (the published DeepLagrangianFluids weights, which have no
+/// metadata at all, are format 1 CConv).
+pub const MODEL_FORMAT: u32 = 1;
+
 /// `path` itself if it exists; a relative path that does not is also looked up
 /// in the checkout micelle was built from (so `models/...` works from any folder
 /// of a development checkout).
@@ -46,6 +53,21 @@ impl Model {
         let path = &resolve(path);
         let file = TensorFile::read(path)?;
         let in_file = |e: micelle_learn::LearnError| SimError::from(e.in_file(path));
+        let format = match file.metadata.get("format") {
+            None => 1,
+            Some(v) => v.parse::<u32>().map_err(|_| {
+                SimError::Input(format!(
+                    "{}: model format {v:?} is not a number",
+                    path.display()
+                ))
+            })?,
+        };
+        if format > MODEL_FORMAT {
+            return Err(SimError::Input(format!(
+                "{}: model format {format}, newer than this micelle reads (up to {MODEL_FORMAT})",
+                path.display()
+            )));
+        }
         match file.metadata.get("arch").map(String::as_str) {
             None | Some("cconv") => Ok(Model::Cconv(
                 CConvNet::from_tensors(&file, "").map_err(in_file)?,

@@ -238,6 +238,7 @@ pub fn train<M: Trainable>(
     }
     let mut meta = BTreeMap::new();
     meta.insert("arch".to_owned(), M::ARCH.to_owned());
+    meta.insert("format".to_owned(), crate::model::MODEL_FORMAT.to_string());
     meta.extend(init.metadata());
     meta.insert(
         "config".to_owned(),

@@ -125,6 +125,16 @@ fn models_load_by_their_architecture_and_refuse_the_other() {
     // The published weights carry no arch: CConv.
     let published = Model::load(std::path::Path::new("models/cconv-dlf.safetensors")).unwrap();
     assert_eq!(published.arch(), "cconv");
+    // A file from a newer micelle is refused, not misread.
+    let mut meta = net.metadata();
+    meta.insert("arch".into(), "micelle".into());
+    meta.insert("format".into(), "2".into());
+    micelle_learn::tensors::write_f32(&path, &net.named_params(), meta).unwrap();
+    let e = Model::load(&path).unwrap_err().to_string();
+    assert!(
+        e.contains("m.safetensors") && e.contains("model format 2, newer"),
+        "{e}"
+    );
     // A file that is not a model names itself.
     std::fs::write(&path, b"not a model").unwrap();
     let e = Model::load(&path).unwrap_err().to_string();
