@@ -16,6 +16,9 @@ use rmpv::Value;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
+/// The file that marks a folder whose run has not finished; no reader accepts
+/// such a folder.
+pub const INCOMPLETE_MARKER: &str = "INCOMPLETE";
 /// A record file could not be read or written. Every message names the file, and
 /// the frame where one is at fault.
 #[derive(Debug, thiserror::Error)]
@@ -562,12 +565,12 @@ pub fn record_files(dir: &Path) -> Result<Vec<PathBuf>, RecordError> {
         path: dir.to_owned(),
         source,
     };
-    if dir.join(crate::rollout::INCOMPLETE_MARKER).exists() {
+    if dir.join(INCOMPLETE_MARKER).exists() {
         return Err(format_err(
             dir,
             format!(
                 "the output of a run that did not finish ({} marker); run it again",
-                crate::rollout::INCOMPLETE_MARKER
+                INCOMPLETE_MARKER
             ),
         ));
     }

@@ -195,9 +195,7 @@ pub fn scene_names(files: &[PathBuf]) -> Vec<String> {
     names
 }
 
-/// The file that marks a folder whose run has not finished; no reader accepts
-/// such a folder.
-pub const INCOMPLETE_MARKER: &str = "INCOMPLETE";
+pub use crate::record::INCOMPLETE_MARKER;
 
 /// Mass of a DLF particle, `density0 · (2r)³` with density0 = 1000 kg/m³ (kg).
 pub const DLF_MASS: f32 = 0.125;

@@ -9,9 +9,9 @@
 //! - [`layers`]: conv and dense layers, forward and backward side by side.
 //! - [`cconv_net`]: the CConv network, forward and backward.
 //! - [`mcconv`]: Micelle-CConv (a conv per micelle, interpolated back).
-//! - [`micelle_net`]: the Micelle network: forward, backward, NN-RK2 rollouts.
-//! - [`bundle`]: a bundled net's skipped frame (NN-RK2 plus its second
-//!   output) and the loss of the two-frames-per-call loop.
+//! - [`micelle_net`]: the Micelle network: forward, backward, NN-RK2 rollouts,
+//!   and ([`micelle_net::bundle`]) a bundled net's skipped frame (NN-RK2 plus its
+//!   second output) with the loss of the two-frames-per-call loop.
 //! - [`train`]: the trainer both networks share (loss, sampler, Adam,
 //!   checkpoints).
 //! - [`tensors`]: safetensors reading and writing.
@@ -26,7 +26,6 @@
 mod simd;
 
 pub mod bf16;
-pub mod bundle;
 pub mod cconv;
 pub mod cconv_net;
 pub mod error;
@@ -39,6 +38,12 @@ pub mod profile;
 pub mod reference;
 pub mod tensors;
 pub mod train;
+
+/// The frame interval of the data (50 fps).
+pub const FRAME_DT: f32 = 0.02;
+
+/// Positions and velocities of one frame.
+pub type Frame = (Vec<[f32; 3]>, Vec<[f32; 3]>);
 
 pub use cconv_net::CConvNet;
 pub use error::LearnError;

@@ -41,13 +41,15 @@ use micelle_core::neighbors::{PointGrid, SearchParams, count_within};
 use std::collections::BTreeMap;
 use std::time::Instant;
 
+pub mod bundle;
 mod rk2;
 mod step;
 #[cfg(test)]
 mod tests;
 mod train;
 
-pub use rk2::{Frame, MicelleRollout, MicelleSolver, MicelleStats, Rk2Form, nn_rk2};
+pub use crate::{FRAME_DT, Frame};
+pub use rk2::{MicelleRollout, MicelleSolver, MicelleStats, Rk2Form, nn_rk2};
 
 /// The Micelle network's parameters and settings.
 #[derive(Clone, Debug, PartialEq)]
@@ -104,9 +106,6 @@ pub struct Bundle {
     /// The extrapolation it corrects.
     pub form: Rk2Form,
 }
-
-/// The frame interval of the data (50 fps).
-pub const FRAME_DT: f32 = 0.02;
 
 fn frame_dt() -> f32 {
     FRAME_DT

@@ -62,9 +62,6 @@ pub fn nn_rk2(
     )
 }
 
-/// Positions and velocities of one frame.
-pub type Frame = (Vec<[f32; 3]>, Vec<[f32; 3]>);
-
 /// The state a Micelle-net rollout carries between frames: the scale factors
 /// predicted by the last network call and, with NN-RK2, the frame before it.
 #[derive(Clone, Debug, Default)]
@@ -184,7 +181,7 @@ impl MicelleSolver {
         if let Some(((x0, v0), delta2)) = state.rk2_from.take()
             && x0.len() == pos.len()
         {
-            let (x, v) = crate::bundle::skipped_frame(
+            let (x, v) = bundle::skipped_frame(
                 (&x0, &v0),
                 (pos, vel),
                 &delta2,

@@ -73,10 +73,10 @@ impl Trainable for MicelleNet {
         if self.bundle.is_some() { 4 } else { 2 }
     }
 
-    /// A bundled net trains in the loop it runs in ([`crate::bundle::bundled_loss`]).
+    /// A bundled net trains in the loop it runs in ([`bundle::bundled_loss`]).
     fn sample_loss(&self, s: &Sample, weight: f64, grad: &mut Self) -> LossParts {
         match self.bundle {
-            Some(_) => crate::bundle::bundled_loss(self, s, weight, grad),
+            Some(_) => bundle::bundled_loss(self, s, weight, grad),
             None => crate::train::two_step_loss(self, s, weight, grad),
         }
     }

@@ -25,7 +25,7 @@ pub struct Sample {
     pub vel2: Vec<[f32; 3]>,
     /// Frames t+3s and t+4s (positions, velocities) of a bundled net's unroll
     /// (two calls of two frames each; docs/method.md §7); empty otherwise.
-    pub later: Vec<crate::micelle_net::Frame>,
+    pub later: Vec<crate::Frame>,
     /// Wall particles.
     pub walls: Walls,
 }
@@ -144,7 +144,7 @@ pub fn draw_sample(
     };
     let (mut pos0, mut vel0) = (frame(&f.pos[w]), frame(&f.vel[w]));
     if cfg.input_noise > 0.0 {
-        let dt = crate::micelle_net::FRAME_DT * st as f32;
+        let dt = crate::FRAME_DT * st as f32;
         for (x, v) in pos0.iter_mut().zip(vel0.iter_mut()) {
             for k in 0..3 {
                 let d = cfg.input_noise * standard_normal(&mut rng);

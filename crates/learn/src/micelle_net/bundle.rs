@@ -13,8 +13,8 @@
 //! E_accel:   ŵ = 2w − u,          ŷ = y + dt ŵ
 //! ```
 
+use super::{Frame, MicelleNet, Rk2Form, nn_rk2};
 use crate::layers::POSITION_SCALE;
-use crate::micelle_net::{Frame, MicelleNet, Rk2Form, nn_rk2};
 use crate::train::{LossParts, Sample, Trainable, step_loss};
 
 /// NN-RK2's frame n+2 (docs/method.md §7) from a call's input `from` and its
