@@ -3,6 +3,7 @@
 //! holding its container's wall particles and their search grid.
 
 use crate::obstacle::Obstacle;
+use crate::relax::Relaxation;
 use crate::simulator::{SolverReport, State};
 use crate::{SimError, Simulator};
 use micelle_core::{PointGrid, Walls};
@@ -130,6 +131,8 @@ pub struct MicelleSim {
     solver: MicelleSolver,
     walls: ObstacleWalls,
     rollout: MicelleRollout,
+    /// Relaxes the frames made without a network call (`None`: as NN-RK2 made them).
+    relax: Option<Relaxation>,
 }
 
 impl MicelleSim {
@@ -139,7 +142,15 @@ impl MicelleSim {
             walls: ObstacleWalls::new(walls, solver.net.radius()),
             solver,
             rollout: MicelleRollout::default(),
+            relax: None,
         }
+    }
+
+    /// With `passes` passes of pressure relaxation ([`Relaxation`]) on every frame
+    /// made without a network call, against the walls of `walls` (0: none).
+    pub fn relaxed(mut self, passes: usize, walls: &Walls) -> MicelleSim {
+        self.relax = (passes > 0).then(|| Relaxation::new(walls, passes));
+        self
     }
 }
 
@@ -154,7 +165,7 @@ impl Simulator for MicelleSim {
 
     fn step(&mut self, state: &mut State) -> Result<(), SimError> {
         let w = &self.walls;
-        let (x, v, _) = self.solver.advance(
+        let (mut x, mut v, call) = self.solver.advance(
             &w.grid,
             &mut self.rollout,
             &state.pos,
@@ -162,6 +173,9 @@ impl Simulator for MicelleSim {
             &w.walls.pos,
             &w.walls.normals,
         );
+        if let (None, Some(r)) = (&call, &mut self.relax) {
+            r.apply(&mut x, &mut v, micelle_learn::FRAME_DT);
+        }
         state.pos = x;
         state.vel = v;
         Ok(())

@@ -46,6 +46,7 @@ pub mod onpolicy;
 pub mod output;
 pub mod plausibility;
 pub mod projection;
+pub mod relax;
 pub mod rollout;
 pub mod scales;
 pub mod simulator;

@@ -128,8 +128,17 @@ pub struct LearnedOptions {
     /// Micelle net: margin of the inference gridding's mean-scale rule.
     #[serde(default)]
     pub mean_margin: Option<f32>,
+    /// Micelle net: passes of pressure relaxation on each frame NN-RK2 makes
+    /// without a network call (crate::relax; 0: none).
+    #[serde(default, skip_serializing_if = "no_passes")]
+    pub relax_passes: usize,
     /// Arithmetic of the conv layers.
     pub precision: Precision,
+}
+
+/// Options without relaxation serialise as before it existed.
+fn no_passes(passes: &usize) -> bool {
+    *passes == 0
 }
 
 impl LearnedOptions {
@@ -178,7 +187,9 @@ impl LearnedOptions {
     pub fn simulator(&self, model: &Model, walls: &Walls) -> Box<dyn Simulator> {
         let sim: Box<dyn Simulator> = match model {
             Model::Cconv(net) => Box::new(CConvSim::new(self.cconv(net.clone()), walls)),
-            Model::Micelle(net) => Box::new(MicelleSim::new(self.micelle(net.clone()), walls)),
+            Model::Micelle(net) => Box::new(
+                MicelleSim::new(self.micelle(net.clone()), walls).relaxed(self.relax_passes, walls),
+            ),
         };
         if self.project {
             Box::new(Projected::new(sim, walls))

@@ -198,6 +198,10 @@ pub struct RolloutFlags {
     /// 0 is the paper's rule)
     #[arg(long, value_parser = margin)]
     pub mean_margin: Option<f32>,
+    /// Micelle net with --rk2: passes of pressure relaxation (an SPH density
+    /// constraint) on each frame made without a network call (0: none)
+    #[arg(long, default_value_t = 0, requires = "rk2")]
+    pub relax: usize,
     /// Arithmetic of the conv layers: f32 (the same numbers as Open3D) or bf16
     /// (inputs rounded to bfloat16, f32 sums; on AMX tiles where the CPU has them)
     #[arg(long, default_value = "f32")]
@@ -301,6 +305,7 @@ impl RolloutFlags {
             ("--min-pts", self.min_pts.is_some()),
             ("--insertion-order", self.insertion_order),
             ("--mean-margin", self.mean_margin.is_some()),
+            ("--relax", self.relax > 0),
         ]
         .into_iter()
         .filter(|f| f.1)
@@ -321,6 +326,7 @@ impl RolloutFlags {
             min_pts: self.min_pts,
             insertion_order: self.insertion_order,
             mean_margin: self.mean_margin,
+            relax_passes: self.relax,
             precision: self.precision,
         }
     }
