@@ -7,6 +7,7 @@
 //! typed so that a caller prints them without looking anything up by name.
 
 use crate::SimError;
+use crate::relax::Relaxation;
 use micelle_core::neighbors::{NeighborList, NeighborSearch, PointGrid, SearchParams};
 use micelle_core::random_scene::{self, RandomSceneParams};
 use micelle_core::{GroundTruth, Walls};
@@ -184,13 +185,21 @@ pub struct MicelleStages {
     pub network_obstacle_conv: f64,
     /// Of which the M-CConv layers.
     pub network_micelle_layers: f64,
+    /// Pressure relaxation of the frames without a network call
+    /// ([`crate::relax`]).
+    pub relax: f64,
 }
 
 /// The Micelle net rolled out from rest.
 #[derive(Clone, Debug, Serialize)]
 pub struct MicelleRow {
+    /// `micelle`, `micelle+rk2`, `micelle+rk2+relax2` (the JSON's `solver` is
+    /// the row's kind, `micelle`).
+    pub label: String,
     /// NN-RK2 (every other frame without a network call).
     pub rk2: bool,
+    /// Passes of pressure relaxation on each frame without a call.
+    pub relax_passes: usize,
     /// GEMM arithmetic.
     pub precision: &'static str,
     /// Fluid particles.
@@ -477,7 +486,8 @@ pub fn bench_cconv(net: &CConvNet, walls: &Walls, fluid: &Fluid) -> CConvRow {
 }
 
 /// Times a Micelle-net rollout of `n` particles at rest in `walls`, as
-/// `simulate` runs it, without and with NN-RK2: the first frame gridded by
+/// `simulate` runs it, without and with NN-RK2, and with NN-RK2 relaxed
+/// ([`BENCH_RELAX_PASSES`] passes): the first frame gridded by
 /// velocity entropy, later frames by the predicted scales. Frames 2..12 are
 /// timed and the rollout restarted from rest until `seconds` have passed (at
 /// least 3 times), so that every run times the same states. Stages are per
@@ -488,12 +498,14 @@ pub fn bench_micelle(
     walls: &Walls,
     fluid: &Fluid,
     seconds: f64,
-) -> [MicelleRow; 2] {
+) -> [MicelleRow; 3] {
     let (pos, n) = (&fluid.pos, fluid.pos.len());
     let grid = PointGrid::new(&walls.pos, CCONV_RADIUS);
     let (frames, min_runs) = if n > 50_000 { (4, 1) } else { (10, 3) };
-    [false, true].map(|rk2| {
+    [(false, 0), (true, 0), (true, BENCH_RELAX_PASSES)].map(|(rk2, passes)| {
         let sim = MicelleSolver::new(net.clone(), rk2);
+        let mut relax = (passes > 0).then(|| Relaxation::new(walls, passes));
+        let mut relax_s = 0.0;
         let mut st = MicelleStageSeconds::default();
         let mut last = None;
         let (mut timed, mut runs) = (0.0, 0);
@@ -504,6 +516,11 @@ pub fn bench_micelle(
                 let (x1, v1, o) = sim.advance(&grid, &mut ro, x, v, &walls.pos, &walls.normals);
                 *x = x1;
                 *v = v1;
+                if let (None, Some(r)) = (&o, &mut relax) {
+                    let t = Instant::now();
+                    r.apply(x, v, micelle_learn::FRAME_DT);
+                    relax_s += t.elapsed().as_secs_f64();
+                }
                 o
             };
             for _ in 0..2 {
@@ -523,7 +540,13 @@ pub fn bench_micelle(
         let per = |x: f64| 1e3 * x / timed_frames;
         let m = last.unwrap_or_default();
         MicelleRow {
+            label: match (rk2, passes) {
+                (false, _) => "micelle".to_owned(),
+                (true, 0) => "micelle+rk2".to_owned(),
+                (true, p) => format!("micelle+rk2+relax{p}"),
+            },
             rk2,
+            relax_passes: passes,
             precision: net.precision.name(),
             particles: n,
             fluid: fluid.kind,
@@ -536,6 +559,7 @@ pub fn bench_micelle(
                 network: per(st.network),
                 network_obstacle_conv: per(st.obstacle_conv),
                 network_micelle_layers: per(st.micelle_layers),
+                relax: per(relax_s),
             },
             micelles: m.len(),
             mean_particles_per_micelle: m.mean_size(),
@@ -543,6 +567,9 @@ pub fn bench_micelle(
         }
     })
 }
+
+/// Passes of the relaxed NN-RK2 row of [`bench_micelle`].
+pub const BENCH_RELAX_PASSES: usize = 2;
 
 /// Three frames of a block of 6K particles falling in `walls`: training data
 /// for timing when no data set is given (the loss value does not matter).

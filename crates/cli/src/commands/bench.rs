@@ -235,7 +235,7 @@ pub fn run(a: Args) -> Result<()> {
                 "micelle net ({weights}; first frame by velocity entropy, then by predicted scales)"
             );
             println!(
-                "{:>8} {:>5} {:>12} {:>10} {:>10} {:>10} {:>10} {:>10} {:>10} {:>10} {:>12}",
+                "{:>8} {:>5} {:>19} {:>10} {:>10} {:>10} {:>10} {:>10} {:>10} {:>10} {:>10} {:>12}",
                 "fluid",
                 "prec",
                 "solver",
@@ -245,6 +245,7 @@ pub fn run(a: Args) -> Result<()> {
                 "network",
                 "(obstacle",
                 "M-CConvs)",
+                "relax",
                 "micelles",
                 "per micelle"
             );
@@ -256,15 +257,16 @@ pub fn run(a: Args) -> Result<()> {
                 if table {
                     let s = &r.stages;
                     println!(
-                        "{n:>8} {:>5} {:>12} {:>10.1} {:>10.1} {:>10.1} {:>10.1} {:>10.1} {:>10.1} {:>10} {:>12.1}",
+                        "{n:>8} {:>5} {:>19} {:>10.1} {:>10.1} {:>10.1} {:>10.1} {:>10.1} {:>10.1} {:>10.1} {:>10} {:>12.1}",
                         r.precision,
-                        if r.rk2 { "micelle+rk2" } else { "micelle" },
+                        r.label,
                         r.ms_per_frame,
                         s.gridding,
                         s.search_geometry,
                         s.network,
                         s.network_obstacle_conv,
                         s.network_micelle_layers,
+                        s.relax,
                         r.micelles,
                         r.mean_particles_per_micelle
                     );
