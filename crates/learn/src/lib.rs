@@ -43,7 +43,7 @@ pub mod train;
 pub const FRAME_DT: f32 = 0.02;
 
 /// Positions and velocities of one frame.
-pub type Frame = (Vec<[f32; 3]>, Vec<[f32; 3]>);
+pub type PosVel = (Vec<[f32; 3]>, Vec<[f32; 3]>);
 
 pub use cconv_net::CConvNet;
 pub use error::LearnError;

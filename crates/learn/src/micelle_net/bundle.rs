@@ -13,7 +13,7 @@
 //! E_accel:   ŵ = 2w − u,          ŷ = y + dt ŵ
 //! ```
 
-use super::{Frame, MicelleNet, Rk2Form, nn_rk2};
+use super::{MicelleNet, PosVel, Rk2Form, nn_rk2};
 use crate::layers::POSITION_SCALE;
 use crate::train::{LossParts, Sample, Trainable, step_loss};
 
@@ -27,7 +27,7 @@ pub fn skipped_frame(
     form: Rk2Form,
     g: [f32; 3],
     dt: f32,
-) -> Frame {
+) -> PosVel {
     let (mut x, mut v) = nn_rk2(from, pos, vel, form, g, dt);
     for ((x, v), d) in x.iter_mut().zip(v.iter_mut()).zip(delta2) {
         for k in 0..3 {

@@ -48,7 +48,7 @@ mod step;
 mod tests;
 mod train;
 
-pub use crate::{FRAME_DT, Frame};
+pub use crate::{FRAME_DT, PosVel};
 pub use rk2::{MicelleRollout, MicelleSolver, MicelleStats, Rk2Form, nn_rk2};
 
 /// The Micelle network's parameters and settings.

@@ -71,10 +71,10 @@ pub struct MicelleRollout {
     /// x^n and v^n of the last network call while its NN-RK2 frame is still
     /// due, with a bundled net's correction Δ₂ of that frame (docs/method.md
     /// §7; empty without a bundle).
-    pub rk2_from: Option<(Frame, Vec<[f32; 3]>)>,
+    pub rk2_from: Option<(PosVel, Vec<[f32; 3]>)>,
     /// A model with dt = 2/50 s ("Euler 2Δt"): the frame its last call made,
     /// due after the interpolated frame in between.
-    pub stride_next: Option<Frame>,
+    pub stride_next: Option<PosVel>,
 }
 
 /// A Micelle net used as a simulator, with or without NN-RK2.

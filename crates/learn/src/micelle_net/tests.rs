@@ -338,7 +338,7 @@ fn a_zero_bundle_rolls_out_nn_rk2_bit_for_bit_and_a_trained_one_moves_the_skippe
         }
         frames
     };
-    let bits = |f: &[Frame]| -> Vec<u32> {
+    let bits = |f: &[PosVel]| -> Vec<u32> {
         f.iter()
             .flat_map(|(x, v)| x.iter().chain(v).flatten().map(|c| c.to_bits()))
             .collect()

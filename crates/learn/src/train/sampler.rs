@@ -25,7 +25,7 @@ pub struct Sample {
     pub vel2: Vec<[f32; 3]>,
     /// Frames t+3s and t+4s (positions, velocities) of a bundled net's unroll
     /// (two calls of two frames each; docs/method.md §7); empty otherwise.
-    pub later: Vec<crate::Frame>,
+    pub later: Vec<crate::PosVel>,
     /// Wall particles.
     pub walls: Walls,
 }
