@@ -41,6 +41,8 @@ pub struct Relaxation {
     bounds: ([f32; 3], [f32; 3]),
     pairs: Pairs,
     lambda: Vec<f32>,
+    excess: Vec<f32>,
+    shift: Vec<[f32; 3]>,
 }
 
 impl Relaxation {
@@ -58,6 +60,8 @@ impl Relaxation {
             bounds: walls.inner_bounds(0.0),
             pairs: Pairs::default(),
             lambda: Vec::new(),
+            excess: Vec::new(),
+            shift: Vec::new(),
         }
     }
 
@@ -81,11 +85,11 @@ impl Relaxation {
         self.pairs.update(pos, &self.boundary, &self.kernel);
         let pairs = &self.pairs;
         let n = pos.len();
-        let mut excess = vec![0.0f32; n];
         self.lambda.resize(n, 0.0);
+        self.excess.resize(n, 0.0);
         self.lambda
             .par_iter_mut()
-            .zip(excess.par_iter_mut())
+            .zip(self.excess.par_iter_mut())
             .enumerate()
             .for_each(|(i, (l, e))| {
                 let c = (pairs.density(i, v, 1.0, w0) - 1.0).max(0.0);
@@ -113,29 +117,27 @@ impl Relaxation {
                 *l = -c / (denom + SOFTENING * v * v * w0 * w0);
             });
         let lambda = &self.lambda;
-        let shift: Vec<[f32; 3]> = (0..n)
-            .into_par_iter()
-            .map(|i| {
-                let (f0, f1) = (pairs.fluid.row_splits[i], pairs.fluid.row_splits[i + 1]);
-                let (k0, k1) = (pairs.wall.row_splits[i], pairs.wall.row_splits[i + 1]);
-                let mut d = [0.0f32; 3];
-                for (s, g) in (f0..f1).zip(&pairs.grad[f0..f1]) {
-                    let j = pairs.fluid.indices[s] as usize;
-                    let l = v * (lambda[i] + lambda[j]);
-                    for a in 0..3 {
-                        d[a] += l * g[a];
-                    }
+        self.shift.resize(n, [0.0; 3]);
+        self.shift.par_iter_mut().enumerate().for_each(|(i, out)| {
+            let (f0, f1) = (pairs.fluid.row_splits[i], pairs.fluid.row_splits[i + 1]);
+            let (k0, k1) = (pairs.wall.row_splits[i], pairs.wall.row_splits[i + 1]);
+            let mut d = [0.0f32; 3];
+            for (s, g) in (f0..f1).zip(&pairs.grad[f0..f1]) {
+                let j = pairs.fluid.indices[s] as usize;
+                let l = v * (lambda[i] + lambda[j]);
+                for a in 0..3 {
+                    d[a] += l * g[a];
                 }
-                for g in &pairs.wall_vgrad[k0..k1] {
-                    for a in 0..3 {
-                        d[a] += lambda[i] * g[a];
-                    }
+            }
+            for g in &pairs.wall_vgrad[k0..k1] {
+                for a in 0..3 {
+                    d[a] += lambda[i] * g[a];
                 }
-                d
-            })
-            .collect();
+            }
+            *out = d;
+        });
         let (lo, hi) = self.bounds;
-        for ((p, u), d) in pos.iter_mut().zip(vel.iter_mut()).zip(&shift) {
+        for ((p, u), d) in pos.iter_mut().zip(vel.iter_mut()).zip(&self.shift) {
             if (0..3).any(|a| p[a] < lo[a] || p[a] > hi[a]) {
                 continue;
             }
@@ -151,7 +153,7 @@ impl Relaxation {
                 p[a] = to;
             }
         }
-        excess.into_iter().fold(0.0, f32::max)
+        self.excess.iter().copied().fold(0.0, f32::max)
     }
 }
 

@@ -127,13 +127,7 @@ pub fn run(a: Args) -> Result<()> {
     if let (SolverSpec::Learned { model, .. }, Some(path)) = (&spec, &model_path) {
         super::refuse_form_for_bundle(model, path, super::form_flag(a.rk2_paper, a.rk2_accel))?;
     }
-    let bar = Bar(progress::bar(a.frames as u64, a.solver.name(), a.json));
-    let mut sim = spec.build(&start, &bar);
-    let label = sim.label();
-    bar.0.set_message(label.clone());
-    let summary = rollout(&mut sim, &start, a.frames, &mut sink, &bar)?;
-    drop(sim);
-    bar.0.finish_and_clear();
+    let (label, summary) = super::roll_out(&spec, &start, a.frames, &mut sink, a.json)?;
     let shown = std::mem::take(&mut sink.kept);
     // The frames and the summary (with every frame's plausibility) are kept,
     // also for a rollout that blew up.

@@ -121,6 +121,30 @@ pub fn print_json(value: &impl serde::Serialize) {
 }
 
 /// Prints a rollout's plausibility summary as two indented lines.
+/// Builds `spec`'s solver for `start` and rolls it out `frames` frames into
+/// `sink` behind a progress bar (hidden with `quiet`); returns the solver's label
+/// and the rollout's summary.
+pub fn roll_out(
+    spec: &micelle_sim::SolverSpec,
+    start: &micelle_sim::Start,
+    frames: usize,
+    sink: &mut dyn micelle_sim::FrameSink,
+    quiet: bool,
+) -> Result<(String, micelle_sim::RolloutSummary)> {
+    let bar = crate::progress::Bar(crate::progress::bar(
+        frames as u64,
+        spec.kind().name(),
+        quiet,
+    ));
+    let mut sim = spec.build(start, &bar);
+    let label = sim.label();
+    bar.0.set_message(label.clone());
+    let summary = micelle_sim::rollout(&mut sim, start, frames, sink, &bar)?;
+    drop(sim);
+    bar.0.finish_and_clear();
+    Ok((label, summary))
+}
+
 pub fn print_plausibility(s: &micelle_sim::plausibility::PlausibilitySummary) {
     println!(
         "  kinetic energy: max {:.3} J/kg, last second {:.4} J/kg ({} of {} frames calm); height: final {:.3} m, max {:.3} m, last-second range {:.4} m",

@@ -2,13 +2,12 @@
 //! solver and write every frame as records and/or per-frame exports.
 
 use super::{RolloutFlags, parse_formats, print_json, split_formats};
-use crate::progress::{self, Bar};
 use anyhow::{Context, Result, bail};
 use micelle_dfsph::DfsphParams;
 use micelle_sim::dfsph::{DfsphReport, DfsphRun};
 use micelle_sim::output::OutputDir;
 use micelle_sim::rollout::FileSink;
-use micelle_sim::{RolloutSummary, SolverKind, SolverSpec, Start, rollout};
+use micelle_sim::{RolloutSummary, SolverKind, SolverSpec, Start};
 use std::path::{Path, PathBuf};
 
 #[derive(clap::Args)]
@@ -226,13 +225,7 @@ pub fn run(a: Args) -> Result<()> {
         &exports,
         frame_rate,
     );
-    let bar = Bar(progress::bar(a.frames as u64, a.solver.name(), a.json));
-    let mut sim = spec.build(&start, &bar);
-    let label = sim.label();
-    bar.0.set_message(label.clone());
-    let summary = rollout(&mut sim, &start, a.frames, &mut sink, &bar)?;
-    drop(sim);
-    bar.0.finish_and_clear();
+    let (label, summary) = super::roll_out(&spec, &start, a.frames, &mut sink, a.json)?;
     let (summary, info) = finish(out, summary)?;
     if a.json {
         // Every frame's solver statistics are in the stats file, not on stdout.
