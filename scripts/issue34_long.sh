@@ -4,9 +4,9 @@
 # all so far) trained 6,700 x 16 more, so that the model has 10,000 x 16 in all, on
 # the first 12 training scenes of data/long6k (seeds 2000-2011), with the inference
 # gridding's mean-scale margin 0.25 in its second unrolled step (docs/results/scales).
-# The run spans sessions: each session runs it for a while (STOP_AFTER iterations,
-# or until it is stopped) and commits the checkpoint; the next resumes it bit for bit
-# from the committed checkpoint on the same data.
+# It resumes (bit for bit, on the same data) from the checkpoint where that is still
+# on disk; the 8.5 MB checkpoint is over the repository's file limit, so it does not
+# survive a session (docs/training/long34/README.md).
 # Usage: scripts/issue34_long.sh [STOP_AFTER]
 set -euo pipefail
 BIN=${MICELLE_BIN:-target/release/micelle}
