@@ -4,9 +4,9 @@
 # all so far) trained 6,700 x 16 more, so that the model has 10,000 x 16 in all, on
 # the first 12 training scenes of data/long6k (seeds 2000-2011), with the inference
 # gridding's mean-scale margin 0.25 in its second unrolled step (docs/results/scales).
-# It resumes (bit for bit, on the same data) from the checkpoint where that is still
-# on disk; the 8.5 MB checkpoint is over the repository's file limit, so it does not
-# survive a session (docs/training/long34/README.md).
+# It resumes (bit for bit, on the same data) from its checkpoint, which is committed
+# at the end of each session: the trainer keeps Adam's moments in bf16 every 25
+# iterations, so the checkpoint taken then is exact at 5.6 MB (docs/training/long34).
 # Usage: scripts/issue34_long.sh [STOP_AFTER]
 set -euo pipefail
 BIN=${MICELLE_BIN:-target/release/micelle}
@@ -26,4 +26,4 @@ stop=()
 [ $# -gt 0 ] && stop=(--stop-after "$1")
 "$BIN" train --arch micelle --data "$DATA" --init docs/training/bundle/micelle-6k-bundle-p.safetensors \
   --iterations 6700 --batch 16 --lr 1e-4 --seed 41 --input-noise 0.001 --mean-margin 0.25 \
-  --checkpoint-every 25 --out "$OUT" --json "${resume[@]}" "${stop[@]}"
+  --bf16-moments-every 25 --checkpoint-every 25 --out "$OUT" --json "${resume[@]}" "${stop[@]}"

@@ -1077,6 +1077,31 @@ fn train_cconv_checkpoints_and_resumes_exactly() {
 }
 
 #[test]
+fn moments_kept_in_bf16_make_a_smaller_checkpoint_that_resumes_exactly() {
+    let (dir, _) =
+        train_resumes_exactly_on("cconv", three_frame_data(), &["--bf16-moments-every", "2"]);
+    // The safetensors header: its length (u64, little-endian), then JSON.
+    let bytes = std::fs::read(dir.path().join("b.ckpt.safetensors")).unwrap();
+    let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+    let header: serde_json::Value = serde_json::from_slice(&bytes[8..8 + n]).unwrap();
+    let dtype = |k: &str| header[k]["dtype"].as_str().unwrap().to_owned();
+    let names: Vec<&String> = header.as_object().unwrap().keys().collect();
+    let moments: Vec<&&String> = names.iter().filter(|k| k.starts_with("adam.")).collect();
+    assert!(!moments.is_empty());
+    for k in moments {
+        assert_eq!(dtype(k), "BF16", "{k}");
+    }
+    // The weights stay f32 (any exactly representable tensor, e.g. zero,
+    // may be stored compactly too).
+    let weights: Vec<String> = names
+        .iter()
+        .filter(|k| !k.starts_with("adam.") && **k != "__metadata__")
+        .map(|k| dtype(k))
+        .collect();
+    assert!(weights.iter().any(|d| d == "F32"));
+}
+
+#[test]
 fn bf16_training_without_amx_says_it_is_the_slower_choice() {
     let (dir, data, model) = three_frame_data();
     let stderr = |precision: &str| {

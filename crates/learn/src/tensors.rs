@@ -41,6 +41,15 @@ fn convert(name: &str, view: &TensorView<'_>) -> Result<Tensor, LearnError> {
             ints: None,
             f64s: None,
         },
+        Dtype::BF16 => Tensor {
+            shape,
+            data: b
+                .chunks_exact(2)
+                .map(|c| crate::bf16::from_bf16(u16::from_le_bytes([c[0], c[1]])))
+                .collect(),
+            ints: None,
+            f64s: None,
+        },
         Dtype::F64 => {
             let v: Vec<f64> = b
                 .chunks_exact(8)
@@ -143,15 +152,48 @@ pub fn write_f32(
     tensors: &[(String, Vec<usize>, Vec<f32>)],
     metadata: BTreeMap<String, String>,
 ) -> Result<(), LearnError> {
-    let bytes: Vec<Vec<u8>> = tensors
+    write(path, tensors, metadata, false)
+}
+
+/// [`write_f32`], but a tensor whose every value is a bfloat16 number is stored
+/// as BF16: lossless, half the bytes (checkpoints whose Adam moments the
+/// trainer keeps in bf16, `TrainConfig::bf16_moments_every`). Readers convert it
+/// back to the same f32 values.
+pub fn write_compact(
+    path: &Path,
+    tensors: &[(String, Vec<usize>, Vec<f32>)],
+    metadata: BTreeMap<String, String>,
+) -> Result<(), LearnError> {
+    write(path, tensors, metadata, true)
+}
+
+fn write(
+    path: &Path,
+    tensors: &[(String, Vec<usize>, Vec<f32>)],
+    metadata: BTreeMap<String, String>,
+    compact: bool,
+) -> Result<(), LearnError> {
+    use crate::bf16::{from_bf16, to_bf16};
+    let exact_bf16 = |d: &[f32]| {
+        d.iter()
+            .all(|&v| from_bf16(to_bf16(v)).to_bits() == v.to_bits())
+    };
+    let encoded: Vec<(Dtype, Vec<u8>)> = tensors
         .iter()
-        .map(|(_, _, d)| d.iter().flat_map(|v| v.to_le_bytes()).collect())
+        .map(|(_, _, d)| {
+            if compact && exact_bf16(d) {
+                let b = d.iter().flat_map(|&v| to_bf16(v).to_le_bytes()).collect();
+                (Dtype::BF16, b)
+            } else {
+                (Dtype::F32, d.iter().flat_map(|v| v.to_le_bytes()).collect())
+            }
+        })
         .collect();
     let views: Vec<(String, TensorView<'_>)> = tensors
         .iter()
-        .zip(&bytes)
-        .map(|((n, s, _), b)| {
-            TensorView::new(Dtype::F32, s.clone(), b)
+        .zip(&encoded)
+        .map(|((n, s, _), (dtype, b))| {
+            TensorView::new(*dtype, s.clone(), b)
                 .map(|v| (n.clone(), v))
                 .map_err(|e| LearnError::Safetensors(format!("{n}: {e}")))
         })
@@ -176,4 +218,39 @@ pub fn write_f32(
                 error,
             }
         })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn compact_files_store_bf16_numbers_in_bf16_and_read_back_the_same_values() {
+        let dir = std::env::temp_dir().join(format!("micelle-tensors-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let bf16_numbers: Vec<f32> = (0..64).map(|i| (i as f32 - 20.0) * 0.5).collect();
+        let other: Vec<f32> = (0..64).map(|i| 0.1 + i as f32 * 1e-3).collect();
+        let tensors = vec![
+            ("a".to_owned(), vec![8, 8], bf16_numbers),
+            ("b".to_owned(), vec![64], other),
+        ];
+        let (plain, compact) = (
+            dir.join("plain.safetensors"),
+            dir.join("compact.safetensors"),
+        );
+        write_f32(&plain, &tensors, BTreeMap::new()).unwrap();
+        write_compact(&compact, &tensors, BTreeMap::new()).unwrap();
+        let size = |p: &Path| std::fs::metadata(p).unwrap().len();
+        // Only `a` halves: 64 values of 4 bytes become 2.
+        assert_eq!(size(&plain) - size(&compact), 128);
+        for p in [&plain, &compact] {
+            let f = TensorFile::read(p).unwrap();
+            for (name, shape, data) in &tensors {
+                let t = f.get(name, shape).unwrap();
+                let bits = |d: &[f32]| d.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+                assert_eq!(bits(&t.data), bits(data), "{name} in {}", p.display());
+            }
+        }
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 }

@@ -132,6 +132,10 @@ pub struct Args {
     /// inputs with f32 sums (on AMX where present; elsewhere slower than f32)
     #[arg(long, default_value = "f32")]
     precision: micelle_learn::bf16::Precision,
+    /// Round Adam's moments to bf16 every N iterations (0: never), so that a
+    /// checkpoint taken then is exact at two thirds of the size (small enough to commit)
+    #[arg(long, default_value_t = 0)]
+    bf16_moments_every: u64,
     /// Iterations between checkpoints
     #[arg(long, default_value_t = 25)]
     checkpoint_every: u64,
@@ -265,6 +269,7 @@ fn run_training<M: Trainable>(a: Args, init: M) -> Result<()> {
             stride: a.stride,
             input_noise: a.input_noise,
             precision: a.precision,
+            bf16_moments_every: a.bf16_moments_every,
         },
         init: a
             .init

@@ -2,11 +2,13 @@
 //! tensor names, Adam's moments as `adam.m.<name>` / `adam.v.<name>`, and the
 //! metadata keys `iteration` and `adam_t` beside the run's own (architecture,
 //! settings, configuration). A finished model is the same file without the
-//! moments. Writes are atomic (temporary file + rename).
+//! moments. A checkpoint stores any tensor whose values are all bfloat16 numbers
+//! in BF16 (lossless; `TrainConfig::bf16_moments_every`). Writes are atomic
+//! (temporary file + rename).
 
 use super::{TrainState, Trainable};
 use crate::error::LearnError;
-use crate::tensors::{TensorFile, write_f32};
+use crate::tensors::{TensorFile, write_compact, write_f32};
 use std::collections::BTreeMap;
 use std::path::Path;
 
@@ -38,7 +40,12 @@ impl<M: Trainable> TrainState<M> {
         m.insert("iteration".into(), self.iteration.to_string());
         m.insert("adam_t".into(), self.adam.t.to_string());
         m.extend(self.net.metadata());
-        write_f32(path, &self.tensors(with_optimizer), m)
+        if with_optimizer {
+            // Moments that the run keeps in bf16 are stored in bf16, exactly.
+            write_compact(path, &self.tensors(true), m)
+        } else {
+            write_f32(path, &self.tensors(false), m)
+        }
     }
 
     /// Restores a state written by [`TrainState::save`] with the optimizer.

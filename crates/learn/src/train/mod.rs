@@ -242,6 +242,9 @@ impl<M: Trainable> TrainState<M> {
             self.adam.step(&mut self.net, &mut grad, lr)
         });
         self.iteration += 1;
+        if cfg.bf16_moments_every > 0 && self.iteration.is_multiple_of(cfg.bf16_moments_every) {
+            self.adam.round_moments_to_bf16();
+        }
         loss
     }
 }

@@ -34,6 +34,16 @@ impl Adam {
         }
     }
 
+    /// Rounds both moments to bfloat16 (nearest, ties to even). Done every few
+    /// hundred updates, not each one: a β2 = 0.999 increment of v is below
+    /// bf16's resolution, so rounding every step would freeze v.
+    pub fn round_moments_to_bf16(&mut self) {
+        use crate::bf16::{from_bf16, to_bf16};
+        for x in self.m.iter_mut().chain(&mut self.v).flatten() {
+            *x = from_bf16(to_bf16(*x));
+        }
+    }
+
     /// One update of `net` with gradient `grad` and learning rate `lr`.
     pub fn step<M: Trainable>(&mut self, net: &mut M, grad: &mut M, lr: f32) {
         self.t += 1;

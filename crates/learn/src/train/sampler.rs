@@ -60,6 +60,17 @@ pub struct TrainConfig {
     /// default) or bf16 inputs with f32 sums (docs/training/bf16/README.md).
     #[serde(default, skip_serializing_if = "is_f32")]
     pub precision: Precision,
+    /// Every this many iterations Adam's moments are rounded to bfloat16 in
+    /// memory, so that a checkpoint written then stores them in bf16 and still
+    /// holds the exact state: 5.6 instead of 8.5 MB for the Micelle net, small
+    /// enough to commit and resume bit for bit in a later session
+    /// (docs/training/long34/README.md). 0 (the default) never rounds.
+    #[serde(default, skip_serializing_if = "is_zero_u64")]
+    pub bf16_moments_every: u64,
+}
+
+fn is_zero_u64(x: &u64) -> bool {
+    *x == 0
 }
 
 fn is_f32(p: &Precision) -> bool {
@@ -89,6 +100,7 @@ impl Default for TrainConfig {
             stride: 1,
             input_noise: 0.0,
             precision: Precision::F32,
+            bf16_moments_every: 0,
         }
     }
 }
