@@ -81,18 +81,20 @@ impl NeighborList {
         }
     }
 
-    /// Splits per-pair data (one element per neighbour slot) into blocks of about
-    /// `rows_per_block` rows: `(first_row, end_row, slots of those rows)`. The
-    /// blocks are disjoint, so they can be filled in parallel without locks.
+    /// Splits per-pair data (`per_pair` elements per neighbour slot) into blocks
+    /// of about `rows_per_block` rows: `(first_row, end_row, elements of those
+    /// rows)`. The blocks are disjoint, so they can be filled in parallel
+    /// without locks.
     pub fn row_blocks_mut<'a, T>(
         &self,
         data: &'a mut [T],
+        per_pair: usize,
         rows_per_block: usize,
     ) -> Vec<(usize, usize, &'a mut [T])> {
         assert_eq!(
             data.len(),
-            self.num_pairs(),
-            "per-pair data must have one element per neighbour"
+            per_pair * self.num_pairs(),
+            "per-pair data must have per_pair elements per neighbour"
         );
         let n = self.num_queries();
         let step = rows_per_block.max(1);
@@ -101,7 +103,8 @@ impl NeighborList {
         let mut start = 0;
         while start < n {
             let end = (start + step).min(n);
-            let (head, tail) = rest.split_at_mut(self.row_splits[end] - self.row_splits[start]);
+            let (head, tail) =
+                rest.split_at_mut(per_pair * (self.row_splits[end] - self.row_splits[start]));
             blocks.push((start, end, head));
             rest = tail;
             start = end;

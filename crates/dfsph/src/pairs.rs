@@ -93,9 +93,9 @@ fn per_row<A: Send, B: Send>(
     f: impl Fn(usize, usize, &mut A, &mut B) + Sync,
 ) {
     let blocks = list
-        .row_blocks_mut(a, 256)
+        .row_blocks_mut(a, 1, 256)
         .into_iter()
-        .zip(list.row_blocks_mut(b, 256));
+        .zip(list.row_blocks_mut(b, 1, 256));
     blocks
         .collect::<Vec<_>>()
         .into_par_iter()

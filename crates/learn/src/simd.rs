@@ -6,6 +6,35 @@
 /// wider. Rust never contracts `a * b + c` into an FMA, and `mul_add` is the
 /// correctly rounded FMA everywhere, so every variant gives bit-identical results.
 macro_rules! dispatch {
+    // Generic over one type `$g` (a filter basis): the body's own parameter is
+    // inferred from the arguments.
+    ($name:ident<$g:ident: $bound:path>($($arg:ident: $ty:ty),*) => $body:path) => {
+        #[allow(clippy::too_many_arguments)]
+        fn $name<$g: $bound>($($arg: $ty),*) {
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx512f,avx512vl,avx512bw")]
+                #[allow(clippy::too_many_arguments)]
+                unsafe fn wide512<$g: $bound>($($arg: $ty),*) { $body($($arg),*) }
+                #[target_feature(enable = "avx2,fma")]
+                #[allow(clippy::too_many_arguments)]
+                unsafe fn wide256<$g: $bound>($($arg: $ty),*) { $body($($arg),*) }
+                if std::arch::is_x86_feature_detected!("avx512f")
+                    && std::arch::is_x86_feature_detected!("avx512vl")
+                    && std::arch::is_x86_feature_detected!("avx512bw")
+                {
+                    // SAFETY: the CPU reports AVX-512F/VL/BW, the only features
+                    // `wide512` is compiled to use.
+                    return unsafe { wide512($($arg),*) };
+                }
+                if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+                    // SAFETY: the CPU reports AVX2, the only feature `wide256` uses.
+                    return unsafe { wide256($($arg),*) };
+                }
+            }
+            $body($($arg),*)
+        }
+    };
     ($name:ident($($arg:ident: $ty:ty),*) => $body:path) => {
         fn $name($($arg: $ty),*) {
             #[cfg(target_arch = "x86_64")]

@@ -1,0 +1,169 @@
+//! A filter basis added from outside the library, as a new convolution's file
+//! would add one (docs/cconv.md, "Filter bases"): radial shells, each pair's
+//! weight split linearly between the two shells nearest its distance |d| / R.
+//! Every convolution form runs on it unchanged; this checks the forward against
+//! the sum written out, and the backward against the forward's adjoint.
+
+use micelle_learn::bf16::Precision;
+use micelle_learn::cconv::{
+    ConvConfig, ConvGeometry, FilterBasis, Radius, conv_backward, conv_forward,
+};
+
+/// `shells` cells at radii 0, 1/(shells − 1), …, 1 (of R).
+struct RadialShells {
+    shells: usize,
+}
+
+impl RadialShells {
+    /// The two shells around u = |d|/R · (shells − 1) and their weights.
+    fn taps_of(&self, d: [f32; 3], inv_radius: f32) -> ([u16; 2], [f32; 2]) {
+        let r = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt() * inv_radius;
+        let u = (r * (self.shells - 1) as f32).clamp(0.0, (self.shells - 1) as f32);
+        let lo = (u as usize).min(self.shells - 2);
+        let f = u - lo as f32;
+        ([lo as u16, lo as u16 + 1], [1.0 - f, f])
+    }
+}
+
+impl FilterBasis for RadialShells {
+    const TAPS: usize = 2;
+
+    fn cells(&self) -> usize {
+        self.shells
+    }
+
+    #[inline(always)]
+    fn row_taps(
+        &self,
+        rel: &mut [[f32; 3]],
+        inv_radius: f32,
+        cells: &mut [u16],
+        weights: &mut [f32],
+    ) {
+        for ((d, c), w) in rel
+            .iter()
+            .zip(cells.chunks_exact_mut(2))
+            .zip(weights.chunks_exact_mut(2))
+        {
+            let (c2, w2) = self.taps_of(*d, inv_radius);
+            c.copy_from_slice(&c2);
+            w.copy_from_slice(&w2);
+        }
+    }
+}
+
+/// Points of a jittered lattice, deterministic.
+fn points(n: usize, salt: u32) -> Vec<[f32; 3]> {
+    let mut h = 0x9E37_79B9u32 ^ salt;
+    let mut next = || {
+        h ^= h << 13;
+        h ^= h >> 17;
+        h ^= h << 5;
+        h as f32 / u32::MAX as f32
+    };
+    (0..n)
+        .map(|i| {
+            let (x, y, z) = ((i % 8) as f32, ((i / 8) % 8) as f32, (i / 64) as f32);
+            [
+                0.05 * x + 0.01 * next(),
+                0.05 * y + 0.01 * next(),
+                0.05 * z + 0.01 * next(),
+            ]
+        })
+        .collect()
+}
+
+fn values(len: usize, salt: u32) -> Vec<f32> {
+    (0..len)
+        .map(|i| ((i as f32 * 0.618 + salt as f32 * 0.37).fract() - 0.5) * 2.0)
+        .collect()
+}
+
+#[test]
+fn a_basis_from_outside_runs_through_every_conv_form_forward_and_backward() {
+    let basis = RadialShells { shells: 5 };
+    let cfg = ConvConfig::default();
+    let (inp, out) = (points(200, 1), points(250, 2));
+    let radius = 0.12;
+    let inv_r = 1.0 / radius;
+    let geom = ConvGeometry::build_in(&basis, &inp, &out, Radius::Fixed(radius), &cfg);
+    assert_eq!(geom.cells, 5);
+    assert!(
+        geom.neighbors.num_pairs() > 1000,
+        "the points have neighbours"
+    );
+    // cout 3 from cin 16 takes the transform-first form, cout 16 the columns or
+    // the cell-major form: each must compute the same sum.
+    for (cin, cout) in [(16, 3), (8, 16), (4, 4)] {
+        let feats = values(inp.len() * cin, 3);
+        let kernel = values(basis.cells() * cin * cout, 4);
+        let bias = values(cout, 5);
+        let mut y = vec![0f32; out.len() * cout];
+        conv_forward(
+            &geom,
+            &feats,
+            cin,
+            &kernel,
+            &bias,
+            cout,
+            &mut y,
+            Precision::F32,
+        );
+        // y_q = b + Σ_i a(|d|²/R²) Σ_taps w f_i K[cell], written out in f64.
+        let mut want = vec![0f64; out.len() * cout];
+        for q in 0..out.len() {
+            for co in 0..cout {
+                want[q * cout + co] = bias[co] as f64;
+            }
+            for (&i, &d2) in geom
+                .neighbors
+                .neighbors(q)
+                .iter()
+                .zip(geom.neighbors.distances_sq(q))
+            {
+                let i = i as usize;
+                let d = [0, 1, 2].map(|a| inp[i][a] - out[q][a]);
+                let a = micelle_learn::cconv::geometry::window(d2 * inv_r * inv_r) as f64;
+                let (cells, w) = basis.taps_of(d, inv_r);
+                for (c, w) in cells.into_iter().zip(w) {
+                    for ci in 0..cin {
+                        for co in 0..cout {
+                            want[q * cout + co] += a
+                                * w as f64
+                                * feats[i * cin + ci] as f64
+                                * kernel[(c as usize * cin + ci) * cout + co] as f64;
+                        }
+                    }
+                }
+            }
+        }
+        for (k, (&got, &want)) in y.iter().zip(&want).enumerate() {
+            assert!(
+                (got as f64 - want).abs() <= 1e-4 * (1.0 + want.abs()),
+                "({cin}, {cout}) y[{k}] = {got}, want {want}"
+            );
+        }
+        // The backward is the forward's adjoint: for upstream G,
+        // <G, y − b> = <dK, K> = <df, f> (the conv is linear in each).
+        let g = values(out.len() * cout, 6);
+        let grads = conv_backward(&geom, &feats, cin, &kernel, cout, &g, true, Precision::F32);
+        let dot = |a: &[f32], b: &[f32]| {
+            a.iter()
+                .zip(b)
+                .map(|(x, y)| *x as f64 * *y as f64)
+                .sum::<f64>()
+        };
+        let lhs: f64 = (0..out.len() * cout)
+            .map(|k| g[k] as f64 * (y[k] - bias[k % cout]) as f64)
+            .sum();
+        for (name, rhs) in [
+            ("kernel", dot(&grads.kernel, &kernel)),
+            ("features", dot(&grads.feats, &feats)),
+        ] {
+            assert!(
+                (lhs - rhs).abs() <= 1e-3 * (1.0 + lhs.abs()),
+                "({cin}, {cout}) <G, y> = {lhs}, <d{name}, {name}> = {rhs}"
+            );
+        }
+    }
+}
