@@ -16,8 +16,8 @@
 //! dense weights [out, in].
 
 use crate::bf16::Precision;
+use crate::cconv::KeptColumns;
 use crate::cconv::geometry::{ConvConfig, ConvGeometry, DLF_EXTENT, Radius, radius_of_extent};
-use crate::cconv::op::KeptColumns;
 use crate::error::LearnError;
 use crate::layers::{
     ConvLayer, DenseLayer, Layer, accumulate, accumulate_pooled, concat_layer0, corrected_step,

@@ -5,8 +5,9 @@
 //! Shapes in comments are (rows × channels), rows = particles unless said.
 
 use crate::bf16::Precision;
+use crate::cconv::KeptColumns;
 use crate::cconv::geometry::ConvGeometry;
-use crate::cconv::op::{ConvGrads, KeptColumns, conv_backward_with, conv_forward_with};
+use crate::cconv::op::{ConvGrads, ConvWeights, conv_backward_with, conv_forward_with};
 use crate::gemm::{PackedPanels, Panels, matmul_panels, sgemm};
 use crate::pool::F32;
 use crate::profile::{self, Stage};
@@ -66,6 +67,11 @@ impl ConvLayer {
         ]
     }
 
+    /// The parameters as the convolution passes read them.
+    pub fn weights(&self) -> ConvWeights<'_> {
+        ConvWeights::new(&self.kernel, &self.bias, self.cin, self.cout)
+    }
+
     /// Forward: `y (n_out × cout) = conv(x (n_in × cin))` on `geom`.
     pub fn forward(&self, geom: &ConvGeometry, x: &[f32], precision: Precision) -> Vec<f32> {
         self.forward_with(geom, x, precision, None)
@@ -84,8 +90,7 @@ impl ConvLayer {
         profile::timed(Stage::ForwardConvs, || {
             // conv_forward writes every row (bias first): no zeroing.
             let mut y = F32.take(geom.n_out() * self.cout, false);
-            let (k, b) = (&self.kernel, &self.bias);
-            conv_forward_with(geom, x, self.cin, k, b, self.cout, &mut y, precision, keep);
+            conv_forward_with(geom, x, self.weights(), &mut y, precision, keep);
             y
         })
     }
@@ -107,9 +112,15 @@ impl ConvLayer {
         kept: Option<&KeptColumns>,
     ) -> Vec<f32> {
         profile::timed(Stage::BackwardConvs, || {
-            let (k, c) = (&self.kernel, self.cin);
             let g = conv_backward_with(
-                geom, x, c, k, self.cout, dy, want_feats, precision, kept, None,
+                geom,
+                x,
+                self.weights(),
+                dy,
+                want_feats,
+                precision,
+                kept,
+                None,
             );
             Self::add_parameter_gradients(g, grad)
         })
@@ -127,19 +138,8 @@ impl ConvLayer {
         dx: Vec<f32>,
     ) -> Vec<f32> {
         profile::timed(Stage::BackwardConvs, || {
-            let (k, c) = (&self.kernel, self.cin);
-            let g = conv_backward_with(
-                geom,
-                x,
-                c,
-                k,
-                self.cout,
-                dy,
-                true,
-                precision,
-                None,
-                Some(dx),
-            );
+            let g =
+                conv_backward_with(geom, x, self.weights(), dy, true, precision, None, Some(dx));
             Self::add_parameter_gradients(g, grad)
         })
     }

@@ -135,16 +135,7 @@ fn add_micelle_features(
         let cout = conv.cout;
         // conv_forward writes every row (bias first): no zeroing.
         let mut big = F32.take(g.conv.n_out() * cout, false);
-        conv_forward(
-            &g.conv,
-            f,
-            conv.cin,
-            &conv.kernel,
-            &conv.bias,
-            cout,
-            &mut big,
-            precision,
-        );
+        conv_forward(&g.conv, f, conv.weights(), &mut big, precision);
         out.par_chunks_mut(cout)
             .zip(g.interp.par_chunks(K_NEAREST))
             .with_min_len(256)

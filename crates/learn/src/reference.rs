@@ -11,7 +11,7 @@ use crate::bf16::Precision;
 use crate::cconv::geometry::{
     ConvConfig, ConvGeometry, CoordinateMapping, Radius, radius_of_extent,
 };
-use crate::cconv::op::{conv_backward, conv_forward};
+use crate::cconv::op::{ConvWeights, conv_backward, conv_forward};
 use crate::cconv_net::CConvNet;
 use crate::error::LearnError;
 use crate::tensors::{Tensor, TensorFile};
@@ -163,19 +163,14 @@ pub fn check_layer(name: &str, file: &TensorFile) -> Result<Vec<CaseResult>, Lea
     conv_forward(
         &geom,
         &feats.data,
-        cin,
-        &kernel.data,
-        &bias.data,
-        cout,
+        ConvWeights::new(&kernel.data, &bias.data, cin, cout),
         &mut y,
         Precision::F32,
     );
     let g = conv_backward(
         &geom,
         &feats.data,
-        cin,
-        &kernel.data,
-        cout,
+        ConvWeights::new(&kernel.data, &[], cin, cout),
         &grad_out.data,
         true,
         Precision::F32,

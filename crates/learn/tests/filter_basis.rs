@@ -6,7 +6,7 @@
 
 use micelle_learn::bf16::Precision;
 use micelle_learn::cconv::{
-    ConvConfig, ConvGeometry, FilterBasis, Radius, conv_backward, conv_forward,
+    ConvConfig, ConvGeometry, ConvWeights, FilterBasis, Radius, conv_backward, conv_forward,
 };
 
 /// `shells` cells at radii 0, 1/(shells − 1), …, 1 (of R).
@@ -102,10 +102,7 @@ fn a_basis_from_outside_runs_through_every_conv_form_forward_and_backward() {
         conv_forward(
             &geom,
             &feats,
-            cin,
-            &kernel,
-            &bias,
-            cout,
+            ConvWeights::new(&kernel, &bias, cin, cout),
             &mut y,
             Precision::F32,
         );
@@ -146,7 +143,14 @@ fn a_basis_from_outside_runs_through_every_conv_form_forward_and_backward() {
         // The backward is the forward's adjoint: for upstream G,
         // <G, y − b> = <dK, K> = <df, f> (the conv is linear in each).
         let g = values(out.len() * cout, 6);
-        let grads = conv_backward(&geom, &feats, cin, &kernel, cout, &g, true, Precision::F32);
+        let grads = conv_backward(
+            &geom,
+            &feats,
+            ConvWeights::new(&kernel, &[], cin, cout),
+            &g,
+            true,
+            Precision::F32,
+        );
         let dot = |a: &[f32], b: &[f32]| {
             a.iter()
                 .zip(b)

@@ -10,7 +10,7 @@ use micelle_learn::bf16::Precision;
 use micelle_learn::cconv::geometry::{
     ConvConfig, ConvGeometry, CoordinateMapping, Radius, radius_of_extent,
 };
-use micelle_learn::cconv::op::{conv_backward, conv_forward};
+use micelle_learn::cconv::op::{ConvWeights, conv_backward, conv_forward};
 use micelle_learn::reference::check_file;
 use micelle_learn::tensors::TensorFile;
 
@@ -86,10 +86,7 @@ fn unit_cases_a_b_c() {
         conv_forward(
             &geom,
             &feats,
-            cin,
-            &kernel.f32(),
-            &z[&key("bias")].f32(),
-            cout,
+            ConvWeights::new(&kernel.f32(), &z[&key("bias")].f32(), cin, cout),
             &mut y,
             Precision::F32,
         );
@@ -101,9 +98,7 @@ fn unit_cases_a_b_c() {
         let g = conv_backward(
             &geom,
             &feats,
-            cin,
-            &kernel.f32(),
-            cout,
+            ConvWeights::new(&kernel.f32(), &[], cin, cout),
             &z[&key("upstream_grad")].f32(),
             true,
             Precision::F32,

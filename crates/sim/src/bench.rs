@@ -670,7 +670,9 @@ pub struct ConvFormRow {
 /// and 64 → 64 channels, each pass timed over `seconds`.
 pub fn bench_conv_forms(seconds: f64) -> Vec<ConvFormRow> {
     use micelle_core::gridding::{GriddingParams, Root, grid_by_velocity_entropy};
-    use micelle_learn::cconv::{ConvConfig, ConvGeometry, Radius, conv_backward, conv_forward};
+    use micelle_learn::cconv::{
+        ConvConfig, ConvGeometry, ConvWeights, Radius, conv_backward, conv_forward,
+    };
     use micelle_learn::mcconv::MCConvGeometry;
     use rand::Rng;
     let lattice = |h: f32| -> Vec<[f32; 3]> {
@@ -744,17 +746,20 @@ pub fn bench_conv_forms(seconds: f64) -> Vec<ConvFormRow> {
                     conv_forward(
                         &f,
                         &feats,
-                        cin,
-                        &kernel,
-                        &bias,
-                        cout,
+                        ConvWeights::new(&kernel, &bias, cin, cout),
                         &mut out,
                         Precision::F32,
                     )
                 });
                 backward_ms[k] = time_ms(seconds, || {
-                    let grads =
-                        conv_backward(&f, &feats, cin, &kernel, cout, &up, true, Precision::F32);
+                    let grads = conv_backward(
+                        &f,
+                        &feats,
+                        ConvWeights::new(&kernel, &[], cin, cout),
+                        &up,
+                        true,
+                        Precision::F32,
+                    );
                     std::hint::black_box(grads);
                 });
             }

@@ -16,19 +16,12 @@
 //! instead of the GEMM's blocking): equal to rounding, not bit for bit.
 
 use super::geometry::ConvGeometry;
-use super::op::Accumulator;
+use super::plan::{BlockPairs, CellPlan, block_rows};
+use super::shared::{Accumulator, swap_axes};
 use crate::bf16::Precision;
 use crate::gemm::{PackedPanels, Panels, matmul_panels, sgemm};
 use crate::pool::F32;
 use rayon::prelude::*;
-
-/// Where the cell-major form is the faster, measured conv by conv (`micelle bench
-/// --conv-forms`, docs/training/conv_forms.txt): below this share of occupied
-/// (output point, cell) pairs, forward and backward — above it each cell's
-/// product is written and added apart while the columns' GEMM sums all cells in
-/// registers; and the backward of every M-CConv (more inputs than outputs, where
-/// its forward is the slower one).
-const MAX_FILL: f64 = 0.7;
 
 /// Inputs narrower than this stay in columns (the wall normals, [1, v*]): a
 /// product per cell with k = cin = 3 or 4 does next to nothing per call.
@@ -65,105 +58,6 @@ pub fn picks_cell_major(geom: &ConvGeometry, cin: usize) -> (bool, bool) {
         forward_plan(geom, cin, Precision::F32).is_some(),
         backward_plan(geom, cin, Precision::F32).is_some(),
     )
-}
-
-/// Output rows per block: each block's cell-major pairs (A: pairs × cin) stay in
-/// cache while its 64 products read them (one plan over all rows made A tens of
-/// megabytes for CConv's particle convs and the products twice as slow as the
-/// columns), and a conv of a hundred micelles still has a block for each core.
-fn block_rows(n_out: usize) -> usize {
-    n_out.div_ceil(8).clamp(16, 128)
-}
-
-/// The cell-major plan of a geometry: its output rows in blocks, each with its
-/// occupied (output point, cell) pairs grouped by cell. Built once per geometry
-/// (every layer, forward and backward, uses it); `None` from [`CellPlan::new`]
-/// where the columns are the faster.
-#[derive(Clone, Debug)]
-pub(crate) struct CellPlan {
-    /// Whether the forward runs cell-major too (fill below [`MAX_FILL`]).
-    forward: bool,
-    /// Blocks of [`block_rows`] output rows each (the last one shorter).
-    blocks: Vec<BlockPairs>,
-}
-
-/// Block rows q0..q1: cell c's points are `rows[starts[c]..starts[c + 1]]`, ascending.
-#[derive(Clone, Debug)]
-struct BlockPairs {
-    q0: usize,
-    q1: usize,
-    starts: Vec<usize>,
-    rows: Vec<u32>,
-}
-
-impl CellPlan {
-    /// The plan of `geom`, or `None` where the columns are the faster
-    /// ([`MAX_FILL`]).
-    pub(crate) fn new(geom: &ConvGeometry) -> Option<CellPlan> {
-        let (cells, n_out) = (geom.cells, geom.n_out());
-        if n_out * cells == 0 {
-            return None;
-        }
-        let sparse = geom.fill() < MAX_FILL;
-        let pooling = geom.n_in > n_out;
-        (sparse || pooling).then(|| CellPlan {
-            forward: sparse,
-            ..Self::build(geom)
-        })
-    }
-
-    /// The plan of `geom` whatever its fill.
-    fn build(geom: &ConvGeometry) -> CellPlan {
-        let (cells, n_out) = (geom.cells, geom.n_out());
-        let rows = block_rows(n_out);
-        let splits = &geom.cell_splits[..=n_out * cells];
-        let occupied = |q: usize, c: usize| splits[q * cells + c + 1] > splits[q * cells + c];
-        let blocks: Vec<BlockPairs> = (0..n_out.div_ceil(rows))
-            .map(|t| {
-                let (q0, q1) = (t * rows, ((t + 1) * rows).min(n_out));
-                let mut starts = vec![0usize; cells + 1];
-                for q in q0..q1 {
-                    for c in 0..cells {
-                        starts[c + 1] += occupied(q, c) as usize;
-                    }
-                }
-                for c in 0..cells {
-                    starts[c + 1] += starts[c];
-                }
-                let mut cursor = starts.clone();
-                let mut rows = vec![0u32; starts[cells]];
-                for q in q0..q1 {
-                    for c in 0..cells {
-                        if occupied(q, c) {
-                            rows[cursor[c]] = q as u32;
-                            cursor[c] += 1;
-                        }
-                    }
-                }
-                BlockPairs {
-                    q0,
-                    q1,
-                    starts,
-                    rows,
-                }
-            })
-            .collect();
-        CellPlan {
-            forward: true,
-            blocks,
-        }
-    }
-}
-
-impl BlockPairs {
-    fn pairs(&self) -> usize {
-        self.rows.len()
-    }
-
-    fn cell(&self, c: usize) -> (usize, &[u32]) {
-        let (s, e) = (self.starts[c], self.starts[c + 1]);
-        (s, &self.rows[s..e])
-    }
 }
 
 dispatch!(gather_pairs(geom: &ConvGeometry, feats: &[f32], cin: usize, block: &BlockPairs, a: &mut [f32]) => gather_pairs_body);
@@ -270,10 +164,10 @@ fn scatter_pairs_of(
 
 /// A copy of `geom` whose convs run cell-major (its plan built whatever its
 /// fill) or in columns, for timing the two forms side by side (`micelle bench
-/// --conv-forms`, how [`MAX_FILL`] and the forward's rule were chosen).
+/// --conv-forms`, how [`super::plan::MAX_FILL`] and the forward's rule were chosen).
 pub fn in_form(geom: &ConvGeometry, cell_major: bool) -> ConvGeometry {
     let mut g = geom.clone();
-    g.cell_plan = std::sync::OnceLock::from(cell_major.then(|| CellPlan::build(geom)));
+    g.cell_plan = std::sync::OnceLock::from(cell_major.then(|| CellPlan::build(geom.plan_shape())));
     g
 }
 
@@ -372,7 +266,7 @@ pub(super) fn conv_backward_cellwise(
         .chunks_exact(cin * cout)
         .zip(kt.chunks_exact_mut(cin * cout))
     {
-        super::op::swap_axes(k_c, cin, cout, 1, kt_c);
+        swap_axes(k_c, cin, cout, 1, kt_c);
     }
     // The blocks in one pass into one dK and df: the trainer runs the samples
     // of a batch side by side, which keeps the cores busy; chunks of blocks
@@ -435,7 +329,9 @@ mod tests {
     use super::*;
     use crate::cconv::geometry::{ConvConfig, Radius};
     use crate::cconv::op::tests::{data, naive_backward};
-    use crate::cconv::op::{conv_backward, conv_backward_with, conv_forward, conv_forward_naive};
+    use crate::cconv::op::{
+        ConvWeights, conv_backward, conv_backward_with, conv_forward, conv_forward_naive,
+    };
 
     /// 300 points in a 0.5 m box and 40 output points among them, at a radius
     /// that gives each output a few neighbours: most of its 64 cells empty.
@@ -485,22 +381,34 @@ mod tests {
             conv_forward(
                 &geom,
                 &feats,
-                cin,
-                &kernel,
-                &bias,
-                cout,
+                ConvWeights::new(&kernel, &bias, cin, cout),
                 &mut out,
                 Precision::F32,
             );
-            let want = conv_forward_naive(&geom, &feats, cin, &kernel, &bias, cout);
+            let want =
+                conv_forward_naive(&geom, &feats, ConvWeights::new(&kernel, &bias, cin, cout));
             assert_close(&out, want.iter().map(|&x| x as f64));
             let g = data(geom.n_out() * cout, 4);
-            let grads = conv_backward(&geom, &feats, cin, &kernel, cout, &g, true, Precision::F32);
+            let grads = conv_backward(
+                &geom,
+                &feats,
+                ConvWeights::new(&kernel, &[], cin, cout),
+                &g,
+                true,
+                Precision::F32,
+            );
             let (dk, df) = naive_backward(&geom, &feats, cin, &kernel, cout, &g);
             assert_close(&grads.kernel, dk.into_iter());
             assert_close(&grads.feats, df.into_iter());
             // Without the input gradient the kernel's is the same, bit for bit.
-            let no_df = conv_backward(&geom, &feats, cin, &kernel, cout, &g, false, Precision::F32);
+            let no_df = conv_backward(
+                &geom,
+                &feats,
+                ConvWeights::new(&kernel, &[], cin, cout),
+                &g,
+                false,
+                Precision::F32,
+            );
             assert_eq!(no_df.kernel, grads.kernel);
             assert!(no_df.feats.is_empty());
             // Scattered into a given df: that df plus the input gradient.
@@ -508,9 +416,7 @@ mod tests {
             let added = conv_backward_with(
                 &geom,
                 &feats,
-                cin,
-                &kernel,
-                cout,
+                ConvWeights::new(&kernel, &[], cin, cout),
                 &g,
                 true,
                 Precision::F32,

@@ -6,7 +6,7 @@
 //! (docs/cconv.md, "Speed").
 
 use super::basis::FilterBasis;
-use super::cellwise::CellPlan;
+use super::plan::{CellPlan, PlanShape};
 pub use super::trilinear::CoordinateMapping;
 use super::trilinear::TrilinearCube;
 use crate::pool::{F32, U32};
@@ -135,21 +135,25 @@ impl ConvGeometry {
 
     /// The share of (output point, cell) pairs with entries.
     pub fn fill(&self) -> f64 {
-        let slots = self.n_out() * self.cells;
-        if slots == 0 {
-            return 0.0;
+        super::plan::fill(&self.cell_splits, self.n_out() * self.cells)
+    }
+
+    /// What its cell-major plan is built from.
+    pub(crate) fn plan_shape(&self) -> PlanShape<'_> {
+        PlanShape {
+            cells: self.cells,
+            n_in: self.n_in,
+            n_out: self.n_out(),
+            cell_splits: &self.cell_splits,
         }
-        let occupied = self.cell_splits[..=slots]
-            .windows(2)
-            .filter(|w| w[1] > w[0])
-            .count();
-        occupied as f64 / slots as f64
     }
 
     /// The cell-major plan of this geometry, `None` when it is too full for it
     /// (built on the first call).
     pub(crate) fn cell_plan(&self) -> Option<&CellPlan> {
-        self.cell_plan.get_or_init(|| CellPlan::new(self)).as_ref()
+        self.cell_plan
+            .get_or_init(|| CellPlan::new(self.plan_shape()))
+            .as_ref()
     }
 
     /// The entries of output point q's cell c.

@@ -4,11 +4,16 @@
 
 pub mod basis;
 pub mod cellwise;
+mod columns;
 pub mod geometry;
 pub mod op;
+mod plan;
+mod shared;
+mod transform_first;
 pub mod trilinear;
 
 pub use basis::FilterBasis;
+pub use columns::KeptColumns;
 pub use geometry::{ConvConfig, ConvGeometry, Radius};
-pub use op::{ConvGrads, conv_backward, conv_forward};
+pub use op::{ConvGrads, ConvWeights, conv_backward, conv_forward};
 pub use trilinear::{CoordinateMapping, TrilinearCube};

@@ -17,8 +17,8 @@
 //! Micelle net.
 
 use crate::bf16::Precision;
+use crate::cconv::KeptColumns;
 use crate::cconv::geometry::{ConvConfig, ConvGeometry, DLF_EXTENT, Radius, radius_of_extent};
-use crate::cconv::op::KeptColumns;
 use crate::cconv_net::{CConvNet, conv_layer, dense_layer};
 use crate::error::LearnError;
 use crate::layers::{
