@@ -122,6 +122,18 @@ pub struct StageSeconds {
     pub other: f64,
 }
 
+impl std::ops::Sub for StageSeconds {
+    type Output = StageSeconds;
+    fn sub(self, o: StageSeconds) -> StageSeconds {
+        StageSeconds {
+            geometry: self.geometry - o.geometry,
+            convs: self.convs - o.convs,
+            dense: self.dense - o.dense,
+            other: self.other - o.other,
+        }
+    }
+}
+
 impl std::ops::AddAssign for StageSeconds {
     fn add_assign(&mut self, o: StageSeconds) {
         self.geometry += o.geometry;

@@ -47,5 +47,5 @@ pub type PosVel = (Vec<[f32; 3]>, Vec<[f32; 3]>);
 
 pub use cconv_net::CConvNet;
 pub use error::LearnError;
-pub use micelle_net::{MicelleNet, MicelleSolver};
+pub use micelle_net::MicelleNet;
 pub use train::Trainable;

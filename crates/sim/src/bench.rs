@@ -7,14 +7,16 @@
 //! typed so that a caller prints them without looking anything up by name.
 
 use crate::SimError;
-use crate::relax::Relaxation;
-use micelle_core::neighbors::{NeighborList, NeighborSearch, PointGrid, SearchParams};
+use crate::learned::{CConvSim, MicelleSim};
+use crate::nn_rk2::{NnRk2, NnRk2Options};
+use crate::simulator::{Simulator, State};
+use micelle_core::neighbors::{NeighborList, NeighborSearch, SearchParams};
 use micelle_core::random_scene::{self, RandomSceneParams};
 use micelle_core::{GroundTruth, Walls};
 use micelle_learn::bf16::Precision;
 use micelle_learn::cconv::cellwise;
-use micelle_learn::cconv_net::{CConvNet, StageSeconds};
-use micelle_learn::micelle_net::{MicelleNet, MicelleRollout, MicelleSolver, MicelleStageSeconds};
+use micelle_learn::cconv_net::CConvNet;
+use micelle_learn::micelle_net::{MicelleNet, MicelleStageSeconds};
 use micelle_learn::profile;
 use micelle_learn::train::{TrainConfig, TrainState, Trainable};
 use rand::SeedableRng;
@@ -453,23 +455,25 @@ pub fn gemm_peak_gflops() -> f64 {
 
 /// Times the CConv network on `n` particles at rest in `walls` (mean of a few
 /// steps after one warm-up).
-pub fn bench_cconv(net: &CConvNet, walls: &Walls, fluid: &Fluid) -> CConvRow {
+pub fn bench_cconv(net: &CConvNet, walls: &Walls, fluid: &Fluid) -> Result<CConvRow, SimError> {
     let (pos, n) = (&fluid.pos, fluid.pos.len());
-    let vel = vec![[0.0f32; 3]; pos.len()];
-    let grid = net.wall_grid(&walls.pos);
-    let _ = net.step(pos, &vel, &walls.pos, &walls.normals, &grid);
+    let at_rest = || State::new(pos.clone(), vec![[0.0f32; 3]; pos.len()]);
+    let mut sim = CConvSim::new(net.clone(), walls);
+    sim.step(&mut at_rest())?;
     let reps = if n > 50_000 { 2 } else { 5 };
-    let mut st = StageSeconds::default();
-    let t = Instant::now();
+    let before = sim.seconds();
+    let mut t = std::time::Duration::ZERO;
     for _ in 0..reps {
-        st += net
-            .step(pos, &vel, &walls.pos, &walls.normals, &grid)
-            .trace
-            .seconds;
+        // Every repetition times the same step: from rest.
+        let mut state = at_rest();
+        let t0 = Instant::now();
+        sim.step(&mut state)?;
+        t += t0.elapsed();
     }
-    let ms = t.elapsed().as_secs_f64() * 1e3 / reps as f64;
+    let st = sim.seconds() - before;
+    let ms = t.as_secs_f64() * 1e3 / reps as f64;
     let per = |x: f64| 1e3 * x / reps as f64;
-    CConvRow {
+    Ok(CConvRow {
         rk2: false,
         precision: net.precision.name(),
         particles: n,
@@ -482,7 +486,7 @@ pub fn bench_cconv(net: &CConvNet, walls: &Walls, fluid: &Fluid) -> CConvRow {
             other: per(st.other),
         },
         conv_gflops: cconv_gemm_flops(n) / (st.convs / reps as f64) / 1e9,
-    }
+    })
 }
 
 /// Times a Micelle-net rollout of `n` particles at rest in `walls`, as
@@ -498,74 +502,69 @@ pub fn bench_micelle(
     walls: &Walls,
     fluid: &Fluid,
     seconds: f64,
-) -> [MicelleRow; 3] {
+) -> Result<[MicelleRow; 3], SimError> {
     let (pos, n) = (&fluid.pos, fluid.pos.len());
-    let grid = PointGrid::new(&walls.pos, CCONV_RADIUS);
     let (frames, min_runs) = if n > 50_000 { (4, 1) } else { (10, 3) };
-    [(false, 0), (true, 0), (true, BENCH_RELAX_PASSES)].map(|(rk2, passes)| {
-        let sim = MicelleSolver::new(net.clone(), rk2);
-        let mut relax = (passes > 0).then(|| Relaxation::new(walls, passes));
-        let mut relax_s = 0.0;
-        let mut st = MicelleStageSeconds::default();
-        let mut last = None;
-        let (mut timed, mut runs) = (0.0, 0);
-        while runs < min_runs || timed < seconds {
-            let mut ro = MicelleRollout::default();
-            let (mut x, mut v) = (pos.clone(), vec![[0.0f32; 3]; pos.len()]);
-            let mut advance = |x: &mut Vec<[f32; 3]>, v: &mut Vec<[f32; 3]>| {
-                let (x1, v1, o) = sim.advance(&grid, &mut ro, x, v, &walls.pos, &walls.normals);
-                *x = x1;
-                *v = v1;
-                if let (None, Some(r)) = (&o, &mut relax) {
-                    let t = Instant::now();
-                    r.apply(x, v, micelle_learn::FRAME_DT);
-                    relax_s += t.elapsed().as_secs_f64();
-                }
-                o
+    let rows = [(false, 0), (true, 0), (true, BENCH_RELAX_PASSES)].map(
+        |(rk2, passes)| -> Result<MicelleRow, SimError> {
+            let options = NnRk2Options {
+                rk2,
+                ..NnRk2Options::default()
             };
-            for _ in 0..2 {
-                advance(&mut x, &mut v);
-            }
-            let t = Instant::now();
-            for _ in 0..frames {
-                if let Some(o) = advance(&mut x, &mut v) {
-                    st += o.seconds;
-                    last = Some(o.micelles);
+            let mut sim =
+                MicelleSim::new(NnRk2::new(net.clone(), options), walls).relaxed(passes, walls);
+            let mut st = MicelleStageSeconds::default();
+            let mut relax_s = 0.0;
+            let (mut timed, mut runs) = (0.0, 0);
+            while runs < min_runs || timed < seconds {
+                sim.restart();
+                let mut state = State::new(pos.clone(), vec![[0.0f32; 3]; pos.len()]);
+                for _ in 0..2 {
+                    sim.step(&mut state)?;
                 }
+                let (before, relax_before) = (sim.driver().seconds, sim.relax_seconds());
+                let t = Instant::now();
+                for _ in 0..frames {
+                    sim.step(&mut state)?;
+                }
+                timed += t.elapsed().as_secs_f64();
+                st += sim.driver().seconds - before;
+                relax_s += sim.relax_seconds() - relax_before;
+                runs += 1;
             }
-            timed += t.elapsed().as_secs_f64();
-            runs += 1;
-        }
-        let timed_frames = (frames * runs) as f64;
-        let per = |x: f64| 1e3 * x / timed_frames;
-        let m = last.unwrap_or_default();
-        MicelleRow {
-            label: match (rk2, passes) {
-                (false, _) => "micelle".to_owned(),
-                (true, 0) => "micelle+rk2".to_owned(),
-                (true, p) => format!("micelle+rk2+relax{p}"),
-            },
-            rk2,
-            relax_passes: passes,
-            precision: net.precision.name(),
-            particles: n,
-            fluid: fluid.kind,
-            weights: weights.to_owned(),
-            ms_per_frame: per(timed),
-            timed_frames,
-            stages: MicelleStages {
-                gridding: per(st.gridding),
-                search_geometry: per(st.geometry),
-                network: per(st.network),
-                network_obstacle_conv: per(st.obstacle_conv),
-                network_micelle_layers: per(st.micelle_layers),
-                relax: per(relax_s),
-            },
-            micelles: m.len(),
-            mean_particles_per_micelle: m.mean_size(),
-            depth_histogram: m.depth_histogram(),
-        }
-    })
+            let timed_frames = (frames * runs) as f64;
+            let per = |x: f64| 1e3 * x / timed_frames;
+            let m = &sim.driver().last_micelles;
+            Ok(MicelleRow {
+                label: match (rk2, passes) {
+                    (false, _) => "micelle".to_owned(),
+                    (true, 0) => "micelle+rk2".to_owned(),
+                    (true, p) => format!("micelle+rk2+relax{p}"),
+                },
+                rk2,
+                relax_passes: passes,
+                precision: net.precision.name(),
+                particles: n,
+                fluid: fluid.kind,
+                weights: weights.to_owned(),
+                ms_per_frame: per(timed),
+                timed_frames,
+                stages: MicelleStages {
+                    gridding: per(st.gridding),
+                    search_geometry: per(st.geometry),
+                    network: per(st.network),
+                    network_obstacle_conv: per(st.obstacle_conv),
+                    network_micelle_layers: per(st.micelle_layers),
+                    relax: per(relax_s),
+                },
+                micelles: m.len(),
+                mean_particles_per_micelle: m.mean_size(),
+                depth_histogram: m.depth_histogram(),
+            })
+        },
+    );
+    let [a, b, c] = rows;
+    Ok([a?, b?, c?])
 }
 
 /// Passes of the relaxed NN-RK2 row of [`bench_micelle`].

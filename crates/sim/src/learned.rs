@@ -2,13 +2,15 @@
 //! frame) and the Micelle net (with NN-RK2 two frames per network call), each
 //! holding its container's wall particles and their search grid.
 
+use crate::nn_rk2::NnRk2;
 use crate::obstacle::Obstacle;
 use crate::relax::Relaxation;
 use crate::simulator::{SolverReport, State};
 use crate::{SimError, Simulator};
 use micelle_core::{PointGrid, Walls};
 use micelle_learn::CConvNet;
-use micelle_learn::micelle_net::{MicelleRollout, MicelleSolver, MicelleStats};
+use micelle_learn::cconv_net::StageSeconds;
+use micelle_learn::micelle_net::MicelleStats;
 use serde::Serialize;
 use std::fmt;
 
@@ -49,6 +51,8 @@ impl fmt::Display for LearnedReport {
 pub struct CConvSim {
     net: CConvNet,
     walls: ObstacleWalls,
+    /// Stage times of every step so far, summed.
+    seconds: StageSeconds,
 }
 
 impl CConvSim {
@@ -57,6 +61,7 @@ impl CConvSim {
         CConvSim {
             walls: ObstacleWalls::new(walls, net.radius()),
             net,
+            seconds: StageSeconds::default(),
         }
     }
 }
@@ -69,6 +74,13 @@ struct ObstacleWalls {
     container: usize,
     grid: PointGrid,
     radius: f32,
+}
+
+impl CConvSim {
+    /// Stage times of every step so far, summed.
+    pub fn seconds(&self) -> StageSeconds {
+        self.seconds
+    }
 }
 
 impl ObstacleWalls {
@@ -107,6 +119,7 @@ impl Simulator for CConvSim {
             &w.walls.normals,
             &w.grid,
         );
+        self.seconds += o.trace.seconds;
         state.pos = o.pos;
         state.vel = o.vel;
         Ok(())
@@ -125,24 +138,25 @@ impl Simulator for CConvSim {
     }
 }
 
-/// The Micelle net stepping a scene, carrying its predicted scales (and a due
-/// NN-RK2 frame) from frame to frame.
+/// The Micelle net stepping a scene through its rollout driver ([`NnRk2`]),
+/// the frames made without a network call relaxed when asked.
 pub struct MicelleSim {
-    solver: MicelleSolver,
+    driver: NnRk2,
     walls: ObstacleWalls,
-    rollout: MicelleRollout,
     /// Relaxes the frames made without a network call (`None`: as NN-RK2 made them).
     relax: Option<Relaxation>,
+    /// Seconds spent relaxing, summed.
+    relax_seconds: f64,
 }
 
 impl MicelleSim {
-    /// `solver` in the container of `walls`.
-    pub fn new(solver: MicelleSolver, walls: &Walls) -> MicelleSim {
+    /// `driver` in the container of `walls`.
+    pub fn new(driver: NnRk2, walls: &Walls) -> MicelleSim {
         MicelleSim {
-            walls: ObstacleWalls::new(walls, solver.net.radius()),
-            solver,
-            rollout: MicelleRollout::default(),
+            walls: ObstacleWalls::new(walls, driver.net.radius()),
+            driver,
             relax: None,
+            relax_seconds: 0.0,
         }
     }
 
@@ -152,11 +166,21 @@ impl MicelleSim {
         self.relax = (passes > 0).then(|| Relaxation::new(walls, passes));
         self
     }
+
+    /// The driver: the network, its options, its calls' micelles and stage times.
+    pub fn driver(&self) -> &NnRk2 {
+        &self.driver
+    }
+
+    /// Seconds the relaxation has taken so far.
+    pub fn relax_seconds(&self) -> f64 {
+        self.relax_seconds
+    }
 }
 
 impl Simulator for MicelleSim {
     fn label(&self) -> String {
-        if self.solver.rk2 {
+        if self.driver.options.rk2 {
             "micelle+rk2".into()
         } else {
             "micelle".into()
@@ -165,16 +189,17 @@ impl Simulator for MicelleSim {
 
     fn step(&mut self, state: &mut State) -> Result<(), SimError> {
         let w = &self.walls;
-        let (mut x, mut v, call) = self.solver.advance(
+        let (mut x, mut v, call) = self.driver.advance(
             &w.grid,
-            &mut self.rollout,
             &state.pos,
             &state.vel,
             &w.walls.pos,
             &w.walls.normals,
         );
-        if let (None, Some(r)) = (&call, &mut self.relax) {
+        if let (false, Some(r)) = (call, &mut self.relax) {
+            let t = std::time::Instant::now();
             r.apply(&mut x, &mut v, micelle_learn::FRAME_DT);
+            self.relax_seconds += t.elapsed().as_secs_f64();
         }
         state.pos = x;
         state.vel = v;
@@ -182,7 +207,7 @@ impl Simulator for MicelleSim {
     }
 
     fn set_gravity(&mut self, gravity: [f32; 3]) {
-        self.solver.net.gravity = gravity;
+        self.driver.net.gravity = gravity;
     }
 
     fn set_obstacle(&mut self, obstacle: Option<&Obstacle>) {
@@ -190,12 +215,12 @@ impl Simulator for MicelleSim {
     }
 
     fn restart(&mut self) {
-        self.rollout = MicelleRollout::default();
+        self.driver.restart();
     }
 
     fn report(&self) -> Box<dyn SolverReport> {
         Box::new(LearnedReport {
-            micelle_stats: self.solver.stats.lock().ok().map(|s| s.clone()),
+            micelle_stats: Some(self.driver.stats.clone()),
             ..LearnedReport::default()
         })
     }

@@ -6,7 +6,8 @@
 //! against ground truth; ground-truth data sets; and training runs on disk.
 //!
 //! - [`simulator`]: the trait, the state, blow-up detection.
-//! - [`dfsph`], [`learned`]: the solvers as simulators.
+//! - [`dfsph`], [`learned`]: the solvers as simulators; [`nn_rk2`]: the Micelle
+//!   net's rollout driver (NN-RK2).
 //! - [`projection`]: projection back into the container, as a wrapper.
 //! - [`interactive`]: a simulation driven live by commands (`micelle serve`).
 //! - [`obstacle`]: a moving sphere in the fluid, as more wall particles.
@@ -41,6 +42,7 @@ pub mod labels;
 pub mod learned;
 pub mod metrics;
 pub mod model;
+pub mod nn_rk2;
 pub mod obstacle;
 pub mod onpolicy;
 pub mod output;

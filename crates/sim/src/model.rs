@@ -2,12 +2,13 @@
 //! turning a loaded model plus rollout options into a [`Simulator`].
 
 use crate::learned::{CConvSim, MicelleSim};
+use crate::nn_rk2::{NnRk2, NnRk2Options};
 use crate::projection::Projected;
 use crate::{SimError, Simulator};
 use micelle_core::Walls;
 use micelle_core::gridding::ScaleGriddingForm;
 use micelle_learn::bf16::Precision;
-use micelle_learn::micelle_net::{MicelleSolver, Rk2Form};
+use micelle_learn::micelle_net::Rk2Form;
 use micelle_learn::tensors::TensorFile;
 use micelle_learn::{CConvNet, MicelleNet};
 use std::path::{Path, PathBuf};
@@ -175,12 +176,14 @@ impl LearnedOptions {
         net
     }
 
-    /// The solver for `net` with these options applied.
-    pub fn micelle(&self, net: MicelleNet) -> MicelleSolver {
-        let mut s = MicelleSolver::new(self.micelle_net(net), self.rk2);
-        s.exact_gridding = self.exact_gridding;
-        s.rk2_form = self.rk2_form;
-        s
+    /// The rollout driver of `net` with these options applied.
+    pub fn micelle(&self, net: MicelleNet) -> NnRk2 {
+        let options = NnRk2Options {
+            rk2: self.rk2,
+            form: self.rk2_form,
+            exact_gridding: self.exact_gridding,
+        };
+        NnRk2::new(self.micelle_net(net), options)
     }
 
     /// `model` as a simulator in the container of `walls`, projected if asked.

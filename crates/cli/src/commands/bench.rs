@@ -212,7 +212,7 @@ pub fn run(a: Args) -> Result<()> {
         }
         for &(n, precision) in &runs {
             net.precision = precision;
-            let r = bench::bench_cconv(&net, &walls, fluids.get(n));
+            let r = bench::bench_cconv(&net, &walls, fluids.get(n))?;
             if table {
                 let s = &r.stages;
                 println!(
@@ -252,7 +252,7 @@ pub fn run(a: Args) -> Result<()> {
         }
         for &(n, precision) in &runs {
             micelle_net.precision = precision;
-            for r in bench::bench_micelle(&micelle_net, &weights, &walls, fluids.get(n), a.seconds)
+            for r in bench::bench_micelle(&micelle_net, &weights, &walls, fluids.get(n), a.seconds)?
             {
                 if table {
                     let s = &r.stages;

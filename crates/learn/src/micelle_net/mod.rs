@@ -43,13 +43,15 @@ use std::time::Instant;
 
 pub mod bundle;
 mod rk2;
+mod stats;
 mod step;
 #[cfg(test)]
 mod tests;
 mod train;
 
 pub use crate::{FRAME_DT, PosVel};
-pub use rk2::{MicelleRollout, MicelleSolver, MicelleStats, Rk2Form, nn_rk2};
+pub use rk2::{Rk2Form, nn_rk2};
+pub use stats::MicelleStats;
 
 /// The Micelle network's parameters and settings.
 #[derive(Clone, Debug, PartialEq)]
@@ -205,6 +207,19 @@ pub struct MicelleStageSeconds {
     /// Of `network`: the four M-CConv layers (conv at the centres,
     /// interpolation, dense stream).
     pub micelle_layers: f64,
+}
+
+impl std::ops::Sub for MicelleStageSeconds {
+    type Output = MicelleStageSeconds;
+    fn sub(self, o: MicelleStageSeconds) -> MicelleStageSeconds {
+        MicelleStageSeconds {
+            gridding: self.gridding - o.gridding,
+            geometry: self.geometry - o.geometry,
+            network: self.network - o.network,
+            obstacle_conv: self.obstacle_conv - o.obstacle_conv,
+            micelle_layers: self.micelle_layers - o.micelle_layers,
+        }
+    }
 }
 
 impl std::ops::AddAssign for MicelleStageSeconds {

@@ -323,42 +323,6 @@ fn skipping_the_input_gradient_changes_no_parameter_gradient() {
 }
 
 #[test]
-fn a_zero_bundle_rolls_out_nn_rk2_bit_for_bit_and_a_trained_one_moves_the_skipped_frame() {
-    let s = falling_block();
-    let walls = s.walls.grid(MicelleNet::init(4).radius());
-    let rollout = |net: MicelleNet, form: Rk2Form| {
-        let mut sim = MicelleSolver::new(net, true);
-        sim.rk2_form = form;
-        let mut ro = MicelleRollout::default();
-        let (mut x, mut v) = (s.pos0.clone(), s.vel0.clone());
-        let mut frames = Vec::new();
-        for _ in 0..5 {
-            (x, v, _) = sim.advance(&walls, &mut ro, &x, &v, &s.walls.pos, &s.walls.normals);
-            frames.push((x.clone(), v.clone()));
-        }
-        frames
-    };
-    let bits = |f: &[PosVel]| -> Vec<u32> {
-        f.iter()
-            .flat_map(|(x, v)| x.iter().chain(v).flatten().map(|c| c.to_bits()))
-            .collect()
-    };
-    for form in [Rk2Form::Gravity, Rk2Form::Paper, Rk2Form::Acceleration] {
-        let plain = rollout(MicelleNet::init(4), form);
-        let zero = rollout(MicelleNet::init(4).with_bundle(form), Rk2Form::default());
-        assert_eq!(bits(&zero), bits(&plain), "{form:?}");
-        // A head that answers: the skipped frames move, the called ones
-        // stay until a call starts from a moved frame.
-        let mut net = MicelleNet::init(4).with_bundle(form);
-        net.bundle.as_mut().unwrap().head.dense.bias = vec![0.0, 1.28, 0.0];
-        let moved = rollout(net, Rk2Form::default());
-        assert_eq!(bits(&moved[..1]), bits(&plain[..1]));
-        let dy = moved[1].0[7][1] - plain[1].0[7][1];
-        approx::assert_abs_diff_eq!(dy, 0.01, epsilon = 1e-5);
-    }
-}
-
-#[test]
 fn bundled_loss_is_finite_and_trains_the_second_output() {
     let net = MicelleNet::init(3).with_bundle(Rk2Form::Gravity);
     assert_eq!(net.unroll_frames(), 4);
@@ -417,40 +381,4 @@ fn model_file_round_trips_with_its_settings() {
     let e = MicelleNet::from_file(&TensorFile::read(&path).unwrap()).unwrap_err();
     assert!(e.to_string().contains("micelle"), "{e}");
     std::fs::remove_dir_all(&dir).unwrap();
-}
-
-#[test]
-fn a_stride_two_model_makes_the_midpoint_then_its_own_frame() {
-    let mut net = MicelleNet::init(2);
-    net.dt = 2.0 * FRAME_DT;
-    assert_eq!(net.frames_per_step(), 2);
-    let s = falling_block();
-    let (walls, direct) = first_step(&net, &s);
-    let sim = MicelleSolver::new(net, false);
-    let mut ro = MicelleRollout::default();
-    let (x1, _, o1) = sim.advance(
-        &walls,
-        &mut ro,
-        &s.pos0,
-        &s.vel0,
-        &s.walls.pos,
-        &s.walls.normals,
-    );
-    let (x2, v2, o2) = sim.advance(
-        &walls,
-        &mut ro,
-        &x1,
-        &s.vel0,
-        &s.walls.pos,
-        &s.walls.normals,
-    );
-    assert!(o1.is_some() && o2.is_none());
-    assert_eq!(x2, direct.pos);
-    assert_eq!(v2, direct.vel);
-    for i in 0..x1.len() {
-        for k in 0..3 {
-            approx::assert_abs_diff_eq!(x1[i][k], 0.5 * (s.pos0[i][k] + x2[i][k]), epsilon = 1e-6);
-        }
-    }
-    assert_eq!(sim.stats.lock().unwrap().calls, 1);
 }

@@ -2,8 +2,8 @@
 //! tensor names, Adam's moments as `adam.m.<name>` / `adam.v.<name>`, and the
 //! metadata keys `iteration` and `adam_t` beside the run's own (architecture,
 //! settings, configuration). A finished model is the same file without the
-//! moments. A checkpoint stores any tensor whose values are all bfloat16 numbers
-//! in BF16 (lossless; `TrainConfig::bf16_moments_every`). Writes are atomic
+//! moments. A run that keeps its moments in bf16 (`TrainConfig::bf16_moments_every`)
+//! stores any tensor whose values are all bfloat16 numbers in BF16 (lossless). Writes are atomic
 //! (temporary file + rename).
 
 use super::{TrainState, Trainable};
@@ -40,11 +40,12 @@ impl<M: Trainable> TrainState<M> {
         m.insert("iteration".into(), self.iteration.to_string());
         m.insert("adam_t".into(), self.adam.t.to_string());
         m.extend(self.net.metadata());
-        if with_optimizer {
-            // Moments that the run keeps in bf16 are stored in bf16, exactly.
+        if with_optimizer && self.adam.moments_in_bf16 {
+            // Moments that the run keeps in bf16 are stored in bf16, exactly
+            // (where they were rounded since the last update).
             write_compact(path, &self.tensors(true), m)
         } else {
-            write_f32(path, &self.tensors(false), m)
+            write_f32(path, &self.tensors(with_optimizer), m)
         }
     }
 

@@ -18,6 +18,9 @@ pub struct Adam {
     pub beta2: f32,
     /// ε. DLF: 1e-6.
     pub eps: f32,
+    /// The run keeps the moments in bf16 (they were rounded at least once), so
+    /// a checkpoint stores them so.
+    pub moments_in_bf16: bool,
 }
 
 impl Adam {
@@ -31,6 +34,7 @@ impl Adam {
             beta1: 0.9,
             beta2: 0.999,
             eps: 1e-6,
+            moments_in_bf16: false,
         }
     }
 
@@ -42,6 +46,7 @@ impl Adam {
         for x in self.m.iter_mut().chain(&mut self.v).flatten() {
             *x = from_bf16(to_bf16(*x));
         }
+        self.moments_in_bf16 = true;
     }
 
     /// One update of `net` with gradient `grad` and learning rate `lr`.
