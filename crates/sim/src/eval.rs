@@ -18,6 +18,7 @@
 use crate::learned::LearnedReport;
 use crate::metrics::mean_nearest_distance;
 use crate::plausibility::{Plausibility, PlausibilitySummary};
+use crate::rollout::{Flow, step_frames};
 use crate::simulator::{State, StepFailure, checked_step};
 use crate::{SimError, Simulator};
 use micelle_core::neighbors::{PointGrid, SearchParams};
@@ -237,36 +238,44 @@ pub fn evaluate(
             e.n2.extend(mean_pair_distance(&st.pos, &s.pos[f0 + 2]));
         }
         // One rollout; keep the state after k steps (aligned) and compare the
-        // state after k+1 steps with frame k too (DLF variant).
+        // state after k+1 steps with frame k too (DLF variant), whose last
+        // compared frame needs one application more.
         sim.restart();
         let mut st = State::new(s.pos[0].clone(), s.vel[0].clone());
         let mut measure = Plausibility::new(&s.walls);
         let mut rolled = vec![measure.frame(0, &st.pos, &st.vel)];
-        let mut blew = None;
-        for k in 1..nf {
-            if timed(&mut sim, &mut st)?.is_some() {
-                blew = Some(k);
-                break;
-            }
-            rolled.push(measure.frame(k as i64, &st.pos, &st.vel));
+        let dlf_last = nf > 1 && (nf - 1) % skip == 0;
+        let frames = nf.saturating_sub(1) + dlf_last as usize;
+        let stepped = step_frames(&mut sim, &mut st, frames, None, |k, st| {
             // st is the prediction for frame k; DLF compares it with frame k-1.
-            if k % skip == 0 {
-                e.push_whole(k, mean_nearest_distance(&s.pos[k], &st.pos));
+            if k < nf {
+                rolled.push(measure.frame(k as i64, &st.pos, &st.vel));
+                if k % skip == 0 {
+                    e.push_whole(k, mean_nearest_distance(&s.pos[k], &st.pos));
+                }
             }
             if (k - 1) > 0 && (k - 1) % skip == 0 {
                 e.whole_dlf
                     .push(mean_nearest_distance(&s.pos[k - 1], &st.pos));
             }
-        }
+            Ok(Flow::Continue)
+        })?;
+        secs += stepped.solver_s;
+        steps += stepped.frames + stepped.failure.is_some() as usize;
+        let blew = match stepped.failure {
+            Some((_, StepFailure::Solver(e))) => return Err(e),
+            // The DLF variant's extra application is compared whatever it made.
+            Some((k, StepFailure::Broken(_))) if k == nf => {
+                e.whole_dlf
+                    .push(mean_nearest_distance(&s.pos[nf - 1], &st.pos));
+                None
+            }
+            Some((k, StepFailure::Broken(_))) => Some(k),
+            None => None,
+        };
         // The last sound frame's particles outside the walls' box.
         let out = rolled.last().map_or(0, |f| f.outside);
         let n = st.pos.len();
-        if blew.is_none() && nf > 1 && (nf - 1) % skip == 0 {
-            // DLF's last compared frame needs one more application.
-            timed(&mut sim, &mut st)?;
-            e.whole_dlf
-                .push(mean_nearest_distance(&s.pos[nf - 1], &st.pos));
-        }
         if let Some(m) = sim
             .report()
             .downcast_ref::<LearnedReport>()

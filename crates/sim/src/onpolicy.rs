@@ -20,7 +20,8 @@ use crate::SimError;
 use crate::model::{LearnedOptions, Model};
 use crate::plausibility::Plausibility;
 use crate::rollout::Progress;
-use crate::simulator::{Simulator, State, StepFailure, checked_step};
+use crate::rollout::{Flow, step_frames};
+use crate::simulator::{Simulator, State, StepFailure};
 use micelle_core::{GroundTruth, Walls};
 use micelle_io::record::{Frame, write_atomic, write_record};
 use micelle_io::rollout::{load_scene, scene_names, split_dir};
@@ -280,17 +281,8 @@ fn onpolicy_scene(
         stopped: None,
         starts: Vec::new(),
     };
-    for k in 1..=spec.frames {
-        let stepped = checked_step(&mut sim, &mut st);
+    let stepped = step_frames(&mut sim, &mut st, spec.frames, None, |k, st| {
         progress.advance(1);
-        match stepped {
-            Err(StepFailure::Solver(e)) => return Err(e),
-            Err(StepFailure::Broken(why)) => {
-                scene.stopped = Some((k, why));
-                break;
-            }
-            Ok(()) => {}
-        }
         // Only the count every frame; the whole measure at the starts.
         let outside = measure.outside(&st.pos) as f64 / st.len().max(1) as f64;
         if outside > spec.max_outside {
@@ -298,15 +290,15 @@ fn onpolicy_scene(
                 k,
                 format!("{:.1} % of the particles outside the box", 100.0 * outside),
             ));
-            break;
+            return Ok(Flow::Stop);
         }
         if k % spec.every != 0 {
-            continue;
+            return Ok(Flow::Continue);
         }
         let id = format!("{name}-op{k:04}");
         let file = format!("{id}_00.msgpack.zst");
         let m = measure.frame(k as i64, &st.pos, &st.vel);
-        let record = match teacher_frames(&mut *label, &st, walls, &id, spec.label_frames)? {
+        let record = match teacher_frames(&mut *label, st, walls, &id, spec.label_frames)? {
             Ok(frames) => {
                 write_record(&dir.join(&file), &frames, ZSTD_LEVEL)?;
                 Ok(file)
@@ -322,6 +314,15 @@ fn onpolicy_scene(
             compression_p99_pct: m.compression_p99_pct,
             record,
         });
+        Ok(Flow::Continue)
+    })?;
+    match stepped.failure {
+        Some((_, StepFailure::Solver(e))) => return Err(e),
+        Some((k, StepFailure::Broken(why))) => {
+            progress.advance(1);
+            scene.stopped = Some((k, why));
+        }
+        None => {}
     }
     Ok(scene)
 }
@@ -346,15 +347,16 @@ fn teacher_frames(
     };
     let mut st = start.clone();
     let mut frames = vec![frame(0, &st)];
-    for k in 1..=n {
-        match checked_step(teacher, &mut st) {
-            Err(StepFailure::Solver(e)) => return Err(e),
-            Err(StepFailure::Broken(why)) => {
-                return Ok(Err(format!("the teacher's frame {k}: {why}")));
-            }
-            Ok(()) => {}
+    let stepped = step_frames(teacher, &mut st, n, None, |k, st| {
+        frames.push(frame(k, st));
+        Ok(Flow::Continue)
+    })?;
+    match stepped.failure {
+        Some((_, StepFailure::Solver(e))) => return Err(e),
+        Some((k, StepFailure::Broken(why))) => {
+            return Ok(Err(format!("the teacher's frame {k}: {why}")));
         }
-        frames.push(frame(k, &st));
+        None => {}
     }
     Ok(Ok(frames))
 }

@@ -1,10 +1,12 @@
 //! The rollout loop: a [`Simulator`] from a [`Start`] for a number of frames,
 //! each frame handed to a [`FrameSink`] as it comes, and a typed
-//! [`RolloutSummary`] at the end. `simulate`, `demo` and `generate` all roll out
-//! through [`rollout`].
+//! [`RolloutSummary`] at the end. `simulate`, `demo` and `generate` roll out
+//! through [`rollout`]; evaluation and on-policy data, which look at each frame
+//! themselves, through its core [`step_frames`]. Either way every frame is one
+//! [`checked_step`] (the one blow-up check).
 
 use crate::plausibility::{Plausibility, PlausibilityReport};
-use crate::simulator::{SolverReport, State, checked_step};
+use crate::simulator::{SolverReport, State, StepFailure, checked_step};
 use crate::start::Start;
 use crate::{SimError, Simulator};
 use micelle_io::export::series;
@@ -203,6 +205,63 @@ pub struct RolloutSummary {
     pub report: Box<dyn SolverReport>,
 }
 
+/// What a frame's visitor of [`step_frames`] decides.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Flow {
+    /// Make the next frame.
+    Continue,
+    /// End the rollout with this frame.
+    Stop,
+}
+
+/// How [`step_frames`] ended.
+#[derive(Debug)]
+pub struct Stepped {
+    /// Frames made and visited after the start.
+    pub frames: usize,
+    /// Seconds in the simulator's steps (the failed one included).
+    pub solver_s: f64,
+    /// The frame that could not be had, and why; the state holds what the
+    /// failed step left.
+    pub failure: Option<(usize, StepFailure)>,
+}
+
+/// The core of every rollout: frames 1..=`frames` of `sim` from `state`, with
+/// `start`'s emissions where given, each made by one [`checked_step`] and then
+/// handed to `visit(k, state)`, until a step fails, `visit` says
+/// [`Flow::Stop`], or the frames are made. Errors of `visit` are returned.
+pub fn step_frames<S: Simulator + ?Sized>(
+    sim: &mut S,
+    state: &mut State,
+    frames: usize,
+    start: Option<&Start>,
+    mut visit: impl FnMut(usize, &State) -> Result<Flow, SimError>,
+) -> Result<Stepped, SimError> {
+    let mut done = Stepped {
+        frames: 0,
+        solver_s: 0.0,
+        failure: None,
+    };
+    for k in 1..=frames {
+        if let Some(e) = start.and_then(|s| s.emitted_at(k)) {
+            sim.emit(state, &e.pos, &e.vel);
+        }
+        let t = Instant::now();
+        let stepped = checked_step(sim, state);
+        done.solver_s += t.elapsed().as_secs_f64();
+        if let Err(f) = stepped {
+            done.failure = Some((k, f));
+            break;
+        }
+        let flow = visit(k, state)?;
+        done.frames = k;
+        if flow == Flow::Stop {
+            break;
+        }
+    }
+    Ok(done)
+}
+
 /// Rolls `sim` out from `start` for `frames` frames after frame 0, writing every
 /// frame to `sink` as it comes. A solver failure or a broken state ends the
 /// rollout early with [`RolloutSummary::error`] set (not an `Err`); errors of the
@@ -220,27 +279,15 @@ pub fn rollout<S: Simulator + ?Sized>(
     let mut measure = Plausibility::new(&start.walls);
     let mut measured = vec![measure.frame(0, &state.pos, &state.vel)];
     let mut plausibility_s = t0.elapsed().as_secs_f64();
-    let mut step_s = 0f64;
-    let mut failure = None;
-    let mut done = 0;
-    for k in 1..=frames {
-        if let Some(e) = start.emitted_at(k) {
-            sim.emit(&mut state, &e.pos, &e.vel);
-        }
-        let t = Instant::now();
-        let stepped = checked_step(sim, &mut state);
-        step_s += t.elapsed().as_secs_f64();
-        if let Err(e) = stepped {
-            failure = Some(format!("frame {k}: {e}"));
-            break;
-        }
+    let stepped = step_frames(sim, &mut state, frames, Some(start), |k, state| {
         let t = Instant::now();
         measured.push(measure.frame(k as i64, &state.pos, &state.vel));
         plausibility_s += t.elapsed().as_secs_f64();
-        sink.write(k, &state)?;
-        done = k;
+        sink.write(k, state)?;
         progress.advance(1);
-    }
+        Ok(Flow::Continue)
+    })?;
+    let (done, step_s) = (stepped.frames, stepped.solver_s);
     let files = sink.finish()?;
     let run_s = t0.elapsed().as_secs_f64();
     Ok(RolloutSummary {
@@ -255,7 +302,7 @@ pub fn rollout<S: Simulator + ?Sized>(
         seconds_per_frame: step_s / done.max(1) as f64,
         ms_per_frame: 1e3 * step_s / done.max(1) as f64,
         files,
-        error: failure,
+        error: stepped.failure.map(|(k, e)| format!("frame {k}: {e}")),
         plausibility: PlausibilityReport::new(measured),
         report: sim.report(),
     })
