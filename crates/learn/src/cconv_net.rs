@@ -23,7 +23,7 @@ use crate::layers::{
     ConvLayer, DenseLayer, Layer, accumulate, accumulate_pooled, concat_layer0, corrected_step,
     correction_backward, explicit_step, position_correction, relu, relu_backward, split_layer0,
 };
-use crate::pool::F32;
+use crate::pool::{F32, Pooled};
 use crate::profile::{self, Stage};
 use crate::tensors::TensorFile;
 use micelle_core::neighbors::PointGrid;
@@ -61,15 +61,15 @@ pub struct StepTrace {
     /// v* = v + dt g.
     pub vel_pred: Vec<[f32; 3]>,
     /// [1, v*] (n × 4).
-    pub fluid_feats: Vec<f32>,
+    pub fluid_feats: Pooled<f32>,
     /// Layer 0 branches (n × 32 each).
-    pub conv0_obstacle: Vec<f32>,
+    pub conv0_obstacle: Pooled<f32>,
     /// Fluid conv of layer 0.
-    pub conv0_fluid: Vec<f32>,
+    pub conv0_fluid: Pooled<f32>,
     /// Dense branch of layer 0.
-    pub dense0_fluid: Vec<f32>,
+    pub dense0_fluid: Pooled<f32>,
     /// h0 = [obstacle | fluid | dense] (n × 96), h1, h2 (n × 64), h3 (n × 3).
-    pub h: [Vec<f32>; 4],
+    pub h: [Pooled<f32>; 4],
     /// Δx = h3 / 128.
     pub pos_correction: Vec<[f32; 3]>,
     /// Fluid neighbours of each particle at x* (self excluded): the loss weights.
@@ -88,25 +88,6 @@ pub struct StepTrace {
     /// Layer 0's fluid conv's columns (4 channels: gathering them cost about
     /// as much as their products), for its backward.
     pub fluid_columns: KeptColumns,
-}
-
-/// A step's activations go back to the pool for the next step's (megabytes
-/// each: fresh ones cost page faults and the kernel's zeroing).
-impl Drop for StepTrace {
-    fn drop(&mut self) {
-        use std::mem::take;
-        let [h0, h1, h2, h3] = take(&mut self.h);
-        F32.give_back([
-            take(&mut self.fluid_feats),
-            take(&mut self.conv0_obstacle),
-            take(&mut self.conv0_fluid),
-            take(&mut self.dense0_fluid),
-            h0,
-            h1,
-            h2,
-            h3,
-        ]);
-    }
 }
 
 /// Where a step's time goes.
@@ -328,10 +309,13 @@ impl CConvNet {
         };
         let conv_time = std::cell::Cell::new(0.0f64);
         let dense_time = std::cell::Cell::new(0.0f64);
-        let fluid_feats: Vec<f32> = vel_pred
-            .iter()
-            .flat_map(|v| [1.0, v[0], v[1], v[2]])
-            .collect();
+        let fluid_feats = F32.adopt(
+            vel_pred
+                .iter()
+                .flat_map(|v| [1.0, v[0], v[1], v[2]])
+                .collect(),
+            4,
+        );
         let normals = box_normals.as_flattened();
 
         let conv = |geom: &ConvGeometry, l: &ConvLayer, x: &[f32], keep| {
@@ -365,20 +349,19 @@ impl CConvNet {
         let d_fl = dense(&self.dense0_fluid, &fluid_feats);
         let mut h = [
             concat_layer0(&c_obs, &c_fl, &d_fl),
-            Vec::new(),
-            Vec::new(),
-            Vec::new(),
+            Pooled::default(),
+            Pooled::default(),
+            Pooled::default(),
         ];
         for k in 0..3 {
             let x = relu(&h[k]);
             let mut y = conv(&fluid_geom, &self.convs[k], &x, None);
             accumulate(&mut y, &dense(&self.denses[k], &x));
-            F32.give_back([x]);
             // The residual adds the pre-activation input where the widths match.
             if self.convs[k].cout == self.convs[k].cin {
                 accumulate(&mut y, &h[k]);
             }
-            h[k + 1] = y;
+            h[k + 1] = F32.adopt(y, self.convs[k].cout);
         }
         let pos_correction = position_correction(&h[3]);
         let (new_pos, new_vel) = corrected_step(pos, &pos_pred, &h[3], dt);
@@ -395,9 +378,9 @@ impl CConvNet {
                 pos_pred,
                 vel_pred,
                 fluid_feats,
-                conv0_obstacle: c_obs,
-                conv0_fluid: c_fl,
-                dense0_fluid: d_fl,
+                conv0_obstacle: F32.adopt(c_obs, 32),
+                conv0_fluid: F32.adopt(c_fl, 32),
+                dense0_fluid: F32.adopt(d_fl, 32),
                 h,
                 pos_correction,
                 seconds: sec,
@@ -442,7 +425,7 @@ impl CConvNet {
                 None,
             );
             let mut da = self.denses[k].backward(&a, &dh, &mut grad.denses[k]);
-            F32.give_back([a]);
+            drop(a);
             accumulate_pooled(&mut da, dc);
             relu_backward(&mut da, &t.h[k]);
             if c.cout == c.cin {

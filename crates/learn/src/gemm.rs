@@ -97,7 +97,7 @@ const KC: usize = 512;
 pub struct PackedPanels {
     k: usize,
     n: usize,
-    data: Vec<f32>,
+    data: crate::pool::Pooled<f32>,
 }
 
 /// Whether this CPU runs the panel microkernel: AVX2 and FMA, and no AVX-512
@@ -130,7 +130,7 @@ impl PackedPanels {
             return None;
         }
         assert!(b.len() >= k * n, "B is too small for {k}×{n}");
-        let mut data = crate::pool::F32.take(k * n, false);
+        let mut data = crate::pool::F32.matrix(k, n, false);
         for (p, panel) in data.chunks_exact_mut(k * NR).enumerate() {
             for (kk, row) in panel.chunks_exact_mut(NR).enumerate() {
                 for (jj, x) in row.iter_mut().enumerate() {
@@ -155,12 +155,6 @@ impl PackedPanels {
             panel_stride: self.k * NR,
             row_stride: NR,
         }
-    }
-}
-
-impl Drop for PackedPanels {
-    fn drop(&mut self) {
-        crate::pool::F32.give_back([std::mem::take(&mut self.data)]);
     }
 }
 

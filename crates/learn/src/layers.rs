@@ -9,7 +9,7 @@ use crate::cconv::KeptColumns;
 use crate::cconv::geometry::ConvGeometry;
 use crate::cconv::op::{ConvGrads, ConvWeights, conv_backward_with, conv_forward_with};
 use crate::gemm::{PackedPanels, Panels, matmul_panels, sgemm};
-use crate::pool::F32;
+use crate::pool::{F32, Pooled};
 use crate::profile::{self, Stage};
 use rayon::prelude::*;
 
@@ -308,9 +308,9 @@ impl<'a> Layer<'a> {
 }
 
 /// Layer 0's output `[obstacle | fluid | dense]` (n × 96) from three n × 32 blocks.
-pub(crate) fn concat_layer0(c_obs: &[f32], c_fl: &[f32], d_fl: &[f32]) -> Vec<f32> {
+pub(crate) fn concat_layer0(c_obs: &[f32], c_fl: &[f32], d_fl: &[f32]) -> Pooled<f32> {
     // Every row is written whole: a pooled buffer needs no zeroing.
-    let mut h0 = F32.take(3 * c_obs.len(), false);
+    let mut h0 = F32.matrix(c_obs.len() / 32, 96, false);
     h0.par_chunks_mut(96)
         .zip(c_obs.par_chunks(32))
         .zip(c_fl.par_chunks(32))
@@ -326,9 +326,9 @@ pub(crate) fn concat_layer0(c_obs: &[f32], c_fl: &[f32], d_fl: &[f32]) -> Vec<f3
 
 /// Backward of [`concat_layer0`]: dL/dh0 (n × 96) split into its three n × 32
 /// blocks [obstacle, fluid conv, dense].
-pub(crate) fn split_layer0(dh0: &[f32]) -> [Vec<f32>; 3] {
+pub(crate) fn split_layer0(dh0: &[f32]) -> [Pooled<f32>; 3] {
     [0, 32, 64].map(|lo| {
-        let mut part = F32.take(dh0.len() / 3, false);
+        let mut part = F32.matrix(dh0.len() / 96, 32, false);
         part.par_chunks_mut(32)
             .zip(dh0.par_chunks(96))
             .with_min_len(256)
@@ -352,11 +352,10 @@ pub(crate) fn accumulate_pooled(a: &mut [f32], b: Vec<f32>) {
     F32.give_back([b]);
 }
 
-/// `max(x, 0)`, elementwise, in a buffer of the pool (give it back): a fresh
-/// activation of a few megabytes a layer cost more in page faults than the
-/// maximum itself.
-pub(crate) fn relu(x: &[f32]) -> Vec<f32> {
-    let mut out = F32.take(x.len(), false);
+/// `max(x, 0)`, elementwise, in a buffer of the pool: a fresh activation of a
+/// few megabytes a layer cost more in page faults than the maximum itself.
+pub(crate) fn relu(x: &[f32]) -> Pooled<f32> {
+    let mut out = F32.buffer(x.len(), false);
     out.par_iter_mut()
         .zip(x)
         .with_min_len(16384)

@@ -33,7 +33,7 @@ pub mod gemm;
 pub mod layers;
 pub mod mcconv;
 pub mod micelle_net;
-mod pool;
+pub mod pool;
 pub mod profile;
 pub mod reference;
 pub mod tensors;

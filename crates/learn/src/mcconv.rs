@@ -16,7 +16,7 @@ use crate::bf16::Precision;
 use crate::cconv::geometry::{ConvConfig, ConvGeometry, Radius};
 use crate::cconv::op::conv_forward;
 use crate::layers::{ConvLayer, DenseLayer};
-use crate::pool::F32;
+use crate::pool::{F32, Pooled};
 use crate::profile::{self, Stage};
 use micelle_core::gridding::Micelles;
 use micelle_core::neighbors::{NO_POINT, NeighborList, k_nearest};
@@ -134,7 +134,7 @@ fn add_micelle_features(
     profile::timed(Stage::ForwardConvs, || {
         let cout = conv.cout;
         // conv_forward writes every row (bias first): no zeroing.
-        let mut big = F32.take(g.conv.n_out() * cout, false);
+        let mut big = F32.matrix(g.conv.n_out(), cout, false);
         conv_forward(&g.conv, f, conv.weights(), &mut big, precision);
         out.par_chunks_mut(cout)
             .zip(g.interp.par_chunks(K_NEAREST))
@@ -146,7 +146,6 @@ fn add_micelle_features(
                     }
                 }
             });
-        F32.give_back([big]);
     })
 }
 
@@ -175,11 +174,8 @@ impl MCConv {
         // The micelle part's input gradient is scattered into the dense stream's.
         profile::timed(Stage::BackwardConvs, || {
             let dbig = micelle_gradients(g, dout, self.conv.cout);
-            let df = self
-                .conv
-                .backward_adding(&g.conv, f, &dbig, &mut grad.conv, precision, feats);
-            F32.give_back([dbig]);
-            df
+            self.conv
+                .backward_adding(&g.conv, f, &dbig, &mut grad.conv, precision, feats)
         })
     }
 }
@@ -199,16 +195,13 @@ pub fn micelle_features_backward(
 ) -> Vec<f32> {
     profile::timed(Stage::BackwardConvs, || {
         let dbig = micelle_gradients(g, dout, conv.cout);
-        let df = conv.backward(&g.conv, f, &dbig, grad, want_feats, precision, None);
-        F32.give_back([dbig]);
-        df
+        conv.backward(&g.conv, f, &dbig, grad, want_feats, precision, None)
     })
 }
 
-/// The interpolation transposed: `dF_h = Σ_i w_ih dout_i` (micelles × cout), a
-/// buffer of the pool.
-fn micelle_gradients(g: &MCConvGeometry, dout: &[f32], cout: usize) -> Vec<f32> {
-    let mut dbig = F32.take(g.conv.n_out() * cout, true);
+/// The interpolation transposed: `dF_h = Σ_i w_ih dout_i` (micelles × cout).
+fn micelle_gradients(g: &MCConvGeometry, dout: &[f32], cout: usize) -> Pooled<f32> {
+    let mut dbig = F32.matrix(g.conv.n_out(), cout, true);
     for (i, nb) in g.interp.chunks_exact(K_NEAREST).enumerate() {
         let d = &dout[i * cout..(i + 1) * cout];
         for &(h, w) in nb {

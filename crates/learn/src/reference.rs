@@ -294,14 +294,14 @@ pub fn check_network_step(name: &str, file: &TensorFile) -> Result<Vec<CaseResul
     let inter: [(&str, Vec<f32>); 11] = [
         ("intermediate.pos_pred", f3(&t.pos_pred)),
         ("intermediate.vel_pred", f3(&t.vel_pred)),
-        ("intermediate.fluid_feats", t.fluid_feats.clone()),
-        ("intermediate.conv0_fluid", t.conv0_fluid.clone()),
-        ("intermediate.conv0_obstacle", t.conv0_obstacle.clone()),
-        ("intermediate.dense0_fluid", t.dense0_fluid.clone()),
-        ("intermediate.h0", t.h[0].clone()),
-        ("intermediate.h1", t.h[1].clone()),
-        ("intermediate.h2", t.h[2].clone()),
-        ("intermediate.h3", t.h[3].clone()),
+        ("intermediate.fluid_feats", t.fluid_feats.to_vec()),
+        ("intermediate.conv0_fluid", t.conv0_fluid.to_vec()),
+        ("intermediate.conv0_obstacle", t.conv0_obstacle.to_vec()),
+        ("intermediate.dense0_fluid", t.dense0_fluid.to_vec()),
+        ("intermediate.h0", t.h[0].to_vec()),
+        ("intermediate.h1", t.h[1].to_vec()),
+        ("intermediate.h2", t.h[2].to_vec()),
+        ("intermediate.h3", t.h[3].to_vec()),
         ("intermediate.pos_correction", f3(&t.pos_correction)),
     ];
     for (k, v) in inter {

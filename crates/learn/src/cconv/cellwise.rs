@@ -190,9 +190,9 @@ pub(super) fn conv_forward_cellwise(
         .zip(out.par_chunks_mut(rows * cout))
         .for_each(|(block, y)| {
             let p = block.pairs();
-            let mut a = F32.take(p * cin, false);
+            let mut a = F32.matrix(p, cin, false);
             gather_pairs(geom, feats, cin, block, &mut a);
-            let mut prod = F32.take(p * cout, false);
+            let mut prod = F32.matrix(p, cout, false);
             for c in 0..geom.cells {
                 let (s, rows) = block.cell(c);
                 let n = rows.len();
@@ -225,7 +225,6 @@ pub(super) fn conv_forward_cellwise(
                     *next += 1;
                 }
             }
-            F32.give_back([a, prod]);
         });
 }
 
@@ -254,14 +253,12 @@ pub(super) fn conv_backward_cellwise(
     // K_c · G_cᵀ with both operands and the result contiguous along the
     // GEMM's rows, which it reads and writes without packing (faster where the
     // GEMM would otherwise pack: docs/training/speed.md).
-    let mut kt = F32.take(
-        if want_feats && kt_panels.is_none() {
-            kernel.len()
-        } else {
-            0
-        },
-        false,
-    );
+    let kt_rows = if want_feats && kt_panels.is_none() {
+        cells * cout
+    } else {
+        0
+    };
+    let mut kt = F32.matrix(kt_rows, cin, false);
     for (k_c, kt_c) in kernel
         .chunks_exact(cin * cout)
         .zip(kt.chunks_exact_mut(cin * cout))
@@ -273,9 +270,9 @@ pub(super) fn conv_backward_cellwise(
     // with their own dK and df had those to zero and add (with the unzeroed
     // forward buffers, 1.2 % of a Micelle-net iteration on a Zen 3 EPYC).
     let most = plan.blocks.iter().map(BlockPairs::pairs).max().unwrap_or(0);
-    let mut a = F32.take(most * cin, false);
-    let mut g = F32.take(most * cout, false);
-    let mut h = F32.take(if want_feats { most * cin } else { 0 }, false);
+    let mut a = F32.matrix(most, cin, false);
+    let mut g = F32.matrix(most, cout, false);
+    let mut h = F32.matrix(if want_feats { most } else { 0 }, cin, false);
     let mut dk = F32.take(cells * cin * cout, true);
     let mut df = df.unwrap_or_default();
     assert!(
@@ -320,7 +317,6 @@ pub(super) fn conv_backward_cellwise(
             scatter_pairs(geom, &h, cin, block, &mut df);
         }
     }
-    F32.give_back([a, g, h, kt]);
     (dk, df)
 }
 

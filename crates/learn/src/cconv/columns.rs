@@ -8,7 +8,7 @@ use super::geometry::ConvGeometry;
 use super::shared::{Accumulator, CHUNKS, ConvWeights, sum_in_order, swap_axes};
 use crate::bf16::{PackedB, Precision, Scratch, matmul_bf16, matmul_bf16_rounded, padded, to_bf16};
 use crate::gemm::{PackedPanels, Panels, matmul, matmul_panels, sgemm};
-use crate::pool::{F32, U32};
+use crate::pool::{F32, Pooled};
 use rayon::prelude::*;
 
 /// Output points per tile: large enough for an efficient GEMM, small enough that
@@ -205,19 +205,13 @@ fn scatter_rows_of(
 /// another form (the backward then gathers).
 #[derive(Clone, Debug, Default)]
 pub struct KeptColumns {
-    cols: Vec<f32>,
+    cols: Pooled<f32>,
 }
 
 impl KeptColumns {
     /// Whether no columns were kept (the forward took another form).
     pub(crate) fn is_empty(&self) -> bool {
         self.cols.is_empty()
-    }
-}
-
-impl Drop for KeptColumns {
-    fn drop(&mut self) {
-        F32.give_back([std::mem::take(&mut self.cols)]);
     }
 }
 
@@ -281,7 +275,7 @@ pub(super) fn forward(
     // walls) the tiles' rows are summed apart and then put in their places.
     let active = geom.rows_with_pairs();
     let all = active.len() == n_out;
-    let mut apart = F32.take(if all { 0 } else { active.len() * cout }, false);
+    let mut apart = F32.matrix(if all { 0 } else { active.len() }, cout, false);
     let y = if all { &mut *out } else { &mut apart[..] };
     // Kept columns (f32 only): each tile gathers into its rows of them instead
     // of the worker's buffer.
@@ -319,7 +313,7 @@ pub(super) fn forward(
     let tiles = y.par_chunks_mut(TILE * cout).zip(active.par_chunks(TILE));
     match keep {
         Some(kept) => {
-            kept.cols = F32.take(active.len() * width, false);
+            kept.cols = F32.matrix(active.len(), width, false);
             tiles
                 .zip(kept.cols.par_chunks_mut(TILE * width))
                 .for_each(|((o, t), k)| tile_body(o, t, Some(k)));
@@ -334,8 +328,6 @@ pub(super) fn forward(
             out[q as usize * cout..][..cout].copy_from_slice(y);
         }
     }
-    F32.give_back([apart]);
-    U32.give_back([active]);
 }
 
 /// The columns form's backward: `dK = Σ_tiles cols_tileᵀ · G_tile`, and
@@ -380,14 +372,12 @@ pub(super) fn backward(
     } else {
         width
     };
-    let mut kt = F32.take(
-        if want_feats && kt_panels.is_none() {
-            cout * width
-        } else {
-            0
-        },
-        false,
-    );
+    let kt_rows = if want_feats && kt_panels.is_none() {
+        cout
+    } else {
+        0
+    };
+    let mut kt = F32.matrix(kt_rows, width, false);
     if !kt.is_empty() {
         swap_axes(kernel, width, cout, 1, &mut kt);
     }
@@ -414,8 +404,8 @@ pub(super) fn backward(
         .into_par_iter()
         .enumerate()
         .map(|(c, base)| {
-            let mut buf = F32.take(BACKWARD_TILE * stride, false);
-            let mut g = F32.take(BACKWARD_TILE * cout, false);
+            let mut buf = F32.matrix(BACKWARD_TILE, stride, false);
+            let mut g = F32.matrix(BACKWARD_TILE, cout, false);
             let mut df =
                 base.unwrap_or_else(|| F32.take(if want_feats { n_in * cin } else { 0 }, true));
             // dK (width × cout) when `dk_direct` (the panel product), else
@@ -424,7 +414,11 @@ pub(super) fn backward(
             // and a row-major dK made it store element by element
             // (docs/training/speed.md). bf16: dKᵀ = Gᵀ · cols, the
             // columns as the packed right-hand side (the tile unit's layout).
-            let mut dk_sum = F32.take(cout * width, true);
+            let mut dk_sum = if dk_direct {
+                F32.matrix(width, cout, true)
+            } else {
+                F32.matrix(cout, width, true)
+            };
             let mut gt = Vec::new();
             let mut packed = PackedB::default();
             let mut scratch = Scratch::default();
@@ -486,17 +480,13 @@ pub(super) fn backward(
                 }
             }
             if dk_direct {
-                F32.give_back([buf, g]);
-                return (dk_sum, df);
+                return (dk_sum.into_vec(), df);
             }
             let mut dk = F32.take(width * cout, false);
             swap_axes(&dk_sum, cout, width, 1, &mut dk);
-            F32.give_back([buf, g, dk_sum]);
             (dk, df)
         })
         .collect();
-    F32.give_back([kt]);
-    U32.give_back([active]);
     let (dks, dfs): (Vec<_>, Vec<_>) = partials.into_iter().unzip();
     (
         sum_in_order(dks, width * cout),

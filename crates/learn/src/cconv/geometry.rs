@@ -9,7 +9,7 @@ use super::basis::FilterBasis;
 use super::plan::{CellPlan, PlanShape};
 pub use super::trilinear::CoordinateMapping;
 use super::trilinear::TrilinearCube;
-use crate::pool::{F32, U32};
+use crate::pool::{F32, Pooled, U32};
 use micelle_core::neighbors::{NeighborList, PointGrid, SearchParams};
 use rayon::prelude::*;
 use std::sync::OnceLock;
@@ -104,11 +104,12 @@ pub struct ConvGeometry {
     pub neighbors: NeighborList,
     /// Entries of cell c of output point q: `cell_splits[q·cells + c] ..
     /// cell_splits[q·cells + c + 1]` (n_out·cells + 1 offsets).
-    pub cell_splits: Vec<u32>,
-    /// Input point of each entry.
-    pub entry_input: Vec<u32>,
-    /// Coefficient `a · w_j / ψ` of each entry.
-    pub entry_coef: Vec<f32>,
+    pub cell_splits: Pooled<u32>,
+    /// Input point of each entry (pairs × taps; the pool's buffers, back to it
+    /// with the geometry: the largest buffers a step makes).
+    pub entry_input: Pooled<u32>,
+    /// Coefficient `a · w_j / ψ` of each entry (pairs × taps).
+    pub entry_coef: Pooled<f32>,
     /// The cell-major plan, built on first use (none where the columns are the
     /// faster).
     pub(crate) cell_plan: OnceLock<Option<CellPlan>>,
@@ -120,16 +121,20 @@ impl ConvGeometry {
         self.neighbors.num_queries()
     }
 
-    /// The output points with a neighbour, ascending: a buffer of the pool
-    /// (give it back). The others are their bias in a conv's forward pass and
+    /// The output points with a neighbour, ascending. The others are their bias in a conv's forward pass and
     /// add nothing in the backward one (the walls → fluid conv: about half the
     /// particles are away from the walls).
-    pub(crate) fn rows_with_pairs(&self) -> Vec<u32> {
-        let mut rows = U32.take(0, false);
+    pub(crate) fn rows_with_pairs(&self) -> Pooled<u32> {
+        let mut rows = U32.buffer(self.n_out(), false);
         let splits = &self.neighbors.row_splits;
-        rows.extend(
-            (0..self.n_out() as u32).filter(|&q| splits[q as usize + 1] > splits[q as usize]),
-        );
+        let mut kept = 0;
+        for q in 0..self.n_out() {
+            if splits[q + 1] > splits[q] {
+                rows[kept] = q as u32;
+                kept += 1;
+            }
+        }
+        rows.truncate_rows(kept);
         rows
     }
 
@@ -248,9 +253,9 @@ impl ConvGeometry {
             "too many neighbour pairs for one convolution"
         );
         // Every entry and offset is written below: reused buffers need no zeroing.
-        let mut entry_input = U32.take(entries, false);
-        let mut entry_coef = F32.take(entries, false);
-        let mut cell_splits = U32.take(n_out * cells + 1, false);
+        let mut entry_input = U32.matrix(neighbors.num_pairs(), B::TAPS, false);
+        let mut entry_coef = F32.matrix(neighbors.num_pairs(), B::TAPS, false);
+        let mut cell_splits = U32.buffer(n_out * cells + 1, false);
         const ROWS: usize = 128;
         let blocks = neighbors
             .row_blocks_mut(&mut entry_input, B::TAPS, ROWS)
@@ -303,18 +308,6 @@ fn search(
             grid.query_into(out, params(max_r), &mut wide);
             filter_per_point(&wide, rs)
         }
-    }
-}
-
-/// A geometry's entries go back to the pools for the next step's (the largest
-/// buffers a step makes: a basis's taps per neighbour pair).
-impl Drop for ConvGeometry {
-    fn drop(&mut self) {
-        U32.give_back([
-            std::mem::take(&mut self.entry_input),
-            std::mem::take(&mut self.cell_splits),
-        ]);
-        F32.give_back([std::mem::take(&mut self.entry_coef)]);
     }
 }
 

@@ -40,7 +40,7 @@ pub(super) fn forward(
     let wide = cells * cout;
     let kt = kernel_by_input_channel(kernel, cells, cin, cout);
     // Every element is written by the products.
-    let mut p = F32.take(n_in * wide, false);
+    let mut p = F32.matrix(n_in, wide, false);
     const ROWS: usize = 256;
     let packed = (precision == Precision::Bf16).then(|| PackedB::new(&kt, cin, wide));
     p.par_chunks_mut(ROWS * wide)
@@ -61,7 +61,6 @@ pub(super) fn forward(
             }
             gather_transformed(geom, &p, cout, t * ROWS_PER_TASK, y);
         });
-    F32.give_back([p]);
 }
 
 dispatch!(gather_transformed(geom: &ConvGeometry, p: &[f32], cout: usize, q0: usize, y: &mut [f32]) => gather_transformed_body);
@@ -135,7 +134,7 @@ pub(super) fn backward(
             z
         })
         .collect();
-    let z = sum_in_order(partials, n_in * wide);
+    let z = F32.adopt(sum_in_order(partials, n_in * wide), wide);
     // dK' (cin × wide) = Fᵀ · Z, rearranged into dK's (cell·cin + ci) rows.
     let mut dkt = vec![0f32; cin * wide];
     sgemm(
@@ -160,7 +159,6 @@ pub(super) fn backward(
                 );
             });
     }
-    F32.give_back([z]);
     (dk, dx)
 }
 

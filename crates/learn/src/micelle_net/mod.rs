@@ -28,7 +28,7 @@ use crate::layers::{
 use crate::mcconv::{
     K_NEAREST, MCConv, MCConvGeometry, micelle_features, micelle_features_backward,
 };
-use crate::pool::F32;
+use crate::pool::{F32, Pooled};
 use crate::profile::{self, Stage};
 use crate::tensors::TensorFile;
 use crate::train::{LossParts, Sample, TrainStep, Trainable, cross_entropy};
@@ -238,11 +238,11 @@ pub struct MicelleTrace {
     /// x* of the explicit step.
     pub pos_pred: Vec<[f32; 3]>,
     /// [1, v*] (n × 4).
-    pub fluid_feats: Vec<f32>,
+    pub fluid_feats: Pooled<f32>,
     /// h0 (n × 96), h1, h2 (n × 64).
-    pub h: [Vec<f32>; 3],
+    pub h: [Pooled<f32>; 3],
     /// Scale logits (n × classes).
-    pub logits: Vec<f32>,
+    pub logits: Pooled<f32>,
     /// Micelle conv geometry.
     pub micelle_geometry: MCConvGeometry,
     /// Fluid → fluid conv geometry of layer 0 ([`FluidConv0::Particle`] only).
@@ -255,33 +255,17 @@ pub struct MicelleTrace {
     pub fluid_columns: KeptColumns,
 }
 
-/// A step's activations go back to the pool for the next step's (megabytes
-/// each: fresh ones cost page faults and the kernel's zeroing).
-impl Drop for MicelleTrace {
-    fn drop(&mut self) {
-        use std::mem::take;
-        let [h0, h1, h2] = take(&mut self.h);
-        F32.give_back([
-            take(&mut self.fluid_feats),
-            take(&mut self.logits),
-            h0,
-            h1,
-            h2,
-        ]);
-    }
-}
-
 /// What [`MicelleNet::forward`] computes: h0, h1, h2, h3 (= 128 Δx), logits.
 #[derive(Clone, Debug, Default)]
 pub struct MicelleForward {
     /// h0 (n × 96), h1, h2 (n × 64).
-    pub h: [Vec<f32>; 3],
+    pub h: [Pooled<f32>; 3],
     /// Position head (n × 3).
     pub h3: Vec<f32>,
     /// The bundled second output, 128 Δ₂ (n × 3; empty without a bundle).
-    pub h3b: Vec<f32>,
+    pub h3b: Pooled<f32>,
     /// Scale logits (n × classes).
-    pub logits: Vec<f32>,
+    pub logits: Pooled<f32>,
     /// The walls conv's columns, for its kernel gradient.
     pub wall_columns: KeptColumns,
     /// Layer 0's fluid conv's columns ([`FluidConv0::Particle`]; else empty).

@@ -47,7 +47,6 @@ impl MicelleNet {
         let scales: Vec<u8> = fw.logits.chunks_exact(classes).map(argmax).collect();
         let (new_pos, new_vel) = corrected_step(pos, &xs, &fw.h3, dt);
         let delta2 = position_correction(&fw.h3b);
-        F32.give_back([fw.h3b]);
         let t3 = Instant::now();
         MicelleStep {
             pos: new_pos,
@@ -64,7 +63,7 @@ impl MicelleNet {
             },
             trace: MicelleTrace {
                 pos_pred: xs,
-                fluid_feats: f,
+                fluid_feats: F32.adopt(f, 4),
                 h: fw.h,
                 logits: fw.logits,
                 micelle_geometry: mg,
@@ -107,10 +106,11 @@ impl MicelleNet {
             None => micelle_features(&self.conv0_fluid, mg, f, self.precision),
         };
         let t2 = Instant::now();
-        let mut d_fl = F32.take(n * 32, false);
+        let mut d_fl = F32.matrix(n, 32, false);
         self.dense0.forward(f, &mut d_fl);
         let h0 = concat_layer0(&c_obs, &c_fl, &d_fl);
-        F32.give_back([c_obs, c_fl, d_fl]);
+        F32.give_back([c_obs, c_fl]);
+        drop(d_fl);
         let t3 = Instant::now();
         let a0 = relu(&h0);
         let h1 = self.layers[0].forward(mg, &a0, self.precision);
@@ -120,15 +120,14 @@ impl MicelleNet {
         let a2 = relu(&h2);
         let h3 = self.layers[2].forward(mg, &a2, self.precision);
         let h3b = match &self.bundle {
-            Some(b) => b.head.forward(mg, &a2, self.precision),
-            None => Vec::new(),
+            Some(b) => F32.adopt(b.head.forward(mg, &a2, self.precision), 3),
+            None => F32.buffer(0, false),
         };
         let t4 = Instant::now();
-        let mut logits = F32.take(n * self.scale_head.cout, false);
+        let mut logits = F32.matrix(n, self.scale_head.cout, false);
         self.scale_head.forward(&a2, &mut logits);
-        F32.give_back([a0, a1, a2]);
         MicelleForward {
-            h: [h0, h1, h2],
+            h: [h0, F32.adopt(h1, 64), F32.adopt(h2, 64)],
             h3,
             h3b,
             logits,
@@ -152,7 +151,7 @@ impl MicelleNet {
         fluid: Option<(&ConvGeometry, &KeptColumns)>,
         normals: &[f32],
         f: &[f32],
-        h: &[Vec<f32>; 3],
+        h: &[Pooled<f32>; 3],
         (dh3, dh3b): (&[f32], &[f32]),
         g_logits: &[f32],
         grad: &mut MicelleNet,
@@ -183,7 +182,8 @@ impl MicelleNet {
         let mut dh0 = self.layers[0].backward(mg, &a0, &dh1, &mut grad.layers[0], p);
         relu_backward(&mut dh0, &h[0]);
         let [d_obs, d_cfl, d_dfl] = split_layer0(&dh0);
-        F32.give_back([a0, a1, a2, dh0, dh1, dh2]);
+        drop((a0, a1, a2));
+        F32.give_back([dh0, dh1, dh2]);
         self.conv0_obstacle.backward(
             wall_geom,
             normals,
