@@ -21,6 +21,7 @@ pub mod neighbors;
 pub mod random_scene;
 pub mod sampling;
 pub mod scene;
+pub mod stages;
 
 pub use frames::{GroundTruth, Walls};
 pub use gridding::{Micelle, Micelles};

@@ -21,4 +21,4 @@ pub mod pressure;
 pub mod solver;
 pub mod viscosity;
 
-pub use solver::{DfsphError, DfsphParams, DfsphSolver, StageTimes, StepStats};
+pub use solver::{DfsphError, DfsphParams, DfsphSolver, StepStats};

@@ -16,9 +16,10 @@ use crate::pairs::Pairs;
 use crate::pressure::{self, SolveParams, SolveStats, SolverScratch};
 use crate::viscosity::{self, ViscosityParams, ViscosityScratch};
 use micelle_core::mesh::TriMesh;
+use micelle_core::stages::Stages;
 use rayon::prelude::*;
 use serde::Serialize;
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 /// Solver settings. `Default` is what SPlisHSPlasH used for the reference data
 /// (`shared/reference/dfsph/README.md`) and DeepLagrangianFluids' scenes.
@@ -197,47 +198,6 @@ pub struct StepStats {
     pub divergence_converged: bool,
 }
 
-/// Wall-clock time per stage, accumulated over steps.
-#[derive(Clone, Copy, Debug, Default, PartialEq)]
-pub struct StageTimes {
-    /// Neighbour search and kernel terms.
-    pub neighbors: Duration,
-    /// Densities and DFSPH factors.
-    pub density: Duration,
-    /// Divergence solve.
-    pub divergence: Duration,
-    /// Viscosity solve and wall friction.
-    pub viscosity: Duration,
-    /// Density (pressure) solve.
-    pub pressure: Duration,
-    /// Integration, sorting and checks.
-    pub other: Duration,
-}
-
-impl StageTimes {
-    /// Sum of all stages.
-    pub fn total(&self) -> Duration {
-        self.neighbors
-            + self.density
-            + self.divergence
-            + self.viscosity
-            + self.pressure
-            + self.other
-    }
-
-    /// `(name, seconds)` for every stage.
-    pub fn named(&self) -> [(&'static str, f64); 6] {
-        [
-            ("neighbors", self.neighbors.as_secs_f64()),
-            ("density_factor", self.density.as_secs_f64()),
-            ("divergence", self.divergence.as_secs_f64()),
-            ("viscosity", self.viscosity.as_secs_f64()),
-            ("pressure", self.pressure.as_secs_f64()),
-            ("other", self.other.as_secs_f64()),
-        ]
-    }
-}
-
 /// A DFSPH simulation of one fluid in static walls.
 #[derive(Clone, Debug)]
 pub struct DfsphSolver {
@@ -264,8 +224,10 @@ pub struct DfsphSolver {
     steps: u64,
     time: f64,
     escaped: usize,
-    /// Accumulated stage timings.
-    pub times: StageTimes,
+    /// Wall-clock seconds per stage, summed over steps: neighbour search and
+    /// kernel terms, densities and factors, the divergence, viscosity and
+    /// density (pressure) solves, and the rest (integration, sorting, checks).
+    pub times: Stages,
 }
 
 impl DfsphSolver {
@@ -321,7 +283,7 @@ impl DfsphSolver {
             steps: 0,
             time: 0.0,
             escaped: 0,
-            times: StageTimes::default(),
+            times: Stages::default(),
             params,
         }
     }
@@ -564,12 +526,16 @@ impl DfsphSolver {
         self.steps += 1;
         self.time += dt as f64;
         let t6 = Instant::now();
-        self.times.neighbors += t1 - t0;
-        self.times.density += t2 - t1;
-        self.times.divergence += t3 - t2;
-        self.times.viscosity += t4 - t3;
-        self.times.pressure += t5 - t4;
-        self.times.other += t6 - t5;
+        for (stage, (from, to)) in [
+            ("neighbors", (t0, t1)),
+            ("density_factor", (t1, t2)),
+            ("divergence", (t2, t3)),
+            ("viscosity", (t3, t4)),
+            ("pressure", (t4, t5)),
+            ("other", (t5, t6)),
+        ] {
+            self.times.add(stage, (to - from).as_secs_f64());
+        }
         debug_assert_eq!(self.x.len(), n);
         Ok(stats)
     }

@@ -27,6 +27,7 @@ use crate::pool::{F32, Pooled};
 use crate::profile::{self, Stage};
 use crate::tensors::TensorFile;
 use micelle_core::neighbors::PointGrid;
+use micelle_core::stages::Stages;
 
 /// The CConv network.
 #[derive(Clone, Debug, PartialEq)]
@@ -76,9 +77,11 @@ pub struct StepTrace {
     pub fluid_counts: Vec<f32>,
     /// Wall neighbours of each particle at x*.
     pub wall_counts: Vec<f32>,
-    /// Wall-clock seconds of the stages: neighbour search + geometry, convs,
-    /// dense layers and the rest.
-    pub seconds: StageSeconds,
+    /// Wall-clock seconds of the stages: `search_geometry` (neighbour search
+    /// and conv geometry), `convs` (the five continuous convolutions), `dense`
+    /// (the four dense layers), `other` (integration, activations,
+    /// concatenation).
+    pub seconds: Stages,
     /// Geometry of the fluid → fluid convs at x* (kept for the backward pass).
     pub fluid_geometry: ConvGeometry,
     /// Geometry of the walls → fluid conv at x*.
@@ -88,40 +91,6 @@ pub struct StepTrace {
     /// Layer 0's fluid conv's columns (4 channels: gathering them cost about
     /// as much as their products), for its backward.
     pub fluid_columns: KeptColumns,
-}
-
-/// Where a step's time goes.
-#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
-pub struct StageSeconds {
-    /// Neighbour search and conv geometry (both point-set pairs).
-    pub geometry: f64,
-    /// The five continuous convolutions.
-    pub convs: f64,
-    /// The four dense layers.
-    pub dense: f64,
-    /// Integration, activations, concatenation.
-    pub other: f64,
-}
-
-impl std::ops::Sub for StageSeconds {
-    type Output = StageSeconds;
-    fn sub(self, o: StageSeconds) -> StageSeconds {
-        StageSeconds {
-            geometry: self.geometry - o.geometry,
-            convs: self.convs - o.convs,
-            dense: self.dense - o.dense,
-            other: self.other - o.other,
-        }
-    }
-}
-
-impl std::ops::AddAssign for StageSeconds {
-    fn add_assign(&mut self, o: StageSeconds) {
-        self.geometry += o.geometry;
-        self.convs += o.convs;
-        self.dense += o.dense;
-        self.other += o.other;
-    }
 }
 
 /// Output of one step.
@@ -303,10 +272,7 @@ impl CConvNet {
                 ConvGeometry::from_grid(walls, box_pos, &pos_pred, Radius::Fixed(r), &self.config),
             )
         });
-        let mut sec = StageSeconds {
-            geometry: t_start.elapsed().as_secs_f64(),
-            ..StageSeconds::default()
-        };
+        let geometry_s = t_start.elapsed().as_secs_f64();
         let conv_time = std::cell::Cell::new(0.0f64);
         let dense_time = std::cell::Cell::new(0.0f64);
         let fluid_feats = F32.adopt(
@@ -365,10 +331,13 @@ impl CConvNet {
         }
         let pos_correction = position_correction(&h[3]);
         let (new_pos, new_vel) = corrected_step(pos, &pos_pred, &h[3], dt);
-        sec.convs = conv_time.get();
-        sec.dense = dense_time.get();
-        sec.other =
-            (t_start.elapsed().as_secs_f64() - sec.geometry - sec.convs - sec.dense).max(0.0);
+        let (convs_s, dense_s) = (conv_time.get(), dense_time.get());
+        let mut sec = Stages::default();
+        sec.add("search_geometry", geometry_s);
+        sec.add("convs", convs_s);
+        sec.add("dense", dense_s);
+        let rest = t_start.elapsed().as_secs_f64() - geometry_s - convs_s - dense_s;
+        sec.add("other", rest.max(0.0));
         StepOutput {
             pos: new_pos,
             vel: new_vel,

@@ -12,11 +12,12 @@ use crate::nn_rk2::{NnRk2, NnRk2Options};
 use crate::simulator::{Simulator, State};
 use micelle_core::neighbors::{NeighborList, NeighborSearch, SearchParams};
 use micelle_core::random_scene::{self, RandomSceneParams};
+use micelle_core::stages::Stages;
 use micelle_core::{GroundTruth, Walls};
 use micelle_learn::bf16::Precision;
 use micelle_learn::cconv::cellwise;
 use micelle_learn::cconv_net::CConvNet;
-use micelle_learn::micelle_net::{MicelleNet, MicelleStageSeconds};
+use micelle_learn::micelle_net::MicelleNet;
 use micelle_learn::profile;
 use micelle_learn::train::{TrainConfig, TrainState, Trainable};
 use rand::SeedableRng;
@@ -137,22 +138,9 @@ pub struct DfsphRow {
     /// Mean pressure-solver iterations per step.
     pub mean_pressure_iterations: f64,
     /// Stage milliseconds per step.
-    pub stages_ms_per_step: BTreeMap<&'static str, f64>,
+    pub stages_ms_per_step: Stages,
     /// Stage milliseconds per frame.
-    pub stages: BTreeMap<&'static str, f64>,
-}
-
-/// The CConv network's stages (milliseconds per frame).
-#[derive(Clone, Debug, Serialize)]
-pub struct CConvStages {
-    /// Neighbour search and conv geometry.
-    pub search_geometry: f64,
-    /// The five continuous convolutions.
-    pub convs: f64,
-    /// The dense layers.
-    pub dense: f64,
-    /// Everything else.
-    pub other: f64,
+    pub stages: Stages,
 }
 
 /// The CConv network on particles at rest.
@@ -168,28 +156,11 @@ pub struct CConvRow {
     pub fluid: &'static str,
     /// Milliseconds per frame (one network step).
     pub ms_per_frame: f64,
-    /// Stage breakdown.
-    pub stages: CConvStages,
+    /// Milliseconds per frame by stage (the network's: search_geometry, convs,
+    /// dense, other).
+    pub stages: Stages,
     /// Achieved GFLOP/s of the conv GEMMs.
     pub conv_gflops: f64,
-}
-
-/// The Micelle net's stages (milliseconds per frame).
-#[derive(Clone, Debug, Serialize)]
-pub struct MicelleStages {
-    /// Gridding into micelles.
-    pub gridding: f64,
-    /// Wall search, conv and interpolation geometry.
-    pub search_geometry: f64,
-    /// The network.
-    pub network: f64,
-    /// Of which the obstacle conv.
-    pub network_obstacle_conv: f64,
-    /// Of which the M-CConv layers.
-    pub network_micelle_layers: f64,
-    /// Pressure relaxation of the frames without a network call
-    /// ([`crate::relax`]).
-    pub relax: f64,
 }
 
 /// The Micelle net rolled out from rest.
@@ -214,8 +185,11 @@ pub struct MicelleRow {
     pub ms_per_frame: f64,
     /// Frames timed.
     pub timed_frames: f64,
-    /// Stage breakdown.
-    pub stages: MicelleStages,
+    /// Milliseconds per frame by stage (the network's: gridding,
+    /// search_geometry, network with its obstacle conv and M-CConv layers; and
+    /// `relax`, the pressure relaxation of the frames without a call, where
+    /// relaxed: [`crate::relax`]).
+    pub stages: Stages,
     /// Micelles of the last network call.
     pub micelles: usize,
     /// Mean particles per micelle of the last call.
@@ -401,22 +375,14 @@ pub fn bench_dfsph(n: usize, steps: usize) -> Result<DfsphRow, SimError> {
         iters += s.step()?.pressure_iterations;
     }
     let ms_step = t.elapsed().as_secs_f64() * 1e3 / steps as f64;
-    let per_step: BTreeMap<&'static str, f64> = s
-        .times
-        .named()
-        .iter()
-        .map(|&(k, secs)| (k, secs * 1e3 / steps as f64))
-        .collect();
+    let per_step = s.times.scaled(1e3 / steps as f64);
     Ok(DfsphRow {
         rk2: false,
         particles: n,
         ms_per_step: ms_step,
         ms_per_frame: DFSPH_STEPS_PER_FRAME * ms_step,
         mean_pressure_iterations: iters as f64 / steps as f64,
-        stages: per_step
-            .iter()
-            .map(|(&k, &ms)| (k, DFSPH_STEPS_PER_FRAME * ms))
-            .collect(),
+        stages: per_step.scaled(DFSPH_STEPS_PER_FRAME),
         stages_ms_per_step: per_step,
     })
 }
@@ -461,7 +427,7 @@ pub fn bench_cconv(net: &CConvNet, walls: &Walls, fluid: &Fluid) -> Result<CConv
     let mut sim = CConvSim::new(net.clone(), walls);
     sim.step(&mut at_rest())?;
     let reps = if n > 50_000 { 2 } else { 5 };
-    let before = sim.seconds();
+    let before = sim.stages().clone();
     let mut t = std::time::Duration::ZERO;
     for _ in 0..reps {
         // Every repetition times the same step: from rest.
@@ -470,22 +436,16 @@ pub fn bench_cconv(net: &CConvNet, walls: &Walls, fluid: &Fluid) -> Result<CConv
         sim.step(&mut state)?;
         t += t0.elapsed();
     }
-    let st = sim.seconds() - before;
+    let st = sim.stages().since(&before);
     let ms = t.as_secs_f64() * 1e3 / reps as f64;
-    let per = |x: f64| 1e3 * x / reps as f64;
     Ok(CConvRow {
         rk2: false,
         precision: net.precision.name(),
         particles: n,
         fluid: fluid.kind,
         ms_per_frame: ms,
-        stages: CConvStages {
-            search_geometry: per(st.geometry),
-            convs: per(st.convs),
-            dense: per(st.dense),
-            other: per(st.other),
-        },
-        conv_gflops: cconv_gemm_flops(n) / (st.convs / reps as f64) / 1e9,
+        stages: st.scaled(1e3 / reps as f64),
+        conv_gflops: cconv_gemm_flops(n) / (st.get("convs") / reps as f64) / 1e9,
     })
 }
 
@@ -513,8 +473,7 @@ pub fn bench_micelle(
             };
             let mut sim =
                 MicelleSim::new(NnRk2::new(net.clone(), options), walls).relaxed(passes, walls);
-            let mut st = MicelleStageSeconds::default();
-            let mut relax_s = 0.0;
+            let mut st = Stages::default();
             let (mut timed, mut runs) = (0.0, 0);
             while runs < min_runs || timed < seconds {
                 sim.restart();
@@ -522,19 +481,18 @@ pub fn bench_micelle(
                 for _ in 0..2 {
                     sim.step(&mut state)?;
                 }
-                let (before, relax_before) = (sim.driver().seconds, sim.relax_seconds());
+                let before = sim.stages().clone();
                 let t = Instant::now();
                 for _ in 0..frames {
                     sim.step(&mut state)?;
                 }
                 timed += t.elapsed().as_secs_f64();
-                st += sim.driver().seconds - before;
-                relax_s += sim.relax_seconds() - relax_before;
+                st += &sim.stages().since(&before);
                 runs += 1;
             }
             let timed_frames = (frames * runs) as f64;
             let per = |x: f64| 1e3 * x / timed_frames;
-            let m = &sim.driver().last_micelles;
+            let m = sim.last_micelles();
             Ok(MicelleRow {
                 label: match (rk2, passes) {
                     (false, _) => "micelle".to_owned(),
@@ -549,14 +507,7 @@ pub fn bench_micelle(
                 weights: weights.to_owned(),
                 ms_per_frame: per(timed),
                 timed_frames,
-                stages: MicelleStages {
-                    gridding: per(st.gridding),
-                    search_geometry: per(st.geometry),
-                    network: per(st.network),
-                    network_obstacle_conv: per(st.obstacle_conv),
-                    network_micelle_layers: per(st.micelle_layers),
-                    relax: per(relax_s),
-                },
+                stages: st.scaled(1e3 / timed_frames),
                 micelles: m.len(),
                 mean_particles_per_micelle: m.mean_size(),
                 depth_histogram: m.depth_histogram(),
@@ -804,8 +755,8 @@ mod tests {
     #[test]
     fn dfsph_row_stages_per_frame_are_twenty_steps() {
         let row = bench_dfsph(200, 2).unwrap();
-        for (k, ms) in &row.stages {
-            assert!((ms - 20.0 * row.stages_ms_per_step[k]).abs() < 1e-9);
+        for (k, ms) in row.stages.iter() {
+            assert!((ms - 20.0 * row.stages_ms_per_step.get(k)).abs() < 1e-9);
         }
         let json = serde_json::to_value(SolverRow::Dfsph(row)).unwrap();
         assert_eq!(json["solver"], "dfsph");

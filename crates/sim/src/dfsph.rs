@@ -289,7 +289,6 @@ impl Simulator for DfsphSim<'_> {
         r.stages_ms_per_step = self
             .solver
             .times
-            .named()
             .iter()
             .map(|(n, s)| (n.to_string(), s * 1e3 / steps))
             .collect();

@@ -7,9 +7,10 @@ use crate::obstacle::Obstacle;
 use crate::relax::Relaxation;
 use crate::simulator::{SolverReport, State};
 use crate::{SimError, Simulator};
+use micelle_core::gridding::Micelles;
+use micelle_core::stages::Stages;
 use micelle_core::{PointGrid, Walls};
 use micelle_learn::CConvNet;
-use micelle_learn::cconv_net::StageSeconds;
 use micelle_learn::micelle_net::MicelleStats;
 use serde::Serialize;
 use std::fmt;
@@ -52,7 +53,7 @@ pub struct CConvSim {
     net: CConvNet,
     walls: ObstacleWalls,
     /// Stage times of every step so far, summed.
-    seconds: StageSeconds,
+    seconds: Stages,
 }
 
 impl CConvSim {
@@ -61,7 +62,7 @@ impl CConvSim {
         CConvSim {
             walls: ObstacleWalls::new(walls, net.radius()),
             net,
-            seconds: StageSeconds::default(),
+            seconds: Stages::default(),
         }
     }
 }
@@ -78,8 +79,8 @@ struct ObstacleWalls {
 
 impl CConvSim {
     /// Stage times of every step so far, summed.
-    pub fn seconds(&self) -> StageSeconds {
-        self.seconds
+    pub fn stages(&self) -> &Stages {
+        &self.seconds
     }
 }
 
@@ -119,7 +120,7 @@ impl Simulator for CConvSim {
             &w.walls.normals,
             &w.grid,
         );
-        self.seconds += o.trace.seconds;
+        self.seconds += &o.trace.seconds;
         state.pos = o.pos;
         state.vel = o.vel;
         Ok(())
@@ -145,8 +146,11 @@ pub struct MicelleSim {
     walls: ObstacleWalls,
     /// Relaxes the frames made without a network call (`None`: as NN-RK2 made them).
     relax: Option<Relaxation>,
-    /// Seconds spent relaxing, summed.
-    relax_seconds: f64,
+    /// Stage times of every frame so far, summed: the network calls' and the
+    /// relaxation's.
+    stages: Stages,
+    /// The micelles of the last network call.
+    last_micelles: Micelles,
 }
 
 impl MicelleSim {
@@ -156,7 +160,8 @@ impl MicelleSim {
             walls: ObstacleWalls::new(walls, driver.net.radius()),
             driver,
             relax: None,
-            relax_seconds: 0.0,
+            stages: Stages::default(),
+            last_micelles: Micelles::default(),
         }
     }
 
@@ -172,9 +177,15 @@ impl MicelleSim {
         &self.driver
     }
 
-    /// Seconds the relaxation has taken so far.
-    pub fn relax_seconds(&self) -> f64 {
-        self.relax_seconds
+    /// Stage times of every frame so far, summed: the network calls' stages,
+    /// and `relax` where frames are relaxed.
+    pub fn stages(&self) -> &Stages {
+        &self.stages
+    }
+
+    /// The micelles of the last network call (none before the first).
+    pub fn last_micelles(&self) -> &Micelles {
+        &self.last_micelles
     }
 }
 
@@ -196,10 +207,17 @@ impl Simulator for MicelleSim {
             &w.walls.pos,
             &w.walls.normals,
         );
-        if let (false, Some(r)) = (call, &mut self.relax) {
-            let t = std::time::Instant::now();
-            r.apply(&mut x, &mut v, micelle_learn::FRAME_DT);
-            self.relax_seconds += t.elapsed().as_secs_f64();
+        match call {
+            Some(step) => {
+                self.stages += &step.seconds;
+                self.last_micelles = step.micelles;
+            }
+            None => {
+                if let Some(r) = &mut self.relax {
+                    let dt = micelle_learn::FRAME_DT;
+                    self.stages.time("relax", || r.apply(&mut x, &mut v, dt));
+                }
+            }
         }
         state.pos = x;
         state.vel = v;

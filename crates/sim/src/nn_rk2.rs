@@ -6,9 +6,8 @@
 //! its micelles (docs/method.md §6), and the frames NN-RK2 extrapolates from.
 
 use micelle_core::PointGrid;
-use micelle_core::gridding::Micelles;
 use micelle_learn::micelle_net::{
-    FRAME_DT, MicelleNet, MicelleStageSeconds, MicelleStats, MicelleStep, PosVel, Rk2Form, bundle,
+    FRAME_DT, MicelleNet, MicelleStats, MicelleStep, PosVel, Rk2Form, bundle,
 };
 
 /// How a Micelle-net rollout makes its frames.
@@ -49,10 +48,6 @@ pub struct NnRk2 {
     carried: Carried,
     /// Micelles of every network call so far.
     pub stats: MicelleStats,
-    /// Stage times of every network call so far, summed.
-    pub seconds: MicelleStageSeconds,
-    /// The micelles of the last network call that [`NnRk2::advance`] made.
-    pub last_micelles: Micelles,
 }
 
 impl NnRk2 {
@@ -63,8 +58,6 @@ impl NnRk2 {
             options,
             carried: Carried::default(),
             stats: MicelleStats::default(),
-            seconds: MicelleStageSeconds::default(),
-            last_micelles: Micelles::default(),
         }
     }
 
@@ -86,26 +79,9 @@ impl NnRk2 {
     /// Advances one 1/50 s frame from (`pos`, `vel`) in the container whose wall
     /// particles are `box_pos`/`box_normals` (searched through `walls`): a
     /// network call, or the frame a previous call left due. Returns the new
-    /// positions and velocities, and whether the network ran.
+    /// positions and velocities, and the network call's step (micelles, scales,
+    /// stage times, trace) when there was one.
     pub fn advance(
-        &mut self,
-        walls: &PointGrid,
-        pos: &[[f32; 3]],
-        vel: &[[f32; 3]],
-        box_pos: &[[f32; 3]],
-        box_normals: &[[f32; 3]],
-    ) -> (Vec<[f32; 3]>, Vec<[f32; 3]>, bool) {
-        let (x, v, call) = self.advance_with_step(walls, pos, vel, box_pos, box_normals);
-        let ran = call.is_some();
-        if let Some(step) = call {
-            self.last_micelles = step.micelles;
-        }
-        (x, v, ran)
-    }
-
-    /// [`NnRk2::advance`], returning the network call's step (micelles, scales,
-    /// trace) when there was one.
-    pub fn advance_with_step(
         &mut self,
         walls: &PointGrid,
         pos: &[[f32; 3]],
@@ -141,7 +117,6 @@ impl NnRk2 {
         let mut out = self.net.step(pos, vel, box_pos, box_normals, walls, scales);
         self.carried.scales = Some(std::mem::take(&mut out.scales));
         self.stats.add(&out.micelles);
-        self.seconds += out.seconds;
         if self.options.rk2 {
             let delta2 = std::mem::take(&mut out.delta2);
             self.carried.rk2_from = Some(((pos.to_vec(), vel.to_vec()), delta2));
@@ -209,7 +184,7 @@ mod tests {
             let call;
             (x, v, call) = driver.advance(&grid, &x, &v, &walls.pos, &walls.normals);
             out.push((x.clone(), v.clone()));
-            calls.push(call);
+            calls.push(call.is_some());
         }
         (out, calls)
     }
@@ -262,7 +237,7 @@ mod tests {
         let mut driver = NnRk2::new(net, NnRk2Options::default());
         let (x1, _, first) = driver.advance(&grid, &pos0, &vel0, &walls.pos, &walls.normals);
         let (x2, v2, second) = driver.advance(&grid, &x1, &vel0, &walls.pos, &walls.normals);
-        assert!(first && !second);
+        assert!(first.is_some() && second.is_none());
         assert_eq!((x2.clone(), v2), (direct.pos, direct.vel));
         for (i, p) in x1.iter().enumerate() {
             for k in 0..3 {

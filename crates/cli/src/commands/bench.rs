@@ -174,12 +174,7 @@ pub fn run(a: Args) -> Result<()> {
     for &n in &dfsph_sizes {
         let r = bench::bench_dfsph(n, a.dfsph_steps)?;
         if table {
-            let st = r
-                .stages_ms_per_step
-                .iter()
-                .map(|(k, ms)| format!("{k} {ms:.2}"))
-                .collect::<Vec<_>>()
-                .join(", ");
+            let st = stage_list(&r.stages_ms_per_step, 2);
             println!(
                 "{n:>8}  {:.2} ms/step = {:.3} s per 50 fps frame (pressure iterations {:.2}): {st}",
                 r.ms_per_step,
@@ -206,24 +201,20 @@ pub fn run(a: Args) -> Result<()> {
                 }
             );
             println!(
-                "{:>8} {:>5} {:>10} {:>10} {:>10} {:>10} {:>10} {:>14}",
-                "fluid", "prec", "ms/frame", "geometry", "convs", "dense", "other", "conv GFLOP/s"
+                "{:>8} {:>5} {:>10} {:>14}  stages (ms per frame)",
+                "fluid", "prec", "ms/frame", "conv GFLOP/s"
             );
         }
         for &(n, precision) in &runs {
             net.precision = precision;
             let r = bench::bench_cconv(&net, &walls, fluids.get(n))?;
             if table {
-                let s = &r.stages;
                 println!(
-                    "{n:>8} {:>5} {:>10.1} {:>10.1} {:>10.1} {:>10.1} {:>10.1} {:>14.1}",
+                    "{n:>8} {:>5} {:>10.1} {:>14.1}  {}",
                     r.precision,
                     r.ms_per_frame,
-                    s.search_geometry,
-                    s.convs,
-                    s.dense,
-                    s.other,
-                    r.conv_gflops
+                    r.conv_gflops,
+                    stage_list(&r.stages, 1)
                 );
             }
             report.rows.push(SolverRow::Cconv(r));
@@ -235,19 +226,8 @@ pub fn run(a: Args) -> Result<()> {
                 "micelle net ({weights}; first frame by velocity entropy, then by predicted scales)"
             );
             println!(
-                "{:>8} {:>5} {:>19} {:>10} {:>10} {:>10} {:>10} {:>10} {:>10} {:>10} {:>10} {:>12}",
-                "fluid",
-                "prec",
-                "solver",
-                "ms/frame",
-                "gridding",
-                "geometry",
-                "network",
-                "(obstacle",
-                "M-CConvs)",
-                "relax",
-                "micelles",
-                "per micelle"
+                "{:>8} {:>5} {:>19} {:>10} {:>10} {:>12}  stages (ms per frame; network.* are within network)",
+                "fluid", "prec", "solver", "ms/frame", "micelles", "per micelle"
             );
         }
         for &(n, precision) in &runs {
@@ -255,20 +235,14 @@ pub fn run(a: Args) -> Result<()> {
             for r in bench::bench_micelle(&micelle_net, &weights, &walls, fluids.get(n), a.seconds)?
             {
                 if table {
-                    let s = &r.stages;
                     println!(
-                        "{n:>8} {:>5} {:>19} {:>10.1} {:>10.1} {:>10.1} {:>10.1} {:>10.1} {:>10.1} {:>10.1} {:>10} {:>12.1}",
+                        "{n:>8} {:>5} {:>19} {:>10.1} {:>10} {:>12.1}  {}",
                         r.precision,
                         r.label,
                         r.ms_per_frame,
-                        s.gridding,
-                        s.search_geometry,
-                        s.network,
-                        s.network_obstacle_conv,
-                        s.network_micelle_layers,
-                        s.relax,
                         r.micelles,
-                        r.mean_particles_per_micelle
+                        r.mean_particles_per_micelle,
+                        stage_list(&r.stages, 1)
                     );
                 }
                 report.rows.push(SolverRow::Micelle(r));
@@ -372,4 +346,14 @@ pub fn run(a: Args) -> Result<()> {
         print_json(&report);
     }
     Ok(())
+}
+
+/// A solver's stages as one table cell: `name ms, name ms, …` with `digits`
+/// decimals.
+fn stage_list(stages: &micelle_core::stages::Stages, digits: usize) -> String {
+    stages
+        .iter()
+        .map(|(name, ms)| format!("{name} {ms:.digits$}"))
+        .collect::<Vec<_>>()
+        .join(", ")
 }

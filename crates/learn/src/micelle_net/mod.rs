@@ -38,6 +38,7 @@ use micelle_core::gridding::{
     grid_by_velocity_entropy,
 };
 use micelle_core::neighbors::{PointGrid, SearchParams, count_within};
+use micelle_core::stages::Stages;
 use std::collections::BTreeMap;
 use std::time::Instant;
 
@@ -192,46 +193,6 @@ pub struct MicelleSettings {
     pub bundle: Option<Rk2Form>,
 }
 
-/// Where a step's time goes (s).
-#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
-pub struct MicelleStageSeconds {
-    /// Gridding into micelles.
-    pub gridding: f64,
-    /// Wall search, conv and interpolation geometry.
-    pub geometry: f64,
-    /// Convolutions and dense layers (the two parts below and the rest: dense
-    /// branch of layer 0, scale head, corrected step).
-    pub network: f64,
-    /// Of `network`: the particle-level walls → fluid conv.
-    pub obstacle_conv: f64,
-    /// Of `network`: the four M-CConv layers (conv at the centres,
-    /// interpolation, dense stream).
-    pub micelle_layers: f64,
-}
-
-impl std::ops::Sub for MicelleStageSeconds {
-    type Output = MicelleStageSeconds;
-    fn sub(self, o: MicelleStageSeconds) -> MicelleStageSeconds {
-        MicelleStageSeconds {
-            gridding: self.gridding - o.gridding,
-            geometry: self.geometry - o.geometry,
-            network: self.network - o.network,
-            obstacle_conv: self.obstacle_conv - o.obstacle_conv,
-            micelle_layers: self.micelle_layers - o.micelle_layers,
-        }
-    }
-}
-
-impl std::ops::AddAssign for MicelleStageSeconds {
-    fn add_assign(&mut self, o: MicelleStageSeconds) {
-        self.gridding += o.gridding;
-        self.geometry += o.geometry;
-        self.network += o.network;
-        self.obstacle_conv += o.obstacle_conv;
-        self.micelle_layers += o.micelle_layers;
-    }
-}
-
 /// What a step keeps for its backward pass.
 #[derive(Clone, Debug, Default)]
 pub struct MicelleTrace {
@@ -287,8 +248,12 @@ pub struct MicelleStep {
     pub scales: Vec<u8>,
     /// The micelles used.
     pub micelles: Micelles,
-    /// Stage timings.
-    pub seconds: MicelleStageSeconds,
+    /// Wall-clock seconds of the stages: `gridding` (into micelles),
+    /// `search_geometry` (wall search, conv and interpolation geometry),
+    /// `network` (convolutions and dense layers), and of the network
+    /// `network.obstacle_conv` (the particle-level walls → fluid conv) and
+    /// `network.micelle_layers` (the M-CConv layers).
+    pub seconds: Stages,
     /// Intermediates for training.
     pub trace: MicelleTrace,
 }

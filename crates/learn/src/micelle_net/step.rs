@@ -54,12 +54,14 @@ impl MicelleNet {
             delta2,
             scales,
             micelles,
-            seconds: MicelleStageSeconds {
-                gridding: (t1 - t0).as_secs_f64(),
-                geometry: (t2 - t1).as_secs_f64(),
-                network: (t3 - t2).as_secs_f64(),
-                obstacle_conv: fw.seconds.0,
-                micelle_layers: fw.seconds.1,
+            seconds: {
+                let mut st = Stages::default();
+                st.add("gridding", (t1 - t0).as_secs_f64());
+                st.add("search_geometry", (t2 - t1).as_secs_f64());
+                st.add("network", (t3 - t2).as_secs_f64());
+                st.add("network.obstacle_conv", fw.seconds.0);
+                st.add("network.micelle_layers", fw.seconds.1);
+                st
             },
             trace: MicelleTrace {
                 pos_pred: xs,
