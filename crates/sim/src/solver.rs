@@ -2,7 +2,9 @@
 //! `serve`'s switch), a [`SolverSpec`] is one with its settings, and
 //! [`SolverSpec::build`] makes its [`Simulator`] for a start. Every command builds
 //! its solvers here; a new solver is its own module (a `Simulator` and its report)
-//! plus its line in each match of this file.
+//! plus its entries in this file: its `SolverKind` variant and [`SolverKind::info`]
+//! line, and its `SolverSpec` variant with its arms in `kind`, `of_kind` and
+//! `build`.
 
 use crate::dfsph::{DfsphRun, DfsphSim};
 use crate::model::{DEFAULT_CCONV, DEFAULT_MICELLE, LearnedOptions, Model};
@@ -24,26 +26,52 @@ pub enum SolverKind {
     Micelle,
 }
 
+/// What the solver list says of one solver.
+#[derive(Clone, Copy, Debug)]
+pub struct SolverInfo {
+    /// Its name on the command line and in summaries.
+    pub name: &'static str,
+    /// One line on what it is, for help texts.
+    pub about: &'static str,
+    /// The shipped model file of a learned solver; `None` for a solver
+    /// without a network.
+    pub default_model: Option<&'static str>,
+}
+
 impl SolverKind {
     /// Every solver, in the order the CLI lists them.
     pub const ALL: [SolverKind; 3] = [SolverKind::Dfsph, SolverKind::Cconv, SolverKind::Micelle];
 
+    /// The solver list's entry: one line per solver.
+    pub fn info(self) -> SolverInfo {
+        let (name, about, default_model) = match self {
+            SolverKind::Dfsph => ("dfsph", "Divergence-free SPH ground truth", None),
+            SolverKind::Cconv => (
+                "cconv",
+                "The CConv network (Ummenhofer et al. 2020), one step per frame",
+                Some(DEFAULT_CCONV),
+            ),
+            SolverKind::Micelle => (
+                "micelle",
+                "The Micelle net (with --rk2: two frames per network call)",
+                Some(DEFAULT_MICELLE),
+            ),
+        };
+        SolverInfo {
+            name,
+            about,
+            default_model,
+        }
+    }
+
     /// Its name: `dfsph`, `cconv`, `micelle`.
     pub fn name(self) -> &'static str {
-        match self {
-            SolverKind::Dfsph => "dfsph",
-            SolverKind::Cconv => "cconv",
-            SolverKind::Micelle => "micelle",
-        }
+        self.info().name
     }
 
     /// One line on what it is, for help texts.
     pub fn about(self) -> &'static str {
-        match self {
-            SolverKind::Dfsph => "Divergence-free SPH ground truth",
-            SolverKind::Cconv => "The CConv network (Ummenhofer et al. 2020), one step per frame",
-            SolverKind::Micelle => "The Micelle net (with --rk2: two frames per network call)",
-        }
+        self.info().about
     }
 
     /// The solver named `name`, if there is one.
@@ -54,11 +82,7 @@ impl SolverKind {
     /// The shipped model file of a learned solver; `None` for a solver without
     /// a network.
     pub fn default_model(self) -> Option<&'static Path> {
-        match self {
-            SolverKind::Dfsph => None,
-            SolverKind::Cconv => Some(Path::new(DEFAULT_CCONV)),
-            SolverKind::Micelle => Some(Path::new(DEFAULT_MICELLE)),
-        }
+        self.info().default_model.map(Path::new)
     }
 
     /// The learned solver that runs `model`.
@@ -91,6 +115,20 @@ pub enum SolverSpec {
 }
 
 impl SolverSpec {
+    /// `kind` with its default settings: a physics solver's defaults, or a
+    /// learned one running the model file `model` (the shipped one when
+    /// `None`) with `options`.
+    pub fn of_kind(
+        kind: SolverKind,
+        model: Option<&Path>,
+        options: LearnedOptions,
+    ) -> Result<SolverSpec, SimError> {
+        match kind {
+            SolverKind::Dfsph => Ok(SolverSpec::Dfsph(DfsphRun::default())),
+            kind => Self::learned(kind, model, options),
+        }
+    }
+
     /// The learned solver `kind` running the model file `path` (the shipped one
     /// when `None`); refused, naming the file, when it holds another solver's
     /// network or `kind` has none.

@@ -12,7 +12,6 @@ use super::render::{Picture, render_frames, save_pngs};
 use crate::progress::{self, Bar};
 use anyhow::{Result, bail};
 use micelle_io::{ExportFormat, RenderOptions, Rollout};
-use micelle_sim::dfsph::DfsphRun;
 use micelle_sim::output::OutputDir;
 use micelle_sim::rollout::{Discard, FileSink, Keep, Quiet};
 use micelle_sim::surface::{MeshFormat, SurfaceParams, surface_frames};
@@ -116,10 +115,7 @@ pub fn run(a: Args) -> Result<()> {
             .unwrap_or_else(micelle_learn::bf16::Precision::fastest),
         ..LearnedOptions::default()
     };
-    let spec = match a.solver {
-        SolverKind::Dfsph => SolverSpec::Dfsph(DfsphRun::default()),
-        kind => SolverSpec::learned(kind, a.model.as_deref(), opts)?,
-    };
+    let spec = SolverSpec::of_kind(a.solver, a.model.as_deref(), opts)?;
     let model_path = a
         .model
         .clone()

@@ -190,7 +190,7 @@ pub fn run(a: Args) -> Result<()> {
                 seed: a.seed,
             })
         }
-        kind => SolverSpec::learned(kind, a.model.as_deref(), a.micelle.options())?,
+        kind => SolverSpec::of_kind(kind, a.model.as_deref(), a.micelle.options())?,
     };
     if let (SolverSpec::Learned { model, .. }, Some(path)) =
         (&spec, a.model.as_deref().or(a.solver.default_model()))
