@@ -19,7 +19,7 @@ pub trait FilterBasis: Sync {
     fn cells(&self) -> usize;
 
     /// The taps of one output point's neighbours: pair k at relative position
-    /// `rel[k]` (|rel[k]| ≤ R = 1 / `inv_radius`) gets the cells
+    /// `rel[k]` (`‖rel[k]‖ ≤ R = 1 / inv_radius`) gets the cells
     /// `cells[k·TAPS..(k + 1)·TAPS]` and their weights at the same places of
     /// `weights`. `rel` is scratch: a basis may overwrite it. Implementations
     /// should be `#[inline(always)]`: the geometry calls this in loops compiled

@@ -164,7 +164,7 @@ fn scatter_pairs_of(
 
 /// A copy of `geom` whose convs run cell-major (its plan built whatever its
 /// fill) or in columns, for timing the two forms side by side (`micelle bench
-/// --conv-forms`, how [`super::plan::MAX_FILL`] and the forward's rule were chosen).
+/// --conv-forms`, how `plan::MAX_FILL` and the forward's rule were chosen).
 pub fn in_form(geom: &ConvGeometry, cell_major: bool) -> ConvGeometry {
     let mut g = geom.clone();
     g.cell_plan = std::sync::OnceLock::from(cell_major.then(|| CellPlan::build(geom.plan_shape())));

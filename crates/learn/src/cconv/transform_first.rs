@@ -70,7 +70,7 @@ dispatch!(gather_transformed(geom: &ConvGeometry, p: &[f32], cout: usize, q0: us
 /// then added, so consecutive cells are independent chains of additions.
 #[inline(always)]
 fn gather_transformed_body(geom: &ConvGeometry, p: &[f32], cout: usize, q0: usize, y: &mut [f32]) {
-    // The 64 → 3 layer's width as a constant, unrolled (see gather_columns_body).
+    // The 64 → 3 layer's width as a constant, unrolled (see the columns form's gather).
     match cout {
         3 => gather_transformed_rows(geom, p, 3, q0, y),
         _ => gather_transformed_rows(geom, p, cout, q0, y),
@@ -174,7 +174,7 @@ fn scatter_transformed_body(
     q1: usize,
     z: &mut [f32],
 ) {
-    // The 64 → 3 layer's width as a constant, unrolled (see gather_columns_body).
+    // The 64 → 3 layer's width as a constant, unrolled (see the columns form's gather).
     match cout {
         3 => scatter_transformed_rows(geom, g, 3, q0, q1, z),
         _ => scatter_transformed_rows(geom, g, cout, q0, q1, z),
