@@ -36,11 +36,6 @@ impl<T: Copy + Default> Pooled<T> {
         self.data.len() / self.cols.max(1)
     }
 
-    /// Elements per row.
-    pub fn cols(&self) -> usize {
-        self.cols
-    }
-
     /// The buffer as a plain vector, no longer returned to the pool by itself
     /// (a result handed out of the library).
     pub fn into_vec(mut self) -> Vec<T> {

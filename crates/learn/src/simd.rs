@@ -6,19 +6,19 @@
 /// wider. Rust never contracts `a * b + c` into an FMA, and `mul_add` is the
 /// correctly rounded FMA everywhere, so every variant gives bit-identical results.
 macro_rules! dispatch {
-    // Generic over one type `$g` (a filter basis): the body's own parameter is
-    // inferred from the arguments.
-    ($name:ident<$g:ident: $bound:path>($($arg:ident: $ty:ty),*) => $body:path) => {
+    // The tiers, for `$name` with the generic parameters `$gen` (none, or
+    // `<G: Bound>`: the body's own parameter is inferred from the arguments).
+    (@tiers $name:ident [$($gen:tt)*] ($($arg:ident: $ty:ty),*) => $body:path) => {
         #[allow(clippy::too_many_arguments)]
-        fn $name<$g: $bound>($($arg: $ty),*) {
+        fn $name $($gen)* ($($arg: $ty),*) {
             #[cfg(target_arch = "x86_64")]
             {
                 #[target_feature(enable = "avx512f,avx512vl,avx512bw")]
                 #[allow(clippy::too_many_arguments)]
-                unsafe fn wide512<$g: $bound>($($arg: $ty),*) { $body($($arg),*) }
+                unsafe fn wide512 $($gen)* ($($arg: $ty),*) { $body($($arg),*) }
                 #[target_feature(enable = "avx2,fma")]
                 #[allow(clippy::too_many_arguments)]
-                unsafe fn wide256<$g: $bound>($($arg: $ty),*) { $body($($arg),*) }
+                unsafe fn wide256 $($gen)* ($($arg: $ty),*) { $body($($arg),*) }
                 if std::arch::is_x86_feature_detected!("avx512f")
                     && std::arch::is_x86_feature_detected!("avx512vl")
                     && std::arch::is_x86_feature_detected!("avx512bw")
@@ -35,29 +35,12 @@ macro_rules! dispatch {
             $body($($arg),*)
         }
     };
+    // Generic over one type `$g` (a filter basis).
+    ($name:ident<$g:ident: $bound:path>($($arg:ident: $ty:ty),*) => $body:path) => {
+        dispatch!(@tiers $name [<$g: $bound>] ($($arg: $ty),*) => $body);
+    };
     ($name:ident($($arg:ident: $ty:ty),*) => $body:path) => {
-        fn $name($($arg: $ty),*) {
-            #[cfg(target_arch = "x86_64")]
-            {
-                #[target_feature(enable = "avx512f,avx512vl,avx512bw")]
-                unsafe fn wide512($($arg: $ty),*) { $body($($arg),*) }
-                #[target_feature(enable = "avx2,fma")]
-                unsafe fn wide256($($arg: $ty),*) { $body($($arg),*) }
-                if std::arch::is_x86_feature_detected!("avx512f")
-                    && std::arch::is_x86_feature_detected!("avx512vl")
-                    && std::arch::is_x86_feature_detected!("avx512bw")
-                {
-                    // SAFETY: the CPU reports AVX-512F/VL/BW, the only features
-                    // `wide512` is compiled to use.
-                    return unsafe { wide512($($arg),*) };
-                }
-                if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
-                    // SAFETY: the CPU reports AVX2, the only feature `wide256` uses.
-                    return unsafe { wide256($($arg),*) };
-                }
-            }
-            $body($($arg),*)
-        }
+        dispatch!(@tiers $name [] ($($arg: $ty),*) => $body);
     };
     // `$name` runs `$bf16_body` on CPUs that also have AVX512-BF16 and otherwise
     // `$portable`, the tiers above over `$body` (defined here too).

@@ -4,7 +4,8 @@
 //! walls→fluid (the obstacle conv) at the CConv radius in Box.obj — the DFSPH
 //! ground-truth solver, the CConv network, the Micelle net with and without
 //! NN-RK2, and one training iteration. Each function times one row; the rows are
-//! typed so that a caller prints them without looking anything up by name.
+//! typed, and every solver's stage breakdown is the [`Stages`] its solver fed,
+//! printed as it comes.
 
 use crate::SimError;
 use crate::learned::{CConvSim, MicelleSim};

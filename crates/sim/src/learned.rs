@@ -53,7 +53,7 @@ pub struct CConvSim {
     net: CConvNet,
     walls: ObstacleWalls,
     /// Stage times of every step so far, summed.
-    seconds: Stages,
+    stages: Stages,
 }
 
 impl CConvSim {
@@ -62,8 +62,13 @@ impl CConvSim {
         CConvSim {
             walls: ObstacleWalls::new(walls, net.radius()),
             net,
-            seconds: Stages::default(),
+            stages: Stages::default(),
         }
+    }
+
+    /// Stage times of every step so far, summed.
+    pub fn stages(&self) -> &Stages {
+        &self.stages
     }
 }
 
@@ -75,13 +80,6 @@ struct ObstacleWalls {
     container: usize,
     grid: PointGrid,
     radius: f32,
-}
-
-impl CConvSim {
-    /// Stage times of every step so far, summed.
-    pub fn stages(&self) -> &Stages {
-        &self.seconds
-    }
 }
 
 impl ObstacleWalls {
@@ -120,7 +118,7 @@ impl Simulator for CConvSim {
             &w.walls.normals,
             &w.grid,
         );
-        self.seconds += &o.trace.seconds;
+        self.stages += &o.trace.seconds;
         state.pos = o.pos;
         state.vel = o.vel;
         Ok(())
@@ -170,11 +168,6 @@ impl MicelleSim {
     pub fn relaxed(mut self, passes: usize, walls: &Walls) -> MicelleSim {
         self.relax = (passes > 0).then(|| Relaxation::new(walls, passes));
         self
-    }
-
-    /// The driver: the network, its options, its calls' micelles and stage times.
-    pub fn driver(&self) -> &NnRk2 {
-        &self.driver
     }
 
     /// Stage times of every frame so far, summed: the network calls' stages,

@@ -37,8 +37,8 @@ struct Carried {
     stride_next: Option<PosVel>,
 }
 
-/// The Micelle net stepping frames: its options, the carried state, and what
-/// its network calls so far cost and made.
+/// The Micelle net stepping frames: its options, the carried state, and the
+/// micelle statistics of its network calls so far.
 #[derive(Debug)]
 pub struct NnRk2 {
     /// The network.

@@ -89,12 +89,7 @@ pub(crate) fn conv_forward_with(
         cin,
         cout,
     } = w;
-    assert_eq!(feats.len(), geom.n_in * cin, "features must be n_in × cin");
-    assert_eq!(
-        kernel.len(),
-        geom.cells * cin * cout,
-        "kernel must be cells·cin × cout"
-    );
+    w.check(geom, feats);
     assert_eq!(bias.len(), cout, "bias must have cout entries");
     assert_eq!(
         out.len(),
@@ -166,12 +161,7 @@ pub(crate) fn conv_backward_with(
         geom.n_out() * cout,
         "upstream gradient must be n_out × cout"
     );
-    assert_eq!(feats.len(), geom.n_in * cin, "features must be n_in × cin");
-    assert_eq!(
-        kernel.len(),
-        geom.cells * cin * cout,
-        "kernel must be cells·cin × cout"
-    );
+    w.check(geom, feats);
     let (kernel, feats) = match Form::of(geom, &w, precision, false) {
         Form::TransformFirst => {
             transform_first::backward(geom, feats, w, grad_out, want_feats, df_base)

@@ -2,6 +2,7 @@
 //! sums, the kernel's axis swaps, and the in-order sum of per-chunk partials
 //! that keeps every pass deterministic.
 
+use super::geometry::ConvGeometry;
 use crate::pool::F32;
 
 /// A convolution's parameters as the passes read them: the kernel
@@ -20,6 +21,18 @@ pub struct ConvWeights<'a> {
 }
 
 impl<'a> ConvWeights<'a> {
+    /// Panics unless `feats` (n_in × cin) and the kernel (cells·cin × cout) fit
+    /// `geom`.
+    pub(super) fn check(&self, geom: &ConvGeometry, feats: &[f32]) {
+        let (cin, cout) = (self.cin, self.cout);
+        assert_eq!(feats.len(), geom.n_in * cin, "features must be n_in × cin");
+        assert_eq!(
+            self.kernel.len(),
+            geom.cells * cin * cout,
+            "kernel must be cells·cin × cout"
+        );
+    }
+
     /// The parameters of a conv of `cin` → `cout` channels.
     pub fn new(kernel: &'a [f32], bias: &'a [f32], cin: usize, cout: usize) -> ConvWeights<'a> {
         ConvWeights {

@@ -123,7 +123,7 @@ impl MicelleNet {
         let h3 = self.layers[2].forward(mg, &a2, self.precision);
         let h3b = match &self.bundle {
             Some(b) => F32.adopt(b.head.forward(mg, &a2, self.precision), 3),
-            None => F32.buffer(0, false),
+            None => Pooled::default(),
         };
         let t4 = Instant::now();
         let mut logits = F32.matrix(n, self.scale_head.cout, false);

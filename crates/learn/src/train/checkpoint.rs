@@ -40,12 +40,13 @@ impl<M: Trainable> TrainState<M> {
         m.insert("iteration".into(), self.iteration.to_string());
         m.insert("adam_t".into(), self.adam.t.to_string());
         m.extend(self.net.metadata());
+        let tensors = self.tensors(with_optimizer);
         if with_optimizer && self.adam.moments_in_bf16 {
             // Moments that the run keeps in bf16 are stored in bf16, exactly
             // (where they were rounded since the last update).
-            write_compact(path, &self.tensors(true), m)
+            write_compact(path, &tensors, m)
         } else {
-            write_f32(path, &self.tensors(with_optimizer), m)
+            write_f32(path, &tensors, m)
         }
     }
 
