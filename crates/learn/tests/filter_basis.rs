@@ -5,6 +5,7 @@
 //! the sum written out, and the backward against the forward's adjoint.
 
 use micelle_learn::bf16::Precision;
+use micelle_learn::cconv::cellwise::{in_form, picks_cell_major};
 use micelle_learn::cconv::{
     ConvConfig, ConvGeometry, ConvWeights, FilterBasis, Radius, conv_backward, conv_forward,
 };
@@ -86,15 +87,25 @@ fn a_basis_from_outside_runs_through_every_conv_form_forward_and_backward() {
     let (inp, out) = (points(200, 1), points(250, 2));
     let radius = 0.12;
     let inv_r = 1.0 / radius;
-    let geom = ConvGeometry::build_in(&basis, &inp, &out, Radius::Fixed(radius), &cfg);
-    assert_eq!(geom.cells, 5);
+    let built = ConvGeometry::build_in(&basis, &inp, &out, Radius::Fixed(radius), &cfg);
+    assert_eq!(built.cells, 5);
     assert!(
-        geom.neighbors.num_pairs() > 1000,
+        built.neighbors.num_pairs() > 1000,
         "the points have neighbours"
     );
-    // cout 3 from cin 16 takes the transform-first form, cout 16 the columns or
-    // the cell-major form: each must compute the same sum.
-    for (cin, cout) in [(16, 3), (8, 16), (4, 4)] {
+    // cout 3 from cin 16 takes the transform-first form (as many outputs as
+    // inputs), the others the columns or — forced here — the cell-major form:
+    // each must compute the same sum.
+    let mut cell_major_ran = (false, false);
+    for (cin, cout, cell_major) in [
+        (16, 3, false),
+        (8, 16, false),
+        (16, 16, true),
+        (32, 8, true),
+    ] {
+        let geom = in_form(&built, cell_major);
+        let (fwd, bwd) = picks_cell_major(&geom, cin);
+        cell_major_ran = (cell_major_ran.0 || fwd, cell_major_ran.1 || bwd);
         let feats = values(inp.len() * cin, 3);
         let kernel = values(basis.cells() * cin * cout, 4);
         let bias = values(cout, 5);
@@ -170,4 +181,9 @@ fn a_basis_from_outside_runs_through_every_conv_form_forward_and_backward() {
             );
         }
     }
+    assert_eq!(
+        cell_major_ran,
+        (true, true),
+        "the cell-major form ran forward and backward"
+    );
 }
