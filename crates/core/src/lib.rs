@@ -8,12 +8,14 @@
 //! - [`mesh`]: .obj triangle meshes and the built-in DeepLagrangianFluids geometry.
 //! - [`sampling`]: wall particles on surfaces, fluid particles in volumes.
 //! - [`scene`]: DeepLagrangianFluids scene files (walls, fluids, emitters).
+//! - [`dambreak`]: the DPI DamBreak scene (PyFleX's `yz_DamBreak`).
 //! - [`random_scene`]: the random "6K box" scenes of docs/cconv_spec.md §4.4.
 //!
 //! No cargo features.
 
 #![warn(missing_docs)]
 
+pub mod dambreak;
 pub mod frames;
 pub mod gridding;
 pub mod mesh;

@@ -1,6 +1,7 @@
-//! Ground-truth data sets: random 6K-box scenes (docs/cconv_spec.md §4.4)
-//! simulated with DFSPH and written as DeepLagrangianFluids records under
-//! `OUT/train` and `OUT/valid`, one scene per seed.
+//! Ground-truth data sets, written as DeepLagrangianFluids records under
+//! `OUT/train` and `OUT/valid`, one scene per seed: random 6K-box scenes
+//! (docs/cconv_spec.md §4.4) simulated with DFSPH, or DPI DamBreak scenes
+//! (docs/pbf.md) simulated with PBF.
 //!
 //! A scene is finished when its `<scene>.info.json` says `"complete": true` and
 //! every file it lists exists; re-running skips finished scenes and redoes any
@@ -8,17 +9,51 @@
 
 use crate::SimError;
 use crate::dfsph::DfsphRun;
+use crate::pbf::PbfRun;
 use crate::rollout::{FileSink, Progress, RolloutSummary, rollout};
 use crate::solver::SolverSpec;
 use crate::start::{Origin, Start};
 use micelle_core::random_scene::RandomSceneParams;
+use micelle_pbf::PbfParams;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
+/// Which scenes a data set holds.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Dataset {
+    /// Random 6K-box scenes with DFSPH, 50 fps (DeepLagrangianFluids' data).
+    #[default]
+    #[serde(rename = "6k")]
+    SixK,
+    /// The DPI DamBreak block with PBF, 60 fps, 3,456 particles.
+    #[serde(rename = "dpi-dambreak")]
+    DpiDamBreak,
+}
+
+impl Dataset {
+    /// Its name on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            Dataset::SixK => "6k",
+            Dataset::DpiDamBreak => "dpi-dambreak",
+        }
+    }
+
+    /// Frames per second of its records.
+    pub fn fps(self) -> f64 {
+        match self {
+            Dataset::SixK => DfsphRun::default().fps,
+            Dataset::DpiDamBreak => PbfRun::default().fps,
+        }
+    }
+}
+
 /// What a data set holds.
 #[derive(Clone, Debug, PartialEq)]
 pub struct DataSpec {
+    /// Which scenes.
+    pub dataset: Dataset,
     /// Output folder (train/ and valid/ are made inside).
     pub out: PathBuf,
     /// Training scenes.
@@ -27,23 +62,29 @@ pub struct DataSpec {
     pub valid: usize,
     /// Seed of the first scene; scene k uses seed + k.
     pub seed: u64,
-    /// Frames per scene after frame 0 (50 fps).
+    /// Frames per scene after frame 0.
     pub frames: usize,
-    /// Fluid particles per scene (exact).
+    /// Fluid particles per scene (exact; 3,456 for the DamBreak).
     pub particles: usize,
 }
 
 /// How a scene was made (its `info.json` "recipe").
 #[derive(Clone, Debug, Serialize)]
 pub struct SceneRecipe {
+    /// Which scenes.
+    pub dataset: Dataset,
     /// Fluid particles.
     pub particles: usize,
     /// Frames after frame 0.
     pub frames: usize,
     /// Frame rate.
     pub fps: f64,
-    /// The random-scene parameters.
-    pub scene: RandomSceneParams,
+    /// The random-scene parameters (6K box).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub scene: Option<RandomSceneParams>,
+    /// The PBF parameters (DamBreak).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub pbf: Option<PbfParams>,
 }
 
 /// A scene's `<scene>.info.json`.
@@ -65,7 +106,7 @@ pub struct SceneInfo {
     pub origin: Origin,
     /// Wall particles of the records.
     pub n_box_particles: usize,
-    /// The DFSPH rollout.
+    /// The solver's rollout.
     pub solver: RolloutSummary,
     /// Seconds to make the random scene.
     pub scene_s: f64,
@@ -81,11 +122,16 @@ struct InfoHead {
     recipe: RecipeHead,
 }
 
-/// The parameters of a recipe the resume check compares.
+/// The parameters of a recipe the resume check compares (a 6K set made
+/// before the DamBreak existed names no data set).
 #[derive(Deserialize)]
 struct RecipeHead {
+    #[serde(default)]
+    dataset: Dataset,
     particles: usize,
     frames: usize,
+    #[serde(default)]
+    pbf: Option<PbfParams>,
 }
 
 /// What a scene's files on disk are, for a data set's spec.
@@ -117,14 +163,24 @@ fn scene_state(dir: &Path, seed: u64, spec: &DataSpec) -> Result<SceneState, Sim
             "its info file does not parse".into(),
         )));
     };
-    if (h.recipe.particles, h.recipe.frames) != (spec.particles, spec.frames) {
+    let r = &h.recipe;
+    if (r.dataset, r.particles, r.frames) != (spec.dataset, spec.particles, spec.frames) {
         return Err(SimError::Input(format!(
-            "{}: made with --particles {} --frames {}, not the {} and {} asked for; use another --out or remove the data set",
+            "{}: made with --dataset {} --particles {} --frames {}, not the {}, {} and {} asked for; use another --out or remove the data set",
             info.display(),
-            h.recipe.particles,
-            h.recipe.frames,
+            r.dataset.name(),
+            r.particles,
+            r.frames,
+            spec.dataset.name(),
             spec.particles,
             spec.frames
+        )));
+    }
+    if spec.dataset == Dataset::DpiDamBreak && r.pbf != Some(PbfRun::default().params) {
+        return Err(SimError::Input(format!(
+            "{}: made with other PBF parameters than this program's ({:?}); use another --out or remove the data set",
+            info.display(),
+            r.pbf
         )));
     }
     if !h.complete || h.files.is_empty() {
@@ -197,24 +253,34 @@ pub fn make_scene(
     progress: &dyn Progress,
 ) -> Result<SceneInfo, SimError> {
     let t0 = Instant::now();
-    let params = RandomSceneParams {
-        particles: spec.particles,
-        ..RandomSceneParams::default()
+    let (start, solver, scene, pbf) = match spec.dataset {
+        Dataset::SixK => {
+            let params = RandomSceneParams {
+                particles: spec.particles,
+                ..RandomSceneParams::default()
+            };
+            let run = DfsphRun {
+                seed,
+                ..DfsphRun::default()
+            };
+            let start = Start::random(seed, &params)?;
+            (start, SolverSpec::Dfsph(run), Some(params), None)
+        }
+        Dataset::DpiDamBreak => {
+            let run = PbfRun::default();
+            let start = Start::dambreak(seed);
+            (start, SolverSpec::Pbf(run), None, Some(run.params))
+        }
     };
-    let start = Start::random(seed, &params)?;
     let t_scene = t0.elapsed().as_secs_f64();
-    let run = DfsphRun {
-        seed,
-        ..DfsphRun::default()
-    };
-    let mut sim = SolverSpec::Dfsph(run).build(&start, progress);
+    let mut sim = solver.build(&start, progress)?;
     let mut sink = FileSink::new(
         dir,
         &start.scene_id,
         &start.walls,
         true,
         &[],
-        micelle_core::FRAME_RATE,
+        spec.dataset.fps(),
     );
     let mut summary = rollout(&mut sim, &start, spec.frames, &mut sink, progress)?;
     let failed = summary.error.is_some();
@@ -234,10 +300,12 @@ pub fn make_scene(
         error: summary.error.clone(),
         generator: format!("micelle {} generate", env!("CARGO_PKG_VERSION")),
         recipe: SceneRecipe {
+            dataset: spec.dataset,
             particles: spec.particles,
             frames: spec.frames,
-            fps: run.fps,
-            scene: params,
+            fps: spec.dataset.fps(),
+            scene,
+            pbf,
         },
         origin: start.origin.clone(),
         n_box_particles: start.walls.len(),
@@ -274,6 +342,13 @@ pub fn generate(spec: &DataSpec, progress: &dyn Progress) -> Result<GenerateSumm
         return Err(SimError::Input(
             "--scenes (or --valid), --frames and --particles must be positive".into(),
         ));
+    }
+    let block: usize = micelle_core::dambreak::BLOCK.iter().product();
+    if spec.dataset == Dataset::DpiDamBreak && spec.particles != block {
+        return Err(SimError::Input(format!(
+            "--dataset dpi-dambreak has {block} particles (its 12 x 24 x 12 block), not {}",
+            spec.particles
+        )));
     }
     let jobs = jobs(spec);
     for (dir, _) in &jobs {

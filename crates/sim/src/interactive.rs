@@ -9,6 +9,7 @@
 
 use crate::dfsph::DfsphRun;
 use crate::obstacle::Obstacle;
+use crate::pbf::PbfRun;
 use crate::plausibility::{Bulk, Plausibility};
 use crate::rollout::Quiet;
 use crate::simulator::{State, checked_step};
@@ -126,12 +127,14 @@ pub struct LiveConfig {
 }
 
 impl LiveConfig {
-    /// The solvers it can run: DFSPH always, a network where its model is loaded.
+    /// The solvers it can run: DFSPH and PBF always, a network where its model
+    /// is loaded.
     pub fn solvers(&self) -> Vec<SolverKind> {
         [
             (self.micelle.is_some(), SolverKind::Micelle),
             (self.cconv.is_some(), SolverKind::Cconv),
             (true, SolverKind::Dfsph),
+            (true, SolverKind::Pbf),
         ]
         .into_iter()
         .filter_map(|(loaded, s)| loaded.then_some(s))
@@ -528,6 +531,12 @@ fn make(
     let spec = match kind {
         SolverKind::Micelle => learned(&config.micelle)?,
         SolverKind::Cconv => learned(&config.cconv)?,
+        // PBF collides with the container's box, so a particle a network let
+        // out is put back on the wall it crossed; frames of 1/50 s as the rest.
+        SolverKind::Pbf => SolverSpec::Pbf(PbfRun {
+            fps: micelle_core::FRAME_RATE,
+            ..PbfRun::default()
+        }),
         SolverKind::Dfsph => SolverSpec::Dfsph(DfsphRun {
             params: DfsphParams {
                 remove_escaped: true,
@@ -540,7 +549,7 @@ fn make(
         state: state.clone(),
         ..config.start.clone()
     };
-    Ok(spec.build(&start, &Quiet))
+    spec.build(&start, &Quiet)
 }
 
 #[cfg(test)]

@@ -1,12 +1,12 @@
 //! The simulation layer of micelle, on which the `micelle` binary is a thin
 //! shell (as splashsurf's CLI is on `splashsurf_lib`): one [`Simulator`]
-//! interface over DFSPH, the CConv network and the Micelle net, stepping a
+//! interface over DFSPH, PBF, the CConv network and the Micelle net, stepping a
 //! shared [`State`]; the [`rollout`] loop with its typed [`RolloutSummary`];
 //! where a simulation starts ([`Start`]); model files ([`Model`]); evaluation
 //! against ground truth; ground-truth data sets; and training runs on disk.
 //!
 //! - [`simulator`]: the trait, the state, blow-up detection.
-//! - [`dfsph`], [`learned`]: the solvers as simulators; [`nn_rk2`]: the Micelle
+//! - [`dfsph`], [`pbf`], [`learned`]: the solvers as simulators; [`nn_rk2`]: the Micelle
 //!   net's rollout driver (NN-RK2).
 //! - [`projection`]: projection back into the container, as a wrapper.
 //! - [`interactive`]: a simulation driven live by commands (`micelle serve`).
@@ -46,6 +46,7 @@ pub mod nn_rk2;
 pub mod obstacle;
 pub mod onpolicy;
 pub mod output;
+pub mod pbf;
 pub mod plausibility;
 pub mod projection;
 pub mod relax;

@@ -8,6 +8,7 @@
 
 use crate::dfsph::{DfsphRun, DfsphSim};
 use crate::model::{DEFAULT_CCONV, DEFAULT_MICELLE, LearnedOptions, Model};
+use crate::pbf::{PbfRun, PbfSim};
 use crate::rollout::Progress;
 use crate::{SimError, Simulator, Start};
 use serde::{Deserialize, Serialize};
@@ -20,6 +21,9 @@ use std::path::Path;
 pub enum SolverKind {
     /// Divergence-free SPH, the ground truth (docs/dfsph.md).
     Dfsph,
+    /// Position based fluids as FleX runs them, the DamBreak data's solver
+    /// (docs/pbf.md).
+    Pbf,
     /// The CConv network (Ummenhofer et al. 2020).
     Cconv,
     /// The Micelle net (docs/method.md).
@@ -40,12 +44,22 @@ pub struct SolverInfo {
 
 impl SolverKind {
     /// Every solver, in the order the CLI lists them.
-    pub const ALL: [SolverKind; 3] = [SolverKind::Dfsph, SolverKind::Cconv, SolverKind::Micelle];
+    pub const ALL: [SolverKind; 4] = [
+        SolverKind::Dfsph,
+        SolverKind::Pbf,
+        SolverKind::Cconv,
+        SolverKind::Micelle,
+    ];
 
     /// The solver list's entry: one line per solver.
     pub fn info(self) -> SolverInfo {
         let (name, about, default_model) = match self {
             SolverKind::Dfsph => ("dfsph", "Divergence-free SPH ground truth", None),
+            SolverKind::Pbf => (
+                "pbf",
+                "Position based fluids, FleX-like (the DPI DamBreak data's solver)",
+                None,
+            ),
             SolverKind::Cconv => (
                 "cconv",
                 "The CConv network (Ummenhofer et al. 2020), one step per frame",
@@ -105,6 +119,8 @@ impl fmt::Display for SolverKind {
 pub enum SolverSpec {
     /// DFSPH with its parameters.
     Dfsph(DfsphRun),
+    /// PBF with its parameters.
+    Pbf(PbfRun),
     /// A learned model with its rollout options.
     Learned {
         /// The network (boxed: a network is many times DFSPH's settings).
@@ -125,6 +141,7 @@ impl SolverSpec {
     ) -> Result<SolverSpec, SimError> {
         match kind {
             SolverKind::Dfsph => Ok(SolverSpec::Dfsph(DfsphRun::default())),
+            SolverKind::Pbf => Ok(SolverSpec::Pbf(PbfRun::default())),
             kind => Self::learned(kind, model, options),
         }
     }
@@ -158,18 +175,25 @@ impl SolverSpec {
     pub fn kind(&self) -> SolverKind {
         match self {
             SolverSpec::Dfsph(_) => SolverKind::Dfsph,
+            SolverSpec::Pbf(_) => SolverKind::Pbf,
             SolverSpec::Learned { model, .. } => SolverKind::of_model(model),
         }
     }
 
-    /// Its simulator for `start` (DFSPH samples the start's container; the
-    /// networks take its wall particles). DFSPH warns of unconverged steps on
-    /// `progress`, which the simulator borrows.
-    pub fn build<'p>(&self, start: &Start, progress: &'p dyn Progress) -> Box<dyn Simulator + 'p> {
-        match self {
+    /// Its simulator for `start` (DFSPH samples the start's container, PBF
+    /// collides with its bounding box; the networks take its wall particles).
+    /// DFSPH warns of unconverged steps on `progress`, which the simulator
+    /// borrows. Refused, in one line, when the settings cannot run.
+    pub fn build<'p>(
+        &self,
+        start: &Start,
+        progress: &'p dyn Progress,
+    ) -> Result<Box<dyn Simulator + 'p>, SimError> {
+        Ok(match self {
             SolverSpec::Dfsph(run) => Box::new(DfsphSim::new(start, *run, progress)),
+            SolverSpec::Pbf(run) => Box::new(PbfSim::new(start, *run)?),
             SolverSpec::Learned { model, options } => options.simulator(model, &start.walls),
-        }
+        })
     }
 }
 
@@ -184,7 +208,7 @@ mod tests {
             assert_eq!(SolverKind::parse(k.name()), Some(k));
             assert_eq!(k.to_string(), k.name());
         }
-        assert_eq!(SolverKind::parse("pbf"), None);
+        assert_eq!(SolverKind::parse("flip"), None);
     }
 
     #[test]

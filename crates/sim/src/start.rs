@@ -5,6 +5,7 @@
 
 use crate::SimError;
 use crate::simulator::State;
+use micelle_core::dambreak::{self, DamBreak};
 use micelle_core::mesh::{self, TriMesh};
 use micelle_core::random_scene::{self, Body, RandomSceneParams};
 use micelle_core::scene::{Scene, SceneOptions};
@@ -31,6 +32,15 @@ pub enum Origin {
         source: PathBuf,
         /// The frame started from.
         frame_id: i64,
+    },
+    /// The DPI DamBreak scene (docs/pbf.md).
+    DamBreak {
+        /// Its seed.
+        seed: u64,
+        /// The block's (x, z) offset (FleX units).
+        offset: [f32; 2],
+        /// How the walls were sampled.
+        walls: String,
     },
     /// A random 6K-box scene.
     Random {
@@ -152,6 +162,27 @@ impl Start {
         Ok(Start::from_scene(name, s, path.to_owned()))
     }
 
+    /// The scene a `--scene` value names: the built-in DamBreak scene for
+    /// `dambreak` (seed 0) or `dambreak:SEED` unless a file of that name
+    /// exists, else a scene file.
+    pub fn from_scene_arg(path: &Path, scene_id: Option<&str>) -> Result<Start, SimError> {
+        let name = path.to_string_lossy();
+        if !path.exists() {
+            if name == "dambreak" {
+                return Ok(Start::dambreak(0));
+            }
+            if let Some(seed) = name.strip_prefix("dambreak:") {
+                let seed = seed.parse().map_err(|_| {
+                    SimError::Input(format!(
+                        "--scene {name}: the seed after 'dambreak:' must be a whole number"
+                    ))
+                })?;
+                return Ok(Start::dambreak(seed));
+            }
+        }
+        Start::from_scene_file(path, scene_id)
+    }
+
     /// The first frame of a record file (its fluid and wall particles) in the
     /// container `container` (a mesh file or a built-in name).
     pub fn from_record(
@@ -203,6 +234,31 @@ impl Start {
                 generation_log: s.log,
             },
         })
+    }
+
+    /// The DPI DamBreak scene of `seed` (docs/pbf.md) in the records' units,
+    /// `sim_<seed>`: the jittered block at rest, the box's planes sampled as
+    /// wall particles for the networks, a closed box for DFSPH.
+    pub fn dambreak(seed: u64) -> Start {
+        let s = DamBreak::new(seed, micelle_pbf::PbfParams::default().collision_distance);
+        let fluid = s.fluid_dlf();
+        let n = fluid.len();
+        Start {
+            scene_id: format!("sim_{seed:04}"),
+            container: s.container(),
+            walls: walls_of(s.walls(micelle_core::PARTICLE_RADIUS)),
+            state: State::new(fluid, vec![[0.0; 3]; n]),
+            scene: None,
+            origin: Origin::DamBreak {
+                seed,
+                offset: s.offset,
+                walls: format!(
+                    "the floor and four walls of the box up to y = {} (records' units), each a regular grid of spacing r sqrt(pi/1.9) with points at the cell centres, normals inside; DFSPH gets a closed box {} high",
+                    dambreak::WALL_HEIGHT_DLF,
+                    dambreak::DFSPH_BOX_HEIGHT_DLF
+                ),
+            },
+        }
     }
 
     /// The particles the scene's emitters add at frame `k` (none without a scene).

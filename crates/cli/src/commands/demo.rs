@@ -144,7 +144,7 @@ pub fn run(a: Args) -> Result<()> {
             ..LearnedOptions::default()
         };
         let cconv = SolverSpec::learned(SolverKind::Cconv, None, timing)?;
-        let mut sim = cconv.build(&start, &Quiet);
+        let mut sim = cconv.build(&start, &Quiet)?;
         // No output: the frames are timed, not written.
         let timed = rollout(&mut sim, &start, a.compare_frames, &mut Discard, &Quiet)?;
         Some(timed.ms_per_frame)

@@ -1,15 +1,19 @@
 //! `micelle generate`: ground-truth data sets (`micelle_sim::generate`) — random
-//! 6K-box scenes simulated with DFSPH, as records under `OUT/train` and
-//! `OUT/valid`, resumable.
+//! 6K-box scenes simulated with DFSPH, or DPI DamBreak scenes simulated with
+//! PBF, as records under `OUT/train` and `OUT/valid`, resumable.
 
 use super::print_json;
 use crate::progress::{self, Bar};
 use anyhow::{Result, bail};
-use micelle_sim::generate::{DataSpec, generate};
+use micelle_sim::generate::{DataSpec, Dataset, generate};
 use std::path::PathBuf;
 
 #[derive(clap::Args)]
 pub struct Args {
+    /// Which scenes: `6k` (random 6K-box scenes, DFSPH, 50 fps) or
+    /// `dpi-dambreak` (the DPI DamBreak block, PBF, 60 fps; docs/pbf.md)
+    #[arg(long, default_value = "6k", value_parser = parse_dataset)]
+    dataset: Dataset,
     /// Output folder (train/ and valid/ are created inside)
     #[arg(long)]
     out: PathBuf,
@@ -19,13 +23,15 @@ pub struct Args {
     /// Seed of the first scene; scene k uses seed + k (valid scenes follow the training ones)
     #[arg(long, default_value_t = 1)]
     seed: u64,
-    /// Frames per scene after frame 0 (50 fps): 800 = 16 s, DeepLagrangianFluids'
-    /// length, with the splash and the calm phase
-    #[arg(long, default_value_t = 800)]
-    frames: usize,
-    /// Fluid particles per scene (exact)
-    #[arg(long, default_value_t = 6000)]
-    particles: usize,
+    /// Frames per scene after frame 0: for 6k 800 (16 s at 50 fps,
+    /// DeepLagrangianFluids' length, with the splash and the calm phase), for
+    /// dpi-dambreak 300 (5 s at 60 fps: the collapse, the sloshing and the calm
+    /// phase; docs/pbf.md, "Frames per scene")
+    #[arg(long)]
+    frames: Option<usize>,
+    /// Fluid particles per scene (exact; 6k only, default 6000)
+    #[arg(long)]
+    particles: Option<usize>,
     /// Validation scenes
     #[arg(long, default_value_t = 0)]
     valid: usize,
@@ -34,14 +40,29 @@ pub struct Args {
     json: bool,
 }
 
+fn parse_dataset(s: &str) -> Result<Dataset, String> {
+    [Dataset::SixK, Dataset::DpiDamBreak]
+        .into_iter()
+        .find(|d| d.name() == s)
+        .ok_or_else(|| format!("'{s}': the data sets are 6k and dpi-dambreak"))
+}
+
 pub fn run(a: Args) -> Result<()> {
+    if a.dataset == Dataset::DpiDamBreak && a.particles.is_some() {
+        bail!("--particles has no effect on --dataset dpi-dambreak (its block has 3456 particles)");
+    }
+    let (frames, particles) = match a.dataset {
+        Dataset::SixK => (800, 6000),
+        Dataset::DpiDamBreak => (300, micelle_core::dambreak::BLOCK.iter().product()),
+    };
     let spec = DataSpec {
+        dataset: a.dataset,
         out: a.out,
         scenes: a.scenes,
         valid: a.valid,
         seed: a.seed,
-        frames: a.frames,
-        particles: a.particles,
+        frames: a.frames.unwrap_or(frames),
+        particles: a.particles.unwrap_or(particles),
     };
     let bar = Bar(progress::bar(0, "generate", a.json));
     let summary = generate(&spec, &bar)?;

@@ -74,7 +74,8 @@ pub fn parse_formats(list: &str) -> Result<Vec<OutFormat>> {
 /// the built-in default box scene.
 #[derive(clap::Args)]
 pub struct SceneArgs {
-    /// A DeepLagrangianFluids scene file (walls, fluids, emitters); default: the
+    /// A DeepLagrangianFluids scene file (walls, fluids, emitters), or the
+    /// built-in DPI DamBreak scene `dambreak` / `dambreak:SEED`; default: the
     /// built-in default box scene (8,000 particles)
     #[arg(long, conflicts_with = "random")]
     pub scene: Option<std::path::PathBuf>,
@@ -101,7 +102,7 @@ impl SceneArgs {
                     ..Default::default()
                 },
             )?,
-            (None, Some(path)) => Start::from_scene_file(path, None)?,
+            (None, Some(path)) => Start::from_scene_arg(path, None)?,
             (None, None) => Start::default_box()?,
         })
     }
@@ -136,7 +137,7 @@ pub fn roll_out(
         spec.kind().name(),
         quiet,
     ));
-    let mut sim = spec.build(start, &bar);
+    let mut sim = spec.build(start, &bar)?;
     let label = sim.label();
     bar.0.set_message(label.clone());
     let summary = micelle_sim::rollout(&mut sim, start, frames, sink, &bar)?;

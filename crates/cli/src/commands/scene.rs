@@ -33,6 +33,9 @@ fn frame0(start: &Start) -> Rollout {
         micelle_sim::start::Origin::SceneFile { source, .. }
         | micelle_sim::start::Origin::Record { source, .. } => source.clone(),
         micelle_sim::start::Origin::Random { seed, .. } => format!("random scene {seed}").into(),
+        micelle_sim::start::Origin::DamBreak { seed, .. } => {
+            format!("dambreak scene {seed}").into()
+        }
     };
     Rollout {
         source,

@@ -4,8 +4,10 @@
 use super::{RolloutFlags, parse_formats, print_json, split_formats};
 use anyhow::{Context, Result, bail};
 use micelle_dfsph::DfsphParams;
+use micelle_pbf::PbfParams;
 use micelle_sim::dfsph::{DfsphReport, DfsphRun};
 use micelle_sim::output::OutputDir;
+use micelle_sim::pbf::PbfRun;
 use micelle_sim::rollout::FileSink;
 use micelle_sim::{RolloutSummary, SolverKind, SolverSpec, Start};
 use std::path::{Path, PathBuf};
@@ -15,7 +17,8 @@ pub struct Args {
     /// Solver
     #[arg(long, value_parser = super::solver_parser(), default_value = "dfsph")]
     solver: SolverKind,
-    /// A DeepLagrangianFluids scene file (walls, fluids, emitters)
+    /// A DeepLagrangianFluids scene file (walls, fluids, emitters), or the
+    /// built-in DPI DamBreak scene `dambreak` / `dambreak:SEED` (docs/pbf.md)
     #[arg(long, conflicts_with = "init", required_unless_present = "init")]
     scene: Option<PathBuf>,
     /// Start from frame 0 of this record file (its pos, vel and box)
@@ -39,9 +42,14 @@ pub struct Args {
     /// Comma-separated output formats: records, ply, vtk, bgeo
     #[arg(long, default_value = "records")]
     format: String,
-    /// Frames per second of DFSPH's output (a learned model steps 1/50 s per frame)
-    #[arg(long, default_value_t = DfsphRun::default().fps)]
-    fps: f64,
+    /// Frames per second of DFSPH's (default 50) or PBF's (default 60) output
+    /// (a learned model steps 1/50 s per frame)
+    #[arg(long)]
+    fps: Option<f64>,
+    /// PBF parameters: a JSON object of FleX's names (`{"viscosity": 1.0,
+    /// "numIterations": 8}`), the others at the DamBreak scene's values
+    #[arg(long)]
+    pbf_config: Option<PathBuf>,
     /// DFSPH time step (s); with --cfl the largest step
     #[arg(long, default_value_t = DfsphParams::default().dt)]
     dt: f32,
@@ -87,7 +95,6 @@ fn refuse_unused_flags(a: &Args) -> Result<()> {
     // A flag at its default value is taken as not given.
     let (run, params) = (DfsphRun::default(), DfsphParams::default());
     let dfsph_only = [
-        ("--fps", a.fps != run.fps),
         ("--dt", a.dt != params.dt),
         ("--cfl", a.cfl),
         ("--viscosity", a.viscosity != params.viscosity.viscosity),
@@ -98,6 +105,8 @@ fn refuse_unused_flags(a: &Args) -> Result<()> {
         ("--strict", a.strict),
         ("--seed", a.seed != run.seed),
     ];
+    let physics_only = [("--fps", a.fps.is_some())];
+    let pbf_only = [("--pbf-config", a.pbf_config.is_some())];
     let learned_only = [
         ("--project", m.project),
         (
@@ -110,19 +119,27 @@ fn refuse_unused_flags(a: &Args) -> Result<()> {
         flags.iter().filter(|f| f.1).map(|f| f.0).collect()
     };
     let ignored: Vec<&str> = match a.solver {
-        SolverKind::Dfsph => [set(&learned_only), m.micelle_only()].concat(),
-        SolverKind::Cconv => [set(&dfsph_only), m.micelle_only()].concat(),
-        SolverKind::Micelle => set(&dfsph_only),
+        SolverKind::Dfsph => [set(&learned_only), set(&pbf_only), m.micelle_only()].concat(),
+        SolverKind::Pbf => [set(&learned_only), set(&dfsph_only), m.micelle_only()].concat(),
+        SolverKind::Cconv => [
+            set(&dfsph_only),
+            set(&physics_only),
+            set(&pbf_only),
+            m.micelle_only(),
+        ]
+        .concat(),
+        SolverKind::Micelle => [set(&dfsph_only), set(&physics_only), set(&pbf_only)].concat(),
     };
     if !ignored.is_empty() {
         bail!(
-            "{} {} no effect on --solver {} (a learned model steps 1/50 s per frame; DFSPH has no network)",
+            "{} {} no effect on --solver {} (a learned model steps 1/50 s per frame; DFSPH and PBF have no network)",
             ignored.join(", "),
             if ignored.len() == 1 { "has" } else { "have" },
             format!("{:?}", a.solver).to_lowercase()
         );
     }
-    if !(a.fps.is_finite() && a.fps > 0.0 && a.dt.is_finite() && a.dt > 0.0) {
+    let fps = a.fps.unwrap_or(1.0);
+    if !(fps.is_finite() && fps > 0.0 && a.dt.is_finite() && a.dt > 0.0) {
         bail!("--fps and --dt must be positive and finite");
     }
     Ok(())
@@ -136,7 +153,7 @@ pub fn load_start(
     scene_id: Option<&str>,
 ) -> Result<Start> {
     if let Some(path) = scene {
-        return Ok(Start::from_scene_file(path, scene_id)?);
+        return Ok(Start::from_scene_arg(path, scene_id)?);
     }
     let path = init.context("give --scene or --init")?;
     let start = Start::from_record(path, container, scene_id)?;
@@ -186,8 +203,18 @@ pub fn run(a: Args) -> Result<()> {
             params.volume_factor = a.volume_factor;
             SolverSpec::Dfsph(DfsphRun {
                 params,
-                fps: a.fps,
+                fps: a.fps.unwrap_or(DfsphRun::default().fps),
                 seed: a.seed,
+            })
+        }
+        SolverKind::Pbf => {
+            let params = match &a.pbf_config {
+                Some(path) => micelle_sim::pbf::read_params(path)?,
+                None => PbfParams::default(),
+            };
+            SolverSpec::Pbf(PbfRun {
+                params,
+                fps: a.fps.unwrap_or(PbfRun::default().fps),
             })
         }
         kind => SolverSpec::of_kind(kind, a.model.as_deref(), a.micelle.options())?,
@@ -203,7 +230,7 @@ pub fn run(a: Args) -> Result<()> {
         &a.container,
         a.scene_id.as_deref(),
     )?;
-    if a.solver == SolverKind::Dfsph && start.state.is_empty() {
+    if matches!(a.solver, SolverKind::Dfsph | SolverKind::Pbf) && start.state.is_empty() {
         bail!("the scene has no fluid at frame 0");
     }
     let inputs: Vec<&Path> = [a.scene.as_deref(), a.init.as_deref()]
@@ -211,11 +238,12 @@ pub fn run(a: Args) -> Result<()> {
         .flatten()
         .collect();
     let out = OutputDir::new(&a.out, a.overwrite, &inputs)?;
-    // The learned solvers step one 0.02 s frame; DFSPH writes --fps frames a second.
-    let frame_rate = if a.solver == SolverKind::Dfsph {
-        a.fps
-    } else {
-        micelle_core::FRAME_RATE
+    // The learned solvers step one 0.02 s frame; DFSPH and PBF write --fps
+    // frames a second.
+    let frame_rate = match &spec {
+        SolverSpec::Dfsph(run) => run.fps,
+        SolverSpec::Pbf(run) => run.fps,
+        SolverSpec::Learned { .. } => micelle_core::FRAME_RATE,
     };
     let mut sink = FileSink::new(
         out.path(),
@@ -236,7 +264,7 @@ pub fn run(a: Args) -> Result<()> {
         print_json(&s);
         return Ok(());
     }
-    if a.solver == SolverKind::Dfsph {
+    if matches!(a.solver, SolverKind::Dfsph | SolverKind::Pbf) {
         println!(
             "{label}: {} particles, {} frames in {:.1} s = {:.3} s/frame",
             summary.fluid_particles, summary.frames, summary.run_s, summary.seconds_per_frame
