@@ -6,6 +6,7 @@ depend on it.
     LD_PRELOAD=/lib/x86_64-linux-gnu/libGLdispatch.so.0 OMP_NUM_THREADS=2 \
         /tmp/sphvenv/bin/python scripts/splishsplash_run.py RECORD.msgpack.zst --frames 100 --out DIR \
         [--box assets/geometry/Box.obj] [--steps-per-frame 20] [--viscosity 0.01] [--no-divergence-solver]
+        [--method dfsph|pbf] [--dt 0.001] [--gravity -9.81] [--xsph 0.0]
 
 (The LD_PRELOAD works around the wheel's bundled libGLdispatch crashing on import
 on headless Debian.) Settings are those of shared/reference/dfsph/README.md. Writes
@@ -44,21 +45,22 @@ def write_bgeo(path, pos):
         f.write(bytes(out))
 
 
-def scene_json(particle_file, box_obj, velocity, stop_at, viscosity, divergence):
+def scene_json(particle_file, box_obj, velocity, stop_at, viscosity, divergence, method=4, gravity=-9.81, dt=0.001, xsph=0.0):
     return {
         "Configuration": {
-            "particleRadius": 0.025, "timeStepSize": 0.001, "cflMethod": 0, "cflFactor": 1,
-            "cflMaxTimeStepSize": 0.005, "simulationMethod": 4, "gravitation": [0, -9.81, 0],
+            "particleRadius": 0.025, "timeStepSize": dt, "cflMethod": 0, "cflFactor": 1,
+            "cflMaxTimeStepSize": 0.005, "simulationMethod": method, "gravitation": [0, gravity, 0],
             "boundaryHandlingMethod": 0, "enableZSort": True, "numberOfStepsPerRenderUpdate": 1,
             "stopAt": stop_at,
             "DFSPH": {"minIterations": 2, "maxIterations": 100, "maxError": 0.01,
                       "maxIterationsV": 100, "maxErrorV": 0.1, "enableDivergenceSolver": divergence},
+            "PBF": {"maxIterations": 100, "maxError": 0.01, "velocityUpdateMethod": 0},
         },
         "Materials": [{
-            "id": "Fluid", "density0": 1000.0, "viscosityMethod": 2,
+            "id": "Fluid", "density0": 1000.0, "viscosityMethod": 2 if method == 4 else 0,
             "Bender and Koschier 2017": {"viscosity": viscosity, "viscoMaxIter": 200, "viscoMaxError": 0.05},
             "surfaceTensionMethod": 0, "vorticityMethod": 0, "dragMethod": 0, "elasticityMethod": 0,
-            "XSPH": {"xsph": 0.0, "xsphBoundary": 0.0},
+            "XSPH": {"xsph": xsph, "xsphBoundary": 0.0},
         }],
         "RigidBodies": [{
             "geometryFile": box_obj, "translation": [0, 0, 0], "rotationAxis": [0, 1, 0],
@@ -74,7 +76,11 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("record")
     ap.add_argument("--frames", type=int, default=100)
-    ap.add_argument("--steps-per-frame", type=int, default=20, help="1 ms solver steps per output frame")
+    ap.add_argument("--steps-per-frame", type=int, default=20, help="solver steps (of --dt) per output frame")
+    ap.add_argument("--dt", type=float, default=0.001, help="solver step (s)")
+    ap.add_argument("--method", choices=["dfsph", "pbf"], default="dfsph", help="SPlisHSPlasH's simulation method")
+    ap.add_argument("--gravity", type=float, default=-9.81, help="gravity along y (m/s^2)")
+    ap.add_argument("--xsph", type=float, default=0.0, help="XSPH viscosity coefficient (PBF)")
     ap.add_argument("--out", required=True)
     ap.add_argument("--viscosity", type=float, default=0.01, help="Bender & Koschier 2017 coefficient")
     ap.add_argument("--no-divergence-solver", action="store_true")
@@ -92,10 +98,11 @@ def main():
     # else is set particle by particle after the scene is loaded (below).
     write_bgeo(os.path.join(work, "fluid.bgeo"), pos0)
     scene_path = os.path.join(work, "scene.json")
-    json.dump(scene_json("fluid.bgeo", os.path.abspath(a.box), vel0[0] if uniform else [0.0, 0.0, 0.0], a.frames * 0.001 * a.steps_per_frame + 0.0005, a.viscosity, not a.no_divergence_solver), open(scene_path, "w"))
+    json.dump(scene_json("fluid.bgeo", os.path.abspath(a.box), vel0[0] if uniform else [0.0, 0.0, 0.0], a.frames * a.dt * a.steps_per_frame + 0.5 * a.dt, a.viscosity, not a.no_divergence_solver,
+                         {"dfsph": 4, "pbf": 2}[a.method], a.gravity, a.dt, a.xsph), open(scene_path, "w"))
 
     base = sph.Exec.SimulatorBase()
-    base.init(sceneFile=scene_path, useCache=False, outputDir=work, initialPause=False, useGui=False, stopAt=a.frames * 0.001 * a.steps_per_frame + 0.0005)
+    base.init(sceneFile=scene_path, useCache=False, outputDir=work, initialPause=False, useGui=False, stopAt=a.frames * a.dt * a.steps_per_frame + 0.5 * a.dt)
     frames = [(0, pos0.astype(np.float32), vel0.astype(np.float32))]
     wall = []
     steps = [0]
@@ -129,7 +136,7 @@ def main():
 
 
     # SimulatorBase.run() does the deferred initialisation and calls this after
-    # every 1 ms step; every 20 steps is one 50 fps frame.
+    # every solver step; every --steps-per-frame steps is one output frame.
     def after_step():
         steps[0] += 1
         if steps[0] % a.steps_per_frame == 0 and len(frames) <= a.frames:

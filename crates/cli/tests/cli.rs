@@ -1551,3 +1551,154 @@ fn plot_loss_draws_runs_side_by_side_and_names_a_bad_log() {
         &["--labels"],
     );
 }
+
+#[test]
+fn generate_dpi_dambreak_resumes_byte_for_byte_and_refuses_another_recipe() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path().to_str().unwrap();
+    let args = [
+        "generate",
+        "--dataset",
+        "dpi-dambreak",
+        "--out",
+        d,
+        "--scenes",
+        "1",
+        "--frames",
+        "12",
+        "--seed",
+        "3",
+        "--json",
+    ];
+    let v: serde_json::Value = serde_json::from_str(&ok(&micelle(&args))).unwrap();
+    assert_eq!(v["made"].as_u64(), Some(1));
+    let train = dir.path().join("train");
+    let rec = train.join("sim_0003_00.msgpack.zst");
+    let info = train.join("sim_0003.info.json");
+    let bytes = std::fs::read(&rec).unwrap();
+    let frames = micelle_io::read_record(&rec).unwrap();
+    assert_eq!(frames.len(), 13);
+    // The 12 x 24 x 12 block in the records' units (FleX's / 1.1), at rest,
+    // and the velocities the backward differences of the positions at 60 fps.
+    assert!(frames.iter().all(|f| f.pos.len() == 3456));
+    assert!(frames[0].vel.iter().all(|v| *v == [0.0; 3]));
+    let top = frames[0].pos.iter().map(|p| p[1]).fold(0.0f32, f32::max);
+    assert!((top - 1.265 / 1.1).abs() < 0.006, "{top}");
+    for (a, b) in frames.windows(2).map(|w| (&w[0], &w[1])) {
+        for k in [0, 1000, 3455] {
+            let fd = (b.pos[k][1] - a.pos[k][1]) * 60.0;
+            assert!((b.vel[k][1] - fd).abs() < 1e-3, "{} {fd}", b.vel[k][1]);
+        }
+    }
+    let walls = frames[0].boundary.as_ref().unwrap();
+    assert!(walls.pos.len() > 6000 && walls.pos.len() == walls.normals.len());
+    let text = std::fs::read_to_string(&info).unwrap();
+    let meta: serde_json::Value = serde_json::from_str(&text).unwrap();
+    assert_eq!(meta["recipe"]["fps"], 60.0);
+    assert_eq!(meta["recipe"]["pbf"]["numIterations"], 4);
+    assert!(
+        meta["origin"]["walls"]
+            .as_str()
+            .unwrap()
+            .contains("regular grid")
+    );
+    // Lost, the record is made again byte for byte; so is a scene whose info
+    // was never written (interrupted).
+    std::fs::remove_file(&rec).unwrap();
+    let v: serde_json::Value = serde_json::from_str(&ok(&micelle(&args))).unwrap();
+    assert_eq!(v["made"].as_u64(), Some(1));
+    assert_eq!(std::fs::read(&rec).unwrap(), bytes);
+    std::fs::remove_file(&info).unwrap();
+    ok(&micelle(&args));
+    assert_eq!(std::fs::read(&rec).unwrap(), bytes);
+    let v: serde_json::Value = serde_json::from_str(&ok(&micelle(&args))).unwrap();
+    assert_eq!(v["skipped"].as_u64(), Some(1));
+    // Another data set, another length or a particle count: refused in one line.
+    let mut six = args;
+    six[2] = "6k";
+    fails_with(
+        &micelle(&six),
+        &["sim_0003.info.json", "--dataset dpi-dambreak"],
+    );
+    let mut longer = args;
+    longer[8] = "13";
+    fails_with(&micelle(&longer), &["--frames 12", "13"]);
+    let mut with_n = args.to_vec();
+    with_n.extend(["--particles", "100"]);
+    fails_with(
+        &micelle(&with_n),
+        &["--particles has no effect on --dataset dpi-dambreak"],
+    );
+    let out = micelle(&["generate", "--dataset", "dam", "--out", d, "--scenes", "1"]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("'dam': the data sets are 6k and dpi-dambreak"),
+        "{err}"
+    );
+    assert_eq!(
+        std::fs::read(&rec).unwrap(),
+        bytes,
+        "a refused run writes nothing"
+    );
+}
+
+#[test]
+fn simulate_pbf_refuses_bad_parameters_and_other_solvers_flags() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = dir.path().join("pbf.json");
+    std::fs::write(&cfg, r#"{"numIterations": 0}"#).unwrap();
+    let out = dir.path().join("o");
+    let o = out.to_str().unwrap();
+    let c = cfg.to_str().unwrap();
+    let base = [
+        "simulate",
+        "--solver",
+        "pbf",
+        "--scene",
+        "dambreak:1",
+        "--frames",
+        "2",
+        "--out",
+        o,
+    ];
+    let mut bad = base.to_vec();
+    bad.extend(["--pbf-config", c]);
+    fails_with(&micelle(&bad), &["pbf.json", "numIterations = 0"]);
+    std::fs::write(&cfg, r#"{"viscosty": 1}"#).unwrap();
+    fails_with(&micelle(&bad), &["pbf.json", "viscosty"]);
+    let mut dt = base.to_vec();
+    dt.extend(["--dt", "0.002"]);
+    fails_with(&micelle(&dt), &["--dt", "no effect on --solver pbf"]);
+    let mut cc = vec![
+        "simulate", "--solver", "cconv", "--scene", "dambreak", "--frames", "1",
+    ];
+    cc.extend(["--out", o, "--pbf-config", c]);
+    fails_with(
+        &micelle(&cc),
+        &["--pbf-config", "no effect on --solver cconv"],
+    );
+    fails_with(
+        &micelle(&[
+            "simulate",
+            "--solver",
+            "pbf",
+            "--scene",
+            "dambreak:x",
+            "--out",
+            o,
+        ]),
+        &["dambreak:x", "whole number"],
+    );
+    assert!(!out.exists(), "nothing is written on failure");
+    std::fs::write(&cfg, r#"{"viscosity": 1.0}"#).unwrap();
+    let v: serde_json::Value = serde_json::from_str(&ok(&micelle(&{
+        let mut a = bad.clone();
+        a.push("--json");
+        a
+    })))
+    .unwrap();
+    assert_eq!(v["run"]["params"]["viscosity"], 1.0);
+    assert_eq!(v["frames"], 2);
+    assert_eq!(v["plausibility"]["summary"]["outside_final"], 0);
+}

@@ -1,7 +1,8 @@
 //! The DPI DamBreak scene (PyFleX's `yz_DamBreak`, docs/pbf.md, "The scene"): a
 //! 12 × 24 × 12 block of 3,456 particles at spacing 0.055, each jittered by
-//! 0.005 along a random direction, at a random (x, z) offset in [0, 0.15)² on
-//! the floor of an open-topped 1.6 × 0.8 box — in FleX units, which the
+//! 0.005 along a random direction (none closer to the floor than
+//! `collisionDistance`), at a random (x, z) offset in [0, 0.15)² on the floor of
+//! an open-topped 1.6 × 0.8 box — in FleX units, which the
 //! DeepLagrangianFluids records scale by [`FLEX_TO_DLF`] = 1/1.1. The walls
 //! the networks see are the box's five planes sampled as a regular grid.
 
@@ -32,12 +33,19 @@ pub const BOX: [f32; 2] = [1.6, 0.8];
 pub const OFFSET_RANGE: f32 = 0.15;
 
 /// Height of the sampled walls in the records' units (the block's top is
-/// 1.15 there; FleX's planes are unbounded).
-pub const WALL_HEIGHT_DLF: f32 = 1.3;
+/// 1.15 there; FleX's planes are unbounded, and the run-up on the far wall
+/// reaches 1.59: docs/pbf.md, "The scene").
+pub const WALL_HEIGHT_DLF: f32 = 2.0;
 
 /// Height of the closed box that DFSPH gets for this scene (records' units):
 /// above any splash, so that a particle never leaves it over the top.
 pub const DFSPH_BOX_HEIGHT_DLF: f32 = 2.0;
+
+/// How much farther out DFSPH's walls are than FleX's planes (records'
+/// units): DFSPH's fluid keeps about a particle radius (0.025) from its wall
+/// particles, PBF's keeps `collisionDistance` (0.01 / 1.1) from its planes, so
+/// that the two fluids have the same room.
+pub const DFSPH_WALL_OFFSET_DLF: f32 = 0.025 - 0.01 * FLEX_TO_DLF;
 
 /// One DamBreak scene.
 #[derive(Clone, Debug, Serialize)]
@@ -83,6 +91,12 @@ impl DamBreak {
                     ]);
                 }
             }
+        }
+        // The jitter puts some of the bottom layer up to 5 mm below the floor,
+        // which FleX's first substep lifts to collisionDistance (a spurious
+        // 1-2 m/s in frame 1's backward differences); lifted here at once.
+        for p in &mut fluid {
+            p[1] = p[1].max(collision_distance);
         }
         // PyFleX: the scene bounds (0,0,0)–(1.6,0,0.8) united with the
         // particles' and grown by collisionDistance; the floor stays at 0.
@@ -159,12 +173,14 @@ impl DamBreak {
     }
 
     /// The box as a closed mesh for DFSPH (records' units, wound outward like
-    /// DeepLagrangianFluids' boxes), [`DFSPH_BOX_HEIGHT_DLF`] high.
+    /// DeepLagrangianFluids' boxes), [`DFSPH_BOX_HEIGHT_DLF`] high, its floor
+    /// and walls [`DFSPH_WALL_OFFSET_DLF`] outside the planes.
     pub fn container(&self) -> TriMesh {
         let s = FLEX_TO_DLF as f64;
-        let (x0, z0) = (self.lower[0] as f64 * s, self.lower[2] as f64 * s);
-        let (x1, z1) = (self.upper[0] as f64 * s, self.upper[2] as f64 * s);
-        let (y0, y1) = (0.0, DFSPH_BOX_HEIGHT_DLF as f64);
+        let g = DFSPH_WALL_OFFSET_DLF as f64;
+        let (x0, z0) = (self.lower[0] as f64 * s - g, self.lower[2] as f64 * s - g);
+        let (x1, z1) = (self.upper[0] as f64 * s + g, self.upper[2] as f64 * s + g);
+        let (y0, y1) = (-g, DFSPH_BOX_HEIGHT_DLF as f64);
         let vertices = vec![
             [x0, y0, z0],
             [x1, y0, z0],
@@ -206,7 +222,9 @@ mod tests {
         assert_ne!(a.fluid, DamBreak::new(8, 0.01).fluid);
         assert_eq!(a.fluid.len(), 3456);
         assert!(a.offset.iter().all(|&o| (0.0..OFFSET_RANGE).contains(&o)));
-        // Each particle is within the jitter of its lattice point.
+        // Each particle is within the jitter of its lattice point; none is
+        // closer to the floor than the collision distance.
+        assert!(a.fluid.iter().all(|p| p[1] >= 0.01));
         let p = a.fluid[(5 * 24 + 3) * 12 + 2];
         let q = [
             a.offset[0] + 5.0 * SPACING,

@@ -3,7 +3,9 @@
 //! correction from the λ, then the move and the plane collisions.
 //!
 //! - the constraint is FleX's unilateral one, `C_i = max(ρ_i/ρ0 − 1, 0)`, with
-//!   `ρ_i = Σ_j W(x_i − x_j)` over the particle and its neighbours (poly6);
+//!   `ρ_i = Σ_j W(x_i − x_j) + solidPressure · ρ0 Σ_planes Φ(d)` over the
+//!   particle and its neighbours (poly6) and the planes within h, each
+//!   standing for a half-space of fluid at rest (Φ: [`Kernels::half_space`]);
 //! - `λ_i = −C_i / (Σ_k |∇_k C_i|² + ε)` (Macklin & Müller 2013, eq. 11), ε the
 //!   constraint mixing as a fraction of a particle's value at rest;
 //! - `Δp_i = (1/ρ0) Σ_j (λ_i + λ_j) ∇W(x_i − x_j)` (eq. 12, without s_corr: the
@@ -28,6 +30,8 @@ pub struct DensityScratch {
     delta: Vec<[f32; 3]>,
     /// `∇W(x_ij)` and `C(r_ij/h) x_ij / r_ij` of each pair slot.
     pairs: Vec<[[f32; 3]; 2]>,
+    /// The gradient of the planes' density term of each particle.
+    solid: Vec<[f32; 3]>,
 }
 
 /// Where the constraint is evaluated: the substep's neighbours (fixed over
@@ -55,10 +59,18 @@ impl Constraint<'_> {
     /// The density `ρ_i` of particle i at positions `x` and its λ; fills
     /// `pairs` (i's slots) with each pair's gradient and cohesion vector.
     #[inline]
-    fn lambda(&self, x: &[[f32; 3]], i: usize, pairs: &mut [[[f32; 3]; 2]]) -> (f32, f32) {
+    fn lambda(
+        &self,
+        x: &[[f32; 3]],
+        i: usize,
+        pairs: &mut [[[f32; 3]; 2]],
+        solid: &mut [f32; 3],
+    ) -> (f32, f32) {
         let k = self.kernels;
-        let mut rho = k.w(0.0);
-        let mut sum = [0.0f32; 3];
+        let (mut rho, g) = self.solid_density(x[i]);
+        *solid = g;
+        rho += k.w(0.0);
+        let mut sum = g;
         let mut sq = 0.0f32;
         for (&j, pair) in self.neighbours.neighbors(i).iter().zip(pairs) {
             let d = sub(x[i], x[j as usize]);
@@ -79,12 +91,36 @@ impl Constraint<'_> {
         (rho, lambda)
     }
 
-    /// The correction of particle i from the λ of every particle and i's
-    /// pair terms.
+    /// The planes' part of the kernel sum at `x` (`solidPressure · ρ0 Φ(d)`
+    /// per plane within h) and its gradient.
     #[inline]
-    fn delta(&self, lambda: &[f32], i: usize, pairs: &[[[f32; 3]; 2]]) -> [f32; 3] {
+    pub fn solid_density(&self, x: [f32; 3]) -> (f32, [f32; 3]) {
+        let s = self.params.solid_pressure * self.rest.density;
+        let (mut rho, mut g) = (0.0f32, [0.0f32; 3]);
+        if s == 0.0 {
+            return (rho, g);
+        }
+        for p in self.planes {
+            let (phi, dphi) = self.kernels.half_space(p.distance(x));
+            rho += s * phi;
+            g = [0, 1, 2].map(|c| g[c] + s * dphi * p.normal[c]);
+        }
+        (rho, g)
+    }
+
+    /// The correction of particle i from the λ of every particle, i's pair
+    /// terms and its planes' (which have no λ of their own).
+    #[inline]
+    fn delta(
+        &self,
+        lambda: &[f32],
+        i: usize,
+        pairs: &[[[f32; 3]; 2]],
+        solid: [f32; 3],
+    ) -> [f32; 3] {
         let h = self.kernels.support();
-        let (mut dp, mut dc) = ([0.0f32; 3], [0.0f32; 3]);
+        let mut dp = solid.map(|g| lambda[i] * g);
+        let mut dc = [0.0f32; 3];
         let nb = self.neighbours.neighbors(i);
         for (&j, [g, cv]) in nb.iter().zip(pairs) {
             let l = lambda[i] + lambda[j as usize];
@@ -110,32 +146,34 @@ impl Constraint<'_> {
         s.lambda.resize(n, 0.0);
         s.delta.resize(n, [0.0; 3]);
         s.pairs.resize(nb.num_pairs(), [[0.0; 3]; 2]);
+        s.solid.resize(n, [0.0; 3]);
         let xs: &[[f32; 3]] = x;
         let split = |i: usize| nb.row_splits[i];
         let over: f64 = nb
             .row_blocks_mut(&mut s.pairs, 1, ROWS)
             .into_par_iter()
             .zip(s.lambda.par_chunks_mut(ROWS))
-            .map(|((r0, _, pairs), chunk)| {
+            .zip(s.solid.par_chunks_mut(ROWS))
+            .map(|(((r0, _, pairs), chunk), solid)| {
                 let mut over = 0.0f64;
-                for (o, l) in chunk.iter_mut().enumerate() {
+                for (o, (l, g)) in chunk.iter_mut().zip(solid).enumerate() {
                     let i = r0 + o;
                     let slots = split(i) - split(r0)..split(i + 1) - split(r0);
-                    let (rho, lambda) = self.lambda(xs, i, &mut pairs[slots]);
+                    let (rho, lambda) = self.lambda(xs, i, &mut pairs[slots], g);
                     *l = lambda;
                     over += (rho / self.rest.density - 1.0).max(0.0) as f64;
                 }
                 over
             })
             .sum();
-        let (lambda, pairs) = (&s.lambda, &s.pairs);
+        let (lambda, pairs, solid) = (&s.lambda, &s.pairs, &s.solid);
         s.delta
             .par_chunks_mut(ROWS)
             .enumerate()
             .for_each(|(b, chunk)| {
                 for (o, d) in chunk.iter_mut().enumerate() {
                     let i = b * ROWS + o;
-                    *d = self.delta(lambda, i, &pairs[split(i)..split(i + 1)]);
+                    *d = self.delta(lambda, i, &pairs[split(i)..split(i + 1)], solid[i]);
                 }
             });
         let (dist, mu) = (self.params.collision_distance, self.params.dynamic_friction);

@@ -5,6 +5,8 @@
 //! public proxy of FleX's fluid step) `C(q) = −6q³ + 7q² − 1`, q = r/h: repulsive
 //! below h/2, attractive from h/2 to h.
 
+use crate::params::RestPacking;
+
 /// The poly6 and spiky kernels of support `h`.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Kernels {
@@ -53,6 +55,28 @@ impl Kernels {
         [s * x[0], s * x[1], s * x[2]]
     }
 
+    /// The poly6 kernel's mass beyond a plane at distance `d` from its centre,
+    /// `Φ(d) = ∫_{z > d} W`, and `Φ'(d)`: `Φ(d) = 315/(256 h⁹) ∫_d^h (h² −
+    /// z²)⁴ dz` (½ at d = 0, 0 from h on). A half-space of fluid at ρ0 beyond
+    /// a plane adds `ρ0 Φ(d)` to a particle's kernel sum.
+    #[inline(always)]
+    pub fn half_space(&self, d: f32) -> (f32, f32) {
+        if d >= self.h {
+            return (0.0, 0.0);
+        }
+        let d = d.max(0.0);
+        let (h, h2) = (self.h, self.h2);
+        let f = |z: f32| {
+            let z2 = z * z;
+            z * (h2 * h2 * h2 * h2
+                - z2 * (4.0 / 3.0 * h2 * h2 * h2
+                    - z2 * (6.0 / 5.0 * h2 * h2 - z2 * (4.0 / 7.0 * h2 - z2 / 9.0))))
+        };
+        let c = 315.0 / (256.0 * h.powi(9));
+        let e = h2 - d * d;
+        (c * (f(h) - f(d)), -c * e * e * e * e)
+    }
+
     /// The cohesion kernel `C(r/h)` (dimensionless), zero beyond h.
     #[inline(always)]
     pub fn cohesion(&self, r: f32) -> f32 {
@@ -66,7 +90,7 @@ impl Kernels {
 
 /// The rest state of a fluid at spacing `rest` (FleX derives the rest density
 /// "from the rest distance and radius"; docs/pbf.md, "Rest density"): the kernel
-/// sum of a particle in a hexagonal close packing of nearest distance `rest`,
+/// sum of a particle in the lattice `packing` of nearest distance `rest`,
 /// itself included, and the λ denominator `Σ_k |∇_k C|²` of that particle.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct RestState {
@@ -78,23 +102,29 @@ pub struct RestState {
     pub neighbours: usize,
 }
 
-/// The close-packed rest state of spacing `rest` with the kernels `k`.
-pub fn rest_state(k: &Kernels, rest: f32) -> RestState {
+/// The rest state of lattice `packing` at spacing `rest` with the kernels `k`.
+pub fn rest_state(k: &Kernels, rest: f32, packing: RestPacking) -> RestState {
     let h = k.support();
     let n = (h / rest).ceil() as i32 + 1;
     let mut density = k.w(0.0) as f64;
     let mut sum_grad = [0.0f64; 3];
     let mut grad_sq = 0.0f64;
     let mut neighbours = 0;
-    // FCC lattice (a hexagonal close packing of the same density): the cube
-    // corners and face centres of cell a = √2 · rest.
-    let a = std::f64::consts::SQRT_2 * rest as f64;
-    let basis = [
-        [0.0, 0.0, 0.0],
-        [0.5, 0.5, 0.0],
-        [0.5, 0.0, 0.5],
-        [0.0, 0.5, 0.5],
-    ];
+    // Cubic: one point per cell of side `rest`. Close packed: FCC (as dense
+    // as a hexagonal close packing), the cube corners and face centres of
+    // cell a = √2 · rest.
+    let (a, basis): (f64, &[[f64; 3]]) = match packing {
+        RestPacking::Cubic => (rest as f64, &[[0.0, 0.0, 0.0]]),
+        RestPacking::ClosePacked => (
+            std::f64::consts::SQRT_2 * rest as f64,
+            &[
+                [0.0, 0.0, 0.0],
+                [0.5, 0.5, 0.0],
+                [0.5, 0.0, 0.5],
+                [0.0, 0.5, 0.5],
+            ],
+        ),
+    };
     for i in -n..=n {
         for j in -n..=n {
             for l in -n..=n {
@@ -157,6 +187,31 @@ mod tests {
     }
 
     #[test]
+    fn the_half_space_mass_is_the_kernel_s_integral_beyond_the_plane() {
+        let k = Kernels::new(0.1);
+        assert!((k.half_space(0.0).0 - 0.5).abs() < 1e-5);
+        assert_eq!(k.half_space(0.1), (0.0, 0.0));
+        // A lattice sum over a fine grid beyond z = d, and Φ' by differences.
+        let d = 0.03f32;
+        let s = 0.002f32;
+        let n = (0.1 / s) as i32 + 1;
+        let mut sum = 0.0f64;
+        for i in -n..=n {
+            for j in -n..=n {
+                for l in 0..=n {
+                    let z = d + (l as f32 + 0.5) * s;
+                    let (x, y) = (i as f32 * s, j as f32 * s);
+                    sum += k.w(x * x + y * y + z * z) as f64 * (s * s * s) as f64;
+                }
+            }
+        }
+        let (phi, dphi) = k.half_space(d);
+        assert!((phi as f64 - sum).abs() < 2e-3, "{phi} {sum}");
+        let fd = (k.half_space(d + 1e-3).0 - k.half_space(d - 1e-3).0) / 2e-3;
+        assert!((dphi - fd).abs() < 1e-3 * fd.abs().max(1.0), "{dphi} {fd}");
+    }
+
+    #[test]
     fn cohesion_is_repulsive_below_half_h_and_attractive_above() {
         let k = Kernels::new(0.1);
         assert_eq!(k.cohesion(0.0), -1.0);
@@ -166,17 +221,26 @@ mod tests {
     }
 
     #[test]
-    fn the_close_packing_at_the_dambreak_spacing_has_its_12_plus_neighbours() {
+    fn the_rest_lattices_at_the_dambreak_spacing_have_their_neighbour_shells() {
         let k = Kernels::new(0.1);
-        let r = rest_state(&k, 0.055);
+        let fcc = rest_state(&k, 0.055, RestPacking::ClosePacked);
         // FCC shells within 0.1: 12 at 0.055, 6 at 0.0778, 24 at 0.0953.
-        assert_eq!(r.neighbours, 42);
-        assert!(r.density > k.w(0.0) && r.grad_sq > 0.0);
-        // A cubic lattice at the same spacing is less dense (docs/pbf.md).
-        let cubic: f32 = (-2i32..=2)
+        assert_eq!(fcc.neighbours, 42);
+        // Cubic: 6 at 0.055, 12 at 0.0778, 8 at 0.0953.
+        let cubic = rest_state(&k, 0.055, RestPacking::Cubic);
+        assert_eq!(cubic.neighbours, 26);
+        let sum: f32 = (-2i32..=2)
             .flat_map(|i| (-2i32..=2).flat_map(move |j| (-2i32..=2).map(move |l| (i, j, l))))
             .map(|(i, j, l)| k.w(((i * i + j * j + l * l) as f32) * 0.055 * 0.055))
             .sum();
-        assert!(cubic < r.density, "{cubic} {}", r.density);
+        assert!((cubic.density - sum).abs() < 1e-3 * sum, "{sum} {cubic:?}");
+        // The kernel sums are near the lattices' number densities.
+        let n = 1.0 / 0.055f32.powi(3);
+        assert!((cubic.density / n - 1.0).abs() < 0.1, "{cubic:?}");
+        assert!(
+            (fcc.density / (std::f32::consts::SQRT_2 * n) - 1.0).abs() < 0.1,
+            "{fcc:?}"
+        );
+        assert!(cubic.grad_sq > 0.0 && fcc.grad_sq > cubic.grad_sq);
     }
 }

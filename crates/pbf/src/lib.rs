@@ -24,6 +24,6 @@ pub mod planes;
 pub mod solver;
 pub mod velocity;
 
-pub use params::{PbfError, PbfParams};
+pub use params::{PbfError, PbfParams, RestPacking};
 pub use planes::{Plane, Sphere};
 pub use solver::{DensityError, PbfSolver, SubstepStats};

@@ -31,6 +31,11 @@ pub struct PbfParams {
     pub vorticity_confinement: f32,
     /// `cohesion`: strength of the pair cohesion (dimensionless). DamBreak 0.02.
     pub cohesion: f32,
+    /// `solidPressure`: how much of a rest-density fluid the planes stand for
+    /// in a particle's density: `ρ_i += solidPressure · ρ0 Φ(d)` per plane at
+    /// distance d (docs/pbf.md, "Solid pressure"). PyFleX's DamBreak sets 0;
+    /// default 1, without which the fluid packs against the planes.
+    pub solid_pressure: f32,
     /// `relaxationFactor`: over-relaxation of each iteration's position
     /// correction, which is scaled by `1 + relaxationFactor`. DamBreak 0.
     pub relaxation_factor: f32,
@@ -44,6 +49,10 @@ pub struct PbfParams {
     pub max_acceleration: f32,
     /// `maxSpeed`: bound on a particle's speed (m/s). PyFleX unbounded.
     pub max_speed: f32,
+    /// How the particles pack at the rest density (FleX: "the distance fluid
+    /// particles are spaced at the rest density"). Default
+    /// [`RestPacking::Cubic`].
+    pub rest_packing: RestPacking,
     /// Constraint-force mixing of the density constraint's λ, as a fraction of
     /// the denominator of a particle at rest density (FleX does not expose it;
     /// SPlisHSPlasH uses an absolute 1e-6). Default 1e-4.
@@ -62,13 +71,28 @@ impl Default for PbfParams {
             vorticity_confinement: 40.0,
             cohesion: 0.02,
             relaxation_factor: 0.0,
+            solid_pressure: 1.0,
             collision_distance: 0.01,
             dynamic_friction: 0.01,
             max_acceleration: 100.0,
             max_speed: f32::MAX,
+            rest_packing: RestPacking::Cubic,
             constraint_mixing: 1e-4,
         }
     }
+}
+
+/// The lattice whose kernel sum at spacing `fluidRestDistance` is the rest
+/// density ρ0 (docs/pbf.md, "Rest density").
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "camelCase")]
+pub enum RestPacking {
+    /// The cubic lattice FleX seeds fluid blocks on: a block as seeded is at
+    /// rest density, as DFSPH's and DeepLagrangianFluids' fluids are.
+    Cubic,
+    /// A close packing of nearest distance `fluidRestDistance` (the SPNets
+    /// PBF's recipe): √2 times as dense, so a seeded block contracts.
+    ClosePacked,
 }
 
 /// What went wrong. Every variant names the parameter, or the substep and the
@@ -139,6 +163,7 @@ impl PbfParams {
             ("vorticityConfinement", self.vorticity_confinement),
             ("cohesion", self.cohesion),
             ("relaxationFactor", self.relaxation_factor),
+            ("solidPressure", self.solid_pressure),
             ("collisionDistance", self.collision_distance),
             ("dynamicFriction", self.dynamic_friction),
             ("constraintMixing", self.constraint_mixing),

@@ -97,7 +97,7 @@ impl PbfSolver {
             )));
         }
         let kernels = Kernels::new(params.radius);
-        let rest = rest_state(&kernels, params.fluid_rest_distance);
+        let rest = rest_state(&kernels, params.fluid_rest_distance, params.rest_packing);
         Ok(PbfSolver {
             params,
             kernels,
@@ -343,10 +343,19 @@ impl PbfSolver {
         let nb =
             micelle_core::neighbors::search_within(&self.x, SearchParams::new(self.params.radius));
         let k = &self.kernels;
+        let c = Constraint {
+            neighbours: &nb,
+            kernels: k,
+            rest: &self.rest,
+            params: &self.params,
+            planes: &self.planes,
+            sphere: self.sphere.as_ref(),
+        };
         (0..self.x.len())
             .into_par_iter()
             .map(|i| {
                 let rho: f32 = k.w(0.0)
+                    + c.solid_density(self.x[i]).0
                     + nb.neighbors(i)
                         .iter()
                         .map(|&j| {

@@ -1,19 +1,27 @@
 //! A PBF fluid at rest stays at rest, and a particle on a plane stays
 //! `collisionDistance` off it (docs/pbf.md, "Tests").
 
-use micelle_pbf::{PbfParams, PbfSolver, Plane};
+use micelle_pbf::{PbfParams, PbfSolver, Plane, RestPacking};
 
-/// An FCC block of `cells` cubic cells a side at the rest spacing, resting on
-/// the floor, and the five planes of a box that holds it exactly.
+/// A block of `cells` lattice cells a side at the rest spacing (the lattice
+/// of `p.rest_packing`), resting on the floor, and the five planes of a box
+/// that holds it.
 fn packed_block(p: &PbfParams, cells: usize) -> (Vec<[f32; 3]>, Vec<Plane>) {
-    let a = std::f32::consts::SQRT_2 * p.fluid_rest_distance;
-    let d = p.collision_distance;
-    let basis = [
-        [0.0, 0.0, 0.0],
-        [0.5, 0.5, 0.0],
-        [0.5, 0.0, 0.5],
-        [0.0, 0.5, 0.5],
-    ];
+    let (a, basis): (f32, &[[f32; 3]]) = match p.rest_packing {
+        RestPacking::Cubic => (p.fluid_rest_distance, &[[0.0; 3]]),
+        RestPacking::ClosePacked => (
+            std::f32::consts::SQRT_2 * p.fluid_rest_distance,
+            &[
+                [0.0, 0.0, 0.0],
+                [0.5, 0.5, 0.0],
+                [0.5, 0.0, 0.5],
+                [0.0, 0.5, 0.5],
+            ],
+        ),
+    };
+    // Half a spacing from each plane: where the planes' solid pressure (a
+    // half-space of fluid at rest beyond each) holds the outer layer.
+    let d = 0.5 * p.fluid_rest_distance;
     let mut x = Vec::new();
     for i in 0..cells {
         for j in 0..cells {
@@ -28,7 +36,8 @@ fn packed_block(p: &PbfParams, cells: usize) -> (Vec<[f32; 3]>, Vec<Plane>) {
             }
         }
     }
-    let side = 2.0 * d + (cells as f32 - 0.5) * a;
+    let extent = basis.iter().map(|b| b[0]).fold(0.0, f32::max);
+    let side = 2.0 * d + (cells as f32 - 1.0 + extent) * a;
     (x, Plane::open_box([0.0; 3], [side, 0.0, side]))
 }
 
@@ -50,10 +59,27 @@ fn a_resting_block_stays_at_rest() {
     // A close-packed block settles in its box (its free surface sinks in
     // until cohesion holds it: docs/pbf.md, "Resting fluid"); once at rest
     // it stays so, at the rest density.
-    let p = PbfParams::default();
-    let (x0, planes) = packed_block(&p, 5);
+    for rest_packing in [RestPacking::Cubic, RestPacking::ClosePacked] {
+        let p = PbfParams {
+            rest_packing,
+            ..PbfParams::default()
+        };
+        resting_block(
+            &p,
+            if rest_packing == RestPacking::Cubic {
+                8
+            } else {
+                5
+            },
+        );
+    }
+}
+
+/// Settles a block of `cells` cells a side for 5 s, then checks 1 s more.
+fn resting_block(p: &PbfParams, cells: usize) {
+    let (x0, planes) = packed_block(p, cells);
     let n = x0.len();
-    let mut s = PbfSolver::new(x0, vec![[0.0; 3]; n], planes, p).unwrap();
+    let mut s = PbfSolver::new(x0, vec![[0.0; 3]; n], planes, *p).unwrap();
     for _ in 0..300 {
         s.frame(1.0 / 60.0).unwrap();
     }
@@ -65,13 +91,11 @@ fn a_resting_block_stays_at_rest() {
     let mean = d.iter().sum::<f32>() / n as f32;
     let p99 = d[n * 99 / 100];
     let spacing = p.fluid_rest_distance;
-    assert!(
-        mean < 0.1 * spacing && p99 < 0.5 * spacing,
-        "mean {mean}, p99 {p99}"
-    );
+    let what = format!("{:?}: mean {mean}, p99 {p99}", p.rest_packing);
+    assert!(mean < 0.1 * spacing && p99 < 0.5 * spacing, "{what}");
     let e = s.interior_density_error();
-    assert!(e.particles > 20, "{e:?}");
-    assert!(e.mean_abs < 0.01 && e.p99_abs < 0.05, "{e:?}");
+    assert!(e.particles > 20, "{what} {e:?}");
+    assert!(e.mean_abs < 0.01 && e.p99_abs < 0.05, "{what} {e:?}");
 }
 
 #[test]

@@ -119,6 +119,8 @@ pub struct SearchRow {
 pub enum SolverRow {
     /// The DFSPH ground-truth solver.
     Dfsph(DfsphRow),
+    /// The PBF solver of the DamBreak data.
+    Pbf(PbfRow),
     /// The CConv network.
     Cconv(CConvRow),
     /// The Micelle net.
@@ -140,6 +142,22 @@ pub struct DfsphRow {
     pub mean_pressure_iterations: f64,
     /// Stage milliseconds per step.
     pub stages_ms_per_step: Stages,
+    /// Stage milliseconds per frame.
+    pub stages: Stages,
+}
+
+/// PBF on the same dam break as DFSPH's row (FleX units: the block and Box.obj
+/// scaled by 1.1), DamBreak settings.
+#[derive(Clone, Debug, Serialize)]
+pub struct PbfRow {
+    /// Always false.
+    pub rk2: bool,
+    /// Fluid particles.
+    pub particles: usize,
+    /// Milliseconds per FleX frame (1/60 s: `numSubsteps` substeps).
+    pub ms_per_frame: f64,
+    /// Milliseconds per simulated second, to set beside DFSPH's.
+    pub ms_per_simulated_second: f64,
     /// Stage milliseconds per frame.
     pub stages: Stages,
 }
@@ -385,6 +403,49 @@ pub fn bench_dfsph(n: usize, steps: usize) -> Result<DfsphRow, SimError> {
         mean_pressure_iterations: iters as f64 / steps as f64,
         stages: per_step.scaled(DFSPH_STEPS_PER_FRAME),
         stages_ms_per_step: per_step,
+    })
+}
+
+/// Times PBF on the dam break of [`bench_dfsph`] (`n` particles in Box.obj,
+/// both scaled to FleX units): 10 warm-up frames, then `frames`.
+pub fn bench_pbf(n: usize, frames: usize) -> Result<PbfRow, SimError> {
+    use crate::pbf::{FLEX_FPS, FLEX_UNIT};
+    let (lo, hi) = micelle_core::mesh::builtin("Box.obj")
+        .expect("built-in Box.obj")
+        .bounds();
+    let s = FLEX_UNIT as f64;
+    let planes =
+        micelle_pbf::Plane::open_box(lo.map(|c| (c * s) as f32), hi.map(|c| (c * s) as f32));
+    let x: Vec<[f32; 3]> = dam_block(n)
+        .iter()
+        .map(|p| p.map(|c| c * FLEX_UNIT))
+        .collect();
+    let v = vec![[0.0f32; 3]; x.len()];
+    let params = micelle_pbf::PbfParams::default();
+    let mut solver = micelle_pbf::PbfSolver::new(x, v, planes, params)
+        .map_err(|e| SimError::Input(e.to_string()))?;
+    let dt = (1.0 / FLEX_FPS) as f32;
+    let step = |s: &mut micelle_pbf::PbfSolver| {
+        s.frame(dt)
+            .map(|_| ())
+            .map_err(|e| SimError::Input(e.to_string()))
+    };
+    for _ in 0..10 {
+        step(&mut solver)?;
+    }
+    solver.times = Default::default();
+    let frames = frames.max(1);
+    let t = Instant::now();
+    for _ in 0..frames {
+        step(&mut solver)?;
+    }
+    let ms = t.elapsed().as_secs_f64() * 1e3 / frames as f64;
+    Ok(PbfRow {
+        rk2: false,
+        particles: n,
+        ms_per_frame: ms,
+        ms_per_simulated_second: ms * FLEX_FPS,
+        stages: solver.times.scaled(1e3 / frames as f64),
     })
 }
 
@@ -751,6 +812,18 @@ mod tests {
         let lo = b.iter().map(|p| p[1]).fold(f32::INFINITY, f32::min);
         assert!((lo - 0.1).abs() < 1e-6);
         assert!(b.iter().all(|p| p[0].abs() < 1.0 && p[2].abs() < 1.0));
+    }
+
+    #[test]
+    fn pbf_row_times_frames_of_its_four_stages() {
+        let row = bench_pbf(300, 2).unwrap();
+        assert!(row.ms_per_frame > 0.0);
+        assert!((row.ms_per_simulated_second - 60.0 * row.ms_per_frame).abs() < 1e-9);
+        let json = serde_json::to_value(SolverRow::Pbf(row)).unwrap();
+        assert_eq!(json["solver"], "pbf");
+        for stage in ["predict", "neighbours", "density", "velocity"] {
+            assert!(json["stages"][stage].is_f64(), "{stage}");
+        }
     }
 
     #[test]

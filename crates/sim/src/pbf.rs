@@ -1,8 +1,8 @@
 //! PBF (the FleX-like solver, crate `micelle-pbf`) as a [`Simulator`]: the
 //! state is in the records' units and the solver works in FleX's, a length
 //! [`FLEX_UNIT`] times longer (docs/pbf.md, "Units"); it collides with the
-//! container's bounding box as FleX's five planes (floor and four walls, no
-//! ceiling). Each output frame is one FleX frame of `numSubsteps` substeps, and
+//! bounding box of the container's wall particles as FleX's five planes (floor
+//! and four walls, no ceiling). Each output frame is one FleX frame of `numSubsteps` substeps, and
 //! the velocities it hands back are the backward differences of the frames'
 //! positions, as DPI-Nets stores them (docs/pbf.md, "Velocities").
 
@@ -116,8 +116,9 @@ pub struct PbfSim {
 }
 
 impl PbfSim {
-    /// A solver for `start`: its fluid, the planes of its container's
-    /// bounding box; refuses bad parameters in one line.
+    /// A solver for `start`: its fluid, the planes of its wall particles'
+    /// bounding box; refuses bad parameters and a start without walls in one
+    /// line.
     pub fn new(start: &Start, run: PbfRun) -> Result<PbfSim, SimError> {
         if !(run.fps.is_finite() && run.fps > 0.0) {
             return Err(SimError::Input(format!(
@@ -125,9 +126,13 @@ impl PbfSim {
                 run.fps
             )));
         }
-        let (lo, hi) = start.container.bounds();
-        let s = FLEX_UNIT as f64;
-        let planes = Plane::open_box(lo.map(|c| (c * s) as f32), hi.map(|c| (c * s) as f32));
+        if start.walls.is_empty() {
+            return Err(SimError::Input(
+                "PBF needs the container's wall particles to place its planes".into(),
+            ));
+        }
+        let (lo, hi) = start.walls.inner_bounds(0.0);
+        let planes = Plane::open_box(lo.map(|c| c * FLEX_UNIT), hi.map(|c| c * FLEX_UNIT));
         let scale = |v: &[[f32; 3]]| v.iter().map(|p| p.map(|c| c * FLEX_UNIT)).collect();
         let solver = PbfSolver::new(
             scale(&start.state.pos),

@@ -253,9 +253,10 @@ impl Start {
                 seed,
                 offset: s.offset,
                 walls: format!(
-                    "the floor and four walls of the box up to y = {} (records' units), each a regular grid of spacing r sqrt(pi/1.9) with points at the cell centres, normals inside; DFSPH gets a closed box {} high",
+                    "the floor and four walls of the box up to y = {} (records' units), each a regular grid of spacing r sqrt(pi/1.9) with points at the cell centres, normals inside; DFSPH gets a closed box {} high whose floor and walls are {} m outside the planes (its fluid keeps about r from its walls, PBF's collisionDistance)",
                     dambreak::WALL_HEIGHT_DLF,
-                    dambreak::DFSPH_BOX_HEIGHT_DLF
+                    dambreak::DFSPH_BOX_HEIGHT_DLF,
+                    dambreak::DFSPH_WALL_OFFSET_DLF
                 ),
             },
         }

@@ -17,6 +17,13 @@ pub struct Args {
     /// Fluid particle counts for the DFSPH rows (comma-separated; empty for none)
     #[arg(long, default_value = "6000")]
     dfsph_sizes: String,
+    /// Fluid particle counts for the PBF rows (the same dam break in FleX units;
+    /// comma-separated; empty for none)
+    #[arg(long, default_value = "3456")]
+    pbf_sizes: String,
+    /// PBF frames timed per size (1/60 s each)
+    #[arg(long, default_value_t = 30)]
+    pbf_frames: usize,
     /// Fluid particle counts for the surface-reconstruction rows (comma-separated; empty for none)
     #[arg(long, default_value = "6000,100000")]
     surface_sizes: String,
@@ -97,6 +104,7 @@ fn micelle_net(path: &std::path::Path) -> Result<(micelle_learn::micelle_net::Mi
 pub fn run(a: Args) -> Result<()> {
     let sizes = parse_sizes(&a.sizes, "--sizes")?;
     let dfsph_sizes = parse_sizes(&a.dfsph_sizes, "--dfsph-sizes")?;
+    let pbf_sizes = parse_sizes(&a.pbf_sizes, "--pbf-sizes")?;
     let cconv_sizes = parse_sizes(&a.cconv_sizes, "--cconv-sizes")?;
     let surface_sizes = parse_sizes(&a.surface_sizes, "--surface-sizes")?;
     let precisions = parse_precisions(&a.precisions)?;
@@ -183,6 +191,25 @@ pub fn run(a: Args) -> Result<()> {
             );
         }
         report.rows.push(SolverRow::Dfsph(r));
+    }
+    if table && !pbf_sizes.is_empty() {
+        println!();
+        println!(
+            "pbf (the same dam break in FleX units, DamBreak settings: 1/60 s frames of 2 substeps x 4 iterations, {} timed after 10 warm-up)",
+            a.pbf_frames
+        );
+    }
+    for &n in &pbf_sizes {
+        let r = bench::bench_pbf(n, a.pbf_frames)?;
+        if table {
+            let st = stage_list(&r.stages, 2);
+            println!(
+                "{n:>8}  {:.2} ms/frame = {:.3} s per simulated second: {st}",
+                r.ms_per_frame,
+                r.ms_per_simulated_second / 1e3
+            );
+        }
+        report.rows.push(SolverRow::Pbf(r));
     }
     let runs = bench::learned_runs(&cconv_sizes, &precisions);
     if !cconv_sizes.is_empty() {

@@ -25,8 +25,8 @@ pub struct Args {
     seed: u64,
     /// Frames per scene after frame 0: for 6k 800 (16 s at 50 fps,
     /// DeepLagrangianFluids' length, with the splash and the calm phase), for
-    /// dpi-dambreak 300 (5 s at 60 fps: the collapse, the sloshing and the calm
-    /// phase; docs/pbf.md, "Frames per scene")
+    /// dpi-dambreak 420 (7 s at 60 fps: the collapse, the sloshing and two
+    /// seconds of calm; docs/pbf.md, "Frames per scene")
     #[arg(long)]
     frames: Option<usize>,
     /// Fluid particles per scene (exact; 6k only, default 6000)
@@ -53,7 +53,7 @@ pub fn run(a: Args) -> Result<()> {
     }
     let (frames, particles) = match a.dataset {
         Dataset::SixK => (800, 6000),
-        Dataset::DpiDamBreak => (300, micelle_core::dambreak::BLOCK.iter().product()),
+        Dataset::DpiDamBreak => (420, micelle_core::dambreak::BLOCK.iter().product()),
     };
     let spec = DataSpec {
         dataset: a.dataset,

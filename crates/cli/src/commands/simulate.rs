@@ -46,6 +46,10 @@ pub struct Args {
     /// (a learned model steps 1/50 s per frame)
     #[arg(long)]
     fps: Option<f64>,
+    /// Gravity of DFSPH or PBF as X,Y,Z (m/s², the records' units; default DFSPH
+    /// 0,-9.81,0, PBF FleX's 0,-9.8,0 scaled to 0,-8.909,0)
+    #[arg(long, value_parser = parse_gravity, allow_hyphen_values = true)]
+    gravity: Option<[f32; 3]>,
     /// PBF parameters: a JSON object of FleX's names (`{"viscosity": 1.0,
     /// "numIterations": 8}`), the others at the DamBreak scene's values
     #[arg(long)]
@@ -105,7 +109,10 @@ fn refuse_unused_flags(a: &Args) -> Result<()> {
         ("--strict", a.strict),
         ("--seed", a.seed != run.seed),
     ];
-    let physics_only = [("--fps", a.fps.is_some())];
+    let physics_only = [
+        ("--fps", a.fps.is_some()),
+        ("--gravity", a.gravity.is_some()),
+    ];
     let pbf_only = [("--pbf-config", a.pbf_config.is_some())];
     let learned_only = [
         ("--project", m.project),
@@ -143,6 +150,18 @@ fn refuse_unused_flags(a: &Args) -> Result<()> {
         bail!("--fps and --dt must be positive and finite");
     }
     Ok(())
+}
+
+/// `X,Y,Z`, three finite numbers.
+fn parse_gravity(s: &str) -> Result<[f32; 3], String> {
+    let v: Vec<f32> = s
+        .split(',')
+        .map(|c| c.trim().parse::<f32>().map_err(|e| format!("'{s}': {e}")))
+        .collect::<Result<_, _>>()?;
+    match v[..] {
+        [x, y, z] if v.iter().all(|c| c.is_finite()) => Ok([x, y, z]),
+        _ => Err(format!("'{s}': give three finite numbers X,Y,Z")),
+    }
 }
 
 /// Reads the start state from a scene file or a record.
@@ -201,6 +220,9 @@ pub fn run(a: Args) -> Result<()> {
             };
             params.viscosity.viscosity = a.viscosity;
             params.volume_factor = a.volume_factor;
+            if let Some(g) = a.gravity {
+                params.gravity = g;
+            }
             SolverSpec::Dfsph(DfsphRun {
                 params,
                 fps: a.fps.unwrap_or(DfsphRun::default().fps),
@@ -208,10 +230,13 @@ pub fn run(a: Args) -> Result<()> {
             })
         }
         SolverKind::Pbf => {
-            let params = match &a.pbf_config {
+            let mut params = match &a.pbf_config {
                 Some(path) => micelle_sim::pbf::read_params(path)?,
                 None => PbfParams::default(),
             };
+            if let Some(g) = a.gravity {
+                params.gravity = g.map(|c| c * micelle_sim::pbf::FLEX_UNIT);
+            }
             SolverSpec::Pbf(PbfRun {
                 params,
                 fps: a.fps.unwrap_or(PbfRun::default().fps),
