@@ -384,6 +384,10 @@ fn bench_prints_json_rows() {
         "500",
         "--dfsph-steps",
         "5",
+        "--pbf-sizes",
+        "400",
+        "--pbf-frames",
+        "2",
         "--cconv-sizes",
         "300",
         "--train-batch",
@@ -403,7 +407,14 @@ fn bench_prints_json_rows() {
     );
     assert!(dfsph["ms_per_frame"].as_f64().unwrap() > 0.0);
     assert!(dfsph["stages"]["viscosity"].as_f64().is_some());
-    let cconv = &v["rows"][1];
+    let pbf = &v["rows"][1];
+    assert_eq!(
+        (pbf["solver"].as_str(), pbf["particles"].as_u64()),
+        (Some("pbf"), Some(400))
+    );
+    assert!(pbf["ms_per_simulated_second"].as_f64().unwrap() > 0.0);
+    assert!(pbf["stages"]["density"].as_f64().is_some());
+    let cconv = &v["rows"][2];
     assert_eq!(
         (cconv["solver"].as_str(), cconv["particles"].as_u64()),
         (Some("cconv"), Some(300))
@@ -415,7 +426,7 @@ fn bench_prints_json_rows() {
     assert_eq!(
         (
             cconv["precision"].as_str(),
-            v["rows"][2]["precision"].as_str()
+            v["rows"][3]["precision"].as_str()
         ),
         (Some("f32"), Some("bf16"))
     );
@@ -1691,6 +1702,10 @@ fn simulate_pbf_refuses_bad_parameters_and_other_solvers_flags() {
         &["dambreak:x", "whole number"],
     );
     assert!(!out.exists(), "nothing is written on failure");
+    fails_with(
+        &micelle(&["demo", "--solver", "pbf", "--out", o]),
+        &["--solver pbf", "simulate --solver pbf --scene dambreak"],
+    );
     std::fs::write(&cfg, r#"{"viscosity": 1.0}"#).unwrap();
     let v: serde_json::Value = serde_json::from_str(&ok(&micelle(&{
         let mut a = bad.clone();

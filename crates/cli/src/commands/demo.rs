@@ -83,6 +83,11 @@ pub fn run(a: Args) -> Result<()> {
     if a.solver != SolverKind::Micelle && a.rk2 {
         bail!("--rk2, --rk2-paper and --rk2-accel only act on --solver micelle");
     }
+    if a.solver == SolverKind::Pbf {
+        bail!(
+            "--solver pbf: the demo is the default box scene at 50 fps; PBF's is the DamBreak: micelle simulate --solver pbf --scene dambreak --frames 600 --out out/dambreak"
+        );
+    }
     if a.solver == SolverKind::Dfsph
         && (a.project || a.no_project || a.precision.is_some() || a.model.is_some())
     {

@@ -129,13 +129,13 @@ fn refuse_unused_flags(a: &Args) -> Result<()> {
         SolverKind::Dfsph => [set(&learned_only), set(&pbf_only), m.micelle_only()].concat(),
         SolverKind::Pbf => [set(&learned_only), set(&dfsph_only), m.micelle_only()].concat(),
         SolverKind::Cconv => [
-            set(&dfsph_only),
             set(&physics_only),
+            set(&dfsph_only),
             set(&pbf_only),
             m.micelle_only(),
         ]
         .concat(),
-        SolverKind::Micelle => [set(&dfsph_only), set(&physics_only), set(&pbf_only)].concat(),
+        SolverKind::Micelle => [set(&physics_only), set(&dfsph_only), set(&pbf_only)].concat(),
     };
     if !ignored.is_empty() {
         bail!(
