@@ -288,7 +288,13 @@ fn serve_streams_frames_applies_every_command_and_stops_on_ctrl_c() {
     let server = Server::start(&["--random", "1", "--fps", "0"]);
     let mut v = Viewer::connect(&server);
     let scene = v.text("scene");
-    assert!(scene["solvers"].as_array().unwrap().len() == 3, "{scene}");
+    let solvers: Vec<&str> = scene["solvers"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter_map(|s| s.as_str())
+        .collect();
+    assert_eq!(solvers, ["micelle", "cconv", "dfsph", "pbf"], "{scene}");
 
     // At least 100 frames of 6,000 particles from micelle + NN-RK2.
     let (frames, micelle_fps) = v.frames(120);
@@ -431,6 +437,15 @@ fn serve_streams_frames_applies_every_command_and_stops_on_ctrl_c() {
     assert!(frames.iter().all(|f| f.pos.len() <= 6000 + added));
     let s = v.stats();
     assert_eq!(s["solver"], "dfsph");
+    assert!(s["error"].is_null(), "{s}");
+
+    // And to PBF: the planes of the box put back any particle out of it.
+    let n = frames.last().map_or(0, |f| f.pos.len());
+    v.ok(r#"{"type": "solver", "value": "pbf"}"#);
+    let (frames, _) = v.frames(4);
+    assert!(frames.iter().all(|f| f.pos.len() == n));
+    let s = v.stats();
+    assert_eq!(s["solver"], "pbf");
     assert!(s["error"].is_null(), "{s}");
 
     // Reset: frame 0 of the scene again, default gravity, no sphere.
