@@ -15,16 +15,11 @@ import msgpack
 import msgpack_numpy
 import numpy as np
 import zstandard as zstd
+from splishsplash_run import read_record as read
 
 R = 0.025                 # DLF particle radius
 CD = 0.01 / 1.1           # FleX collisionDistance in the records' units
-G = 9.8 / 1.1             # FleX gravity in the records' units
 FPS = 60.0
-
-
-def read(path):
-    raw = zstd.ZstdDecompressor().decompress(open(path, "rb").read())
-    return msgpack.unpackb(raw, raw=False, object_hook=msgpack_numpy.decode)
 
 
 def frames(folder):

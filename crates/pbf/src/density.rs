@@ -56,7 +56,24 @@ pub struct Constraint<'a> {
 const ROWS: usize = 256;
 
 impl Constraint<'_> {
-    /// The density `ρ_i` of particle i at positions `x` and its λ; fills
+    /// The kernel sum `ρ_i` of particle i at positions `x`: itself, its
+    /// neighbours and the planes' term.
+    pub fn density(&self, x: &[[f32; 3]], i: usize) -> f32 {
+        let k = self.kernels;
+        k.w(0.0)
+            + self.solid_density(x[i]).0
+            + self
+                .neighbours
+                .neighbors(i)
+                .iter()
+                .map(|&j| {
+                    let d = sub(x[i], x[j as usize]);
+                    k.w(dot(d, d))
+                })
+                .sum::<f32>()
+    }
+
+    /// The constraint `C_i` of particle i at positions `x` and its λ; fills
     /// `pairs` (i's slots) with each pair's gradient and cohesion vector.
     #[inline]
     fn lambda(
@@ -88,7 +105,7 @@ impl Constraint<'_> {
         let eps = self.params.constraint_mixing * self.rest.grad_sq;
         // λ ρ0² form: Σ|∇C|² ρ0² = |Σ∇W|² + Σ|∇W|².
         let lambda = -c * rho0 * rho0 / (dot(sum, sum) + sq + eps);
-        (rho, lambda)
+        (c, lambda)
     }
 
     /// The planes' part of the kernel sum at `x` (`solidPressure · ρ0 Φ(d)`
@@ -159,9 +176,9 @@ impl Constraint<'_> {
                 for (o, (l, g)) in chunk.iter_mut().zip(solid).enumerate() {
                     let i = r0 + o;
                     let slots = split(i) - split(r0)..split(i + 1) - split(r0);
-                    let (rho, lambda) = self.lambda(xs, i, &mut pairs[slots], g);
+                    let (c, lambda) = self.lambda(xs, i, &mut pairs[slots], g);
                     *l = lambda;
-                    over += (rho / self.rest.density - 1.0).max(0.0) as f64;
+                    over += c as f64;
                 }
                 over
             })

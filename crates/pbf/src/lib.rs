@@ -26,4 +26,4 @@ pub mod velocity;
 
 pub use params::{PbfError, PbfParams, RestPacking};
 pub use planes::{Plane, Sphere};
-pub use solver::{DensityError, PbfSolver, SubstepStats};
+pub use solver::{DensityError, PbfSolver, SubstepMeans, SubstepStats};

@@ -50,6 +50,17 @@ pub struct DensityError {
     pub mean_signed: f64,
 }
 
+/// Means over the substeps so far of their [`SubstepStats`].
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
+pub struct SubstepMeans {
+    /// Of `over_density_first`.
+    pub over_density_first: f64,
+    /// Of `over_density_last`.
+    pub over_density_last: f64,
+    /// Of `mean_neighbours`.
+    pub neighbours: f64,
+}
+
 /// A PBF fluid between collision planes.
 #[derive(Clone, Debug)]
 pub struct PbfSolver {
@@ -71,7 +82,8 @@ pub struct PbfSolver {
     density: DensityScratch,
     velocity: VelocityScratch,
     substeps: u64,
-    time: f64,
+    /// Sums over the substeps of their statistics (for [`PbfSolver::means`]).
+    sums: SubstepMeans,
     /// Wall-clock seconds per stage, summed over substeps: `predict`,
     /// `neighbours`, `density`, `velocity`.
     pub times: Stages,
@@ -113,7 +125,7 @@ impl PbfSolver {
             density: DensityScratch::default(),
             velocity: VelocityScratch::default(),
             substeps: 0,
-            time: 0.0,
+            sums: SubstepMeans::default(),
             times: Stages::default(),
         })
     }
@@ -149,14 +161,19 @@ impl PbfSolver {
         self.rest
     }
 
-    /// Simulated time (s).
-    pub fn time(&self) -> f64 {
-        self.time
-    }
-
     /// Substeps taken.
     pub fn substeps(&self) -> u64 {
         self.substeps
+    }
+
+    /// The means of the substeps' statistics so far.
+    pub fn means(&self) -> SubstepMeans {
+        let n = self.substeps.max(1) as f64;
+        SubstepMeans {
+            over_density_first: self.sums.over_density_first / n,
+            over_density_last: self.sums.over_density_last / n,
+            neighbours: self.sums.neighbours / n,
+        }
     }
 
     /// Adds particles (an emitter; a non-finite one fails the next substep).
@@ -190,25 +207,23 @@ impl PbfSolver {
         let (first, last) = times.time("density", || self.solve_density());
         times.time("velocity", || self.update_velocities(dt));
         self.times = times;
-        if let Some(i) = self
-            .x
-            .iter()
-            .chain(&self.v)
-            .position(|p| !p.iter().all(|c| c.is_finite()))
-        {
+        if let Some(particle) = non_finite(&self.x, &self.v) {
             return Err(PbfError::NonFinite {
                 substep: self.substeps,
-                particle: i % self.x.len(),
+                particle,
             });
         }
         self.substeps += 1;
-        self.time += dt as f64;
-        Ok(SubstepStats {
+        let stats = SubstepStats {
             dt,
             over_density_first: first,
             over_density_last: last,
             mean_neighbours: self.neighbours.mean_count() as f32,
-        })
+        };
+        self.sums.over_density_first += stats.over_density_first as f64;
+        self.sums.over_density_last += stats.over_density_last as f64;
+        self.sums.neighbours += stats.mean_neighbours as f64;
+        Ok(stats)
     }
 
     /// Stage 1: gravity, the speed cap, the prediction and its collisions.
@@ -342,10 +357,9 @@ impl PbfSolver {
     pub fn density_errors(&self) -> Vec<f32> {
         let nb =
             micelle_core::neighbors::search_within(&self.x, SearchParams::new(self.params.radius));
-        let k = &self.kernels;
         let c = Constraint {
             neighbours: &nb,
-            kernels: k,
+            kernels: &self.kernels,
             rest: &self.rest,
             params: &self.params,
             planes: &self.planes,
@@ -353,18 +367,7 @@ impl PbfSolver {
         };
         (0..self.x.len())
             .into_par_iter()
-            .map(|i| {
-                let rho: f32 = k.w(0.0)
-                    + c.solid_density(self.x[i]).0
-                    + nb.neighbors(i)
-                        .iter()
-                        .map(|&j| {
-                            let d = sub(self.x[i], self.x[j as usize]);
-                            k.w(dot(d, d))
-                        })
-                        .sum::<f32>();
-                rho / self.rest.density - 1.0
-            })
+            .map(|i| c.density(&self.x, i) / self.rest.density - 1.0)
             .collect()
     }
 }
@@ -378,15 +381,18 @@ fn check_state(x: &[[f32; 3]], v: &[[f32; 3]]) -> Result<(), PbfError> {
             v.len()
         )));
     }
-    if let Some(i) = x
-        .iter()
-        .chain(v)
-        .position(|p| !p.iter().all(|c| c.is_finite()))
-    {
+    if let Some(i) = non_finite(x, v) {
         return Err(PbfError::Input(format!(
-            "particle {} has a non-finite position or velocity",
-            i % x.len()
+            "particle {i} has a non-finite position or velocity"
         )));
     }
     Ok(())
+}
+
+/// The first particle with a non-finite position or velocity.
+fn non_finite(x: &[[f32; 3]], v: &[[f32; 3]]) -> Option<usize> {
+    x.iter()
+        .chain(v)
+        .position(|p| !p.iter().all(|c| c.is_finite()))
+        .map(|i| i % x.len().max(1))
 }

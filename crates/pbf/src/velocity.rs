@@ -18,8 +18,15 @@ use rayon::prelude::*;
 #[derive(Clone, Debug, Default)]
 pub struct VelocityScratch {
     omega: Vec<[f32; 3]>,
+    /// |ω| of each particle.
+    omega_len: Vec<f32>,
+    /// `∇W(x_ij)` of each pair slot, from the curl pass for the η pass.
+    grads: Vec<[f32; 3]>,
     out: Vec<[f32; 3]>,
 }
+
+/// Rows per rayon task of the passes that fill per-pair data.
+const ROWS: usize = 256;
 
 /// Fedkiw's ε per unit of FleX's `vorticityConfinement`. FleX's own scaling
 /// is closed; this one makes the DamBreak's 40 Fedkiw's ε = 1, inside the
@@ -57,29 +64,38 @@ pub fn vorticity_confinement(
 ) {
     let n = x.len();
     s.omega.resize(n, [0.0; 3]);
+    s.grads.resize(nb.num_pairs(), [0.0; 3]);
     let vs: &[[f32; 3]] = v;
-    s.omega.par_iter_mut().enumerate().for_each(|(i, w)| {
-        let mut o = [0.0f32; 3];
-        for &j in nb.neighbors(i) {
-            let j = j as usize;
-            let d = sub(x[i], x[j]);
-            let g = k.grad(d, dot(d, d).sqrt());
-            axpy(&mut o, volume, cross(g, sub(vs[j], vs[i])));
-        }
-        *w = o;
-    });
-    let omega = &s.omega;
+    let split = |i: usize| nb.row_splits[i];
+    nb.row_blocks_mut(&mut s.grads, 1, ROWS)
+        .into_par_iter()
+        .zip(s.omega.par_chunks_mut(ROWS))
+        .for_each(|((r0, _, grads), omega)| {
+            for (o, w) in omega.iter_mut().enumerate() {
+                let i = r0 + o;
+                let slots = split(i) - split(r0)..split(i + 1) - split(r0);
+                let mut acc = [0.0f32; 3];
+                for (&j, g) in nb.neighbors(i).iter().zip(&mut grads[slots]) {
+                    let j = j as usize;
+                    let d = sub(x[i], x[j]);
+                    *g = k.grad(d, dot(d, d).sqrt());
+                    axpy(&mut acc, volume, cross(*g, sub(vs[j], vs[i])));
+                }
+                *w = acc;
+            }
+        });
+    s.omega_len.clear();
+    s.omega_len
+        .extend(s.omega.iter().map(|w| dot(*w, *w).sqrt()));
+    let (omega, omega_len, grads) = (&s.omega, &s.omega_len, &s.grads);
     let scale = dt * eps * k.support();
     v.par_iter_mut().enumerate().for_each(|(i, vi)| {
         let wi = omega[i];
-        let ai = dot(wi, wi).sqrt();
+        let ai = omega_len[i];
         let mut eta = [0.0f32; 3];
-        for &j in nb.neighbors(i) {
-            let j = j as usize;
-            let d = sub(x[i], x[j]);
-            let g = k.grad(d, dot(d, d).sqrt());
-            let aj = dot(omega[j], omega[j]).sqrt();
-            axpy(&mut eta, volume * (aj - ai), g);
+        let slots = split(i)..split(i + 1);
+        for (&j, g) in nb.neighbors(i).iter().zip(&grads[slots]) {
+            axpy(&mut eta, volume * (omega_len[j as usize] - ai), *g);
         }
         let len = dot(eta, eta).sqrt();
         if len > 1e-12 {

@@ -416,28 +416,19 @@ pub fn bench_pbf(n: usize, frames: usize) -> Result<PbfRow, SimError> {
     let s = FLEX_UNIT as f64;
     let planes =
         micelle_pbf::Plane::open_box(lo.map(|c| (c * s) as f32), hi.map(|c| (c * s) as f32));
-    let x: Vec<[f32; 3]> = dam_block(n)
-        .iter()
-        .map(|p| p.map(|c| c * FLEX_UNIT))
-        .collect();
+    let x = crate::pbf::to_flex(&dam_block(n));
     let v = vec![[0.0f32; 3]; x.len()];
     let params = micelle_pbf::PbfParams::default();
-    let mut solver = micelle_pbf::PbfSolver::new(x, v, planes, params)
-        .map_err(|e| SimError::Input(e.to_string()))?;
+    let mut solver = micelle_pbf::PbfSolver::new(x, v, planes, params)?;
     let dt = (1.0 / FLEX_FPS) as f32;
-    let step = |s: &mut micelle_pbf::PbfSolver| {
-        s.frame(dt)
-            .map(|_| ())
-            .map_err(|e| SimError::Input(e.to_string()))
-    };
     for _ in 0..10 {
-        step(&mut solver)?;
+        solver.frame(dt)?;
     }
     solver.times = Default::default();
     let frames = frames.max(1);
     let t = Instant::now();
     for _ in 0..frames {
-        step(&mut solver)?;
+        solver.frame(dt)?;
     }
     let ms = t.elapsed().as_secs_f64() * 1e3 / frames as f64;
     Ok(PbfRow {

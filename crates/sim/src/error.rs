@@ -28,6 +28,9 @@ pub enum SimError {
     /// The DFSPH solver failed.
     #[error(transparent)]
     Dfsph(#[from] micelle_dfsph::DfsphError),
+    /// The PBF solver refused its input or failed.
+    #[error(transparent)]
+    Pbf(#[from] micelle_pbf::PbfError),
     /// A thread pool could not be made.
     #[error(transparent)]
     ThreadPool(#[from] rayon::ThreadPoolBuildError),

@@ -32,6 +32,14 @@ pub enum Dataset {
 }
 
 impl Dataset {
+    /// Every data set, in the order the CLI lists them.
+    pub const ALL: [Dataset; 2] = [Dataset::SixK, Dataset::DpiDamBreak];
+
+    /// The data set named `name`, if there is one.
+    pub fn parse(name: &str) -> Option<Dataset> {
+        Dataset::ALL.into_iter().find(|d| d.name() == name)
+    }
+
     /// Its name on the command line.
     pub fn name(self) -> &'static str {
         match self {

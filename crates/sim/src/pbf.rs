@@ -10,7 +10,7 @@ use crate::obstacle::Obstacle;
 use crate::simulator::{SolverReport, State};
 use crate::start::Start;
 use crate::{SimError, Simulator};
-use micelle_pbf::{DensityError, PbfParams, PbfSolver, Plane, Sphere, SubstepStats};
+use micelle_pbf::{DensityError, PbfParams, PbfSolver, Plane, Sphere};
 use serde::Serialize;
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -44,11 +44,9 @@ impl Default for PbfRun {
 /// DamBreak values), checked; refused in one line naming the file.
 pub fn read_params(path: &Path) -> Result<PbfParams, SimError> {
     let text = std::fs::read_to_string(path).map_err(|e| SimError::file(path, e))?;
-    let params: PbfParams = serde_json::from_str(&text)
-        .map_err(|e| SimError::Input(format!("{}: {e}", path.display())))?;
-    params
-        .check()
-        .map_err(|e| SimError::Input(format!("{}: {e}", path.display())))?;
+    let named = |e: &dyn std::fmt::Display| SimError::Input(format!("{}: {e}", path.display()));
+    let params: PbfParams = serde_json::from_str(&text).map_err(|e| named(&e))?;
+    params.check().map_err(|e| named(&e))?;
     Ok(params)
 }
 
@@ -112,7 +110,6 @@ pub struct PbfSim {
     solver: PbfSolver,
     run: PbfRun,
     frames: usize,
-    sums: [f64; 3],
 }
 
 impl PbfSim {
@@ -133,32 +130,23 @@ impl PbfSim {
         }
         let (lo, hi) = start.walls.inner_bounds(0.0);
         let planes = Plane::open_box(lo.map(|c| c * FLEX_UNIT), hi.map(|c| c * FLEX_UNIT));
-        let scale = |v: &[[f32; 3]]| v.iter().map(|p| p.map(|c| c * FLEX_UNIT)).collect();
         let solver = PbfSolver::new(
-            scale(&start.state.pos),
-            scale(&start.state.vel),
+            to_flex(&start.state.pos),
+            to_flex(&start.state.vel),
             planes,
             run.params,
-        )
-        .map_err(|e| SimError::Input(e.to_string()))?;
+        )?;
         Ok(PbfSim {
             solver,
             run,
             frames: 0,
-            sums: [0.0; 3],
         })
     }
+}
 
-    /// The solver (FleX units).
-    pub fn solver(&self) -> &PbfSolver {
-        &self.solver
-    }
-
-    fn record(&mut self, s: &SubstepStats) {
-        self.sums[0] += s.over_density_first as f64;
-        self.sums[1] += s.over_density_last as f64;
-        self.sums[2] += s.mean_neighbours as f64;
-    }
+/// Points (or velocities) in the records' units, in FleX's.
+pub fn to_flex(points: &[[f32; 3]]) -> Vec<[f32; 3]> {
+    points.iter().map(|p| p.map(|c| c * FLEX_UNIT)).collect()
 }
 
 impl Simulator for PbfSim {
@@ -175,14 +163,9 @@ impl Simulator for PbfSim {
             )));
         }
         let frame_dt = (1.0 / self.run.fps) as f32;
-        let dt = self.solver.params.substep(frame_dt);
-        for _ in 0..self.solver.params.num_substeps {
-            let s = self
-                .solver
-                .substep(dt)
-                .map_err(|e| SimError::Input(format!("frame {}: {e}", self.frames + 1)))?;
-            self.record(&s);
-        }
+        self.solver
+            .frame(frame_dt)
+            .map_err(|e| SimError::Input(format!("frame {}: {e}", self.frames + 1)))?;
         self.frames += 1;
         for ((p, v), x) in state
             .pos
@@ -198,10 +181,7 @@ impl Simulator for PbfSim {
     }
 
     fn emit(&mut self, state: &mut State, pos: &[[f32; 3]], vel: &[[f32; 3]]) {
-        let scale = |v: &[[f32; 3]]| -> Vec<[f32; 3]> {
-            v.iter().map(|p| p.map(|c| c * FLEX_UNIT)).collect()
-        };
-        self.solver.add_particles(&scale(pos), &scale(vel));
+        self.solver.add_particles(&to_flex(pos), &to_flex(vel));
         state.extend(pos, vel);
     }
 
@@ -218,15 +198,15 @@ impl Simulator for PbfSim {
 
     fn report(&self) -> Box<dyn SolverReport> {
         let substeps = self.solver.substeps();
-        let n = substeps.max(1) as f64;
+        let means = self.solver.means();
         let frames = self.frames.max(1) as f64;
         Box::new(PbfReport {
             frames: self.frames,
             substeps,
             rest_density: self.solver.rest().density,
-            mean_over_density_first: self.sums[0] / n,
-            mean_over_density_last: self.sums[1] / n,
-            mean_neighbours: self.sums[2] / n,
+            mean_over_density_first: means.over_density_first,
+            mean_over_density_last: means.over_density_last,
+            mean_neighbours: means.neighbours,
             final_interior_density_error: self.solver.interior_density_error(),
             stages_ms_per_frame: self
                 .solver

@@ -41,10 +41,7 @@ pub struct Args {
 }
 
 fn parse_dataset(s: &str) -> Result<Dataset, String> {
-    [Dataset::SixK, Dataset::DpiDamBreak]
-        .into_iter()
-        .find(|d| d.name() == s)
-        .ok_or_else(|| format!("'{s}': the data sets are 6k and dpi-dambreak"))
+    Dataset::parse(s).ok_or_else(|| format!("'{s}': the data sets are 6k and dpi-dambreak"))
 }
 
 pub fn run(a: Args) -> Result<()> {
