@@ -54,6 +54,16 @@ pub struct CConvNet {
     pub precision: Precision,
 }
 
+/// The frame a CConv file micelle writes was trained for (its `cconv`
+/// metadata): DLF's DamBreak configuration differs from the defaults in both.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct CConvSettings {
+    /// Gravity (m/s²) of the explicit step.
+    pub gravity: [f32; 3],
+    /// Time step (s): the interval of the frames it was trained on.
+    pub dt: f32,
+}
+
 /// Everything a network step computes, kept for checks and for training.
 #[derive(Clone, Debug, Default)]
 pub struct StepTrace {
@@ -166,6 +176,16 @@ impl CConvNet {
             }
             None => [0.0, -9.81, 0.0],
         };
+        // A file micelle trained names its frame: the "cconv" metadata wins
+        // over the buffer of DLF's state dict (which has no time step).
+        let (gravity, dt) = match file.metadata.get("cconv") {
+            Some(m) => {
+                let s: CConvSettings = serde_json::from_str(m)
+                    .map_err(|e| LearnError::Metadata(format!("metadata \"cconv\": {e}")))?;
+                (s.gravity, s.dt)
+            }
+            None => (gravity, 0.02),
+        };
         Ok(CConvNet {
             conv0_fluid: conv("conv0_fluid", 4, 32)?,
             conv0_obstacle: conv("conv0_obstacle", 3, 32)?,
@@ -181,7 +201,7 @@ impl CConvNet {
                 dense("dense3", 64, 3)?,
             ],
             gravity,
-            dt: 0.02,
+            dt,
             extent: DLF_EXTENT,
             config,
             precision: Precision::F32,
@@ -507,6 +527,11 @@ impl crate::train::Trainable for CConvNet {
     }
 
     fn metadata(&self) -> std::collections::BTreeMap<String, String> {
-        std::collections::BTreeMap::new()
+        let s = CConvSettings {
+            gravity: self.gravity,
+            dt: self.dt,
+        };
+        let json = serde_json::to_string(&s).expect("plain numbers serialise");
+        std::collections::BTreeMap::from([("cconv".to_owned(), json)])
     }
 }

@@ -221,6 +221,50 @@ fn scene_state(dir: &Path, seed: u64, spec: &DataSpec) -> Result<SceneState, Sim
     Ok(SceneState::Complete)
 }
 
+/// What the frame-rate check reads of an info file.
+#[derive(Deserialize)]
+struct InfoFps {
+    recipe: RecipeFps,
+}
+
+#[derive(Deserialize)]
+struct RecipeFps {
+    fps: f64,
+}
+
+/// The frame rate the info files of a data folder record; None where none
+/// records one (records made elsewhere, e.g. SPlisHSPlasH's); an error that
+/// names the file where two disagree.
+pub fn data_fps(dir: &Path) -> Result<Option<f64>, SimError> {
+    let mut found: Option<(f64, PathBuf)> = None;
+    let entries = std::fs::read_dir(dir).map_err(|e| SimError::file(dir, e))?;
+    for e in entries.flatten() {
+        let path = e.path();
+        if !path.to_string_lossy().ends_with(".info.json") {
+            continue;
+        }
+        let Some(fps) = std::fs::read_to_string(&path)
+            .ok()
+            .and_then(|t| serde_json::from_str::<InfoFps>(&t).ok())
+            .map(|i| i.recipe.fps)
+        else {
+            continue;
+        };
+        match &found {
+            Some((f, first)) if *f != fps => {
+                return Err(SimError::Input(format!(
+                    "{}: records at {fps} fps beside {} at {f}: one data set has one frame rate",
+                    path.display(),
+                    first.display()
+                )));
+            }
+            Some(_) => {}
+            None => found = Some((fps, path)),
+        }
+    }
+    Ok(found.map(|f| f.0))
+}
+
 /// Scene seeds of a generated data folder (from its `<scene>.info.json` files),
 /// sorted.
 pub fn data_seeds(dir: &Path) -> Vec<u64> {

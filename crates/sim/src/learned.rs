@@ -207,7 +207,7 @@ impl Simulator for MicelleSim {
             }
             None => {
                 if let Some(r) = &mut self.relax {
-                    let dt = micelle_learn::FRAME_DT;
+                    let dt = self.driver.net.frame_dt;
                     self.stages.time("relax", || r.apply(&mut x, &mut v, dt));
                 }
             }

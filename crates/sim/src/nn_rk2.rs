@@ -6,9 +6,7 @@
 //! its micelles (docs/method.md §6), and the frames NN-RK2 extrapolates from.
 
 use micelle_core::PointGrid;
-use micelle_learn::micelle_net::{
-    FRAME_DT, MicelleNet, MicelleStats, MicelleStep, PosVel, Rk2Form, bundle,
-};
+use micelle_learn::micelle_net::{MicelleNet, MicelleStats, MicelleStep, PosVel, Rk2Form, bundle};
 
 /// How a Micelle-net rollout makes its frames.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
@@ -76,7 +74,7 @@ impl NnRk2 {
         self.carried = Carried::default();
     }
 
-    /// Advances one 1/50 s frame from (`pos`, `vel`) in the container whose wall
+    /// Advances one frame (the net's `frame_dt`) from (`pos`, `vel`) in the container whose wall
     /// particles are `box_pos`/`box_normals` (searched through `walls`): a
     /// network call, or the frame a previous call left due. Returns the new
     /// positions and velocities, and the network call's step (micelles, scales,
@@ -100,7 +98,7 @@ impl NnRk2 {
                 &delta2,
                 self.form(),
                 self.net.gravity,
-                FRAME_DT,
+                self.net.frame_dt,
             );
             return (x, v, None);
         }
@@ -141,6 +139,7 @@ impl NnRk2 {
 mod tests {
     use super::*;
     use micelle_core::Walls;
+    use micelle_learn::FRAME_DT;
 
     /// 600 particles falling and turning above a floor of 900 wall particles.
     fn falling_block() -> (Vec<[f32; 3]>, Vec<[f32; 3]>, Walls) {

@@ -234,6 +234,18 @@ pub struct RolloutFlags {
 }
 
 /// A margin of the mean-scale rule: finite and not negative.
+/// `X,Y,Z`, three finite numbers (a gravity vector).
+pub fn parse_gravity(s: &str) -> std::result::Result<[f32; 3], String> {
+    let v: Vec<f32> = s
+        .split(',')
+        .map(|c| c.trim().parse::<f32>().map_err(|e| format!("'{s}': {e}")))
+        .collect::<std::result::Result<_, _>>()?;
+    match v[..] {
+        [x, y, z] if v.iter().all(|c| c.is_finite()) => Ok([x, y, z]),
+        _ => Err(format!("'{s}': give three finite numbers X,Y,Z")),
+    }
+}
+
 pub fn margin(s: &str) -> std::result::Result<f32, String> {
     match s.parse::<f32>() {
         Ok(m) if m.is_finite() && m >= 0.0 => Ok(m),

@@ -48,7 +48,7 @@ pub struct Args {
     fps: Option<f64>,
     /// Gravity of DFSPH or PBF as X,Y,Z (m/s², the records' units; default DFSPH
     /// 0,-9.81,0, PBF FleX's 0,-9.8,0 scaled to 0,-8.909,0)
-    #[arg(long, value_parser = parse_gravity, allow_hyphen_values = true)]
+    #[arg(long, value_parser = super::parse_gravity, allow_hyphen_values = true)]
     gravity: Option<[f32; 3]>,
     /// PBF parameters: a JSON object of FleX's names (`{"viscosity": 1.0,
     /// "numIterations": 8}`), the others at the DamBreak scene's values
@@ -150,18 +150,6 @@ fn refuse_unused_flags(a: &Args) -> Result<()> {
         bail!("--fps and --dt must be positive and finite");
     }
     Ok(())
-}
-
-/// `X,Y,Z`, three finite numbers.
-fn parse_gravity(s: &str) -> Result<[f32; 3], String> {
-    let v: Vec<f32> = s
-        .split(',')
-        .map(|c| c.trim().parse::<f32>().map_err(|e| format!("'{s}': {e}")))
-        .collect::<Result<_, _>>()?;
-    match v[..] {
-        [x, y, z] if v.iter().all(|c| c.is_finite()) => Ok([x, y, z]),
-        _ => Err(format!("'{s}': give three finite numbers X,Y,Z")),
-    }
 }
 
 /// Reads the start state from a scene file or a record.

@@ -124,6 +124,25 @@ pub struct Args {
     /// by --init keeps its own
     #[arg(long, value_enum)]
     bundle: Option<super::Rk2Arg>,
+    /// Frame rate of the data (the model's time step is stride / fps); default:
+    /// what the data's info files record (60 for `generate --dataset
+    /// dpi-dambreak`), else 50
+    #[arg(long)]
+    fps: Option<f64>,
+    /// Gravity of the network's explicit step as X,Y,Z (m/s²; default: the
+    /// --init model's, else 0,-9.81,0; DLF's DamBreak: 0,-8.91818181818182,0)
+    #[arg(long, value_parser = super::parse_gravity, allow_hyphen_values = true)]
+    gravity: Option<[f32; 3]>,
+    /// Train on the samples as they are, without DLF's random rotation about y
+    /// (DLF's DamBreak configuration: the box is not square)
+    #[arg(long)]
+    no_random_rotation: bool,
+    /// Micelle net: the most particles a micelle holds (cells with more always
+    /// split), in training's griddings and in the model's inference (default
+    /// 100; the paper's DamBreak setting: 64; a model given by --init keeps its
+    /// own unless this is given)
+    #[arg(long)]
+    max_pts: Option<usize>,
     /// Standard deviation (m) of the random-walk noise on each sample's input
     /// frame (x += δ, v += δ/dt; 0: none)
     #[arg(long, default_value_t = 0.0)]
@@ -160,10 +179,32 @@ fn radius(s: &str) -> std::result::Result<f32, String> {
     }
 }
 
+/// The data's frame interval: --fps, checked against what the data's info
+/// files record, or theirs, or 1/50 s.
+fn frame_dt(a: &Args) -> Result<f32> {
+    let dir = micelle_io::rollout::split_dir(&a.data, "train");
+    let recorded = micelle_sim::generate::data_fps(&dir)?;
+    let fps = match (a.fps, recorded) {
+        (Some(f), _) if !(f.is_finite() && f > 0.0) => bail!("--fps must be positive, not {f}"),
+        (Some(f), Some(r)) if f != r => bail!(
+            "{}: its records are at {r} fps, not the --fps {f} given",
+            dir.display()
+        ),
+        (Some(f), _) => f,
+        (None, Some(r)) => r,
+        (None, None) => 1.0 / f64::from(micelle_learn::FRAME_DT),
+    };
+    Ok((1.0 / fps) as f32)
+}
+
 pub fn run(a: Args) -> Result<()> {
     if a.stride == 0 {
         bail!("--stride must be positive");
     }
+    if a.max_pts == Some(0) {
+        bail!("--max-pts must be positive");
+    }
+    let frame_dt = frame_dt(&a)?;
     match a.arch {
         Arch::Cconv => {
             let micelle_only = [
@@ -176,16 +217,21 @@ pub fn run(a: Args) -> Result<()> {
                 ("--normalize-micelles", a.normalize_micelles.is_some()),
                 ("--mean-margin", a.mean_margin.is_some()),
                 ("--bundle", a.bundle.is_some()),
+                ("--max-pts", a.max_pts.is_some()),
             ];
             let given: Vec<&str> = micelle_only.iter().filter(|f| f.1).map(|f| f.0).collect();
             if !given.is_empty() {
                 bail!("{} act on --arch micelle only", given.join(", "));
             }
-            let init = match &a.init {
+            let mut init = match &a.init {
                 Some(p) => Model::load_cconv(p)?,
                 None => CConvNet::init(a.seed),
             };
-            run_training(a, init)
+            init.dt = frame_dt;
+            if let Some(g) = a.gravity {
+                init.gravity = g;
+            }
+            run_training(a, init, frame_dt)
         }
         Arch::Micelle => {
             let mut init = match &a.init {
@@ -195,7 +241,15 @@ pub fn run(a: Args) -> Result<()> {
                 },
                 None => MicelleNet::init(a.seed),
             };
-            init.dt = micelle_learn::micelle_net::FRAME_DT * a.stride as f32;
+            init.frame_dt = frame_dt;
+            init.dt = frame_dt * a.stride as f32;
+            if let Some(g) = a.gravity {
+                init.gravity = g;
+            }
+            if let Some(n) = a.max_pts {
+                init.gridding.max_pts = n;
+                init.scale_gridding.max_pts = n;
+            }
             if let Some(split) = a.split {
                 init.gridding.criterion = match split {
                     Split::VelocityEntropy => Criterion::VelocityEntropy,
@@ -242,12 +296,12 @@ pub fn run(a: Args) -> Result<()> {
                     ),
                 }
             }
-            run_training(a, init)
+            run_training(a, init, frame_dt)
         }
     }
 }
 
-fn run_training<M: Trainable>(a: Args, init: M) -> Result<()> {
+fn run_training<M: Trainable>(a: Args, init: M, frame_dt: f32) -> Result<()> {
     if a.extra_repeat == 0 {
         bail!("--extra-repeat must be positive");
     }
@@ -265,9 +319,10 @@ fn run_training<M: Trainable>(a: Args, init: M) -> Result<()> {
             batch: a.batch,
             lr: a.lr,
             seed: a.seed,
-            random_rotation: true,
+            random_rotation: !a.no_random_rotation,
             stride: a.stride,
             input_noise: a.input_noise,
+            frame_dt,
             precision: a.precision,
             bf16_moments_every: a.bf16_moments_every,
         },

@@ -69,8 +69,11 @@ pub struct MicelleNet {
     pub scale_head: DenseLayer,
     /// Gravity (m/s²).
     pub gravity: [f32; 3],
-    /// Time step (s).
+    /// Time step (s) of one network step.
     pub dt: f32,
+    /// Interval (s) of the frames the net was trained on: a network step spans
+    /// `dt / frame_dt` of them (1/50 s for the 6K data, 1/60 s for the DamBreak).
+    pub frame_dt: f32,
     /// Weight λ of the scale cross-entropy in the loss (docs/method.md §5, **(choice)** 1).
     pub lambda: f32,
     /// Gridding of the first frame and of training steps and labels.
@@ -112,6 +115,18 @@ pub struct Bundle {
 
 fn frame_dt() -> f32 {
     FRAME_DT
+}
+
+fn default_gravity() -> [f32; 3] {
+    [0.0, -9.81, 0.0]
+}
+
+fn is_frame_dt(dt: &f32) -> bool {
+    *dt == FRAME_DT
+}
+
+fn is_default_gravity(g: &[f32; 3]) -> bool {
+    *g == default_gravity()
 }
 
 /// Model files from before the root was a setting gridded from the fluid's cube.
@@ -173,6 +188,17 @@ pub struct MicelleSettings {
     /// Time step of one network step (s): 0.02, or 0.04 for a stride-2 model.
     #[serde(default = "frame_dt")]
     pub dt: f32,
+    /// Interval of the training frames (s; files without it: 1/50). Written
+    /// only where it is not the default, so that the settings of a run begun
+    /// before it existed still match its checkpoint's.
+    #[serde(default = "frame_dt", skip_serializing_if = "is_frame_dt")]
+    pub frame_dt: f32,
+    /// Gravity (m/s²; files without it: DLF's default; written as `frame_dt`).
+    #[serde(
+        default = "default_gravity",
+        skip_serializing_if = "is_default_gravity"
+    )]
+    pub gravity: [f32; 3],
     /// Where layer 0's fluid conv runs (files from before the setting: at the
     /// micelles).
     #[serde(default)]
@@ -282,6 +308,7 @@ impl MicelleNet {
             scale_head: DenseLayer::glorot(64, gridding.max_depth as usize + 1, &mut rng),
             gravity: c.gravity,
             dt: c.dt,
+            frame_dt: c.dt,
             lambda: 1.0,
             gridding,
             scale_gridding: ScaleGriddingParams::default(),
@@ -318,10 +345,10 @@ impl MicelleNet {
         radius_of_extent(DLF_EXTENT)
     }
 
-    /// Output frames (1/50 s) one network step spans: 1, or 2 for a model
+    /// Training frames one network step spans: 1, or 2 for a model
     /// trained with `--stride 2` (dt = 0.04 s).
     pub fn frames_per_step(&self) -> usize {
-        ((self.dt / FRAME_DT).round() as usize).max(1)
+        ((self.dt / self.frame_dt).round() as usize).max(1)
     }
 
     /// The settings recorded in a model file.
@@ -340,6 +367,8 @@ impl MicelleNet {
             .into(),
             train_micelles: self.train_micelles,
             dt: self.dt,
+            frame_dt: self.frame_dt,
+            gravity: self.gravity,
             root: self.root,
             fluid_conv0: self.fluid_conv0,
             fluid_conv0_radius: self.fluid_conv0_radius,
@@ -373,6 +402,8 @@ impl MicelleNet {
         };
         net.lambda = settings.lambda;
         net.dt = settings.dt;
+        net.frame_dt = settings.frame_dt;
+        net.gravity = settings.gravity;
         net.gridding = settings.gridding;
         net.scale_gridding = settings.scale_gridding;
         net.root = settings.root;

@@ -56,6 +56,11 @@ pub struct TrainConfig {
     /// its own drift. 0 (the default) draws nothing.
     #[serde(default, skip_serializing_if = "is_zero")]
     pub input_noise: f32,
+    /// Interval (s) of the data's frames, which turns the input noise's δ into
+    /// a velocity: 1/50 for the 6K data (the default, not written), 1/60 for
+    /// the DamBreak.
+    #[serde(default = "frame_dt", skip_serializing_if = "is_frame_dt")]
+    pub frame_dt: f32,
     /// Arithmetic of the conv GEMMs, forward and backward: f32 (exact, the
     /// default) or bf16 inputs with f32 sums (docs/training/bf16/README.md).
     #[serde(default, skip_serializing_if = "is_f32")]
@@ -81,6 +86,14 @@ fn is_zero(x: &f32) -> bool {
     *x == 0.0
 }
 
+fn frame_dt() -> f32 {
+    crate::FRAME_DT
+}
+
+fn is_frame_dt(dt: &f32) -> bool {
+    *dt == crate::FRAME_DT
+}
+
 fn one() -> usize {
     1
 }
@@ -99,6 +112,7 @@ impl Default for TrainConfig {
             random_rotation: true,
             stride: 1,
             input_noise: 0.0,
+            frame_dt: crate::FRAME_DT,
             precision: Precision::F32,
             bf16_moments_every: 0,
         }
@@ -156,7 +170,7 @@ pub fn draw_sample(
     };
     let (mut pos0, mut vel0) = (frame(&f.pos[w]), frame(&f.vel[w]));
     if cfg.input_noise > 0.0 {
-        let dt = crate::FRAME_DT * st as f32;
+        let dt = cfg.frame_dt * st as f32;
         for (x, v) in pos0.iter_mut().zip(vel0.iter_mut()) {
             for k in 0..3 {
                 let d = cfg.input_noise * standard_normal(&mut rng);
