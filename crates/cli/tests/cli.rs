@@ -1704,7 +1704,7 @@ fn simulate_pbf_refuses_bad_parameters_and_other_solvers_flags() {
     assert!(!out.exists(), "nothing is written on failure");
     fails_with(
         &micelle(&["demo", "--solver", "pbf", "--out", o]),
-        &["--solver pbf", "simulate --solver pbf --scene dambreak"],
+        &["--solver pbf", "demo --solver pbf --scene dambreak"],
     );
     std::fs::write(&cfg, r#"{"viscosity": 1.0}"#).unwrap();
     let v: serde_json::Value = serde_json::from_str(&ok(&micelle(&{
@@ -1716,4 +1716,95 @@ fn simulate_pbf_refuses_bad_parameters_and_other_solvers_flags() {
     assert_eq!(v["run"]["params"]["viscosity"], 1.0);
     assert_eq!(v["frames"], 2);
     assert_eq!(v["plausibility"]["summary"]["outside_final"], 0);
+}
+
+/// A model file's metadata entry `key`, parsed.
+fn model_metadata(path: &Path, key: &str) -> serde_json::Value {
+    let f = micelle_learn::tensors::TensorFile::read(path).unwrap();
+    serde_json::from_str(&f.metadata[key]).unwrap()
+}
+
+#[test]
+fn models_train_and_evaluate_at_the_dambreak_frame_rate_and_scale() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path().join("data");
+    let ds = d.to_str().unwrap();
+    ok(&micelle(&[
+        "generate",
+        "--dataset",
+        "dpi-dambreak",
+        "--out",
+        ds,
+        "--scenes",
+        "1",
+        "--valid",
+        "1",
+        "--frames",
+        "8",
+        "--seed",
+        "5",
+    ]));
+    let dlf = [
+        "--iterations",
+        "2",
+        "--batch",
+        "2",
+        "--gravity",
+        "0,-8.91818181818182,0",
+        "--no-random-rotation",
+    ];
+    let cconv = dir.path().join("c.safetensors");
+    ok(&train("cconv", &d, &cconv, &dlf));
+    // The data's 60 fps and DLF's gravity are the model's, and its recipe's.
+    let meta = model_metadata(&cconv, "cconv");
+    assert!((meta["dt"].as_f64().unwrap() - 1.0 / 60.0).abs() < 1e-7);
+    assert!((meta["gravity"][1].as_f64().unwrap() + 8.918182).abs() < 1e-5);
+    let config = model_metadata(&cconv, "config");
+    assert_eq!(config["random_rotation"], false);
+    assert!((config["frame_dt"].as_f64().unwrap() - 1.0 / 60.0).abs() < 1e-7);
+    let mut at50 = dlf.to_vec();
+    at50.extend(["--fps", "50"]);
+    fails_with(
+        &train("cconv", &d, &dir.path().join("x.safetensors"), &at50),
+        &["train", "60 fps", "--fps 50"],
+    );
+    let micelle_net = dir.path().join("m.safetensors");
+    let mut small = dlf.to_vec();
+    small.extend(["--max-pts", "64"]);
+    ok(&train("micelle", &d, &micelle_net, &small));
+    let settings = model_metadata(&micelle_net, "micelle");
+    assert_eq!(settings["gridding"]["max_pts"], 64);
+    assert_eq!(settings["scale_gridding"]["max_pts"], 64);
+    assert!((settings["frame_dt"].as_f64().unwrap() - 1.0 / 60.0).abs() < 1e-7);
+    fails_with(
+        &train("cconv", &d, &dir.path().join("x.safetensors"), &small),
+        &["--max-pts", "--arch micelle"],
+    );
+    // Evaluated in FleX's units (x 1.1) by default, the splash 2 s at 60 fps.
+    let eval = |model: &Path, extra: &[&str]| -> serde_json::Value {
+        let mut args = vec![
+            "eval",
+            "--model",
+            model.to_str().unwrap(),
+            "--data",
+            ds,
+            "--json",
+        ];
+        args.extend_from_slice(extra);
+        serde_json::from_str(&ok(&micelle(&args))).unwrap()
+    };
+    for m in [&cconv, &micelle_net] {
+        let (dlf_units, metres) = (eval(m, &[]), eval(m, &["--scale", "1"]));
+        assert_eq!(dlf_units["scale"], 1.1);
+        assert_eq!(dlf_units["fps"], 60.0);
+        let ratio =
+            dlf_units["err_n1_mm"].as_f64().unwrap() / metres["err_n1_mm"].as_f64().unwrap();
+        assert!((ratio - 1.1).abs() < 1e-9, "{ratio}");
+    }
+    // A model of 50 fps frames is not scored on 60 fps records.
+    let published = fixture("../../models/cconv-dlf.safetensors");
+    fails_with(
+        &micelle(&["eval", "--model", published.to_str().unwrap(), "--data", ds]),
+        &["cconv-dlf.safetensors", "50.000 fps", "60 fps"],
+    );
 }

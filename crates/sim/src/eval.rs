@@ -66,11 +66,13 @@ pub struct EvalErrors {
 }
 
 /// The full report.
-#[derive(Clone, Debug, Default, Serialize, PartialEq)]
+#[derive(Clone, Debug, Serialize, PartialEq)]
 pub struct EvalReport {
     /// Means over the scenes' entries (n+1/n+2 over all entries, whole-sequence
     /// over all compared frames — DLF's averaging).
     pub all: EvalErrors,
+    /// How they were scored.
+    pub scoring: Scoring,
     /// Each scene.
     pub per_scene: Vec<EvalErrors>,
     /// The Micelle net's micelles over all its network calls.
@@ -91,8 +93,39 @@ pub struct ScenePlausibility {
     pub ground_truth: PlausibilitySummary,
 }
 
-/// Frames of the splash phase: 2 s at 50 fps.
-pub const SPLASH_FRAMES: usize = 100;
+/// Seconds of the splash phase, split off the whole-sequence error.
+pub const SPLASH_S: f64 = 2.0;
+
+/// How the errors are scored: which frames, in which units.
+#[derive(Clone, Copy, Debug, Serialize, PartialEq)]
+pub struct Scoring {
+    /// Every k-th frame starts an n+1/n+2 window and is compared in the
+    /// rollout (DLF's CLI default: 5).
+    pub frame_skip: usize,
+    /// Distances are multiplied by this before they are reported: 1.1 for
+    /// the DamBreak, whose records are FleX's metres / 1.1, so that its errors
+    /// are in FleX's units as DLF's `evaluation.scale` reports them
+    /// (docs/pbf.md); 1 elsewhere.
+    pub scale: f64,
+    /// Frame rate of the records, which places the splash's end.
+    pub fps: f64,
+}
+
+impl Scoring {
+    /// DLF's scoring of the 6K data: every 5th frame, metres, 50 fps.
+    pub fn dlf() -> Scoring {
+        Scoring {
+            frame_skip: 5,
+            scale: 1.0,
+            fps: micelle_core::FRAME_RATE,
+        }
+    }
+
+    /// Frames of the splash phase.
+    pub fn splash_frames(&self) -> usize {
+        (SPLASH_S * self.fps).round() as usize
+    }
+}
 
 /// A particle is near the walls when a wall particle is within the obstacle
 /// conv's radius (0.1125 m): the particles whose wall features are not zero.
@@ -138,6 +171,7 @@ fn mean_pair_distance_where(
 /// The per-entry errors (m) behind [`EvalErrors`]: of one scene, or of all.
 #[derive(Default)]
 struct Entries {
+    splash_frames: usize,
     n1: Vec<f64>,
     n2: Vec<f64>,
     n1_walls: Vec<f64>,
@@ -152,7 +186,7 @@ impl Entries {
     /// Adds a whole-sequence entry of frame `k`.
     fn push_whole(&mut self, k: usize, e: f64) {
         self.whole.push(e);
-        if k <= SPLASH_FRAMES {
+        if k <= self.splash_frames {
             self.early.push(e)
         } else {
             self.late.push(e)
@@ -170,18 +204,26 @@ impl Entries {
         self.late.extend(o.late);
     }
 
-    /// The means in mm, with the rest of the row.
-    fn errors(&self, scene: String, left_box_frac: f64, frames: usize) -> EvalErrors {
+    fn new(scoring: &Scoring) -> Entries {
+        Entries {
+            splash_frames: scoring.splash_frames(),
+            ..Entries::default()
+        }
+    }
+
+    /// The means in mm (times the scoring's scale), with the rest of the row.
+    fn errors(&self, scene: String, left_box_frac: f64, frames: usize, scale: f64) -> EvalErrors {
+        let mm = |v: &[f64]| 1e3 * scale * mean(v);
         EvalErrors {
             scene,
-            err_n1_mm: 1e3 * mean(&self.n1),
-            err_n2_mm: 1e3 * mean(&self.n2),
-            err_n1_near_walls_mm: 1e3 * mean(&self.n1_walls),
-            err_n1_interior_mm: 1e3 * mean(&self.n1_interior),
-            whole_seq_mm: 1e3 * mean(&self.whole),
-            whole_seq_dlf_mm: 1e3 * mean(&self.whole_dlf),
-            whole_seq_first_2s_mm: 1e3 * mean(&self.early),
-            whole_seq_after_2s_mm: 1e3 * mean(&self.late),
+            err_n1_mm: mm(&self.n1),
+            err_n2_mm: mm(&self.n2),
+            err_n1_near_walls_mm: mm(&self.n1_walls),
+            err_n1_interior_mm: mm(&self.n1_interior),
+            whole_seq_mm: mm(&self.whole),
+            whole_seq_dlf_mm: mm(&self.whole_dlf),
+            whole_seq_first_2s_mm: mm(&self.early),
+            whole_seq_after_2s_mm: mm(&self.late),
             ms_per_frame: 0.0,
             left_box_frac,
             frames,
@@ -191,16 +233,16 @@ impl Entries {
     }
 }
 
-/// Evaluates the simulators `make` builds, one per scene's walls, on `scenes`
-/// with the given frame skip (DLF's CLI default: 5).
+/// Evaluates the simulators `make` builds, one per scene's walls, on `scenes`,
+/// scored as `scoring` says.
 pub fn evaluate(
     make: &mut dyn FnMut(&Walls) -> Box<dyn Simulator + '_>,
     scenes: &[GroundTruth],
-    frame_skip: usize,
+    scoring: &Scoring,
 ) -> Result<EvalReport, SimError> {
-    let skip = frame_skip.max(1);
+    let skip = scoring.frame_skip.max(1);
     let mut per_scene = Vec::new();
-    let mut all = Entries::default();
+    let mut all = Entries::new(scoring);
     let (mut steps, mut secs) = (0usize, 0f64);
     let mut left = (0usize, 0usize);
     let mut stats: Option<MicelleStats> = None;
@@ -221,7 +263,7 @@ pub fn evaluate(
             }
         };
         let nf = s.pos.len();
-        let mut e = Entries::default();
+        let mut e = Entries::new(scoring);
         let walls = PointGrid::new(&s.walls.pos, WALL_RANGE);
         for f0 in (0..nf.saturating_sub(2)).step_by(skip) {
             sim.restart();
@@ -295,7 +337,12 @@ pub fn evaluate(
         left.1 += n;
         per_scene.push(EvalErrors {
             exploded: blew.map(|k| (s.scene_id.clone(), k)).into_iter().collect(),
-            ..e.errors(s.scene_id.clone(), out as f64 / n.max(1) as f64, nf)
+            ..e.errors(
+                s.scene_id.clone(),
+                out as f64 / n.max(1) as f64,
+                nf,
+                scoring.scale,
+            )
         });
         all.extend(e);
     }
@@ -308,8 +355,14 @@ pub fn evaluate(
         all: EvalErrors {
             ms_per_frame: ms,
             exploded: per_scene.iter().flat_map(|p| p.exploded.clone()).collect(),
-            ..all.errors("all".into(), left.0 as f64 / left.1.max(1) as f64, frames)
+            ..all.errors(
+                "all".into(),
+                left.0 as f64 / left.1.max(1) as f64,
+                frames,
+                scoring.scale,
+            )
         },
+        scoring: *scoring,
         per_scene,
         micelle_stats: stats,
         plausibility,
@@ -366,7 +419,12 @@ mod tests {
                 normals: vec![[0.0, 1.0, 0.0]; 2],
             },
         };
-        let r = evaluate(&mut |_| Box::new(Drift(f32::NEG_INFINITY)), &[scene], 5).unwrap();
+        let r = evaluate(
+            &mut |_| Box::new(Drift(f32::NEG_INFINITY)),
+            &[scene],
+            &Scoring::dlf(),
+        )
+        .unwrap();
         assert!(r.all.err_n1_mm < 1e-3 && r.all.err_n2_mm < 1e-3 && r.all.whole_seq_mm < 1e-2);
         // One frame ahead: 0.02 m = 20 mm.
         approx::assert_abs_diff_eq!(r.all.whole_seq_dlf_mm, 20.0, epsilon = 1e-2);
@@ -398,7 +456,7 @@ mod tests {
                 normals: vec![[1.0, 0.0, 0.0]; 2],
             },
         };
-        let r = evaluate(&mut |_| Box::new(Drift(0.5)), &[scene], 5).unwrap();
+        let r = evaluate(&mut |_| Box::new(Drift(0.5)), &[scene], &Scoring::dlf()).unwrap();
         // Particle 0 stays behind by one frame of motion, 20 mm; f0 = 0 only.
         approx::assert_abs_diff_eq!(r.all.err_n1_near_walls_mm, 20.0, epsilon = 1e-3);
         assert!(r.all.err_n1_interior_mm < 1e-3);
@@ -409,26 +467,39 @@ mod tests {
     /// in the first 2 s and wrong after, and the split says so.
     #[test]
     fn the_whole_sequence_error_splits_at_two_seconds() {
-        let (n, frames) = (20, 151);
-        let at = |k: usize| -> Vec<[f32; 3]> {
-            let dx = 0.001 * k.saturating_sub(SPLASH_FRAMES) as f32;
-            (0..n).map(|i| [i as f32 + dx, 0.5, 0.0]).collect()
+        let dambreak = Scoring {
+            frame_skip: 5,
+            scale: 1.1,
+            fps: 60.0,
         };
-        let scene = GroundTruth {
-            scene_id: "late".into(),
-            pos: (0..frames).map(at).collect(),
-            vel: vec![vec![[0.0; 3]; n]; frames],
-            walls: Walls {
-                pos: vec![[-10.0, 0.0, -10.0], [100.0, 10.0, 10.0]],
-                normals: vec![[0.0, 1.0, 0.0]; 2],
-            },
-        };
-        let r = evaluate(&mut |_| Box::new(Drift(f32::NEG_INFINITY)), &[scene], 5).unwrap();
-        assert!(r.all.whole_seq_first_2s_mm < 1e-6);
-        // Frames 105..150 drift 5..50 mm: mean 27.5 mm.
-        approx::assert_abs_diff_eq!(r.all.whole_seq_after_2s_mm, 27.5, epsilon = 1e-2);
-        let p = &r.plausibility[0];
-        assert_eq!(p.rollout.frames, frames);
-        assert_eq!(p.ground_truth.kinetic_energy_max, 0.0);
+        // Frames 105..150 drift 5..50 mm at 50 fps: mean 27.5 mm; at 60 fps
+        // frames 125..150 drift 5..30 mm, 17.5 mm, reported x 1.1.
+        for (scoring, late_mm) in [(Scoring::dlf(), 27.5), (dambreak, 1.1 * 17.5)] {
+            let (n, frames) = (20, 151);
+            let at = |k: usize| -> Vec<[f32; 3]> {
+                let dx = 0.001 * k.saturating_sub(scoring.splash_frames()) as f32;
+                (0..n).map(|i| [i as f32 + dx, 0.5, 0.0]).collect()
+            };
+            let scene = GroundTruth {
+                scene_id: "late".into(),
+                pos: (0..frames).map(at).collect(),
+                vel: vec![vec![[0.0; 3]; n]; frames],
+                walls: Walls {
+                    pos: vec![[-10.0, 0.0, -10.0], [100.0, 10.0, 10.0]],
+                    normals: vec![[0.0, 1.0, 0.0]; 2],
+                },
+            };
+            let r = evaluate(
+                &mut |_| Box::new(Drift(f32::NEG_INFINITY)),
+                &[scene],
+                &scoring,
+            )
+            .unwrap();
+            assert!(r.all.whole_seq_first_2s_mm < 1e-6);
+            approx::assert_abs_diff_eq!(r.all.whole_seq_after_2s_mm, late_mm, epsilon = 1e-2);
+            let p = &r.plausibility[0];
+            assert_eq!(p.rollout.frames, frames);
+            assert_eq!(p.ground_truth.kinetic_energy_max, 0.0);
+        }
     }
 }

@@ -48,6 +48,16 @@ impl Dataset {
         }
     }
 
+    /// What its distances are multiplied by in an evaluation: 1.1 for the
+    /// DamBreak, whose records are FleX's metres / 1.1, so that its errors are
+    /// FleX's metres as DLF reports them (its `evaluation.scale`); 1 for the 6K.
+    pub fn eval_scale(self) -> f64 {
+        match self {
+            Dataset::SixK => 1.0,
+            Dataset::DpiDamBreak => 1.1,
+        }
+    }
+
     /// Frames per second of its records.
     pub fn fps(self) -> f64 {
         match self {
@@ -221,45 +231,53 @@ fn scene_state(dir: &Path, seed: u64, spec: &DataSpec) -> Result<SceneState, Sim
     Ok(SceneState::Complete)
 }
 
-/// What the frame-rate check reads of an info file.
-#[derive(Deserialize)]
-struct InfoFps {
-    recipe: RecipeFps,
+/// What a data folder's info files say of the whole set.
+#[derive(Clone, Copy, Debug, PartialEq, Deserialize)]
+pub struct DataRecipe {
+    /// Which scenes (sets made before the DamBreak name none: the 6K box).
+    #[serde(default)]
+    pub dataset: Dataset,
+    /// Frame rate of the records.
+    pub fps: f64,
 }
 
 #[derive(Deserialize)]
-struct RecipeFps {
-    fps: f64,
+struct InfoRecipe {
+    recipe: DataRecipe,
 }
 
-/// The frame rate the info files of a data folder record; None where none
-/// records one (records made elsewhere, e.g. SPlisHSPlasH's); an error that
-/// names the file where two disagree.
-pub fn data_fps(dir: &Path) -> Result<Option<f64>, SimError> {
-    let mut found: Option<(f64, PathBuf)> = None;
+/// The data set and frame rate the info files of a data folder record; None
+/// where none records them (records made elsewhere, e.g. SPlisHSPlasH's); an
+/// error that names the file where two disagree.
+pub fn data_recipe(dir: &Path) -> Result<Option<DataRecipe>, SimError> {
+    let mut found: Option<(DataRecipe, PathBuf)> = None;
     let entries = std::fs::read_dir(dir).map_err(|e| SimError::file(dir, e))?;
     for e in entries.flatten() {
         let path = e.path();
         if !path.to_string_lossy().ends_with(".info.json") {
             continue;
         }
-        let Some(fps) = std::fs::read_to_string(&path)
+        let Some(recipe) = std::fs::read_to_string(&path)
             .ok()
-            .and_then(|t| serde_json::from_str::<InfoFps>(&t).ok())
-            .map(|i| i.recipe.fps)
+            .and_then(|t| serde_json::from_str::<InfoRecipe>(&t).ok())
+            .map(|i| i.recipe)
         else {
             continue;
         };
         match &found {
-            Some((f, first)) if *f != fps => {
+            Some((r, first)) if *r != recipe => {
                 return Err(SimError::Input(format!(
-                    "{}: records at {fps} fps beside {} at {f}: one data set has one frame rate",
+                    "{}: {} records at {} fps beside {}'s {} at {}: one data set has one recipe",
                     path.display(),
-                    first.display()
+                    recipe.dataset.name(),
+                    recipe.fps,
+                    first.display(),
+                    r.dataset.name(),
+                    r.fps
                 )));
             }
             Some(_) => {}
-            None => found = Some((fps, path)),
+            None => found = Some((recipe, path)),
         }
     }
     Ok(found.map(|f| f.0))

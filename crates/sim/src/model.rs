@@ -17,6 +17,10 @@ use std::path::{Path, PathBuf};
 pub const DEFAULT_CCONV: &str = "models/cconv-dlf.safetensors";
 /// The shipped Micelle model.
 pub const DEFAULT_MICELLE: &str = "models/micelle-6k.safetensors";
+/// The shipped CConv trained on the DamBreak data (DLF's DamBreak configuration).
+pub const DAMBREAK_CCONV: &str = "models/cconv-dambreak.safetensors";
+/// The shipped Micelle net trained on the DamBreak data.
+pub const DAMBREAK_MICELLE: &str = "models/micelle-dambreak.safetensors";
 
 /// The model file format this micelle writes (metadata `format`) and the newest
 /// it reads. Format 1: the `arch`, `micelle` and recipe metadata as docs/micelle.md
@@ -91,6 +95,14 @@ impl Model {
                 "{}: a Micelle model where a CConv model is needed",
                 resolve(path).display()
             ))),
+        }
+    }
+
+    /// Interval (s) of the frames it was trained on, which it steps by.
+    pub fn frame_dt(&self) -> f32 {
+        match self {
+            Model::Cconv(c) => c.dt,
+            Model::Micelle(m) => m.frame_dt,
         }
     }
 

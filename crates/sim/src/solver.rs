@@ -7,7 +7,9 @@
 //! `build`.
 
 use crate::dfsph::{DfsphRun, DfsphSim};
-use crate::model::{DEFAULT_CCONV, DEFAULT_MICELLE, LearnedOptions, Model};
+use crate::model::{
+    DAMBREAK_CCONV, DAMBREAK_MICELLE, DEFAULT_CCONV, DEFAULT_MICELLE, LearnedOptions, Model,
+};
 use crate::pbf::{PbfRun, PbfSim};
 use crate::rollout::Progress;
 use crate::{SimError, Simulator, Start};
@@ -40,6 +42,9 @@ pub struct SolverInfo {
     /// The shipped model file of a learned solver; `None` for a solver
     /// without a network.
     pub default_model: Option<&'static str>,
+    /// Its shipped model for the DamBreak scene (trained on its data, at its
+    /// 60 fps); `None` for a solver without a network.
+    pub dambreak_model: Option<&'static str>,
 }
 
 impl SolverKind {
@@ -53,7 +58,7 @@ impl SolverKind {
 
     /// The solver list's entry: one line per solver.
     pub fn info(self) -> SolverInfo {
-        let (name, about, default_model) = match self {
+        let (name, about, models) = match self {
             SolverKind::Dfsph => ("dfsph", "Divergence-free SPH ground truth", None),
             SolverKind::Pbf => (
                 "pbf",
@@ -63,18 +68,19 @@ impl SolverKind {
             SolverKind::Cconv => (
                 "cconv",
                 "The CConv network (Ummenhofer et al. 2020), one step per frame",
-                Some(DEFAULT_CCONV),
+                Some((DEFAULT_CCONV, DAMBREAK_CCONV)),
             ),
             SolverKind::Micelle => (
                 "micelle",
                 "The Micelle net (with --rk2: two frames per network call)",
-                Some(DEFAULT_MICELLE),
+                Some((DEFAULT_MICELLE, DAMBREAK_MICELLE)),
             ),
         };
         SolverInfo {
             name,
             about,
-            default_model,
+            default_model: models.map(|m| m.0),
+            dambreak_model: models.map(|m| m.1),
         }
     }
 
@@ -97,6 +103,21 @@ impl SolverKind {
     /// a network.
     pub fn default_model(self) -> Option<&'static Path> {
         self.info().default_model.map(Path::new)
+    }
+
+    /// The shipped model file of a learned solver for the DamBreak scene.
+    pub fn dambreak_model(self) -> Option<&'static Path> {
+        self.info().dambreak_model.map(Path::new)
+    }
+
+    /// The shipped model of a learned solver for `start`: the DamBreak's for
+    /// the DamBreak scene, else the default.
+    pub fn shipped_model(self, start: &Start) -> Option<&'static Path> {
+        if matches!(start.origin, crate::start::Origin::DamBreak { .. }) {
+            self.dambreak_model()
+        } else {
+            self.default_model()
+        }
     }
 
     /// The learned solver that runs `model`.
@@ -169,6 +190,16 @@ impl SolverSpec {
             model: Box::new(model),
             options,
         })
+    }
+
+    /// Frames per second of its output: DFSPH's and PBF's settings, a
+    /// network's training frames.
+    pub fn frame_rate(&self) -> f64 {
+        match self {
+            SolverSpec::Dfsph(run) => run.fps,
+            SolverSpec::Pbf(run) => run.fps,
+            SolverSpec::Learned { model, .. } => 1.0 / f64::from(model.frame_dt()),
+        }
     }
 
     /// Which solver it is.

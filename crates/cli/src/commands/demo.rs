@@ -14,6 +14,7 @@ use anyhow::{Result, bail};
 use micelle_io::{ExportFormat, RenderOptions, Rollout};
 use micelle_sim::output::OutputDir;
 use micelle_sim::rollout::{Discard, FileSink, Keep, Quiet};
+use micelle_sim::start::Origin;
 use micelle_sim::surface::{MeshFormat, SurfaceParams, surface_frames};
 use micelle_sim::{LearnedOptions, SolverKind, SolverSpec, Start, rollout};
 use serde_json::json;
@@ -30,13 +31,19 @@ pub struct Args {
     /// Replace the results of another run in a --out other than the default
     #[arg(long)]
     overwrite: bool,
-    /// Frames to simulate (50 fps; 500 = 10 s)
+    /// The scene: the default box (DeepLagrangianFluids' example scene), a
+    /// scene file, or `dambreak[:SEED]`, the DPI DamBreak block (60 fps, with
+    /// the models trained on its data)
+    #[arg(long)]
+    scene: Option<PathBuf>,
+    /// Frames to simulate (the default box's 50 fps: 500 = 10 s; the
+    /// DamBreak's 60 fps: 600 = 10 s)
     #[arg(long, default_value_t = 500)]
     frames: usize,
     /// Solver
     #[arg(long, value_parser = super::solver_parser(), default_value = "micelle")]
     solver: SolverKind,
-    /// Model file (default: the shipped model of the solver)
+    /// Model file (default: the shipped model of the solver for the scene)
     #[arg(long)]
     model: Option<PathBuf>,
     /// Micelle net: NN-RK2, two frames per network call (twice as fast; with the
@@ -83,33 +90,23 @@ pub fn run(a: Args) -> Result<()> {
     if a.solver != SolverKind::Micelle && a.rk2 {
         bail!("--rk2, --rk2-paper and --rk2-accel only act on --solver micelle");
     }
-    if a.solver == SolverKind::Pbf {
+    let learned = matches!(a.solver, SolverKind::Cconv | SolverKind::Micelle);
+    if !learned && (a.project || a.no_project || a.precision.is_some() || a.model.is_some()) {
         bail!(
-            "--solver pbf: the demo is the default box scene at 50 fps; PBF's is the DamBreak: micelle simulate --solver pbf --scene dambreak --frames 600 --out out/dambreak"
+            "--project, --no-project, --precision and --model have no effect on --solver {}",
+            a.solver
         );
     }
-    if a.solver == SolverKind::Dfsph
-        && (a.project || a.no_project || a.precision.is_some() || a.model.is_some())
-    {
-        bail!("--project, --no-project, --precision and --model have no effect on --solver dfsph");
+    let start = match &a.scene {
+        Some(s) => Start::from_scene_arg(s, None)?,
+        None => Start::default_box()?,
+    };
+    let dambreak = matches!(start.origin, Origin::DamBreak { .. });
+    if a.solver == SolverKind::Pbf && !dambreak {
+        bail!(
+            "--solver pbf runs the DamBreak scene only (FleX's planes are its box): micelle demo --solver pbf --scene dambreak"
+        );
     }
-    let start = Start::default_box()?;
-    // The demo replaces its own earlier output in the default folder; another
-    // folder with results in it needs --overwrite.
-    let overwrite = a.overwrite || a.out == std::path::Path::new(DEFAULT_OUT);
-    let out = OutputDir::new(&a.out, overwrite, &[])?;
-    let mut files = FileSink::new(
-        out.path(),
-        &start.scene_id,
-        &start.walls,
-        true,
-        &[ExportFormat::Ply],
-        micelle_core::FRAME_RATE,
-    );
-    // The frames to mesh and the frames to picture are kept as they pass (no
-    // reading back of the records just written).
-    let mut meshed = Keep::new(&mut files, a.mesh_every.max(1), &start.walls);
-    let mut sink = Keep::new(&mut meshed, a.picture_every, &start.walls);
     let rk2 = a.rk2;
     let opts = LearnedOptions {
         rk2,
@@ -120,14 +117,31 @@ pub fn run(a: Args) -> Result<()> {
             .unwrap_or_else(micelle_learn::bf16::Precision::fastest),
         ..LearnedOptions::default()
     };
-    let spec = SolverSpec::of_kind(a.solver, a.model.as_deref(), opts)?;
     let model_path = a
         .model
         .clone()
-        .or(a.solver.default_model().map(PathBuf::from));
+        .or(a.solver.shipped_model(&start).map(PathBuf::from));
+    let spec = SolverSpec::of_kind(a.solver, model_path.as_deref(), opts)?;
+    let fps = spec.frame_rate();
     if let (SolverSpec::Learned { model, .. }, Some(path)) = (&spec, &model_path) {
         super::refuse_form_for_bundle(model, path, super::form_flag(a.rk2_paper, a.rk2_accel))?;
     }
+    // The demo replaces its own earlier output in the default folder; another
+    // folder with results in it needs --overwrite.
+    let overwrite = a.overwrite || a.out == std::path::Path::new(DEFAULT_OUT);
+    let out = OutputDir::new(&a.out, overwrite, &[])?;
+    let mut files = FileSink::new(
+        out.path(),
+        &start.scene_id,
+        &start.walls,
+        true,
+        &[ExportFormat::Ply],
+        fps,
+    );
+    // The frames to mesh and the frames to picture are kept as they pass (no
+    // reading back of the records just written).
+    let mut meshed = Keep::new(&mut files, a.mesh_every.max(1), &start.walls);
+    let mut sink = Keep::new(&mut meshed, a.picture_every, &start.walls);
     let (label, summary) = super::roll_out(&spec, &start, a.frames, &mut sink, a.json)?;
     let shown = std::mem::take(&mut sink.kept);
     // The frames and the summary (with every frame's plausibility) are kept,
@@ -142,13 +156,14 @@ pub fn run(a: Args) -> Result<()> {
         );
     }
     let ms = 1e3 * summary.seconds_per_frame;
-    let cconv_ms = if a.solver != SolverKind::Dfsph && a.compare_frames > 0 {
-        // The published CConv as it runs by default, in the demo's arithmetic.
+    let cconv_model = SolverKind::Cconv.shipped_model(&start);
+    let cconv_ms = if learned && a.compare_frames > 0 {
+        // The scene's shipped CConv as it runs by default, in the demo's arithmetic.
         let timing = LearnedOptions {
             precision: opts.precision,
             ..LearnedOptions::default()
         };
-        let cconv = SolverSpec::learned(SolverKind::Cconv, None, timing)?;
+        let cconv = SolverSpec::learned(SolverKind::Cconv, cconv_model, timing)?;
         let mut sim = cconv.build(&start, &Quiet)?;
         // No output: the frames are timed, not written.
         let timed = rollout(&mut sim, &start, a.compare_frames, &mut Discard, &Quiet)?;
@@ -173,7 +188,7 @@ pub fn run(a: Args) -> Result<()> {
             &dir,
             MeshFormat::Obj,
             &surface,
-            micelle_core::FRAME_RATE,
+            fps,
             false,
             &bar,
         )?;
@@ -192,7 +207,7 @@ pub fn run(a: Args) -> Result<()> {
         &shown,
         &frames,
         RenderOptions::default(),
-        micelle_core::FRAME_RATE as f32,
+        fps as f32,
         a.json,
         picture,
     )?;
@@ -212,16 +227,22 @@ pub fn run(a: Args) -> Result<()> {
         }));
         return Ok(());
     }
-    println!(
-        "micelle demo: default box scene (Box.obj, Fluid.obj raised by 1 m, v = (0.3, 0, 0.2) m/s)"
-    );
+    match (&a.scene, &start.origin) {
+        (None, _) => println!(
+            "micelle demo: default box scene (Box.obj, Fluid.obj raised by 1 m, v = (0.3, 0, 0.2) m/s)"
+        ),
+        (_, Origin::DamBreak { seed, .. }) => println!(
+            "micelle demo: the DPI DamBreak block, seed {seed} (12 x 24 x 12 particles in the 1.6 x 0.8 m box, FleX units / 1.1)"
+        ),
+        (Some(s), _) => println!("micelle demo: scene {}", s.display()),
+    }
     match a.solver {
-        SolverKind::Dfsph => println!(
-            "  {} fluid particles, DFSPH ground truth: {} frames at {:.3} s per frame = {:.1} ms per 1 ms step",
+        SolverKind::Dfsph | SolverKind::Pbf => println!(
+            "  {} fluid particles, {label} ground truth: {} frames ({:.1} s simulated) at {:.3} s per frame",
             start.state.len(),
             a.frames,
+            a.frames as f64 / fps,
             ms / 1e3,
-            ms / 20.0
         ),
         _ => println!(
             "  {} fluid particles, {label} ({}, {} convs): {} frames ({:.1} s simulated) at {ms:.1} ms per frame{}",
@@ -232,7 +253,7 @@ pub fn run(a: Args) -> Result<()> {
                 .display(),
             opts.precision.name(),
             a.frames,
-            a.frames as f64 / 50.0,
+            a.frames as f64 / fps,
             if a.project {
                 ", projected into the box"
             } else {
@@ -242,7 +263,8 @@ pub fn run(a: Args) -> Result<()> {
     }
     if let Some(c) = cconv_ms {
         println!(
-            "  cconv (models/cconv-dlf.safetensors, {} convs) on the same scene: {c:.1} ms per frame ({} frames timed) -> {label} is {:.1}x faster",
+            "  cconv ({}, {} convs) on the same scene: {c:.1} ms per frame ({} frames timed) -> {label} is {:.1}x faster",
+            cconv_model.unwrap_or(std::path::Path::new("")).display(),
             opts.precision.name(),
             a.compare_frames,
             c / ms

@@ -7,7 +7,7 @@ use anyhow::Result;
 use micelle_core::GroundTruth;
 use micelle_io::rollout::{Grouping, load_ground_truth, split_dir};
 use micelle_sim::Model;
-use micelle_sim::eval::{EvalReport, evaluate};
+use micelle_sim::eval::{EvalReport, Scoring, evaluate};
 use serde_json::json;
 use std::path::{Path, PathBuf};
 
@@ -22,6 +22,11 @@ pub struct Args {
     /// Every k-th frame starts an n+1/n+2 window and is compared in the rollout
     #[arg(long, default_value_t = 5)]
     frame_skip: usize,
+    /// Multiply every distance by this before it is reported (default: the
+    /// data set's, 1.1 for `generate --dataset dpi-dambreak` records, whose
+    /// errors are then in FleX's metres as DLF reports them; else 1)
+    #[arg(long)]
+    scale: Option<f64>,
     #[command(flatten)]
     micelle: RolloutFlags,
     /// Micelle net: the scale head's confusion matrix against the next frame's
@@ -38,14 +43,50 @@ pub fn evaluate_model(
     model: &Model,
     flags: &RolloutFlags,
     scenes: &[GroundTruth],
-    frame_skip: usize,
+    scoring: &Scoring,
 ) -> Result<EvalReport> {
     let opts = flags.options();
     Ok(evaluate(
         &mut |walls| opts.simulator(model, walls),
         scenes,
-        frame_skip,
+        scoring,
     )?)
+}
+
+/// How a model's errors on `data` are scored: the frame rate and scale its
+/// info files record (or the model's frame and 1), `scale` if given. A model
+/// trained at another frame rate than the records' is refused: its steps
+/// would not be their frames.
+pub fn scoring(
+    model: &Model,
+    model_path: &Path,
+    data: &Path,
+    frame_skip: usize,
+    scale: Option<f64>,
+) -> Result<Scoring> {
+    let dir = split_dir(data, "valid");
+    let recipe = micelle_sim::generate::data_recipe(&dir)?;
+    let model_fps = 1.0 / f64::from(model.frame_dt());
+    let fps = recipe.map_or(model_fps, |r| r.fps);
+    if (fps - model_fps).abs() > 1e-3 * fps {
+        anyhow::bail!(
+            "{}: a model of {model_fps:.3} fps frames, but the records of {} are at {fps} fps",
+            model_path.display(),
+            dir.display()
+        );
+    }
+    let scale = match scale {
+        Some(s) if !(s.is_finite() && s > 0.0) => {
+            anyhow::bail!("--scale must be positive, not {s}")
+        }
+        Some(s) => s,
+        None => recipe.map_or(1.0, |r| r.dataset.eval_scale()),
+    };
+    Ok(Scoring {
+        frame_skip,
+        scale,
+        fps,
+    })
 }
 
 /// Ground-truth scenes of a data folder (its valid/ subfolder if there is one).
@@ -69,7 +110,8 @@ pub fn run(a: Args) -> Result<()> {
     }
     let scenes = load_scenes(&a.data)?;
     let bar = progress::bar(0, "eval", true);
-    let report = evaluate_model(&model, &a.micelle, &scenes, a.frame_skip)?;
+    let scoring = scoring(&model, &a.model, &a.data, a.frame_skip, a.scale)?;
+    let report = evaluate_model(&model, &a.micelle, &scenes, &scoring)?;
     let stats = &report.micelle_stats;
     let scales = match (&model, a.scales) {
         (Model::Micelle(net), true) => Some(micelle_sim::scales::scale_report(
@@ -92,7 +134,7 @@ pub fn run(a: Args) -> Result<()> {
             "err_n1_near_walls_mm": r.err_n1_near_walls_mm, "err_n1_interior_mm": r.err_n1_interior_mm, "whole_seq_mm": r.whole_seq_mm,
             "whole_seq_dlf_mm": r.whole_seq_dlf_mm, "whole_seq_first_2s_mm": r.whole_seq_first_2s_mm,
             "whole_seq_after_2s_mm": r.whole_seq_after_2s_mm, "plausibility": report.plausibility, "scales": scales, "ms_per_frame": r.ms_per_frame, "left_box_frac": r.left_box_frac,
-            "frame_skip": a.frame_skip, "per_scene": report.per_scene, "exploded": r.exploded,
+            "frame_skip": a.frame_skip, "scale": scoring.scale, "fps": scoring.fps, "per_scene": report.per_scene, "exploded": r.exploded,
             "arch": model.arch(),
             "micelle_stats": stats.as_ref().map(|s| json!({
                 "network_calls": s.calls, "mean_micelles": s.mean_micelles(),
@@ -159,10 +201,16 @@ pub fn run(a: Args) -> Result<()> {
             );
         }
         println!(
-            "{} scenes, {} frames, {:.1} ms per model step",
+            "{} scenes, {} frames at {} fps, {:.1} ms per model step{}",
             scenes.len(),
             r.frames,
-            r.ms_per_frame
+            scoring.fps,
+            r.ms_per_frame,
+            if scoring.scale == 1.0 {
+                String::new()
+            } else {
+                format!("; distances x {} (the data set's units)", scoring.scale)
+            }
         );
         for (scene, k) in &r.exploded {
             println!(

@@ -25,7 +25,8 @@ pub struct Args {
     #[arg(long)]
     init: Option<PathBuf>,
     /// Model of a learned solver (.safetensors; default models/cconv-dlf.safetensors
-    /// for cconv, models/micelle-6k.safetensors for micelle)
+    /// for cconv, models/micelle-6k.safetensors for micelle; for --scene
+    /// dambreak models/cconv-dambreak.safetensors, models/micelle-dambreak.safetensors)
     #[arg(long)]
     model: Option<PathBuf>,
     #[command(flatten)]
@@ -195,6 +196,13 @@ pub fn run(a: Args) -> Result<()> {
     let formats = parse_formats(&a.format)?;
     let (records, exports) = split_formats(&formats);
     refuse_unused_flags(&a)?;
+    let start = load_start(
+        a.scene.as_deref(),
+        a.init.as_deref(),
+        &a.container,
+        a.scene_id.as_deref(),
+    )?;
+    let model_path = a.model.as_deref().or(a.solver.shipped_model(&start));
     let spec = match a.solver {
         SolverKind::Dfsph => {
             let mut params = DfsphParams {
@@ -230,19 +238,11 @@ pub fn run(a: Args) -> Result<()> {
                 fps: a.fps.unwrap_or(PbfRun::default().fps),
             })
         }
-        kind => SolverSpec::of_kind(kind, a.model.as_deref(), a.micelle.options())?,
+        kind => SolverSpec::of_kind(kind, model_path, a.micelle.options())?,
     };
-    if let (SolverSpec::Learned { model, .. }, Some(path)) =
-        (&spec, a.model.as_deref().or(a.solver.default_model()))
-    {
+    if let (SolverSpec::Learned { model, .. }, Some(path)) = (&spec, model_path) {
         super::refuse_form_for_bundle(model, path, a.micelle.form_flag())?;
     }
-    let start = load_start(
-        a.scene.as_deref(),
-        a.init.as_deref(),
-        &a.container,
-        a.scene_id.as_deref(),
-    )?;
     if matches!(a.solver, SolverKind::Dfsph | SolverKind::Pbf) && start.state.is_empty() {
         bail!("the scene has no fluid at frame 0");
     }
@@ -251,13 +251,7 @@ pub fn run(a: Args) -> Result<()> {
         .flatten()
         .collect();
     let out = OutputDir::new(&a.out, a.overwrite, &inputs)?;
-    // The learned solvers step one 0.02 s frame; DFSPH and PBF write --fps
-    // frames a second.
-    let frame_rate = match &spec {
-        SolverSpec::Dfsph(run) => run.fps,
-        SolverSpec::Pbf(run) => run.fps,
-        SolverSpec::Learned { .. } => micelle_core::FRAME_RATE,
-    };
+    let frame_rate = spec.frame_rate();
     let mut sink = FileSink::new(
         out.path(),
         &start.scene_id,

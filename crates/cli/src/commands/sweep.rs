@@ -85,6 +85,7 @@ pub fn run(a: Args) -> Result<()> {
         ("max_pts", values(&a.max_pts, "max-pts", Some((0.0, 1e9)))?),
     ];
     let scenes = load_scenes(&a.data)?;
+    let scoring = super::eval::scoring(&model, &a.model, &a.data, a.frame_skip, None)?;
     let out = micelle_sim::output::OutputDir::new(&a.out, a.overwrite, &[&a.data, &a.model])?;
     let mut rows = Vec::new();
     let mut md = String::from(
@@ -102,7 +103,7 @@ pub fn run(a: Args) -> Result<()> {
                 "max_depth" => opts.max_depth = Some(v as u8),
                 _ => opts.max_pts = Some(v as usize),
             }
-            let r = evaluate_model(&model, &opts, &scenes, a.frame_skip)?;
+            let r = evaluate_model(&model, &opts, &scenes, &scoring)?;
             let st = r.micelle_stats.clone().unwrap_or_default();
             let e = &r.all;
             md.push_str(&format!(

@@ -183,7 +183,7 @@ fn radius(s: &str) -> std::result::Result<f32, String> {
 /// files record, or theirs, or 1/50 s.
 fn frame_dt(a: &Args) -> Result<f32> {
     let dir = micelle_io::rollout::split_dir(&a.data, "train");
-    let recorded = micelle_sim::generate::data_fps(&dir)?;
+    let recorded = micelle_sim::generate::data_recipe(&dir)?.map(|r| r.fps);
     let fps = match (a.fps, recorded) {
         (Some(f), _) if !(f.is_finite() && f > 0.0) => bail!("--fps must be positive, not {f}"),
         (Some(f), Some(r)) if f != r => bail!(

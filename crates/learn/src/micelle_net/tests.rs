@@ -367,6 +367,14 @@ fn model_file_round_trips_with_its_settings() {
     net.normalize_micelles = true;
     let mut net = net.with_bundle(Rk2Form::Acceleration);
     net.bundle.as_mut().unwrap().head.dense.bias = vec![0.1, -0.2, 0.3];
+    // The defaults of the frame are not written: a run begun before they were
+    // settings still matches its checkpoint's settings.
+    let settings = &net.metadata()["micelle"];
+    assert!(!settings.contains("frame_dt") && !settings.contains("gravity"));
+    // The DamBreak's frame is.
+    net.frame_dt = 1.0 / 60.0;
+    net.dt = 1.0 / 60.0;
+    net.gravity = [0.0, -8.918182, 0.0];
     let tensors = net.named_params();
     let dir = std::env::temp_dir().join(format!("micelle_rt_{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
@@ -374,10 +382,14 @@ fn model_file_round_trips_with_its_settings() {
     crate::tensors::write_f32(&path, &tensors, net.metadata()).unwrap();
     let back = MicelleNet::from_file(&TensorFile::read(&path).unwrap()).unwrap();
     assert_eq!(back, net);
-    // A CConv file is not a Micelle file.
-    let c = CConvNet::init(1);
+    // A CConv file is not a Micelle file; it keeps its own frame.
+    let mut c = CConvNet::init(1);
+    c.dt = 1.0 / 60.0;
+    c.gravity = [0.0, -8.918182, 0.0];
     let ct = c.named_params();
-    crate::tensors::write_f32(&path, &ct, BTreeMap::new()).unwrap();
+    crate::tensors::write_f32(&path, &ct, c.metadata()).unwrap();
+    let cback = CConvNet::from_tensors(&TensorFile::read(&path).unwrap(), "").unwrap();
+    assert_eq!((cback.dt, cback.gravity), (c.dt, c.gravity));
     let e = MicelleNet::from_file(&TensorFile::read(&path).unwrap()).unwrap_err();
     assert!(e.to_string().contains("micelle"), "{e}");
     std::fs::remove_dir_all(&dir).unwrap();
