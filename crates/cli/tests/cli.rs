@@ -465,6 +465,56 @@ fn bench_prints_json_rows() {
             "{r}"
         );
     }
+    // On a scene the learned rows time its fluid in its walls.
+    let json = ok(&micelle(&[
+        "bench",
+        "--scene",
+        "dambreak:2",
+        "--model",
+        fixture("../../models/cconv-dlf.safetensors")
+            .to_str()
+            .unwrap(),
+        "--micelle-model",
+        fixture("../../models/micelle-6k.safetensors")
+            .to_str()
+            .unwrap(),
+        "--sizes",
+        "",
+        "--dfsph-sizes",
+        "",
+        "--pbf-sizes",
+        "",
+        "--surface-sizes",
+        "",
+        "--precisions",
+        "f32",
+        "--train-batch",
+        "0",
+        "--seconds",
+        "0.05",
+        "--json",
+    ]));
+    let v: serde_json::Value = serde_json::from_str(&json).unwrap();
+    let solvers: Vec<(&str, u64)> = v["rows"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| {
+            (
+                r["solver"].as_str().unwrap(),
+                r["particles"].as_u64().unwrap(),
+            )
+        })
+        .collect();
+    assert_eq!(
+        solvers,
+        [
+            ("cconv", 3456),
+            ("micelle", 3456),
+            ("micelle", 3456),
+            ("micelle", 3456)
+        ]
+    );
 }
 
 #[test]

@@ -4,6 +4,7 @@
 use super::print_json;
 use anyhow::{Result, bail};
 use micelle_learn::bf16::Precision;
+use micelle_sim::SolverKind;
 use micelle_sim::bench::{self, BenchReport, CCONV_RADIUS, SolverRow};
 
 #[derive(clap::Args)]
@@ -30,15 +31,24 @@ pub struct Args {
     /// DFSPH steps timed per size (1 ms each; 20 make a frame)
     #[arg(long, default_value_t = 100)]
     dfsph_steps: usize,
-    /// Fluid particle counts for the CConv rows (comma-separated; empty for none)
-    #[arg(long, default_value = "1000,6000,20000,100000")]
-    cconv_sizes: String,
-    /// CConv model
-    #[arg(long, default_value = "models/cconv-dlf.safetensors")]
-    model: std::path::PathBuf,
-    /// Micelle model (untrained weights time the architecture when the file is missing)
-    #[arg(long, default_value = "models/micelle-6k.safetensors")]
-    micelle_model: std::path::PathBuf,
+    /// Fluid particle counts for the CConv and Micelle rows, at rest in Box.obj
+    /// (comma-separated; empty for none) [default: 1000,6000,20000,100000]
+    #[arg(long)]
+    cconv_sizes: Option<String>,
+    /// Time the CConv and Micelle rows on this scene's fluid at rest in its
+    /// walls instead: a scene file or `dambreak[:SEED]` (the DamBreak block,
+    /// with the DamBreak models by default)
+    #[arg(long, conflicts_with = "cconv_sizes")]
+    scene: Option<std::path::PathBuf>,
+    /// CConv model [default: the scene's shipped one, models/cconv-dlf.safetensors
+    /// for Box.obj]
+    #[arg(long)]
+    model: Option<std::path::PathBuf>,
+    /// Micelle model (untrained weights time the architecture when the file is
+    /// missing) [default: the scene's shipped one, models/micelle-6k.safetensors
+    /// for Box.obj]
+    #[arg(long)]
+    micelle_model: Option<std::path::PathBuf>,
     /// Arithmetic of the learned solvers' conv GEMMs, each timed (comma-separated:
     /// f32 = exact, bf16 = bfloat16 inputs with f32 sums, on AMX where present)
     #[arg(long, default_value = "f32,bf16")]
@@ -105,7 +115,31 @@ pub fn run(a: Args) -> Result<()> {
     let sizes = parse_sizes(&a.sizes, "--sizes")?;
     let dfsph_sizes = parse_sizes(&a.dfsph_sizes, "--dfsph-sizes")?;
     let pbf_sizes = parse_sizes(&a.pbf_sizes, "--pbf-sizes")?;
-    let cconv_sizes = parse_sizes(&a.cconv_sizes, "--cconv-sizes")?;
+    let cconv_sizes = parse_sizes(
+        a.cconv_sizes.as_deref().unwrap_or("1000,6000,20000,100000"),
+        "--cconv-sizes",
+    )?;
+    let scene = a
+        .scene
+        .as_deref()
+        .map(|s| micelle_sim::Start::from_scene_arg(s, None))
+        .transpose()?;
+    let shipped = |kind: SolverKind| -> std::path::PathBuf {
+        match &scene {
+            Some(st) => kind.shipped_model(st),
+            None => kind.default_model(),
+        }
+        .expect("a learned solver ships a model")
+        .to_owned()
+    };
+    let model = a
+        .model
+        .clone()
+        .unwrap_or_else(|| shipped(SolverKind::Cconv));
+    let micelle_model = a
+        .micelle_model
+        .clone()
+        .unwrap_or_else(|| shipped(SolverKind::Micelle));
     let surface_sizes = parse_sizes(&a.surface_sizes, "--surface-sizes")?;
     let precisions = parse_precisions(&a.precisions)?;
     let walls = bench::box_walls();
@@ -211,16 +245,42 @@ pub fn run(a: Args) -> Result<()> {
         }
         report.rows.push(SolverRow::Pbf(r));
     }
-    let runs = bench::learned_runs(&cconv_sizes, &precisions);
-    if !cconv_sizes.is_empty() {
-        let mut net = micelle_sim::Model::load_cconv(&a.model)?;
+    // The learned rows' walls and fluid: Box.obj's at the sizes asked for, or
+    // the scene's.
+    let (learned_walls, scene_fluid) = match &scene {
+        Some(st) => (
+            st.walls.clone(),
+            Some(bench::Fluid {
+                pos: st.state.pos.clone(),
+                kind: "the --scene fluid at rest",
+            }),
+        ),
+        None => (walls.clone(), None),
+    };
+    let learned_sizes = match &scene_fluid {
+        Some(f) => vec![f.pos.len()],
+        None => cconv_sizes,
+    };
+    let runs = bench::learned_runs(&learned_sizes, &precisions);
+    let mut fluid_of = |n: usize| -> bench::Fluid {
+        match &scene_fluid {
+            Some(f) => f.clone(),
+            None => fluids.get(n).clone(),
+        }
+    };
+    if !learned_sizes.is_empty() {
+        let mut net = micelle_sim::Model::load_cconv(&model)?;
         let gp = bench::gemm_peak_gflops();
         report.gemm_peak_gflops = Some(gp);
         if table {
             println!();
             println!(
-                "cconv ({}; Box.obj walls; f32 GEMM peak on {threads} threads: {gp:.0} GFLOP/s; bf16 on {})",
-                a.model.display(),
+                "cconv ({}; {}; f32 GEMM peak on {threads} threads: {gp:.0} GFLOP/s; bf16 on {})",
+                model.display(),
+                match &a.scene {
+                    Some(s) => format!("the fluid and walls of --scene {}", s.display()),
+                    None => "Box.obj walls".to_owned(),
+                },
                 if micelle_learn::bf16::uses_amx() {
                     "AMX tiles"
                 } else {
@@ -234,7 +294,7 @@ pub fn run(a: Args) -> Result<()> {
         }
         for &(n, precision) in &runs {
             net.precision = precision;
-            let r = bench::bench_cconv(&net, &walls, fluids.get(n))?;
+            let r = bench::bench_cconv(&net, &learned_walls, &fluid_of(n))?;
             if table {
                 println!(
                     "{n:>8} {:>5} {:>10.1} {:>14.1}  {}",
@@ -246,7 +306,7 @@ pub fn run(a: Args) -> Result<()> {
             }
             report.rows.push(SolverRow::Cconv(r));
         }
-        let (mut micelle_net, weights) = micelle_net(&a.micelle_model)?;
+        let (mut micelle_net, weights) = micelle_net(&micelle_model)?;
         if table {
             println!();
             println!(
@@ -259,7 +319,9 @@ pub fn run(a: Args) -> Result<()> {
         }
         for &(n, precision) in &runs {
             micelle_net.precision = precision;
-            for r in bench::bench_micelle(&micelle_net, &weights, &walls, fluids.get(n), a.seconds)?
+            let fluid = fluid_of(n);
+            for r in
+                bench::bench_micelle(&micelle_net, &weights, &learned_walls, &fluid, a.seconds)?
             {
                 if table {
                     println!(
@@ -287,7 +349,7 @@ pub fn run(a: Args) -> Result<()> {
                 "three frames of a falling 6K block".to_owned(),
             ),
         };
-        let cconv = micelle_sim::Model::load_cconv(&a.model)?;
+        let cconv = micelle_sim::Model::load_cconv(&model)?;
         let micelle = micelle_learn::MicelleNet::from_cconv(&cconv, 0);
         let mut rows = Vec::new();
         for &p in &precisions {
