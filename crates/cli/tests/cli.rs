@@ -1851,8 +1851,23 @@ fn models_train_and_evaluate_at_the_dambreak_frame_rate_and_scale() {
             dlf_units["err_n1_mm"].as_f64().unwrap() / metres["err_n1_mm"].as_f64().unwrap();
         assert!((ratio - 1.1).abs() < 1e-9, "{ratio}");
     }
-    // A model of 50 fps frames is not scored on 60 fps records.
+    // A model of 50 fps frames is not scored on 60 fps records, nor labels a
+    // 60 fps student's on-policy states.
     let published = fixture("../../models/cconv-dlf.safetensors");
+    fails_with(
+        &micelle(&[
+            "onpolicy",
+            "--student",
+            micelle_net.to_str().unwrap(),
+            "--teacher",
+            published.to_str().unwrap(),
+            "--data",
+            ds,
+            "--out",
+            dir.path().join("op").to_str().unwrap(),
+        ]),
+        &["cconv-dlf.safetensors", "50.000 fps", "60.000"],
+    );
     fails_with(
         &micelle(&["eval", "--model", published.to_str().unwrap(), "--data", ds]),
         &["cconv-dlf.safetensors", "50.000 fps", "60 fps"],

@@ -170,6 +170,15 @@ pub fn generate_onpolicy(
     progress: &dyn Progress,
 ) -> Result<OnPolicySummary, SimError> {
     spec.check()?;
+    if student.frame_dt() != teacher.frame_dt() {
+        return Err(SimError::Input(format!(
+            "{}: a teacher of {:.3} fps frames for {}'s {:.3}: its labels would not be the student's frames",
+            spec.teacher.display(),
+            1.0 / teacher.frame_dt(),
+            spec.student.display(),
+            1.0 / student.frame_dt()
+        )));
+    }
     let dir = out.join("train");
     let spec_path = out.join("onpolicy.json");
     if spec_path.is_file() {
