@@ -1868,6 +1868,39 @@ fn models_train_and_evaluate_at_the_dambreak_frame_rate_and_scale() {
         ]),
         &["cconv-dlf.safetensors", "50.000 fps", "60.000"],
     );
+    // The DamBreak's own solver labels the student's states instead: its
+    // frames are PBF's continuation, inside the box.
+    let op = dir.path().join("op_pbf");
+    let v: serde_json::Value = serde_json::from_str(&ok(&micelle(&[
+        "onpolicy",
+        "--student",
+        micelle_net.to_str().unwrap(),
+        "--teacher",
+        "pbf",
+        "--data",
+        ds,
+        "--out",
+        op.to_str().unwrap(),
+        "--frames",
+        "4",
+        "--every",
+        "2",
+        "--label-frames",
+        "2",
+        "--max-outside",
+        "1",
+        "--json",
+    ])))
+    .unwrap();
+    assert_eq!(
+        (v["starts"].as_u64(), v["windows"].as_u64()),
+        (Some(2), Some(2))
+    );
+    let rec = micelle_io::read_record(&op.join("train/sim_0005-op0002_00.msgpack.zst")).unwrap();
+    let walls = rec[0].boundary.as_ref().unwrap();
+    let lo = walls.pos.iter().fold(f32::INFINITY, |m, p| m.min(p[0]));
+    assert_eq!(rec.len(), 3);
+    assert!(rec[2].pos.iter().all(|p| p[0] >= lo && p[1] >= 0.0));
     fails_with(
         &micelle(&["eval", "--model", published.to_str().unwrap(), "--data", ds]),
         &["cconv-dlf.safetensors", "50.000 fps", "60 fps"],

@@ -1,7 +1,8 @@
 //! On-policy training data (DAgger, Ross et al. 2011;
 //! docs/training/compression/README.md §4): the states a *student* model visits
 //! when it rolls out the training scenes, each continued for a few frames by a
-//! *teacher* model (the published CConv by default) as the targets.
+//! *teacher* (the published CConv by default, or the ground truth's own
+//! solver, [`Teacher::Pbf`]) as the targets.
 //!
 //! Ground-truth windows only ever show the fluid where the fluid really is; a
 //! model that has drifted a few millimetres into a wall has never seen that
@@ -18,6 +19,7 @@
 
 use crate::SimError;
 use crate::model::{LearnedOptions, Model};
+use crate::pbf::{PbfRun, PbfSim};
 use crate::plausibility::Plausibility;
 use crate::rollout::Progress;
 use crate::rollout::{Flow, step_frames};
@@ -41,7 +43,7 @@ pub struct OnPolicySpec {
     pub student: PathBuf,
     /// How the student rolls out (NN-RK2, gridding, ...; as it will be used).
     pub student_options: LearnedOptions,
-    /// The teacher's model file.
+    /// The teacher's model file, or `pbf` for [`Teacher::Pbf`].
     pub teacher: PathBuf,
     /// Frames the student rolls out from each scene's frame 0.
     pub frames: usize,
@@ -52,6 +54,39 @@ pub struct OnPolicySpec {
     /// The student's rollout of a scene stops once more than this fraction of its
     /// particles is outside the walls' box: later states teach falling outside.
     pub max_outside: f64,
+}
+
+/// What labels the student's states.
+pub enum Teacher {
+    /// A learned model, one frame per step, unprojected (boxed: a network is
+    /// many times PBF's settings).
+    Model(Box<Model>),
+    /// The DamBreak data's own solver, from each state in the planes of its
+    /// walls' box: the ground truth's answer to the student's state, which
+    /// also puts back a particle that went through a wall.
+    Pbf(PbfRun),
+}
+
+impl Teacher {
+    /// Interval (s) of its frames.
+    pub fn frame_dt(&self) -> f32 {
+        match self {
+            Teacher::Model(m) => m.frame_dt(),
+            Teacher::Pbf(run) => (1.0 / run.fps) as f32,
+        }
+    }
+
+    /// Its simulator from `state` in `walls`.
+    fn simulator<'a>(
+        &'a self,
+        walls: &Walls,
+        state: &State,
+    ) -> Result<Box<dyn Simulator + 'a>, SimError> {
+        Ok(match self {
+            Teacher::Model(m) => LearnedOptions::default().simulator(m, walls),
+            Teacher::Pbf(run) => Box::new(PbfSim::from_state(walls, state, *run)?),
+        })
+    }
 }
 
 /// What one scene gave.
@@ -165,12 +200,12 @@ impl OnPolicySpec {
 pub fn generate_onpolicy(
     spec: &OnPolicySpec,
     student: &Model,
-    teacher: &Model,
+    teacher: &Teacher,
     out: &Path,
     progress: &dyn Progress,
 ) -> Result<OnPolicySummary, SimError> {
     spec.check()?;
-    if student.frame_dt() != teacher.frame_dt() {
+    if (student.frame_dt() - teacher.frame_dt()).abs() > 1e-4 * student.frame_dt() {
         return Err(SimError::Input(format!(
             "{}: a teacher of {:.3} fps frames for {}'s {:.3}: its labels would not be the student's frames",
             spec.teacher.display(),
@@ -276,13 +311,12 @@ fn onpolicy_scene(
     spec: &OnPolicySpec,
     gt: &GroundTruth,
     student: &Model,
-    teacher: &Model,
+    teacher: &Teacher,
     dir: &Path,
     progress: &dyn Progress,
 ) -> Result<OnPolicyScene, SimError> {
     let (name, walls) = (&gt.scene_id, &gt.walls);
     let mut sim = spec.student_options.simulator(student, walls);
-    let mut label = LearnedOptions::default().simulator(teacher, walls);
     let mut measure = Plausibility::new(walls);
     let mut st = State::new(gt.pos[0].clone(), gt.vel[0].clone());
     let mut scene = OnPolicyScene {
@@ -307,6 +341,7 @@ fn onpolicy_scene(
         let id = format!("{name}-op{k:04}");
         let file = format!("{id}_00.msgpack.zst");
         let m = measure.frame(k as i64, &st.pos, &st.vel);
+        let mut label = teacher.simulator(walls, st)?;
         let record = match teacher_frames(&mut *label, st, walls, &id, spec.label_frames)? {
             Ok(frames) => {
                 write_record(&dir.join(&file), &frames, ZSTD_LEVEL)?;
@@ -422,7 +457,7 @@ mod tests {
         )
         .unwrap();
         let student = Model::Cconv(CConvNet::init(1));
-        let teacher = Model::Cconv(CConvNet::init(2));
+        let teacher = Teacher::Model(Box::new(Model::Cconv(CConvNet::init(2))));
         let out = tmp.path().join("op");
         let s = spec(data.clone());
         let r = generate_onpolicy(&s, &student, &teacher, &out, &crate::rollout::Quiet).unwrap();

@@ -10,6 +10,7 @@ use crate::obstacle::Obstacle;
 use crate::simulator::{SolverReport, State};
 use crate::start::Start;
 use crate::{SimError, Simulator};
+use micelle_core::Walls;
 use micelle_pbf::{DensityError, PbfParams, PbfSolver, Plane, Sphere};
 use serde::Serialize;
 use std::collections::BTreeMap;
@@ -117,25 +118,27 @@ impl PbfSim {
     /// bounding box; refuses bad parameters and a start without walls in one
     /// line.
     pub fn new(start: &Start, run: PbfRun) -> Result<PbfSim, SimError> {
+        PbfSim::from_state(&start.walls, &start.state, run)
+    }
+
+    /// A solver for the fluid `state` in the planes of `walls`' bounding box
+    /// (as [`PbfSim::new`]): e.g. a learned model's state, continued by the
+    /// ground truth's solver (`micelle onpolicy --teacher pbf`).
+    pub fn from_state(walls: &Walls, state: &State, run: PbfRun) -> Result<PbfSim, SimError> {
         if !(run.fps.is_finite() && run.fps > 0.0) {
             return Err(SimError::Input(format!(
                 "PBF frame rate {} must be positive",
                 run.fps
             )));
         }
-        if start.walls.is_empty() {
+        if walls.is_empty() {
             return Err(SimError::Input(
                 "PBF needs the container's wall particles to place its planes".into(),
             ));
         }
-        let (lo, hi) = start.walls.inner_bounds(0.0);
+        let (lo, hi) = walls.inner_bounds(0.0);
         let planes = Plane::open_box(lo.map(|c| c * FLEX_UNIT), hi.map(|c| c * FLEX_UNIT));
-        let solver = PbfSolver::new(
-            to_flex(&start.state.pos),
-            to_flex(&start.state.vel),
-            planes,
-            run.params,
-        )?;
+        let solver = PbfSolver::new(to_flex(&state.pos), to_flex(&state.vel), planes, run.params)?;
         Ok(PbfSim {
             solver,
             run,

@@ -7,7 +7,7 @@ use super::print_json;
 use crate::progress::{self, Bar};
 use anyhow::{Result, bail};
 use micelle_sim::Model;
-use micelle_sim::onpolicy::{OnPolicySpec, generate_onpolicy};
+use micelle_sim::onpolicy::{OnPolicySpec, Teacher, generate_onpolicy};
 use std::path::PathBuf;
 
 #[derive(clap::Args)]
@@ -15,7 +15,9 @@ pub struct Args {
     /// The model whose rollouts give the states (.safetensors)
     #[arg(long)]
     student: PathBuf,
-    /// The model that labels them (default: the published CConv)
+    /// The model that labels them (default: the published CConv), or `pbf`:
+    /// the DamBreak data's solver continues each state (for a student of the
+    /// DamBreak)
     #[arg(long, default_value = "models/cconv-dlf.safetensors")]
     teacher: PathBuf,
     /// Ground-truth data whose training scenes the student rolls out (its train/ if it has one)
@@ -55,7 +57,11 @@ pub fn run(a: Args) -> Result<()> {
             micelle_only.join(", ")
         );
     }
-    let teacher = Model::load(&a.teacher)?;
+    let teacher = if a.teacher == std::path::Path::new("pbf") && !a.teacher.exists() {
+        Teacher::Pbf(micelle_sim::pbf::PbfRun::default())
+    } else {
+        Teacher::Model(Box::new(Model::load(&a.teacher)?))
+    };
     let spec = OnPolicySpec {
         data: a.data,
         student_options: a.student_flags.options(),
