@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Tables of scripts/dambreak_table1.sh's outputs (Table 1's DamBreak half) in
 Markdown, beside the paper's printed row, and the PNG strip of the rollouts.
-Usage: scripts/dambreak_table1.py OUT [STRIP.png]"""
+Usage: scripts/dambreak_table1.py OUT [STRIP.png] (the strip needs matplotlib)"""
 import json
 import os
 import sys
@@ -76,20 +76,26 @@ def main():
 
 
 def strip(out, path):
-    from PIL import Image, ImageDraw
-    tiles = [[Image.open(os.path.join(out, f"png_{s}", f"frame_{k:06d}.png")) for k in STRIP_FRAMES]
-             for s, _ in STRIP]
-    w, h = tiles[0][0].size
-    scale = 0.5
-    tw, th = int(w * scale), int(h * scale)
-    label_w = 150
-    img = Image.new("RGB", (label_w + tw * len(STRIP_FRAMES), th * len(STRIP)), (30, 33, 40))
-    d = ImageDraw.Draw(img)
-    for r, (row, (_, name)) in enumerate(zip(tiles, STRIP)):
-        d.text((8, r * th + th // 2), name, fill=(230, 230, 230))
-        for c, t in enumerate(row):
-            img.paste(t.resize((tw, th)), (label_w + c * tw, r * th))
-    img.save(path)
+    """Rows: the solvers; columns: 0.25, 0.5, 1, 2, 5 s (matplotlib, as the
+    project's other plotting scripts)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.image as mpimg
+    import matplotlib.pyplot as plt
+    fig, axes = plt.subplots(len(STRIP), len(STRIP_FRAMES),
+                             figsize=(2.4 * len(STRIP_FRAMES), 3.0 * len(STRIP)))
+    for r, (solver, name) in enumerate(STRIP):
+        for c, k in enumerate(STRIP_FRAMES):
+            ax = axes[r][c]
+            ax.imshow(mpimg.imread(os.path.join(out, f"png_{solver}", f"frame_{k:06d}.png")))
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if r == 0:
+                ax.set_title(f"t = {k / 60:g} s")
+            if c == 0:
+                ax.set_ylabel(name)
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
 
 
 if __name__ == "__main__":

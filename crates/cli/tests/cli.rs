@@ -1766,6 +1766,40 @@ fn simulate_pbf_refuses_bad_parameters_and_other_solvers_flags() {
     assert_eq!(v["run"]["params"]["viscosity"], 1.0);
     assert_eq!(v["frames"], 2);
     assert_eq!(v["plausibility"]["summary"]["outside_final"], 0);
+    // The demo of the DamBreak: the shipped DamBreak models at 60 fps, and PBF.
+    let demo = |solver: &str| -> serde_json::Value {
+        let d = dir.path().join(format!("demo_{solver}"));
+        serde_json::from_str(&ok(&micelle(&[
+            "demo",
+            "--scene",
+            "dambreak:1",
+            "--solver",
+            solver,
+            "--frames",
+            "3",
+            "--compare-frames",
+            "1",
+            "--mesh-every",
+            "0",
+            "--picture-every",
+            "1",
+            "--out",
+            d.to_str().unwrap(),
+            "--json",
+        ])))
+        .unwrap()
+    };
+    let m = demo("micelle");
+    assert_eq!(m["fluid_particles"], 3456);
+    assert!(
+        m["model"]
+            .as_str()
+            .unwrap()
+            .ends_with("micelle-dambreak.safetensors")
+    );
+    assert!(m["cconv_ms_per_frame"].as_f64().unwrap() > 0.0);
+    assert_eq!(m["pngs"], 4);
+    assert_eq!(demo("pbf")["solver"], "pbf");
 }
 
 /// A model file's metadata entry `key`, parsed.
