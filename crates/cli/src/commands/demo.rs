@@ -238,8 +238,9 @@ pub fn run(a: Args) -> Result<()> {
     }
     match a.solver {
         SolverKind::Dfsph | SolverKind::Pbf => println!(
-            "  {} fluid particles, {label} ground truth: {} frames ({:.1} s simulated) at {:.3} s per frame",
+            "  {} fluid particles, {} ground truth: {} frames ({:.2} s simulated) at {:.3} s per frame",
             start.state.len(),
+            label.to_uppercase(),
             a.frames,
             a.frames as f64 / fps,
             ms / 1e3,

@@ -8,7 +8,6 @@ use micelle_learn::micelle_net::Rk2Form;
 use micelle_serve::{Access, Limits, ServeConfig, Server};
 use micelle_sim::SolverKind;
 use micelle_sim::interactive::LiveConfig;
-use micelle_sim::model::{DEFAULT_CCONV, DEFAULT_MICELLE};
 use micelle_sim::{LearnedOptions, Model};
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -18,7 +17,9 @@ use std::sync::atomic::{AtomicBool, Ordering};
 #[derive(clap::Args)]
 pub struct Args {
     /// Model files (a Micelle net and/or a CConv network; default
-    /// models/micelle-6k.safetensors and models/cconv-dlf.safetensors)
+    /// models/micelle-6k.safetensors and models/cconv-dlf.safetensors, for
+    /// --scene dambreak models/micelle-dambreak.safetensors and
+    /// models/cconv-dambreak.safetensors)
     #[arg(long)]
     model: Vec<PathBuf>,
     #[command(flatten)]
@@ -116,11 +117,18 @@ pub fn run(a: Args) -> Result<()> {
         super::refuse_form_for_bundle(&m, &p, form_given)?;
         Ok(Some(m))
     };
+    // The scene's shipped models: the DamBreak's for `--scene dambreak`.
+    let of_scene = |kind: SolverKind| {
+        kind.shipped_model(&start)
+            .expect("a learned solver ships a model")
+            .to_string_lossy()
+            .into_owned()
+    };
     if micelle.is_none() {
-        micelle = shipped(DEFAULT_MICELLE)?;
+        micelle = shipped(&of_scene(SolverKind::Micelle))?;
     }
     if cconv.is_none() {
-        cconv = shipped(DEFAULT_CCONV)?;
+        cconv = shipped(&of_scene(SolverKind::Cconv))?;
     }
     let solver = a.solver;
     let options = LearnedOptions {
