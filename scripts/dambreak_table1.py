@@ -17,6 +17,8 @@ ROWS = [  # (eval file, bench label, name)
     ("eval_cconv.json", "cconv", "cconv-dambreak"),
     ("eval_micelle.json", "micelle", "micelle-dambreak, one call per frame"),
     ("eval_micelle_rk2.json", "micelle+rk2", "micelle-dambreak + NN-RK2"),
+    ("eval_micelle_rk2_relax2.json", "micelle+rk2+relax2",
+     "micelle-dambreak + NN-RK2, 2 relaxation passes"),
 ]
 STRIP = [("pbf", "PBF (ground truth)"), ("cconv", "cconv-dambreak"),
          ("micelle", "micelle-dambreak"), ("micelle_rk2", "micelle-dambreak + NN-RK2")]

@@ -21,6 +21,7 @@ cconv=models/cconv-dambreak.safetensors micelle=models/micelle-dambreak.safetens
 run "$out/eval_cconv.json" "$bin" eval --model "$cconv" --data "$data" --json
 run "$out/eval_micelle.json" "$bin" eval --model "$micelle" --data "$data" --json
 run "$out/eval_micelle_rk2.json" "$bin" eval --model "$micelle" --data "$data" --rk2 --json
+run "$out/eval_micelle_rk2_relax2.json" "$bin" eval --model "$micelle" --data "$data" --rk2 --relax 2 --json
 run "$out/bench.json" "$bin" bench --scene "dambreak:$seed" --sizes "" --dfsph-sizes "" \
   --pbf-sizes 3456 --surface-sizes "" --precisions f32 --train-batch 0 --json
 # 5 s of the strip's scene with every solver (PBF: the scene's ground truth).
