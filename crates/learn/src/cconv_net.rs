@@ -174,7 +174,7 @@ impl CConvNet {
                     expected: vec![3],
                 });
             }
-            None => [0.0, -9.81, 0.0],
+            None => crate::DLF_GRAVITY,
         };
         // A file micelle trained names its frame: the "cconv" metadata wins
         // over the buffer of DLF's state dict (which has no time step).
@@ -184,7 +184,7 @@ impl CConvNet {
                     .map_err(|e| LearnError::Metadata(format!("metadata \"cconv\": {e}")))?;
                 (s.gravity, s.dt)
             }
-            None => (gravity, 0.02),
+            None => (gravity, crate::FRAME_DT),
         };
         Ok(CConvNet {
             conv0_fluid: conv("conv0_fluid", 4, 32)?,
@@ -231,8 +231,8 @@ impl CConvNet {
             dense0_fluid: dense(4, 32),
             convs,
             denses: [dense(96, 64), dense(64, 64), dense(64, 3)],
-            gravity: [0.0, -9.81, 0.0],
-            dt: 0.02,
+            gravity: crate::DLF_GRAVITY,
+            dt: crate::FRAME_DT,
             extent: DLF_EXTENT,
             config,
             precision: Precision::F32,

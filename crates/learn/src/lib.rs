@@ -42,6 +42,21 @@ pub mod train;
 /// The frame interval of the data (50 fps).
 pub const FRAME_DT: f32 = 0.02;
 
+/// DeepLagrangianFluids' gravity (m/s²), the default of both networks.
+pub const DLF_GRAVITY: [f32; 3] = [0.0, -9.81, 0.0];
+
+/// Serde default of a model's or a run's frame interval: files and recipes
+/// from before it was a setting are at 50 fps.
+pub(crate) fn default_frame_dt() -> f32 {
+    FRAME_DT
+}
+
+/// The frame interval is written only where it is not the default, so that
+/// the settings of a run begun before it existed still match its checkpoint's.
+pub(crate) fn is_default_frame_dt(dt: &f32) -> bool {
+    *dt == FRAME_DT
+}
+
 /// Positions and velocities of one frame.
 pub type PosVel = (Vec<[f32; 3]>, Vec<[f32; 3]>);
 

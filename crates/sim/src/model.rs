@@ -22,6 +22,12 @@ pub const DAMBREAK_CCONV: &str = "models/cconv-dambreak.safetensors";
 /// The shipped Micelle net trained on the DamBreak data.
 pub const DAMBREAK_MICELLE: &str = "models/micelle-dambreak.safetensors";
 
+/// Two frame rates are one when they agree to 0.1 % (a rate stored as an f32
+/// interval does not come back exactly).
+pub fn same_frame_rate(a: f64, b: f64) -> bool {
+    (a - b).abs() <= 1e-3 * a.abs().max(b.abs())
+}
+
 /// The model file format this micelle writes (metadata `format`) and the newest
 /// it reads. Format 1: the `arch`, `micelle` and recipe metadata as docs/micelle.md
 /// lists them; a setting a file does not hold takes the value it had before the
@@ -98,12 +104,13 @@ impl Model {
         }
     }
 
-    /// Interval (s) of the frames it was trained on, which it steps by.
-    pub fn frame_dt(&self) -> f32 {
-        match self {
+    /// Frames per second it steps at: the rate of the frames it was trained on.
+    pub fn fps(&self) -> f64 {
+        let frame_dt = match self {
             Model::Cconv(c) => c.dt,
             Model::Micelle(m) => m.frame_dt,
-        }
+        };
+        1.0 / f64::from(frame_dt)
     }
 
     /// `cconv` or `micelle`.

@@ -18,7 +18,7 @@
 //! made with other settings is refused rather than mixed.
 
 use crate::SimError;
-use crate::model::{LearnedOptions, Model};
+use crate::model::{LearnedOptions, Model, same_frame_rate};
 use crate::pbf::{PbfRun, PbfSim};
 use crate::plausibility::Plausibility;
 use crate::rollout::Progress;
@@ -68,11 +68,11 @@ pub enum Teacher {
 }
 
 impl Teacher {
-    /// Interval (s) of its frames.
-    pub fn frame_dt(&self) -> f32 {
+    /// Frames per second of its labels.
+    pub fn fps(&self) -> f64 {
         match self {
-            Teacher::Model(m) => m.frame_dt(),
-            Teacher::Pbf(run) => (1.0 / run.fps) as f32,
+            Teacher::Model(m) => m.fps(),
+            Teacher::Pbf(run) => run.fps,
         }
     }
 
@@ -205,13 +205,13 @@ pub fn generate_onpolicy(
     progress: &dyn Progress,
 ) -> Result<OnPolicySummary, SimError> {
     spec.check()?;
-    if (student.frame_dt() - teacher.frame_dt()).abs() > 1e-4 * student.frame_dt() {
+    if !same_frame_rate(student.fps(), teacher.fps()) {
         return Err(SimError::Input(format!(
             "{}: a teacher of {:.3} fps frames for {}'s {:.3}: its labels would not be the student's frames",
             spec.teacher.display(),
-            1.0 / teacher.frame_dt(),
+            teacher.fps(),
             spec.student.display(),
-            1.0 / student.frame_dt()
+            student.fps()
         )));
     }
     let dir = out.join("train");

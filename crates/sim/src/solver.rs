@@ -198,7 +198,7 @@ impl SolverSpec {
         match self {
             SolverSpec::Dfsph(run) => run.fps,
             SolverSpec::Pbf(run) => run.fps,
-            SolverSpec::Learned { model, .. } => 1.0 / f64::from(model.frame_dt()),
+            SolverSpec::Learned { model, .. } => model.fps(),
         }
     }
 

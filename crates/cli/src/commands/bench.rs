@@ -247,27 +247,16 @@ pub fn run(a: Args) -> Result<()> {
     }
     // The learned rows' walls and fluid: Box.obj's at the sizes asked for, or
     // the scene's.
-    let (learned_walls, scene_fluid) = match &scene {
-        Some(st) => (
-            st.walls.clone(),
-            Some(bench::Fluid {
-                pos: st.state.pos.clone(),
-                kind: "the --scene fluid at rest",
-            }),
-        ),
-        None => (walls.clone(), None),
-    };
+    let learned_walls = scene.as_ref().map_or(&walls, |st| &st.walls);
+    let scene_fluid = scene.as_ref().map(|st| bench::Fluid {
+        pos: st.state.pos.clone(),
+        kind: "the --scene fluid at rest",
+    });
     let learned_sizes = match &scene_fluid {
         Some(f) => vec![f.pos.len()],
         None => cconv_sizes,
     };
     let runs = bench::learned_runs(&learned_sizes, &precisions);
-    let mut fluid_of = |n: usize| -> bench::Fluid {
-        match &scene_fluid {
-            Some(f) => f.clone(),
-            None => fluids.get(n).clone(),
-        }
-    };
     if !learned_sizes.is_empty() {
         let mut net = micelle_sim::Model::load_cconv(&model)?;
         let gp = bench::gemm_peak_gflops();
@@ -294,7 +283,11 @@ pub fn run(a: Args) -> Result<()> {
         }
         for &(n, precision) in &runs {
             net.precision = precision;
-            let r = bench::bench_cconv(&net, &learned_walls, &fluid_of(n))?;
+            let fluid = match &scene_fluid {
+                Some(f) => f,
+                None => fluids.get(n),
+            };
+            let r = bench::bench_cconv(&net, learned_walls, fluid)?;
             if table {
                 println!(
                     "{n:>8} {:>5} {:>10.1} {:>14.1}  {}",
@@ -319,9 +312,11 @@ pub fn run(a: Args) -> Result<()> {
         }
         for &(n, precision) in &runs {
             micelle_net.precision = precision;
-            let fluid = fluid_of(n);
-            for r in
-                bench::bench_micelle(&micelle_net, &weights, &learned_walls, &fluid, a.seconds)?
+            let fluid = match &scene_fluid {
+                Some(f) => f,
+                None => fluids.get(n),
+            };
+            for r in bench::bench_micelle(&micelle_net, &weights, learned_walls, fluid, a.seconds)?
             {
                 if table {
                     println!(

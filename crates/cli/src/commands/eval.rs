@@ -66,9 +66,9 @@ pub fn scoring(
 ) -> Result<Scoring> {
     let dir = split_dir(data, "valid");
     let recipe = micelle_sim::generate::data_recipe(&dir)?;
-    let model_fps = 1.0 / f64::from(model.frame_dt());
+    let model_fps = model.fps();
     let fps = recipe.map_or(model_fps, |r| r.fps);
-    if (fps - model_fps).abs() > 1e-3 * fps {
+    if !micelle_sim::model::same_frame_rate(fps, model_fps) {
         anyhow::bail!(
             "{}: a model of {model_fps:.3} fps frames, but the records of {} are at {fps} fps",
             model_path.display(),

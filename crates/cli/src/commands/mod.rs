@@ -233,7 +233,6 @@ pub struct RolloutFlags {
     pub precision: micelle_learn::bf16::Precision,
 }
 
-/// A margin of the mean-scale rule: finite and not negative.
 /// `X,Y,Z`, three finite numbers (a gravity vector).
 pub fn parse_gravity(s: &str) -> std::result::Result<[f32; 3], String> {
     let v: Vec<f32> = s
@@ -246,6 +245,7 @@ pub fn parse_gravity(s: &str) -> std::result::Result<[f32; 3], String> {
     }
 }
 
+/// A margin of the mean-scale rule: finite and not negative.
 pub fn margin(s: &str) -> std::result::Result<f32, String> {
     match s.parse::<f32>() {
         Ok(m) if m.is_finite() && m >= 0.0 => Ok(m),

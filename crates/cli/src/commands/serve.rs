@@ -108,8 +108,8 @@ pub fn run(a: Args) -> Result<()> {
     }
     // The shipped models fill what --model left open; a missing one only takes
     // its solver off the page.
-    let shipped = |path: &str| -> Result<Option<Model>> {
-        let p = micelle_sim::model::resolve(Path::new(path));
+    let shipped = |path: &Path| -> Result<Option<Model>> {
+        let p = micelle_sim::model::resolve(path);
         if !p.is_file() {
             return Ok(None);
         }
@@ -121,14 +121,12 @@ pub fn run(a: Args) -> Result<()> {
     let of_scene = |kind: SolverKind| {
         kind.shipped_model(&start)
             .expect("a learned solver ships a model")
-            .to_string_lossy()
-            .into_owned()
     };
     if micelle.is_none() {
-        micelle = shipped(&of_scene(SolverKind::Micelle))?;
+        micelle = shipped(of_scene(SolverKind::Micelle))?;
     }
     if cconv.is_none() {
-        cconv = shipped(&of_scene(SolverKind::Cconv))?;
+        cconv = shipped(of_scene(SolverKind::Cconv))?;
     }
     let solver = a.solver;
     let options = LearnedOptions {

@@ -113,20 +113,12 @@ pub struct Bundle {
     pub form: Rk2Form,
 }
 
-fn frame_dt() -> f32 {
-    FRAME_DT
-}
-
 fn default_gravity() -> [f32; 3] {
-    [0.0, -9.81, 0.0]
-}
-
-fn is_frame_dt(dt: &f32) -> bool {
-    *dt == FRAME_DT
+    crate::DLF_GRAVITY
 }
 
 fn is_default_gravity(g: &[f32; 3]) -> bool {
-    *g == default_gravity()
+    *g == crate::DLF_GRAVITY
 }
 
 /// Model files from before the root was a setting gridded from the fluid's cube.
@@ -186,12 +178,15 @@ pub struct MicelleSettings {
     #[serde(default = "exact_training_micelles")]
     pub train_micelles: TrainMicelles,
     /// Time step of one network step (s): 0.02, or 0.04 for a stride-2 model.
-    #[serde(default = "frame_dt")]
+    #[serde(default = "crate::default_frame_dt")]
     pub dt: f32,
     /// Interval of the training frames (s; files without it: 1/50). Written
     /// only where it is not the default, so that the settings of a run begun
     /// before it existed still match its checkpoint's.
-    #[serde(default = "frame_dt", skip_serializing_if = "is_frame_dt")]
+    #[serde(
+        default = "crate::default_frame_dt",
+        skip_serializing_if = "crate::is_default_frame_dt"
+    )]
     pub frame_dt: f32,
     /// Gravity (m/s²; files without it: DLF's default; written as `frame_dt`).
     #[serde(

@@ -59,7 +59,10 @@ pub struct TrainConfig {
     /// Interval (s) of the data's frames, which turns the input noise's δ into
     /// a velocity: 1/50 for the 6K data (the default, not written), 1/60 for
     /// the DamBreak.
-    #[serde(default = "frame_dt", skip_serializing_if = "is_frame_dt")]
+    #[serde(
+        default = "crate::default_frame_dt",
+        skip_serializing_if = "crate::is_default_frame_dt"
+    )]
     pub frame_dt: f32,
     /// Arithmetic of the conv GEMMs, forward and backward: f32 (exact, the
     /// default) or bf16 inputs with f32 sums (docs/training/bf16/README.md).
@@ -84,14 +87,6 @@ fn is_f32(p: &Precision) -> bool {
 
 fn is_zero(x: &f32) -> bool {
     *x == 0.0
-}
-
-fn frame_dt() -> f32 {
-    crate::FRAME_DT
-}
-
-fn is_frame_dt(dt: &f32) -> bool {
-    *dt == crate::FRAME_DT
 }
 
 fn one() -> usize {
