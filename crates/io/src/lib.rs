@@ -19,7 +19,7 @@ pub mod rollout;
 
 pub use error::IoError;
 pub use export::ExportFormat;
-pub use record::{Frame, RecordError, Walls, read_record, write_record};
+pub use record::{Frame, RecordError, Walls, read_record, write_record, write_record_file};
 pub use render::{RenderOptions, Renderer};
 pub use rollout::{RecordWriter, Rollout};
 

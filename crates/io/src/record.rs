@@ -203,6 +203,17 @@ pub fn write_record(path: &Path, frames: &[Frame], level: i32) -> Result<(), Rec
     write_atomic(path, &compressed)
 }
 
+/// Writes frames as [`write_record`] does, or, when the file name ends in
+/// `.msgpack`, as the plain msgpack document (the bytes msgpack-python writes)
+/// that [`read_record`] also reads.
+pub fn write_record_file(path: &Path, frames: &[Frame], level: i32) -> Result<(), RecordError> {
+    if path.extension().is_some_and(|e| e == "msgpack") {
+        write_atomic(path, &encode_frames(frames))
+    } else {
+        write_record(path, frames, level)
+    }
+}
+
 /// Writes `bytes` to `path` through a temporary file and a rename.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), RecordError> {
     let io = |source| RecordError::Io {

@@ -50,6 +50,21 @@ fn golden_format_fixture_reads_and_reencodes() {
 }
 
 #[test]
+fn a_plain_record_is_written_back_byte_for_byte() {
+    let dir = tempfile::tempdir().unwrap();
+    let plain = fixture("fixture_sim_0000_00.msgpack");
+    let frames = read_record(&plain).unwrap();
+    let out = dir.path().join("again.msgpack");
+    record::write_record_file(&out, &frames, 3).unwrap();
+    assert!(std::fs::read(&out).unwrap() == std::fs::read(&plain).unwrap());
+    // Any other name is compressed, and reads back as the same frames.
+    let zst = dir.path().join("again.msgpack.zst");
+    record::write_record_file(&zst, &frames, 3).unwrap();
+    assert!(std::fs::read(&zst).unwrap().starts_with(&[0x28, 0xb5, 0x2f, 0xfd]));
+    assert_eq!(read_record(&zst).unwrap(), frames);
+}
+
+#[test]
 fn reference_dfsph_excerpt_matches_python() {
     // The first three frames of shared/reference/dfsph/sim_0001_00, re-packed by
     // Python; the sums were computed there in float64.

@@ -20,7 +20,11 @@ use crate::metrics::mean_nearest_distance;
 use crate::plausibility::{Plausibility, PlausibilitySummary};
 use crate::rollout::{Flow, step_frames};
 use crate::simulator::{State, StepFailure, checked_step};
-use crate::{SimError, Simulator};
+use crate::scales::{ScaleReport, scale_report};
+use crate::{LearnedOptions, Model, SimError, Simulator};
+use micelle_io::rollout::{Grouping, load_ground_truth, split_dir};
+use micelle_learn::micelle_net::Rk2Form;
+use std::path::{Path, PathBuf};
 use micelle_core::neighbors::{PointGrid, SearchParams};
 use micelle_core::{GroundTruth, Walls};
 use micelle_learn::cconv::geometry::{DLF_EXTENT, radius_of_extent};
@@ -366,6 +370,184 @@ pub fn evaluate(
         per_scene,
         micelle_stats: stats,
         plausibility,
+    })
+}
+
+/// Ground-truth scenes of a data folder (its `valid/` subfolder if there is one),
+/// one sequence per scene.
+pub fn load_scenes(data: &Path) -> Result<Vec<GroundTruth>, SimError> {
+    Ok(load_ground_truth(
+        &split_dir(data, "valid"),
+        Grouping::Scene,
+    )?)
+}
+
+/// How `model`'s errors on `data` are scored: the frame rate and scale the
+/// data's info files record (else the model's frame and 1), `scale` if given.
+/// A model trained at another frame rate than the records' is refused, naming
+/// `model_path`: its steps would not be their frames.
+pub fn scoring(
+    model: &Model,
+    model_path: &Path,
+    data: &Path,
+    frame_skip: usize,
+    scale: Option<f64>,
+) -> Result<Scoring, SimError> {
+    let dir = split_dir(data, "valid");
+    let recipe = crate::generate::data_recipe(&dir)?;
+    let model_fps = model.fps();
+    let fps = recipe.map_or(model_fps, |r| r.fps);
+    if !crate::model::same_frame_rate(fps, model_fps) {
+        return Err(SimError::Input(format!(
+            "{}: a model of {model_fps:.3} fps frames, but the records of {} are at {fps} fps",
+            model_path.display(),
+            dir.display()
+        )));
+    }
+    let scale = match scale {
+        Some(s) if !(s.is_finite() && s > 0.0) => {
+            return Err(SimError::Input(format!(
+                "the scale must be positive, not {s}"
+            )));
+        }
+        Some(s) => s,
+        None => recipe.map_or(1.0, |r| r.dataset.eval_scale()),
+    };
+    Ok(Scoring {
+        frame_skip,
+        scale,
+        fps,
+    })
+}
+
+/// A model file evaluated on a data folder: what `micelle eval --json` prints
+/// and `micelle.evaluate` returns.
+#[derive(Clone, Debug, Serialize, PartialEq)]
+pub struct ModelEval {
+    /// The model file.
+    pub model: PathBuf,
+    /// The data folder.
+    pub data: PathBuf,
+    /// Scenes evaluated.
+    pub scenes: usize,
+    /// The errors over every scene (its `scene` is "all").
+    #[serde(flatten)]
+    pub all: EvalErrors,
+    /// Each scene's rollout and ground truth side by side.
+    pub plausibility: Vec<ScenePlausibility>,
+    /// The scale head against the exact labels (when asked; Micelle nets only).
+    pub scales: Option<ScaleReport>,
+    /// Every k-th frame starts a window.
+    pub frame_skip: usize,
+    /// Distances were multiplied by this.
+    pub scale: f64,
+    /// Frames per second of the records.
+    pub fps: f64,
+    /// Per scene.
+    pub per_scene: Vec<EvalErrors>,
+    /// `cconv` or `micelle`.
+    pub arch: &'static str,
+    /// The micelles of the Micelle net's calls.
+    pub micelle_stats: Option<MicelleSummary>,
+    /// NN-RK2.
+    pub rk2: bool,
+    /// NN-RK2 in the paper's printed form.
+    pub rk2_paper: bool,
+    /// The NN-RK2 form.
+    pub rk2_form: Rk2Form,
+    /// Velocity-entropy gridding every frame.
+    pub exact_gridding: bool,
+    /// Projection into the box.
+    pub project: bool,
+    /// The inference gridding's ε, if set.
+    pub epsilon: Option<f32>,
+    /// Deepest octree level, if set.
+    pub max_depth: Option<u8>,
+    /// Most particles per micelle, if set.
+    pub max_pts: Option<usize>,
+    /// Fewest particles to split, if set.
+    pub min_pts: Option<usize>,
+    /// Algorithm 1 as printed.
+    pub insertion_order: bool,
+    /// `f32` or `bf16`.
+    pub precision: &'static str,
+}
+
+/// The micelles of a Micelle net's calls, averaged.
+#[derive(Clone, Debug, Serialize, PartialEq)]
+pub struct MicelleSummary {
+    /// Network calls.
+    pub network_calls: usize,
+    /// Micelles per call.
+    pub mean_micelles: f64,
+    /// Particles per micelle.
+    pub mean_particles_per_micelle: f64,
+    /// Micelles per depth summed over calls.
+    pub depth_histogram: Vec<usize>,
+}
+
+/// Evaluates the model of the file `model_path` (loaded: `model`) with
+/// `options` on the scenes of `data`, scored by [`scoring`]; with `scales` also
+/// the scale head against the exact labels (a CConv model is refused).
+pub fn evaluate_model(
+    model: &Model,
+    model_path: &Path,
+    data: &Path,
+    options: &LearnedOptions,
+    frame_skip: usize,
+    scale: Option<f64>,
+    scales: bool,
+) -> Result<ModelEval, SimError> {
+    if scales && matches!(model, Model::Cconv(_)) {
+        return Err(SimError::Input(format!(
+            "{}: the scale report needs a Micelle model (a CConv network has no scale head)",
+            model_path.display()
+        )));
+    }
+    let scenes = load_scenes(data)?;
+    let scoring = scoring(model, model_path, data, frame_skip, scale)?;
+    let report = evaluate(
+        &mut |walls| options.simulator(model, walls),
+        &scenes,
+        &scoring,
+    )?;
+    let scales = match (model, scales) {
+        (Model::Micelle(net), true) => Some(scale_report(
+            &options.micelle_net(net.clone()),
+            &scenes,
+            frame_skip,
+        )),
+        _ => None,
+    };
+    Ok(ModelEval {
+        model: model_path.to_owned(),
+        data: data.to_owned(),
+        scenes: scenes.len(),
+        all: report.all,
+        plausibility: report.plausibility,
+        scales,
+        frame_skip,
+        scale: scoring.scale,
+        fps: scoring.fps,
+        per_scene: report.per_scene,
+        arch: model.arch(),
+        micelle_stats: report.micelle_stats.map(|s| MicelleSummary {
+            network_calls: s.calls,
+            mean_micelles: s.mean_micelles(),
+            mean_particles_per_micelle: s.mean_size(),
+            depth_histogram: s.depth_histogram,
+        }),
+        rk2: options.rk2,
+        rk2_paper: options.rk2 && options.rk2_form == Rk2Form::Paper,
+        rk2_form: options.rk2_form,
+        exact_gridding: options.exact_gridding,
+        project: options.project,
+        epsilon: options.epsilon,
+        max_depth: options.max_depth,
+        max_pts: options.max_pts,
+        min_pts: options.min_pts,
+        insertion_order: options.insertion_order,
+        precision: options.precision.name(),
     })
 }
 

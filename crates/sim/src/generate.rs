@@ -58,6 +58,25 @@ impl Dataset {
         }
     }
 
+    /// Frames per scene after frame 0 unless asked otherwise: 800 for the 6K
+    /// box (16 s, DeepLagrangianFluids' length, with the splash and the calm
+    /// phase), 420 for the DamBreak (7 s at 60 fps; docs/pbf.md).
+    pub fn default_frames(self) -> usize {
+        match self {
+            Dataset::SixK => 800,
+            Dataset::DpiDamBreak => 420,
+        }
+    }
+
+    /// Fluid particles per scene unless asked otherwise (the DamBreak's block
+    /// has no other count).
+    pub fn default_particles(self) -> usize {
+        match self {
+            Dataset::SixK => 6000,
+            Dataset::DpiDamBreak => micelle_core::dambreak::BLOCK.iter().product(),
+        }
+    }
+
     /// Frames per second of its records.
     pub fn fps(self) -> f64 {
         match self {

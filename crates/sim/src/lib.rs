@@ -13,6 +13,7 @@
 //! - [`obstacle`]: a moving sphere in the fluid, as more wall particles.
 //! - [`start`]: scene files, records, the default and random scenes.
 //! - [`rollout`]: the rollout loop, frame sinks, progress reports.
+//! - [`stepper`]: a rollout its caller steps frame by frame (the Python binding).
 //! - [`model`]: loading either architecture; rollout options.
 //! - [`compare`]: one rollout against another, frame by frame.
 //! - [`eval`]: n+1, n+2 and whole-sequence errors.
@@ -55,6 +56,7 @@ pub mod scales;
 pub mod simulator;
 pub mod solver;
 pub mod start;
+pub mod stepper;
 pub mod surface;
 pub mod training;
 
@@ -64,3 +66,4 @@ pub use rollout::{FrameSink, Progress, RolloutSummary, rollout};
 pub use simulator::{Simulator, SolverReport, State};
 pub use solver::{SolverKind, SolverSpec};
 pub use start::Start;
+pub use stepper::Stepper;

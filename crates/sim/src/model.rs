@@ -48,6 +48,27 @@ pub fn resolve(path: &Path) -> PathBuf {
     if repo.exists() { repo } else { path.to_owned() }
 }
 
+/// Refuses an NN-RK2 form (`given`: the name of the option that asked for it,
+/// and the form) for a bundled model, naming its file `path`: its second
+/// output corrects the form it was trained in.
+pub fn check_bundle_form(
+    model: &Model,
+    path: &Path,
+    given: Option<(&str, Rk2Form)>,
+) -> Result<(), SimError> {
+    if let (Model::Micelle(net), Some((option, form))) = (model, given)
+        && let Some(b) = &net.bundle
+        && b.form != form
+    {
+        return Err(SimError::Input(format!(
+            "{}: a bundled model corrects the {:?} form it was trained in; {option} does not apply",
+            path.display(),
+            b.form
+        )));
+    }
+    Ok(())
+}
+
 /// A model file of either architecture.
 #[derive(Clone, Debug)]
 pub enum Model {

@@ -18,7 +18,8 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 /// Where a long job reports how far it is (a progress bar in the binary).
-pub trait Progress {
+/// `Sync`: DFSPH's simulator holds one, and simulators are `Send`.
+pub trait Progress: Sync {
     /// The job has `n` units of work in all.
     fn length(&self, _n: u64) {}
     /// `n` more units of work are done.

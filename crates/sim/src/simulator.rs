@@ -107,7 +107,9 @@ pub fn checked_step<S: Simulator + ?Sized>(
 /// net, or any of them projected back into the container
 /// ([`crate::projection::Projected`]). It owns its walls and whatever it carries
 /// from frame to frame.
-pub trait Simulator {
+/// `Send`, so that it can step on a thread without Python's lock (`micelle.Simulator`
+/// releases it while Rust works).
+pub trait Simulator: Send {
     /// Its name in summaries: `dfsph`, `cconv`, `micelle`, `micelle+rk2`.
     fn label(&self) -> String;
 

@@ -4,12 +4,8 @@
 use super::{RolloutFlags, print_json};
 use crate::progress;
 use anyhow::Result;
-use micelle_core::GroundTruth;
-use micelle_io::rollout::{Grouping, load_ground_truth, split_dir};
 use micelle_sim::Model;
-use micelle_sim::eval::{EvalReport, Scoring, evaluate};
-use serde_json::json;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 #[derive(clap::Args)]
 pub struct Args {
@@ -38,65 +34,6 @@ pub struct Args {
     json: bool,
 }
 
-/// Evaluates a model with the rollout options of `flags` on `scenes`.
-pub fn evaluate_model(
-    model: &Model,
-    flags: &RolloutFlags,
-    scenes: &[GroundTruth],
-    scoring: &Scoring,
-) -> Result<EvalReport> {
-    let opts = flags.options();
-    Ok(evaluate(
-        &mut |walls| opts.simulator(model, walls),
-        scenes,
-        scoring,
-    )?)
-}
-
-/// How a model's errors on `data` are scored: the frame rate and scale its
-/// info files record (or the model's frame and 1), `scale` if given. A model
-/// trained at another frame rate than the records' is refused: its steps
-/// would not be their frames.
-pub fn scoring(
-    model: &Model,
-    model_path: &Path,
-    data: &Path,
-    frame_skip: usize,
-    scale: Option<f64>,
-) -> Result<Scoring> {
-    let dir = split_dir(data, "valid");
-    let recipe = micelle_sim::generate::data_recipe(&dir)?;
-    let model_fps = model.fps();
-    let fps = recipe.map_or(model_fps, |r| r.fps);
-    if !micelle_sim::model::same_frame_rate(fps, model_fps) {
-        anyhow::bail!(
-            "{}: a model of {model_fps:.3} fps frames, but the records of {} are at {fps} fps",
-            model_path.display(),
-            dir.display()
-        );
-    }
-    let scale = match scale {
-        Some(s) if !(s.is_finite() && s > 0.0) => {
-            anyhow::bail!("--scale must be positive, not {s}")
-        }
-        Some(s) => s,
-        None => recipe.map_or(1.0, |r| r.dataset.eval_scale()),
-    };
-    Ok(Scoring {
-        frame_skip,
-        scale,
-        fps,
-    })
-}
-
-/// Ground-truth scenes of a data folder (its valid/ subfolder if there is one).
-pub fn load_scenes(data: &Path) -> Result<Vec<GroundTruth>> {
-    Ok(load_ground_truth(
-        &split_dir(data, "valid"),
-        Grouping::Scene,
-    )?)
-}
-
 pub fn run(a: Args) -> Result<()> {
     let model = Model::load(&a.model)?;
     super::refuse_form_for_bundle(&model, &a.model, a.micelle.form_flag())?;
@@ -108,40 +45,21 @@ pub fn run(a: Args) -> Result<()> {
             ignored.join(", ")
         );
     }
-    let scenes = load_scenes(&a.data)?;
     let bar = progress::bar(0, "eval", true);
-    let scoring = scoring(&model, &a.model, &a.data, a.frame_skip, a.scale)?;
-    let report = evaluate_model(&model, &a.micelle, &scenes, &scoring)?;
-    let stats = &report.micelle_stats;
-    let scales = match (&model, a.scales) {
-        (Model::Micelle(net), true) => Some(micelle_sim::scales::scale_report(
-            &a.micelle.options().micelle_net(net.clone()),
-            &scenes,
-            a.frame_skip,
-        )),
-        (Model::Cconv(_), true) => anyhow::bail!(
-            "{}: --scales needs a Micelle model (a CConv network has no scale head)",
-            a.model.display()
-        ),
-        _ => None,
-    };
+    let e = micelle_sim::eval::evaluate_model(
+        &model,
+        &a.model,
+        &a.data,
+        &a.micelle.options(),
+        a.frame_skip,
+        a.scale,
+        a.scales,
+    )?;
     bar.finish_and_clear();
-    let r = &report.all;
+    let r = &e.all;
     if a.json {
-        print_json(&json!({
-            "model": a.model, "data": a.data, "scenes": scenes.len(), "frames": r.frames,
-            "err_n1_mm": r.err_n1_mm, "err_n2_mm": r.err_n2_mm,
-            "err_n1_near_walls_mm": r.err_n1_near_walls_mm, "err_n1_interior_mm": r.err_n1_interior_mm, "whole_seq_mm": r.whole_seq_mm,
-            "whole_seq_dlf_mm": r.whole_seq_dlf_mm, "whole_seq_first_2s_mm": r.whole_seq_first_2s_mm,
-            "whole_seq_after_2s_mm": r.whole_seq_after_2s_mm, "plausibility": report.plausibility, "scales": scales, "ms_per_frame": r.ms_per_frame, "left_box_frac": r.left_box_frac,
-            "frame_skip": a.frame_skip, "scale": scoring.scale, "fps": scoring.fps, "per_scene": report.per_scene, "exploded": r.exploded,
-            "arch": model.arch(),
-            "micelle_stats": stats.as_ref().map(|s| json!({
-                "network_calls": s.calls, "mean_micelles": s.mean_micelles(),
-                "mean_particles_per_micelle": s.mean_size(), "depth_histogram": s.depth_histogram,
-            })),
-            "rk2": a.micelle.rk2, "rk2_paper": a.micelle.rk2_paper, "rk2_form": a.micelle.options().rk2_form, "exact_gridding": a.micelle.exact_gridding, "project": a.micelle.project, "epsilon": a.micelle.epsilon, "max_depth": a.micelle.max_depth, "max_pts": a.micelle.max_pts, "min_pts": a.micelle.min_pts, "insertion_order": a.micelle.insertion_order, "precision": a.micelle.precision.name(),
-        }));
+        // Through a JSON value: its keys in order, as the summaries before.
+        print_json(&serde_json::to_value(&e)?);
     } else {
         println!(
             "{:<12} {:>10} {:>12} {:>12} {:>10} {:>14} {:>12} {:>12} {:>14} {:>10}",
@@ -156,7 +74,7 @@ pub fn run(a: Args) -> Result<()> {
             "DLF-var mm",
             "left box"
         );
-        for p in report.per_scene.iter().chain([r]) {
+        for p in e.per_scene.iter().chain([r]) {
             println!(
                 "{:<12} {:>10.3} {:>12.3} {:>12.3} {:>10.3} {:>14.2} {:>12.2} {:>12.2} {:>14.2} {:>10.4}",
                 p.scene,
@@ -183,7 +101,7 @@ pub fn run(a: Args) -> Result<()> {
             "{:<12} {:>22} {:>22} {:>22} {:>18}",
             "", "model / truth", "model / truth", "model / truth %", "model / truth"
         );
-        for p in &report.plausibility {
+        for p in &e.plausibility {
             let (m, t) = (&p.rollout, &p.ground_truth);
             println!(
                 "{:<12} {:>22} {:>22} {:>22} {:>18}",
@@ -202,14 +120,14 @@ pub fn run(a: Args) -> Result<()> {
         }
         println!(
             "{} scenes, {} frames at {} fps, {:.1} ms per model step{}",
-            scenes.len(),
+            e.scenes,
             r.frames,
-            scoring.fps,
+            e.fps,
             r.ms_per_frame,
-            if scoring.scale == 1.0 {
+            if e.scale == 1.0 {
                 String::new()
             } else {
-                format!("; distances x {} (the data set's units)", scoring.scale)
+                format!("; distances x {} (the data set's units)", e.scale)
             }
         );
         for (scene, k) in &r.exploded {
@@ -217,7 +135,7 @@ pub fn run(a: Args) -> Result<()> {
                 "{scene}: the rollout exploded at frame {k}; its whole-sequence error covers the frames before"
             );
         }
-        if let Some(sc) = &scales {
+        if let Some(sc) = &e.scales {
             println!(
                 "scale head: {:.1} % of the particles get the next frame's exact label; rows exact, columns predicted:",
                 100.0 * sc.accuracy
@@ -235,13 +153,13 @@ pub fn run(a: Args) -> Result<()> {
                 );
             }
         }
-        if let Some(st) = stats {
+        if let Some(st) = &e.micelle_stats {
             println!(
                 "micelles: {:.0} per network call, {:.1} particles per micelle, micelles per depth {:?} (over {} calls)",
-                st.mean_micelles(),
-                st.mean_size(),
+                st.mean_micelles,
+                st.mean_particles_per_micelle,
                 st.depth_histogram,
-                st.calls
+                st.network_calls
             );
         }
     }

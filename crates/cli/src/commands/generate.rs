@@ -48,18 +48,14 @@ pub fn run(a: Args) -> Result<()> {
     if a.dataset == Dataset::DpiDamBreak && a.particles.is_some() {
         bail!("--particles has no effect on --dataset dpi-dambreak (its block has 3456 particles)");
     }
-    let (frames, particles) = match a.dataset {
-        Dataset::SixK => (800, 6000),
-        Dataset::DpiDamBreak => (420, micelle_core::dambreak::BLOCK.iter().product()),
-    };
     let spec = DataSpec {
         dataset: a.dataset,
         out: a.out,
         scenes: a.scenes,
         valid: a.valid,
         seed: a.seed,
-        frames: a.frames.unwrap_or(frames),
-        particles: a.particles.unwrap_or(particles),
+        frames: a.frames.unwrap_or(a.dataset.default_frames()),
+        particles: a.particles.unwrap_or(a.dataset.default_particles()),
     };
     let bar = Bar(progress::bar(0, "generate", a.json));
     let summary = generate(&spec, &bar)?;

@@ -304,23 +304,13 @@ pub fn solver_parser() -> impl clap::builder::TypedValueParser<Value = micelle_s
 }
 
 /// Refuses an NN-RK2 form flag (`given`: its name and form) for a bundled
-/// model: its second output corrects the form it was trained in.
+/// model (`micelle_sim::model::check_bundle_form`).
 pub fn refuse_form_for_bundle(
     model: &micelle_sim::Model,
     path: &Path,
     given: Option<(&str, micelle_learn::micelle_net::Rk2Form)>,
 ) -> Result<()> {
-    if let (micelle_sim::Model::Micelle(net), Some((flag, form))) = (model, given)
-        && let Some(b) = &net.bundle
-        && b.form != form
-    {
-        anyhow::bail!(
-            "{}: a bundled model corrects the {:?} form it was trained in; {flag} does not apply",
-            path.display(),
-            b.form
-        );
-    }
-    Ok(())
+    Ok(micelle_sim::model::check_bundle_form(model, path, given)?)
 }
 
 impl RolloutFlags {

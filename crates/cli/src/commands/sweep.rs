@@ -5,7 +5,7 @@
 //! `sweep.md` and a PNG per parameter (errors; ms/frame).
 
 use super::RolloutFlags;
-use super::eval::{evaluate_model, load_scenes};
+use micelle_sim::eval::{evaluate, load_scenes, scoring};
 use super::print_json;
 use anyhow::{Result, bail};
 use micelle_io::plot::{PALETTE, Plot, Series};
@@ -85,7 +85,7 @@ pub fn run(a: Args) -> Result<()> {
         ("max_pts", values(&a.max_pts, "max-pts", Some((0.0, 1e9)))?),
     ];
     let scenes = load_scenes(&a.data)?;
-    let scoring = super::eval::scoring(&model, &a.model, &a.data, a.frame_skip, None)?;
+    let scoring = scoring(&model, &a.model, &a.data, a.frame_skip, None)?;
     let out = micelle_sim::output::OutputDir::new(&a.out, a.overwrite, &[&a.data, &a.model])?;
     let mut rows = Vec::new();
     let mut md = String::from(
@@ -103,7 +103,8 @@ pub fn run(a: Args) -> Result<()> {
                 "max_depth" => opts.max_depth = Some(v as u8),
                 _ => opts.max_pts = Some(v as usize),
             }
-            let r = evaluate_model(&model, &opts, &scenes, &scoring)?;
+            let options = opts.options();
+            let r = evaluate(&mut |w| options.simulator(&model, w), &scenes, &scoring)?;
             let st = r.micelle_stats.clone().unwrap_or_default();
             let e = &r.all;
             md.push_str(&format!(
