@@ -26,7 +26,7 @@ use pyo3::prelude::*;
 use pyo3::types::{PyBool, PyBytes, PyDict, PyList, PyString, PyTuple};
 use std::error::Error;
 use std::path::{Path, PathBuf};
-use std::sync::{Mutex, MutexGuard};
+use std::sync::{Mutex, MutexGuard, TryLockError};
 use std::time::Instant;
 
 pyo3::create_exception!(
@@ -126,7 +126,10 @@ fn to_py<'py>(py: Python<'py>, v: &serde_json::Value) -> PyResult<Bound<'py, PyA
         },
         Value::String(s) => PyString::new(py, s).into_any(),
         Value::Array(a) => {
-            let items = a.iter().map(|x| to_py(py, x)).collect::<PyResult<Vec<_>>>()?;
+            let items = a
+                .iter()
+                .map(|x| to_py(py, x))
+                .collect::<PyResult<Vec<_>>>()?;
             PyList::new(py, items)?.into_any()
         }
         Value::Object(o) => {
@@ -185,7 +188,7 @@ fn points(name: &str, obj: &Bound<'_, PyAny>) -> PyResult<Vec<[f32; 3]>> {
         let dtype = a.dtype();
         let kind = dtype.kind() as char;
         if kind == 'f' {
-            check_shape(name, &a.shape())?;
+            check_shape(name, a.shape())?;
         }
         return Err(dtype_err(
             obj.py(),
@@ -330,11 +333,22 @@ struct PySimulator {
     solver: &'static str,
 }
 
+/// A simulator whose step panicked (a bug): its state is not to be trusted.
+fn poisoned() -> PyErr {
+    PyRuntimeError::new_err("the simulator failed inside Rust earlier; make a new one")
+}
+
 impl PySimulator {
-    fn lock(&self) -> PyResult<MutexGuard<'_, Stepper>> {
-        self.stepper.lock().map_err(|_| {
-            PyRuntimeError::new_err("the simulator failed inside Rust earlier; make a new one")
-        })
+    /// The stepper; while another thread steps it, waiting without Python's
+    /// lock, so that the other Python threads run meanwhile.
+    fn lock(&self, py: Python<'_>) -> PyResult<MutexGuard<'_, Stepper>> {
+        loop {
+            match self.stepper.try_lock() {
+                Ok(s) => return Ok(s),
+                Err(TryLockError::WouldBlock) => py.detach(|| drop(self.stepper.lock())),
+                Err(TryLockError::Poisoned(_)) => return Err(poisoned()),
+            }
+        }
     }
 
     /// Runs `f` on the stepper without Python's lock.
@@ -343,7 +357,12 @@ impl PySimulator {
         py: Python<'_>,
         f: impl FnOnce(&mut Stepper) -> R + Send,
     ) -> PyResult<R> {
-        py.detach(|| self.lock().map(|mut s| f(&mut s)))
+        py.detach(|| {
+            self.stepper
+                .lock()
+                .map(|mut s| f(&mut s))
+                .map_err(|_| poisoned())
+        })
     }
 }
 
@@ -412,14 +431,17 @@ impl PySimulator {
                         .as_deref()
                         .or(kind.shipped_model(&start))
                         .expect("a learned solver has a shipped model");
-                    let spec = SolverSpec::learned(kind, Some(path), opts.learned).map_err(py_err)?;
+                    let spec =
+                        SolverSpec::learned(kind, Some(path), opts.learned).map_err(py_err)?;
                     if let SolverSpec::Learned { model, .. } = &spec {
                         check_options(model, path, &opts)?;
                     }
                     spec
                 }
             };
-            let fps = spec.frame_rate();
+            // A network's rate is 1 / its f32 frame interval: 50.0000011 for
+            // 0.02 s; to the thousandth it is the rate it was trained at.
+            let fps = (spec.frame_rate() * 1e3).round() / 1e3;
             let stepper = Stepper::new(spec, start).map_err(py_err)?;
             Ok(PySimulator {
                 stepper: Mutex::new(stepper),
@@ -474,33 +496,33 @@ impl PySimulator {
     /// Positions (m), an (N, 3) float32 array of their own.
     #[getter]
     fn positions<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyArray2<f32>>> {
-        Ok(array3(py, &self.lock()?.state().pos))
+        Ok(array3(py, &self.lock(py)?.state().pos))
     }
 
     /// Velocities (m/s), an (N, 3) float32 array of their own.
     #[getter]
     fn velocities<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyArray2<f32>>> {
-        Ok(array3(py, &self.lock()?.state().vel))
+        Ok(array3(py, &self.lock(py)?.state().vel))
     }
 
     /// The container's wall particles and their normals, (M, 3) float32 each.
     #[getter]
     fn walls<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyTuple>> {
-        let s = self.lock()?;
+        let s = self.lock(py)?;
         let w = &s.start().walls;
         PyTuple::new(py, [array3(py, &w.pos), array3(py, &w.normals)])
     }
 
     /// Frames made since the start.
     #[getter]
-    fn frame(&self) -> PyResult<usize> {
-        Ok(self.lock()?.frame())
+    fn frame(&self, py: Python<'_>) -> PyResult<usize> {
+        Ok(self.lock(py)?.frame())
     }
 
     /// Simulated seconds since the start.
     #[getter]
-    fn time(&self) -> PyResult<f64> {
-        Ok(self.lock()?.frame() as f64 / self.fps)
+    fn time(&self, py: Python<'_>) -> PyResult<f64> {
+        Ok(self.lock(py)?.frame() as f64 / self.fps)
     }
 
     /// Frames per second.
@@ -517,18 +539,18 @@ impl PySimulator {
 
     /// The solver's label in summaries (`micelle+rk2`, ...).
     #[getter]
-    fn label(&self) -> PyResult<String> {
-        Ok(self.lock()?.label())
+    fn label(&self, py: Python<'_>) -> PyResult<String> {
+        Ok(self.lock(py)?.label())
     }
 
     /// The scene's name.
     #[getter]
-    fn scene_id(&self) -> PyResult<String> {
-        Ok(self.lock()?.start().scene_id.clone())
+    fn scene_id(&self, py: Python<'_>) -> PyResult<String> {
+        Ok(self.lock(py)?.start().scene_id.clone())
     }
 
-    fn __len__(&self) -> PyResult<usize> {
-        Ok(self.lock()?.state().len())
+    fn __len__(&self, py: Python<'_>) -> PyResult<usize> {
+        Ok(self.lock(py)?.state().len())
     }
 
     /// Replaces the fluid: (N, 3) positions and velocities, float32 (read in
@@ -540,14 +562,16 @@ impl PySimulator {
         positions: &Bound<'_, PyAny>,
         velocities: &Bound<'_, PyAny>,
     ) -> PyResult<()> {
-        let state =
-            micelle_sim::State::new(points("positions", positions)?, points("velocities", velocities)?);
+        let state = micelle_sim::State::new(
+            points("positions", positions)?,
+            points("velocities", velocities)?,
+        );
         self.detached(py, |s| s.set_state(state))?.map_err(py_err)
     }
 
     /// Sets gravity (m/s², three numbers) for the following steps.
-    fn set_gravity(&self, gravity: [f32; 3]) -> PyResult<()> {
-        self.lock()?.set_gravity(gravity).map_err(py_err)
+    fn set_gravity(&self, py: Python<'_>, gravity: [f32; 3]) -> PyResult<()> {
+        self.lock(py)?.set_gravity(gravity).map_err(py_err)
     }
 
     /// The plausibility numbers of the current frame (docs/method.md §8.2).
@@ -556,8 +580,8 @@ impl PySimulator {
         serialised(py, &p)
     }
 
-    fn __repr__(&self) -> PyResult<String> {
-        let s = self.lock()?;
+    fn __repr__(&self, py: Python<'_>) -> PyResult<String> {
+        let s = self.lock(py)?;
         Ok(format!(
             "<micelle.Simulator {} on {}: {} particles, frame {}>",
             s.label(),
@@ -646,7 +670,10 @@ fn write_record(
             scene_id: get("scene_id")?.extract()?,
             pos: points(&name("pos"), &get("pos")?)?,
             vel: points(&name("vel"), &get("vel")?)?,
-            mass: d.get_item("m")?.map(|m| scalars(&name("m"), &m)).transpose()?,
+            mass: d
+                .get_item("m")?
+                .map(|m| scalars(&name("m"), &m))
+                .transpose()?,
             viscosity: d
                 .get_item("viscosity")?
                 .map(|v| scalars(&name("viscosity"), &v))

@@ -49,7 +49,9 @@ fn python_package_installs_and_its_tests_pass() {
     let ready = venv.join("micelle-test-deps");
     if !ready.exists() {
         run(
-            Command::new(system_python()).args(["-m", "venv"]).arg(&venv),
+            Command::new(system_python())
+                .args(["-m", "venv"])
+                .arg(&venv),
             "python3 -m venv",
         );
         run(
@@ -74,10 +76,7 @@ fn python_package_installs_and_its_tests_pass() {
         bin.display(),
         std::env::var("PATH").unwrap_or_default()
     );
-    let target = profile_dir()
-        .parent()
-        .expect("target/<profile>")
-        .to_owned();
+    let target = profile_dir().parent().expect("target/<profile>").to_owned();
     run(
         Command::new(&python)
             .args([

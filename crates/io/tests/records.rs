@@ -60,7 +60,11 @@ fn a_plain_record_is_written_back_byte_for_byte() {
     // Any other name is compressed, and reads back as the same frames.
     let zst = dir.path().join("again.msgpack.zst");
     record::write_record_file(&zst, &frames, 3).unwrap();
-    assert!(std::fs::read(&zst).unwrap().starts_with(&[0x28, 0xb5, 0x2f, 0xfd]));
+    assert!(
+        std::fs::read(&zst)
+            .unwrap()
+            .starts_with(&[0x28, 0xb5, 0x2f, 0xfd])
+    );
     assert_eq!(read_record(&zst).unwrap(), frames);
 }
 

@@ -19,17 +19,17 @@ use crate::learned::LearnedReport;
 use crate::metrics::mean_nearest_distance;
 use crate::plausibility::{Plausibility, PlausibilitySummary};
 use crate::rollout::{Flow, step_frames};
-use crate::simulator::{State, StepFailure, checked_step};
 use crate::scales::{ScaleReport, scale_report};
+use crate::simulator::{State, StepFailure, checked_step};
 use crate::{LearnedOptions, Model, SimError, Simulator};
-use micelle_io::rollout::{Grouping, load_ground_truth, split_dir};
-use micelle_learn::micelle_net::Rk2Form;
-use std::path::{Path, PathBuf};
 use micelle_core::neighbors::{PointGrid, SearchParams};
 use micelle_core::{GroundTruth, Walls};
+use micelle_io::rollout::{Grouping, load_ground_truth, split_dir};
 use micelle_learn::cconv::geometry::{DLF_EXTENT, radius_of_extent};
 use micelle_learn::micelle_net::MicelleStats;
+use micelle_learn::micelle_net::Rk2Form;
 use serde::Serialize;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 /// Errors of one scene (or the mean over scenes).

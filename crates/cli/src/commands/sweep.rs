@@ -5,11 +5,11 @@
 //! `sweep.md` and a PNG per parameter (errors; ms/frame).
 
 use super::RolloutFlags;
-use micelle_sim::eval::{evaluate, load_scenes, scoring};
 use super::print_json;
 use anyhow::{Result, bail};
 use micelle_io::plot::{PALETTE, Plot, Series};
 use micelle_sim::Model;
+use micelle_sim::eval::{evaluate, load_scenes, scoring};
 use serde_json::json;
 use std::path::PathBuf;
 
