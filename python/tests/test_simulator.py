@@ -203,3 +203,22 @@ def test_ctrl_c_interrupts_a_long_run():
     assert p.returncode == 3, out
     frame = int(out.split()[-1])
     assert 0 < frame < 100000
+
+
+@pytest.mark.parametrize("solver, flags", [("micelle", ["--rk2"]), ("cconv", [])])
+def test_a_rollout_equals_micelle_simulate_bit_for_bit(tmp_path, micelle_bin, solver, flags):
+    from conftest import FIXTURES
+
+    init = FIXTURES / "sim_0001_00_first3.msgpack.zst"
+    out = tmp_path / "roll"
+    subprocess.run(
+        [micelle_bin, "simulate", "--solver", solver, *flags, "--init", str(init),
+         "--frames", "6", "--out", str(out)],
+        check=True, capture_output=True,
+    )
+    frames = [f for rec in sorted(out.glob("*.msgpack.zst")) for f in micelle.read_record(rec)]
+    sim = micelle.Simulator(solver, init=init, rk2=bool(flags))
+    for f in frames[1:]:
+        sim.step()
+        assert f["frame_id"] == sim.frame
+        assert np.array_equal(sim.positions, f["pos"]) and np.array_equal(sim.velocities, f["vel"])
