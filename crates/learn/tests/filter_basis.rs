@@ -1,13 +1,16 @@
-//! A filter basis added from outside the library, as a new convolution's file
-//! would add one (docs/cconv.md, "Filter bases"): radial shells, each pair's
-//! weight split linearly between the two shells nearest its distance |d| / R.
-//! Every convolution form runs on it unchanged; this checks the forward against
-//! the sum written out, and the backward against the forward's adjoint.
+//! Filter bases through every convolution form (docs/cconv.md, "Filter
+//! bases"): one added from outside the library, as a new convolution's file
+//! would add one — radial shells, each pair's weight split linearly between the
+//! two shells nearest its distance |d| / R — and the Table 1 baselines' bases
+//! (SplineCNN's B-splines, KPConv's kernel points, ConvSP's SPH cells). Each
+//! forward is checked against the sum written out, each backward against the
+//! forward's adjoint; SplineCNN of degree 1 against CConv's trilinear cube.
 
 use micelle_learn::bf16::Precision;
 use micelle_learn::cconv::cellwise::{in_form, picks_cell_major};
 use micelle_learn::cconv::{
-    ConvConfig, ConvGeometry, ConvWeights, FilterBasis, Radius, conv_backward, conv_forward,
+    BSpline, ConvConfig, ConvGeometry, ConvWeights, CoordinateMapping, FilterBasis, KernelPoints,
+    Radius, SphCells, TrilinearCube, conv_backward, conv_forward,
 };
 
 /// `shells` cells at radii 0, 1/(shells − 1), …, 1 (of R).
@@ -80,15 +83,107 @@ fn values(len: usize, salt: u32) -> Vec<f32> {
         .collect()
 }
 
+/// The taps of one pair by the basis alone (its `row_taps` on one pair).
+fn taps_of<B: FilterBasis>(basis: &B, d: [f32; 3], inv_r: f32) -> (Vec<u16>, Vec<f32>) {
+    let (mut cells, mut w) = (vec![0u16; B::TAPS], vec![0f32; B::TAPS]);
+    basis.row_taps(&mut [d], inv_r, &mut cells, &mut w);
+    (cells, w)
+}
+
 #[test]
 fn a_basis_from_outside_runs_through_every_conv_form_forward_and_backward() {
     let basis = RadialShells { shells: 5 };
-    let cfg = ConvConfig::default();
+    check_every_form(&basis, &ConvConfig::default(), |d, inv_r| {
+        let (c, w) = basis.taps_of(d, inv_r);
+        (c.to_vec(), w.to_vec())
+    });
+}
+
+#[test]
+fn the_baselines_bases_run_through_every_conv_form_forward_and_backward() {
+    // SplineCNN's mean over the neighbours, KPConv's and ConvSP's plain sums,
+    // none with CConv's window (docs/baselines.md).
+    let spline = ConvConfig {
+        window: false,
+        normalize: true,
+        ..ConvConfig::default()
+    };
+    let plain = ConvConfig {
+        window: false,
+        ..ConvConfig::default()
+    };
+    let b1 = BSpline::<1>::new([4, 4, 4]);
+    check_every_form(&b1, &spline, |d, r| taps_of(&b1, d, r));
+    let b3 = BSpline::<3>::new([5, 5, 5]);
+    check_every_form(&b3, &spline, |d, r| taps_of(&b3, d, r));
+    let kp = KernelPoints::<15>::disposition(3);
+    check_every_form(&kp, &plain, |d, r| taps_of(&kp, d, r));
+    let sp = SphCells::<3>::new(0.33, 0.42);
+    check_every_form(&sp, &plain, |d, r| taps_of(&sp, d, r));
+}
+
+#[test]
+fn splinecnn_of_degree_one_is_cconv_with_the_identity_mapping() {
+    let cfg = ConvConfig {
+        mapping: CoordinateMapping::Identity,
+        window: false,
+        normalize: true,
+        ..ConvConfig::default()
+    };
+    let cube = TrilinearCube {
+        kernel_size: [4, 4, 4],
+        mapping: CoordinateMapping::Identity,
+        align_corners: true,
+        offset: [0.0; 3],
+    };
+    let spline = BSpline::<1>::new([4, 4, 4]);
+    let (inp, out) = (points(200, 7), points(220, 8));
+    let (cin, cout) = (8, 16);
+    let feats = values(inp.len() * cin, 9);
+    let kernel = values(64 * cin * cout, 10);
+    let bias = values(cout, 11);
+    let run = |g: &ConvGeometry| {
+        let mut y = vec![0f32; out.len() * cout];
+        conv_forward(
+            g,
+            &feats,
+            ConvWeights::new(&kernel, &bias, cin, cout),
+            &mut y,
+            Precision::F32,
+        );
+        y
+    };
+    let r = Radius::Fixed(0.12);
+    let ys = run(&ConvGeometry::build_in(&spline, &inp, &out, r, &cfg));
+    let yc = run(&ConvGeometry::build_in(
+        &cube,
+        &inp,
+        &out,
+        Radius::Fixed(0.12),
+        &cfg,
+    ));
+    for (k, (a, b)) in ys.iter().zip(&yc).enumerate() {
+        assert!(
+            (a - b).abs() <= 1e-5 * (1.0 + b.abs()),
+            "y[{k}]: {a} vs {b}"
+        );
+    }
+}
+
+/// `basis` under `cfg` through each conv form: the forward against the sum
+/// written out with `taps` (a pair's cells and weights), the backward against
+/// the forward's adjoint.
+fn check_every_form<B: FilterBasis>(
+    basis: &B,
+    cfg: &ConvConfig,
+    taps: impl Fn([f32; 3], f32) -> (Vec<u16>, Vec<f32>),
+) {
+    let cfg = *cfg;
     let (inp, out) = (points(200, 1), points(250, 2));
     let radius = 0.12;
     let inv_r = 1.0 / radius;
-    let built = ConvGeometry::build_in(&basis, &inp, &out, Radius::Fixed(radius), &cfg);
-    assert_eq!(built.cells, 5);
+    let built = ConvGeometry::build_in(basis, &inp, &out, Radius::Fixed(radius), &cfg);
+    assert_eq!(built.cells, basis.cells());
     assert!(
         built.neighbors.num_pairs() > 1000,
         "the points have neighbours"
@@ -117,12 +212,33 @@ fn a_basis_from_outside_runs_through_every_conv_form_forward_and_backward() {
             &mut y,
             Precision::F32,
         );
-        // y_q = b + Σ_i a(|d|²/R²) Σ_taps w f_i K[cell], written out in f64.
+        // y_q = b + Σ_i a(|d|²/R²) Σ_taps w f_i K[cell], written out in f64,
+        // and the sum of the terms' sizes, which bounds f32's rounding (ConvSP's
+        // SPH weights are large, and their terms cancel).
         let mut want = vec![0f64; out.len() * cout];
+        let mut size = vec![0f64; out.len() * cout];
         for q in 0..out.len() {
             for co in 0..cout {
                 want[q * cout + co] = bias[co] as f64;
             }
+            let window = |d2: f32| {
+                if cfg.window {
+                    micelle_learn::cconv::geometry::window(d2 * inv_r * inv_r) as f64
+                } else {
+                    1.0
+                }
+            };
+            let psi: f64 = geom
+                .neighbors
+                .distances_sq(q)
+                .iter()
+                .map(|&d2| window(d2))
+                .sum();
+            let psi = if cfg.normalize && psi != 0.0 {
+                psi
+            } else {
+                1.0
+            };
             for (&i, &d2) in geom
                 .neighbors
                 .neighbors(q)
@@ -131,15 +247,17 @@ fn a_basis_from_outside_runs_through_every_conv_form_forward_and_backward() {
             {
                 let i = i as usize;
                 let d = [0, 1, 2].map(|a| inp[i][a] - out[q][a]);
-                let a = micelle_learn::cconv::geometry::window(d2 * inv_r * inv_r) as f64;
-                let (cells, w) = basis.taps_of(d, inv_r);
+                let a = window(d2) / psi;
+                let (cells, w) = taps(d, inv_r);
                 for (c, w) in cells.into_iter().zip(w) {
                     for ci in 0..cin {
                         for co in 0..cout {
-                            want[q * cout + co] += a
+                            let term = a
                                 * w as f64
                                 * feats[i * cin + ci] as f64
                                 * kernel[(c as usize * cin + ci) * cout + co] as f64;
+                            want[q * cout + co] += term;
+                            size[q * cout + co] += term.abs();
                         }
                     }
                 }
@@ -147,7 +265,7 @@ fn a_basis_from_outside_runs_through_every_conv_form_forward_and_backward() {
         }
         for (k, (&got, &want)) in y.iter().zip(&want).enumerate() {
             assert!(
-                (got as f64 - want).abs() <= 1e-4 * (1.0 + want.abs()),
+                (got as f64 - want).abs() <= 1e-4 * (1.0 + want.abs()) + 1e-5 * size[k],
                 "({cin}, {cout}) y[{k}] = {got}, want {want}"
             );
         }
