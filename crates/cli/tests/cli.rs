@@ -1940,3 +1940,81 @@ fn models_train_and_evaluate_at_the_dambreak_frame_rate_and_scale() {
         &["cconv-dlf.safetensors", "50.000 fps", "60 fps"],
     );
 }
+
+/// CConv's network with a Table 1 baseline's convolutions (docs/baselines.md):
+/// each trains from scratch, its file names its basis, and it evaluates and
+/// rolls out under that name; a file of another basis is refused as --init.
+#[test]
+fn the_baselines_convolutions_train_evaluate_and_roll_out() {
+    let (dir, data, cconv) = three_frame_data();
+    for arch in ["splinecnn", "splinecnn3", "kpconv", "convsp"] {
+        let out = dir.path().join(format!("{arch}.safetensors"));
+        let run = train(
+            arch,
+            &data,
+            &out,
+            &["--iterations", "2", "--batch", "1", "--seed", "4", "--json"],
+        );
+        let t = ok(&run);
+        let loss = t
+            .split("\"final_loss_mean_last10\":")
+            .nth(1)
+            .and_then(|r| r.split([',', '}']).next())
+            .and_then(|v| v.parse::<f64>().ok());
+        assert!(loss.is_some_and(f64::is_finite), "{arch}: {t}");
+        let e: serde_json::Value = serde_json::from_str(&ok(&micelle(&[
+            "eval",
+            "--model",
+            out.to_str().unwrap(),
+            "--data",
+            data.to_str().unwrap(),
+            "--json",
+        ])))
+        .unwrap();
+        assert_eq!(e["arch"], arch);
+        assert!(e["err_n1_mm"].as_f64().unwrap() > 0.0, "{arch}: {e}");
+        let roll = dir.path().join(format!("{arch}-roll"));
+        let s = ok(&micelle(&[
+            "simulate",
+            "--solver",
+            "cconv",
+            "--model",
+            out.to_str().unwrap(),
+            "--init",
+            fixture("sim_0001_00_first3.msgpack.zst").to_str().unwrap(),
+            "--frames",
+            "2",
+            "--out",
+            roll.to_str().unwrap(),
+        ]));
+        assert!(s.starts_with(&format!("{arch}: ")), "{s}");
+    }
+    // --init of another basis is refused, naming the file and both names.
+    let out = dir.path().join("x.safetensors");
+    fails_with(
+        &train(
+            "kpconv",
+            &data,
+            &out,
+            &["--iterations", "1", "--init", cconv.to_str().unwrap()],
+        ),
+        &[
+            "cconv-dlf.safetensors",
+            "a cconv network, not --arch kpconv",
+        ],
+    );
+    fails_with(
+        &train(
+            "micelle",
+            &data,
+            &out,
+            &[
+                "--iterations",
+                "1",
+                "--init",
+                dir.path().join("kpconv.safetensors").to_str().unwrap(),
+            ],
+        ),
+        &["a kpconv network; the Micelle net starts from CConv's layers only"],
+    );
+}

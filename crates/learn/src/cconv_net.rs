@@ -17,12 +17,13 @@
 
 use crate::bf16::Precision;
 use crate::cconv::KeptColumns;
-use crate::cconv::geometry::{ConvConfig, ConvGeometry, DLF_EXTENT, Radius, radius_of_extent};
+use crate::cconv::geometry::{ConvConfig, ConvGeometry, radius_of_extent};
 use crate::error::LearnError;
 use crate::layers::{
     ConvLayer, DenseLayer, Layer, accumulate, accumulate_pooled, concat_layer0, corrected_step,
     correction_backward, explicit_step, position_correction, relu, relu_backward, split_layer0,
 };
+use crate::net_basis::NetBasis;
 use crate::pool::{F32, Pooled};
 use crate::profile::{self, Stage};
 use crate::tensors::TensorFile;
@@ -50,18 +51,29 @@ pub struct CConvNet {
     pub extent: f32,
     /// Convolution settings (the model's: docs/cconv_spec.md §1.1).
     pub config: ConvConfig,
+    /// The convolutions' filter basis: CConv's, or a Table 1 baseline's in
+    /// its place (docs/baselines.md).
+    pub basis: NetBasis,
     /// Arithmetic of the conv GEMMs (not stored in the file; default f32).
     pub precision: Precision,
 }
 
 /// The frame a CConv file micelle writes was trained for (its `cconv`
 /// metadata): DLF's DamBreak configuration differs from the defaults in both.
-#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct CConvSettings {
     /// Gravity (m/s²) of the explicit step.
     pub gravity: [f32; 3],
     /// Time step (s): the interval of the frames it was trained on.
     pub dt: f32,
+    /// The convolutions' basis (written only when not CConv's, so that CConv
+    /// files stay as they were).
+    #[serde(default, skip_serializing_if = "is_cube")]
+    pub basis: NetBasis,
+}
+
+fn is_cube(b: &NetBasis) -> bool {
+    *b == NetBasis::Cube
 }
 
 /// Everything a network step computes, kept for checks and for training.
@@ -122,7 +134,17 @@ pub(crate) fn conv_layer(
     cin: usize,
     cout: usize,
 ) -> Result<ConvLayer, LearnError> {
-    let size = ConvConfig::default().kernel_size;
+    conv_layer_of(file, name, cin, cout, ConvConfig::default().kernel_size)
+}
+
+/// [`conv_layer`] with `size` cells along (D, H, W).
+fn conv_layer_of(
+    file: &TensorFile,
+    name: &str,
+    cin: usize,
+    cout: usize,
+    size: [usize; 3],
+) -> Result<ConvLayer, LearnError> {
     let k = file.get(
         &format!("{name}.kernel"),
         &[size[0], size[1], size[2], cin, cout],
@@ -161,8 +183,23 @@ impl CConvNet {
     /// against the architecture (kernel cells from the default [`ConvConfig`]); a
     /// mismatch names the tensor.
     pub fn from_tensors(file: &TensorFile, prefix: &str) -> Result<CConvNet, LearnError> {
-        let config = ConvConfig::default();
-        let conv = |name: &str, cin, cout| conv_layer(file, &format!("{prefix}{name}"), cin, cout);
+        // A file micelle trained names its frame and basis: the "cconv"
+        // metadata wins over the buffer of DLF's state dict (which has no time
+        // step).
+        let settings: Option<CConvSettings> = file
+            .metadata
+            .get("cconv")
+            .map(|m| serde_json::from_str(m))
+            .transpose()
+            .map_err(|e| LearnError::Metadata(format!("metadata \"cconv\": {e}")))?;
+        let basis = settings
+            .as_ref()
+            .map_or(NetBasis::Cube, |s| s.basis.clone());
+        let config = basis.config(ConvConfig::default());
+        let size = basis.kernel_size(config.kernel_size);
+        let conv = |name: &str, cin, cout| {
+            conv_layer_of(file, &format!("{prefix}{name}"), cin, cout, size)
+        };
         let dense =
             |name: &str, cin, cout| dense_layer(file, &format!("{prefix}{name}"), cin, cout);
         let gravity = match file.tensors.get(&format!("{prefix}gravity")) {
@@ -176,16 +213,7 @@ impl CConvNet {
             }
             None => crate::DLF_GRAVITY,
         };
-        // A file micelle trained names its frame: the "cconv" metadata wins
-        // over the buffer of DLF's state dict (which has no time step).
-        let (gravity, dt) = match file.metadata.get("cconv") {
-            Some(m) => {
-                let s: CConvSettings = serde_json::from_str(m)
-                    .map_err(|e| LearnError::Metadata(format!("metadata \"cconv\": {e}")))?;
-                (s.gravity, s.dt)
-            }
-            None => (gravity, crate::FRAME_DT),
-        };
+        let (gravity, dt) = settings.map_or((gravity, crate::FRAME_DT), |s| (s.gravity, s.dt));
         Ok(CConvNet {
             conv0_fluid: conv("conv0_fluid", 4, 32)?,
             conv0_obstacle: conv("conv0_obstacle", 3, 32)?,
@@ -202,8 +230,9 @@ impl CConvNet {
             ],
             gravity,
             dt,
-            extent: DLF_EXTENT,
+            extent: basis.extent(),
             config,
+            basis,
             precision: Precision::F32,
         })
     }
@@ -211,10 +240,16 @@ impl CConvNet {
     /// A freshly initialised network (docs/cconv_spec.md §1.4): conv
     /// kernels U(-0.05, 0.05), dense weights Glorot-uniform, biases 0.
     pub fn init(seed: u64) -> CConvNet {
+        CConvNet::init_in(NetBasis::Cube, seed)
+    }
+
+    /// [`CConvNet::init`] with its convolutions in `basis` (the kernels sized
+    /// to its cells, its settings and extent).
+    pub fn init_in(basis: NetBasis, seed: u64) -> CConvNet {
         use rand::SeedableRng;
         let mut rng = rand_pcg::Pcg64::seed_from_u64(seed);
-        let config = ConvConfig::default();
-        let size = config.kernel_size;
+        let config = basis.config(ConvConfig::default());
+        let size = basis.kernel_size(config.kernel_size);
         let (c0f, c0o) = (
             ConvLayer::random(4, 32, size, &mut rng),
             ConvLayer::random(3, 32, size, &mut rng),
@@ -233,8 +268,9 @@ impl CConvNet {
             denses: [dense(96, 64), dense(64, 64), dense(64, 3)],
             gravity: crate::DLF_GRAVITY,
             dt: crate::FRAME_DT,
-            extent: DLF_EXTENT,
+            extent: basis.extent(),
             config,
+            basis,
             precision: Precision::F32,
         }
     }
@@ -288,8 +324,10 @@ impl CConvNet {
         let r = self.radius();
         let (fluid_geom, wall_geom) = profile::timed(Stage::SearchGeometry, || {
             (
-                ConvGeometry::build(&pos_pred, &pos_pred, Radius::Fixed(r), &self.config),
-                ConvGeometry::from_grid(walls, box_pos, &pos_pred, Radius::Fixed(r), &self.config),
+                self.basis
+                    .geometry(false, None, &pos_pred, &pos_pred, r, &self.config),
+                self.basis
+                    .geometry(true, Some(walls), box_pos, &pos_pred, r, &self.config),
             )
         });
         let geometry_s = t_start.elapsed().as_secs_f64();
@@ -530,6 +568,7 @@ impl crate::train::Trainable for CConvNet {
         let s = CConvSettings {
             gravity: self.gravity,
             dt: self.dt,
+            basis: self.basis.clone(),
         };
         let json = serde_json::to_string(&s).expect("plain numbers serialise");
         std::collections::BTreeMap::from([("cconv".to_owned(), json)])

@@ -33,6 +33,7 @@ pub mod gemm;
 pub mod layers;
 pub mod mcconv;
 pub mod micelle_net;
+pub mod net_basis;
 pub mod pool;
 pub mod profile;
 pub mod reference;

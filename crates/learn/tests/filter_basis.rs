@@ -118,7 +118,7 @@ fn the_baselines_bases_run_through_every_conv_form_forward_and_backward() {
     check_every_form(&b3, &spline, |d, r| taps_of(&b3, d, r));
     let kp = KernelPoints::<15>::disposition(3);
     check_every_form(&kp, &plain, |d, r| taps_of(&kp, d, r));
-    let sp = SphCells::<3>::new(0.33, 0.42);
+    let sp = SphCells::<3>::new(0.33, 0.42, 0.07);
     check_every_form(&sp, &plain, |d, r| taps_of(&sp, d, r));
 }
 

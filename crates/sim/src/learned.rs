@@ -106,7 +106,8 @@ impl ObstacleWalls {
 
 impl Simulator for CConvSim {
     fn label(&self) -> String {
-        "cconv".into()
+        // CConv's network, in its own convolutions or a baseline's.
+        self.net.basis.name().into()
     }
 
     fn step(&mut self, state: &mut State) -> Result<(), SimError> {

@@ -137,7 +137,7 @@ impl Model {
     /// `cconv` or `micelle`.
     pub fn arch(&self) -> &'static str {
         match self {
-            Model::Cconv(_) => "cconv",
+            Model::Cconv(net) => net.basis.name(),
             Model::Micelle(_) => "micelle",
         }
     }

@@ -20,6 +20,29 @@ pub enum Arch {
     Cconv,
     /// The Micelle net (multi-scale micelles, scale head)
     Micelle,
+    /// CConv's network with SplineCNN's convolutions (B-splines of degree 1, 4³ cells; docs/baselines.md)
+    Splinecnn,
+    /// CConv's network with SplineCNN's convolutions of degree 3 (4³ cells)
+    Splinecnn3,
+    /// CConv's network with KPConv's rigid convolutions (15 kernel points from --seed)
+    Kpconv,
+    /// CConv's network with SPNets' ConvSP (3³ SPH cells)
+    Convsp,
+}
+
+impl Arch {
+    /// The basis of a CConv-network architecture; `None` for the Micelle net.
+    fn basis(self, seed: u64) -> Option<micelle_learn::net_basis::NetBasis> {
+        let name = match self {
+            Arch::Micelle => return None,
+            Arch::Cconv => "cconv",
+            Arch::Splinecnn => "splinecnn",
+            Arch::Splinecnn3 => "splinecnn3",
+            Arch::Kpconv => "kpconv",
+            Arch::Convsp => "convsp",
+        };
+        micelle_learn::net_basis::NetBasis::of_arch(name, seed)
+    }
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
@@ -206,7 +229,8 @@ pub fn run(a: Args) -> Result<()> {
     }
     let frame_dt = frame_dt(&a)?;
     match a.arch {
-        Arch::Cconv => {
+        Arch::Cconv | Arch::Splinecnn | Arch::Splinecnn3 | Arch::Kpconv | Arch::Convsp => {
+            let basis = a.arch.basis(a.seed).expect("a CConv-network architecture");
             let micelle_only = [
                 ("--stride", a.stride != 1),
                 ("--split", a.split.is_some()),
@@ -225,8 +249,16 @@ pub fn run(a: Args) -> Result<()> {
             }
             let mut init = match &a.init {
                 Some(p) => Model::load_cconv(p)?,
-                None => CConvNet::init(a.seed),
+                None => CConvNet::init_in(basis.clone(), a.seed),
             };
+            if init.basis.name() != basis.name() {
+                bail!(
+                    "{}: a {} network, not --arch {}",
+                    a.init.as_deref().unwrap_or(Path::new("")).display(),
+                    init.basis.name(),
+                    basis.name()
+                );
+            }
             init.dt = frame_dt;
             if let Some(g) = a.gravity {
                 init.gravity = g;
@@ -237,7 +269,14 @@ pub fn run(a: Args) -> Result<()> {
             let mut init = match &a.init {
                 Some(p) => match Model::load(p)? {
                     Model::Micelle(m) => m,
-                    Model::Cconv(c) => MicelleNet::from_cconv(&c, a.seed),
+                    Model::Cconv(c) if c.basis == micelle_learn::net_basis::NetBasis::Cube => {
+                        MicelleNet::from_cconv(&c, a.seed)
+                    }
+                    Model::Cconv(c) => bail!(
+                        "{}: a {} network; the Micelle net starts from CConv's layers only",
+                        p.display(),
+                        c.basis.name()
+                    ),
                 },
                 None => MicelleNet::init(a.seed),
             };

@@ -214,8 +214,20 @@ impl ConvGeometry {
         radius: Radius<'_>,
         cfg: &ConvConfig,
     ) -> ConvGeometry {
+        Self::from_grid_in(&cfg.trilinear(), grid, inp, out, radius, cfg)
+    }
+
+    /// [`ConvGeometry::from_grid`] in the filter basis `basis`.
+    pub fn from_grid_in<B: FilterBasis>(
+        basis: &B,
+        grid: &PointGrid,
+        inp: &[[f32; 3]],
+        out: &[[f32; 3]],
+        radius: Radius<'_>,
+        cfg: &ConvConfig,
+    ) -> ConvGeometry {
         let neighbors = search(grid, out, &radius, cfg);
-        Self::from_neighbors(inp, out, neighbors, radius, cfg)
+        Self::from_neighbors_in(basis, inp, out, neighbors, radius, cfg)
     }
 
     /// Builds the geometry for given neighbour lists (rows = output points, with

@@ -3,26 +3,32 @@
 //! K × K × K lattice of cells around the output point, cell c centred at
 //! r_c = (idx_c − ⌊K/2⌋)·dilation, and each neighbour at relative position d
 //! weighted on cell c by the SPH kernel W(‖d − r_c‖, H) where that distance is
-//! under H (poly6, SmoothParticleNets' default: 315 / (64 π H⁹) (H² − r²)³). The
-//! sum is not normalised.
+//! under H (poly6, SmoothParticleNets' default: 315 / (64 π H⁹) (H² − r²)³),
+//! times the particle's volume V: ConvSP's callers multiply the features by
+//! m/ρ to make the sum an SPH interpolation, which is V here. The sum is not
+//! normalised.
 
 use super::basis::FilterBasis;
 use std::f32::consts::PI;
 
-/// ConvSP's cells: `K` per axis (odd), their spacing and the kernel's support,
-/// both in units of the search radius R, which must reach H + ⌊K/2⌋·dilation·√3.
+/// ConvSP's cells: `K` per axis (odd), their spacing and the kernel's support
+/// in units of the search radius R, which must reach H + ⌊K/2⌋·dilation·√3, and
+/// the particles' volume in units of R³.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct SphCells<const K: usize> {
     /// Spacing of the cell centres / R.
     pub dilation: f32,
     /// The SPH kernel's support H / R.
     pub support: f32,
+    /// A particle's volume V / R³.
+    pub volume: f32,
 }
 
 impl<const K: usize> SphCells<K> {
-    /// Cells `dilation` apart with support `support` (both / R); panics for an
-    /// even K or a lattice the radius R does not cover.
-    pub fn new(dilation: f32, support: f32) -> Self {
+    /// Cells `dilation` apart with support `support` (both / R) for particles of
+    /// `volume` (/ R³); panics for an even K or a lattice the radius R does not
+    /// cover.
+    pub fn new(dilation: f32, support: f32, volume: f32) -> Self {
         assert!(
             K % 2 == 1,
             "ConvSP needs an odd number of cells per axis, not {K}"
@@ -32,10 +38,14 @@ impl<const K: usize> SphCells<K> {
             dilation > 0.0 && support > 0.0 && reach <= 1.0 + 1e-6,
             "cells {dilation} apart with support {support} reach {reach} R: past the search radius"
         );
-        SphCells { dilation, support }
+        SphCells {
+            dilation,
+            support,
+            volume,
+        }
     }
 
-    /// W_poly6(r, H) for r and H in units of R (multiply by 1/R³ for metres).
+    /// W_poly6(r, H) for r and H in units of R (W in 1/R³).
     #[inline(always)]
     pub fn poly6(&self, r: f32) -> f32 {
         let h = self.support;
@@ -68,8 +78,6 @@ impl<const K: usize> FilterBasis for SphCells<K> {
         weights: &mut [f32],
     ) {
         let taps = K * K * K;
-        // W in metres: W(r, H) = W_unit(r / R, H / R) / R³.
-        let per_volume = inv_radius * inv_radius * inv_radius;
         for ((d, cs), ws) in rel
             .iter()
             .zip(cells.chunks_exact_mut(taps))
@@ -82,7 +90,8 @@ impl<const K: usize> FilterBasis for SphCells<K> {
                 let r = (e[0] * e[0] + e[1] * e[1] + e[2] * e[2]).sqrt();
                 cs[c] = c as u16;
                 ws[c] = if r < self.support {
-                    self.poly6(r) * per_volume
+                    // V W: both in units of R, their product has none.
+                    self.poly6(r) * self.volume
                 } else {
                     0.0
                 };
@@ -97,7 +106,7 @@ mod tests {
 
     #[test]
     fn poly6_integrates_to_one_and_vanishes_at_the_support() {
-        let s = SphCells::<3>::new(0.3, 0.4);
+        let s = SphCells::<3>::new(0.3, 0.4, 1.0);
         assert_eq!(s.poly6(0.4), 0.0);
         assert_eq!(s.poly6(0.5), 0.0);
         // ∫ W dV = ∫ 4π r² W(r) dr = 1 (a normalised SPH kernel).
@@ -114,7 +123,7 @@ mod tests {
 
     #[test]
     fn each_cell_weighs_the_kernel_around_its_centre() {
-        let s = SphCells::<3>::new(0.3, 0.4);
+        let s = SphCells::<3>::new(0.3, 0.4, 0.037);
         assert_eq!(s.centre(13), [0.0; 3]);
         assert_eq!(s.centre(0), [-0.3, -0.3, -0.3]);
         assert_eq!(s.centre(1 + 3 * 2), [0.0, 0.3, -0.3]);
@@ -125,9 +134,8 @@ mod tests {
         let mut rel = [c14.map(|x| x * r)];
         let (mut cells, mut w) = ([0u16; 27], [0f32; 27]);
         s.row_taps(&mut rel, 1.0 / r, &mut cells, &mut w);
-        let metres = 1.0 / (r * r * r);
-        approx::assert_relative_eq!(w[14], s.poly6(0.0) * metres, max_relative = 1e-5);
-        approx::assert_relative_eq!(w[13], s.poly6(0.3) * metres, max_relative = 1e-5);
+        approx::assert_relative_eq!(w[14], s.poly6(0.0) * 0.037, max_relative = 1e-5);
+        approx::assert_relative_eq!(w[13], s.poly6(0.3) * 0.037, max_relative = 1e-5);
         // Cells farther than H get nothing.
         let far = (0..27).filter(|&c| {
             let e = [0, 1, 2].map(|a| c14[a] - s.centre(c)[a]);
@@ -141,6 +149,6 @@ mod tests {
     #[test]
     #[should_panic(expected = "past the search radius")]
     fn a_lattice_past_the_radius_is_refused() {
-        SphCells::<3>::new(0.5, 0.5);
+        SphCells::<3>::new(0.5, 0.5, 1.0);
     }
 }
