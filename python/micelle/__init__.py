@@ -162,27 +162,7 @@ def read_record(path: PathLike) -> List[Dict[str, Any]]:
     ``viscosity`` (N,) float32 where stored, ``frame_id`` (int), ``scene_id``
     (str), ``box``, ``box_normals`` (M, 3) float32 in a file's first frame,
     and any other array the file holds, with its own dtype."""
-    frames = _micelle.read_record(os.fspath(path))
-    for f in frames:
-        for key, value in f.items():
-            if isinstance(value, tuple):
-                dtype, shape, data = value
-                f[key] = np.frombuffer(data, dtype=np.dtype(dtype)).reshape(shape).copy()
-    return frames
-
-
-def _scalars(name: str, value: Any) -> np.ndarray:
-    a = np.asarray(value)
-    if a.dtype == np.float64:
-        a = a.astype(np.float32)
-    if a.dtype != np.float32:
-        raise DTypeError(f"{name}: float32 or float64 values are needed, not {a.dtype.str}")
-    if a.ndim != 1:
-        raise ValueError(f"{name}: an array of shape (N,) is needed, not {a.shape}")
-    return np.ascontiguousarray(a)
-
-
-_KNOWN = ("box", "box_normals", "frame_id", "scene_id", "pos", "vel", "m", "viscosity")
+    return _micelle.read_record(os.fspath(path))
 
 
 def write_record(path: PathLike, frames: Sequence[Dict[str, Any]], level: int = DLF_ZSTD_LEVEL) -> None:
@@ -191,21 +171,7 @@ def write_record(path: PathLike, frames: Sequence[Dict[str, Any]], level: int = 
     document when the name ends in ``.msgpack``. A record read and written
     back is byte-equal to a file micelle wrote (and, as plain msgpack, to
     DeepLagrangianFluids' own)."""
-    normalised = []
-    for k, f in enumerate(frames):
-        if not isinstance(f, dict):
-            raise TypeError(f"frame {k}: a dict is needed, not {type(f).__name__}")
-        g: Dict[str, Any] = {}
-        for key, value in f.items():
-            if key in ("m", "viscosity"):
-                g[key] = _scalars(f"frame {k}: {key}", value)
-            elif key in _KNOWN:
-                g[key] = value
-            else:
-                a = np.asarray(value)
-                g[key] = (a.dtype.str, list(a.shape), a.tobytes())
-        normalised.append(g)
-    _micelle.write_record(os.fspath(path), normalised, level)
+    _micelle.write_record(os.fspath(path), list(frames), level)
 
 
 def evaluate(

@@ -25,7 +25,7 @@ use pyo3::exceptions::{PyOSError, PyRuntimeError, PyTypeError, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::{PyBool, PyBytes, PyDict, PyList, PyString, PyTuple};
 use std::error::Error;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::sync::{Mutex, MutexGuard, TryLockError};
 use std::time::Instant;
 
@@ -240,7 +240,13 @@ fn rk2_form(name: Option<&str>) -> PyResult<Option<Rk2Form>> {
 struct Options {
     learned: LearnedOptions,
     micelle_only: Vec<&'static str>,
-    form: Option<Rk2Form>,
+    /// The NN-RK2 form asked for, with the option's name.
+    form: Option<(&'static str, Rk2Form)>,
+}
+
+/// The names of the options `given` whose flag is set.
+fn named(given: &[(&'static str, bool)]) -> Vec<&'static str> {
+    given.iter().filter(|o| o.1).map(|o| o.0).collect()
 }
 
 fn options(
@@ -255,16 +261,12 @@ fn options(
     if !rk2 && (form.is_some() || relax > 0) {
         return Err(value_err("rk2_form and relax act only with rk2=True"));
     }
-    let micelle_only = [
+    let micelle_only = named(&[
         ("rk2", rk2),
         ("rk2_form", form.is_some()),
         ("relax", relax > 0),
         ("exact_gridding", exact_gridding),
-    ]
-    .into_iter()
-    .filter(|o| o.1)
-    .map(|o| o.0)
-    .collect();
+    ]);
     Ok(Options {
         learned: LearnedOptions {
             project,
@@ -276,21 +278,8 @@ fn options(
             ..LearnedOptions::default()
         },
         micelle_only,
-        form,
+        form: form.map(|f| ("rk2_form", f)),
     })
-}
-
-/// Refuses options `model` (the file `path`) would not act on.
-fn check_options(model: &Model, path: &Path, o: &Options) -> PyResult<()> {
-    if matches!(model, Model::Cconv(_)) && !o.micelle_only.is_empty() {
-        return Err(value_err(format!(
-            "{}: a CConv model; {} only act on a Micelle model",
-            path.display(),
-            o.micelle_only.join(", ")
-        )));
-    }
-    let given = o.form.map(|f| ("rk2_form", f));
-    micelle_sim::model::check_bundle_form(model, path, given).map_err(py_err)
 }
 
 /// Where a simulation starts (`Simulator`'s scene arguments).
@@ -400,16 +389,11 @@ impl PySimulator {
             let spec = match kind {
                 SolverKind::Dfsph | SolverKind::Pbf => {
                     let mut given = opts.micelle_only.clone();
-                    given.extend(
-                        [
-                            ("model", model.is_some()),
-                            ("project", project),
-                            ("precision", opts.learned.precision != Precision::F32),
-                        ]
-                        .into_iter()
-                        .filter(|o| o.1)
-                        .map(|o| o.0),
-                    );
+                    given.extend(named(&[
+                        ("model", model.is_some()),
+                        ("project", project),
+                        ("precision", opts.learned.precision != Precision::F32),
+                    ]));
                     if !given.is_empty() {
                         return Err(value_err(format!(
                             "{} {} no effect on solver='{solver}' (it has no network)",
@@ -434,7 +418,13 @@ impl PySimulator {
                     let spec =
                         SolverSpec::learned(kind, Some(path), opts.learned).map_err(py_err)?;
                     if let SolverSpec::Learned { model, .. } = &spec {
-                        check_options(model, path, &opts)?;
+                        micelle_sim::model::check_options(
+                            model,
+                            path,
+                            &opts.micelle_only,
+                            opts.form,
+                        )
+                        .map_err(py_err)?;
                     }
                     spec
                 }
@@ -592,11 +582,12 @@ impl PySimulator {
     }
 }
 
-/// A record's frames: the known arrays as numpy arrays, any other array as
-/// (dtype, shape, bytes) for the Python layer to view.
+/// A record's frames as dicts of numpy arrays (any array beyond the format's
+/// keys in its own dtype and shape).
 #[pyfunction]
 fn read_record<'py>(py: Python<'py>, path: PathBuf) -> PyResult<Bound<'py, PyList>> {
     let frames = py.detach(|| record::read_record(&path)).map_err(py_err)?;
+    let numpy = py.import("numpy")?;
     let out = PyList::empty(py);
     for f in frames {
         let d = PyDict::new(py);
@@ -614,27 +605,47 @@ fn read_record<'py>(py: Python<'py>, path: PathBuf) -> PyResult<Bound<'py, PyLis
             }
         }
         for (key, a) in f.extra {
-            let raw = (a.dtype, a.shape, PyBytes::new(py, &a.data));
-            d.set_item(key, raw)?;
+            // A copy the caller owns, of the file's dtype and shape.
+            let array = numpy
+                .call_method1("frombuffer", (PyBytes::new(py, &a.data), a.dtype))?
+                .call_method1("reshape", (a.shape,))?
+                .call_method0("copy")?;
+            d.set_item(key, array)?;
         }
         out.append(d)?;
     }
     Ok(out)
 }
 
-/// One float32 vector per particle (`m`, `viscosity`), refused otherwise.
+/// One value per particle (`m`, `viscosity`): float32 or float64 (converted
+/// once), of shape (N,); other dtypes and shapes refused, as in [`points`].
 fn scalars(name: &str, obj: &Bound<'_, PyAny>) -> PyResult<Vec<f32>> {
-    let a = obj.cast::<PyArray1<f32>>().map_err(|_| {
-        dtype_err(
-            obj.py(),
-            format!("{name}: a float32 array of shape (N,) is needed"),
-        )
-    })?;
-    Ok(a.readonly().as_array().to_vec())
+    let numpy = obj.py().import("numpy")?;
+    let a = numpy.call_method1("asarray", (obj,))?;
+    let a = a.cast::<PyUntypedArray>()?;
+    if a.ndim() != 1 {
+        return Err(value_err(format!(
+            "{name}: an array of shape (N,) is needed, not {:?}",
+            a.shape()
+        )));
+    }
+    if let Ok(a) = a.cast::<PyArray1<f32>>() {
+        return Ok(a.readonly().as_array().to_vec());
+    }
+    if let Ok(a) = a.cast::<PyArray1<f64>>() {
+        return Ok(a.readonly().as_array().iter().map(|&x| x as f32).collect());
+    }
+    Err(dtype_err(
+        obj.py(),
+        format!(
+            "{name}: float32 or float64 values are needed, not {}",
+            a.dtype().str()?
+        ),
+    ))
 }
 
-/// Writes frames (dicts as the Python layer normalised them: the known keys,
-/// then any other array as (dtype, shape, bytes)) as one record file.
+/// Writes frames (dicts as [`read_record`] makes them: the format's keys, any
+/// other key an array of its own dtype) as one record file.
 #[pyfunction]
 fn write_record(
     py: Python<'_>,
@@ -642,6 +653,7 @@ fn write_record(
     frames: &Bound<'_, PyList>,
     level: i32,
 ) -> PyResult<()> {
+    let numpy = py.import("numpy")?;
     let mut out = Vec::with_capacity(frames.len());
     for (k, item) in frames.iter().enumerate() {
         let d = item
@@ -689,10 +701,14 @@ fn write_record(
         }
         for (key, v) in d.iter() {
             let key: String = key.extract()?;
-            if KNOWN_KEYS.contains(&key.as_str()) {
+            if record::KNOWN_KEYS.contains(&key.as_str()) {
                 continue;
             }
-            let (dtype, shape, data): (String, Vec<usize>, Vec<u8>) = v.extract()?;
+            // Any array, in its own dtype, as C-order bytes.
+            let a = numpy.call_method1("asarray", (v,))?;
+            let dtype: String = a.getattr("dtype")?.getattr("str")?.extract()?;
+            let shape: Vec<usize> = a.getattr("shape")?.extract()?;
+            let data: Vec<u8> = a.call_method0("tobytes")?.extract()?;
             f.extra.push((key, NdArray { dtype, shape, data }));
         }
         out.push(f);
@@ -700,18 +716,6 @@ fn write_record(
     py.detach(|| record::write_record_file(&path, &out, level))
         .map_err(py_err)
 }
-
-/// The keys of a record frame that the format names (micelle_io::record).
-const KNOWN_KEYS: [&str; 8] = [
-    "box",
-    "box_normals",
-    "frame_id",
-    "scene_id",
-    "pos",
-    "vel",
-    "m",
-    "viscosity",
-];
 
 /// `micelle eval`'s result for a model file on a data folder.
 #[pyfunction]
@@ -733,7 +737,8 @@ fn evaluate<'py>(
     let opts = options(rk2, rk2_form, relax, project, precision, exact_gridding)?;
     let e = py.detach(|| {
         let m = Model::load(&model).map_err(py_err)?;
-        check_options(&m, &model, &opts)?;
+        micelle_sim::model::check_options(&m, &model, &opts.micelle_only, opts.form)
+            .map_err(py_err)?;
         micelle_sim::eval::evaluate_model(
             &m,
             &model,

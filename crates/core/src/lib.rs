@@ -6,6 +6,7 @@
 //! - [`gridding`]: the velocity-entropy octree into micelles (and the inference
 //!   gridding from predicted scales).
 //! - [`mesh`]: .obj triangle meshes and the built-in DeepLagrangianFluids geometry.
+//! - [`poly6`]: the poly6 SPH kernel (PBF's, and ConvSP's cells).
 //! - [`sampling`]: wall particles on surfaces, fluid particles in volumes.
 //! - [`scene`]: DeepLagrangianFluids scene files (walls, fluids, emitters).
 //! - [`dambreak`]: the DPI DamBreak scene (PyFleX's `yz_DamBreak`).
@@ -20,6 +21,7 @@ pub mod frames;
 pub mod gridding;
 pub mod mesh;
 pub mod neighbors;
+pub mod poly6;
 pub mod random_scene;
 pub mod sampling;
 pub mod scene;

@@ -466,7 +466,9 @@ fn decode_frame_id(v: &Value) -> Result<i64, String> {
     }
 }
 
-const KNOWN: [&str; 8] = [
+/// The keys of a frame that the format names, in the order they are written;
+/// any other key is an extra array ([`Frame::extra`]).
+pub const KNOWN_KEYS: [&str; 8] = [
     "box",
     "box_normals",
     "frame_id",
@@ -550,7 +552,7 @@ fn decode_frame(item: &Value) -> Result<Frame, String> {
     let mut extra = Vec::new();
     for (k, v) in map {
         let key = as_text(k).ok_or("has a non-string key")?;
-        if !KNOWN.contains(&key) {
+        if !KNOWN_KEYS.contains(&key) {
             extra.push((
                 key.to_owned(),
                 decode_ndarray(v).map_err(|e| format!("'{key}' {e}"))?,

@@ -195,6 +195,9 @@ impl CConvNet {
         let basis = settings
             .as_ref()
             .map_or(NetBasis::Cube, |s| s.basis.clone());
+        if let Some(why) = basis.problem() {
+            return Err(LearnError::Metadata(format!("metadata \"cconv\": {why}")));
+        }
         let config = basis.config(ConvConfig::default());
         let size = basis.kernel_size(config.kernel_size);
         let conv = |name: &str, cin, cout| {

@@ -18,9 +18,6 @@ pub const PARTICLE_VOLUME: f32 = 0.05 * 0.05 * 0.05;
 
 /// Which basis the network's convolutions use; stored in a model file's
 /// `cconv` metadata (absent: CConv's).
-// One per network, copied a few times per step: the kernel points' 360 bytes
-// inline cost nothing, where a box would cost the type its Copy.
-#[allow(clippy::large_enum_variant)]
 #[derive(Clone, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case", tag = "kind")]
 pub enum NetBasis {
@@ -41,8 +38,11 @@ pub enum NetBasis {
     KernelPoints {
         /// The seed the two dispositions came from (`seed`, `seed + 1`).
         seed: u64,
-        /// The fluid convs' points, then the wall conv's.
-        points: Box<[[[f32; 3]; KPCONV_POINTS]; 2]>,
+        /// The fluid convs' points (boxed, as the wall conv's: the other
+        /// variants are a few bytes).
+        fluid: Box<[[f32; 3]; KPCONV_POINTS]>,
+        /// The wall conv's points.
+        wall: Box<[[f32; 3]; KPCONV_POINTS]>,
     },
     /// ConvSP's SPH cells: spacing, support and the particles' volume in
     /// metres; a plain sum.
@@ -74,10 +74,10 @@ impl NetBasis {
             },
             "kpconv" => NetBasis::KernelPoints {
                 seed,
-                points: Box::new([
-                    KernelPoints::<KPCONV_POINTS>::disposition(seed).points,
+                fluid: Box::new(KernelPoints::<KPCONV_POINTS>::disposition(seed).points),
+                wall: Box::new(
                     KernelPoints::<KPCONV_POINTS>::disposition(seed.wrapping_add(1)).points,
-                ]),
+                ),
             },
             "convsp" => NetBasis::SphCells {
                 dilation: 0.05,
@@ -86,6 +86,29 @@ impl NetBasis {
             },
             _ => return None,
         })
+    }
+
+    /// Why a basis read from a file cannot run, or `None`: a spline of a degree
+    /// other than 1 or 3 or with too few cells, ConvSP cells of a spacing,
+    /// support or volume that is not positive.
+    pub fn problem(&self) -> Option<String> {
+        match *self {
+            NetBasis::Spline { degree, cells }
+                if !(degree == 1 || degree == 3) || cells <= degree =>
+            {
+                Some(format!(
+                    "a spline of degree {degree} on {cells} cells per axis (degree 1 or 3, more cells than the degree)"
+                ))
+            }
+            NetBasis::SphCells {
+                dilation,
+                support,
+                volume,
+            } if !(dilation > 0.0 && support > 0.0 && volume > 0.0) => Some(format!(
+                "ConvSP cells {dilation} m apart, support {support} m, volume {volume} m³ (all positive)"
+            )),
+            _ => None,
+        }
     }
 
     /// Its `--arch` name.
@@ -158,9 +181,9 @@ impl NetBasis {
             NetBasis::Spline { cells, .. } => {
                 in_basis(&BSpline::<1>::new([*cells; 3]), grid, inp, out, r, cfg)
             }
-            NetBasis::KernelPoints { points, .. } => {
+            NetBasis::KernelPoints { fluid, wall: w, .. } => {
                 let kp = KernelPoints::<KPCONV_POINTS> {
-                    points: points[usize::from(wall)],
+                    points: if wall { **w } else { **fluid },
                     sigma: crate::cconv::kernel_points::KPCONV_SIGMA,
                 };
                 in_basis(&kp, grid, inp, out, r, cfg)
@@ -243,6 +266,18 @@ mod tests {
             let dy = out.pos[0][1] - pos[0][1];
             assert!((-0.01..0.0).contains(&dy), "{name}: {dy}");
         }
+        // A basis that cannot run is refused on loading, naming what is wrong.
+        let mut bad = CConvNet::init_in(NetBasis::of_arch("splinecnn", 0).unwrap(), 1);
+        bad.basis = NetBasis::Spline {
+            degree: 2,
+            cells: 4,
+        };
+        let path = dir.path().join("bad.safetensors");
+        tensors::write_f32(&path, &bad.named_params(), bad.metadata()).unwrap();
+        let e = CConvNet::from_tensors(&tensors::TensorFile::read(&path).unwrap(), "")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("a spline of degree 2"), "{e}");
         // A CConv file has no basis in its metadata, as before.
         let cconv = CConvNet::init(1);
         assert!(!cconv.metadata()["cconv"].contains("basis"));
@@ -257,13 +292,10 @@ mod tests {
             epsilon = 1e-7
         );
         let kp = NetBasis::of_arch("kpconv", 9).unwrap();
-        let NetBasis::KernelPoints { points, .. } = kp else {
+        let NetBasis::KernelPoints { fluid, wall, .. } = kp else {
             panic!("kpconv has kernel points")
         };
-        assert_ne!(points[0], points[1]);
-        assert_eq!(
-            points[0],
-            KernelPoints::<KPCONV_POINTS>::disposition(9).points
-        );
+        assert_ne!(fluid, wall);
+        assert_eq!(*fluid, KernelPoints::<KPCONV_POINTS>::disposition(9).points);
     }
 }

@@ -37,22 +37,10 @@ impl FilterBasis for RadialShells {
     }
 
     #[inline(always)]
-    fn row_taps(
-        &self,
-        rel: &mut [[f32; 3]],
-        inv_radius: f32,
-        cells: &mut [u16],
-        weights: &mut [f32],
-    ) {
-        for ((d, c), w) in rel
-            .iter()
-            .zip(cells.chunks_exact_mut(2))
-            .zip(weights.chunks_exact_mut(2))
-        {
-            let (c2, w2) = self.taps_of(*d, inv_radius);
-            c.copy_from_slice(&c2);
-            w.copy_from_slice(&w2);
-        }
+    fn pair_taps(&self, d: [f32; 3], inv_radius: f32, cells: &mut [u16], weights: &mut [f32]) {
+        let (c2, w2) = self.taps_of(d, inv_radius);
+        cells.copy_from_slice(&c2);
+        weights.copy_from_slice(&w2);
     }
 }
 
@@ -83,10 +71,10 @@ fn values(len: usize, salt: u32) -> Vec<f32> {
         .collect()
 }
 
-/// The taps of one pair by the basis alone (its `row_taps` on one pair).
+/// The taps of one pair by the basis alone.
 fn taps_of<B: FilterBasis>(basis: &B, d: [f32; 3], inv_r: f32) -> (Vec<u16>, Vec<f32>) {
     let (mut cells, mut w) = (vec![0u16; B::TAPS], vec![0f32; B::TAPS]);
-    basis.row_taps(&mut [d], inv_r, &mut cells, &mut w);
+    basis.pair_taps(d, inv_r, &mut cells, &mut w);
     (cells, w)
 }
 

@@ -6,13 +6,14 @@
 //! below h/2, attractive from h/2 to h.
 
 use crate::params::RestPacking;
+use micelle_core::poly6::Poly6;
 
 /// The poly6 and spiky kernels of support `h`.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Kernels {
     h: f32,
     h2: f32,
-    poly6: f32,
+    poly6: Poly6,
     spiky: f32,
 }
 
@@ -23,7 +24,7 @@ impl Kernels {
         Kernels {
             h,
             h2: h * h,
-            poly6: 315.0 / (64.0 * pi * h.powi(9)),
+            poly6: Poly6::new(h),
             spiky: -45.0 / (pi * h.powi(6)),
         }
     }
@@ -36,11 +37,7 @@ impl Kernels {
     /// Poly6 `W` at squared distance `r2` (1/m³).
     #[inline(always)]
     pub fn w(&self, r2: f32) -> f32 {
-        if r2 >= self.h2 {
-            return 0.0;
-        }
-        let d = self.h2 - r2;
-        self.poly6 * d * d * d
+        self.poly6.w(r2)
     }
 
     /// Spiky `∇W(x)` for the offset `x` = x_i − x_j at distance `r` (1/m⁴); zero

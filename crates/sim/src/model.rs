@@ -69,6 +69,26 @@ pub fn check_bundle_form(
     Ok(())
 }
 
+/// Refuses rollout options that `model` (the file `path`) would not act on:
+/// options only the Micelle net has (`micelle_only`: the names the caller gave
+/// them) for a CConv model, and an NN-RK2 form other than a bundled model's
+/// own ([`check_bundle_form`]).
+pub fn check_options(
+    model: &Model,
+    path: &Path,
+    micelle_only: &[&str],
+    form: Option<(&str, Rk2Form)>,
+) -> Result<(), SimError> {
+    if matches!(model, Model::Cconv(_)) && !micelle_only.is_empty() {
+        return Err(SimError::Input(format!(
+            "{}: a CConv model; {} only act on a Micelle model",
+            path.display(),
+            micelle_only.join(", ")
+        )));
+    }
+    check_bundle_form(model, path, form)
+}
+
 /// A model file of either architecture.
 #[derive(Clone, Debug)]
 pub enum Model {
@@ -134,7 +154,8 @@ impl Model {
         1.0 / f64::from(frame_dt)
     }
 
-    /// `cconv` or `micelle`.
+    /// `micelle`, or the CConv network's basis: `cconv`, or a Table 1
+    /// baseline's (`splinecnn`, `kpconv`, ...).
     pub fn arch(&self) -> &'static str {
         match self {
             Model::Cconv(net) => net.basis.name(),

@@ -40,7 +40,7 @@ impl std::fmt::Display for StepError {
 impl std::error::Error for StepError {}
 
 /// Why a state handed to [`Stepper::set_state`] is refused, or `None`.
-pub fn state_problem(state: &State) -> Option<String> {
+fn state_problem(state: &State) -> Option<String> {
     if state.pos.len() != state.vel.len() {
         return Some(format!(
             "{} positions but {} velocities",
@@ -85,11 +85,6 @@ impl Stepper {
     /// The solver's name (`dfsph`, `micelle+rk2`, ...).
     pub fn label(&self) -> String {
         self.sim.label()
-    }
-
-    /// The solver and its settings.
-    pub fn spec(&self) -> &SolverSpec {
-        &self.spec
     }
 
     /// Where it started.

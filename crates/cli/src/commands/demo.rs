@@ -124,7 +124,11 @@ pub fn run(a: Args) -> Result<()> {
     let spec = SolverSpec::of_kind(a.solver, model_path.as_deref(), opts)?;
     let fps = spec.frame_rate();
     if let (SolverSpec::Learned { model, .. }, Some(path)) = (&spec, &model_path) {
-        super::refuse_form_for_bundle(model, path, super::form_flag(a.rk2_paper, a.rk2_accel))?;
+        micelle_sim::model::check_bundle_form(
+            model,
+            path,
+            super::form_flag(a.rk2_paper, a.rk2_accel),
+        )?;
     }
     // The demo replaces its own earlier output in the default folder; another
     // folder with results in it needs --overwrite.

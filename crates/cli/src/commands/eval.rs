@@ -4,7 +4,6 @@
 use super::{RolloutFlags, print_json};
 use crate::progress;
 use anyhow::Result;
-use micelle_sim::Model;
 use std::path::PathBuf;
 
 #[derive(clap::Args)]
@@ -35,16 +34,7 @@ pub struct Args {
 }
 
 pub fn run(a: Args) -> Result<()> {
-    let model = Model::load(&a.model)?;
-    super::refuse_form_for_bundle(&model, &a.model, a.micelle.form_flag())?;
-    let ignored = a.micelle.micelle_only();
-    if matches!(model, Model::Cconv(_)) && !ignored.is_empty() {
-        anyhow::bail!(
-            "{}: a CConv model; {} only act on a Micelle model",
-            a.model.display(),
-            ignored.join(", ")
-        );
-    }
+    let model = a.micelle.load_model(&a.model)?;
     let bar = progress::bar(0, "eval", true);
     let e = micelle_sim::eval::evaluate_model(
         &model,

@@ -303,17 +303,15 @@ pub fn solver_parser() -> impl clap::builder::TypedValueParser<Value = micelle_s
         .map(|name| SolverKind::parse(&name).expect("clap accepts only the listed names"))
 }
 
-/// Refuses an NN-RK2 form flag (`given`: its name and form) for a bundled
-/// model (`micelle_sim::model::check_bundle_form`).
-pub fn refuse_form_for_bundle(
-    model: &micelle_sim::Model,
-    path: &Path,
-    given: Option<(&str, micelle_learn::micelle_net::Rk2Form)>,
-) -> Result<()> {
-    Ok(micelle_sim::model::check_bundle_form(model, path, given)?)
-}
-
 impl RolloutFlags {
+    /// The model at `path`, refused in one line where these flags do not
+    /// apply to it (`micelle_sim::model::check_options`).
+    pub fn load_model(&self, path: &Path) -> Result<micelle_sim::Model> {
+        let model = micelle_sim::Model::load(path)?;
+        micelle_sim::model::check_options(&model, path, &self.micelle_only(), self.form_flag())?;
+        Ok(model)
+    }
+
     /// The NN-RK2 form flag given, if any, with its name.
     pub fn form_flag(&self) -> Option<(&'static str, micelle_learn::micelle_net::Rk2Form)> {
         form_flag(self.rk2_paper, self.rk2_accel)

@@ -5,7 +5,7 @@
 
 use super::print_json;
 use crate::progress::{self, Bar};
-use anyhow::{Result, bail};
+use anyhow::Result;
 use micelle_sim::Model;
 use micelle_sim::onpolicy::{OnPolicySpec, Teacher, generate_onpolicy};
 use std::path::PathBuf;
@@ -47,16 +47,7 @@ pub struct Args {
 }
 
 pub fn run(a: Args) -> Result<()> {
-    let student = Model::load(&a.student)?;
-    super::refuse_form_for_bundle(&student, &a.student, a.student_flags.form_flag())?;
-    let micelle_only = a.student_flags.micelle_only();
-    if matches!(student, Model::Cconv(_)) && !micelle_only.is_empty() {
-        bail!(
-            "{}: a CConv student; {} only act on a Micelle model",
-            a.student.display(),
-            micelle_only.join(", ")
-        );
-    }
+    let student = a.student_flags.load_model(&a.student)?;
     let teacher = if a.teacher == std::path::Path::new("pbf") && !a.teacher.exists() {
         Teacher::Pbf(micelle_sim::pbf::PbfRun::default())
     } else {

@@ -96,7 +96,7 @@ pub fn run(a: Args) -> Result<()> {
     for path in &a.model {
         match Model::load(path)? {
             m @ Model::Micelle(_) if micelle.is_none() => {
-                super::refuse_form_for_bundle(&m, path, form_given)?;
+                micelle_sim::model::check_bundle_form(&m, path, form_given)?;
                 micelle = Some(m)
             }
             m @ Model::Cconv(_) if cconv.is_none() => cconv = Some(m),
@@ -114,7 +114,7 @@ pub fn run(a: Args) -> Result<()> {
             return Ok(None);
         }
         let m = Model::load(&p).with_context(|| format!("{}: the shipped model", p.display()))?;
-        super::refuse_form_for_bundle(&m, &p, form_given)?;
+        micelle_sim::model::check_bundle_form(&m, &p, form_given)?;
         Ok(Some(m))
     };
     // The scene's shipped models: the DamBreak's for `--scene dambreak`.

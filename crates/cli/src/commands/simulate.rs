@@ -241,7 +241,7 @@ pub fn run(a: Args) -> Result<()> {
         kind => SolverSpec::of_kind(kind, model_path, a.micelle.options())?,
     };
     if let (SolverSpec::Learned { model, .. }, Some(path)) = (&spec, model_path) {
-        super::refuse_form_for_bundle(model, path, a.micelle.form_flag())?;
+        micelle_sim::model::check_bundle_form(model, path, a.micelle.form_flag())?;
     }
     if matches!(a.solver, SolverKind::Dfsph | SolverKind::Pbf) && start.state.is_empty() {
         bail!("the scene has no fluid at frame 0");

@@ -44,11 +44,18 @@ impl<const DEGREE: usize> BSpline<DEGREE> {
             ],
         }
     }
+}
 
-    /// The (cell, weight) taps of relative position `d` in a ball of radius
-    /// 1 / `inv_radius`: tap j = kx + (m + 1)(ky + (m + 1) kz).
+impl<const DEGREE: usize> FilterBasis for BSpline<DEGREE> {
+    const TAPS: usize = (DEGREE + 1) * (DEGREE + 1) * (DEGREE + 1);
+
+    fn cells(&self) -> usize {
+        self.kernel_size.iter().product()
+    }
+
+    /// Tap j = kx + (m + 1)(ky + (m + 1) kz).
     #[inline(always)]
-    pub fn taps(&self, d: [f32; 3], inv_radius: f32, cells: &mut [u16], weights: &mut [f32]) {
+    fn pair_taps(&self, d: [f32; 3], inv_radius: f32, cells: &mut [u16], weights: &mut [f32]) {
         let [kd, kh, kw] = self.kernel_size;
         // Axis a of d (x, y, z) has the kernel extent W, H, D.
         let sizes = [kw, kh, kd];
@@ -78,32 +85,6 @@ impl<const DEGREE: usize> BSpline<DEGREE> {
     }
 }
 
-impl<const DEGREE: usize> FilterBasis for BSpline<DEGREE> {
-    const TAPS: usize = (DEGREE + 1) * (DEGREE + 1) * (DEGREE + 1);
-
-    fn cells(&self) -> usize {
-        self.kernel_size.iter().product()
-    }
-
-    #[inline(always)]
-    fn row_taps(
-        &self,
-        rel: &mut [[f32; 3]],
-        inv_radius: f32,
-        cells: &mut [u16],
-        weights: &mut [f32],
-    ) {
-        let taps = Self::TAPS;
-        for ((d, c), w) in rel
-            .iter()
-            .zip(cells.chunks_exact_mut(taps))
-            .zip(weights.chunks_exact_mut(taps))
-        {
-            self.taps(*d, inv_radius, c, w);
-        }
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -119,7 +100,7 @@ mod tests {
             assert!(p.iter().all(|&x| x >= 0.0), "degree {M} at {t}: {p:?}");
             approx::assert_abs_diff_eq!(p.iter().sum::<f32>(), 1.0, epsilon = 1e-6);
             let d = [2.0 * t - 1.0, 0.3 - 0.6 * t, 0.9 * t - 0.45];
-            s.taps(d, 1.0, &mut cells, &mut w);
+            s.pair_taps(d, 1.0, &mut cells, &mut w);
             approx::assert_abs_diff_eq!(w.iter().sum::<f32>(), 1.0, epsilon = 1e-5);
             assert!(cells.iter().all(|&c| (c as usize) < 5 * 6 * 7));
         }
@@ -164,7 +145,7 @@ mod tests {
         for k in 0..1000 {
             let f = |s: u32| ((k * 7919 + s * 104_729) % 1000) as f32 / 1000.0 - 0.5;
             let d = [f(1), f(2), f(3)].map(|c| 2.0 * c * r);
-            spline.taps(d, 1.0 / r, &mut cells, &mut w);
+            spline.pair_taps(d, 1.0 / r, &mut cells, &mut w);
             let q = crate::cconv::trilinear::map_to_cube(CoordinateMapping::Identity, d, 1.0 / r);
             let (cc, cw) = cube.corners(q);
             // The same weight on every cell (the spline wraps where the cube

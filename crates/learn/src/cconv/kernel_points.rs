@@ -121,23 +121,11 @@ impl<const K: usize> FilterBasis for KernelPoints<K> {
     }
 
     #[inline(always)]
-    fn row_taps(
-        &self,
-        rel: &mut [[f32; 3]],
-        inv_radius: f32,
-        cells: &mut [u16],
-        weights: &mut [f32],
-    ) {
-        for ((d, c), w) in rel
-            .iter()
-            .zip(cells.chunks_exact_mut(K))
-            .zip(weights.chunks_exact_mut(K))
-        {
-            let u = d.map(|x| x * inv_radius);
-            for k in 0..K {
-                c[k] = k as u16;
-                w[k] = self.influence(u, k);
-            }
+    fn pair_taps(&self, d: [f32; 3], inv_radius: f32, cells: &mut [u16], weights: &mut [f32]) {
+        let u = d.map(|x| x * inv_radius);
+        for k in 0..K {
+            cells[k] = k as u16;
+            weights[k] = self.influence(u, k);
         }
     }
 }
@@ -176,11 +164,10 @@ mod tests {
             approx::assert_abs_diff_eq!(kp.influence(at, 3), 1.0 - f, epsilon = 1e-5);
         }
         assert_eq!(kp.influence([p[0], p[1] + 1.01 * kp.sigma, p[2]], 3), 0.0);
-        // Through row_taps, in metres: the same numbers, cell k for point k.
+        // Through pair_taps, in metres: the same numbers, cell k for point k.
         let r = 0.1125f32;
-        let mut rel = [[p[0] * r, p[1] * r, p[2] * r]];
         let (mut cells, mut w) = ([0u16; 15], [0f32; 15]);
-        kp.row_taps(&mut rel, 1.0 / r, &mut cells, &mut w);
+        kp.pair_taps([p[0] * r, p[1] * r, p[2] * r], 1.0 / r, &mut cells, &mut w);
         assert_eq!(cells[3], 3);
         approx::assert_abs_diff_eq!(w[3], 1.0, epsilon = 1e-5);
     }

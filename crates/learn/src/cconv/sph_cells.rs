@@ -9,7 +9,7 @@
 //! normalised.
 
 use super::basis::FilterBasis;
-use std::f32::consts::PI;
+use micelle_core::poly6::Poly6;
 
 /// ConvSP's cells: `K` per axis (odd), their spacing and the kernel's support
 /// in units of the search radius R, which must reach H + ⌊K/2⌋·dilation·√3, and
@@ -22,6 +22,8 @@ pub struct SphCells<const K: usize> {
     pub support: f32,
     /// A particle's volume V / R³.
     pub volume: f32,
+    /// Poly6 of support H / R.
+    kernel: Poly6,
 }
 
 impl<const K: usize> SphCells<K> {
@@ -42,16 +44,14 @@ impl<const K: usize> SphCells<K> {
             dilation,
             support,
             volume,
+            kernel: Poly6::new(support),
         }
     }
 
     /// W_poly6(r, H) for r and H in units of R (W in 1/R³).
     #[inline(always)]
     pub fn poly6(&self, r: f32) -> f32 {
-        let h = self.support;
-        let h2 = h * h;
-        let x = (h2 - r * r).max(0.0);
-        315.0 / (64.0 * PI * h2 * h2 * h2 * h2 * h) * x * x * x
+        self.kernel.w(r * r)
     }
 
     /// Centre of cell `c` (index ix + K (iy + K iz)) / R.
@@ -70,32 +70,14 @@ impl<const K: usize> FilterBasis for SphCells<K> {
     }
 
     #[inline(always)]
-    fn row_taps(
-        &self,
-        rel: &mut [[f32; 3]],
-        inv_radius: f32,
-        cells: &mut [u16],
-        weights: &mut [f32],
-    ) {
-        let taps = K * K * K;
-        for ((d, cs), ws) in rel
-            .iter()
-            .zip(cells.chunks_exact_mut(taps))
-            .zip(weights.chunks_exact_mut(taps))
-        {
-            let u = d.map(|x| x * inv_radius);
-            for c in 0..taps {
-                let r_c = self.centre(c);
-                let e = [0, 1, 2].map(|a| u[a] - r_c[a]);
-                let r = (e[0] * e[0] + e[1] * e[1] + e[2] * e[2]).sqrt();
-                cs[c] = c as u16;
-                ws[c] = if r < self.support {
-                    // V W: both in units of R, their product has none.
-                    self.poly6(r) * self.volume
-                } else {
-                    0.0
-                };
-            }
+    fn pair_taps(&self, d: [f32; 3], inv_radius: f32, cells: &mut [u16], weights: &mut [f32]) {
+        let u = d.map(|x| x * inv_radius);
+        for (c, (cell, w)) in cells.iter_mut().zip(weights.iter_mut()).enumerate() {
+            let r_c = self.centre(c);
+            let e = [0, 1, 2].map(|a| u[a] - r_c[a]);
+            *cell = c as u16;
+            // V W: both in units of R, their product has none (0 beyond H).
+            *w = self.kernel.w(e[0] * e[0] + e[1] * e[1] + e[2] * e[2]) * self.volume;
         }
     }
 }
@@ -131,9 +113,8 @@ mod tests {
         // A neighbour at cell 14's centre (0.3, 0, 0): W(0) there, W(0.3) on the
         // centre cell.
         let c14 = s.centre(14);
-        let mut rel = [c14.map(|x| x * r)];
         let (mut cells, mut w) = ([0u16; 27], [0f32; 27]);
-        s.row_taps(&mut rel, 1.0 / r, &mut cells, &mut w);
+        s.pair_taps(c14.map(|x| x * r), 1.0 / r, &mut cells, &mut w);
         approx::assert_relative_eq!(w[14], s.poly6(0.0) * 0.037, max_relative = 1e-5);
         approx::assert_relative_eq!(w[13], s.poly6(0.3) * 0.037, max_relative = 1e-5);
         // Cells farther than H get nothing.

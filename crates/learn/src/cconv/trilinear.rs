@@ -175,6 +175,13 @@ impl FilterBasis for TrilinearCube {
     }
 
     #[inline(always)]
+    fn pair_taps(&self, d: [f32; 3], inv_radius: f32, cells: &mut [u16], weights: &mut [f32]) {
+        let (c, w) = self.corners(map_to_cube(self.mapping, d, inv_radius));
+        cells.copy_from_slice(&c);
+        weights.copy_from_slice(&w);
+    }
+
+    #[inline(always)]
     fn row_taps(
         &self,
         rel: &mut [[f32; 3]],
