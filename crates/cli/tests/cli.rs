@@ -1947,7 +1947,7 @@ fn models_train_and_evaluate_at_the_dambreak_frame_rate_and_scale() {
 #[test]
 fn the_baselines_convolutions_train_evaluate_and_roll_out() {
     let (dir, data, cconv) = three_frame_data();
-    for arch in ["splinecnn", "splinecnn3", "kpconv", "convsp"] {
+    for arch in ["splinecnn", "splinecnn3", "kpconv", "convsp", "pcnn"] {
         let out = dir.path().join(format!("{arch}.safetensors"));
         let run = train(
             arch,

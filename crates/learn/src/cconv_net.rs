@@ -24,6 +24,7 @@ use crate::layers::{
     correction_backward, explicit_step, position_correction, relu, relu_backward, split_layer0,
 };
 use crate::net_basis::NetBasis;
+use crate::pcnn::{KernelMlp, PCNN_HIDDEN, coefficient_gradients};
 use crate::pool::{F32, Pooled};
 use crate::profile::{self, Stage};
 use crate::tensors::TensorFile;
@@ -192,9 +193,21 @@ impl CConvNet {
             .map(|m| serde_json::from_str(m))
             .transpose()
             .map_err(|e| LearnError::Metadata(format!("metadata \"cconv\": {e}")))?;
-        let basis = settings
+        let mut basis = settings
             .as_ref()
             .map_or(NetBasis::Cube, |s| s.basis.clone());
+        if let NetBasis::Mlp { fluid, wall } = &mut basis {
+            // PCNN's kernel MLPs are tensors of the file (see `layers_mut`).
+            for (mlp, name) in [(fluid, "kernel_mlp_fluid"), (wall, "kernel_mlp_wall")] {
+                let layer = |k: usize, cin| {
+                    dense_layer(file, &format!("{prefix}{name}.{k}"), cin, PCNN_HIDDEN)
+                };
+                **mlp = KernelMlp {
+                    first: layer(0, 3)?,
+                    second: layer(1, PCNN_HIDDEN)?,
+                };
+            }
+        }
         if let Some(why) = basis.problem() {
             return Err(LearnError::Metadata(format!("metadata \"cconv\": {why}")));
         }
@@ -294,6 +307,12 @@ impl CConvNet {
         for (k, (c, d)) in self.convs.iter_mut().zip(&mut self.denses).enumerate() {
             out.push((format!("conv{}", k + 1), Layer::Conv(c)));
             out.push((format!("dense{}", k + 1), Layer::Dense(d)));
+        }
+        if let NetBasis::Mlp { fluid, wall } = &mut self.basis {
+            for (mlp, name) in [(fluid, "kernel_mlp_fluid"), (wall, "kernel_mlp_wall")] {
+                out.push((format!("{name}.0"), Layer::Dense(&mut mlp.first)));
+                out.push((format!("{name}.1"), Layer::Dense(&mut mlp.second)));
+            }
         }
         out
     }
@@ -427,24 +446,35 @@ impl CConvNet {
         PointGrid::new(box_pos, self.radius())
     }
 
-    /// Backward of [`CConvNet::step`]: given dL/dx_out (n × 3) accumulates the
-    /// parameter gradients into `grad` and returns dL/dv* (n × 3) — the gradient
-    /// wrt the velocity features — or nothing unless `want_dv`, which skips the
-    /// first conv's input gradient. (dL/dx* equals dL/dx_out.)
+    /// Backward of [`CConvNet::step`] (with its walls `box_pos`, `box_normals`):
+    /// given dL/dx_out (n × 3) accumulates the parameter gradients into `grad`
+    /// and returns dL/dv* (n × 3) — the gradient wrt the velocity features — or
+    /// nothing unless `want_dv`, which skips the first conv's input gradient.
+    /// (dL/dx* equals dL/dx_out.) A learnable basis (PCNN's) also gets the
+    /// gradient through every conv's coefficients.
     pub fn step_backward(
         &self,
         out: &StepTrace,
+        box_pos: &[[f32; 3]],
         box_normals: &[[f32; 3]],
         g_out: &[[f32; 3]],
         grad: &mut CConvNet,
         want_dv: bool,
     ) -> Vec<[f32; 3]> {
         let t = out;
+        let learnable = matches!(self.basis, NetBasis::Mlp { .. });
+        let entries = |g: &ConvGeometry| if learnable { g.entry_coef.len() } else { 0 };
+        // dL/d(coefficient) of each geometry's entries, summed over its convs.
+        let mut d_fluid_coef = vec![0.0f32; entries(&t.fluid_geometry)];
+        let mut d_wall_coef = vec![0.0f32; entries(&t.wall_geometry)];
         let mut dh = correction_backward(g_out);
         for k in (0..3).rev() {
             // h_{k+1} = conv(relu h_k) + dense(relu h_k) [+ h_k]
             let a = relu(&t.h[k]);
             let c = &self.convs[k];
+            if learnable {
+                coefficient_gradients(&t.fluid_geometry, &a, c, &dh, &mut d_fluid_coef);
+            }
             let dc = c.backward(
                 &t.fluid_geometry,
                 &a,
@@ -466,6 +496,33 @@ impl CConvNet {
         // dh is now dL/dh0 (n × 96) = [d c_obs | d c_fl | d d_fl]
         let [d_obs, d_cfl, d_dfl] = split_layer0(&dh);
         let normals = box_normals.as_flattened();
+        if let (
+            NetBasis::Mlp { fluid, wall },
+            NetBasis::Mlp {
+                fluid: gf,
+                wall: gw,
+            },
+        ) = (&self.basis, &mut grad.basis)
+        {
+            let (r, cfg) = (self.radius(), &self.config);
+            coefficient_gradients(
+                &t.wall_geometry,
+                normals,
+                &self.conv0_obstacle,
+                &d_obs,
+                &mut d_wall_coef,
+            );
+            coefficient_gradients(
+                &t.fluid_geometry,
+                &t.fluid_feats,
+                &self.conv0_fluid,
+                &d_cfl,
+                &mut d_fluid_coef,
+            );
+            let x = &t.pos_pred;
+            fluid.backward(&t.fluid_geometry, x, x, r, cfg, &d_fluid_coef, gf);
+            wall.backward(&t.wall_geometry, box_pos, x, r, cfg, &d_wall_coef, gw);
+        }
         self.conv0_obstacle.backward(
             &t.wall_geometry,
             normals,
@@ -560,7 +617,7 @@ impl crate::train::Trainable for CConvNet {
         grad: &mut Self,
         want_dv: bool,
     ) -> Vec<[f32; 3]> {
-        self.step_backward(trace, &walls.normals, g_pos, grad, want_dv)
+        self.step_backward(trace, &walls.pos, &walls.normals, g_pos, grad, want_dv)
     }
 
     fn from_tensors(file: &TensorFile) -> Result<Self, LearnError> {

@@ -154,7 +154,7 @@ impl ConvLayer {
 }
 
 /// A dense layer's parameters, `y = x Wᵀ + b`.
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, Default, PartialEq)]
 pub struct DenseLayer {
     /// Weight, cout × cin (PyTorch's Linear layout).
     pub weight: Vec<f32>,

@@ -9,6 +9,7 @@
 //! - [`layers`]: conv and dense layers, forward and backward side by side.
 //! - [`cconv_net`]: the CConv network, forward and backward.
 //! - [`mcconv`]: Micelle-CConv (a conv per micelle, interpolated back).
+//! - [`pcnn`]: PCNN's kernel MLP as a learnable filter basis, its backward.
 //! - [`micelle_net`]: the Micelle network: forward, backward, NN-RK2 rollouts,
 //!   and ([`micelle_net::bundle`]) a bundled net's skipped frame (NN-RK2 plus its
 //!   second output) with the loss of the two-frames-per-call loop.
@@ -34,6 +35,7 @@ pub mod layers;
 pub mod mcconv;
 pub mod micelle_net;
 pub mod net_basis;
+pub mod pcnn;
 pub mod pool;
 pub mod profile;
 pub mod reference;

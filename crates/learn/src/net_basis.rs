@@ -1,10 +1,11 @@
 //! The filter basis of the CConv network's convolutions: CConv's trilinear cube,
 //! or a Table 1 baseline's in its place — DeepLagrangianFluids' way of running
-//! SplineCNN, KPConv and SPNets' ConvSP: the network, its loss and its training
-//! unchanged, the convolutions replaced (docs/baselines.md).
+//! SplineCNN, KPConv, SPNets' ConvSP and PCNN: the network, its loss and its
+//! training unchanged, the convolutions replaced (docs/baselines.md).
 
 use crate::cconv::geometry::{ConvConfig, ConvGeometry, DLF_EXTENT, Radius};
 use crate::cconv::{BSpline, FilterBasis, KernelPoints, SphCells};
+use crate::pcnn::{KernelMlp, PCNN_CELLS};
 use micelle_core::neighbors::PointGrid;
 
 /// KPConv's kernel points per layer (its default).
@@ -54,14 +55,30 @@ pub enum NetBasis {
         /// A particle's volume (m³).
         volume: f32,
     },
+    /// PCNN's learnable basis (crate::pcnn): one kernel MLP for the fluid
+    /// convs (which share one geometry) and one for the wall conv, with
+    /// CConv's window. Their weights are the model's tensors
+    /// `kernel_mlp_fluid.{0,1}` and `kernel_mlp_wall.{0,1}`, not metadata.
+    Mlp {
+        /// The fluid convs' hidden layers (boxed, as the wall conv's: the
+        /// other variants are a few bytes).
+        #[serde(skip)]
+        fluid: Box<KernelMlp>,
+        /// The wall conv's.
+        #[serde(skip)]
+        wall: Box<KernelMlp>,
+    },
 }
 
 impl NetBasis {
     /// The basis `train --arch NAME` names, with docs/baselines.md's choices:
     /// `cconv`, `splinecnn` (degree 1, 4³ cells), `splinecnn3` (degree 3,
     /// 4³), `kpconv` (15 points seeded by `seed`), `convsp` (3³ cells 0.05 m
-    /// apart, H = 0.0625 m, particles of [`PARTICLE_VOLUME`]).
+    /// apart, H = 0.0625 m, particles of [`PARTICLE_VOLUME`]), `pcnn` (kernel
+    /// MLPs 3 → 32 → 32, Glorot-uniform from `seed` and `seed + 1`).
     pub fn of_arch(name: &str, seed: u64) -> Option<NetBasis> {
+        use rand::SeedableRng;
+        let mlp = |s: u64| Box::new(KernelMlp::glorot(&mut rand_pcg::Pcg64::seed_from_u64(s)));
         Some(match name {
             "cconv" => NetBasis::Cube,
             "splinecnn" => NetBasis::Spline {
@@ -83,6 +100,10 @@ impl NetBasis {
                 dilation: 0.05,
                 support: 0.0625,
                 volume: PARTICLE_VOLUME,
+            },
+            "pcnn" => NetBasis::Mlp {
+                fluid: mlp(seed),
+                wall: mlp(seed.wrapping_add(1)),
             },
             _ => return None,
         })
@@ -119,6 +140,7 @@ impl NetBasis {
             NetBasis::Spline { .. } => "splinecnn",
             NetBasis::KernelPoints { .. } => "kpconv",
             NetBasis::SphCells { .. } => "convsp",
+            NetBasis::Mlp { .. } => "pcnn",
         }
     }
 
@@ -130,14 +152,16 @@ impl NetBasis {
             NetBasis::Spline { cells, .. } => [cells; 3],
             NetBasis::KernelPoints { .. } => [1, 1, KPCONV_POINTS],
             NetBasis::SphCells { .. } => [1, 1, CONVSP_CELLS.pow(3)],
+            NetBasis::Mlp { .. } => [1, 1, PCNN_CELLS],
         }
     }
 
     /// The network's convolution settings in this basis: SplineCNN's mean
-    /// without a window, KPConv's and ConvSP's plain sums.
+    /// without a window, KPConv's and ConvSP's plain sums, PCNN's windowed
+    /// sum (CConv's).
     pub fn config(&self, cube: ConvConfig) -> ConvConfig {
         match self {
-            NetBasis::Cube => cube,
+            NetBasis::Cube | NetBasis::Mlp { .. } => cube,
             NetBasis::Spline { .. } => ConvConfig {
                 window: false,
                 normalize: true,
@@ -197,6 +221,14 @@ impl NetBasis {
                     SphCells::<CONVSP_CELLS>::new(dilation / r, support / r, volume / (r * r * r));
                 in_basis(&cells, grid, inp, out, r, cfg)
             }
+            NetBasis::Mlp { fluid, wall: w } => in_basis(
+                &if wall { w } else { fluid }.basis(),
+                grid,
+                inp,
+                out,
+                r,
+                cfg,
+            ),
         }
     }
 }
@@ -247,7 +279,14 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let (pos, walls, normals) = scene();
         let vel = vec![[0.0; 3]; pos.len()];
-        for name in ["cconv", "splinecnn", "splinecnn3", "kpconv", "convsp"] {
+        for name in [
+            "cconv",
+            "splinecnn",
+            "splinecnn3",
+            "kpconv",
+            "convsp",
+            "pcnn",
+        ] {
             let basis = NetBasis::of_arch(name, 5).unwrap();
             assert_eq!(basis.name(), name);
             let net = CConvNet::init_in(basis.clone(), 3);
@@ -281,6 +320,76 @@ mod tests {
         // A CConv file has no basis in its metadata, as before.
         let cconv = CConvNet::init(1);
         assert!(!cconv.metadata()["cconv"].contains("basis"));
+    }
+
+    #[test]
+    fn pcnns_network_gradient_reaches_its_kernel_mlps() {
+        // L = Σ G · x_out; dL/dθ of both kernel MLPs (through the five convs'
+        // coefficients) against central differences of whole steps.
+        let (pos, walls, normals) = scene();
+        let vel: Vec<[f32; 3]> = (0..pos.len())
+            .map(|i| {
+                [
+                    0.3 * (i as f32 * 0.7).sin(),
+                    -0.5,
+                    0.2 * (i as f32 * 1.3).cos(),
+                ]
+            })
+            .collect();
+        let g_out: Vec<[f32; 3]> = (0..pos.len())
+            .map(|i| [(i as f32 * 0.37).sin(), (i as f32 * 0.91).cos(), 0.5])
+            .collect();
+        let net = CConvNet::init_in(NetBasis::of_arch("pcnn", 3).unwrap(), 3);
+        let grid = net.wall_grid(&walls);
+        let loss = |n: &CConvNet| -> f64 {
+            let o = n.step(&pos, &vel, &walls, &normals, &grid);
+            o.pos
+                .iter()
+                .flatten()
+                .zip(g_out.iter().flatten())
+                .map(|(x, g)| *x as f64 * *g as f64)
+                .sum()
+        };
+        let o = net.step(&pos, &vel, &walls, &normals, &grid);
+        let mut grad = net.zeros_like();
+        net.step_backward(&o.trace, &walls, &normals, &g_out, &mut grad, false);
+        let mut analytic = Vec::new();
+        let mut g = grad.clone();
+        for (name, l) in g
+            .layers_mut()
+            .into_iter()
+            .filter(|(n, _)| n.starts_with("kernel_mlp"))
+        {
+            for (suffix, _, v) in l.into_tensors() {
+                analytic.extend(
+                    v.iter()
+                        .enumerate()
+                        .map(|(j, x)| (format!("{name}.{suffix}"), j, *x as f64)),
+                );
+            }
+        }
+        assert_eq!(analytic.len(), 2 * (3 * 32 + 32 + 32 * 32 + 32));
+        let biggest = analytic.iter().fold(0f64, |m, a| m.max(a.2.abs()));
+        assert!(biggest > 0.0, "the kernel MLPs get a gradient");
+        for (name, j, a) in analytic.iter().step_by(7) {
+            let at = |delta: f32| {
+                let mut n = net.clone();
+                for (lname, l) in n.layers_mut() {
+                    for (suffix, _, v) in l.into_tensors() {
+                        if format!("{lname}.{suffix}") == *name {
+                            v[*j] += delta;
+                        }
+                    }
+                }
+                loss(&n)
+            };
+            let fd = [1e-2f32, 1e-3].map(|eps| (at(eps) - at(-eps)) / (2.0 * eps as f64));
+            assert!(
+                fd.iter()
+                    .any(|f| (f - a).abs() <= 0.05 * a.abs() + 0.01 * biggest),
+                "{name}[{j}]: finite differences {fd:?}, backward {a}"
+            );
+        }
     }
 
     #[test]

@@ -2,8 +2,9 @@
 //! bases"): one added from outside the library, as a new convolution's file
 //! would add one — radial shells, each pair's weight split linearly between the
 //! two shells nearest its distance |d| / R — and the Table 1 baselines' bases
-//! (SplineCNN's B-splines, KPConv's kernel points, ConvSP's SPH cells). Each
-//! forward is checked against the sum written out, each backward against the
+//! (SplineCNN's B-splines, KPConv's kernel points, ConvSP's SPH cells, PCNN's
+//! kernel MLP). Each forward is checked against the sum written out, each
+//! backward — to the features, the kernel and the coefficients — against the
 //! forward's adjoint; SplineCNN of degree 1 against CConv's trilinear cube.
 
 use micelle_learn::bf16::Precision;
@@ -12,6 +13,8 @@ use micelle_learn::cconv::{
     BSpline, ConvConfig, ConvGeometry, ConvWeights, CoordinateMapping, FilterBasis, KernelPoints,
     Radius, SphCells, TrilinearCube, conv_backward, conv_forward,
 };
+use micelle_learn::layers::ConvLayer;
+use micelle_learn::pcnn::{KernelMlp, coefficient_gradients};
 
 /// `shells` cells at radii 0, 1/(shells − 1), …, 1 (of R).
 struct RadialShells {
@@ -108,6 +111,10 @@ fn the_baselines_bases_run_through_every_conv_form_forward_and_backward() {
     check_every_form(&kp, &plain, |d, r| taps_of(&kp, d, r));
     let sp = SphCells::<3>::new(0.33, 0.42, 0.07);
     check_every_form(&sp, &plain, |d, r| taps_of(&sp, d, r));
+    // PCNN's, with CConv's window.
+    use rand::SeedableRng;
+    let mlp = KernelMlp::glorot(&mut rand_pcg::Pcg64::seed_from_u64(4)).basis();
+    check_every_form(&mlp, &ConvConfig::default(), |d, r| taps_of(&mlp, d, r));
 }
 
 #[test]
@@ -277,10 +284,25 @@ fn check_every_form<B: FilterBasis>(
         let lhs: f64 = (0..out.len() * cout)
             .map(|k| g[k] as f64 * (y[k] - bias[k % cout]) as f64)
             .sum();
-        for (name, rhs) in [
+        // And linear in the coefficients: <G, y − b> = <dcoef, coef>.
+        let layer = ConvLayer {
+            kernel: kernel.clone(),
+            bias: bias.clone(),
+            size: [1, 1, basis.cells()],
+            cin,
+            cout,
+        };
+        // (For the bases that tap every cell of every pair.)
+        let mut checks = vec![
             ("kernel", dot(&grads.kernel, &kernel)),
             ("features", dot(&grads.feats, &feats)),
-        ] {
+        ];
+        if B::TAPS == basis.cells() {
+            let mut dcoef = vec![0f32; geom.entry_coef.len()];
+            coefficient_gradients(&geom, &feats, &layer, &g, &mut dcoef);
+            checks.push(("coefficients", dot(&dcoef, &geom.entry_coef)));
+        }
+        for (name, rhs) in checks {
             assert!(
                 (lhs - rhs).abs() <= 1e-3 * (1.0 + lhs.abs()),
                 "({cin}, {cout}) <G, y> = {lhs}, <d{name}, {name}> = {rhs}"

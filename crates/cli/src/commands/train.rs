@@ -28,6 +28,8 @@ pub enum Arch {
     Kpconv,
     /// CConv's network with SPNets' ConvSP (3³ SPH cells)
     Convsp,
+    /// CConv's network with PCNN's parametric convolutions (kernel MLPs 3 → 32 → 32 from --seed)
+    Pcnn,
 }
 
 impl Arch {
@@ -40,6 +42,7 @@ impl Arch {
             Arch::Splinecnn3 => "splinecnn3",
             Arch::Kpconv => "kpconv",
             Arch::Convsp => "convsp",
+            Arch::Pcnn => "pcnn",
         };
         micelle_learn::net_basis::NetBasis::of_arch(name, seed)
     }
@@ -229,7 +232,12 @@ pub fn run(a: Args) -> Result<()> {
     }
     let frame_dt = frame_dt(&a)?;
     match a.arch {
-        Arch::Cconv | Arch::Splinecnn | Arch::Splinecnn3 | Arch::Kpconv | Arch::Convsp => {
+        Arch::Cconv
+        | Arch::Splinecnn
+        | Arch::Splinecnn3
+        | Arch::Kpconv
+        | Arch::Convsp
+        | Arch::Pcnn => {
             let basis = a.arch.basis(a.seed).expect("a CConv-network architecture");
             let micelle_only = [
                 ("--stride", a.stride != 1),
