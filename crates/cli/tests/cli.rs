@@ -430,6 +430,31 @@ fn bench_prints_json_rows() {
         ),
         (Some("f32"), Some("bf16"))
     );
+    // Then the Table 1 baselines in CConv's network, f32.
+    let archs: Vec<(&str, &str)> = v["rows"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|r| r["solver"] == "cconv")
+        .map(|r| {
+            (
+                r["arch"].as_str().unwrap(),
+                r["precision"].as_str().unwrap(),
+            )
+        })
+        .collect();
+    assert_eq!(
+        archs,
+        [
+            ("cconv", "f32"),
+            ("cconv", "bf16"),
+            ("splinecnn", "f32"),
+            ("splinecnn3", "f32"),
+            ("kpconv", "f32"),
+            ("convsp", "f32"),
+            ("pcnn", "f32")
+        ]
+    );
     // Training rows: each architecture in each precision, the stages within
     // the thread-seconds of the samples and the optimizer.
     let rows: Vec<(&str, &str)> = v["training"]
@@ -490,11 +515,14 @@ fn bench_prints_json_rows() {
         "f32",
         "--train-batch",
         "0",
+        "--baselines",
+        "pcnn",
         "--seconds",
         "0.05",
         "--json",
     ]));
     let v: serde_json::Value = serde_json::from_str(&json).unwrap();
+    assert_eq!(v["rows"][1]["arch"], "pcnn");
     let solvers: Vec<(&str, u64)> = v["rows"]
         .as_array()
         .unwrap()
@@ -510,11 +538,18 @@ fn bench_prints_json_rows() {
         solvers,
         [
             ("cconv", 3456),
+            ("cconv", 3456),
             ("micelle", 3456),
             ("micelle", 3456),
             ("micelle", 3456)
         ]
     );
+    for (list, says) in [
+        ("kpconv,splines", "--baselines: splines is not a baseline"),
+        ("cconv", "--baselines: cconv is timed in the CConv rows"),
+    ] {
+        fails_with(&micelle(&["bench", "--baselines", list]), &[says]);
+    }
 }
 
 #[test]

@@ -165,6 +165,9 @@ pub struct PbfRow {
 /// The CConv network on particles at rest.
 #[derive(Clone, Debug, Serialize)]
 pub struct CConvRow {
+    /// Its convolutions' basis: `cconv`, or a Table 1 baseline's in CConv's
+    /// network (`micelle_learn::net_basis::NetBasis::name`).
+    pub arch: &'static str,
     /// Always false.
     pub rk2: bool,
     /// GEMM arithmetic.
@@ -440,12 +443,12 @@ pub fn bench_pbf(n: usize, frames: usize) -> Result<PbfRow, SimError> {
     })
 }
 
-/// FLOPs of the five convolution GEMMs of one CConv step with `n` fluid particles
-/// (2·n·cells·cin·cout each).
-fn cconv_gemm_flops(n: usize) -> f64 {
+/// FLOPs of the five convolution GEMMs of one CConv step with `n` fluid
+/// particles and `cells` kernel cells (2·n·cells·cin·cout each).
+fn cconv_gemm_flops(n: usize, cells: usize) -> f64 {
     [(4, 32), (3, 32), (96, 64), (64, 64), (64, 3)]
         .iter()
-        .map(|&(ci, co)| 2.0 * n as f64 * 64.0 * ci as f64 * co as f64)
+        .map(|&(ci, co)| 2.0 * n as f64 * cells as f64 * ci as f64 * co as f64)
         .sum()
 }
 
@@ -491,14 +494,16 @@ pub fn bench_cconv(net: &CConvNet, walls: &Walls, fluid: &Fluid) -> Result<CConv
     }
     let st = sim.stages().since(&before);
     let ms = t.as_secs_f64() * 1e3 / reps as f64;
+    let cells: usize = net.conv0_fluid.size.iter().product();
     Ok(CConvRow {
+        arch: net.basis.name(),
         rk2: false,
         precision: net.precision.name(),
         particles: n,
         fluid: fluid.kind,
         ms_per_frame: ms,
         stages: st.scaled(1e3 / reps as f64),
-        conv_gflops: cconv_gemm_flops(n) / (st.get("convs") / reps as f64) / 1e9,
+        conv_gflops: cconv_gemm_flops(n, cells) / (st.get("convs") / reps as f64) / 1e9,
     })
 }
 

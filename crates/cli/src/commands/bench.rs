@@ -49,6 +49,11 @@ pub struct Args {
     /// for Box.obj]
     #[arg(long)]
     micelle_model: Option<std::path::PathBuf>,
+    /// Table 1's baselines timed in CConv's network beside it, f32, at the CConv
+    /// rows' sizes (comma-separated `--arch` names; empty for none; untrained
+    /// weights, whose cost is a trained model's)
+    #[arg(long, default_value = "splinecnn,splinecnn3,kpconv,convsp,pcnn")]
+    baselines: String,
     /// Arithmetic of the learned solvers' conv GEMMs, each timed (comma-separated:
     /// f32 = exact, bf16 = bfloat16 inputs with f32 sums, on AMX where present)
     #[arg(long, default_value = "f32,bf16")]
@@ -79,6 +84,23 @@ fn parse_precisions(list: &str) -> Result<Vec<Precision>> {
             s.trim()
                 .parse()
                 .map_err(|e: micelle_learn::LearnError| anyhow::anyhow!("--precisions: {e}"))
+        })
+        .collect()
+}
+
+/// `--baselines`: the bases of the Table 1 baselines named (KPConv's points
+/// from seed 37, as the trained models').
+fn parse_baselines(list: &str) -> Result<Vec<micelle_learn::net_basis::NetBasis>> {
+    use micelle_learn::net_basis::NetBasis;
+    list.split(',')
+        .map(str::trim)
+        .filter(|s| !s.is_empty())
+        .map(|name| match NetBasis::of_arch(name, 37) {
+            Some(NetBasis::Cube) => bail!("--baselines: cconv is timed in the CConv rows"),
+            Some(b) => Ok(b),
+            None => bail!(
+                "--baselines: {name} is not a baseline (splinecnn, splinecnn3, kpconv, convsp, pcnn)"
+            ),
         })
         .collect()
 }
@@ -142,6 +164,7 @@ pub fn run(a: Args) -> Result<()> {
         .unwrap_or_else(|| shipped(SolverKind::Micelle));
     let surface_sizes = parse_sizes(&a.surface_sizes, "--surface-sizes")?;
     let precisions = parse_precisions(&a.precisions)?;
+    let baselines = parse_baselines(&a.baselines)?;
     let walls = bench::box_walls();
     let mut fluids = bench::Fluids::default();
     let threads = rayon::current_num_threads();
@@ -298,6 +321,31 @@ pub fn run(a: Args) -> Result<()> {
                 );
             }
             report.rows.push(SolverRow::Cconv(r));
+        }
+        for basis in &baselines {
+            let name = basis.name();
+            let baseline = micelle_learn::CConvNet {
+                gravity: net.gravity,
+                dt: net.dt,
+                ..micelle_learn::CConvNet::init_in(basis.clone(), 0)
+            };
+            for &n in &learned_sizes {
+                let fluid = match &scene_fluid {
+                    Some(f) => f,
+                    None => fluids.get(n),
+                };
+                let r = bench::bench_cconv(&baseline, learned_walls, fluid)?;
+                if table {
+                    println!(
+                        "{n:>8} {:>5} {:>10.1} {:>14.1}  {} (CConv's network in {name}'s convolutions, untrained)",
+                        r.precision,
+                        r.ms_per_frame,
+                        r.conv_gflops,
+                        stage_list(&r.stages, 1)
+                    );
+                }
+                report.rows.push(SolverRow::Cconv(r));
+            }
         }
         let (mut micelle_net, weights) = micelle_net(&micelle_model)?;
         if table {
