@@ -8,6 +8,7 @@
 //! - [`bf16`]: the opt-in bfloat16 products (AMX tiles where present).
 //! - [`layers`]: conv and dense layers, forward and backward side by side.
 //! - [`cconv_net`]: the CConv network, forward and backward.
+//! - [`dpi_net`]: DPI-Nets (a Table 1 baseline), forward and backward.
 //! - [`mcconv`]: Micelle-CConv (a conv per micelle, interpolated back).
 //! - [`pcnn`]: PCNN's kernel MLP as a learnable filter basis, its backward.
 //! - [`micelle_net`]: the Micelle network: forward, backward, NN-RK2 rollouts,
@@ -29,6 +30,7 @@ mod simd;
 pub mod bf16;
 pub mod cconv;
 pub mod cconv_net;
+pub mod dpi_net;
 pub mod error;
 pub mod gemm;
 pub mod layers;
