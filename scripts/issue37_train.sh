@@ -17,7 +17,7 @@ fi
 ( cd "$DATA/train" && sha256sum sim_20*.msgpack.zst ) | diff -q - docs/training/long34/data.sha256 \
   || echo "warning: $DATA differs from the files the runs started on (docs/training/long34/data.sha256)" >&2
 archs=("$@")
-[ ${#archs[@]} -eq 0 ] && archs=(cconv splinecnn kpconv convsp splinecnn3 pcnn)
+[ ${#archs[@]} -eq 0 ] && archs=(cconv splinecnn kpconv convsp splinecnn3 pcnn dpi)
 for arch in "${archs[@]}"; do
   out=$DIR/$arch-300.safetensors
   [ -f "$out" ] && continue

@@ -66,7 +66,7 @@ class Simulator:
         """Frames per second (the model's training frames for a network)."""
     @property
     def solver(self) -> str:
-        """dfsph, pbf, cconv or micelle."""
+        """dfsph, pbf, cconv, micelle or dpi (dpi needs model=)."""
     @property
     def label(self) -> str:
         """The solver's label in summaries (micelle+rk2, ...)."""

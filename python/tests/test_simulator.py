@@ -111,7 +111,7 @@ def test_constructor_refuses_what_it_cannot_run(tmp_path):
         micelle.Simulator("cconv", rk2=True, random=1, particles=100)
     with pytest.raises(ValueError, match="no effect on solver='dfsph'"):
         micelle.Simulator("dfsph", precision="bf16", random=1, particles=100)
-    with pytest.raises(ValueError, match="the solvers are dfsph, pbf, cconv, micelle"):
+    with pytest.raises(ValueError, match="the solvers are dfsph, pbf, cconv, micelle, dpi"):
         micelle.Simulator("flip")
     with pytest.raises(ValueError, match="rk2_form='euler'"):
         micelle.Simulator("micelle", rk2=True, rk2_form="euler")

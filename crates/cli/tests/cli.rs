@@ -1976,13 +1976,14 @@ fn models_train_and_evaluate_at_the_dambreak_frame_rate_and_scale() {
     );
 }
 
-/// CConv's network with a Table 1 baseline's convolutions (docs/baselines.md):
-/// each trains from scratch, its file names its basis, and it evaluates and
-/// rolls out under that name; a file of another basis is refused as --init.
+/// CConv's network with a Table 1 baseline's convolutions, and DPI-Nets
+/// (docs/baselines.md): each trains from scratch, its file names its
+/// architecture, and it evaluates and rolls out under that name; a file of
+/// another basis is refused as --init.
 #[test]
 fn the_baselines_convolutions_train_evaluate_and_roll_out() {
     let (dir, data, cconv) = three_frame_data();
-    for arch in ["splinecnn", "splinecnn3", "kpconv", "convsp", "pcnn"] {
+    for arch in ["splinecnn", "splinecnn3", "kpconv", "convsp", "pcnn", "dpi"] {
         let out = dir.path().join(format!("{arch}.safetensors"));
         let run = train(
             arch,
@@ -2012,7 +2013,7 @@ fn the_baselines_convolutions_train_evaluate_and_roll_out() {
         let s = ok(&micelle(&[
             "simulate",
             "--solver",
-            "cconv",
+            if arch == "dpi" { "dpi" } else { "cconv" },
             "--model",
             out.to_str().unwrap(),
             "--init",
@@ -2037,6 +2038,39 @@ fn the_baselines_convolutions_train_evaluate_and_roll_out() {
             "cconv-dlf.safetensors",
             "a cconv network, not --arch kpconv",
         ],
+    );
+    fails_with(
+        &train(
+            "dpi",
+            &data,
+            &out,
+            &["--iterations", "1", "--init", cconv.to_str().unwrap()],
+        ),
+        &["cconv-dlf.safetensors", "a cconv network, not --arch dpi"],
+    );
+    fails_with(
+        &train(
+            "dpi",
+            &data,
+            &out,
+            &["--iterations", "1", "--gravity", "0,-9,0"],
+        ),
+        &["--gravity has no effect on --arch dpi"],
+    );
+    // No DPI-Nets model ships: --solver dpi needs one.
+    fails_with(
+        &micelle(&[
+            "simulate",
+            "--solver",
+            "dpi",
+            "--init",
+            fixture("sim_0001_00_first3.msgpack.zst").to_str().unwrap(),
+            "--frames",
+            "1",
+            "--out",
+            dir.path().join("none").to_str().unwrap(),
+        ]),
+        &["--solver dpi: no model ships with it; give --model"],
     );
     fails_with(
         &train(

@@ -353,6 +353,23 @@ impl DpiNet {
         }
     }
 
+    /// The median distance of a particle of `pos` to its nearest neighbour
+    /// (up to 0.2 m; `None` when none has one that near).
+    pub fn spacing(pos: &[[f32; 3]]) -> Option<f32> {
+        let grid = PointGrid::new(pos, 0.2);
+        let mut nb = NeighborList::default();
+        grid.query_into(pos, SearchParams::new(0.2), &mut nb);
+        let mut nearest: Vec<f32> = (0..pos.len())
+            .filter_map(|q| nb.distances_sq(q).iter().copied().reduce(f32::min))
+            .collect();
+        if nearest.is_empty() {
+            return None;
+        }
+        let mid = nearest.len() / 2;
+        let (_, m, _) = nearest.select_nth_unstable_by(mid, f32::total_cmp);
+        Some(m.sqrt())
+    }
+
     /// Sets the normaliser to the mean and standard deviation of the
     /// positions and velocities of every frame of `files` (DPI's `stat`).
     pub fn fit_normaliser(&mut self, files: &[GroundTruth]) {
@@ -770,6 +787,22 @@ impl Trainable for DpiNet {
         1
     }
 
+    /// The normaliser of `files`, and the graph's radii from the particle
+    /// spacing of the first file's first frame.
+    fn fit_data(&mut self, files: &[GroundTruth]) {
+        self.fit_normaliser(files);
+        if let Some(s) = files
+            .first()
+            .and_then(|f| f.pos.first())
+            .and_then(|p| DpiNet::spacing(p))
+        {
+            let dt = self.settings.dt;
+            let fitted = DpiSettings::new(s, dt);
+            self.settings.neighbor_radius = fitted.neighbor_radius;
+            self.settings.wall_radius = fitted.wall_radius;
+        }
+    }
+
     fn forward_step(
         &self,
         pos: &[[f32; 3]],
@@ -1033,7 +1066,11 @@ mod tests {
                     .any(|f| (f - a).abs() <= 0.05 * a.abs() + 2e-3 * biggest),
                 "{name}[{j}]: finite differences {fd:?}, backward {a}"
             );
-            checked.insert(name.rsplit_once('.').map_or(name.as_str(), |n| n.0).to_owned());
+            checked.insert(
+                name.rsplit_once('.')
+                    .map_or(name.as_str(), |n| n.0)
+                    .to_owned(),
+            );
         }
         // Every layer was probed.
         assert_eq!(checked.len(), 10, "{checked:?}");

@@ -498,10 +498,11 @@ pub fn evaluate_model(
     scale: Option<f64>,
     scales: bool,
 ) -> Result<ModelEval, SimError> {
-    if scales && matches!(model, Model::Cconv(_)) {
+    if scales && !matches!(model, Model::Micelle(_)) {
         return Err(SimError::Input(format!(
-            "{}: the scale report needs a Micelle model (a CConv network has no scale head)",
-            model_path.display()
+            "{}: the scale report needs a Micelle model (a {} network has no scale head)",
+            model_path.display(),
+            model.arch()
         )));
     }
     let scenes = load_scenes(data)?;

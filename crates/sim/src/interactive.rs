@@ -531,6 +531,11 @@ fn make(
     let spec = match kind {
         SolverKind::Micelle => learned(&config.micelle)?,
         SolverKind::Cconv => learned(&config.cconv)?,
+        SolverKind::Dpi => {
+            return Err(SimError::Input(
+                "dpi: the live view runs shipped models, and no DPI-Nets model ships".into(),
+            ));
+        }
         // PBF collides with the container's box, so a particle a network let
         // out is put back on the wall it crossed; frames of 1/50 s as the rest.
         SolverKind::Pbf => SolverSpec::Pbf(PbfRun {

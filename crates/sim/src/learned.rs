@@ -1,6 +1,7 @@
 //! The learned solvers as [`Simulator`]s: the CConv network (one step per
 //! frame) and the Micelle net (with NN-RK2 two frames per network call), each
-//! holding its container's wall particles and their search grid.
+//! holding its container's wall particles and their search grid; and DPI-Nets
+//! (a Table 1 baseline), which sees the walls as their planes.
 
 use crate::nn_rk2::NnRk2;
 use crate::obstacle::Obstacle;
@@ -11,6 +12,7 @@ use micelle_core::gridding::Micelles;
 use micelle_core::stages::Stages;
 use micelle_core::{PointGrid, Walls};
 use micelle_learn::CConvNet;
+use micelle_learn::dpi_net::{DpiNet, WallPlanes};
 use micelle_learn::micelle_net::MicelleStats;
 use serde::Serialize;
 use std::fmt;
@@ -132,6 +134,46 @@ impl Simulator for CConvSim {
     fn set_obstacle(&mut self, obstacle: Option<&Obstacle>) {
         self.walls.set_obstacle(obstacle);
     }
+
+    fn report(&self) -> Box<dyn SolverReport> {
+        Box::new(LearnedReport::default())
+    }
+}
+
+/// DPI-Nets stepping a scene (docs/baselines.md): one step per frame, the
+/// container's walls as their planes. Gravity is what it learned from its data
+/// and a moving obstacle is not one of its wall nodes: `set_gravity` and
+/// `set_obstacle` leave it as it is.
+pub struct DpiSim {
+    net: DpiNet,
+    planes: WallPlanes,
+}
+
+impl DpiSim {
+    /// `net` in the container of `walls`.
+    pub fn new(net: DpiNet, walls: &Walls) -> DpiSim {
+        DpiSim {
+            planes: WallPlanes::of(walls),
+            net,
+        }
+    }
+}
+
+impl Simulator for DpiSim {
+    fn label(&self) -> String {
+        "dpi".into()
+    }
+
+    fn step(&mut self, state: &mut State) -> Result<(), SimError> {
+        let o = self.net.step(&state.pos, &state.vel, &self.planes);
+        state.pos = o.pos;
+        state.vel = o.vel;
+        Ok(())
+    }
+
+    fn set_gravity(&mut self, _: [f32; 3]) {}
+
+    fn set_obstacle(&mut self, _: Option<&Obstacle>) {}
 
     fn report(&self) -> Box<dyn SolverReport> {
         Box::new(LearnedReport::default())

@@ -1,13 +1,14 @@
 //! Model files: loading either architecture by the file's `arch` metadata, and
 //! turning a loaded model plus rollout options into a [`Simulator`].
 
-use crate::learned::{CConvSim, MicelleSim};
+use crate::learned::{CConvSim, DpiSim, MicelleSim};
 use crate::nn_rk2::{NnRk2, NnRk2Options};
 use crate::projection::Projected;
 use crate::{SimError, Simulator};
 use micelle_core::Walls;
 use micelle_core::gridding::ScaleGriddingForm;
 use micelle_learn::bf16::Precision;
+use micelle_learn::dpi_net::DpiNet;
 use micelle_learn::micelle_net::Rk2Form;
 use micelle_learn::tensors::TensorFile;
 use micelle_learn::{CConvNet, MicelleNet};
@@ -79,9 +80,14 @@ pub fn check_options(
     micelle_only: &[&str],
     form: Option<(&str, Rk2Form)>,
 ) -> Result<(), SimError> {
-    if matches!(model, Model::Cconv(_)) && !micelle_only.is_empty() {
+    let other = match model {
+        Model::Cconv(_) => "a CConv",
+        Model::Dpi(_) => "a DPI-Nets",
+        Model::Micelle(_) => "",
+    };
+    if !other.is_empty() && !micelle_only.is_empty() {
         return Err(SimError::Input(format!(
-            "{}: a CConv model; {} only act on a Micelle model",
+            "{}: {other} model; {} only act on a Micelle model",
             path.display(),
             micelle_only.join(", ")
         )));
@@ -89,13 +95,16 @@ pub fn check_options(
     check_bundle_form(model, path, form)
 }
 
-/// A model file of either architecture.
+/// A model file of any architecture.
 #[derive(Clone, Debug)]
 pub enum Model {
-    /// CConv (the published weights or `micelle train --arch cconv`).
+    /// CConv (the published weights or `micelle train --arch cconv`), or CConv's
+    /// network in a Table 1 baseline's convolutions.
     Cconv(CConvNet),
     /// Micelle net (`micelle train --arch micelle`).
     Micelle(MicelleNet),
+    /// DPI-Nets, a Table 1 baseline (`micelle train --arch dpi`).
+    Dpi(DpiNet),
 }
 
 impl Model {
@@ -127,8 +136,9 @@ impl Model {
             Some("micelle") => Ok(Model::Micelle(
                 MicelleNet::from_file(&file).map_err(in_file)?,
             )),
+            Some("dpi") => Ok(Model::Dpi(DpiNet::from_tensors(&file).map_err(in_file)?)),
             Some(other) => Err(SimError::Input(format!(
-                "{}: unknown architecture {other:?} (cconv or micelle)",
+                "{}: unknown architecture {other:?} (cconv, micelle or dpi)",
                 path.display()
             ))),
         }
@@ -138,9 +148,10 @@ impl Model {
     pub fn load_cconv(path: &Path) -> Result<CConvNet, SimError> {
         match Model::load(path)? {
             Model::Cconv(c) => Ok(c),
-            Model::Micelle(_) => Err(SimError::Input(format!(
-                "{}: a Micelle model where a CConv model is needed",
-                resolve(path).display()
+            other => Err(SimError::Input(format!(
+                "{}: a {} model where a CConv model is needed",
+                resolve(path).display(),
+                other.arch()
             ))),
         }
     }
@@ -150,16 +161,18 @@ impl Model {
         let frame_dt = match self {
             Model::Cconv(c) => c.dt,
             Model::Micelle(m) => m.frame_dt,
+            Model::Dpi(d) => d.settings.dt,
         };
         1.0 / f64::from(frame_dt)
     }
 
-    /// `micelle`, or the CConv network's basis: `cconv`, or a Table 1
+    /// `micelle`, `dpi`, or the CConv network's basis: `cconv`, or a Table 1
     /// baseline's (`splinecnn`, `kpconv`, ...).
     pub fn arch(&self) -> &'static str {
         match self {
             Model::Cconv(net) => net.basis.name(),
             Model::Micelle(_) => "micelle",
+            Model::Dpi(_) => "dpi",
         }
     }
 }
@@ -254,6 +267,7 @@ impl LearnedOptions {
             Model::Micelle(net) => Box::new(
                 MicelleSim::new(self.micelle(net.clone()), walls).relaxed(self.relax_passes, walls),
             ),
+            Model::Dpi(net) => Box::new(DpiSim::new(net.clone(), walls)),
         };
         if self.project {
             Box::new(Projected::new(sim, walls))

@@ -30,6 +30,8 @@ pub enum SolverKind {
     Cconv,
     /// The Micelle net (docs/method.md).
     Micelle,
+    /// DPI-Nets (Li et al. 2019), a Table 1 baseline (docs/baselines.md).
+    Dpi,
 }
 
 /// What the solver list says of one solver.
@@ -49,11 +51,12 @@ pub struct SolverInfo {
 
 impl SolverKind {
     /// Every solver, in the order the CLI lists them.
-    pub const ALL: [SolverKind; 4] = [
+    pub const ALL: [SolverKind; 5] = [
         SolverKind::Dfsph,
         SolverKind::Pbf,
         SolverKind::Cconv,
         SolverKind::Micelle,
+        SolverKind::Dpi,
     ];
 
     /// The solver list's entry: one line per solver.
@@ -74,6 +77,11 @@ impl SolverKind {
                 "micelle",
                 "The Micelle net (with --rk2: two frames per network call)",
                 Some((DEFAULT_MICELLE, DAMBREAK_MICELLE)),
+            ),
+            SolverKind::Dpi => (
+                "dpi",
+                "DPI-Nets (Li et al. 2019), a Table 1 baseline; none ships: give --model",
+                None,
             ),
         };
         SolverInfo {
@@ -125,6 +133,7 @@ impl SolverKind {
         match model {
             Model::Cconv(_) => SolverKind::Cconv,
             Model::Micelle(_) => SolverKind::Micelle,
+            Model::Dpi(_) => SolverKind::Dpi,
         }
     }
 }
@@ -175,9 +184,11 @@ impl SolverSpec {
         path: Option<&Path>,
         options: LearnedOptions,
     ) -> Result<SolverSpec, SimError> {
-        let path = path
-            .or(kind.default_model())
-            .ok_or_else(|| SimError::Input(format!("--solver {kind} has no network to load")))?;
+        let path = path.or(kind.default_model()).ok_or_else(|| {
+            SimError::Input(format!(
+                "--solver {kind}: no model ships with it; give --model"
+            ))
+        })?;
         let model = Model::load(path)?;
         let holds = SolverKind::of_model(&model);
         if holds != kind {
@@ -257,7 +268,12 @@ mod tests {
             e.contains("c.safetensors") && e.contains("a cconv model, but --solver micelle"),
             "{e}"
         );
-        let e = SolverSpec::learned(SolverKind::Dfsph, None, Default::default()).unwrap_err();
-        assert!(e.to_string().contains("no network"), "{e}");
+        // A solver with no shipped model (DPI-Nets) needs a file.
+        let e = SolverSpec::learned(SolverKind::Dpi, None, Default::default()).unwrap_err();
+        assert!(
+            e.to_string()
+                .contains("--solver dpi: no model ships with it"),
+            "{e}"
+        );
     }
 }

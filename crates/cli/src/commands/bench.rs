@@ -129,7 +129,11 @@ fn micelle_net(path: &std::path::Path) -> Result<(micelle_learn::micelle_net::Mi
     }
     match micelle_sim::Model::load(path)? {
         micelle_sim::Model::Micelle(m) => Ok((m, path.display().to_string())),
-        micelle_sim::Model::Cconv(_) => bail!("{}: not a Micelle model", path.display()),
+        other => bail!(
+            "{}: a {} model, not a Micelle model",
+            path.display(),
+            other.arch()
+        ),
     }
 }
 

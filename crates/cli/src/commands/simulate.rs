@@ -129,7 +129,7 @@ fn refuse_unused_flags(a: &Args) -> Result<()> {
     let ignored: Vec<&str> = match a.solver {
         SolverKind::Dfsph => [set(&learned_only), set(&pbf_only), m.micelle_only()].concat(),
         SolverKind::Pbf => [set(&learned_only), set(&dfsph_only), m.micelle_only()].concat(),
-        SolverKind::Cconv => [
+        SolverKind::Cconv | SolverKind::Dpi => [
             set(&physics_only),
             set(&dfsph_only),
             set(&pbf_only),

@@ -30,13 +30,15 @@ pub enum Arch {
     Convsp,
     /// CConv's network with PCNN's parametric convolutions (kernel MLPs 3 → 32 → 32 from --seed)
     Pcnn,
+    /// DPI-Nets (Li et al. 2019): its graph network, normaliser and one-step velocity loss
+    Dpi,
 }
 
 impl Arch {
     /// The basis of a CConv-network architecture; `None` for the Micelle net.
     fn basis(self, seed: u64) -> Option<micelle_learn::net_basis::NetBasis> {
         let name = match self {
-            Arch::Micelle => return None,
+            Arch::Micelle | Arch::Dpi => return None,
             Arch::Cconv => "cconv",
             Arch::Splinecnn => "splinecnn",
             Arch::Splinecnn3 => "splinecnn3",
@@ -239,22 +241,7 @@ pub fn run(a: Args) -> Result<()> {
         | Arch::Convsp
         | Arch::Pcnn => {
             let basis = a.arch.basis(a.seed).expect("a CConv-network architecture");
-            let micelle_only = [
-                ("--stride", a.stride != 1),
-                ("--split", a.split.is_some()),
-                ("--root", a.root.is_some()),
-                ("--train-micelles", a.train_micelles.is_some()),
-                ("--fluid-conv0", a.fluid_conv0.is_some()),
-                ("--fluid-conv0-radius", a.fluid_conv0_radius.is_some()),
-                ("--normalize-micelles", a.normalize_micelles.is_some()),
-                ("--mean-margin", a.mean_margin.is_some()),
-                ("--bundle", a.bundle.is_some()),
-                ("--max-pts", a.max_pts.is_some()),
-            ];
-            let given: Vec<&str> = micelle_only.iter().filter(|f| f.1).map(|f| f.0).collect();
-            if !given.is_empty() {
-                bail!("{} act on --arch micelle only", given.join(", "));
-            }
+            refuse_micelle_only(&a)?;
             let mut init = match &a.init {
                 Some(p) => Model::load_cconv(p)?,
                 None => CConvNet::init_in(basis.clone(), a.seed),
@@ -273,6 +260,7 @@ pub fn run(a: Args) -> Result<()> {
             }
             run_training(a, init, frame_dt)
         }
+        Arch::Dpi => train_dpi(a, frame_dt),
         Arch::Micelle => {
             let mut init = match &a.init {
                 Some(p) => match Model::load(p)? {
@@ -280,10 +268,10 @@ pub fn run(a: Args) -> Result<()> {
                     Model::Cconv(c) if c.basis == micelle_learn::net_basis::NetBasis::Cube => {
                         MicelleNet::from_cconv(&c, a.seed)
                     }
-                    Model::Cconv(c) => bail!(
+                    other => bail!(
                         "{}: a {} network; the Micelle net starts from CConv's layers only",
                         p.display(),
-                        c.basis.name()
+                        other.arch()
                     ),
                 },
                 None => MicelleNet::init(a.seed),
@@ -348,7 +336,63 @@ pub fn run(a: Args) -> Result<()> {
     }
 }
 
-fn run_training<M: Trainable>(a: Args, init: M, frame_dt: f32) -> Result<()> {
+/// Refuses the flags that only the Micelle net's training has.
+fn refuse_micelle_only(a: &Args) -> Result<()> {
+    let micelle_only = [
+        ("--stride", a.stride != 1),
+        ("--split", a.split.is_some()),
+        ("--root", a.root.is_some()),
+        ("--train-micelles", a.train_micelles.is_some()),
+        ("--fluid-conv0", a.fluid_conv0.is_some()),
+        ("--fluid-conv0-radius", a.fluid_conv0_radius.is_some()),
+        ("--normalize-micelles", a.normalize_micelles.is_some()),
+        ("--mean-margin", a.mean_margin.is_some()),
+        ("--bundle", a.bundle.is_some()),
+        ("--max-pts", a.max_pts.is_some()),
+    ];
+    let given: Vec<&str> = micelle_only.iter().filter(|f| f.1).map(|f| f.0).collect();
+    if !given.is_empty() {
+        bail!("{} act on --arch micelle only", given.join(", "));
+    }
+    Ok(())
+}
+
+/// DPI-Nets from scratch (or `--init` a DPI-Nets file) at the data's frame
+/// interval; its normaliser and radii come from the data (`Trainable::fit_data`).
+fn train_dpi(a: Args, frame_dt: f32) -> Result<()> {
+    use micelle_learn::dpi_net::{DpiNet, DpiSettings};
+    refuse_micelle_only(&a)?;
+    let conv_only = [
+        ("--gravity", a.gravity.is_some()),
+        (
+            "--precision",
+            a.precision != micelle_learn::bf16::Precision::F32,
+        ),
+    ];
+    let given: Vec<&str> = conv_only.iter().filter(|f| f.1).map(|f| f.0).collect();
+    if !given.is_empty() {
+        bail!(
+            "{} {} no effect on --arch dpi (it learns gravity from the data; its layers are f32)",
+            given.join(", "),
+            if given.len() == 1 { "has" } else { "have" }
+        );
+    }
+    let mut init = match &a.init {
+        Some(p) => match Model::load(p)? {
+            Model::Dpi(d) => d,
+            other => bail!(
+                "{}: a {} network, not --arch dpi",
+                p.display(),
+                other.arch()
+            ),
+        },
+        None => DpiNet::init(a.seed, DpiSettings::new(0.05, frame_dt)),
+    };
+    init.settings.dt = frame_dt;
+    run_training(a, init, frame_dt)
+}
+
+fn run_training<M: Trainable>(a: Args, mut init: M, frame_dt: f32) -> Result<()> {
     if a.extra_repeat == 0 {
         bail!("--extra-repeat must be positive");
     }
@@ -360,6 +404,7 @@ fn run_training<M: Trainable>(a: Args, init: M, frame_dt: f32) -> Result<()> {
             files.extend(extra.iter().cloned());
         }
     }
+    init.fit_data(&files);
     let run = TrainRun {
         config: TrainConfig {
             iterations: a.iterations,

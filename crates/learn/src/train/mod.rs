@@ -138,6 +138,10 @@ pub trait Trainable: Clone + Send + Sync {
         self.named_params().iter().map(|p| p.2.len()).sum()
     }
 
+    /// Sets what the model takes from its training data before the first
+    /// iteration (DPI-Nets' normaliser and graph radii); nothing by default.
+    fn fit_data(&mut self, _files: &[GroundTruth]) {}
+
     /// Ground-truth frames after t a sample holds: 2 for the 2-step loss.
     fn unroll_frames(&self) -> usize {
         2

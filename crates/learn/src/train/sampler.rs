@@ -19,7 +19,7 @@ pub struct Sample {
     pub pos1: Vec<[f32; 3]>,
     /// Frame t+s velocities (the Micelle net's scale labels).
     pub vel1: Vec<[f32; 3]>,
-    /// Frame t+2s positions.
+    /// Frame t+2s positions (empty for a one-step loss).
     pub pos2: Vec<[f32; 3]>,
     /// Frame t+2s velocities.
     pub vel2: Vec<[f32; 3]>,
@@ -179,8 +179,17 @@ pub fn draw_sample(
         vel0,
         pos1: frame(&f.pos[w + st]),
         vel1: frame(&f.vel[w + st]),
-        pos2: frame(&f.pos[w + 2 * st]),
-        vel2: frame(&f.vel[w + 2 * st]),
+        // A one-step loss (DPI-Nets') draws windows of two frames.
+        pos2: if frames >= 2 {
+            frame(&f.pos[w + 2 * st])
+        } else {
+            Vec::new()
+        },
+        vel2: if frames >= 2 {
+            frame(&f.vel[w + 2 * st])
+        } else {
+            Vec::new()
+        },
         later: (3..=frames)
             .map(|j| (frame(&f.pos[w + j * st]), frame(&f.vel[w + j * st])))
             .collect(),
