@@ -455,6 +455,16 @@ fn bench_prints_json_rows() {
             ("pcnn", "f32")
         ]
     );
+    let dpi = v["rows"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|r| r["solver"] == "dpi")
+        .expect("a DPI-Nets row");
+    assert_eq!(dpi["particles"], 300);
+    assert!(
+        dpi["relations"].as_u64().unwrap() > 300 && dpi["ms_per_frame"].as_f64().unwrap() > 0.0
+    );
     // Training rows: each architecture in each precision, the stages within
     // the thread-seconds of the samples and the optimizer.
     let rows: Vec<(&str, &str)> = v["training"]

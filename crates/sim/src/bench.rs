@@ -125,6 +125,42 @@ pub enum SolverRow {
     Cconv(CConvRow),
     /// The Micelle net.
     Micelle(MicelleRow),
+    /// DPI-Nets, a Table 1 baseline.
+    Dpi(DpiRow),
+}
+
+/// DPI-Nets on particles at rest.
+#[derive(Clone, Debug, Serialize)]
+pub struct DpiRow {
+    /// Fluid particles.
+    pub particles: usize,
+    /// What the fluid is.
+    pub fluid: &'static str,
+    /// Relations of its graph (particle pairs, each particle with itself,
+    /// and particle–wall).
+    pub relations: usize,
+    /// Milliseconds per frame (one step, graph included).
+    pub ms_per_frame: f64,
+}
+
+/// Times DPI-Nets on `fluid` at rest in `walls` (mean of a few steps after
+/// one warm-up, each from rest).
+pub fn bench_dpi(net: &micelle_learn::dpi_net::DpiNet, walls: &Walls, fluid: &Fluid) -> DpiRow {
+    use micelle_learn::dpi_net::WallPlanes;
+    let planes = WallPlanes::of(walls);
+    let rest = vec![[0.0f32; 3]; fluid.pos.len()];
+    let relations = net.step(&fluid.pos, &rest, &planes).trace.graph.recv.len();
+    let reps = if fluid.pos.len() > 50_000 { 1 } else { 3 };
+    let t = Instant::now();
+    for _ in 0..reps {
+        std::hint::black_box(net.step(&fluid.pos, &rest, &planes));
+    }
+    DpiRow {
+        particles: fluid.pos.len(),
+        fluid: fluid.kind,
+        relations,
+        ms_per_frame: t.elapsed().as_secs_f64() * 1e3 / reps as f64,
+    }
 }
 
 /// DFSPH on a dam break.

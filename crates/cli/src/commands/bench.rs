@@ -49,10 +49,11 @@ pub struct Args {
     /// for Box.obj]
     #[arg(long)]
     micelle_model: Option<std::path::PathBuf>,
-    /// Table 1's baselines timed in CConv's network beside it, f32, at the CConv
-    /// rows' sizes (comma-separated `--arch` names; empty for none; untrained
-    /// weights, whose cost is a trained model's)
-    #[arg(long, default_value = "splinecnn,splinecnn3,kpconv,convsp,pcnn")]
+    /// Table 1's baselines timed beside CConv, f32, at the CConv rows' sizes:
+    /// CConv's network in each one's convolutions, and DPI-Nets
+    /// (comma-separated `--arch` names; empty for none; untrained weights,
+    /// whose cost is a trained model's)
+    #[arg(long, default_value = "splinecnn,splinecnn3,kpconv,convsp,pcnn,dpi")]
     baselines: String,
     /// Arithmetic of the learned solvers' conv GEMMs, each timed (comma-separated:
     /// f32 = exact, bf16 = bfloat16 inputs with f32 sums, on AMX where present)
@@ -89,20 +90,26 @@ fn parse_precisions(list: &str) -> Result<Vec<Precision>> {
 }
 
 /// `--baselines`: the bases of the Table 1 baselines named (KPConv's points
-/// from seed 37, as the trained models').
-fn parse_baselines(list: &str) -> Result<Vec<micelle_learn::net_basis::NetBasis>> {
+/// from seed 37, as the trained models'), and whether DPI-Nets is one.
+fn parse_baselines(list: &str) -> Result<(Vec<micelle_learn::net_basis::NetBasis>, bool)> {
     use micelle_learn::net_basis::NetBasis;
-    list.split(',')
+    let names: Vec<&str> = list
+        .split(',')
         .map(str::trim)
         .filter(|s| !s.is_empty())
-        .map(|name| match NetBasis::of_arch(name, 37) {
+        .collect();
+    let bases = names
+        .iter()
+        .filter(|&&name| name != "dpi")
+        .map(|&name| match NetBasis::of_arch(name, 37) {
             Some(NetBasis::Cube) => bail!("--baselines: cconv is timed in the CConv rows"),
             Some(b) => Ok(b),
             None => bail!(
-                "--baselines: {name} is not a baseline (splinecnn, splinecnn3, kpconv, convsp, pcnn)"
+                "--baselines: {name} is not a baseline (splinecnn, splinecnn3, kpconv, convsp, pcnn, dpi)"
             ),
         })
-        .collect()
+        .collect::<Result<_>>()?;
+    Ok((bases, names.contains(&"dpi")))
 }
 
 fn parse_sizes(list: &str, what: &str) -> Result<Vec<usize>> {
@@ -168,7 +175,7 @@ pub fn run(a: Args) -> Result<()> {
         .unwrap_or_else(|| shipped(SolverKind::Micelle));
     let surface_sizes = parse_sizes(&a.surface_sizes, "--surface-sizes")?;
     let precisions = parse_precisions(&a.precisions)?;
-    let baselines = parse_baselines(&a.baselines)?;
+    let (baselines, dpi) = parse_baselines(&a.baselines)?;
     let walls = bench::box_walls();
     let mut fluids = bench::Fluids::default();
     let threads = rayon::current_num_threads();
@@ -349,6 +356,26 @@ pub fn run(a: Args) -> Result<()> {
                     );
                 }
                 report.rows.push(SolverRow::Cconv(r));
+            }
+        }
+        if dpi {
+            use micelle_learn::dpi_net::{DpiNet, DpiSettings};
+            for &n in &learned_sizes {
+                let fluid = match &scene_fluid {
+                    Some(f) => f,
+                    None => fluids.get(n),
+                };
+                // Its radii from the fluid's spacing, as training sets them.
+                let spacing = DpiNet::spacing(&fluid.pos).unwrap_or(0.05);
+                let dpi_net = DpiNet::init(0, DpiSettings::new(spacing, net.dt));
+                let r = bench::bench_dpi(&dpi_net, learned_walls, fluid);
+                if table {
+                    println!(
+                        "{n:>8} {:>5} {:>10.1} {:>14}  {} relations (DPI-Nets, untrained)",
+                        "f32", r.ms_per_frame, "", r.relations
+                    );
+                }
+                report.rows.push(SolverRow::Dpi(r));
             }
         }
         let (mut micelle_net, weights) = micelle_net(&micelle_model)?;
