@@ -197,20 +197,25 @@ pub struct DpiTrace {
     pub graph: Graph,
     /// Relation encoder input and its layers' outputs (R × 25, R × 300 ×3).
     rel_in: Vec<f32>,
-    rel_h: [Vec<f32>; 3],
+    rel_h: Vec<Vec<f32>>,
     /// Particle encoder input and outputs (N × 12, N × 200 ×2).
     par_in: Vec<f32>,
-    par_h: [Vec<f32>; 2],
+    par_h: Vec<Vec<f32>>,
     /// Node effects before each propagation step ((N+W) × 200), and after the last.
     effects: Vec<Vec<f32>>,
     /// Relation effects of each step (R × 200, after ReLU).
     rel_effects: Vec<Vec<f32>>,
     /// Each step's particle propagator input [p, Σ f] (N × 400).
     prop_in: Vec<Vec<f32>>,
-    /// Predictor hidden layers (N × 200 ×2) and output v̂ (N × 3).
-    pred_h: [Vec<f32>; 2],
-    /// v̂, the normalised velocity.
-    pub v_norm: Vec<f32>,
+    /// Predictor layers' outputs (N × 200 ×2, then v̂: N × 3).
+    pred_h: Vec<Vec<f32>>,
+}
+
+impl DpiTrace {
+    /// v̂, the normalised velocity the step predicted (N × 3).
+    pub fn v_norm(&self) -> &[f32] {
+        &self.pred_h[2]
+    }
 }
 
 /// One step's output.
@@ -312,21 +317,41 @@ fn weight_grad(dy: &[f32], x: &[f32], cin: usize, grad: &mut DenseLayer, c0: usi
     }
 }
 
-/// A dense layer's forward over `rows`, with ReLU unless `linear`.
-fn dense(l: &DenseLayer, x: &[f32], linear: bool) -> Vec<f32> {
-    let rows = x.len() / l.cin;
-    let mut y = vec![0.0f32; rows * l.cout];
-    l.forward(x, &mut y);
-    if !linear {
-        relu_in_place(&mut y);
+/// An MLP's forward over the rows of `x`: each layer's output, ReLU after
+/// every layer but a `linear` last one.
+fn mlp(layers: &[DenseLayer], x: &[f32], linear_last: bool) -> Vec<Vec<f32>> {
+    let mut outs: Vec<Vec<f32>> = Vec::with_capacity(layers.len());
+    for (k, l) in layers.iter().enumerate() {
+        let input = outs.last().map_or(x, |h| h.as_slice());
+        let mut y = vec![0.0f32; input.len() / l.cin * l.cout];
+        l.forward(input, &mut y);
+        if !(linear_last && k + 1 == layers.len()) {
+            relu_in_place(&mut y);
+        }
+        outs.push(y);
     }
-    y
+    outs
 }
 
-/// Backward of [`dense`] given dL/dy (already through the ReLU): adds dW, db
-/// into `g` and returns dx.
-fn dense_back(l: &DenseLayer, x: &[f32], dy: &[f32], g: &mut DenseLayer) -> Vec<f32> {
-    l.backward(x, dy, g)
+/// Backward of [`mlp`] given dL/d(its last output) `d` (before that layer's
+/// ReLU, if it has one, is undone here): adds every layer's dW, db into
+/// `grads` and returns dL/dx.
+fn mlp_back(
+    layers: &[DenseLayer],
+    grads: &mut [DenseLayer],
+    x: &[f32],
+    outs: &[Vec<f32>],
+    mut d: Vec<f32>,
+    linear_last: bool,
+) -> Vec<f32> {
+    for k in (0..layers.len()).rev() {
+        if !(linear_last && k + 1 == layers.len()) {
+            relu_back(&mut d, &outs[k]);
+        }
+        let input = if k == 0 { x } else { &outs[k - 1] };
+        d = layers[k].backward(input, &d, &mut grads[k]);
+    }
+    d
 }
 
 impl DpiNet {
@@ -478,17 +503,16 @@ impl DpiNet {
                     .copy_from_slice(&state[s * STATE..][..STATE]);
                 row[RELATION_IN - 1] = 1.0;
             });
-        let e1 = dense(&self.relation_encoder[0], &rel_in, false);
-        let e2 = dense(&self.relation_encoder[1], &e1, false);
-        let e3 = dense(&self.relation_encoder[2], &e2, false);
+        let rel_h = mlp(&self.relation_encoder, &rel_in, false);
+        let e3 = &rel_h[2];
         // Particle encoder.
         let mut par_in = vec![0.0f32; n * (ATTR + STATE)];
         for i in 0..n {
             par_in[i * 12..i * 12 + ATTR].copy_from_slice(&attr[i * ATTR..][..ATTR]);
             par_in[i * 12 + ATTR..(i + 1) * 12].copy_from_slice(&state[i * STATE..][..STATE]);
         }
-        let p1 = dense(&self.particle_encoder[0], &par_in, false);
-        let p2 = dense(&self.particle_encoder[1], &p1, false);
+        let par_h = mlp(&self.particle_encoder, &par_in, false);
+        let p2 = &par_h[1];
         // Propagation.
         let mut effects = vec![vec![0.0f32; nodes * NF_EFFECT]];
         let (mut rel_effects, mut prop_in) = (Vec::new(), Vec::new());
@@ -501,7 +525,7 @@ impl DpiNet {
             product(h, NF_EFFECT, rp, NF_RELATION, &mut hr, false);
             product(h, NF_EFFECT, rp, NF_RELATION + NF_EFFECT, &mut hs, false);
             let mut f = vec![0.0f32; rels * NF_EFFECT];
-            product(&e3, NF_RELATION, rp, 0, &mut f, false);
+            product(e3, NF_RELATION, rp, 0, &mut f, false);
             f.par_chunks_mut(NF_EFFECT)
                 .zip(graph.recv.par_iter().zip(&graph.send))
                 .for_each(|(row, (&r, &s))| {
@@ -532,9 +556,8 @@ impl DpiNet {
             effects.push(next);
         }
         let h = &effects[PSTEPS][..n * NF_EFFECT];
-        let q1 = dense(&self.predictor[0], h, false);
-        let q2 = dense(&self.predictor[1], &q1, false);
-        let v_norm = dense(&self.predictor[2], &q2, true);
+        let pred_h = mlp(&self.predictor, h, true);
+        let v_norm = &pred_h[2];
         let (mut new_pos, mut new_vel) = (Vec::with_capacity(n), Vec::with_capacity(n));
         for (i, x) in pos.iter().enumerate() {
             let v: [f32; 3] =
@@ -548,14 +571,13 @@ impl DpiNet {
             trace: DpiTrace {
                 graph,
                 rel_in,
-                rel_h: [e1, e2, e3],
+                rel_h,
                 par_in,
-                par_h: [p1, p2],
+                par_h,
                 effects,
                 rel_effects,
                 prop_in,
-                pred_h: [q1, q2],
-                v_norm,
+                pred_h,
             },
         }
     }
@@ -567,18 +589,15 @@ impl DpiNet {
         let g = &t.graph;
         let (n, rels) = (g.n, g.recv.len());
         let nodes = n + g.wall_pos.len();
-        // Predictor.
-        let mut d = dense_back(
-            &self.predictor[2],
-            &t.pred_h[1],
-            d_vnorm,
-            &mut grad.predictor[2],
-        );
-        relu_back(&mut d, &t.pred_h[1]);
-        let mut d = dense_back(&self.predictor[1], &t.pred_h[0], &d, &mut grad.predictor[1]);
-        relu_back(&mut d, &t.pred_h[0]);
         let h_last = &t.effects[PSTEPS][..n * NF_EFFECT];
-        let d_h = dense_back(&self.predictor[0], h_last, &d, &mut grad.predictor[0]);
+        let d_h = mlp_back(
+            &self.predictor,
+            &mut grad.predictor,
+            h_last,
+            &t.pred_h,
+            d_vnorm.to_vec(),
+            true,
+        );
         // dL/dh of the nodes after the current step (walls: none).
         let mut d_eff = vec![0.0f32; nodes * NF_EFFECT];
         d_eff[..n * NF_EFFECT].copy_from_slice(&d_h);
@@ -591,8 +610,7 @@ impl DpiNet {
             // h' = ReLU(W_p [p, Σ f] + b + h): through the ReLU, then the residual.
             let mut d_pre = d_eff[..n * NF_EFFECT].to_vec();
             relu_back(&mut d_pre, out);
-            let d_pin = dense_back(
-                &self.particle_propagator,
+            let d_pin = self.particle_propagator.backward(
                 &t.prop_in[k],
                 &d_pre,
                 &mut grad.particle_propagator,
@@ -657,41 +675,10 @@ impl DpiNet {
             d_eff = d_prev;
         }
         // The initial effects are constants; back through the encoders.
-        relu_back(&mut d_p2, &t.par_h[1]);
-        let mut d = dense_back(
-            &self.particle_encoder[1],
-            &t.par_h[0],
-            &d_p2,
-            &mut grad.particle_encoder[1],
-        );
-        relu_back(&mut d, &t.par_h[0]);
-        dense_back(
-            &self.particle_encoder[0],
-            &t.par_in,
-            &d,
-            &mut grad.particle_encoder[0],
-        );
-        relu_back(&mut d_e3, &t.rel_h[2]);
-        let mut d = dense_back(
-            &self.relation_encoder[2],
-            &t.rel_h[1],
-            &d_e3,
-            &mut grad.relation_encoder[2],
-        );
-        relu_back(&mut d, &t.rel_h[1]);
-        let mut d = dense_back(
-            &self.relation_encoder[1],
-            &t.rel_h[0],
-            &d,
-            &mut grad.relation_encoder[1],
-        );
-        relu_back(&mut d, &t.rel_h[0]);
-        dense_back(
-            &self.relation_encoder[0],
-            &t.rel_in,
-            &d,
-            &mut grad.relation_encoder[0],
-        );
+        let p = (&self.particle_encoder, &mut grad.particle_encoder);
+        mlp_back(p.0, p.1, &t.par_in, &t.par_h, d_p2, false);
+        let e = (&self.relation_encoder, &mut grad.relation_encoder);
+        mlp_back(e.0, e.1, &t.rel_in, &t.rel_h, d_e3, false);
     }
 
     /// DPI's loss of a step from frame 0 to frame 1, `weight · mean (v̂ − v̄)²`
@@ -863,7 +850,7 @@ impl Trainable for DpiNet {
         grad: &mut Self,
     ) -> crate::train::LossParts {
         let o = self.step(&s.pos0, &s.vel0, &WallPlanes::of(&s.walls));
-        let (loss, d) = self.loss(&s.pos0, &s.pos1, &o.trace.v_norm, weight);
+        let (loss, d) = self.loss(&s.pos0, &s.pos1, o.trace.v_norm(), weight);
         self.step_backward(&o.trace, &d, grad);
         crate::train::LossParts {
             position: loss,
@@ -1030,10 +1017,10 @@ mod tests {
             .collect();
         let loss = |n: &DpiNet| {
             let o = n.step(&x0, &v0, &planes);
-            n.loss(&x0, &x1, &o.trace.v_norm, 1.0).0
+            n.loss(&x0, &x1, o.trace.v_norm(), 1.0).0
         };
         let o = net.step(&x0, &v0, &planes);
-        let (_, d) = net.loss(&x0, &x1, &o.trace.v_norm, 1.0);
+        let (_, d) = net.loss(&x0, &x1, o.trace.v_norm(), 1.0);
         let mut grad = net.zeros_like();
         net.step_backward(&o.trace, &d, &mut grad);
         let analytic: Vec<(String, usize, f64)> = grad
@@ -1049,17 +1036,7 @@ mod tests {
         assert!(biggest > 0.0);
         let mut checked = std::collections::BTreeSet::new();
         for (name, j, a) in analytic.iter().step_by(97) {
-            let at = |delta: f32| {
-                let mut n = net.clone();
-                for (lname, l) in n.layers_mut() {
-                    for (suffix, _, v) in l.into_tensors() {
-                        if format!("{lname}.{suffix}") == *name {
-                            v[*j] += delta;
-                        }
-                    }
-                }
-                loss(&n)
-            };
+            let at = |delta: f32| loss(&net.nudged(name, *j, delta));
             let fd = [1e-2f32, 1e-3, 1e-4].map(|eps| (at(eps) - at(-eps)) / (2.0 * eps as f64));
             assert!(
                 fd.iter()

@@ -372,17 +372,7 @@ mod tests {
         let biggest = analytic.iter().fold(0f64, |m, a| m.max(a.2.abs()));
         assert!(biggest > 0.0, "the kernel MLPs get a gradient");
         for (name, j, a) in analytic.iter().step_by(7) {
-            let at = |delta: f32| {
-                let mut n = net.clone();
-                for (lname, l) in n.layers_mut() {
-                    for (suffix, _, v) in l.into_tensors() {
-                        if format!("{lname}.{suffix}") == *name {
-                            v[*j] += delta;
-                        }
-                    }
-                }
-                loss(&n)
-            };
+            let at = |delta: f32| loss(&net.nudged(name, *j, delta));
             let fd = [1e-2f32, 1e-3].map(|eps| (at(eps) - at(-eps)) / (2.0 * eps as f64));
             assert!(
                 fd.iter()

@@ -124,6 +124,20 @@ pub trait Trainable: Clone + Send + Sync {
             .collect()
     }
 
+    /// A copy with element `j` of the tensor `name` (as [`Trainable::named_params`]
+    /// names it) moved by `delta`: a finite difference's probe.
+    fn nudged(&self, name: &str, j: usize, delta: f32) -> Self {
+        let mut n = self.clone();
+        for (layer, l) in n.layers_mut() {
+            for (suffix, _, v) in l.into_tensors() {
+                if format!("{layer}.{suffix}") == name {
+                    v[j] += delta;
+                }
+            }
+        }
+        n
+    }
+
     /// The same shape with every parameter 0 (a gradient buffer).
     fn zeros_like(&self) -> Self {
         let mut z = self.clone();
