@@ -2035,6 +2035,23 @@ fn the_baselines_convolutions_train_evaluate_and_roll_out() {
         ]));
         assert!(s.starts_with(&format!("{arch}: ")), "{s}");
     }
+    // DPI-Nets, which ships no model, is a demo's solver with one.
+    let demo = ok(&micelle(&[
+        "demo",
+        "--solver",
+        "dpi",
+        "--model",
+        dir.path().join("dpi.safetensors").to_str().unwrap(),
+        "--frames",
+        "1",
+        "--compare-frames",
+        "0",
+        "--mesh-every",
+        "0",
+        "--out",
+        dir.path().join("demo-dpi").to_str().unwrap(),
+    ]));
+    assert!(demo.contains("dpi"), "{demo}");
     // --init of another basis is refused, naming the file and both names.
     let out = dir.path().join("x.safetensors");
     fails_with(

@@ -80,15 +80,11 @@ pub fn check_options(
     micelle_only: &[&str],
     form: Option<(&str, Rk2Form)>,
 ) -> Result<(), SimError> {
-    let other = match model {
-        Model::Cconv(_) => "a CConv",
-        Model::Dpi(_) => "a DPI-Nets",
-        Model::Micelle(_) => "",
-    };
-    if !other.is_empty() && !micelle_only.is_empty() {
+    if !matches!(model, Model::Micelle(_)) && !micelle_only.is_empty() {
         return Err(SimError::Input(format!(
-            "{}: {other} model; {} only act on a Micelle model",
+            "{}: a {} model; {} only act on a Micelle model",
             path.display(),
+            model.family(),
             micelle_only.join(", ")
         )));
     }
@@ -151,7 +147,7 @@ impl Model {
             other => Err(SimError::Input(format!(
                 "{}: a {} model where a CConv model is needed",
                 resolve(path).display(),
-                other.arch()
+                other.family()
             ))),
         }
     }
@@ -164,6 +160,15 @@ impl Model {
             Model::Dpi(d) => d.settings.dt,
         };
         1.0 / f64::from(frame_dt)
+    }
+
+    /// Its network in words: `CConv` (in any basis), `Micelle`, `DPI-Nets`.
+    pub fn family(&self) -> &'static str {
+        match self {
+            Model::Cconv(_) => "CConv",
+            Model::Micelle(_) => "Micelle",
+            Model::Dpi(_) => "DPI-Nets",
+        }
     }
 
     /// `micelle`, `dpi`, or the CConv network's basis: `cconv`, or a Table 1

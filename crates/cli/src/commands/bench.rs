@@ -139,7 +139,7 @@ fn micelle_net(path: &std::path::Path) -> Result<(micelle_learn::micelle_net::Mi
         other => bail!(
             "{}: a {} model, not a Micelle model",
             path.display(),
-            other.arch()
+            other.family()
         ),
     }
 }

@@ -90,7 +90,7 @@ pub fn run(a: Args) -> Result<()> {
     if a.solver != SolverKind::Micelle && a.rk2 {
         bail!("--rk2, --rk2-paper and --rk2-accel only act on --solver micelle");
     }
-    let learned = matches!(a.solver, SolverKind::Cconv | SolverKind::Micelle);
+    let learned = !matches!(a.solver, SolverKind::Dfsph | SolverKind::Pbf);
     if !learned && (a.project || a.no_project || a.precision.is_some() || a.model.is_some()) {
         bail!(
             "--project, --no-project, --precision and --model have no effect on --solver {}",
@@ -267,12 +267,16 @@ pub fn run(a: Args) -> Result<()> {
         ),
     }
     if let Some(c) = cconv_ms {
+        let ratio = if c >= ms {
+            format!("{:.1}x faster", c / ms)
+        } else {
+            format!("{:.1}x slower", ms / c)
+        };
         println!(
-            "  cconv ({}, {} convs) on the same scene: {c:.1} ms per frame ({} frames timed) -> {label} is {:.1}x faster",
+            "  cconv ({}, {} convs) on the same scene: {c:.1} ms per frame ({} frames timed) -> {label} is {ratio}",
             cconv_model.unwrap_or(std::path::Path::new("")).display(),
             opts.precision.name(),
             a.compare_frames,
-            c / ms
         );
     }
     super::print_plausibility(plausibility);
