@@ -22,7 +22,7 @@
 
 use crate::error::LearnError;
 use crate::gemm::sgemm;
-use crate::layers::{DenseLayer, Layer, accumulate};
+use crate::layers::{DenseLayer, Layer, accumulate, relu_backward};
 use crate::tensors::TensorFile;
 use crate::train::Trainable;
 use micelle_core::neighbors::{NeighborList, PointGrid, SearchParams};
@@ -235,15 +235,6 @@ fn relu_in_place(x: &mut [f32]) {
     }
 }
 
-/// dy ← dy ⊙ [y > 0] (y the ReLU's output).
-fn relu_back(dy: &mut [f32], y: &[f32]) {
-    for (d, &v) in dy.iter_mut().zip(y) {
-        if v <= 0.0 {
-            *d = 0.0;
-        }
-    }
-}
-
 /// `out (rows × cout) = [out +] x (rows × cin) · W[:, c0..c0+cin]ᵀ` for a
 /// dense layer's weight W (cout × W.cin), parallel over rows.
 fn product(x: &[f32], cin: usize, w: &DenseLayer, c0: usize, out: &mut [f32], add: bool) {
@@ -346,7 +337,7 @@ fn mlp_back(
 ) -> Vec<f32> {
     for k in (0..layers.len()).rev() {
         if !(linear_last && k + 1 == layers.len()) {
-            relu_back(&mut d, &outs[k]);
+            relu_backward(&mut d, &outs[k]);
         }
         let input = if k == 0 { x } else { &outs[k - 1] };
         d = layers[k].backward(input, &d, &mut grads[k]);
@@ -609,7 +600,7 @@ impl DpiNet {
             let h_prev = &t.effects[k];
             // h' = ReLU(W_p [p, Σ f] + b + h): through the ReLU, then the residual.
             let mut d_pre = d_eff[..n * NF_EFFECT].to_vec();
-            relu_back(&mut d_pre, out);
+            relu_backward(&mut d_pre, out);
             let d_pin = self.particle_propagator.backward(
                 &t.prop_in[k],
                 &d_pre,
@@ -629,7 +620,7 @@ impl DpiNet {
                         &d_pin[r as usize * 2 * NF_EFFECT + NF_EFFECT..][..NF_EFFECT],
                     );
                 });
-            relu_back(&mut d_f, &t.rel_effects[k]);
+            relu_backward(&mut d_f, &t.rel_effects[k]);
             // f = ReLU(W_e e + W_r h_recv + W_s h_send + b).
             for row in d_f.chunks_exact(NF_EFFECT) {
                 accumulate(&mut grad.relation_propagator.bias, row);
